@@ -1,0 +1,322 @@
+"""The compiled dynamics kernel: one code path for one vehicle and for a batch of N vehicles.
+
+System state ``x`` (float64, length ``NX_BASE + n``), world NED / body FRD:
+    x[0:3]    p_ned_m         position of the centre of mass
+    x[3:6]    v_ned_m_s       velocity of the centre of mass
+    x[6:10]   q_nb_wxyz       attitude, body FRD → world NED, unit quaternion
+    x[10:13]  w_frd_rad_s     body rates (P, Q, R)
+    x[13:13+n] omega_rad_s    rotor speeds (magnitudes, ≥ 0)
+    x[13+n]   on_ground       1.0 while resting on the ground plane z = 0, else 0.0
+    x[14+n]   crashed         1.0 after an impact faster than the crash speed
+System input ``inp`` (float64, length ``max(n, 5)``), by model level:
+    LEVEL_BASE    [T_N, tau_x_N_m, tau_y_N_m, tau_z_N_m, h_rotor_z_N_m_s]   (wrench, FRD; rotor momentum)
+    LEVEL_SIMPLE  omega_cmd_rad_s[0:n]   (rotor speed commands; first-order lag if tau > 0)
+    LEVEL_FULL    voltage_V[0:n]         (armature voltages, clamped to [0, v_max], eq. 33)
+System output ``aux`` (float64, length ``NAUX_BASE + n``):
+    aux[0:3] a_ned_m_s2 (dv/dt at the end of the step), aux[3:6] wdot_frd_rad_s2,
+    aux[6] impact_speed_m_s (downward speed of a new touchdown, else 0),
+    aux[7:7+n] motor current_A, aux[7+n] electrical power_W
+System parameters ``P`` (flat float64, indices ``P_*`` below) and ``A5`` (5×n): rows 0–3 the
+actuation matrix A in FRD (eq. 24, T positive up, torques about F, R, D), row 4 the spin sign of
+each rotor, +1 for CCW seen from above (its reaction torque yaws the nose right, +z FRD).
+
+The paper (z-up body frame) writes the rotor momentum as h = (0, 0, I_zzm·W_g) with W_g = sign(A_z)·Ω
+(eqs. 27, 30). With its own yaw row, a rotor with A_z = −d spins CCW seen from above and so has
+angular momentum +z up, but sign(A_z) = −1 gives it −z: the paper's h is minus the rotors' physical
+momentum. mavsitl uses the physical momentum, h_frd = (0, 0, −I_zzm·Σ spin_i·Ω_i), so that the
+coupling torque −ω × h is the real gyroscopic torque; with balanced rotors both vanish alike.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+NX_BASE = 15
+NAUX_BASE = 8
+
+LEVEL_BASE = 0
+LEVEL_SIMPLE = 1
+LEVEL_FULL = 2
+
+STATUS_OK = 0
+STATUS_TOUCHDOWN = 1
+STATUS_CRASH = 2
+STATUS_DIVERGED = 3
+
+# Indices into the flat parameter vector P.
+P_MASS = 0
+P_G = 1
+P_J = 2  # 9 entries, row-major
+P_JINV = 11  # 9 entries
+P_IZZM = 20
+P_LEVEL = 21
+P_R = 22
+P_KM = 23
+P_KE = 24
+P_VMAX = 25
+P_D = 26
+P_OMEGA_MAX = 27
+P_LAG_TAU = 28
+P_DRAG_LIN = 29  # 3 entries, N/(m/s), body axes
+P_DRAG_QUAD = 32  # 3 entries, N/(m/s)^2, body axes
+P_CRASH_SPEED = 35
+P_MAX_SPEED = 36  # divergence limits
+P_MAX_RATE = 37
+P_WIND = 38  # 3 entries, wind velocity NED m/s (for drag)
+NP = 41
+
+
+@njit(cache=True, inline="always")
+def _dcm(q0, q1, q2, q3, R):
+    R[0, 0] = 1 - 2 * (q2 * q2 + q3 * q3)
+    R[0, 1] = 2 * (q1 * q2 - q0 * q3)
+    R[0, 2] = 2 * (q1 * q3 + q0 * q2)
+    R[1, 0] = 2 * (q1 * q2 + q0 * q3)
+    R[1, 1] = 1 - 2 * (q1 * q1 + q3 * q3)
+    R[1, 2] = 2 * (q2 * q3 - q0 * q1)
+    R[2, 0] = 2 * (q1 * q3 - q0 * q2)
+    R[2, 1] = 2 * (q2 * q3 + q0 * q1)
+    R[2, 2] = 1 - 2 * (q1 * q1 + q2 * q2)
+
+
+@njit(cache=True)
+def derivatives(x, inp, P, A5, xdot, aux):
+    """xdot = f(x, inp); also fills aux (currents, power). Pure: no state beyond its arguments."""
+    n = A5.shape[1]
+    level = int(P[P_LEVEL])
+    m = P[P_MASS]
+    q0, q1, q2, q3 = x[6], x[7], x[8], x[9]
+    wx, wy, wz = x[10], x[11], x[12]
+
+    # Wrench (thrust up, torques FRD) and the rotors' net angular momentum along body z.
+    if level == LEVEL_BASE:
+        T = inp[0]
+        tx, ty, tz = inp[1], inp[2], inp[3]
+        hz = inp[4]
+    else:
+        T = 0.0
+        tx = 0.0
+        ty = 0.0
+        tz = 0.0
+        spin_sum = 0.0
+        for i in range(n):
+            om = x[13 + i]
+            om2 = om * om
+            T += A5[0, i] * om2
+            tx += A5[1, i] * om2
+            ty += A5[2, i] * om2
+            tz += A5[3, i] * om2
+            spin_sum += A5[4, i] * om
+        hz = -P[P_IZZM] * spin_sum
+
+    # Translational dynamics in NED: m·a = R·(F_thrust + F_drag) + m·g.
+    R = np.empty((3, 3))
+    _dcm(q0, q1, q2, q3, R)
+    fx = 0.0
+    fy = 0.0
+    fz = -T
+    if P[P_DRAG_LIN] != 0.0 or P[P_DRAG_LIN + 1] != 0.0 or P[P_DRAG_LIN + 2] != 0.0 or \
+            P[P_DRAG_QUAD] != 0.0 or P[P_DRAG_QUAD + 1] != 0.0 or P[P_DRAG_QUAD + 2] != 0.0:
+        # Air-relative velocity in body axes: v_b = R^T (v - wind).
+        rvx = x[3] - P[P_WIND]
+        rvy = x[4] - P[P_WIND + 1]
+        rvz = x[5] - P[P_WIND + 2]
+        for k in range(3):
+            vb = R[0, k] * rvx + R[1, k] * rvy + R[2, k] * rvz
+            f = -P[P_DRAG_LIN + k] * vb - P[P_DRAG_QUAD + k] * abs(vb) * vb
+            if k == 0:
+                fx += f
+            elif k == 1:
+                fy += f
+            else:
+                fz += f
+    xdot[0] = x[3]
+    xdot[1] = x[4]
+    xdot[2] = x[5]
+    xdot[3] = (R[0, 0] * fx + R[0, 1] * fy + R[0, 2] * fz) / m
+    xdot[4] = (R[1, 0] * fx + R[1, 1] * fy + R[1, 2] * fz) / m
+    xdot[5] = (R[2, 0] * fx + R[2, 1] * fy + R[2, 2] * fz) / m + P[P_G]
+
+    # Attitude kinematics: q̇ = ½ q ⊗ (0, ω).
+    xdot[6] = 0.5 * (-q1 * wx - q2 * wy - q3 * wz)
+    xdot[7] = 0.5 * (q0 * wx + q2 * wz - q3 * wy)
+    xdot[8] = 0.5 * (q0 * wy - q1 * wz + q3 * wx)
+    xdot[9] = 0.5 * (q0 * wz + q1 * wy - q2 * wx)
+
+    # Rotational dynamics, eq. (27): J ω̇ = τ − ω × (J ω) − ω × h.
+    J = P[P_J:P_J + 9]
+    Ji = P[P_JINV:P_JINV + 9]
+    Lx = J[0] * wx + J[1] * wy + J[2] * wz
+    Ly = J[3] * wx + J[4] * wy + J[5] * wz
+    Lz = J[6] * wx + J[7] * wy + J[8] * wz + hz
+    mx = tx - (wy * Lz - wz * Ly)
+    my = ty - (wz * Lx - wx * Lz)
+    mz = tz - (wx * Ly - wy * Lx)
+    xdot[10] = Ji[0] * mx + Ji[1] * my + Ji[2] * mz
+    xdot[11] = Ji[3] * mx + Ji[4] * my + Ji[5] * mz
+    xdot[12] = Ji[6] * mx + Ji[7] * my + Ji[8] * mz
+
+    # Rotor speeds.
+    power = 0.0
+    if level == LEVEL_FULL:
+        # Eq. (31): I_zzm Ω̇ + (K_m K_e / R) Ω = (K_m / R) v − d Ω²   (load torque eq. 32).
+        Rm = P[P_R]
+        Km = P[P_KM]
+        Ke = P[P_KE]
+        d = P[P_D]
+        izzm = P[P_IZZM]
+        vmax = P[P_VMAX]
+        for i in range(n):
+            v = inp[i]
+            if v < 0.0:
+                v = 0.0
+            elif v > vmax:
+                v = vmax
+            om = x[13 + i]
+            cur = (v - Ke * om) / Rm
+            xdot[13 + i] = (Km * cur - d * om * om) / izzm
+            aux[7 + i] = cur
+            power += v * cur
+    elif level == LEVEL_SIMPLE and P[P_LAG_TAU] > 0.0:
+        tau = P[P_LAG_TAU]
+        for i in range(n):
+            xdot[13 + i] = (inp[i] - x[13 + i]) / tau
+            aux[7 + i] = 0.0
+    else:
+        for i in range(n):
+            xdot[13 + i] = 0.0
+            aux[7 + i] = 0.0
+    aux[7 + n] = power
+    xdot[13 + n] = 0.0
+    xdot[14 + n] = 0.0
+
+
+@njit(cache=True)
+def _ground_contact(x, x_prev, P, aux):
+    """Resolve contact with the ground plane z = 0 after a step; returns a STATUS_* code."""
+    n = x.shape[0] - NX_BASE
+    status = STATUS_OK
+    aux[6] = 0.0
+    if x[2] < 0.0:
+        x[13 + n] = 0.0
+        return status
+    was_on_ground = x_prev[13 + n] > 0.5
+    if was_on_ground:
+        # Static friction: a vehicle resting on the ground does not slide or turn.
+        x[0] = x_prev[0]
+        x[1] = x_prev[1]
+        q0, q3 = x_prev[6], x_prev[9]
+    else:
+        speed = x[5]
+        aux[6] = speed
+        status = STATUS_TOUCHDOWN
+        if speed > P[P_CRASH_SPEED]:
+            x[14 + n] = 1.0
+            status = STATUS_CRASH
+        # Keep the heading, drop roll and pitch: the feet settle flat.
+        w, qx, qy, qz = x[6], x[7], x[8], x[9]
+        yaw = np.arctan2(2.0 * (w * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+        q0 = np.cos(0.5 * yaw)
+        q3 = np.sin(0.5 * yaw)
+    x[2] = 0.0
+    x[3] = 0.0
+    x[4] = 0.0
+    x[5] = 0.0
+    x[6] = q0
+    x[7] = 0.0
+    x[8] = 0.0
+    x[9] = q3
+    x[10] = 0.0
+    x[11] = 0.0
+    x[12] = 0.0
+    x[13 + n] = 1.0
+    return status
+
+
+@njit(cache=True)
+def rk4_step(x, inp, dt, P, A5, aux):
+    """Advance x in place by one fixed RK4 step of dt seconds with inp held; returns a STATUS_* code.
+
+    After the step the quaternion is renormalized, ground contact is resolved and the state is checked
+    for divergence. aux holds the outputs at the end of the step.
+    """
+    nx = x.shape[0]
+    n = nx - NX_BASE
+    level = int(P[P_LEVEL])
+    if level == LEVEL_SIMPLE and P[P_LAG_TAU] <= 0.0:
+        # No lag: the rotor speed is the command (clamped to the rotor's range, eq. 34).
+        om_max = P[P_OMEGA_MAX]
+        for i in range(n):
+            om = inp[i]
+            x[13 + i] = 0.0 if om < 0.0 else (om_max if om > om_max else om)
+    x0 = x.copy()
+    k1 = np.empty(nx)
+    k2 = np.empty(nx)
+    k3 = np.empty(nx)
+    k4 = np.empty(nx)
+    xt = np.empty(nx)
+    derivatives(x0, inp, P, A5, k1, aux)
+    for i in range(nx):
+        xt[i] = x0[i] + 0.5 * dt * k1[i]
+    derivatives(xt, inp, P, A5, k2, aux)
+    for i in range(nx):
+        xt[i] = x0[i] + 0.5 * dt * k2[i]
+    derivatives(xt, inp, P, A5, k3, aux)
+    for i in range(nx):
+        xt[i] = x0[i] + dt * k3[i]
+    derivatives(xt, inp, P, A5, k4, aux)
+    for i in range(nx):
+        x[i] = x0[i] + dt / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
+    # Rotor speeds are magnitudes; a motor cannot drive its propeller backwards (v ≥ 0).
+    for i in range(n):
+        if x[13 + i] < 0.0:
+            x[13 + i] = 0.0
+    qn = np.sqrt(x[6] * x[6] + x[7] * x[7] + x[8] * x[8] + x[9] * x[9])
+    if not (qn > 0.0) or not np.isfinite(qn):
+        return STATUS_DIVERGED
+    for i in range(6, 10):
+        x[i] /= qn
+    status = _ground_contact(x, x0, P, aux)
+    # Outputs at the end of the step (what an IMU sampled now would feel).
+    derivatives(x, inp, P, A5, k1, aux)
+    if x[13 + n] > 0.5:
+        # The ground's normal force cancels the motion: a resting vehicle does not accelerate.
+        for i in range(3):
+            aux[i] = 0.0
+            aux[3 + i] = 0.0
+    else:
+        for i in range(3):
+            aux[i] = k1[3 + i]
+            aux[3 + i] = k1[10 + i]
+    for i in range(nx):
+        if not np.isfinite(x[i]):
+            return STATUS_DIVERGED
+    vmax = P[P_MAX_SPEED]
+    wmax = P[P_MAX_RATE]
+    if abs(x[3]) > vmax or abs(x[4]) > vmax or abs(x[5]) > vmax:
+        return STATUS_DIVERGED
+    if abs(x[10]) > wmax or abs(x[11]) > wmax or abs(x[12]) > wmax:
+        return STATUS_DIVERGED
+    return status
+
+
+@njit(cache=True)
+def rk4_steps(x, inp, dt, nsteps, P, A5, aux, status_out):
+    """nsteps RK4 steps with inp held; stops at the first non-OK status.
+
+    Returns the number of steps taken; status_out[0] is the status of the last step.
+    """
+    for k in range(nsteps):
+        s = rk4_step(x, inp, dt, P, A5, aux)
+        status_out[0] = s
+        if s != STATUS_OK:
+            return k + 1
+    return nsteps
+
+
+@njit(cache=True)
+def rk4_step_batch(X, INP, dt, P, A5, AUX, STATUS):
+    """One RK4 step for each row of X (N vehicles of one airframe), same code as rk4_step."""
+    for j in range(X.shape[0]):
+        STATUS[j] = rk4_step(X[j], INP[j], dt, P, A5, AUX[j])

@@ -1,0 +1,244 @@
+"""MavBase / MavSimple / MavFull: a vehicle (or a batch of N) stepped by the compiled kernel.
+
+System state:  see :mod:`mavsitl.physics.kernel` (NED position and velocity, quaternion FRD→NED,
+               FRD body rates, rotor speeds, ground flags), exposed as named views.
+System input:  ``set_motor_commands(u)``: normalized u ∈ [0, 1] per autopilot output channel, mapped
+               through the airframe's channel→rotor map to the level's input (MavFull: v = u·v_max;
+               MavSimple: Ω = u·Ω_max); or the level's raw input (``set_wrench``, ``set_rotor_speeds``,
+               ``set_voltages``).
+System output: truth (``p_ned_m``, ``v_ned_m_s``, ``a_ned_m_s2``, ``q_nb_wxyz``, ``w_frd_rad_s``,
+               ``wdot_frd_rad_s2``, ``omega_rad_s``, ``current_A``, ``power_W``), contact events.
+Parameters:    an :class:`~mavsitl.physics.airframe.Airframe`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from mavsitl.physics import kernel as K
+from mavsitl.physics.airframe import Airframe
+
+LEVELS = {"base": K.LEVEL_BASE, "simple": K.LEVEL_SIMPLE, "full": K.LEVEL_FULL}
+
+
+class DivergenceError(RuntimeError):
+    """The physics state became non-finite or left its physical limits; names the state."""
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class ContactEvent:
+    t_us: int
+    speed_m_s: float
+    crashed: bool
+
+
+def pack_params(af: Airframe, level: str, *, max_speed_m_s: float = 500.0, max_rate_rad_s: float = 500.0,
+                wind_ned_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
+    """The kernel's flat parameter vector P and the 5×n matrix [A; spin]."""
+    if level not in LEVELS:
+        raise ValueError(f"unknown model level {level!r} (expected one of {', '.join(LEVELS)})")
+    P = np.zeros(K.NP)
+    J = np.asarray(af.inertia_kg_m2, dtype=float)
+    P[K.P_MASS] = af.mass_kg
+    P[K.P_G] = af.gravity_m_s2
+    P[K.P_J:K.P_J + 9] = J.ravel()
+    P[K.P_JINV:K.P_JINV + 9] = np.linalg.inv(J).ravel()
+    P[K.P_IZZM] = af.rotor_inertia
+    P[K.P_LEVEL] = LEVELS[level]
+    P[K.P_R] = af.motor.resistance_ohm
+    P[K.P_KM] = af.motor.torque_constant_N_m_A
+    P[K.P_KE] = af.motor.back_emf_constant_V_s_rad
+    P[K.P_VMAX] = af.motor.max_voltage_V
+    P[K.P_D] = af.drag_coeff_N_m_s2
+    P[K.P_OMEGA_MAX] = af.max_rotor_speed_rad_s
+    P[K.P_LAG_TAU] = af.motor.lag_time_constant_s
+    P[K.P_DRAG_LIN:K.P_DRAG_LIN + 3] = af.drag.linear_N_per_m_s
+    P[K.P_DRAG_QUAD:K.P_DRAG_QUAD + 3] = af.drag.quadratic_N_per_m2_s2
+    P[K.P_CRASH_SPEED] = af.ground.crash_speed_m_s
+    P[K.P_MAX_SPEED] = max_speed_m_s
+    P[K.P_MAX_RATE] = max_rate_rad_s
+    P[K.P_WIND:K.P_WIND + 3] = wind_ned_m_s
+    A5 = np.vstack([af.actuation_matrix, af.spin_signs[None, :]])
+    return P, np.ascontiguousarray(A5)
+
+
+_STATE_NAMES = ["p_n", "p_e", "p_d", "v_n", "v_e", "v_d", "q_w", "q_x", "q_y", "q_z", "w_x", "w_y", "w_z"]
+
+
+class Vehicle:
+    """One vehicle. ``step(dt_us)`` advances it; the named properties are views of the state."""
+
+    def __init__(self, airframe: Airframe, *, level: str | None = None, dt_us: int = 1000,
+                 wind_ned_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> None:
+        if dt_us <= 0:
+            raise ValueError(f"dt_us must be > 0, got {dt_us}")
+        self.airframe = airframe
+        self.level = level or airframe.model
+        self.n = airframe.n_rotors
+        self.dt_us = int(dt_us)
+        self.P, self.A5 = pack_params(airframe, self.level, wind_ned_m_s=wind_ned_m_s)
+        self.x = np.zeros(K.NX_BASE + self.n)
+        self.inp = np.zeros(max(self.n, 5))
+        self.aux = np.zeros(K.NAUX_BASE + self.n)
+        self._status = np.zeros(1, dtype=np.int64)
+        self._chan = airframe.channel_map
+        self._omega_max = float(airframe.max_rotor_speed_rad_s)
+        self.t_us = 0
+        self.events: list[ContactEvent] = []
+        self.reset()
+
+    # State -----------------------------------------------------------------------------------------
+
+    def reset(self, *, p_ned_m=(0.0, 0.0, 0.0), v_ned_m_s=(0.0, 0.0, 0.0), q_nb_wxyz=(1.0, 0.0, 0.0, 0.0),
+              w_frd_rad_s=(0.0, 0.0, 0.0), omega_rad_s: float | np.ndarray = 0.0, t_us: int = 0) -> None:
+        x = self.x
+        x[0:3] = p_ned_m
+        x[3:6] = v_ned_m_s
+        q = np.asarray(q_nb_wxyz, dtype=float)
+        x[6:10] = q / np.linalg.norm(q)
+        x[10:13] = w_frd_rad_s
+        x[13:13 + self.n] = omega_rad_s
+        on_ground = x[2] >= 0.0 and not np.any(x[3:6]) and not np.any(x[10:13])
+        x[13 + self.n] = 1.0 if on_ground else 0.0
+        x[14 + self.n] = 0.0
+        if on_ground:
+            x[2] = 0.0
+        self.inp[:] = 0.0
+        self.aux[:] = 0.0
+        self.t_us = int(t_us)
+        self.events.clear()
+
+    @property
+    def p_ned_m(self) -> np.ndarray:
+        return self.x[0:3]
+
+    @property
+    def v_ned_m_s(self) -> np.ndarray:
+        return self.x[3:6]
+
+    @property
+    def q_nb_wxyz(self) -> np.ndarray:
+        return self.x[6:10]
+
+    @property
+    def w_frd_rad_s(self) -> np.ndarray:
+        return self.x[10:13]
+
+    @property
+    def omega_rad_s(self) -> np.ndarray:
+        return self.x[13:13 + self.n]
+
+    @property
+    def on_ground(self) -> bool:
+        return bool(self.x[13 + self.n] > 0.5)
+
+    @property
+    def crashed(self) -> bool:
+        return bool(self.x[14 + self.n] > 0.5)
+
+    @property
+    def a_ned_m_s2(self) -> np.ndarray:
+        """dv/dt at the end of the last step (kinematic acceleration, gravity included)."""
+        return self.aux[0:3]
+
+    @property
+    def wdot_frd_rad_s2(self) -> np.ndarray:
+        return self.aux[3:6]
+
+    @property
+    def current_A(self) -> np.ndarray:
+        return self.aux[7:7 + self.n]
+
+    @property
+    def power_W(self) -> float:
+        return float(self.aux[7 + self.n])
+
+    @property
+    def t_s(self) -> float:
+        return self.t_us * 1e-6
+
+    # Inputs ----------------------------------------------------------------------------------------
+
+    def set_motor_commands(self, u_channels: np.ndarray) -> None:
+        """Normalized commands per autopilot output channel (PX4 order), each clamped to [0, 1]."""
+        u = np.clip(np.asarray(u_channels, dtype=float)[: self.n], 0.0, 1.0)
+        rotor_u = np.zeros(self.n)
+        rotor_u[self._chan[: len(u)]] = u
+        if self.level == "full":
+            self.inp[: self.n] = rotor_u * self.P[K.P_VMAX]
+        elif self.level == "simple":
+            self.inp[: self.n] = rotor_u * self._omega_max
+        else:
+            self.set_wrench(*(self.airframe.actuation_matrix @ (rotor_u * self._omega_max) ** 2))
+
+    def set_voltages(self, voltage_V: np.ndarray) -> None:
+        self._require("full")
+        self.inp[: self.n] = voltage_V
+
+    def set_rotor_speeds(self, omega_rad_s: np.ndarray) -> None:
+        self._require("simple")
+        self.inp[: self.n] = omega_rad_s
+
+    def set_wrench(self, thrust_N: float, tau_x_N_m: float, tau_y_N_m: float, tau_z_N_m: float,
+                   h_rotor_z_N_m_s: float = 0.0) -> None:
+        self._require("base")
+        self.inp[0:5] = (thrust_N, tau_x_N_m, tau_y_N_m, tau_z_N_m, h_rotor_z_N_m_s)
+
+    def _require(self, level: str) -> None:
+        if self.level != level:
+            raise ValueError(f"this input is for the '{level}' model level; the vehicle runs '{self.level}'")
+
+    # Stepping --------------------------------------------------------------------------------------
+
+    def step(self, nsteps: int = 1) -> None:
+        """Advance nsteps physics steps of dt_us with the input held; raises DivergenceError."""
+        dt = self.dt_us * 1e-6
+        remaining = nsteps
+        while remaining > 0:
+            taken = K.rk4_steps(self.x, self.inp, dt, remaining, self.P, self.A5, self.aux, self._status)
+            self.t_us += taken * self.dt_us
+            remaining -= taken
+            status = int(self._status[0])
+            if status == K.STATUS_OK:
+                continue
+            if status == K.STATUS_DIVERGED:
+                raise DivergenceError(self._divergence_message())
+            self.events.append(ContactEvent(self.t_us, float(self.aux[6]), status == K.STATUS_CRASH))
+
+    def _divergence_message(self) -> str:
+        names = _STATE_NAMES + [f"omega[{i}]" for i in range(self.n)]
+        bad = [n for n, v in zip(names, self.x) if not math.isfinite(v)]
+        if not bad:
+            vmax, wmax = self.P[K.P_MAX_SPEED], self.P[K.P_MAX_RATE]
+            bad = [n for n, v in zip(names[3:6], self.x[3:6]) if abs(v) > vmax]
+            bad += [n for n, v in zip(names[10:13], self.x[10:13]) if abs(v) > wmax]
+        return (f"physics diverged at t = {self.t_us * 1e-6:.6f} s: state {', '.join(bad) or 'quaternion'} "
+                f"is non-finite or out of bounds (|v| ≤ {self.P[K.P_MAX_SPEED]:g} m/s, "
+                f"|ω| ≤ {self.P[K.P_MAX_RATE]:g} rad/s); input {self.inp.tolist()}")
+
+
+class VehicleBatch:
+    """N vehicles of one airframe stepped together by the same kernel as :class:`Vehicle`."""
+
+    def __init__(self, airframe: Airframe, n_vehicles: int, *, level: str | None = None, dt_us: int = 1000) -> None:
+        self.airframe = airframe
+        self.level = level or airframe.model
+        self.n = airframe.n_rotors
+        self.dt_us = int(dt_us)
+        self.P, self.A5 = pack_params(airframe, self.level)
+        self.X = np.zeros((n_vehicles, K.NX_BASE + self.n))
+        self.X[:, 6] = 1.0
+        self.X[:, 13 + self.n] = 1.0
+        self.INP = np.zeros((n_vehicles, max(self.n, 5)))
+        self.AUX = np.zeros((n_vehicles, K.NAUX_BASE + self.n))
+        self.STATUS = np.zeros(n_vehicles, dtype=np.int64)
+        self.t_us = 0
+
+    def step(self) -> np.ndarray:
+        """One step for every vehicle; returns the per-vehicle STATUS_* codes."""
+        K.rk4_step_batch(self.X, self.INP, self.dt_us * 1e-6, self.P, self.A5, self.AUX, self.STATUS)
+        self.t_us += self.dt_us
+        return self.STATUS
