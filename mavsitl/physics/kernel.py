@@ -30,7 +30,7 @@ coupling torque −ω × h is the real gyroscopic torque; with balanced rotors b
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 NX_BASE = 15
 NAUX_BASE = 8
@@ -67,19 +67,6 @@ P_WIND = 38  # 3 entries, wind velocity NED m/s (for drag)
 NP = 41
 
 
-@njit(cache=True, inline="always")
-def _dcm(q0, q1, q2, q3, R):
-    R[0, 0] = 1 - 2 * (q2 * q2 + q3 * q3)
-    R[0, 1] = 2 * (q1 * q2 - q0 * q3)
-    R[0, 2] = 2 * (q1 * q3 + q0 * q2)
-    R[1, 0] = 2 * (q1 * q2 + q0 * q3)
-    R[1, 1] = 1 - 2 * (q1 * q1 + q3 * q3)
-    R[1, 2] = 2 * (q2 * q3 - q0 * q1)
-    R[2, 0] = 2 * (q1 * q3 - q0 * q2)
-    R[2, 1] = 2 * (q2 * q3 + q0 * q1)
-    R[2, 2] = 1 - 2 * (q1 * q1 + q2 * q2)
-
-
 @njit(cache=True)
 def derivatives(x, inp, P, A5, xdot, aux):
     """xdot = f(x, inp); also fills aux (currents, power). Pure: no state beyond its arguments."""
@@ -110,9 +97,17 @@ def derivatives(x, inp, P, A5, xdot, aux):
             spin_sum += A5[4, i] * om
         hz = -P[P_IZZM] * spin_sum
 
-    # Translational dynamics in NED: m·a = R·(F_thrust + F_drag) + m·g.
-    R = np.empty((3, 3))
-    _dcm(q0, q1, q2, q3, R)
+    # Translational dynamics in NED: m·a = R·(F_thrust + F_drag) + m·g. R_nb from q, entry by entry
+    # (scalars, not an array: this runs four times per step and must not allocate).
+    r00 = 1 - 2 * (q2 * q2 + q3 * q3)
+    r01 = 2 * (q1 * q2 - q0 * q3)
+    r02 = 2 * (q1 * q3 + q0 * q2)
+    r10 = 2 * (q1 * q2 + q0 * q3)
+    r11 = 1 - 2 * (q1 * q1 + q3 * q3)
+    r12 = 2 * (q2 * q3 - q0 * q1)
+    r20 = 2 * (q1 * q3 - q0 * q2)
+    r21 = 2 * (q2 * q3 + q0 * q1)
+    r22 = 1 - 2 * (q1 * q1 + q2 * q2)
     fx = 0.0
     fy = 0.0
     fz = -T
@@ -122,21 +117,18 @@ def derivatives(x, inp, P, A5, xdot, aux):
         rvx = x[3] - P[P_WIND]
         rvy = x[4] - P[P_WIND + 1]
         rvz = x[5] - P[P_WIND + 2]
-        for k in range(3):
-            vb = R[0, k] * rvx + R[1, k] * rvy + R[2, k] * rvz
-            f = -P[P_DRAG_LIN + k] * vb - P[P_DRAG_QUAD + k] * abs(vb) * vb
-            if k == 0:
-                fx += f
-            elif k == 1:
-                fy += f
-            else:
-                fz += f
+        vbx = r00 * rvx + r10 * rvy + r20 * rvz
+        vby = r01 * rvx + r11 * rvy + r21 * rvz
+        vbz = r02 * rvx + r12 * rvy + r22 * rvz
+        fx -= P[P_DRAG_LIN] * vbx + P[P_DRAG_QUAD] * abs(vbx) * vbx
+        fy -= P[P_DRAG_LIN + 1] * vby + P[P_DRAG_QUAD + 1] * abs(vby) * vby
+        fz -= P[P_DRAG_LIN + 2] * vbz + P[P_DRAG_QUAD + 2] * abs(vbz) * vbz
     xdot[0] = x[3]
     xdot[1] = x[4]
     xdot[2] = x[5]
-    xdot[3] = (R[0, 0] * fx + R[0, 1] * fy + R[0, 2] * fz) / m
-    xdot[4] = (R[1, 0] * fx + R[1, 1] * fy + R[1, 2] * fz) / m
-    xdot[5] = (R[2, 0] * fx + R[2, 1] * fy + R[2, 2] * fz) / m + P[P_G]
+    xdot[3] = (r00 * fx + r01 * fy + r02 * fz) / m
+    xdot[4] = (r10 * fx + r11 * fy + r12 * fz) / m
+    xdot[5] = (r20 * fx + r21 * fy + r22 * fz) / m + P[P_G]
 
     # Attitude kinematics: q̇ = ½ q ⊗ (0, ω).
     xdot[6] = 0.5 * (-q1 * wx - q2 * wy - q3 * wz)
@@ -145,17 +137,17 @@ def derivatives(x, inp, P, A5, xdot, aux):
     xdot[9] = 0.5 * (q0 * wz + q1 * wy - q2 * wx)
 
     # Rotational dynamics, eq. (27): J ω̇ = τ − ω × (J ω) − ω × h.
-    J = P[P_J:P_J + 9]
-    Ji = P[P_JINV:P_JINV + 9]
-    Lx = J[0] * wx + J[1] * wy + J[2] * wz
-    Ly = J[3] * wx + J[4] * wy + J[5] * wz
-    Lz = J[6] * wx + J[7] * wy + J[8] * wz + hz
+    j = P_J
+    ji = P_JINV
+    Lx = P[j] * wx + P[j + 1] * wy + P[j + 2] * wz
+    Ly = P[j + 3] * wx + P[j + 4] * wy + P[j + 5] * wz
+    Lz = P[j + 6] * wx + P[j + 7] * wy + P[j + 8] * wz + hz
     mx = tx - (wy * Lz - wz * Ly)
     my = ty - (wz * Lx - wx * Lz)
     mz = tz - (wx * Ly - wy * Lx)
-    xdot[10] = Ji[0] * mx + Ji[1] * my + Ji[2] * mz
-    xdot[11] = Ji[3] * mx + Ji[4] * my + Ji[5] * mz
-    xdot[12] = Ji[6] * mx + Ji[7] * my + Ji[8] * mz
+    xdot[10] = P[ji] * mx + P[ji + 1] * my + P[ji + 2] * mz
+    xdot[11] = P[ji + 3] * mx + P[ji + 4] * my + P[ji + 5] * mz
+    xdot[12] = P[ji + 6] * mx + P[ji + 7] * my + P[ji + 8] * mz
 
     # Rotor speeds.
     power = 0.0
@@ -235,11 +227,12 @@ def _ground_contact(x, x_prev, P, aux):
 
 
 @njit(cache=True)
-def rk4_step(x, inp, dt, P, A5, aux):
+def rk4_step(x, inp, dt, P, A5, aux, W):
     """Advance x in place by one fixed RK4 step of dt seconds with inp held; returns a STATUS_* code.
 
     After the step the quaternion is renormalized, ground contact is resolved and the state is checked
-    for divergence. aux holds the outputs at the end of the step.
+    for divergence. aux holds the outputs at the end of the step. W is a (6, len(x)) scratch array,
+    passed in so that the step allocates nothing.
     """
     nx = x.shape[0]
     n = nx - NX_BASE
@@ -250,12 +243,14 @@ def rk4_step(x, inp, dt, P, A5, aux):
         for i in range(n):
             om = inp[i]
             x[13 + i] = 0.0 if om < 0.0 else (om_max if om > om_max else om)
-    x0 = x.copy()
-    k1 = np.empty(nx)
-    k2 = np.empty(nx)
-    k3 = np.empty(nx)
-    k4 = np.empty(nx)
-    xt = np.empty(nx)
+    x0 = W[0]
+    k1 = W[1]
+    k2 = W[2]
+    k3 = W[3]
+    k4 = W[4]
+    xt = W[5]
+    for i in range(nx):
+        x0[i] = x[i]
     derivatives(x0, inp, P, A5, k1, aux)
     for i in range(nx):
         xt[i] = x0[i] + 0.5 * dt * k1[i]
@@ -302,21 +297,25 @@ def rk4_step(x, inp, dt, P, A5, aux):
 
 
 @njit(cache=True)
-def rk4_steps(x, inp, dt, nsteps, P, A5, aux, status_out):
+def rk4_steps(x, inp, dt, nsteps, P, A5, aux, W, status_out):
     """nsteps RK4 steps with inp held; stops at the first non-OK status.
 
     Returns the number of steps taken; status_out[0] is the status of the last step.
     """
     for k in range(nsteps):
-        s = rk4_step(x, inp, dt, P, A5, aux)
+        s = rk4_step(x, inp, dt, P, A5, aux, W)
         status_out[0] = s
         if s != STATUS_OK:
             return k + 1
     return nsteps
 
 
-@njit(cache=True)
-def rk4_step_batch(X, INP, dt, P, A5, AUX, STATUS):
-    """One RK4 step for each row of X (N vehicles of one airframe), same code as rk4_step."""
-    for j in range(X.shape[0]):
-        STATUS[j] = rk4_step(X[j], INP[j], dt, P, A5, AUX[j])
+@njit(cache=True, parallel=True)
+def rk4_step_batch(X, INP, dt, P, A5, AUX, WB, STATUS):
+    """One RK4 step for each row of X (N vehicles of one airframe), same code as rk4_step.
+
+    Vehicles are independent, so the rows are spread over the cores; WB holds one (6, nx) scratch
+    block per vehicle.
+    """
+    for j in prange(X.shape[0]):
+        STATUS[j] = rk4_step(X[j], INP[j], dt, P, A5, AUX[j], WB[j])

@@ -84,6 +84,7 @@ class Vehicle:
         self.inp = np.zeros(max(self.n, 5))
         self.aux = np.zeros(K.NAUX_BASE + self.n)
         self._status = np.zeros(1, dtype=np.int64)
+        self._work = np.zeros((6, self.x.shape[0]))
         self._chan = airframe.channel_map
         self._omega_max = float(airframe.max_rotor_speed_rad_s)
         self.t_us = 0
@@ -198,7 +199,7 @@ class Vehicle:
         dt = self.dt_us * 1e-6
         remaining = nsteps
         while remaining > 0:
-            taken = K.rk4_steps(self.x, self.inp, dt, remaining, self.P, self.A5, self.aux, self._status)
+            taken = K.rk4_steps(self.x, self.inp, dt, remaining, self.P, self.A5, self.aux, self._work, self._status)
             self.t_us += taken * self.dt_us
             remaining -= taken
             status = int(self._status[0])
@@ -235,10 +236,11 @@ class VehicleBatch:
         self.INP = np.zeros((n_vehicles, max(self.n, 5)))
         self.AUX = np.zeros((n_vehicles, K.NAUX_BASE + self.n))
         self.STATUS = np.zeros(n_vehicles, dtype=np.int64)
+        self._work = np.zeros((n_vehicles, 6, self.X.shape[1]))
         self.t_us = 0
 
     def step(self) -> np.ndarray:
         """One step for every vehicle; returns the per-vehicle STATUS_* codes."""
-        K.rk4_step_batch(self.X, self.INP, self.dt_us * 1e-6, self.P, self.A5, self.AUX, self.STATUS)
+        K.rk4_step_batch(self.X, self.INP, self.dt_us * 1e-6, self.P, self.A5, self.AUX, self._work, self.STATUS)
         self.t_us += self.dt_us
         return self.STATUS

@@ -1,0 +1,100 @@
+"""`mavsitl bench`: the performance figures, measured on this machine.
+
+Each group is measured by the module that owns the hot path; this module only collects them. Figures
+are wall-clock measurements, so they vary by a few percent between runs; compare before/after on the
+same machine.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from importlib import import_module
+
+GROUPS: dict[str, tuple[str, str]] = {
+    "physics": ("mavsitl.bench", "bench_physics"),
+    "sensors": ("mavsitl.sensors.bench", "bench_sensors"),
+    "hil": ("mavsitl.link.bench_hil", "bench_hil"),
+    "mission": ("mavsitl.autopilot.bench", "bench_mission"),
+    "zenoh": ("mavsitl.link.zenoh_mirror", "bench_zenoh"),
+}
+
+
+def _best_of(fn: Callable[[], float], repeats: int) -> float:
+    return min(fn() for _ in range(repeats))
+
+
+def bench_physics(quick: bool = False) -> dict:
+    """physics_realtime_factor, batch_vehicle_steps_per_s, startup_s (see the physics issue)."""
+    import numpy as np
+
+    from mavsitl.physics.airframe import load_airframe
+    from mavsitl.physics.model import Vehicle, VehicleBatch
+
+    af = load_airframe("iris")
+    steps = 20_000 if quick else 100_000
+
+    def single() -> float:
+        # One vehicle, MavFull, 1 kHz RK4, one Python call per step (the loop's real call pattern).
+        v = Vehicle(af, level="full")
+        v.set_motor_commands(np.full(4, af.hover_command() * 1.02))
+        step = v.step
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            step(1)
+        return time.perf_counter() - t0
+
+    wall = _best_of(single, 3)
+    n_batch = 1000
+    batch_steps = 200 if quick else 1000
+
+    def batch() -> float:
+        b = VehicleBatch(af, n_batch, level="full")
+        b.INP[:, :4] = af.hover_command() * 1.02 * af.motor.max_voltage_V
+        t0 = time.perf_counter()
+        for _ in range(batch_steps):
+            b.step()
+        return time.perf_counter() - t0
+
+    bwall = _best_of(batch, 3)
+    return {
+        "physics_realtime_factor": round(steps * 1e-3 / wall, 1),
+        "physics_step_us": round(wall / steps * 1e6, 3),
+        "batch_vehicle_steps_per_s": round(n_batch * batch_steps / bwall),
+        "startup_s": round(measure_startup(), 3),
+    }
+
+
+def measure_startup() -> float:
+    """Import plus first step in a fresh interpreter (the compile cache is warm after the first run)."""
+    code = (
+        "import time; t0 = time.perf_counter();"
+        "from mavsitl.physics.airframe import load_airframe;"
+        "from mavsitl.physics.model import Vehicle;"
+        "v = Vehicle(load_airframe('iris')); v.step(1);"
+        "print(time.perf_counter() - t0)"
+    )
+    cmd = [sys.executable, "-c", code]
+    subprocess.run(cmd, check=True, capture_output=True, timeout=120)  # warms the cache if it was cold
+    t0 = time.perf_counter()
+    subprocess.run(cmd, check=True, capture_output=True, timeout=120)
+    return time.perf_counter() - t0
+
+
+def run(only: list[str] | None = None, quick: bool = False) -> dict:
+    figures: dict = {"python": sys.version.split()[0], "cpu_count": os.cpu_count()}
+    for group, (modname, fn) in GROUPS.items():
+        if only and group not in only:
+            continue
+        try:
+            mod = import_module(modname)
+        except ModuleNotFoundError as exc:
+            if exc.name != modname:
+                raise
+            figures[f"{group}_skipped"] = "not built yet"
+            continue
+        figures.update(getattr(mod, fn)(quick=quick))
+    return figures
