@@ -261,6 +261,8 @@ def load_airframe(name_or_path: str | Path) -> Airframe:
 
 def _load_file(path: Path, display: str) -> Airframe:
     table = config.load_toml(path)
+    # A [sensors] table configures this airframe's sensor suite; mavsitl.sensors reads and checks it.
+    table.pop("sensors", None)
     try:
         return config.build(Airframe, table, file=display)
     except ConfigError as exc:
