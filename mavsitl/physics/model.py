@@ -154,6 +154,13 @@ class Vehicle:
         return self.aux[7:7 + self.n]
 
     @property
+    def voltage_V(self) -> np.ndarray | None:
+        """Armature voltages commanded (MavFull), clamped to [0, v_max] as the kernel applies them."""
+        if self.level != "full":
+            return None
+        return np.clip(self.inp[: self.n], 0.0, self.P[K.P_VMAX])
+
+    @property
     def power_W(self) -> float:
         return float(self.aux[7 + self.n])
 

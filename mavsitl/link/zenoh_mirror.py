@@ -1,0 +1,680 @@
+"""The Zenoh mirror: every vehicle's truth, sensor samples, actuator commands, status and clock on Zenoh.
+
+Wire contract
+    Keys ``mavsitl/<vehicle>/{state, sensor/imu, sensor/mag, sensor/baro, sensor/gps, actuators, status,
+    clock}`` carry one JSON object per sample (encoding ``application/json``), ``t_us`` (simulated time,
+    integer µs) first; the queryable ``mavsitl/<vehicle>/info`` answers the airframe, its parameters and
+    the run's configuration. Fields, units, types and default rates: :mod:`mavsitl.link.zenoh_schema`
+    (rendered in docs/zenoh.md). ``<vehicle>`` defaults to the instance number.
+
+Rates
+    Rate limits run on *simulated* time, on a fixed grid: at 50 Hz the state is published at the first
+    step with ``t_us >= k·20000``, so a run faster or slower than real time keeps its per-sim-second
+    rate. Rate 0 publishes every sample handed in (the sensors' default: they publish at their own rates).
+
+Session defaults (``ZenohOptions``)
+    A peer that listens on ``tcp/127.0.0.1:<7447 + instance>`` only, with multicast scouting and gossip
+    off: nothing leaves the machine and nothing is discovered unless the user says so. Runs that span
+    machines point ``--zenoh-connect`` at a Zenoh router (``tcp/<router>:7447``) or pass a full Zenoh
+    configuration with ``--zenoh-config`` (TLS, access control); scaling is a configuration change.
+
+Never blocking
+    Publishers use ``CongestionControl.DROP`` and the transmit queue's ``wait_before_drop`` is set to 0:
+    a congested or stopped subscriber makes Zenoh drop samples instead of stalling ``put``. When nothing is
+    due, a per-step call costs one sim-time comparison. A Zenoh failure at start prints one warning and
+    the simulation goes on without a mirror (``ZenohMirror.open`` returns None). Serialization uses
+    orjson when it is installed (≈4× cheaper than the standard library for arrays of floats); both write
+    the shortest repr that round-trips a float64 exactly.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import dataclasses
+import math
+import socket
+import subprocess
+import sys
+import threading
+import time
+import types
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
+
+from mavsitl.config import ConfigError
+from mavsitl.link import zenoh_schema as S
+
+BASE_PORT = 7447
+GeodeticFn = Callable[[Sequence[float]], tuple[float, float, float]]
+
+
+def default_rates_hz() -> Mapping[str, float]:
+    return types.MappingProxyType({k.name: k.rate_hz for k in S.KEYS if not k.queryable})
+
+
+def default_listen(instance: int) -> tuple[str, ...]:
+    return (f"tcp/127.0.0.1:{BASE_PORT + instance}",)
+
+
+def _check_endpoint(ep: str, what: str) -> None:
+    proto, sep, addr = ep.partition("/")
+    if not sep or not proto or not addr:
+        raise ValueError(f"{what} {ep!r}: expected a Zenoh endpoint PROTOCOL/ADDRESS, "
+                         "e.g. tcp/127.0.0.1:7447")
+
+
+@dataclasses.dataclass(frozen=True, slots=True, kw_only=True)
+class ZenohOptions:
+    """How the mirror joins Zenoh. ``listen``/``vehicle`` None mean: derived from ``instance``."""
+
+    enabled: bool = True
+    instance: int = 0
+    vehicle: str | None = None
+    listen: tuple[str, ...] | None = None
+    connect: tuple[str, ...] = ()
+    config_file: str | None = None
+    rates_hz: Mapping[str, float] = dataclasses.field(default_factory=default_rates_hz)
+    encoding: str = "json"
+    # Hand payloads to a background thread instead of calling Zenoh from the loop (measured costlier:
+    # see bench_zenoh; kept for loops that must never enter native code).
+    publish_thread: bool = False
+    queue_size: int = 4096
+
+    def __post_init__(self) -> None:
+        if self.instance < 0:
+            raise ValueError(f"instance: expected >= 0, got {self.instance}")
+        S.check_vehicle_name(self.vehicle_name)
+        for ep in self.listen or ():
+            _check_endpoint(ep, "--zenoh-listen")
+        for ep in self.connect:
+            _check_endpoint(ep, "--zenoh-connect")
+        known = set(S.rate_names())
+        rates = dict(default_rates_hz())
+        for name, hz in self.rates_hz.items():
+            if name not in known:
+                raise ValueError(f"zenoh rate (--zenoh-rate): unknown key {name!r} "
+                                 f"(expected one of {', '.join(sorted(known))})")
+            if not (isinstance(hz, int | float) and math.isfinite(hz) and hz >= 0):
+                raise ValueError(f"zenoh rate (--zenoh-rate) {name}={hz!r}: "
+                                 "expected a rate >= 0 Hz (0 = every sample)")
+            rates[name] = float(hz)
+        object.__setattr__(self, "rates_hz", types.MappingProxyType(rates))
+        if self.encoding != "json":
+            raise ValueError(f"zenoh encoding {self.encoding!r}: only 'json' is supported")
+        if self.queue_size < 1:
+            raise ValueError(f"queue_size: expected >= 1, got {self.queue_size}")
+
+    @property
+    def vehicle_name(self) -> str:
+        return self.vehicle if self.vehicle is not None else str(self.instance)
+
+    @property
+    def listen_endpoints(self) -> tuple[str, ...] | None:
+        """The endpoints to listen on; None: the config file's own."""
+        if self.listen is not None:
+            return self.listen
+        return None if self.config_file else default_listen(self.instance)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The mirror's options of ``mavsitl run`` (``--instance`` is the run's own option)."""
+    g = parser.add_argument_group("Zenoh mirror")
+    g.add_argument("--no-zenoh", action="store_true", help="do not mirror the vehicle on Zenoh")
+    g.add_argument("--vehicle", default=None, metavar="NAME",
+                   help="vehicle name in the keys mavsitl/NAME/... (default: the instance number)")
+    add_session_arguments(g)
+    g.add_argument("--zenoh-rate", action="append", default=[], metavar="KEY=HZ",
+                   help="publication rate on simulated time, 0 = every sample; "
+                        f"KEY in {', '.join(S.rate_names())} "
+                        "(repeatable; defaults: state 50, actuators 50, status 10, clock 1, sensors 0)")
+
+
+def add_session_arguments(g: Any) -> None:
+    g.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT",
+                   help="connect to a Zenoh router or peer, e.g. tcp/10.0.0.5:7447 (repeatable)")
+    g.add_argument("--zenoh-listen", action="append", default=[], metavar="ENDPOINT",
+                   help="listen on ENDPOINT instead of tcp/127.0.0.1:<7447+instance> (repeatable)")
+    g.add_argument("--zenoh-config", default=None, metavar="FILE",
+                   help="a full Zenoh JSON5 configuration (TLS, access control); "
+                        "--zenoh-listen/--zenoh-connect override its endpoints")
+
+
+def _parse_rates(items: Sequence[str]) -> dict[str, float]:
+    rates: dict[str, float] = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        try:
+            if not sep:
+                raise ValueError
+            rates[name.strip()] = float(value)
+        except ValueError:
+            raise ConfigError(f"--zenoh-rate {item!r}: expected KEY=HZ, e.g. state=100") from None
+    return rates
+
+
+def options_from_args(args: argparse.Namespace, instance: int | None = None) -> ZenohOptions:
+    """ZenohOptions from parsed arguments; bad values raise ConfigError naming the option."""
+    inst = instance if instance is not None else getattr(args, "instance", 0) or 0
+    config_file = getattr(args, "zenoh_config", None)
+    if config_file is not None:
+        import os
+
+        if not os.path.isfile(config_file):
+            raise ConfigError(f"--zenoh-config {config_file}: file not found")
+    try:
+        return ZenohOptions(
+            enabled=not getattr(args, "no_zenoh", False),
+            instance=inst,
+            vehicle=getattr(args, "vehicle", None),
+            listen=tuple(args.zenoh_listen) or None,
+            connect=tuple(args.zenoh_connect),
+            config_file=config_file,
+            rates_hz=_parse_rates(getattr(args, "zenoh_rate", [])),
+        )
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+
+
+def session_config(zenoh: Any, *, listen: tuple[str, ...] | None, connect: Sequence[str],
+                   config_file: str | None, mode: str = "peer") -> Any:
+    """A zenoh.Config: the file's (if any), endpoints overridden, multicast/gossip off unless it says."""
+    import json
+
+    cfg = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
+    if not config_file:
+        cfg.insert_json5("mode", json.dumps(mode))
+    for path in ("scouting/multicast/enabled", "scouting/gossip/enabled"):
+        if not config_file or cfg.get_json(path) == "null":
+            cfg.insert_json5(path, "false")
+    if listen is not None:
+        cfg.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    if connect or not config_file:
+        cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    # DROP publishers otherwise wait up to 1 ms for queue space before dropping; the loop never waits.
+    cfg.insert_json5("transport/link/tx/queue/congestion_control/drop/wait_before_drop", "0")
+    return cfg
+
+
+def _encoder() -> Callable[[Any], bytes]:
+    try:
+        import orjson
+    except ModuleNotFoundError:
+        import json
+
+        enc = json.JSONEncoder(separators=(",", ":"), default=_to_builtin, check_circular=False)
+        return lambda obj: enc.encode(obj).encode()
+    opt = orjson.OPT_SERIALIZE_NUMPY
+    dumps = orjson.dumps
+    return lambda obj: dumps(obj, default=_to_builtin, option=opt)
+
+
+def _to_builtin(obj: Any) -> Any:
+    tolist = getattr(obj, "tolist", None)  # numpy arrays and scalars (also non-contiguous views)
+    if tolist is not None:
+        return tolist()
+    if dataclasses.is_dataclass(obj):
+        return {f.name: getattr(obj, f.name) for f in dataclasses.fields(obj)}
+    raise TypeError(f"cannot serialize {type(obj).__name__} for the Zenoh mirror")
+
+
+def _warn(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+class _DirectSink:
+    """Calls the publisher from the loop: with DROP congestion control a put never waits (~1 µs)."""
+
+    def __init__(self) -> None:
+        self.published = 0
+        self.dropped = 0
+
+    def put(self, pub: Any, payload: bytes) -> None:
+        try:
+            pub.put(payload)
+        except Exception:  # noqa: BLE001 — a closed session or transport error must not stop the loop
+            self.dropped += 1
+            return
+        self.published += 1
+
+    def close(self, timeout_s: float) -> None:
+        pass
+
+
+class _ThreadSink:
+    """A bounded queue drained by a thread; when full the oldest payload is dropped and counted."""
+
+    def __init__(self, size: int, period_s: float = 0.002) -> None:
+        self._q: collections.deque = collections.deque(maxlen=size)
+        self._size = size
+        self._period_s = period_s
+        self._stop = threading.Event()
+        self.published = 0
+        self.dropped = 0
+        self._thread = threading.Thread(target=self._run, name="zenoh-mirror", daemon=True)
+        self._thread.start()
+
+    def put(self, pub: Any, payload: bytes) -> None:
+        if len(self._q) == self._size:
+            self.dropped += 1
+        self._q.append((pub, payload))
+
+    def _drain(self) -> None:
+        q = self._q
+        while True:
+            try:
+                pub, payload = q.popleft()
+            except IndexError:
+                return
+            try:
+                pub.put(payload)
+                self.published += 1
+            except Exception:  # noqa: BLE001
+                self.dropped += 1
+
+    def _run(self) -> None:
+        while not self._stop.wait(self._period_s):
+            self._drain()
+        self._drain()
+
+    def close(self, timeout_s: float) -> None:
+        self._stop.set()
+        self._thread.join(timeout_s)
+
+
+def make_info(airframe: Any, run: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """The caller's part of the info answer: airframe name, every airframe parameter, the run config."""
+    from mavsitl import config
+
+    return {
+        "airframe": airframe.name,
+        "airframe_params": config.to_dict(airframe),
+        "run": dict(run or {}),
+    }
+
+
+def free_loopback_port() -> int:
+    """A TCP port free on 127.0.0.1 now (the kernel's pick for port 0)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class ZenohMirror:
+    """One vehicle's publications on one Zenoh session. Build it with :meth:`open`."""
+
+    def __init__(self, *, session: Any, zenoh: Any, options: ZenohOptions, info: Mapping[str, Any],
+                 geodetic: GeodeticFn | None, log: Callable[[str], None]) -> None:
+        self.options = options
+        self.vehicle = options.vehicle_name
+        self._session = session
+        self._log = log
+        self._encode = _encoder()
+        self._geodetic = geodetic
+        self._sink = _ThreadSink(options.queue_size) if options.publish_thread else _DirectSink()
+        self._warned: set[str] = set()
+        self._sample_fields: dict[type, tuple[str, ...]] = {}
+        self._closed = False
+        self.last_t_us = 0
+        enc = zenoh.Encoding.APPLICATION_JSON
+        self._enc = enc
+        self._pubs: dict[str, Any] = {}
+        self._period_us: dict[str, int] = {}
+        self._next_us: dict[str, int] = {}
+        for k in S.KEYS:
+            if k.queryable:
+                continue
+            self._pubs[k.name] = session.declare_publisher(
+                S.key_expr(self.vehicle, k.suffix), encoding=enc,
+                congestion_control=zenoh.CongestionControl.DROP)
+            hz = options.rates_hz[k.name]
+            self._period_us[k.name] = round(1e6 / hz) if hz > 0 else 0
+            self._next_us[k.name] = -1
+        self._state_pub = self._pubs["state"]
+        self._state_period_us = self._period_us["state"]
+        self._state_next_us = -1
+        self._next_any_us = -1
+        self._info_key = S.key_expr(self.vehicle, "info")
+        self._info = self._full_info(info)
+        self._queryable = session.declare_queryable(self._info_key, self._answer_info)
+
+    # Construction ----------------------------------------------------------------------------------
+
+    @classmethod
+    def open(cls, options: ZenohOptions, info: Mapping[str, Any], *, log: Callable[[str], None] = _warn,
+             geodetic: GeodeticFn | None = None, home: Any = None) -> ZenohMirror | None:
+        """Open the session and declare everything; None (after one warning line) if Zenoh fails.
+
+        ``info`` holds at least ``airframe``, ``airframe_params`` and ``run`` (see :func:`make_info`).
+        Geodetic state comes from ``geodetic(p_ned_m) -> (lat_deg, lon_deg, alt_msl_m)`` or, given a
+        ``mavsitl.geodesy.Home``, from its local tangent plane; without either those fields are null.
+        """
+        if not options.enabled:
+            return None
+        missing = {"airframe", "airframe_params", "run"} - set(info)
+        if missing:
+            raise ValueError(f"Zenoh info: missing {', '.join(sorted(missing))} (build it with make_info())")
+        if geodetic is None and home is not None:
+            from mavsitl.geodesy import LocalFrame
+
+            frame = LocalFrame(home)
+            geodetic = lambda p: frame.to_geodetic(p[0], p[1], p[2])  # noqa: E731
+        where = ", ".join(options.listen_endpoints or ("the config file's endpoints",))
+        try:
+            import zenoh
+
+            cfg = session_config(zenoh, listen=options.listen_endpoints, connect=options.connect,
+                                 config_file=options.config_file)
+            session = zenoh.open(cfg)
+        except Exception as exc:  # noqa: BLE001 — any Zenoh failure at start is one warning, not an exit
+            log(f"warning: Zenoh mirror off (could not open a session listening on {where}: "
+                f"{_first_line(exc)}); pass --zenoh-listen ENDPOINT, --zenoh-connect ENDPOINT or --no-zenoh")
+            return None
+        try:
+            return cls(session=session, zenoh=zenoh, options=options, info=info, geodetic=geodetic, log=log)
+        except Exception as exc:  # noqa: BLE001
+            close_session(session, 2.0)
+            log(f"warning: Zenoh mirror off (declaring mavsitl/{options.vehicle_name}/... failed: "
+                f"{_first_line(exc)})")
+            return None
+
+    def _full_info(self, info: Mapping[str, Any]) -> dict[str, Any]:
+        from mavsitl import __version__
+
+        keys = {S.key_expr(self.vehicle, k.suffix): self.options.rates_hz[k.name]
+                for k in S.KEYS if not k.queryable}
+        return {
+            "vehicle": self.vehicle,
+            "airframe": info["airframe"],
+            "airframe_params": info["airframe_params"],
+            "run": info["run"],
+            "keys": keys,
+            "encoding": self.options.encoding,
+            "mavsitl_version": __version__,
+        }
+
+    def _answer_info(self, query: Any) -> None:
+        # Runs on a Zenoh thread; the answer carries the latest simulated time the loop handed in.
+        payload = self._encode({"t_us": self.last_t_us, **self._info})
+        try:
+            query.reply(self._info_key, payload, encoding=self._enc)
+        except Exception as exc:  # noqa: BLE001
+            self._warn_once("info", f"warning: Zenoh info reply failed: {_first_line(exc)}")
+
+    # Rate limiting ---------------------------------------------------------------------------------
+
+    def due(self, name: str, t_us: int) -> bool:
+        """Whether a sample of ``name`` at ``t_us`` would be published (lets a loop skip building it)."""
+        return t_us >= self._next_us[name]
+
+    def _take(self, name: str, t_us: int) -> bool:
+        if t_us < self._next_us[name]:
+            return False
+        p = self._period_us[name]
+        if p:
+            self._next_us[name] = (t_us // p + 1) * p
+        return True
+
+    # Publications (called by the loop) -------------------------------------------------------------
+
+    def on_step(self, t_us: int, vehicle: Any, u_channels: Any = None,
+                status: Callable[[], Mapping[str, Any]] | None = None,
+                clock: Callable[[], Mapping[str, Any]] | None = None) -> None:
+        """The loop's one call per step: state, actuators, status and clock, each when due.
+
+        ``status``/``clock`` are callables returning the payload dicts, called only when due, so a step
+        where nothing is due costs one comparison (~60 ns).
+        """
+        if t_us < self._next_any_us:
+            return
+        self.maybe_publish_state(t_us, vehicle)
+        if u_channels is not None:
+            self.publish_actuators(t_us, u_channels)
+        if status is not None and t_us >= self._next_us["status"]:
+            self.publish_status(t_us, status())
+        if clock is not None and t_us >= self._next_us["clock"]:
+            self.publish_clock(t_us, clock())
+        nxt = self._next_us
+        self._next_any_us = min(self._state_next_us, nxt["actuators"], nxt["status"], nxt["clock"])
+
+    def maybe_publish_state(self, t_us: int, vehicle: Any) -> bool:
+        """Publish the vehicle's truth if the state rate says so; ~0.1 µs when nothing is due."""
+        if t_us < self._state_next_us:
+            return False
+        p = self._state_period_us
+        if p:
+            self._state_next_us = (t_us // p + 1) * p
+        self.last_t_us = t_us
+        self._sink.put(self._state_pub, self._encode(self.state_payload(t_us, vehicle)))
+        return True
+
+    def state_payload(self, t_us: int, vehicle: Any) -> dict[str, Any]:
+        """The state sample of a :class:`mavsitl.physics.model.Vehicle` (the schema's ``state`` fields)."""
+        p = vehicle.p_ned_m.tolist()
+        q = vehicle.q_nb_wxyz.tolist()
+        w, x, y, z = q
+        # Same ZYX formulas as mavsitl.frames.euler_from_quat, on floats (numpy scalars cost ~10× more).
+        rpy = [
+            math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y)),
+            math.asin(min(1.0, max(-1.0, 2.0 * (w * y - z * x)))),
+            math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z)),
+        ]
+        lat = lon = alt = None
+        if self._geodetic is not None:
+            try:
+                lat, lon, alt = self._geodetic(p)
+            except Exception as exc:  # noqa: BLE001
+                self._warn_once("geodetic",
+                                f"warning: Zenoh mirror: geodetic position off ({_first_line(exc)})")
+                self._geodetic = None
+        volt = getattr(vehicle, "voltage_V", None)
+        if volt is None and getattr(vehicle, "level", None) == "full":
+            volt = vehicle.inp[: vehicle.n]  # MavFull's input is the armature voltage
+        return {
+            "t_us": t_us,
+            "p_ned_m": p,
+            "lat_deg": lat, "lon_deg": lon, "alt_msl_m": alt,
+            "v_ned_m_s": vehicle.v_ned_m_s,
+            "a_ned_m_s2": vehicle.a_ned_m_s2,
+            "q_nb_wxyz": q,
+            "rpy_rad": rpy,
+            "w_frd_rad_s": vehicle.w_frd_rad_s,
+            "omega_rad_s": vehicle.omega_rad_s,
+            "voltage_V": volt,
+            "current_A": vehicle.current_A,
+            "power_W": vehicle.power_W,
+            "on_ground": vehicle.on_ground,
+            "crashed": vehicle.crashed,
+        }
+
+    def publish_sensor(self, kind: str, sample: Any) -> bool:
+        """A sensor sample (a dataclass with ``t_us`` and SI fields) as the autopilot received it."""
+        if not self._take(kind, sample.t_us):
+            return False
+        cls = type(sample)
+        names = self._sample_fields.get(cls)
+        if names is None:
+            names = tuple(f.name for f in dataclasses.fields(sample))
+            self._sample_fields[cls] = names
+            self._check_fields(kind, names)
+        self._sink.put(self._pubs[kind], self._encode({n: getattr(sample, n) for n in names}))
+        return True
+
+    def publish_actuators(self, t_us: int, u_channels: Any) -> bool:
+        if not self._take("actuators", t_us):
+            return False
+        self._sink.put(self._pubs["actuators"], self._encode({"t_us": t_us, "u_channels": u_channels}))
+        return True
+
+    def publish_status(self, t_us: int, status: Mapping[str, Any]) -> bool:
+        """armed, mode, mission_item, battery_voltage_V, battery_current_A, battery_remaining_pct."""
+        if not self._take("status", t_us):
+            return False
+        if "status" not in self._warned:
+            self._check_fields("status", ("t_us", *status))
+        self._sink.put(self._pubs["status"], self._encode({"t_us": t_us, **status}))
+        return True
+
+    def publish_clock(self, t_us: int, clock: Mapping[str, Any]) -> bool:
+        """wall_time_s, real_time_factor, steps, links; the mirror adds its own counters."""
+        if not self._take("clock", t_us):
+            return False
+        self.last_t_us = t_us
+        counters = {"zenoh_published": self._sink.published, "zenoh_dropped": self._sink.dropped}
+        if "clock" not in self._warned:
+            self._check_fields("clock", ("t_us", *clock, *counters))
+        self._sink.put(self._pubs["clock"], self._encode({"t_us": t_us, **clock, **counters}))
+        return True
+
+    def _check_fields(self, name: str, got: Sequence[str]) -> None:
+        want = [f.name for f in S.key_spec(name).fields]
+        if list(got) != want and set(got) != set(want):
+            missing = sorted(set(want) - set(got))
+            extra = sorted(set(got) - set(want))
+            self._warn_once(name, f"warning: Zenoh mirror: {name} sample fields differ from the documented "
+                                  f"schema (missing {missing}, undocumented {extra})")
+
+    def _warn_once(self, what: str, msg: str) -> None:
+        if what not in self._warned:
+            self._warned.add(what)
+            self._log(msg)
+
+    # Housekeeping ----------------------------------------------------------------------------------
+
+    @property
+    def published(self) -> int:
+        return self._sink.published
+
+    @property
+    def dropped(self) -> int:
+        return self._sink.dropped
+
+    def wait_for_subscribers(self, timeout_s: float, name: str = "state") -> bool:
+        """Block (outside the loop) until a subscriber matches ``name``'s key, or the timeout."""
+        deadline = time.monotonic() + timeout_s
+        pub = self._pubs[name]
+        while time.monotonic() < deadline:
+            if pub.matching_status.matching:
+                return True
+            time.sleep(0.01)
+        return False
+
+    def close(self, timeout_s: float = 2.0) -> None:
+        """Flush queued samples and close the session, giving up after ``timeout_s``."""
+        if self._closed:
+            return
+        self._closed = True
+        self._sink.close(timeout_s)
+        close_session(self._session, timeout_s)
+
+    def __enter__(self) -> ZenohMirror:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()
+    return f"{type(exc).__name__}: {text[0] if text else ''}"
+
+
+def close_session(session: Any, timeout_s: float) -> None:
+    t = threading.Thread(target=session.close, name="zenoh-close", daemon=True)
+    t.start()
+    t.join(timeout_s)
+
+
+# Benchmark -----------------------------------------------------------------------------------------
+
+def _iris_loop() -> Callable[[ZenohMirror | None, int], None]:
+    import numpy as np
+
+    from mavsitl.physics.airframe import load_airframe
+    from mavsitl.physics.model import Vehicle
+
+    af = load_airframe("iris")
+    v = Vehicle(af, level="full")
+    u = np.full(4, af.hover_command() * 1.02)
+    u_list = u.tolist()
+    v.set_motor_commands(u)
+    t0 = time.perf_counter()
+
+    def run(mirror: ZenohMirror | None, steps: int) -> None:
+        step = v.step
+        if mirror is None:
+            for _ in range(steps):
+                step(1)
+            return
+        on_step = mirror.on_step
+
+        def status() -> dict:
+            return {"armed": True, "mode": "OFFBOARD", "mission_item": None, "battery_voltage_V": 12.4,
+                    "battery_current_A": 10.0, "battery_remaining_pct": 90.0}
+
+        def clock() -> dict:
+            return {"wall_time_s": time.perf_counter() - t0, "real_time_factor": 1.0, "steps": v.t_us // 1000,
+                    "links": {}}
+
+        for _ in range(steps):
+            step(1)
+            on_step(v.t_us, v, u_list, status, clock)
+    return run
+
+
+def bench_zenoh(quick: bool = False, *, run_loop: Callable[[ZenohMirror | None, int], None] | None = None,
+                steps: int | None = None, repeats: int | None = None, subscriber: bool = True,
+                options: ZenohOptions | None = None) -> dict:
+    """zenoh_overhead_pct: a loop's throughput with the mirror on at default rates vs off.
+
+    ``run_loop(mirror_or_None, steps)`` runs ``steps`` loop steps calling the mirror as the simulator
+    does (default: an iris at 1 kHz publishing state, actuators, status and clock, no sensors). Off and
+    on runs alternate and the best of each is kept, which cancels most of the noise of a shared machine.
+    With ``subscriber`` a `mavsitl echo --json` process reads every key, so Zenoh really transmits.
+    """
+    steps = steps or (10_000 if quick else 40_000)
+    repeats = repeats or (3 if quick else 7)
+    loop = run_loop or _iris_loop()
+    port = free_loopback_port()
+    opts = options or ZenohOptions(vehicle="bench", listen=(f"tcp/127.0.0.1:{port}",))
+    info = {"airframe": "bench", "airframe_params": {}, "run": {"bench": True}}
+    messages: list[str] = []
+    mirror = ZenohMirror.open(opts, info, log=messages.append)
+    if mirror is None:
+        return {"zenoh_overhead_pct": None, "zenoh_skipped": "; ".join(messages)}
+    sub = None
+    try:
+        if subscriber and opts.listen:
+            sub = subprocess.Popen(
+                [sys.executable, "-m", "mavsitl.link.zenoh_echo", "--json", "--zenoh-connect", opts.listen[0],
+                 f"mavsitl/{opts.vehicle_name}/**"],
+                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            mirror.wait_for_subscribers(10.0)
+        loop(None, steps // 10)
+        loop(mirror, steps // 10)  # warm-up: compile caches, first-publish checks
+        off, on = [], []
+        published0 = mirror.published
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            loop(None, steps)
+            off.append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            loop(mirror, steps)
+            on.append(time.perf_counter() - t0)
+        per_run = (mirror.published - published0) / repeats
+        t_off, t_on = min(off), min(on)
+    finally:
+        mirror.close()
+        if sub is not None:
+            sub.kill()
+            sub.wait(5)
+    return {
+        "zenoh_overhead_pct": round((1.0 - t_off / t_on) * 100.0, 2),
+        "zenoh_loop_step_us_off": round(t_off / steps * 1e6, 3),
+        "zenoh_loop_step_us_on": round(t_on / steps * 1e6, 3),
+        "zenoh_cost_per_publish_us": round((t_on - t_off) / max(per_run, 1) * 1e6, 2),
+        "zenoh_publishes_per_sim_s": round(per_run / (steps * 1e-3), 1),
+        # What the mirror costs per simulated second, to set against any loop's own cost per second.
+        "zenoh_cost_us_per_sim_s": round((t_on - t_off) / (steps * 1e-3) * 1e6, 1),
+        "zenoh_subscriber": sub is not None,
+    }

@@ -1,0 +1,303 @@
+"""The Zenoh mirror across processes, loopback only: rates, values, schema, info, listing, congestion,
+sockets.
+
+A publisher process (tests/zenoh_publisher.py) steps a Vehicle and calls the mirror as the simulator's
+loop does; subscribers run in this process or as `mavsitl echo` processes. Every process is started
+here and killed by PID in a finally; every wait has a timeout.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mavsitl import config
+from mavsitl.link import zenoh_schema as S
+from mavsitl.link.zenoh_mirror import free_loopback_port, session_config
+from mavsitl.physics.airframe import load_airframe
+
+zenoh = pytest.importorskip("zenoh")
+
+ROOT = Path(__file__).resolve().parents[1]
+PUBLISHER = Path(__file__).with_name("zenoh_publisher.py")
+SIM_S = 10.0
+
+
+# Processes and sockets --------------------------------------------------------------------------------
+
+@contextlib.contextmanager
+def process(args: list[str], **kw):
+    p = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, **kw)
+    try:
+        yield p
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(p.pid, signal.SIGCONT)
+            os.kill(p.pid, signal.SIGKILL)
+        p.wait(10)
+        for stream in (p.stdout, p.stderr):
+            if stream:
+                stream.close()
+
+
+def read_line(p: subprocess.Popen, timeout_s: float) -> str:
+    """One stdout line of p, or fail after timeout_s (readline alone could wait forever)."""
+    box: list[str] = []
+    t = threading.Thread(target=lambda: box.append(p.stdout.readline()), daemon=True)
+    t.start()
+    t.join(timeout_s)
+    if not box:
+        raise AssertionError(f"no output from pid {p.pid} within {timeout_s} s")
+    if not box[0]:
+        raise AssertionError(f"pid {p.pid} exited ({p.poll()}): {p.stderr.read()}")
+    return box[0].strip()
+
+
+def publisher(vehicle: str, port: int, *extra: str):
+    return process([sys.executable, str(PUBLISHER), "--vehicle", vehicle, "--listen", f"tcp/127.0.0.1:{port}",
+                    *extra])
+
+
+def open_session(connect=(), listen=(), mode="peer"):
+    return zenoh.open(session_config(zenoh, listen=tuple(listen), connect=tuple(connect), config_file=None,
+                                     mode=mode))
+
+
+def _addr4(h: str) -> str:
+    ip, port = h.split(":")
+    return ".".join(str(b) for b in bytes.fromhex(ip)[::-1]) + f":{int(port, 16)}"
+
+
+def _addr6(h: str) -> str:
+    ip, port = h.split(":")
+    raw = b"".join(bytes.fromhex(ip[i:i + 8])[::-1] for i in range(0, 32, 8))
+    import ipaddress
+
+    return f"[{ipaddress.IPv6Address(raw)}]:{int(port, 16)}"
+
+
+def socket_census(pid: int) -> list[tuple[str, str, str, str, int]]:
+    """(proto, local, remote, tcp state, tx_queue bytes) of every inet socket the process holds."""
+    inodes = set()
+    for fd in os.listdir(f"/proc/{pid}/fd"):
+        with contextlib.suppress(OSError):
+            m = re.fullmatch(r"socket:\[(\d+)\]", os.readlink(f"/proc/{pid}/fd/{fd}"))
+            if m:
+                inodes.add(int(m.group(1)))
+    out = []
+    for proto in ("tcp", "tcp6", "udp", "udp6", "raw", "raw6"):
+        with open(f"/proc/{pid}/net/{proto}") as fh:
+            lines = fh.read().splitlines()[1:]
+        for line in lines:
+            cols = line.split()
+            if int(cols[9]) in inodes:
+                dec = _addr6 if proto.endswith("6") else _addr4
+                out.append((proto, dec(cols[1]), dec(cols[2]), cols[3], int(cols[4].split(":")[0], 16)))
+    return out
+
+
+def assert_loopback_only(pid: int) -> list:
+    census = socket_census(pid)
+    for proto, local, remote, _state, _txq in census:
+        assert proto in ("tcp", "tcp6"), \
+            f"pid {pid} holds a {proto} socket {local} → {remote} (no UDP allowed)"
+        assert local.startswith(("127.0.0.1:", "[::1]:", "[::ffff:127.0.0.1]:")), \
+            f"pid {pid}: {proto} {local}"
+        assert remote.startswith(("127.0.0.1:", "0.0.0.0:", "[::1]:", "[::]:", "[::ffff:127.0.0.1]:")), \
+            f"pid {pid}: {proto} {local} → {remote}"
+    return census
+
+
+# One 10-s flight, observed from this process -------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def flight(tmp_path_factory):
+    """Fly SIM_S of simulated time at 10× real time with every key published; collect all samples."""
+    port = free_loopback_port()
+    log = tmp_path_factory.mktemp("zenoh") / "truth.jsonl"
+    samples: list[tuple[str, dict]] = []
+    lock = threading.Lock()
+    with publisher("v1", port, "--sim-s", str(SIM_S), "--speed", "10", "--sensors", "--log", str(log),
+                   "--wait-sub", "20", "--linger", "30") as pub:
+        assert read_line(pub, 60) == "READY"
+        session = open_session(connect=[f"tcp/127.0.0.1:{port}"])
+        try:
+            def on_sample(s):
+                with lock:
+                    samples.append((str(s.key_expr), json.loads(s.payload.to_bytes())))
+
+            sub = session.declare_subscriber("mavsitl/v1/**", on_sample)
+            done = json.loads(read_line(pub, 60))
+            assert done["done"] and done["dropped"] == 0
+            deadline = time.monotonic() + 10
+            while time.monotonic() < deadline:  # until the last clock sample is in
+                with lock:
+                    if any(k.endswith("/state") and p["t_us"] == done["t_us"] for k, p in samples):
+                        break
+                time.sleep(0.05)
+            census = {"publisher": assert_loopback_only(pub.pid),
+                      "subscriber": assert_loopback_only(os.getpid())}
+            replies = list(session.get("mavsitl/v1/info", timeout=5.0))
+            info = [json.loads(r.ok.payload.to_bytes()) for r in replies if r.ok is not None]
+            sub.undeclare()
+        finally:
+            session.close()
+    truth = [json.loads(line) for line in log.read_text().splitlines()]
+    with lock:
+        return {"samples": list(samples), "truth": truth, "census": census, "info": info, "port": port,
+                "done": done}
+
+
+def by_key(flight, suffix: str) -> list[dict]:
+    return [p for k, p in flight["samples"] if k == f"mavsitl/v1/{suffix}"]
+
+
+def test_state_arrives_at_its_rate_on_simulated_time(flight):
+    states = by_key(flight, "state")
+    t_us = np.array([s["t_us"] for s in states])
+    assert np.all(np.diff(t_us) > 0), "state samples out of order or duplicated"
+    # 50 Hz over SIM_S of simulated time: ±5 % on the count, and exactly the 20 ms grid.
+    n = np.count_nonzero(t_us < SIM_S * 1e6)
+    assert abs(n / SIM_S - 50.0) <= 0.05 * 50.0, f"{n} samples in {SIM_S} s"
+    assert n == 500
+    np.testing.assert_array_equal(t_us, np.arange(0, int(SIM_S * 1e6) + 1, 20000))
+
+
+def test_state_values_equal_the_simulators_own_log(flight):
+    states = {s["t_us"]: s for s in by_key(flight, "state")}
+    truth = flight["truth"]
+    assert len(truth) == len(states) == 501
+    moved = 0.0
+    for row in truth:
+        s = states[row["t_us"]]
+        for name in ("p_ned_m", "v_ned_m_s", "a_ned_m_s2", "q_nb_wxyz", "w_frd_rad_s", "omega_rad_s",
+                     "current_A", "power_W", "on_ground", "crashed", "lat_deg", "lon_deg", "alt_msl_m"):
+            assert s[name] == row[name], f"t_us={row['t_us']} {name}: {s[name]} != {row[name]}"
+        # Euler angles: the mirror's float formulas vs mavsitl.frames on numpy (a second implementation).
+        np.testing.assert_allclose(s["rpy_rad"], row["rpy_rad"], rtol=0, atol=1e-12)
+        # Voltages: the mirror reads the model's input; the log derives it from u and the channel map.
+        np.testing.assert_allclose(s["voltage_V"], row["voltage_V"], rtol=1e-15, atol=1e-12)
+        moved = max(moved, abs(s["p_ned_m"][2]), abs(s["rpy_rad"][0]))
+    assert moved > 0.05, "the flight did not move: the comparison would be vacuous"
+    acts = {a["t_us"]: a for a in by_key(flight, "actuators")}
+    assert [acts[r["t_us"]]["u_channels"] for r in truth] == [r["u_channels"] for r in truth]
+
+
+def test_payloads_match_the_documented_schema(flight):
+    documented = S.parse_markdown((ROOT / "docs" / "zenoh.md").read_text())
+    n = load_airframe("iris").n_rotors
+    received: dict[str, list[dict]] = {}
+    for key, payload in flight["samples"]:
+        received.setdefault(key.removeprefix("mavsitl/v1/"), []).append(payload)
+    received["info"] = flight["info"]
+    assert set(received) == set(documented), "documented keys and published keys differ"
+    for suffix, fields in documented.items():
+        names = [f for f, _t, _u in fields]
+        for payload in received[suffix]:
+            assert list(payload) == names, f"{suffix}: payload fields {list(payload)} != documented {names}"
+            for name, type_, _unit in fields:
+                assert S.value_matches(type_, payload[name], n), \
+                    f"{suffix}.{name}={payload[name]!r} is not {type_}"
+    # Per-key counts over SIM_S at the documented default rates (sensors at the script's own rates).
+    expected = {"state": 501, "actuators": 501, "status": 101, "clock": 11, "sensor/imu": 2501,
+                "sensor/mag": 1001, "sensor/baro": 501, "sensor/gps": 101}
+    assert {k: len(v) for k, v in received.items() if k != "info"} == expected
+
+
+def test_info_answers_the_airframe_parameters(flight):
+    assert len(flight["info"]) == 1
+    info = flight["info"][0]
+    af = load_airframe("iris")
+    assert info["vehicle"] == "v1" and info["airframe"] == "iris"
+    assert info["airframe_params"] == json.loads(json.dumps(config.to_dict(af)))
+    assert info["airframe_params"]["mass_kg"] == af.mass_kg
+    assert info["run"]["speed"] == 10.0
+    assert info["keys"]["mavsitl/v1/state"] == 50.0 and info["keys"]["mavsitl/v1/sensor/imu"] == 0.0
+    assert info["t_us"] == flight["done"]["t_us"]
+
+
+def test_socket_census_is_loopback_only_without_udp(flight):
+    pub = flight["census"]["publisher"]
+    listening = [c for c in pub if c[3] == "0A"]
+    assert [c[1] for c in listening] == [f"127.0.0.1:{flight['port']}"], pub
+    assert any(c[3] == "01" for c in pub), "the publisher had no established connection: census is vacuous"
+    assert all(c[0] in ("tcp", "tcp6") for c in flight["census"]["subscriber"])
+
+
+def test_two_simulators_on_one_router_are_both_listed():
+    """Two publishers connect to a Zenoh router; `mavsitl echo --list` through the router sees both."""
+    router_port = free_loopback_port()
+    router = open_session(listen=[f"tcp/127.0.0.1:{router_port}"], mode="router")
+    try:
+        connect = ["--connect", f"tcp/127.0.0.1:{router_port}", "--sim-s", "0.5", "--linger", "60"]
+        with publisher("alpha", free_loopback_port(), "--airframe", "iris", *connect) as a, \
+                publisher("bravo", free_loopback_port(), "--airframe", "pelican", *connect) as b:
+            for p in (a, b):
+                assert read_line(p, 60) == "READY"
+                assert json.loads(read_line(p, 60))["done"]
+            with process([sys.executable, "-m", "mavsitl.link.zenoh_echo", "--list", "--json",
+                          "--timeout", "5", "--zenoh-connect", f"tcp/127.0.0.1:{router_port}"]) as echo:
+                out, err = echo.communicate(timeout=30)
+                for pid in (a.pid, b.pid):
+                    assert_loopback_only(pid)
+            assert echo.returncode == 0, err
+            infos = {i["vehicle"]: i for i in map(json.loads, out.splitlines())}
+            assert sorted(infos) == ["alpha", "bravo"]
+            for name, af_name in (("alpha", "iris"), ("bravo", "pelican")):
+                af = load_airframe(af_name)
+                assert infos[name]["airframe"] == af_name
+                assert infos[name]["airframe_params"]["inertia_kg_m2"] == [list(r) for r in af.inertia_kg_m2]
+                assert infos[name]["keys"][f"mavsitl/{name}/state"] == 50.0
+    finally:
+        router.close()
+
+
+@pytest.mark.realtime
+def test_a_subscriber_that_stops_reading_leaves_the_real_time_factor_unchanged():
+    """SIGSTOP a `mavsitl echo` reading every key at 10 kHz of IMU; the paced loop's RTF stays put."""
+    port = free_loopback_port()
+    with publisher("v2", port, "--sim-s", "90", "--speed", "10", "--sensors", "--imu-hz", "1000",
+                   "--wait-sub", "20", "--rtf-window", "0.5") as pub:
+        assert read_line(pub, 60) == "READY"
+        with process([sys.executable, "-m", "mavsitl.link.zenoh_echo", "--json",
+                      "--zenoh-connect", f"tcp/127.0.0.1:{port}"]) as echo:
+            # The echo's stdout pipe is never read either: once it fills, the echo blocks too.
+            windows: list[dict] = []
+            stopped_at = None
+            max_txq = 0
+            while True:
+                line = read_line(pub, 30)
+                row = json.loads(line)
+                if "done" in row:
+                    break
+                windows.append(row)
+                if stopped_at is None and row["wall_s"] >= 2.0:
+                    os.kill(echo.pid, signal.SIGSTOP)
+                    stopped_at = row["wall_s"]
+                if stopped_at is not None:
+                    txq = [c[4] for c in socket_census(pub.pid) if c[3] == "01"]
+                    max_txq = max([max_txq, *txq])
+            assert stopped_at is not None
+    before = [w["rtf"] for w in windows if 0.5 < w["wall_s"] < stopped_at]
+    after = [w["rtf"] for w in windows if w["wall_s"] > stopped_at + 1.0]
+    ref = float(np.median(before))
+    assert abs(ref - 10.0) < 0.5, f"the paced loop did not reach its target before the stall: {before}"
+    assert len(after) >= 8
+    assert abs(np.mean(after) / ref - 1.0) <= 0.05, f"RTF before {ref:.3f}, after {after}"
+    # No mirror call blocked on the stalled subscriber: the slowest single call (state publish with
+    # encoding, or an IMU sample) stays far below a pacing period, whatever the machine's other load.
+    worst_ms = max(w["worst_mirror_call_ms"] for w in windows if w["wall_s"] > stopped_at)
+    assert worst_ms < 50.0, f"a mirror call took {worst_ms:.1f} ms while the subscriber was stopped"
+    # The stall was real: the publisher's socket to the stopped subscriber had data queued it could not send.
+    assert max_txq > 64 * 1024, f"max send queue {max_txq} B: the subscriber never congested"

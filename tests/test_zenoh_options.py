@@ -1,0 +1,184 @@
+"""ZenohOptions / CLI parsing, start-up failure handling, rate limiting and schema warnings (in process)."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import socket
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from mavsitl.config import ConfigError
+from mavsitl.link import zenoh_mirror as M
+from mavsitl.physics.airframe import load_airframe
+from mavsitl.physics.model import Vehicle
+
+INFO = {"airframe": "iris", "airframe_params": {}, "run": {}}
+
+
+def parse(argv):
+    p = argparse.ArgumentParser()
+    p.add_argument("--instance", type=int, default=0)
+    M.add_arguments(p)
+    return p.parse_args(argv)
+
+
+def test_defaults_are_loopback_peer_per_instance():
+    o = M.options_from_args(parse([]), 3)
+    assert o.enabled and o.vehicle_name == "3" and o.listen_endpoints == ("tcp/127.0.0.1:7450",)
+    assert o.connect == () and o.config_file is None
+    assert dict(o.rates_hz) == {"state": 50.0, "imu": 0.0, "mag": 0.0, "baro": 0.0, "gps": 0.0,
+                                "actuators": 50.0, "status": 10.0, "clock": 1.0}
+    zenoh = pytest.importorskip("zenoh")
+    cfg = M.session_config(zenoh, listen=o.listen_endpoints, connect=o.connect, config_file=None)
+    assert json.loads(cfg.get_json("mode")) == "peer"
+    assert json.loads(cfg.get_json("scouting/multicast/enabled")) is False
+    assert json.loads(cfg.get_json("scouting/gossip/enabled")) is False
+    assert json.loads(cfg.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7450"]
+    assert json.loads(cfg.get_json("transport/link/tx/queue/congestion_control/drop/wait_before_drop")) == 0
+
+
+def test_cli_options():
+    o = M.options_from_args(parse(["--vehicle", "uav7", "--zenoh-connect", "tcp/10.0.0.5:7447",
+                                   "--zenoh-connect", "tls/r2:7447", "--zenoh-listen", "tcp/127.0.0.1:9000",
+                                   "--zenoh-rate", "state=100", "--zenoh-rate", "imu=25"]), 0)
+    assert o.vehicle_name == "uav7" and o.connect == ("tcp/10.0.0.5:7447", "tls/r2:7447")
+    assert o.listen_endpoints == ("tcp/127.0.0.1:9000",)
+    assert o.rates_hz["state"] == 100.0 and o.rates_hz["imu"] == 25.0 and o.rates_hz["clock"] == 1.0
+    assert not M.options_from_args(parse(["--no-zenoh"]), 0).enabled
+
+
+@pytest.mark.parametrize(("argv", "message"), [
+    (["--zenoh-rate", "state"], "expected KEY=HZ"),
+    (["--zenoh-rate", "stat=5"], "unknown key 'stat'"),
+    (["--zenoh-rate", "state=-1"], "expected a rate >= 0"),
+    (["--vehicle", "a/b"], "one Zenoh key chunk"),
+    (["--zenoh-connect", "10.0.0.5:7447"], "expected a Zenoh endpoint"),
+    (["--zenoh-config", "/nonexistent/zenoh.json5"], "file not found"),
+])
+def test_bad_options_name_the_option(argv, message):
+    with pytest.raises(ConfigError, match=message):
+        M.options_from_args(parse(argv), 0)
+
+
+def test_config_file_keeps_its_settings_and_scouting_stays_off(tmp_path):
+    zenoh = pytest.importorskip("zenoh")
+    f = tmp_path / "z.json5"
+    f.write_text('{ mode: "client", connect: { endpoints: ["tcp/127.0.0.1:7446"] },'
+                 ' scouting: { gossip: { enabled: true } } }')
+    o = M.options_from_args(parse(["--zenoh-config", str(f)]), 0)
+    assert o.listen_endpoints is None
+    cfg = M.session_config(zenoh, listen=o.listen_endpoints, connect=o.connect, config_file=o.config_file)
+    assert json.loads(cfg.get_json("mode")) == "client"
+    assert json.loads(cfg.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7446"]
+    assert json.loads(cfg.get_json("scouting/multicast/enabled")) is False  # unset in the file: off
+    assert json.loads(cfg.get_json("scouting/gossip/enabled")) is True     # set in the file: kept
+
+
+def test_port_in_use_is_one_warning_and_no_mirror():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        lines: list[str] = []
+        m = M.ZenohMirror.open(M.ZenohOptions(vehicle="x", listen=(f"tcp/127.0.0.1:{port}",)), INFO,
+                               log=lines.append)
+    assert m is None
+    assert len(lines) == 1 and "\n" not in lines[0] and lines[0].startswith("warning: Zenoh mirror off")
+    assert f"tcp/127.0.0.1:{port}" in lines[0]
+
+
+def test_disabled_opens_nothing():
+    assert M.ZenohMirror.open(M.ZenohOptions(enabled=False), INFO) is None
+
+
+def test_zenoh_is_imported_lazily():
+    code = ("import sys, argparse, mavsitl.link.zenoh_mirror as m, mavsitl.link.zenoh_echo as e;"
+            "p = argparse.ArgumentParser(); m.add_arguments(p); e.add_arguments(argparse.ArgumentParser());"
+            "m.options_from_args(p.parse_args([]), 0); print('zenoh' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
+    assert out.stdout.strip() == "False"
+
+
+@pytest.fixture
+def mirror():
+    lines: list[str] = []
+    m = M.ZenohMirror.open(M.ZenohOptions(vehicle="unit", listen=(f"tcp/127.0.0.1:{M.free_loopback_port()}",),
+                                          rates_hz={"status": 4.0}), INFO, log=lines.append)
+    assert m is not None, lines
+    m.test_log = lines
+    try:
+        yield m
+    finally:
+        m.close()
+
+
+def test_rates_run_on_a_simulated_time_grid(mirror):
+    v = Vehicle(load_airframe("iris"))
+    # 1 kHz steps with jitter-free integer time: 50 Hz state → every 20th step, from t = 0.
+    published = [t for t in range(0, 1_000_001, 1000) if mirror.maybe_publish_state(t, v)]
+    assert published == list(range(0, 1_000_001, 20000))
+    # Irregular calls: the first call at or after each 250 ms grid point publishes, nothing in between.
+    calls = [0, 100_000, 249_999, 250_001, 260_000, 740_000, 760_000, 999_999, 1_000_000]
+    status = {"armed": False, "mode": "MANUAL", "mission_item": None, "battery_voltage_V": None,
+              "battery_current_A": None, "battery_remaining_pct": None}
+    assert [t for t in calls if mirror.publish_status(t, status)] == [0, 250_001, 740_000, 760_000, 1_000_000]
+    # Rate 0 (the sensors' default): every sample.
+    s = [mirror._take("imu", t) for t in (5, 6, 7, 7000)]
+    assert s == [True] * 4
+
+
+def test_on_step_publishes_what_is_due(mirror):
+    v = Vehicle(load_airframe("iris"))
+    calls = {"status": 0, "clock": 0}
+
+    def status():
+        calls["status"] += 1
+        return {"armed": True, "mode": "HOLD", "mission_item": None, "battery_voltage_V": 12.0,
+                "battery_current_A": 1.0, "battery_remaining_pct": 50.0}
+
+    def clock():
+        calls["clock"] += 1
+        return {"wall_time_s": 0.0, "real_time_factor": 1.0, "steps": 0, "links": {}}
+
+    before = mirror.published
+    for t in range(0, 2_000_001, 1000):
+        mirror.on_step(t, v, [0.5] * 4, status, clock)
+    # 2 s: state 101, actuators 101 (50 Hz), status 9 (4 Hz), clock 3 (1 Hz) — built only when due.
+    assert calls == {"status": 9, "clock": 3}
+    assert mirror.published - before == 101 + 101 + 9 + 3
+    assert mirror.dropped == 0
+
+
+def test_undocumented_sample_fields_warn_once(mirror):
+    @dataclasses.dataclass
+    class OddImu:
+        t_us: int
+        accel_frd_m_s2: np.ndarray
+        gyro_frd_rad_s: np.ndarray
+        temperature_degC: float
+
+    for t in range(3):
+        assert mirror.publish_sensor("imu", OddImu(t, np.zeros(3), np.zeros(3), 20.0))
+    assert len(mirror.test_log) == 1 and "undocumented ['temperature_degC']" in mirror.test_log[0]
+
+
+def test_state_payload_of_a_tilted_moving_vehicle(mirror):
+    from mavsitl.frames import euler_from_quat, quat_from_euler
+
+    af = load_airframe("pelican")
+    v = Vehicle(af, level="full")
+    q = quat_from_euler(0.3, -0.2, 2.5)
+    v.reset(p_ned_m=(1.0, -2.0, -3.0), v_ned_m_s=(0.5, 0.25, -1.0), q_nb_wxyz=q, w_frd_rad_s=(0.1, -0.2, 0.3))
+    v.set_motor_commands(np.array([0.6, 0.5, 0.55, 0.65]))
+    v.step(5)
+    p = mirror.state_payload(v.t_us, v)
+    np.testing.assert_allclose(p["rpy_rad"], euler_from_quat(v.q_nb_wxyz), rtol=0, atol=1e-14)
+    assert p["lat_deg"] is None  # no home, no geodesy
+    assert p["voltage_V"].tolist() == v.inp[:4].tolist()
+    decoded = json.loads(mirror._encode(p))
+    assert decoded["p_ned_m"] == v.p_ned_m.tolist() and decoded["omega_rad_s"] == v.omega_rad_s.tolist()
