@@ -1,0 +1,580 @@
+"""The PX4 simulator MAVLink API (HIL): the codec both sides of the link share.
+
+Wire protocol (MAVLink 2, dialect ``common``, an explicit ``pymavlink.dialects.v20.common.MAVLink``
+object per link; no environment variables, no pymavlink globals):
+
+    simulator → autopilot
+      HIL_SENSOR (#107)            250 Hz simulated (every 4000 µs); id 0. fields_updated carries whole
+                                   groups: accel 0x7 | gyro 0x38 on every message, mag 0x1C0 when a
+                                   magnetometer sample is new, baro 0x1A00 (abs_pressure, pressure_alt,
+                                   temperature: PX4 drops a baro sample unless all three are set) when a
+                                   barometer sample is new.
+      HIL_GPS (#113)               at the GPS rate (10 Hz by default).
+      HIL_STATE_QUATERNION (#115)  ground truth at the interval asked for by
+                                   COMMAND_LONG MAV_CMD_SET_MESSAGE_INTERVAL (PX4 asks for 5000 µs),
+                                   else a configurable default.
+      HEARTBEAT (#0)               1 Hz simulated time.
+    autopilot → simulator
+      HIL_ACTUATOR_CONTROLS (#93)  one per HIL_SENSOR once lockstep runs; armed = mode & 128;
+                                   controls[i] ∈ [0, 1] for motor output i (PX4 Motor(i+1)).
+      HEARTBEAT, COMMAND_LONG (SET_MESSAGE_INTERVAL for HIL_STATE_QUATERNION; answered with COMMAND_ACK).
+
+Frames and units of every field (SI inside mavsitl, MAVLink units only in the functions below):
+
+    HIL_SENSOR   time_usec µs (the autopilot's clock: strictly increasing, +4000 per message)
+                 x/y/zacc m/s² specific force FRD (level at rest: (0, 0, −9.80665))
+                 x/y/zgyro rad/s FRD · x/y/zmag gauss FRD · abs_pressure hPa · pressure_alt m
+                 temperature °C · diff_pressure hPa (0: no airspeed sensor)
+    HIL_GPS      time_usec UNIX-epoch µs · lat/lon degE7 WGS-84 · alt mm MSL · eph/epv cm ·
+                 vel cm/s ground speed · vn/ve/vd cm/s NED · cog cdeg 0..35999 (65535 unknown) ·
+                 fix_type (3 = 3D) · satellites_visible
+    HIL_STATE_QUATERNION  attitude_quaternion [w, x, y, z] FRD→NED · roll/pitch/yawspeed rad/s FRD ·
+                 lat/lon degE7 · alt mm MSL · vx/vy/vz cm/s NED · ind/true_airspeed cm/s ·
+                 x/y/zacc: kinematic acceleration NED ×1000, i.e. mm/s². The MAVLink XML says mG, but
+                 PX4 divides by 1000 and stores m/s², and Gazebo sends a·1000; we follow PX4.
+    HIL_ACTUATOR_CONTROLS time_usec µs (the step answered) · controls[16] (motors 0..1) · mode
+                 (MAV_MODE_FLAG bits; 128 = armed) · flags (1 = lockstep)
+
+Lockstep rule (jMAVSim's and Gazebo's): stream HIL_SENSOR from the moment the link opens (PX4's boot
+waits for it) and free-run until the first HIL_ACTUATOR_CONTROLS; from then on, one actuator message
+buys one 4 ms block of physics and the next HIL_SENSOR. See :mod:`mavsitl.link.hil_server`.
+
+Default ports (PX4's): TCP 4560 + instance (PX4 connects to the simulator), UDP 14560 + instance
+(PX4 ``simulator_mavlink -u`` binds it). See :mod:`mavsitl.link.transport` for the URI forms.
+
+Robust framing: :class:`MavlinkStream` finds frames itself and hands each candidate to
+``MAVLink.decode``. A candidate that fails (bad CRC, unknown id, truncated) is counted and the scan
+resumes one byte after its start marker, so garbage never swallows the genuine frame behind it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink2
+
+from mavsitl.sensors.samples import BaroSample, GpsSample, ImuSample, MagSample
+
+# fields_updated groups as PX4 tests them ((fields & GROUP) == GROUP, SimulatorMavlink.hpp).
+FIELDS_ACCEL = 0x0007
+FIELDS_GYRO = 0x0038
+FIELDS_MAG = 0x01C0
+FIELDS_BARO = 0x1A00
+FIELDS_IMU = FIELDS_ACCEL | FIELDS_GYRO
+
+HIL_SENSOR_PERIOD_US = 4000
+COG_UNKNOWN = 65535
+ARMED_FLAG = mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
+LOCKSTEP_FLAG = mavlink2.HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP
+N_CONTROLS = 16
+
+MSG_HEARTBEAT = mavlink2.MAVLINK_MSG_ID_HEARTBEAT
+MSG_COMMAND_LONG = mavlink2.MAVLINK_MSG_ID_COMMAND_LONG
+MSG_HIL_ACTUATOR_CONTROLS = mavlink2.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS
+MSG_HIL_SENSOR = mavlink2.MAVLINK_MSG_ID_HIL_SENSOR
+MSG_HIL_GPS = mavlink2.MAVLINK_MSG_ID_HIL_GPS
+MSG_HIL_STATE_QUATERNION = mavlink2.MAVLINK_MSG_ID_HIL_STATE_QUATERNION
+
+_MAGIC_V2 = mavlink2.PROTOCOL_MARKER_V2
+_MAGIC_V1 = mavlink2.PROTOCOL_MARKER_V1
+_MAX_FRAME = 10 + 255 + 2 + 13
+
+
+def new_mavlink(system_id: int, component_id: int) -> mavlink2.MAVLink:
+    """A MAVLink 2 protocol object of the ``common`` dialect that packs for (system_id, component_id)."""
+    mav = mavlink2.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
+    mav.robust_parsing = True
+    return mav
+
+
+# ---------------------------------------------------------------------------------------------------
+# Clamping helpers: MAVLink integer fields saturate instead of wrapping (struct would raise).
+
+
+def _i32(x: float) -> int:
+    return int(min(max(round(x), -2147483648), 2147483647))
+
+
+def _i16(x: float) -> int:
+    if not math.isfinite(x):
+        return 0
+    return int(min(max(round(x), -32768), 32767))
+
+
+def _u16(x: float) -> int:
+    if not math.isfinite(x):
+        return 65535
+    return int(min(max(round(x), 0), 65535))
+
+
+# ---------------------------------------------------------------------------------------------------
+# HIL_SENSOR
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class HilSensorData:
+    """A decoded HIL_SENSOR: the IMU sample always, mag and baro only when their whole group is flagged."""
+
+    time_usec: int
+    imu: ImuSample
+    mag: MagSample | None
+    baro: BaroSample | None
+    sensor_id: int
+    fields_updated: int
+
+
+def to_mavlink_hil_sensor(
+    time_usec: int,
+    imu: ImuSample,
+    mag: MagSample | None = None,
+    baro: BaroSample | None = None,
+    sensor_id: int = 0,
+) -> mavlink2.MAVLink_hil_sensor_message:
+    """HIL_SENSOR from an ImuSample and, when new this step, a MagSample and a BaroSample."""
+    a = imu.accel_frd_m_s2
+    w = imu.gyro_frd_rad_s
+    fields = FIELDS_IMU
+    if mag is not None:
+        b_gauss = mag.field_frd_gauss
+        xmag, ymag, zmag = float(b_gauss[0]), float(b_gauss[1]), float(b_gauss[2])
+        fields |= FIELDS_MAG
+    else:
+        xmag = ymag = zmag = 0.0
+    if baro is not None:
+        abs_pressure_hPa = float(baro.pressure_hPa)
+        pressure_alt_m = float(baro.pressure_alt_m)
+        temperature_degC = float(baro.temperature_degC)
+        fields |= FIELDS_BARO
+    else:
+        abs_pressure_hPa = pressure_alt_m = temperature_degC = 0.0
+    return mavlink2.MAVLink_hil_sensor_message(
+        int(time_usec),
+        float(a[0]),
+        float(a[1]),
+        float(a[2]),
+        float(w[0]),
+        float(w[1]),
+        float(w[2]),
+        xmag,
+        ymag,
+        zmag,
+        abs_pressure_hPa,
+        0.0,
+        pressure_alt_m,
+        temperature_degC,
+        fields,
+        sensor_id,
+    )
+
+
+def from_mavlink_hil_sensor(msg: mavlink2.MAVLink_hil_sensor_message) -> HilSensorData:
+    """The SI samples carried by a HIL_SENSOR, each stamped with its ``time_usec``."""
+    t = int(msg.time_usec)
+    f = int(msg.fields_updated)
+    imu = ImuSample(
+        t_us=t,
+        accel_frd_m_s2=np.array([msg.xacc, msg.yacc, msg.zacc]),
+        gyro_frd_rad_s=np.array([msg.xgyro, msg.ygyro, msg.zgyro]),
+    )
+    mag = None
+    if f & FIELDS_MAG == FIELDS_MAG:
+        mag = MagSample(t_us=t, field_frd_gauss=np.array([msg.xmag, msg.ymag, msg.zmag]))
+    baro = None
+    if f & FIELDS_BARO == FIELDS_BARO:
+        baro = BaroSample(
+            t_us=t,
+            pressure_hPa=float(msg.abs_pressure),
+            temperature_degC=float(msg.temperature),
+            pressure_alt_m=float(msg.pressure_alt),
+        )
+    return HilSensorData(t, imu, mag, baro, int(getattr(msg, "id", 0)), f)
+
+
+# ---------------------------------------------------------------------------------------------------
+# HIL_GPS
+
+
+def to_mavlink_hil_gps(
+    time_unix_usec: int, gps: GpsSample, gps_id: int = 0
+) -> mavlink2.MAVLink_hil_gps_message:
+    """HIL_GPS from a GpsSample; ``time_unix_usec`` is the sample's UTC time in UNIX-epoch µs."""
+    v = gps.vel_ned_m_s
+    course = gps.course_deg
+    cog = (
+        COG_UNKNOWN
+        if course is None or not math.isfinite(course)
+        else int(round(course % 360.0 * 100.0)) % 36000
+    )
+    return mavlink2.MAVLink_hil_gps_message(
+        int(time_unix_usec),
+        int(gps.fix_type),
+        _i32(gps.lat_deg * 1e7),
+        _i32(gps.lon_deg * 1e7),
+        _i32(gps.alt_msl_m * 1e3),
+        _u16(gps.eph_m * 100.0),
+        _u16(gps.epv_m * 100.0),
+        _u16(gps.ground_speed_m_s * 100.0),
+        _i16(v[0] * 100.0),
+        _i16(v[1] * 100.0),
+        _i16(v[2] * 100.0),
+        cog,
+        int(gps.satellites_visible),
+        gps_id,
+        0,
+    )
+
+
+def from_mavlink_hil_gps(msg: mavlink2.MAVLink_hil_gps_message, t_us: int | None = None) -> GpsSample:
+    """A GpsSample in SI units. ``t_us`` stamps it on the receiver's clock (HIL_GPS carries UTC);
+    default: the message's UNIX time."""
+    course_deg = float("nan") if msg.cog == COG_UNKNOWN else msg.cog / 100.0
+    return GpsSample(
+        t_us=int(msg.time_usec if t_us is None else t_us),
+        lat_deg=msg.lat * 1e-7,
+        lon_deg=msg.lon * 1e-7,
+        alt_msl_m=msg.alt * 1e-3,
+        vel_ned_m_s=np.array([msg.vn, msg.ve, msg.vd]) * 0.01,
+        ground_speed_m_s=msg.vel * 0.01,
+        course_deg=course_deg,
+        eph_m=msg.eph * 0.01,
+        epv_m=msg.epv * 0.01,
+        fix_type=int(msg.fix_type),
+        satellites_visible=int(msg.satellites_visible),
+    )
+
+
+# ---------------------------------------------------------------------------------------------------
+# HIL_STATE_QUATERNION (ground truth)
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class TruthSample:
+    """Ground truth as HIL_STATE_QUATERNION carries it, in SI units."""
+
+    t_us: int
+    q_nb_wxyz: np.ndarray
+    w_frd_rad_s: np.ndarray
+    lat_deg: float
+    lon_deg: float
+    alt_msl_m: float
+    v_ned_m_s: np.ndarray
+    a_ned_m_s2: np.ndarray
+    airspeed_m_s: float
+
+
+def to_mavlink_hil_state_quaternion(truth: TruthSample) -> mavlink2.MAVLink_hil_state_quaternion_message:
+    q = truth.q_nb_wxyz
+    w = truth.w_frd_rad_s
+    v = truth.v_ned_m_s
+    a = truth.a_ned_m_s2
+    airspeed_cm_s = _u16(truth.airspeed_m_s * 100.0)
+    return mavlink2.MAVLink_hil_state_quaternion_message(
+        int(truth.t_us),
+        [float(q[0]), float(q[1]), float(q[2]), float(q[3])],
+        float(w[0]),
+        float(w[1]),
+        float(w[2]),
+        _i32(truth.lat_deg * 1e7),
+        _i32(truth.lon_deg * 1e7),
+        _i32(truth.alt_msl_m * 1e3),
+        _i16(v[0] * 100.0),
+        _i16(v[1] * 100.0),
+        _i16(v[2] * 100.0),
+        airspeed_cm_s,
+        airspeed_cm_s,
+        _i16(a[0] * 1e3),
+        _i16(a[1] * 1e3),
+        _i16(a[2] * 1e3),
+    )
+
+
+def from_mavlink_hil_state_quaternion(msg: mavlink2.MAVLink_hil_state_quaternion_message) -> TruthSample:
+    return TruthSample(
+        t_us=int(msg.time_usec),
+        q_nb_wxyz=np.array(msg.attitude_quaternion, dtype=float),
+        w_frd_rad_s=np.array([msg.rollspeed, msg.pitchspeed, msg.yawspeed]),
+        lat_deg=msg.lat * 1e-7,
+        lon_deg=msg.lon * 1e-7,
+        alt_msl_m=msg.alt * 1e-3,
+        v_ned_m_s=np.array([msg.vx, msg.vy, msg.vz]) * 0.01,
+        a_ned_m_s2=np.array([msg.xacc, msg.yacc, msg.zacc]) * 1e-3,
+        airspeed_m_s=msg.true_airspeed * 0.01,
+    )
+
+
+def truth_from_vehicle(vehicle: Any, home: Any, ned_to_geodetic) -> TruthSample:
+    """Ground truth of a :class:`~mavsitl.physics.model.Vehicle` at ``home`` (a geodesy.Home)."""
+    lat_deg, lon_deg, alt_m = ned_to_geodetic(vehicle.p_ned_m, home)
+    v = vehicle.v_ned_m_s.copy()
+    return TruthSample(
+        t_us=int(vehicle.t_us),
+        q_nb_wxyz=vehicle.q_nb_wxyz.copy(),
+        w_frd_rad_s=vehicle.w_frd_rad_s.copy(),
+        lat_deg=float(lat_deg),
+        lon_deg=float(lon_deg),
+        alt_msl_m=float(alt_m),
+        v_ned_m_s=v,
+        a_ned_m_s2=vehicle.a_ned_m_s2.copy(),
+        airspeed_m_s=float(np.linalg.norm(v)),
+    )
+
+
+# ---------------------------------------------------------------------------------------------------
+# HIL_ACTUATOR_CONTROLS
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class ActuatorCommand:
+    """A decoded HIL_ACTUATOR_CONTROLS: ``controls`` as sent (16 values, unclamped)."""
+
+    time_usec: int
+    controls: np.ndarray
+    armed: bool
+    lockstep: bool
+    mode: int
+
+
+def to_mavlink_hil_actuator_controls(
+    time_usec: int,
+    controls: Sequence[float],
+    armed: bool,
+    lockstep: bool = True,
+    mode: int | None = None,
+) -> mavlink2.MAVLink_hil_actuator_controls_message:
+    """HIL_ACTUATOR_CONTROLS as PX4 sends it: motors 0..1 in PX4 output order, padded to 16."""
+    c = [float(x) for x in controls[:N_CONTROLS]]
+    c += [0.0] * (N_CONTROLS - len(c))
+    if mode is None:
+        mode = ARMED_FLAG if armed else 0
+    elif armed:
+        mode |= ARMED_FLAG
+    return mavlink2.MAVLink_hil_actuator_controls_message(
+        int(time_usec), c, int(mode), LOCKSTEP_FLAG if lockstep else 0
+    )
+
+
+def from_mavlink_hil_actuator_controls(
+    msg: mavlink2.MAVLink_hil_actuator_controls_message,
+) -> ActuatorCommand:
+    return ActuatorCommand(
+        int(msg.time_usec),
+        np.array(msg.controls, dtype=float),
+        bool(msg.mode & ARMED_FLAG),
+        bool(msg.flags & LOCKSTEP_FLAG),
+        int(msg.mode),
+    )
+
+
+@dataclasses.dataclass(slots=True)
+class ControlCounters:
+    non_finite: int = 0
+    clamped: int = 0
+
+
+def sanitize_motor_controls(
+    controls: Sequence[float], n_motors: int, out: np.ndarray, counters: ControlCounters
+) -> np.ndarray:
+    """Copy the first ``n_motors`` controls into ``out``: NaN/±inf → 0 (that motor stops), outside
+    [0, 1] → clamped, each case counted once per value."""
+    for i in range(n_motors):
+        u = controls[i]
+        if u != u or u in (math.inf, -math.inf):
+            counters.non_finite += 1
+            u = 0.0
+        elif u < 0.0:
+            counters.clamped += 1
+            u = 0.0
+        elif u > 1.0:
+            counters.clamped += 1
+            u = 1.0
+        out[i] = u
+    return out
+
+
+# ---------------------------------------------------------------------------------------------------
+# Other messages
+
+
+def to_mavlink_heartbeat(mav_type: int = mavlink2.MAV_TYPE_QUADROTOR) -> mavlink2.MAVLink_heartbeat_message:
+    """The simulator's heartbeat: no autopilot of its own (MAV_AUTOPILOT_INVALID), active."""
+    return mavlink2.MAVLink_heartbeat_message(
+        mav_type, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0, mavlink2.MAV_STATE_ACTIVE, 3
+    )
+
+
+def mav_type_for_rotors(n_rotors: int) -> int:
+    return {
+        4: mavlink2.MAV_TYPE_QUADROTOR,
+        6: mavlink2.MAV_TYPE_HEXAROTOR,
+        8: mavlink2.MAV_TYPE_OCTOROTOR,
+    }.get(n_rotors, mavlink2.MAV_TYPE_GENERIC)
+
+
+def to_mavlink_set_message_interval(
+    msg_id: int, interval_us: float, target_system: int = 0, target_component: int = 0
+) -> mavlink2.MAVLink_command_long_message:
+    """What PX4 sends to ask for HIL_STATE_QUATERNION: COMMAND_LONG SET_MESSAGE_INTERVAL(id, µs)."""
+    return mavlink2.MAVLink_command_long_message(
+        target_system,
+        target_component,
+        mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL,
+        0,
+        float(msg_id),
+        float(interval_us),
+        0,
+        0,
+        0,
+        0,
+        0,
+    )
+
+
+def to_mavlink_command_ack(command: int, result: int) -> mavlink2.MAVLink_command_ack_message:
+    return mavlink2.MAVLink_command_ack_message(command, result)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Framing
+
+
+@dataclasses.dataclass(slots=True)
+class StreamCounters:
+    frames: int = 0
+    bad_crc: int = 0
+    unknown: int = 0
+    truncated: int = 0
+    garbage_bytes: int = 0
+
+    @property
+    def errors(self) -> int:
+        return self.bad_crc + self.unknown + self.truncated
+
+
+class MavlinkStream:
+    """Byte stream (TCP) or datagrams (UDP) → decoded messages, skipping and counting what is not."""
+
+    def __init__(self, mav: mavlink2.MAVLink) -> None:
+        self.mav = mav
+        self.counters = StreamCounters()
+        self._buf = b""
+
+    def reset(self) -> None:
+        self._buf = b""
+
+    def feed(self, data: bytes, *, datagram: bool = False) -> list[Any]:
+        """Decode every complete frame in the buffered bytes plus ``data``. With ``datagram=True``
+        the datagram is self-contained: an incomplete frame at its end is counted as truncated."""
+        buf = self._buf + data if self._buf else data
+        out: list[Any] = []
+        n = len(buf)
+        i = 0
+        decode = self.mav.decode
+        c = self.counters
+        while i < n:
+            b0 = buf[i]
+            if b0 != _MAGIC_V2 and b0 != _MAGIC_V1:
+                j2 = buf.find(b"\xfd", i)
+                j1 = buf.find(b"\xfe", i)
+                j = j2 if j1 < 0 else (j1 if j2 < 0 else min(j1, j2))
+                if j < 0:
+                    c.garbage_bytes += n - i
+                    i = n
+                    break
+                c.garbage_bytes += j - i
+                i = j
+                b0 = buf[i]
+            if n - i < 3:
+                if datagram:
+                    c.truncated += 1
+                    c.garbage_bytes += n - i
+                    i = n
+                break
+            if b0 == _MAGIC_V2:
+                incompat = buf[i + 2]
+                if incompat & ~mavlink2.MAVLINK_IFLAG_SIGNED:
+                    c.bad_crc += 1
+                    i += 1
+                    continue
+                total = 12 + buf[i + 1] + (13 if incompat & mavlink2.MAVLINK_IFLAG_SIGNED else 0)
+            else:
+                total = 8 + buf[i + 1]
+            if n - i < total:
+                if datagram:
+                    c.truncated += 1
+                    i += 1
+                    continue
+                k = self._complete_frame_after(buf, i + 1, n)
+                if k < 0:
+                    break
+                # A valid frame starts inside the incomplete one: the incomplete one was cut off.
+                c.truncated += 1
+                c.garbage_bytes += k - i
+                i = k
+                continue
+            try:
+                m = decode(bytearray(buf[i : i + total]))
+            except mavlink2.MAVError:
+                c.bad_crc += 1
+                i += 1
+                continue
+            if isinstance(m, mavlink2.MAVLink_unknown):
+                # An unknown id cannot be CRC-checked; rescan inside it rather than trust its length.
+                c.unknown += 1
+                i += 1
+                continue
+            c.frames += 1
+            out.append(m)
+            i += total
+        if datagram or i >= n:
+            self._buf = b""
+        else:
+            rest = buf[i:]
+            if len(rest) > 4 * _MAX_FRAME:
+                # Cannot be a frame prefix waiting for its tail: drop the oldest bytes.
+                c.garbage_bytes += len(rest) - _MAX_FRAME
+                rest = rest[-_MAX_FRAME:]
+            self._buf = bytes(rest)
+        return out
+
+    def _complete_frame_after(self, buf: bytes, start: int, n: int) -> int:
+        """Offset of the first complete, decodable frame at or after ``start``, or −1."""
+        i = start
+        while True:
+            j2 = buf.find(b"\xfd", i)
+            j1 = buf.find(b"\xfe", i)
+            j = j2 if j1 < 0 else (j1 if j2 < 0 else min(j1, j2))
+            if j < 0 or n - j < 3:
+                return -1
+            if buf[j] == _MAGIC_V2:
+                total = 12 + buf[j + 1] + (13 if buf[j + 2] & mavlink2.MAVLINK_IFLAG_SIGNED else 0)
+            else:
+                total = 8 + buf[j + 1]
+            if n - j >= total:
+                try:
+                    m = self.mav.decode(bytearray(buf[j : j + total]))
+                except mavlink2.MAVError:
+                    m = None
+                if m is not None and not isinstance(m, mavlink2.MAVLink_unknown):
+                    return j
+            i = j + 1
+
+
+class HilCodec:
+    """One link's MAVLink object (explicit dialect, our system/component id) and its input framer."""
+
+    def __init__(self, system_id: int = 1, component_id: int = mavlink2.MAV_COMP_ID_AUTOPILOT1) -> None:
+        self.mav = new_mavlink(system_id, component_id)
+        self.stream = MavlinkStream(self.mav)
+
+    def pack(self, msg: Any) -> bytes:
+        return msg.pack(self.mav)
+
+    def feed(self, data: bytes, *, datagram: bool = False) -> list[Any]:
+        return self.stream.feed(data, datagram=datagram)
+
+    def reset(self) -> None:
+        self.stream.reset()
