@@ -45,3 +45,37 @@ def test_unknown_airframe_is_one_line_exit_2():
     proc = _run("airframes", "nonexistent")
     assert proc.returncode == 2
     assert "Traceback" not in proc.stderr and "nonexistent" in proc.stderr
+
+
+def test_run_px4_help_documents_every_option():
+    proc = _run("run", "--autopilot", "px4", "--help")
+    assert proc.returncode == 0
+    for opt in ("--hil", "--airframe", "--speed", "--seed", "--instance", "--lockstep-timeout",
+                "--truth-interval", "--status-interval", "--no-zenoh", "--zenoh-connect"):
+        assert opt in proc.stdout
+    assert "PX4_SIM_SPEED_FACTOR" in proc.stdout
+
+
+def test_run_px4_wrong_uri_is_one_line_exit_2():
+    proc = _run("run", "--autopilot", "px4", "--hil", "bogus:1.2.3", "--no-zenoh", timeout=60)
+    assert proc.returncode == 2
+    assert "Traceback" not in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1 and "bogus" in proc.stderr
+
+
+def test_run_px4_busy_port_is_one_line_exit_2():
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        proc = _run("run", "--autopilot", "px4", "--hil", f"tcpin:127.0.0.1:{port}", "--no-zenoh", timeout=60)
+    assert proc.returncode == 2
+    assert "Traceback" not in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1 and str(port) in proc.stderr
+
+
+def test_bad_speed_is_one_line_exit_2():
+    proc = _run("run", "--autopilot", "px4", "--speed", "fast", "--no-zenoh")
+    assert proc.returncode == 2 and "--speed" in proc.stderr and "Traceback" not in proc.stderr
