@@ -1,0 +1,249 @@
+"""A LiPo battery pack fed by the motors' electrical power: charge, voltage sag, remaining %.
+
+System state:  charge drawn ``consumed_C`` (coulombs) and energy drawn ``consumed_J``.
+System input:  the electrical power the ESCs deliver to the motors ``load_power_W`` (the physics'
+               Σ v_i·i_i, or an estimate of it for the levels without motor electrics, see
+               :func:`motor_power_W`) plus a constant avionics current ``idle_current_A``.
+System output: terminal voltage ``voltage_V`` = n_cells · OCV(soc) − R_pack · I, pack current
+               ``current_A`` (A, positive = discharge), remaining charge fraction ``remaining``
+               (coulomb counting, 0..1), per-cell voltage, estimated time to empty.
+Parameters:    :class:`BatterySpec` (cells, capacity in mAh, pack internal resistance in Ω, the
+               open-circuit-voltage curve per cell).
+
+The ESCs are ideal DC-DC converters: the battery delivers the motors' power at its own terminal
+voltage, so the pack current solves ``P = (E − R·I)·I`` (E = open-circuit voltage),
+``I = (E − sqrt(E² − 4·R·P)) / (2R)``, the root that tends to P/E for R → 0. A demand above the
+pack's maximum power E²/(4R) is clamped there (the current at which the terminal voltage is E/2).
+
+The OCV curve is a typical LiPo cell at low discharge rate (4.20 V full, 3.82 V at half charge,
+3.27 V empty), the shape that PX4's voltage-based estimate assumes between BAT1_V_EMPTY and
+BAT1_V_CHARGED; it is a parameter, and a pack from a data sheet replaces it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from mavsitl import config
+from mavsitl.config import param
+
+# A typical LiPo cell's open-circuit voltage over its state of charge (0..1).
+LIPO_OCV_SOC = (0.0, 0.05, 0.10, 0.15, 0.20, 0.30, 0.40, 0.50, 0.60, 0.70, 0.80, 0.90, 1.0)
+LIPO_OCV_CELL_V = (3.27, 3.61, 3.69, 3.71, 3.73, 3.77, 3.79, 3.82, 3.87, 3.92, 3.97, 4.06, 4.20)
+NOMINAL_CELL_V = 3.7
+
+
+@dataclasses.dataclass(frozen=True, slots=True, kw_only=True)
+class BatterySpec:
+    cells: int = param(
+        3,
+        unit="1",
+        doc="cells in series (PX4 BAT1_N_CELLS)",
+        check=config.Check(lambda v: 1 <= v <= 14, "an integer in [1, 14]"),
+    )
+    capacity_mAh: float = param(
+        5000.0, unit="mAh", doc="rated capacity (PX4 BAT1_CAPACITY)", check=config.positive()
+    )
+    internal_resistance_ohm: float = param(
+        0.018, unit="ohm", doc="pack internal resistance (PX4 BAT1_R_INTERNAL)", check=config.non_negative()
+    )
+    idle_current_A: float = param(
+        0.5, unit="A", doc="avionics current drawn at all times", check=config.non_negative()
+    )
+    initial_soc: float = param(
+        1.0, unit="1", doc="state of charge at start (fraction of capacity)", check=config.in_range(0.0, 1.0)
+    )
+    ocv_soc: tuple[float, ...] = param(
+        LIPO_OCV_SOC, unit="1", doc="state-of-charge breakpoints, ascending 0..1"
+    )
+    ocv_cell_V: tuple[float, ...] = param(
+        LIPO_OCV_CELL_V, unit="V", doc="open-circuit cell voltage at ocv_soc"
+    )
+    low_remaining: float = param(
+        0.15,
+        unit="1",
+        doc="remaining fraction below which the state is LOW (PX4 BAT_LOW_THR)",
+        check=config.in_range(0.0, 1.0),
+    )
+    critical_remaining: float = param(
+        0.07,
+        unit="1",
+        doc="remaining fraction below which the state is CRITICAL (PX4 BAT_CRIT_THR)",
+        check=config.in_range(0.0, 1.0),
+    )
+
+    def __post_init__(self) -> None:
+        s, v = self.ocv_soc, self.ocv_cell_V
+        if len(s) != len(v) or len(s) < 2:
+            raise ValueError("field 'ocv_cell_V': expected as many values as ocv_soc (at least 2)")
+        if s[0] != 0.0 or s[-1] != 1.0 or any(b <= a for a, b in zip(s, s[1:], strict=False)):
+            raise ValueError("field 'ocv_soc': expected ascending values from 0 to 1")
+        if any(b < a for a, b in zip(v, v[1:], strict=False)) or v[0] <= 0:
+            raise ValueError("field 'ocv_cell_V': expected positive voltages, non-decreasing with ocv_soc")
+        if self.critical_remaining > self.low_remaining:
+            raise ValueError("field 'critical_remaining': expected <= low_remaining")
+
+    @property
+    def capacity_C(self) -> float:
+        return self.capacity_mAh * 3.6
+
+    @property
+    def full_cell_V(self) -> float:
+        return self.ocv_cell_V[-1]
+
+    @property
+    def empty_cell_V(self) -> float:
+        return self.ocv_cell_V[0]
+
+
+def spec_for_airframe(max_voltage_V: float, **overrides) -> BatterySpec:
+    """A pack whose nominal voltage matches the airframe's v_max (11.1 V → 3S), with the defaults."""
+    cells = max(1, min(14, round(max_voltage_V / NOMINAL_CELL_V)))
+    return BatterySpec(cells=cells, **overrides)
+
+
+class BatteryState:
+    """MAV_BATTERY_CHARGE_STATE values (the numbers of the MAVLink enum)."""
+
+    OK = 1
+    LOW = 2
+    CRITICAL = 3
+    EMERGENCY = 4
+    FAILED = 5
+
+
+class Battery:
+    """The pack's state, stepped with the load power over a time step."""
+
+    def __init__(self, spec: BatterySpec) -> None:
+        self.spec = spec
+        self.consumed_C = (1.0 - spec.initial_soc) * spec.capacity_C
+        self.consumed_J = 0.0
+        self.current_A = spec.idle_current_A
+        self.voltage_V = self.open_circuit_V() - spec.internal_resistance_ohm * self.current_A
+        self._soc_np = np.asarray(spec.ocv_soc)
+        self._v_np = np.asarray(spec.ocv_cell_V)
+
+    def set_spec(self, spec: BatterySpec) -> None:
+        """Change capacity, cells or resistance mid-run (parameter set); the drawn charge is kept."""
+        self.spec = spec
+        self._soc_np = np.asarray(spec.ocv_soc)
+        self._v_np = np.asarray(spec.ocv_cell_V)
+
+    @property
+    def soc(self) -> float:
+        """The state of charge, 0..1 (clamped: an over-drawn pack reads 0)."""
+        return min(1.0, max(0.0, 1.0 - self.consumed_C / self.spec.capacity_C))
+
+    @property
+    def remaining(self) -> float:
+        return self.soc
+
+    @property
+    def consumed_mAh(self) -> float:
+        return self.consumed_C / 3.6
+
+    @property
+    def cell_voltage_V(self) -> float:
+        return self.voltage_V / self.spec.cells
+
+    @property
+    def charge_state(self) -> int:
+        r = self.remaining
+        if r <= 0.0:
+            return BatteryState.EMERGENCY
+        if r < self.spec.critical_remaining:
+            return BatteryState.CRITICAL
+        if r < self.spec.low_remaining:
+            return BatteryState.LOW
+        return BatteryState.OK
+
+    def time_remaining_s(self) -> float:
+        """Time to empty at the present current (inf when no current flows)."""
+        if self.current_A <= 0.0:
+            return math.inf
+        return (self.spec.capacity_C - self.consumed_C) / self.current_A if self.soc > 0 else 0.0
+
+    def open_circuit_V(self, soc: float | None = None) -> float:
+        s = self.soc if soc is None else soc
+        sp = self.spec
+        return sp.cells * float(np.interp(s, sp.ocv_soc, sp.ocv_cell_V))
+
+    def pack_current_A(self, load_power_W: float) -> float:
+        """The pack current that delivers ``load_power_W`` plus the idle current at this charge."""
+        e = self.open_circuit_V()
+        r = self.spec.internal_resistance_ohm
+        p = max(0.0, load_power_W)  # ideal ESCs do not regenerate into the pack
+        if r <= 0.0:
+            i_load = p / e
+        else:
+            disc = e * e - 4.0 * r * p
+            # Above E²/(4R) the pack cannot deliver: clamp at its maximum-power current.
+            i_load = e / (2.0 * r) if disc <= 0.0 else (e - math.sqrt(disc)) / (2.0 * r)
+        return i_load + self.spec.idle_current_A
+
+    def step(self, dt_s: float, load_power_W: float) -> None:
+        """Advance by ``dt_s`` with the motors drawing ``load_power_W`` (current held over the step)."""
+        i = self.pack_current_A(load_power_W)
+        v = self.open_circuit_V() - self.spec.internal_resistance_ohm * i
+        self.current_A = i
+        self.voltage_V = max(0.0, v)
+        self.consumed_C += i * dt_s
+        self.consumed_J += self.voltage_V * i * dt_s
+
+
+def motor_power_W(airframe, vehicle) -> float:
+    """The motors' electrical power: the physics' Σ v·i at level 'full', else its steady-state estimate.
+
+    Levels 'simple' and 'base' have no motor electrics; with the airframe's motor constants each rotor
+    at speed Ω draws i = d·Ω²/K_m (the current that balances the rotor's drag torque) at the voltage
+    v = K_e·Ω + R·i that holds Ω, so the battery still drains as a MavFull vehicle's would.
+    """
+    if vehicle.level == "full":
+        return float(vehicle.power_W)
+    om = np.abs(np.asarray(vehicle.omega_rad_s, dtype=float))
+    m = airframe.motor
+    if m is None:
+        return 0.0
+    i = airframe.drag_coeff_N_m_s2 * om * om / m.torque_constant_N_m_A
+    v = m.back_emf_constant_V_s_rad * om + m.resistance_ohm * i
+    return float(np.sum(v * i))
+
+
+class BatteryParams:
+    """The pack's PX4 parameters (BAT1_*) as a registry for the parameter protocol."""
+
+    _FIELDS = {
+        "BAT1_N_CELLS": ("cells", int),
+        "BAT1_CAPACITY": ("capacity_mAh", float),
+        "BAT1_R_INTERNAL": ("internal_resistance_ohm", float),
+    }
+
+    def __init__(self, battery: Battery) -> None:
+        self.battery = battery
+
+    def names(self) -> list[str]:
+        return list(self._FIELDS)
+
+    def get(self, name: str) -> float | int:
+        field, _ = self._FIELDS[name]
+        return getattr(self.battery.spec, field)
+
+    def set(self, name: str, value: float | int) -> float | int:
+        field, tp = self._FIELDS[name]
+        v = tp(value)
+        try:
+            spec = config.build(
+                BatterySpec, {**_spec_table(self.battery.spec), field: v}, file="parameter", prefix=""
+            )
+        except config.ConfigError as exc:
+            raise ValueError(f"{name}: {str(exc).split(': ', 2)[-1]}") from None
+        self.battery.set_spec(spec)
+        return v
+
+
+def _spec_table(spec: BatterySpec) -> dict:
+    return {f.name: getattr(spec, f.name) for f in dataclasses.fields(spec)}

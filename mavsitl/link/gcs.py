@@ -1,0 +1,1520 @@
+"""The vehicle side of MAVLink for ground stations: QGroundControl, MAVSDK, MAVProxy, pymavlink.
+
+Links (as PX4 SITL, so clients connect with no settings; ``--instance N`` shifts them like PX4 -i N)::
+
+    name  sends to (default remote)    from local port      for
+    gcs   127.0.0.1:14550              18570 + N            QGroundControl, MAVProxy
+    api   127.0.0.1:14540 + N          14580 + N            MAVSDK, offboard programs
+
+Each link is one UDP socket that sends and receives: requests are answered to their source address
+on the socket they came in on, telemetry goes to the default remote and to every address heard from
+in the last 10 s. ``--gcs-udp HOST:PORT[:LOCAL_PORT]`` (repeatable) replaces the two defaults.
+
+Identity: system 1 + N, component 1 (MAV_COMP_ID_AUTOPILOT1), MAVLink 2, MAV_AUTOPILOT_PX4,
+MAV_TYPE by rotor count (QUADROTOR / HEXAROTOR / OCTOROTOR), PX4's custom-mode encoding
+``(sub << 24) | (main << 16)``, base_mode CUSTOM_MODE_ENABLED (+ SAFETY_ARMED), system_status STANDBY
+(disarmed) / ACTIVE (armed). AUTOPILOT_VERSION (v1.15.0 official, capabilities MISSION_FLOAT,
+PARAM_FLOAT, MISSION_INT, COMMAND_INT, PARAM_ENCODE_BYTEWISE, SET_ATTITUDE_TARGET,
+SET_POSITION_TARGET_LOCAL_NED, SET_POSITION_TARGET_GLOBAL_INT, MAVLINK2) on REQUEST_MESSAGE(148)
+and the legacy REQUEST_AUTOPILOT_CAPABILITIES (520).
+
+Telemetry, scheduled in simulated time, per link, changeable by SET_MESSAGE_INTERVAL (µs; 0 = the
+default, −1 = off) — the default rates in Hz are :data:`DEFAULT_RATES_HZ`:
+HEARTBEAT, SYS_STATUS (present/enabled/health bits of gyro, accel, mag, baro, GPS, control loops,
+battery; PREARM_CHECK when armable; the geofence health bit so MAVProxy does not report a breach),
+ATTITUDE, ATTITUDE_QUATERNION, GLOBAL_POSITION_INT (alt AMSL, relative_alt above home),
+LOCAL_POSITION_NED, GPS_RAW_INT (the GPS receiver's last fix), VFR_HUD, EXTENDED_SYS_STATE (landed
+state), HOME_POSITION, BATTERY_STATUS (the battery model), MISSION_CURRENT (with total and
+mission_state; also on every change). Events: MISSION_ITEM_REACHED once per reached item, STATUSTEXT
+for every autopilot event and every rejected command (with its reason).
+
+Commands (COMMAND_LONG and COMMAND_INT; every one is answered by a COMMAND_ACK to its sender within
+the same service call, target fields = the sender; NaN = "unchanged / default"; retries of a
+state-changing command within :data:`RETRY_WINDOW_S` are re-ACKed with the first result and not
+executed twice; a command addressed to another system or component gets FAILED, as PX4 does; an
+unknown command gets UNSUPPORTED): see :meth:`GcsLink._commands`. The frames of COMMAND_INT: 0 / 5
+(GLOBAL, AMSL) and 3 / 6 (GLOBAL_RELATIVE_ALT, above home). SET_MODE (#11, QGroundControl) changes
+the mode with no ACK (QGC watches the HEARTBEAT).
+
+Missions: :mod:`mavsitl.link.mission_server`. Parameters: :mod:`mavsitl.link.params`.
+
+Offboard: SET_POSITION_TARGET_LOCAL_NED (frames LOCAL_NED, LOCAL_OFFSET_NED, BODY_NED,
+BODY_OFFSET_NED, BODY_FRD), SET_POSITION_TARGET_GLOBAL_INT (GLOBAL / GLOBAL_RELATIVE_ALT, *_INT) and
+SET_ATTITUDE_TARGET with their type masks. Manual: MANUAL_CONTROL (x pitch, y roll, z throttle with
+500 = centre, r yaw; ±1000).
+
+Timing: :meth:`GcsLink.service` (alias ``poll``) never blocks. It drains the sockets, answers, and
+sends what is due at ``now_us`` of simulated time; the simulator loop calls it every step, so an ACK
+leaves within one step of wall time. Transfer timeouts (missions) run on the wall clock, because the
+clients' retries do.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import errno
+import logging
+import math
+import socket
+import struct
+import time
+from collections.abc import Callable, Iterable, Sequence
+from typing import Any, Protocol
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
+
+from mavsitl.frames import euler_from_quat, wrap_pi
+from mavsitl.geodesy import Home, LocalFrame
+from mavsitl.link.mission_server import MissionServer, WireItem
+from mavsitl.link.params import ParamRegistry, ParamServer
+
+log = logging.getLogger("mavsitl.gcs")
+
+COMPID = mavlink.MAV_COMP_ID_AUTOPILOT1
+# PX4 v1.15.0, FIRMWARE_VERSION_TYPE_OFFICIAL (255): QGC warns about anything below 1.4.1 or 0.
+FLIGHT_SW_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255
+CAPABILITIES = (
+    mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT
+    | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+    | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT
+    | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+    | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
+    | mavlink.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
+    | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+    | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT
+    | mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+)
+RETRY_WINDOW_S = 3.0
+PEER_TIMEOUT_S = 10.0
+MAX_DATAGRAMS_PER_SERVICE = 200
+MIN_INTERVAL_US = 2000
+
+# PX4 flight modes: name → (main mode, sub mode) of the custom-mode union.
+PX4_MODES: dict[str, tuple[int, int]] = {
+    "MANUAL": (1, 0),
+    "ALTCTL": (2, 0),
+    "POSCTL": (3, 0),
+    "AUTO.READY": (4, 1),
+    "AUTO.TAKEOFF": (4, 2),
+    "AUTO.LOITER": (4, 3),
+    "AUTO.MISSION": (4, 4),
+    "AUTO.RTL": (4, 5),
+    "AUTO.LAND": (4, 6),
+    "AUTO.FOLLOW_TARGET": (4, 8),
+    "AUTO.PRECLAND": (4, 9),
+    "ACRO": (5, 0),
+    "OFFBOARD": (6, 0),
+    "STABILIZED": (7, 0),
+}
+_MODE_BY_MAIN_SUB = {v: k for k, v in PX4_MODES.items()}
+
+
+def px4_custom_mode(name: str) -> int:
+    main, sub = PX4_MODES[name]
+    return (sub << 24) | (main << 16)
+
+
+def px4_mode_name(custom_mode: int) -> str | None:
+    """The PX4 mode of a custom_mode (None if it is not one); main modes 1-3, 5-7 ignore the sub mode."""
+    main, sub = (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
+    if main != 4:
+        sub = 0
+    return _MODE_BY_MAIN_SUB.get((main, sub))
+
+
+def mav_type_for_rotors(n_rotors: int) -> int:
+    return {4: mavlink.MAV_TYPE_QUADROTOR, 6: mavlink.MAV_TYPE_HEXAROTOR, 8: mavlink.MAV_TYPE_OCTOROTOR}.get(
+        n_rotors, mavlink.MAV_TYPE_GENERIC
+    )
+
+
+# Default telemetry rates per link (Hz). MISSION_CURRENT is also sent on every change.
+DEFAULT_RATES_HZ: dict[str, dict[int, float]] = {
+    "gcs": {
+        mavlink.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
+        mavlink.MAVLINK_MSG_ID_SYS_STATUS: 1.0,
+        mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 1.0,
+        mavlink.MAVLINK_MSG_ID_ATTITUDE: 10.0,
+        mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 10.0,
+        mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 5.0,
+        mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 5.0,
+        mavlink.MAVLINK_MSG_ID_GPS_RAW_INT: 1.0,
+        mavlink.MAVLINK_MSG_ID_VFR_HUD: 4.0,
+        mavlink.MAVLINK_MSG_ID_HOME_POSITION: 0.5,
+        mavlink.MAVLINK_MSG_ID_BATTERY_STATUS: 0.5,
+        mavlink.MAVLINK_MSG_ID_MISSION_CURRENT: 1.0,
+    },
+    "api": {
+        mavlink.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
+        mavlink.MAVLINK_MSG_ID_SYS_STATUS: 1.0,
+        mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 2.0,
+        mavlink.MAVLINK_MSG_ID_ATTITUDE: 10.0,
+        mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 10.0,
+        mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 10.0,
+        mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 10.0,
+        mavlink.MAVLINK_MSG_ID_GPS_RAW_INT: 2.0,
+        mavlink.MAVLINK_MSG_ID_VFR_HUD: 4.0,
+        mavlink.MAVLINK_MSG_ID_HOME_POSITION: 0.5,
+        mavlink.MAVLINK_MSG_ID_BATTERY_STATUS: 1.0,
+        mavlink.MAVLINK_MSG_ID_MISSION_CURRENT: 1.0,
+    },
+}
+
+# Commands whose effect is a state change: a retry must not execute them twice.
+_STATEFUL_COMMANDS = frozenset(
+    {
+        mavlink.MAV_CMD_COMPONENT_ARM_DISARM,
+        mavlink.MAV_CMD_NAV_TAKEOFF,
+        mavlink.MAV_CMD_NAV_LAND,
+        mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH,
+        mavlink.MAV_CMD_DO_SET_MODE,
+        mavlink.MAV_CMD_DO_REPOSITION,
+        mavlink.MAV_CMD_MISSION_START,
+        mavlink.MAV_CMD_DO_CHANGE_SPEED,
+        mavlink.MAV_CMD_DO_SET_MISSION_CURRENT,
+    }
+)
+_FORCE_MAGIC = 21196  # ARM_DISARM param2: skip the checks
+_INT32_UNSET = (0x7FFFFFFF, 0x7FF80000)  # COMMAND_INT x/y "not set" (INT32_MAX, a NaN bit pattern)
+FRAMES_AMSL = (mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_FRAME_GLOBAL_INT)
+FRAMES_RELATIVE = (mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)
+
+# SYS_STATUS sensor bits.
+_S = mavlink
+SENSORS_PRESENT = (
+    _S.MAV_SYS_STATUS_SENSOR_3D_GYRO
+    | _S.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+    | _S.MAV_SYS_STATUS_SENSOR_3D_MAG
+    | _S.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+    | _S.MAV_SYS_STATUS_SENSOR_GPS
+    | _S.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
+    | _S.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
+    | _S.MAV_SYS_STATUS_SENSOR_YAW_POSITION
+    | _S.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL
+    | _S.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
+    | _S.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+    | _S.MAV_SYS_STATUS_AHRS
+    | _S.MAV_SYS_STATUS_SENSOR_BATTERY
+)
+
+
+# ---------------------------------------------------------------------------------------------------
+# What the autopilot offers (the agreed command surface).
+
+Result = tuple[bool, str]
+
+
+class VehicleApi(Protocol):
+    """The built-in autopilot as the link sees it (:class:`mavsitl.autopilot.autopilot.Autopilot`).
+
+    Every command returns ``(accepted, reason)``.
+    """
+
+    def arm(self, force: bool = False) -> Result: ...
+    def disarm(self, force: bool = False) -> Result: ...
+    def takeoff(self, alt_rel_m: float | None = None) -> Result:
+        """Take off to ``alt_rel_m`` above home (None: MIS_TAKEOFF_ALT); accepted while disarmed."""
+        ...
+
+    def land(self) -> Result: ...
+    def return_to_launch(self) -> Result: ...
+    def hold(self) -> Result: ...
+    def set_mode(self, name: str) -> Result:
+        """A PX4 mode name of :data:`PX4_MODES`."""
+        ...
+
+    def reposition(
+        self,
+        lat_deg: float = math.nan,
+        lon_deg: float = math.nan,
+        alt_msl_m: float = math.nan,
+        yaw_rad: float = math.nan,
+    ) -> Result:
+        """Fly there and hold (AUTO.LOITER); NaN components keep the present ones, all NaN = stop here."""
+        ...
+
+    def load_mission(self, items: Sequence[Any]) -> Result:
+        """Replace the mission with :class:`mavsitl.mission.MissionItem` s; (False, reason) if unflyable."""
+        ...
+
+    def start_mission(self) -> Result: ...
+    def set_mission_current(self, seq: int) -> Result: ...
+    def change_speed(self, speed_m_s: float) -> Result: ...
+    def set_offboard_setpoint(self, sp: Any) -> Result:
+        """An :class:`mavsitl.autopilot.autopilot.OffboardSetpoint` (NaN/None: not controlled)."""
+        ...
+
+    @property
+    def status(self) -> Any:
+        """A snapshot; :func:`snapshot_of` reads it."""
+        ...
+
+    def pop_events(self) -> list[Any]:
+        """Events with ``severity`` (MAV_SEVERITY) and ``text``, or (severity, text) pairs; oldest first."""
+        ...
+
+    @property
+    def params(self) -> ParamRegistry: ...
+
+
+@dataclasses.dataclass(frozen=True, slots=True, kw_only=True)
+class Snapshot:
+    """What the link needs of the vehicle each time it sends telemetry (SI, NED/FRD)."""
+
+    armed: bool
+    mode: str  # PX4 name, e.g. "AUTO.LOITER"
+    custom_mode: int  # PX4 encoding
+    landed_state: int  # MAV_LANDED_STATE
+    armable: bool  # pre-arm checks pass
+    p_ned_m: np.ndarray
+    v_ned_m_s: np.ndarray
+    q_nb_wxyz: np.ndarray
+    w_frd_rad_s: np.ndarray
+    home_ned_m: np.ndarray  # home position in the local frame
+    mission_current: int  # seq of the current item
+    mission_count: int
+    mission_state: int  # MISSION_STATE
+    mission_reached: int  # last reached seq (-1 none)
+    throttle: float = 0.0  # collective, 0..1
+    imu_ok: bool = True
+    mag_ok: bool = True
+    baro_ok: bool = True
+    gps_ok: bool = True
+
+
+def snapshot_of(status: Any) -> Snapshot:
+    """The adapter from the autopilot's :class:`~mavsitl.autopilot.autopilot.Status` to :class:`Snapshot`."""
+    if isinstance(status, Snapshot):
+        return status
+    sensors = status.sensors
+    return Snapshot(
+        armed=bool(status.armed),
+        mode=status.mode_name,
+        custom_mode=int(status.custom_mode),
+        landed_state=int(status.landed_state),
+        armable=bool(status.prearm_ok),
+        p_ned_m=np.asarray(status.p_ned_m, dtype=float),
+        v_ned_m_s=np.asarray(status.v_ned_m_s, dtype=float),
+        q_nb_wxyz=np.asarray(status.q_nb_wxyz, dtype=float),
+        w_frd_rad_s=np.asarray(status.w_frd_rad_s, dtype=float),
+        home_ned_m=np.asarray(status.home_ned_m, dtype=float),
+        mission_current=int(status.mission_current),
+        mission_count=int(status.mission_count),
+        mission_state=int(status.mission_state),
+        mission_reached=int(status.mission_reached),
+        throttle=float(status.thrust),
+        imu_ok=bool(sensors.imu),
+        mag_ok=bool(sensors.mag),
+        baro_ok=bool(sensors.baro),
+        gps_ok=bool(sensors.gps),
+    )
+
+
+def _command_name(cmd: int) -> str:
+    entry = mavlink.enums["MAV_CMD"].get(cmd)
+    return entry.name.removeprefix("MAV_CMD_") if entry is not None else f"command {cmd}"
+
+
+def _event_pair(ev: Any) -> tuple[int, str]:
+    if isinstance(ev, tuple):
+        return int(ev[0]), str(ev[1])
+    return int(ev.severity), str(ev.text)
+
+
+# The MAV_MISSION_RESULT for a MissionError, by the part of the item it names.
+_MISSION_RESULT_BY_PROBLEM = (
+    ("unsupported command", mavlink.MAV_MISSION_UNSUPPORTED),
+    ("unsupported frame", mavlink.MAV_MISSION_UNSUPPORTED_FRAME),
+    ("seq is", mavlink.MAV_MISSION_INVALID_SEQUENCE),
+    ("param1", mavlink.MAV_MISSION_INVALID_PARAM1),
+    ("param2", mavlink.MAV_MISSION_INVALID_PARAM2),
+    ("param3", mavlink.MAV_MISSION_INVALID_PARAM3),
+    ("param4", mavlink.MAV_MISSION_INVALID_PARAM4),
+    ("x (latitude", mavlink.MAV_MISSION_INVALID_PARAM5_X),
+    ("y (longitude", mavlink.MAV_MISSION_INVALID_PARAM6_Y),
+    ("altitude", mavlink.MAV_MISSION_INVALID_PARAM7),
+)
+
+
+def mission_result_for(problem: str) -> int:
+    for key, result in _MISSION_RESULT_BY_PROBLEM:
+        if key in problem:
+            return result
+    return mavlink.MAV_MISSION_INVALID
+
+
+def wire_to_mission_item(w: WireItem):
+    from mavsitl.mission import MissionItem
+
+    return MissionItem(
+        w.seq,
+        w.frame,
+        w.command,
+        w.param1,
+        w.param2,
+        w.param3,
+        w.param4,
+        w.x,
+        w.y,
+        w.z,
+        current=w.current,
+        autocontinue=w.autocontinue,
+    )
+
+
+def mission_item_to_wire(it) -> WireItem:
+    x, y = it.x, it.y
+    # Non-global frames carry x/y as numbers; MISSION_ITEM_INT wants ints (PX4 scales local by 1e4).
+    if not isinstance(x, int):
+        x = int(round(x)) if math.isfinite(x) else 0
+    if not isinstance(y, int):
+        y = int(round(y)) if math.isfinite(y) else 0
+    return WireItem(
+        it.seq,
+        it.frame,
+        it.command,
+        it.current,
+        it.autocontinue,
+        float(it.param1),
+        float(it.param2),
+        float(it.param3),
+        float(it.param4),
+        x,
+        y,
+        float(it.z),
+    )
+
+
+def load_mission_into(vehicle: VehicleApi, items: Sequence[WireItem]) -> None:
+    """Hand uploaded items to the autopilot; MissionRejected (result + reason) if it cannot fly them."""
+    from mavsitl.link.mission_server import MissionRejected
+    from mavsitl.mission import MissionError, validate_mission
+
+    mitems = [wire_to_mission_item(w) for w in items]
+    try:
+        validate_mission(mitems)
+    except MissionError as exc:
+        raise MissionRejected(str(exc), mission_result_for(exc.problem)) from None
+    ok, reason = vehicle.load_mission(mitems)
+    if not ok:
+        raise MissionRejected(reason.removeprefix("Mission rejected: "), mission_result_for(reason))
+
+
+# ---------------------------------------------------------------------------------------------------
+# Options.
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class Endpoint:
+    name: str
+    remote_host: str
+    remote_port: int
+    local_host: str = "127.0.0.1"
+    local_port: int = 0  # 0: an ephemeral port
+
+    def __str__(self) -> str:
+        return f"{self.remote_host}:{self.remote_port} from {self.local_host}:{self.local_port}"
+
+
+@dataclasses.dataclass(frozen=True, slots=True, kw_only=True)
+class GcsOptions:
+    enabled: bool = True
+    endpoints: tuple[Endpoint, ...] = ()
+    sysid: int = 1
+    params_file: str | None = None
+    mission_file: str | None = None
+
+    @staticmethod
+    def px4_defaults(instance: int = 0) -> tuple[Endpoint, ...]:
+        """PX4 SITL's two links: GCS (remote 14550, not shifted) and API/offboard (14540 + N)."""
+        return (
+            Endpoint("gcs", "127.0.0.1", 14550, "127.0.0.1", 18570 + instance),
+            Endpoint("api", "127.0.0.1", 14540 + instance, "127.0.0.1", 14580 + instance),
+        )
+
+
+def parse_endpoint(text: str, index: int = 0) -> Endpoint:
+    """``HOST:PORT`` or ``HOST:PORT:LOCAL_PORT`` (``udp:``/``udpout:`` prefixes accepted)."""
+    s = text.strip()
+    for prefix in ("udpout:", "udp:"):
+        if s.startswith(prefix):
+            s = s[len(prefix) :]
+    parts = s.split(":")
+    form = "HOST:PORT or HOST:PORT:LOCAL_PORT, e.g. 127.0.0.1:14550"
+    if len(parts) not in (2, 3) or not parts[0]:
+        raise ValueError(f"--gcs-udp {text!r}: expected {form}")
+    ports = []
+    for p in parts[1:]:
+        try:
+            v = int(p)
+        except ValueError:
+            raise ValueError(f"--gcs-udp {text!r}: port {p!r} is not a number (expected {form})") from None
+        if not 0 <= v <= 65535:
+            raise ValueError(f"--gcs-udp {text!r}: port {v} is out of range 0..65535")
+        ports.append(v)
+    if ports[0] == 0:
+        raise ValueError(f"--gcs-udp {text!r}: the remote port must not be 0")
+    local = ports[1] if len(ports) == 2 else 0
+    name = "gcs" if index == 0 else f"gcs{index}"
+    if ports[0] in (14540, 14541, 14542, 14543) and index > 0:
+        name = "api" if index == 1 else name
+    return Endpoint(
+        name, parts[0], ports[0], "127.0.0.1" if parts[0] in ("127.0.0.1", "localhost") else "0.0.0.0", local
+    )
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    g = parser.add_argument_group("ground stations (MAVLink vehicle links)")
+    g.add_argument(
+        "--gcs-udp",
+        action="append",
+        default=None,
+        metavar="HOST:PORT[:LOCAL_PORT]",
+        help="send telemetry to HOST:PORT from LOCAL_PORT (0/omitted: any) and answer there; "
+        "repeatable; replaces the PX4 defaults 127.0.0.1:14550 from 18570+N (QGC, MAVProxy) "
+        "and 127.0.0.1:14540+N from 14580+N (MAVSDK)",
+    )
+    g.add_argument("--no-gcs", action="store_true", help="open no ground-station link")
+    g.add_argument(
+        "--params-file",
+        default=None,
+        metavar="FILE",
+        help="parameter file (QGC .params format): loaded at start, written on every change",
+    )
+    g.add_argument(
+        "--mission",
+        default=None,
+        metavar="FILE",
+        help="a QGroundControl .plan or QGC WPL file, loaded as the mission at start",
+    )
+
+
+def options_from_args(args: argparse.Namespace) -> GcsOptions:
+    instance = int(getattr(args, "instance", 0) or 0)
+    specs = getattr(args, "gcs_udp", None)
+    if specs:
+        endpoints = tuple(parse_endpoint(s, i) for i, s in enumerate(specs))
+    else:
+        endpoints = GcsOptions.px4_defaults(instance)
+    return GcsOptions(
+        enabled=not getattr(args, "no_gcs", False),
+        endpoints=endpoints,
+        sysid=1 + instance,
+        params_file=getattr(args, "params_file", None),
+        mission_file=getattr(args, "mission", None),
+    )
+
+
+# ---------------------------------------------------------------------------------------------------
+# SI → MAVLink encoders (each conversion once, here).
+
+
+def _clamp_int(v: float, lo: int, hi: int) -> int:
+    if not math.isfinite(v):
+        return lo
+    return int(min(hi, max(lo, round(v))))
+
+
+def heading_cdeg(q_nb_wxyz: np.ndarray) -> int:
+    yaw_deg = math.degrees(float(euler_from_quat(q_nb_wxyz)[2])) % 360.0
+    return int(round(yaw_deg * 100.0)) % 36000
+
+
+def to_mavlink_heartbeat(mav, s: Snapshot, mav_type: int):
+    base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+    if s.armed:
+        base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+    if s.mode.startswith("AUTO"):
+        base |= mavlink.MAV_MODE_FLAG_AUTO_ENABLED | mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
+    if s.mode in ("POSCTL", "ALTCTL", "AUTO.LOITER", "OFFBOARD") or s.mode.startswith("AUTO"):
+        base |= mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED
+    if s.mode in ("MANUAL", "ALTCTL", "POSCTL", "STABILIZED", "ACRO"):
+        base |= mavlink.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
+    state = mavlink.MAV_STATE_ACTIVE if s.armed else mavlink.MAV_STATE_STANDBY
+    return mav.heartbeat_encode(mav_type, mavlink.MAV_AUTOPILOT_PX4, base, s.custom_mode, state)
+
+
+def to_mavlink_attitude(mav, t_boot_ms: int, s: Snapshot):
+    roll, pitch, yaw = (float(a) for a in euler_from_quat(s.q_nb_wxyz))
+    w = s.w_frd_rad_s
+    return mav.attitude_encode(t_boot_ms, roll, pitch, yaw, float(w[0]), float(w[1]), float(w[2]))
+
+
+def to_mavlink_attitude_quaternion(mav, t_boot_ms: int, s: Snapshot):
+    q, w = s.q_nb_wxyz, s.w_frd_rad_s
+    return mav.attitude_quaternion_encode(
+        t_boot_ms,
+        float(q[0]),
+        float(q[1]),
+        float(q[2]),
+        float(q[3]),
+        float(w[0]),
+        float(w[1]),
+        float(w[2]),
+        (0.0, 0.0, 0.0, 0.0),
+    )
+
+
+def to_mavlink_global_position_int(mav, t_boot_ms: int, s: Snapshot, frame: LocalFrame):
+    p, v = s.p_ned_m, s.v_ned_m_s
+    lat, lon, alt = frame.to_geodetic(float(p[0]), float(p[1]), float(p[2]))
+    rel_alt_m = float(s.home_ned_m[2] - p[2])
+    return mav.global_position_int_encode(
+        t_boot_ms,
+        _clamp_int(lat * 1e7, -900000000, 900000000),
+        _clamp_int(lon * 1e7, -1800000000, 1800000000),
+        _clamp_int(alt * 1e3, -(2**31), 2**31 - 1),
+        _clamp_int(rel_alt_m * 1e3, -(2**31), 2**31 - 1),
+        _clamp_int(v[0] * 100, -32768, 32767),
+        _clamp_int(v[1] * 100, -32768, 32767),
+        _clamp_int(v[2] * 100, -32768, 32767),
+        heading_cdeg(s.q_nb_wxyz),
+    )
+
+
+def to_mavlink_local_position_ned(mav, t_boot_ms: int, s: Snapshot):
+    p, v = s.p_ned_m, s.v_ned_m_s
+    return mav.local_position_ned_encode(
+        t_boot_ms, float(p[0]), float(p[1]), float(p[2]), float(v[0]), float(v[1]), float(v[2])
+    )
+
+
+def to_mavlink_vfr_hud(mav, s: Snapshot, frame: LocalFrame):
+    v = s.v_ned_m_s
+    gs = math.hypot(float(v[0]), float(v[1]))
+    alt_msl_m = frame.home.alt_msl_m - float(s.p_ned_m[2])
+    return mav.vfr_hud_encode(
+        gs,
+        gs,
+        heading_cdeg(s.q_nb_wxyz) // 100,
+        _clamp_int(s.throttle * 100, 0, 100),
+        alt_msl_m,
+        -float(v[2]),
+    )
+
+
+def to_mavlink_gps_raw_int(mav, t_us: int, gps: Any):
+    """GPS_RAW_INT of a :class:`~mavsitl.sensors.samples.GpsSample` (None: no fix yet)."""
+    if gps is None:
+        return mav.gps_raw_int_encode(
+            t_us, mavlink.GPS_FIX_TYPE_NO_FIX, 0, 0, 0, 65535, 65535, 65535, 65535, 0
+        )
+    return mav.gps_raw_int_encode(
+        gps.t_us,
+        int(gps.fix_type),
+        _clamp_int(gps.lat_deg * 1e7, -900000000, 900000000),
+        _clamp_int(gps.lon_deg * 1e7, -1800000000, 1800000000),
+        _clamp_int(gps.alt_msl_m * 1e3, -(2**31), 2**31 - 1),
+        _clamp_int(gps.eph_m * 100, 0, 65534),
+        _clamp_int(gps.epv_m * 100, 0, 65534),
+        _clamp_int(gps.ground_speed_m_s * 100, 0, 65534),
+        _clamp_int(gps.course_deg * 100, 0, 35999),
+        int(gps.satellites_visible),
+        0,
+        _clamp_int(gps.eph_m * 1000, 0, 2**32 - 1),
+        _clamp_int(gps.epv_m * 1000, 0, 2**32 - 1),
+    )
+
+
+def to_mavlink_sys_status(mav, s: Snapshot, battery: Any):
+    present = enabled = SENSORS_PRESENT
+    health = SENSORS_PRESENT
+    for ok, bits in (
+        (s.imu_ok, mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL),
+        (s.mag_ok, mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG),
+        (s.baro_ok, mavlink.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE),
+        (s.gps_ok, mavlink.MAV_SYS_STATUS_SENSOR_GPS),
+    ):
+        if not ok:
+            health &= ~bits
+    # MAVProxy reports a "fence breach" while this health bit is clear; no fence is present.
+    health |= mavlink.MAV_SYS_STATUS_GEOFENCE
+    if s.armable:
+        present |= mavlink.MAV_SYS_STATUS_PREARM_CHECK
+        enabled |= mavlink.MAV_SYS_STATUS_PREARM_CHECK
+        health |= mavlink.MAV_SYS_STATUS_PREARM_CHECK
+    if battery is not None:
+        mv = _clamp_int(battery.voltage_V * 1000, 0, 65534)
+        ca = _clamp_int(battery.current_A * 100, -1, 32767)
+        rem = _clamp_int(battery.remaining * 100, 0, 100)
+    else:
+        mv, ca, rem = 65535, -1, -1
+    return mav.sys_status_encode(present, enabled, health, 0, mv, ca, rem, 0, 0, 0, 0, 0, 0)
+
+
+def to_mavlink_battery_status(mav, battery: Any):
+    cells = battery.spec.cells
+    cell_mv = _clamp_int(battery.cell_voltage_V * 1000, 0, 65534)
+    voltages = [cell_mv] * min(cells, 10) + [65535] * (10 - min(cells, 10))
+    ext = [cell_mv] * max(0, cells - 10) + [0] * (4 - max(0, cells - 10))
+    t_rem = battery.time_remaining_s()
+    return mav.battery_status_encode(
+        0,
+        mavlink.MAV_BATTERY_FUNCTION_ALL,
+        mavlink.MAV_BATTERY_TYPE_LIPO,
+        32767,
+        voltages,
+        _clamp_int(battery.current_A * 100, -1, 32767),
+        _clamp_int(battery.consumed_mAh, 0, 2**31 - 1),
+        _clamp_int(battery.consumed_J / 100.0, 0, 2**31 - 1),
+        _clamp_int(battery.remaining * 100, 0, 100),
+        _clamp_int(t_rem, 0, 2**31 - 1) if math.isfinite(t_rem) else 0,
+        battery.charge_state,
+        ext,
+    )
+
+
+def to_mavlink_home_position(mav, t_us: int, s: Snapshot, frame: LocalFrame):
+    h = s.home_ned_m
+    lat, lon, alt = frame.to_geodetic(float(h[0]), float(h[1]), float(h[2]))
+    return mav.home_position_encode(
+        _clamp_int(lat * 1e7, -900000000, 900000000),
+        _clamp_int(lon * 1e7, -1800000000, 1800000000),
+        _clamp_int(alt * 1e3, -(2**31), 2**31 - 1),
+        float(h[0]),
+        float(h[1]),
+        float(h[2]),
+        (1.0, 0.0, 0.0, 0.0),
+        0.0,
+        0.0,
+        0.0,
+        t_us,
+    )
+
+
+def to_mavlink_mission_current(mav, s: Snapshot):
+    seq = max(0, s.mission_current)
+    mode = 1 if s.mode == "AUTO.MISSION" else 0
+    return mav.mission_current_encode(seq, s.mission_count, s.mission_state, mode)
+
+
+def to_mavlink_autopilot_version(mav, sysid: int):
+    # A stable per-system uid, so a client that caches by uid tells instances apart.
+    uid = 0x6D617673_00000000 | sysid
+    return mav.autopilot_version_encode(
+        CAPABILITIES,
+        FLIGHT_SW_VERSION,
+        FLIGHT_SW_VERSION,
+        0,
+        1,
+        [0] * 8,
+        [0] * 8,
+        [0] * 8,
+        0,
+        0,
+        uid,
+    )
+
+
+# ---------------------------------------------------------------------------------------------------
+# The link.
+
+
+class _Link:
+    """One UDP socket: its default remote, the peers heard from, its own streams and sequence numbers."""
+
+    def __init__(self, ep: Endpoint, sysid: int) -> None:
+        self.ep = ep
+        self.sock: socket.socket | None = None
+        self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=COMPID)
+        self.mav.robust_parsing = True
+        self.rx = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=COMPID)
+        self.rx.robust_parsing = True
+        self.remote = (ep.remote_host, ep.remote_port)
+        self.peers: dict[tuple[str, int], float] = {}
+        self.intervals_us: dict[int, int] = {
+            mid: int(round(1e6 / hz))
+            for mid, hz in DEFAULT_RATES_HZ.get(ep.name, DEFAULT_RATES_HZ["gcs"]).items()
+        }
+        self.next_us: dict[int, int] = {}
+        self.sent = 0
+        self.send_errors = 0
+
+    @property
+    def default_intervals_us(self) -> dict[int, int]:
+        rates = DEFAULT_RATES_HZ.get(self.ep.name, DEFAULT_RATES_HZ["gcs"])
+        return {mid: int(round(1e6 / hz)) for mid, hz in rates.items()}
+
+    def open(self) -> None:
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            s.setblocking(False)
+            s.bind((self.ep.local_host, self.ep.local_port))
+        except OSError as exc:
+            s.close()
+            why = (
+                "is in use (another simulator or PX4 instance?)"
+                if exc.errno == errno.EADDRINUSE
+                else exc.strerror
+            )
+            raise OSError(
+                exc.errno,
+                f"GCS link '{self.ep.name}': local UDP port {self.ep.local_host}:{self.ep.local_port} {why}",
+            ) from None
+        self.sock = s
+
+    @property
+    def local_address(self) -> tuple[str, int]:
+        assert self.sock is not None
+        return self.sock.getsockname()
+
+    def destinations(self, now_s: float) -> list[tuple[str, int]]:
+        out = [self.remote]
+        for addr, seen in list(self.peers.items()):
+            if now_s - seen > PEER_TIMEOUT_S:
+                del self.peers[addr]
+            elif addr != self.remote:
+                out.append(addr)
+        return out
+
+    def sendto(self, msg, addr) -> None:
+        self.send_bytes(msg.pack(self.mav), [addr])
+
+    def send_bytes(self, buf: bytes, addrs: Iterable[tuple[str, int]]) -> None:
+        if self.sock is None:
+            return
+        for a in addrs:
+            try:
+                self.sock.sendto(buf, a)
+                self.sent += 1
+            except OSError:
+                # Nobody listening, or the socket buffer is full: telemetry is best-effort.
+                self.send_errors += 1
+
+    def close(self) -> None:
+        if self.sock is not None:
+            self.sock.close()
+            self.sock = None
+
+
+class GcsLink:
+    """The MAVLink vehicle for ground stations, driven by the simulator loop through :meth:`service`."""
+
+    def __init__(
+        self,
+        vehicle: VehicleApi,
+        options: GcsOptions,
+        *,
+        n_rotors: int = 4,
+        origin: Home | None = None,
+        battery: Any = None,
+        gps: Callable[[], Any] | None = None,
+        extra_params: Sequence[ParamRegistry] = (),
+        load_mission: Callable[[Sequence[WireItem]], None] | None = None,
+        wall_clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.vehicle = vehicle
+        self.options = options
+        self.sysid = options.sysid
+        self.mav_type = mav_type_for_rotors(n_rotors)
+        self.frame = LocalFrame(origin if origin is not None else Home())
+        self.battery = battery
+        self._gps = gps
+        self._wall = wall_clock
+        self._links = [_Link(ep, self.sysid) for ep in options.endpoints] if options.enabled else []
+        self._mav = mavlink.MAVLink(None, srcSystem=self.sysid, srcComponent=COMPID)  # encoder only
+        self.params = ParamServer(
+            [vehicle.params, *extra_params],
+            mav=self._mav,
+            file=options.params_file,
+            sysid=self.sysid,
+            compid=COMPID,
+        )
+        self.missions = MissionServer(
+            mav=self._mav,
+            load=load_mission or (lambda items: load_mission_into(vehicle, items)),
+            set_current=vehicle.set_mission_current,
+            current=lambda: self._snap.mission_current if self._snap else -1,
+            statustext=self.statustext,
+            sysid=self.sysid,
+            compid=COMPID,
+        )
+        self.missions.on_current_changed = self._mission_changed
+        self._snap: Snapshot | None = None
+        self._t_us = 0
+        self._last_mission: tuple[int, int, int] | None = None
+        self._reached = -1
+        self._cmd_cache: dict[tuple, tuple[int, float]] = {}
+        self._mission_dirty = False
+        self.received = 0
+        self._statustext_id = 0
+        self._cur_link: _Link | None = None
+        self._warned: set[str] = set()
+        self.hook: Callable | None = None  # the on_step hook of attach()
+        self._after_ack: list = []
+
+    # Lifecycle -------------------------------------------------------------------------------------
+    def open(self) -> GcsLink:
+        """Bind the sockets (OSError naming the link and port if one is busy) and load the params file."""
+        try:
+            for ln in self._links:
+                ln.open()
+        except OSError:
+            self.close()
+            raise
+        self.params.load()
+        return self
+
+    def close(self) -> None:
+        for ln in self._links:
+            ln.close()
+
+    def __enter__(self) -> GcsLink:
+        return self.open()
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    @property
+    def local_addresses(self) -> dict[str, tuple[str, int]]:
+        return {ln.ep.name: ln.local_address for ln in self._links if ln.sock is not None}
+
+    def startup_lines(self) -> list[str]:
+        """The start-up block: where each client connects."""
+        lines = [f"MAVLink vehicle: system {self.sysid}, component 1, PX4 identity, MAVLink 2"]
+        for ln in self._links:
+            host, port = ln.local_address if ln.sock is not None else (ln.ep.local_host, ln.ep.local_port)
+            rh, rp = ln.remote
+            lines.append(f"  link '{ln.ep.name}': sends to {rh}:{rp} from {host}:{port}")
+            if rp == 14550:
+                lines.append("    QGroundControl: connects by itself (UDP 14550)")
+                lines.append(f"    MAVProxy:       mavproxy.py --master=udpin:{rh}:{rp}")
+                lines.append(f"    pymavlink:      mavutil.mavlink_connection('udpin:{rh}:{rp}')")
+            elif 14540 <= rp < 14550:
+                lines.append(f"    MAVSDK 4.x:     Mavsdk(...).add_any_connection('udpin://0.0.0.0:{rp}')")
+                lines.append(
+                    f"    mavsdk-grpc:    await System().connect(system_address='udpin://0.0.0.0:{rp}')"
+                )
+            else:
+                lines.append(f"    any client:     listen on udpin:{rh}:{rp}")
+        return lines
+
+    # The loop's entry point ------------------------------------------------------------------------
+    def service(self, now_us: int) -> None:
+        """Drain the sockets, answer, and send the telemetry due at simulated time ``now_us``."""
+        if not self._links:
+            return
+        if now_us < self._t_us:
+            for ln in self._links:  # the simulation restarted
+                ln.next_us.clear()
+        self._t_us = now_us
+        wall = self._wall()
+        self._snap = snapshot_of(self.vehicle.status)
+        for ln in self._links:
+            self._drain(ln, wall)
+        self.missions.service(wall)
+        self.params.service()
+        self._events(wall)
+        self._streams(now_us, wall)
+        self._expire_cache(wall)
+
+    poll = service
+
+    # Receiving -------------------------------------------------------------------------------------
+    def _drain(self, ln: _Link, wall: float) -> None:
+        if ln.sock is None:
+            return
+        for _ in range(MAX_DATAGRAMS_PER_SERVICE):
+            try:
+                data, addr = ln.sock.recvfrom(65536)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                return  # ICMP errors of earlier sends (ECONNREFUSED) surface here on some systems
+            try:
+                msgs = ln.rx.parse_buffer(data) or []
+            except mavlink.MAVError:
+                continue
+            for msg in msgs:
+                if msg.get_type() == "BAD_DATA":
+                    continue
+                if msg.get_srcSystem() == self.sysid and msg.get_srcComponent() == COMPID:
+                    continue  # our own traffic looped back, or a second vehicle with our id
+                ln.peers[addr] = wall
+                self.received += 1
+                try:
+                    self._dispatch(msg, ln, addr, wall)
+                except Exception:  # a malformed request must never stop the vehicle
+                    log.exception("error handling %s from %s", msg.get_type(), addr)
+
+    def _dispatch(self, msg, ln: _Link, addr, wall: float) -> None:
+        t = msg.get_type()
+        self._cur_link = ln
+
+        def reply(m) -> None:
+            ln.sendto(m, addr)
+
+        if t == "COMMAND_LONG" or t == "COMMAND_INT":
+            self._command(msg, reply, wall)
+        elif t == "SET_MODE":
+            self._set_mode_message(msg)
+        elif self.params.handle(msg, reply, self.broadcast, self.statustext, (id(ln), addr)):
+            pass
+        elif self.missions.handle(
+            msg, reply, (id(ln), addr, msg.get_srcSystem(), msg.get_srcComponent()), wall
+        ):
+            self._mission_dirty = True
+        elif t == "SET_POSITION_TARGET_LOCAL_NED":
+            self._position_target_local(msg)
+        elif t == "SET_POSITION_TARGET_GLOBAL_INT":
+            self._position_target_global(msg)
+        elif t == "SET_ATTITUDE_TARGET":
+            self._attitude_target(msg)
+        elif t == "MANUAL_CONTROL":
+            self._manual_control(msg)
+        elif t == "PING":
+            if msg.target_system == 0:
+                reply(
+                    self._mav.ping_encode(msg.time_usec, msg.seq, msg.get_srcSystem(), msg.get_srcComponent())
+                )
+        elif t == "TIMESYNC":
+            if msg.tc1 == 0:
+                reply(self._mav.timesync_encode(time.monotonic_ns(), msg.ts1))
+        # HEARTBEAT of a GCS, REQUEST_DATA_STREAM (PX4 ignores it too), FTP, ...: nothing to answer.
+
+    def _for_us(self, msg) -> bool:
+        return msg.target_system in (0, self.sysid) and msg.target_component in (0, COMPID)
+
+    # Sending -----------------------------------------------------------------------------------------
+    def broadcast(self, msg) -> None:
+        wall = self._wall()
+        for ln in self._links:
+            ln.send_bytes(msg.pack(ln.mav), ln.destinations(wall))
+
+    def statustext(self, severity: int, text: str) -> None:
+        """STATUSTEXT on every link; texts over 50 characters are split into chunks with an id."""
+        raw = text.encode("utf-8", "replace")
+        if len(raw) <= 50:
+            self.broadcast(self._mav.statustext_encode(severity, raw.ljust(50, b"\0")[:50]))
+            return
+        self._statustext_id = self._statustext_id % 65535 + 1
+        chunks = [raw[i : i + 50] for i in range(0, len(raw), 50)]
+        for k, c in enumerate(chunks):
+            # A chunk shorter than 50 bytes ends the text (its NUL terminator).
+            self.broadcast(self._mav.statustext_encode(severity, c.ljust(50, b"\0"), self._statustext_id, k))
+        if len(chunks[-1]) == 50:
+            self.broadcast(
+                self._mav.statustext_encode(severity, b"\0" * 50, self._statustext_id, len(chunks))
+            )
+
+    def _message(self, msgid: int):
+        """The message of a stream id, built from the present state (None: not available)."""
+        s = self._snap
+        assert s is not None
+        t_ms = (self._t_us // 1000) & 0xFFFFFFFF
+        m = self._mav
+        if msgid == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
+            return to_mavlink_heartbeat(m, s, self.mav_type)
+        if msgid == mavlink.MAVLINK_MSG_ID_SYS_STATUS:
+            return to_mavlink_sys_status(m, s, self.battery)
+        if msgid == mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
+            return m.extended_sys_state_encode(mavlink.MAV_VTOL_STATE_UNDEFINED, s.landed_state)
+        if msgid == mavlink.MAVLINK_MSG_ID_ATTITUDE:
+            return to_mavlink_attitude(m, t_ms, s)
+        if msgid == mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION:
+            return to_mavlink_attitude_quaternion(m, t_ms, s)
+        if msgid == mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
+            return to_mavlink_global_position_int(m, t_ms, s, self.frame)
+        if msgid == mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
+            return to_mavlink_local_position_ned(m, t_ms, s)
+        if msgid == mavlink.MAVLINK_MSG_ID_GPS_RAW_INT:
+            if self._gps is None:
+                return None
+            return to_mavlink_gps_raw_int(m, self._t_us, self._gps())
+        if msgid == mavlink.MAVLINK_MSG_ID_VFR_HUD:
+            return to_mavlink_vfr_hud(m, s, self.frame)
+        if msgid == mavlink.MAVLINK_MSG_ID_HOME_POSITION:
+            return to_mavlink_home_position(m, self._t_us, s, self.frame)
+        if msgid == mavlink.MAVLINK_MSG_ID_BATTERY_STATUS:
+            return None if self.battery is None else to_mavlink_battery_status(m, self.battery)
+        if msgid == mavlink.MAVLINK_MSG_ID_MISSION_CURRENT:
+            return to_mavlink_mission_current(m, s)
+        if msgid == mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
+            return to_mavlink_autopilot_version(m, self.sysid)
+        return None
+
+    STREAMABLE = frozenset(DEFAULT_RATES_HZ["gcs"])
+    REQUESTABLE = STREAMABLE | {mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION}
+
+    def _streams(self, now_us: int, wall: float) -> None:
+        for ln in self._links:
+            dests = None
+            for mid, interval in ln.intervals_us.items():
+                if interval <= 0:
+                    continue
+                due = ln.next_us.get(mid)
+                if due is None:
+                    due = now_us
+                if now_us < due:
+                    continue
+                msg = self._message(mid)
+                # Keep the phase unless we fell a whole interval behind (a stalled loop): no bursts.
+                ln.next_us[mid] = due + interval if now_us - due < interval else now_us + interval
+                if msg is None:
+                    continue
+                if dests is None:
+                    dests = ln.destinations(wall)
+                ln.send_bytes(msg.pack(ln.mav), dests)
+
+    def _events(self, wall: float) -> None:
+        for ev in self.vehicle.pop_events():
+            self.statustext(*_event_pair(ev))
+        s = self._snap
+        assert s is not None
+        if s.mission_reached != self._reached:
+            if s.mission_reached >= 0:
+                self.broadcast(self._mav.mission_item_reached_encode(s.mission_reached))
+            self._reached = s.mission_reached
+        key = (s.mission_current, s.mission_count, s.mission_state)
+        if key != self._last_mission or self._mission_dirty:
+            if self._last_mission is not None or self._mission_dirty:
+                self.broadcast(to_mavlink_mission_current(self._mav, s))
+            self._last_mission = key
+            self._mission_dirty = False
+
+    def _mission_changed(self) -> None:
+        self._mission_dirty = True
+        self._snap = snapshot_of(self.vehicle.status)
+
+    # Commands --------------------------------------------------------------------------------------
+    def _command(self, msg, reply, wall: float) -> None:
+        cmd = msg.command
+        src = (msg.get_srcSystem(), msg.get_srcComponent())
+
+        def ack(result: int, progress: int = 0) -> None:
+            reply(self._mav.command_ack_encode(cmd, result, progress, 0, src[0], src[1]))
+
+        if not self._for_us(msg):
+            ack(mavlink.MAV_RESULT_FAILED)
+            return
+        is_int = msg.get_type() == "COMMAND_INT"
+        params = (
+            msg.param1,
+            msg.param2,
+            msg.param3,
+            msg.param4,
+            msg.x if is_int else msg.param5,
+            msg.y if is_int else msg.param6,
+            msg.z if is_int else msg.param7,
+        )
+        key = None
+        if cmd in _STATEFUL_COMMANDS:
+            key = (src, cmd, is_int, getattr(msg, "frame", -1), struct.pack("<7d", *map(float, params)))
+            hit = self._cmd_cache.get(key)
+            if hit is not None and wall - hit[1] < RETRY_WINDOW_S:
+                ack(hit[0])
+                return
+        handler = self._commands.get(cmd)
+        if handler is None:
+            ack(mavlink.MAV_RESULT_UNSUPPORTED)
+            return
+        self._after_ack = []
+        result, reason = handler(self, msg, is_int, params, reply)
+        if key is not None:
+            self._cmd_cache[key] = (result, wall)
+        ack(result)
+        for out in self._after_ack:
+            reply(out)
+        self._after_ack = []
+        # The autopilot announces most rejections itself; add ours only where it did not.
+        events = [_event_pair(e) for e in self.vehicle.pop_events()]
+        for severity, text in events:
+            self.statustext(severity, text)
+        if result != mavlink.MAV_RESULT_ACCEPTED and reason and not any(reason in t for _, t in events):
+            self.statustext(mavlink.MAV_SEVERITY_WARNING, f"{_command_name(cmd)} rejected: {reason}")
+        if result == mavlink.MAV_RESULT_ACCEPTED:
+            self._snap = snapshot_of(self.vehicle.status)
+
+    def _expire_cache(self, wall: float) -> None:
+        if len(self._cmd_cache) > 64:
+            self._cmd_cache = {k: v for k, v in self._cmd_cache.items() if wall - v[1] < RETRY_WINDOW_S}
+
+    @staticmethod
+    def _res(r: Result) -> tuple[int, str]:
+        ok, reason = r
+        return (mavlink.MAV_RESULT_ACCEPTED if ok else mavlink.MAV_RESULT_DENIED), reason
+
+    def _cmd_arm(self, msg, is_int, p, reply):
+        force = p[1] == _FORCE_MAGIC
+        if p[0] == 1.0:
+            return self._res(self.vehicle.arm(force=force))
+        if p[0] == 0.0:
+            return self._res(self.vehicle.disarm(force=force) if force else self.vehicle.disarm())
+        return mavlink.MAV_RESULT_DENIED, f"param1 must be 1 (arm) or 0 (disarm), got {p[0]}"
+
+    def _home_alt_msl_m(self) -> float:
+        s = self._snap
+        assert s is not None
+        return self.frame.home.alt_msl_m - float(s.home_ned_m[2])
+
+    def _alt_above_home(self, z: float, frame: int | None) -> tuple[float | None, str]:
+        """A command altitude → metres above home (None = NaN / unchanged); error text if the frame is bad."""
+        if not math.isfinite(z):
+            return None, ""
+        if frame is None or frame in FRAMES_AMSL:
+            return z - self._home_alt_msl_m(), ""
+        if frame in FRAMES_RELATIVE:
+            return z, ""
+        return None, f"frame {frame} is not supported (use 0/5 AMSL or 3/6 relative)"
+
+    def _cmd_takeoff(self, msg, is_int, p, reply):
+        alt, err = self._alt_above_home(p[6], msg.frame if is_int else None)
+        if err:
+            return mavlink.MAV_RESULT_DENIED, err
+        if alt is not None and not alt > 0.0:
+            return mavlink.MAV_RESULT_DENIED, (
+                f"takeoff altitude {p[6]:.1f} m is not above home ({self._home_alt_msl_m():.1f} m AMSL)"
+            )
+        return self._res(self.vehicle.takeoff(alt))
+
+    def _cmd_land(self, msg, is_int, p, reply):
+        return self._res(self.vehicle.land())
+
+    def _cmd_rtl(self, msg, is_int, p, reply):
+        return self._res(self.vehicle.return_to_launch())
+
+    def _cmd_set_mode(self, msg, is_int, p, reply):
+        base, main, sub = p[0], p[1], p[2]
+        if not all(math.isfinite(v) for v in (base, main)):
+            return mavlink.MAV_RESULT_DENIED, "DO_SET_MODE needs param1 (base mode) and param2 (main mode)"
+        if not int(base) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            return mavlink.MAV_RESULT_DENIED, "DO_SET_MODE: base mode without CUSTOM_MODE_ENABLED"
+        sub_i = int(sub) if math.isfinite(sub) else 0
+        main_i = int(main)
+        if not (0 <= main_i <= 255 and 0 <= sub_i <= 255):
+            return mavlink.MAV_RESULT_DENIED, f"unknown PX4 mode main={main} sub={sub}"
+        name = px4_mode_name((sub_i << 24) | (main_i << 16))
+        if name is None:
+            return mavlink.MAV_RESULT_DENIED, f"unknown PX4 mode main={main_i} sub={sub_i}"
+        return self._res(self.vehicle.set_mode(name))
+
+    def _set_mode_message(self, msg) -> None:
+        if msg.target_system != self.sysid:
+            return
+        if not msg.base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            self.statustext(mavlink.MAV_SEVERITY_WARNING, "SET_MODE without CUSTOM_MODE_ENABLED ignored")
+            return
+        name = px4_mode_name(msg.custom_mode)
+        if name is None:
+            self.statustext(
+                mavlink.MAV_SEVERITY_WARNING, f"SET_MODE: unknown PX4 custom mode {msg.custom_mode}"
+            )
+            return
+        ok, reason = self.vehicle.set_mode(name)
+        if not ok:
+            self.statustext(mavlink.MAV_SEVERITY_WARNING, f"Mode {name} rejected: {reason}")
+
+    def _latlon(self, msg, is_int, p) -> tuple[float, float]:
+        if is_int:
+            x, y = int(p[4]), int(p[5])
+            if x in _INT32_UNSET or y in _INT32_UNSET or (x == 0 and y == 0):
+                return math.nan, math.nan
+            return x * 1e-7, y * 1e-7
+        lat, lon = p[4], p[5]
+        if not (math.isfinite(lat) and math.isfinite(lon)) or (lat == 0.0 and lon == 0.0):
+            return math.nan, math.nan
+        return lat, lon
+
+    def _cmd_reposition(self, msg, is_int, p, reply):
+        lat, lon = self._latlon(msg, is_int, p)
+        if math.isfinite(lat) and not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
+            return mavlink.MAV_RESULT_DENIED, f"position {lat}, {lon} is not a latitude/longitude"
+        alt_rel, err = self._alt_above_home(p[6], msg.frame if is_int else None)
+        if err:
+            return mavlink.MAV_RESULT_DENIED, err
+        alt_msl = math.nan if alt_rel is None else alt_rel + self._home_alt_msl_m()
+        if math.isfinite(p[0]) and p[0] > 0:
+            ok, reason = self.vehicle.change_speed(p[0])
+            if not ok:
+                return mavlink.MAV_RESULT_DENIED, reason
+        # param4: yaw in rad as PX4 reads it (MAVSDK sends rad); NaN keeps the heading.
+        yaw = float(p[3]) if math.isfinite(p[3]) else math.nan
+        return self._res(self.vehicle.reposition(lat, lon, alt_msl, yaw))
+
+    def _cmd_mission_start(self, msg, is_int, p, reply):
+        first = p[0]
+        if math.isfinite(first) and first > 0:
+            ok, reason = self.vehicle.set_mission_current(int(first))
+            if not ok:
+                return mavlink.MAV_RESULT_DENIED, reason
+            self._mission_dirty = True
+        return self._res(self.vehicle.start_mission())
+
+    def _cmd_set_mission_current(self, msg, is_int, p, reply):
+        if not math.isfinite(p[0]) or p[0] < 0:
+            return mavlink.MAV_RESULT_DENIED, f"param1 must be a mission item index, got {p[0]}"
+        self._mission_dirty = True
+        return self._res(self.vehicle.set_mission_current(int(p[0])))
+
+    def _cmd_change_speed(self, msg, is_int, p, reply):
+        kind, speed = p[0], p[1]
+        if not math.isfinite(speed) or speed in (-1.0, -2.0):
+            return mavlink.MAV_RESULT_ACCEPTED, ""  # no change requested
+        if math.isfinite(kind) and int(kind) not in (0, 1):
+            return mavlink.MAV_RESULT_DENIED, f"speed type {int(kind)} (climb/descent) is not supported"
+        if not speed > 0:
+            return mavlink.MAV_RESULT_DENIED, f"speed {speed} m/s must be > 0"
+        return self._res(self.vehicle.change_speed(speed))
+
+    def _cmd_message_interval(self, msg, is_int, p, reply):
+        mid, interval = p[0], p[1]
+        if not (math.isfinite(mid) and math.isfinite(interval)):
+            return mavlink.MAV_RESULT_DENIED, "SET_MESSAGE_INTERVAL needs param1 (message id) and param2 (µs)"
+        mid_i = int(mid)
+        if mid_i not in self.STREAMABLE:
+            return mavlink.MAV_RESULT_DENIED, f"message {mid_i} cannot be streamed"
+        if interval < -1:
+            return mavlink.MAV_RESULT_DENIED, f"interval {interval} µs (expected > 0, 0 = default, -1 = off)"
+        for ln in self._requesting_links(reply):
+            if interval == 0:
+                ln.intervals_us[mid_i] = ln.default_intervals_us.get(mid_i, 0)
+            elif interval < 0:
+                ln.intervals_us[mid_i] = 0
+            else:
+                ln.intervals_us[mid_i] = max(MIN_INTERVAL_US, int(interval))
+            ln.next_us.pop(mid_i, None)
+        return mavlink.MAV_RESULT_ACCEPTED, ""
+
+    def _requesting_links(self, reply) -> list[_Link]:
+        # The rate applies to the link the request came in on (as PX4's per-instance streams).
+        return [self._cur_link] if self._cur_link is not None else list(self._links)
+
+    def _cmd_get_message_interval(self, msg, is_int, p, reply):
+        if not math.isfinite(p[0]):
+            return mavlink.MAV_RESULT_DENIED, "param1 must be a message id"
+        mid = int(p[0])
+        for ln in self._requesting_links(reply)[:1]:
+            iv = ln.intervals_us.get(mid, 0) if mid in self.STREAMABLE else 0
+            self._after_ack.append(
+                self._mav.message_interval_encode(
+                    mid, iv if iv > 0 else (-1 if mid in self.STREAMABLE else 0)
+                )
+            )
+        return mavlink.MAV_RESULT_ACCEPTED, ""
+
+    def _cmd_request_message(self, msg, is_int, p, reply):
+        if not math.isfinite(p[0]):
+            return mavlink.MAV_RESULT_DENIED, "param1 must be a message id"
+        mid = int(p[0])
+        if mid == mavlink.MAVLINK_MSG_ID_MESSAGE_INTERVAL:
+            return self._cmd_get_message_interval(msg, is_int, (p[1],) + p[1:], reply)
+        if mid not in self.REQUESTABLE:
+            return mavlink.MAV_RESULT_UNSUPPORTED, ""
+        out = self._message(mid)
+        if out is None:
+            return mavlink.MAV_RESULT_DENIED, f"message {mid} is not available yet"
+        self._after_ack.append(out)  # QGC's RequestMessageCoordinator needs both the ACK and the message
+        return mavlink.MAV_RESULT_ACCEPTED, ""
+
+    def _cmd_autopilot_capabilities(self, msg, is_int, p, reply):
+        self._after_ack.append(self._message(mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION))
+        return mavlink.MAV_RESULT_ACCEPTED, ""
+
+    def _cmd_home_position(self, msg, is_int, p, reply):
+        self._after_ack.append(self._message(mavlink.MAVLINK_MSG_ID_HOME_POSITION))
+        return mavlink.MAV_RESULT_ACCEPTED, ""
+
+    _commands: dict[int, Callable] = {
+        mavlink.MAV_CMD_COMPONENT_ARM_DISARM: _cmd_arm,
+        mavlink.MAV_CMD_NAV_TAKEOFF: _cmd_takeoff,
+        mavlink.MAV_CMD_NAV_LAND: _cmd_land,
+        mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH: _cmd_rtl,
+        mavlink.MAV_CMD_DO_SET_MODE: _cmd_set_mode,
+        mavlink.MAV_CMD_DO_REPOSITION: _cmd_reposition,
+        mavlink.MAV_CMD_MISSION_START: _cmd_mission_start,
+        mavlink.MAV_CMD_DO_SET_MISSION_CURRENT: _cmd_set_mission_current,
+        mavlink.MAV_CMD_DO_CHANGE_SPEED: _cmd_change_speed,
+        mavlink.MAV_CMD_SET_MESSAGE_INTERVAL: _cmd_message_interval,
+        mavlink.MAV_CMD_GET_MESSAGE_INTERVAL: _cmd_get_message_interval,
+        mavlink.MAV_CMD_REQUEST_MESSAGE: _cmd_request_message,
+        mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: _cmd_autopilot_capabilities,
+        mavlink.MAV_CMD_GET_HOME_POSITION: _cmd_home_position,
+    }
+
+    # Offboard and manual ---------------------------------------------------------------------------
+    def _yaw(self) -> float:
+        s = self._snap
+        assert s is not None
+        return float(euler_from_quat(s.q_nb_wxyz)[2])
+
+    def _position_target_local(self, msg) -> None:
+        if not self._for_us(msg):
+            return
+        m = msg.type_mask
+        p = np.array([msg.x, msg.y, msg.z], dtype=float)
+        v = np.array([msg.vx, msg.vy, msg.vz], dtype=float)
+        a = np.array([msg.afx, msg.afy, msg.afz], dtype=float)
+        p[[bool(m & (1 << i)) for i in range(3)]] = np.nan
+        v[[bool(m & (1 << i)) for i in range(3, 6)]] = np.nan
+        a[[bool(m & (1 << i)) for i in range(6, 9)]] = np.nan
+        yaw = math.nan if m & mavlink.POSITION_TARGET_TYPEMASK_YAW_IGNORE else float(msg.yaw)
+        yaw_rate = math.nan if m & mavlink.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE else float(msg.yaw_rate)
+        s = self._snap
+        assert s is not None
+        f = msg.coordinate_frame
+        if f in (mavlink.MAV_FRAME_BODY_NED, mavlink.MAV_FRAME_BODY_OFFSET_NED, mavlink.MAV_FRAME_BODY_FRD):
+            # Body frames rotate by the heading only (MAVLink: x forward, y right, z down, level).
+            c, sn = math.cos(self._yaw()), math.sin(self._yaw())
+            rot = np.array([[c, -sn, 0.0], [sn, c, 0.0], [0.0, 0.0, 1.0]])
+            p, v, a = rot @ p, rot @ v, rot @ a
+            if f != mavlink.MAV_FRAME_BODY_NED:
+                p = p + s.p_ned_m
+            if math.isfinite(yaw) and f != mavlink.MAV_FRAME_BODY_NED:
+                yaw = wrap_pi(yaw + self._yaw())
+        elif f == mavlink.MAV_FRAME_LOCAL_OFFSET_NED:
+            p = p + s.p_ned_m
+        elif f != mavlink.MAV_FRAME_LOCAL_NED:
+            self.statustext(
+                mavlink.MAV_SEVERITY_WARNING, f"SET_POSITION_TARGET_LOCAL_NED: frame {f} not supported"
+            )
+            return
+        self._offboard(p, v, a, yaw, yaw_rate)
+
+    def _position_target_global(self, msg) -> None:
+        if not self._for_us(msg):
+            return
+        m = msg.type_mask
+        f = msg.coordinate_frame
+        if f in FRAMES_AMSL:
+            alt_msl = msg.alt
+        elif f in FRAMES_RELATIVE:
+            alt_msl = msg.alt + self._home_alt_msl_m()
+        else:
+            self.statustext(
+                mavlink.MAV_SEVERITY_WARNING, f"SET_POSITION_TARGET_GLOBAL_INT: frame {f} not supported"
+            )
+            return
+        n, e, d = self.frame.to_ned(msg.lat_int * 1e-7, msg.lon_int * 1e-7, alt_msl)
+        p = np.array([n, e, d])
+        v = np.array([msg.vx, msg.vy, msg.vz], dtype=float)
+        a = np.array([msg.afx, msg.afy, msg.afz], dtype=float)
+        p[[bool(m & (1 << i)) for i in range(3)]] = np.nan
+        v[[bool(m & (1 << i)) for i in range(3, 6)]] = np.nan
+        a[[bool(m & (1 << i)) for i in range(6, 9)]] = np.nan
+        yaw = math.nan if m & mavlink.POSITION_TARGET_TYPEMASK_YAW_IGNORE else float(msg.yaw)
+        yaw_rate = math.nan if m & mavlink.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE else float(msg.yaw_rate)
+        self._offboard(p, v, a, yaw, yaw_rate)
+
+    def _attitude_target(self, msg) -> None:
+        if not self._for_us(msg):
+            return
+        m = msg.type_mask
+        rates = np.array([msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate], dtype=float)
+        rates[[bool(m & (1 << i)) for i in range(3)]] = np.nan
+        q = None if m & mavlink.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE else np.array(msg.q, dtype=float)
+        if q is not None:
+            nq = float(np.linalg.norm(q))
+            if not (math.isfinite(nq) and nq > 0.5):
+                self.statustext(mavlink.MAV_SEVERITY_WARNING, "SET_ATTITUDE_TARGET: invalid quaternion")
+                return
+            q = q / nq
+        thrust = math.nan if m & mavlink.ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE else float(msg.thrust)
+        if q is None:
+            self._warn_once("SET_ATTITUDE_TARGET: body-rate setpoints are not supported (attitude only)")
+            return
+        if not 0.0 <= thrust <= 1.0:
+            self._warn_once(f"SET_ATTITUDE_TARGET: thrust {thrust} outside [0, 1]")
+            return
+        from mavsitl.autopilot.autopilot import OffboardSetpoint
+
+        self.vehicle.set_offboard_setpoint(
+            OffboardSetpoint(attitude_q_nb_wxyz=tuple(float(c) for c in q), thrust=thrust)
+        )
+
+    def _offboard(self, p, v, a, yaw: float, yaw_rate: float) -> None:
+        from mavsitl.autopilot.autopilot import OffboardSetpoint
+
+        def vec(x):
+            return None if not np.any(np.isfinite(x)) else tuple(float(c) for c in x)
+
+        self.vehicle.set_offboard_setpoint(
+            OffboardSetpoint(
+                position_ned_m=vec(p),
+                velocity_ned_m_s=vec(v),
+                acceleration_ned_m_s2=vec(a),
+                yaw_rad=yaw,
+                yaw_rate_rad_s=yaw_rate,
+            )
+        )
+
+    def _warn_once(self, text: str) -> None:
+        if text not in self._warned:
+            self._warned.add(text)
+            self.statustext(mavlink.MAV_SEVERITY_WARNING, text)
+
+    def _manual_control(self, msg) -> None:
+        if msg.target != self.sysid:
+            return
+
+        def axis(v: int) -> float:
+            return 0.0 if v == 0x7FFF else max(-1.0, min(1.0, v / 1000.0))
+
+        # z: 0..1000 with 500 = centre (PX4, QGC's centred-throttle joystick) → throttle 0..1.
+        throttle = 0.5 if msg.z == 0x7FFF else max(0.0, min(1.0, msg.z / 1000.0))
+        fn = getattr(self.vehicle, "manual_control", None)
+        if fn is None:
+            self._warn_once("MANUAL_CONTROL ignored: the autopilot has no manual input yet")
+            return
+        fn(pitch=axis(msg.x), roll=axis(msg.y), throttle=throttle, yaw=axis(msg.r))
+
+
+# ---------------------------------------------------------------------------------------------------
+# Wiring into the simulator.
+
+
+def attach(sim: Any, options: GcsOptions, *, battery_spec: Any = None) -> GcsLink:
+    """Open the GCS link of a :class:`mavsitl.sim.Simulator` and service it from an ``on_step`` hook.
+
+    Adds the battery model (fed by the motors' electrical power every tick; its BAT1_* parameters
+    are served with the autopilot's), the GPS receiver's last fix for GPS_RAW_INT, and the mission
+    file of ``options.mission_file``. The caller closes the returned link.
+    """
+    from mavsitl.battery import Battery, BatteryParams, motor_power_W, spec_for_airframe
+
+    af = sim.airframe
+    battery = Battery(battery_spec or spec_for_airframe(af.motor.max_voltage_V))
+    link = GcsLink(
+        sim.autopilot,
+        options,
+        n_rotors=af.n_rotors,
+        origin=sim.home,
+        battery=battery,
+        gps=lambda: sim.sensors.latest.gps,
+        extra_params=(BatteryParams(battery),),
+    )
+    link.open()
+    try:
+        if options.mission_file:
+            load_mission_file_into(link, options.mission_file)
+    except BaseException:
+        link.close()
+        raise
+    last = [sim.t_us]
+
+    def hook(s: Any) -> None:
+        t = s.t_us
+        battery.step((t - last[0]) * 1e-6, motor_power_W(af, s.vehicle))
+        last[0] = t
+        link.service(t)
+
+    sim.on_step.append(hook)
+    link.hook = hook
+    return link
+
+
+def load_mission_file_into(link: GcsLink, path: str) -> None:
+    """Load a .plan / WPL file as the vehicle's mission (and the one a download returns)."""
+    from mavsitl.config import ConfigError
+    from mavsitl.mission import MissionError, load_mission_file
+
+    try:
+        items = load_mission_file(path)
+    except MissionError as exc:
+        raise ConfigError(f"--mission {path}: {exc}") from None
+    wire = [mission_item_to_wire(it) for it in items]
+    ok, reason = link.vehicle.load_mission(items)
+    if not ok:
+        raise ConfigError(f"--mission {path}: {reason}")
+    link.missions.set_items(wire)

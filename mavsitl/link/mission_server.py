@@ -1,0 +1,410 @@
+"""The MAVLink mission protocol, vehicle side: upload, download, clear, set-current.
+
+Wire protocol (mission_type 0; the INT variants, as PX4; MAVLink 2):
+
+Upload::
+
+    GCS → MISSION_COUNT(N)            N = 0 clears the mission (ACK ACCEPTED); N > MAX_ITEMS → ACK NO_SPACE
+    veh → MISSION_REQUEST_INT(0)      re-sent after RETRY_S wall seconds without the item, MAX_RETRIES
+                                      times, then the upload is abandoned (ACK OPERATION_CANCELLED)
+    GCS → MISSION_ITEM_INT(0)         an item with seq below the expected one is a duplicate: ignored
+    ...                               (re-requesting on duplicates exhausts MAVSDK's retry budget); seq
+                                      above it → ACK INVALID_SEQUENCE, upload abandoned; unknown frame →
+                                      ACK UNSUPPORTED_FRAME
+    veh → MISSION_ACK(result)         after the last item: the autopilot's verdict on the whole mission
+                                      (ACCEPTED, or the MissionError's result with a STATUSTEXT naming
+                                      the item and the problem). A re-sent last item gets the same ACK.
+
+    A MISSION_COUNT from the uploader while its upload runs restarts it (a client that gave up and
+    retried); one from another client gets ACK DENIED until the first finishes or times out.
+    MISSION_ITEM (float) is accepted as well and stored as the INT form.
+
+Download::
+
+    GCS → MISSION_REQUEST_LIST        veh → MISSION_COUNT(N)
+    GCS → MISSION_REQUEST_INT(i)      veh → MISSION_ITEM_INT(i), any order, bursts too (MAVProxy asks for
+                                      all at once); i ≥ N → ACK INVALID_SEQUENCE. MISSION_REQUEST (float)
+                                      → MISSION_ITEM.
+    GCS → MISSION_ACK                 nothing to do
+
+    The items come back exactly as uploaded (``current`` marks the autopilot's current item).
+
+Clear: MISSION_CLEAR_ALL → ACK ACCEPTED. Set current: MISSION_SET_CURRENT(seq) → the owner sends
+MISSION_CURRENT (MAVSDK re-sends until it matches).
+
+Fence and rally (mission_type 1, 2) are not implemented and not advertised in AUTOPILOT_VERSION:
+downloads report 0 items, clears succeed, uploads get ACK UNSUPPORTED.
+
+The server keeps no sockets: each call gets a ``reply`` callable for the sender and ``now_s`` wall
+seconds for its timeouts.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable, Sequence
+from typing import Any
+
+from pymavlink.dialects.v20 import common as mavlink
+
+MAX_ITEMS = 2000  # PX4's data-manager limit for a mission
+RETRY_S = 0.75
+MAX_RETRIES = 6
+
+# Frames a mission item may use: global (AMSL, relative, terrain; deprecated *_INT forms too), the
+# mission frame of DO commands, local NED.
+SUPPORTED_FRAMES = frozenset(
+    {
+        mavlink.MAV_FRAME_GLOBAL,
+        mavlink.MAV_FRAME_GLOBAL_INT,
+        mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+        mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+        mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT,
+        mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT,
+        mavlink.MAV_FRAME_MISSION,
+        mavlink.MAV_FRAME_LOCAL_NED,
+    }
+)
+_INT_FRAMES = {
+    mavlink.MAV_FRAME_GLOBAL,
+    mavlink.MAV_FRAME_GLOBAL_INT,
+    mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+    mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+    mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT,
+    mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT,
+}
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class WireItem:
+    """One MISSION_ITEM_INT as it travels (x, y: lat/lon in degE7 for global frames, else m·1e4)."""
+
+    seq: int
+    frame: int
+    command: int
+    current: int
+    autocontinue: int
+    param1: float
+    param2: float
+    param3: float
+    param4: float
+    x: int
+    y: int
+    z: float
+    mission_type: int = 0
+
+    @classmethod
+    def from_msg(cls, msg) -> WireItem:
+        if msg.get_type() == "MISSION_ITEM":
+            # The float form: global frames carry degrees, local frames metres (scaled like PX4 by 1e4).
+            scale = 1e7 if msg.frame in _INT_FRAMES else 1e4
+            x, y = _to_int(msg.x, scale), _to_int(msg.y, scale)
+        else:
+            x, y = msg.x, msg.y
+        return cls(
+            msg.seq,
+            msg.frame,
+            msg.command,
+            msg.current,
+            msg.autocontinue,
+            msg.param1,
+            msg.param2,
+            msg.param3,
+            msg.param4,
+            x,
+            y,
+            msg.z,
+            getattr(msg, "mission_type", 0),
+        )
+
+    def same_as(self, other: WireItem) -> bool:
+        """Field-wise equality with NaN == NaN (the 'unset' params)."""
+        for f in dataclasses.fields(self):
+            a, b = getattr(self, f.name), getattr(other, f.name)
+            if isinstance(a, float) and isinstance(b, float) and math.isnan(a) and math.isnan(b):
+                continue
+            if a != b:
+                return False
+        return True
+
+
+def _to_int(v: float, scale: float) -> int:
+    return int(round(v * scale)) if math.isfinite(v) else 0
+
+
+class MissionRejected(Exception):
+    """The autopilot refused a mission: ``result`` is the MAV_MISSION_RESULT, the message says why."""
+
+    def __init__(self, message: str, result: int = mavlink.MAV_MISSION_ERROR) -> None:
+        super().__init__(message)
+        self.result = result
+
+
+# What the owner provides: store a complete mission in the autopilot (raise MissionRejected), and the
+# autopilot's current item.
+LoadFn = Callable[[Sequence[WireItem]], None]
+SetCurrentFn = Callable[[int], tuple[bool, str]]
+
+
+@dataclasses.dataclass(slots=True)
+class _Upload:
+    partner: Any
+    reply: Callable
+    sysid: int
+    compid: int
+    count: int
+    mission_type: int
+    items: list
+    last_s: float
+    retries: int = 0
+
+
+class MissionServer:
+    """Mission transfers of one vehicle (one upload at a time, downloads stateless)."""
+
+    def __init__(
+        self,
+        *,
+        mav: mavlink.MAVLink,
+        load: LoadFn,
+        set_current: SetCurrentFn,
+        current: Callable[[], int],
+        statustext: Callable[[int, str], None],
+        sysid: int = 1,
+        compid: int = 1,
+    ) -> None:
+        self._mav = mav
+        self._load = load
+        self._set_current = set_current
+        self._current = current
+        self._statustext = statustext
+        self.sysid, self.compid = sysid, compid
+        self.items: list[WireItem] = []
+        self._up: _Upload | None = None
+        # The last finished upload (partner, count, ack), to re-ACK a re-sent last item.
+        self._done: tuple[Any, int, int] | None = None
+        self.on_current_changed: Callable[[], None] = lambda: None
+
+    @property
+    def uploading(self) -> bool:
+        return self._up is not None
+
+    def set_items(self, items: Sequence[WireItem]) -> None:
+        """Replace the stored mission (a mission file given at start); the owner loads the autopilot."""
+        self.items = list(items)
+
+    def _ack(self, reply, msg, result: int, mission_type: int = 0) -> None:
+        reply(self._mav.mission_ack_encode(msg.get_srcSystem(), msg.get_srcComponent(), result, mission_type))
+
+    def handle(self, msg, reply: Callable, partner: Any, now_s: float) -> bool:
+        """Process a MISSION_* message; True if it was one."""
+        t = msg.get_type()
+        fn = self._handlers.get(t)
+        if fn is None:
+            return False
+        if msg.target_system not in (0, self.sysid) or msg.target_component not in (0, self.compid):
+            return True  # for another system: not ours to answer (PX4 ignores these too)
+        fn(self, msg, reply, partner, now_s)
+        return True
+
+    # Upload -----------------------------------------------------------------------------------------
+    def _on_count(self, msg, reply, partner, now_s) -> None:
+        mtype = getattr(msg, "mission_type", 0)
+        if mtype != mavlink.MAV_MISSION_TYPE_MISSION:
+            self._ack(reply, msg, mavlink.MAV_MISSION_UNSUPPORTED, mtype)
+            return
+        up = self._up
+        if up is not None and up.partner != partner:
+            self._ack(reply, msg, mavlink.MAV_MISSION_DENIED, mtype)
+            self._statustext(
+                mavlink.MAV_SEVERITY_WARNING, "Mission upload refused: another upload is running"
+            )
+            return
+        if msg.count > MAX_ITEMS:
+            self._up = None
+            self._ack(reply, msg, mavlink.MAV_MISSION_NO_SPACE, mtype)
+            self._statustext(
+                mavlink.MAV_SEVERITY_WARNING,
+                f"Mission upload refused: {msg.count} items, at most {MAX_ITEMS}",
+            )
+            return
+        if msg.count == 0:
+            self._up = None
+            self._finish(reply, msg, partner, [])
+            return
+        if up is not None and up.count == msg.count and not up.items:
+            up.last_s = now_s  # a re-sent COUNT: our first request got lost
+            self._request(up)
+            return
+        self._done = None
+        self._up = _Upload(
+            partner, reply, msg.get_srcSystem(), msg.get_srcComponent(), msg.count, mtype, [], now_s
+        )
+        self._request(self._up)
+
+    def _request(self, up: _Upload) -> None:
+        up.reply(self._mav.mission_request_int_encode(up.sysid, up.compid, len(up.items), up.mission_type))
+
+    def _on_item(self, msg, reply, partner, now_s) -> None:
+        up = self._up
+        if up is None or up.partner != partner:
+            done = self._done
+            if done is not None and done[0] == partner and msg.seq == done[1] - 1:
+                self._ack(reply, msg, done[2])  # our final ACK got lost
+            return
+        expected = len(up.items)
+        if msg.seq < expected:
+            return
+        if msg.seq > expected:
+            self._up = None
+            self._ack(reply, msg, mavlink.MAV_MISSION_INVALID_SEQUENCE)
+            self._statustext(
+                mavlink.MAV_SEVERITY_WARNING,
+                f"Mission upload failed: item {msg.seq} received, expected {expected}",
+            )
+            return
+        if msg.frame not in SUPPORTED_FRAMES:
+            self._up = None
+            self._ack(reply, msg, mavlink.MAV_MISSION_UNSUPPORTED_FRAME)
+            self._statustext(
+                mavlink.MAV_SEVERITY_WARNING,
+                f"Mission upload failed: item {msg.seq}: unsupported frame {msg.frame}",
+            )
+            return
+        up.items.append(WireItem.from_msg(msg))
+        up.last_s, up.retries = now_s, 0
+        if len(up.items) < up.count:
+            self._request(up)
+            return
+        self._up = None
+        self._finish(reply, msg, partner, up.items)
+
+    def _finish(self, reply, msg, partner, items: list[WireItem]) -> None:
+        try:
+            self._load(items)
+        except MissionRejected as exc:
+            result = exc.result
+            self._statustext(mavlink.MAV_SEVERITY_WARNING, f"Mission rejected: {exc}")
+        else:
+            result = mavlink.MAV_MISSION_ACCEPTED
+            self.items = list(items)
+            self.on_current_changed()
+        self._done = (partner, len(items), result)
+        self._ack(reply, msg, result)
+
+    def _on_ack(self, msg, reply, partner, now_s) -> None:
+        up = self._up
+        if up is not None and up.partner == partner and msg.type != mavlink.MAV_MISSION_ACCEPTED:
+            self._up = None  # the uploader cancelled
+
+    # Download -----------------------------------------------------------------------------------------
+    def _on_request_list(self, msg, reply, partner, now_s) -> None:
+        mtype = getattr(msg, "mission_type", 0)
+        n = len(self.items) if mtype == mavlink.MAV_MISSION_TYPE_MISSION else 0
+        reply(self._mav.mission_count_encode(msg.get_srcSystem(), msg.get_srcComponent(), n, mtype))
+
+    def _on_request(self, msg, reply, partner, now_s) -> None:
+        mtype = getattr(msg, "mission_type", 0)
+        items = self.items if mtype == mavlink.MAV_MISSION_TYPE_MISSION else []
+        if not 0 <= msg.seq < len(items):
+            self._ack(reply, msg, mavlink.MAV_MISSION_INVALID_SEQUENCE, mtype)
+            return
+        it = items[msg.seq]
+        current = 1 if it.seq == self._current() else 0
+        sysid, compid = msg.get_srcSystem(), msg.get_srcComponent()
+        if msg.get_type() == "MISSION_REQUEST_INT":
+            reply(
+                self._mav.mission_item_int_encode(
+                    sysid,
+                    compid,
+                    it.seq,
+                    it.frame,
+                    it.command,
+                    current,
+                    it.autocontinue,
+                    it.param1,
+                    it.param2,
+                    it.param3,
+                    it.param4,
+                    it.x,
+                    it.y,
+                    it.z,
+                    it.mission_type,
+                )
+            )
+        else:
+            scale = 1e-7 if it.frame in _INT_FRAMES else 1e-4
+            reply(
+                self._mav.mission_item_encode(
+                    sysid,
+                    compid,
+                    it.seq,
+                    it.frame,
+                    it.command,
+                    current,
+                    it.autocontinue,
+                    it.param1,
+                    it.param2,
+                    it.param3,
+                    it.param4,
+                    it.x * scale,
+                    it.y * scale,
+                    it.z,
+                    it.mission_type,
+                )
+            )
+
+    # Clear, set current ------------------------------------------------------------------------------
+    def _on_clear(self, msg, reply, partner, now_s) -> None:
+        mtype = getattr(msg, "mission_type", 0)
+        if mtype in (mavlink.MAV_MISSION_TYPE_MISSION, mavlink.MAV_MISSION_TYPE_ALL):
+            try:
+                self._load([])
+            except MissionRejected as exc:
+                self._statustext(mavlink.MAV_SEVERITY_WARNING, f"Mission clear refused: {exc}")
+                self._ack(reply, msg, exc.result, mtype)
+                return
+            self.items = []
+            self.on_current_changed()
+        self._ack(reply, msg, mavlink.MAV_MISSION_ACCEPTED, mtype)
+
+    def _on_set_current(self, msg, reply, partner, now_s) -> None:
+        ok, reason = self._set_current(msg.seq)
+        if not ok:
+            self._statustext(mavlink.MAV_SEVERITY_WARNING, f"Set mission item {msg.seq} refused: {reason}")
+        self.on_current_changed()
+
+    _handlers = {
+        "MISSION_COUNT": _on_count,
+        "MISSION_ITEM_INT": _on_item,
+        "MISSION_ITEM": _on_item,
+        "MISSION_ACK": _on_ack,
+        "MISSION_REQUEST_LIST": _on_request_list,
+        "MISSION_REQUEST_INT": _on_request,
+        "MISSION_REQUEST": _on_request,
+        "MISSION_CLEAR_ALL": _on_clear,
+        "MISSION_SET_CURRENT": _on_set_current,
+    }
+
+    # Timeouts -----------------------------------------------------------------------------------------
+    def service(self, now_s: float) -> None:
+        """Re-request a missing item, or give the upload up after MAX_RETRIES."""
+        up = self._up
+        if up is None or now_s - up.last_s < RETRY_S:
+            return
+        if up.retries >= MAX_RETRIES:
+            self._up = None
+            up.reply(
+                self._mav.mission_ack_encode(
+                    up.sysid, up.compid, mavlink.MAV_MISSION_OPERATION_CANCELLED, up.mission_type
+                )
+            )
+            self._statustext(
+                mavlink.MAV_SEVERITY_WARNING,
+                f"Mission upload timed out waiting for item {len(up.items)} of {up.count}",
+            )
+            return
+        up.retries += 1
+        up.last_s = now_s
+        self._request(up)

@@ -1,0 +1,140 @@
+"""The battery model against closed-form solutions, and its input from the physics."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from mavsitl.battery import (
+    LIPO_OCV_CELL_V,
+    Battery,
+    BatteryParams,
+    BatterySpec,
+    BatteryState,
+    motor_power_W,
+    spec_for_airframe,
+)
+from mavsitl.physics.airframe import load_airframe
+from mavsitl.physics.model import Vehicle
+
+
+def flat(v_cell: float = 4.0, **kw) -> BatterySpec:
+    """A pack with a constant OCV, so that constant power means a constant current."""
+    return BatterySpec(ocv_soc=(0.0, 1.0), ocv_cell_V=(v_cell, v_cell), **kw)
+
+
+@pytest.mark.parametrize("p_W", [0.0, 50.0, 230.0, 900.0])
+def test_pack_current_solves_the_power_balance(p_W):
+    b = Battery(BatterySpec(idle_current_A=0.0))
+    i = b.pack_current_A(p_W)
+    e, r = b.open_circuit_V(), b.spec.internal_resistance_ohm
+    assert (e - r * i) * i == pytest.approx(p_W, rel=1e-12, abs=1e-9)
+    assert i <= e / (2 * r)  # the physical (low-current) root
+
+
+def test_zero_resistance_is_power_over_voltage_and_overdemand_is_clamped():
+    b = Battery(flat(internal_resistance_ohm=0.0, idle_current_A=0.0))
+    assert b.pack_current_A(240.0) == pytest.approx(240.0 / 12.0, rel=1e-15)
+    b = Battery(flat(internal_resistance_ohm=0.1, idle_current_A=0.0))
+    # E²/(4R) = 144/0.4 = 360 W is the most this pack delivers: at E/(2R) = 60 A.
+    assert b.pack_current_A(1000.0) == pytest.approx(60.0)
+    b.step(1.0, 1000.0)
+    assert b.voltage_V == pytest.approx(6.0)
+
+
+def test_constant_power_drains_linearly_with_ohmic_sag():
+    spec = flat(internal_resistance_ohm=0.02, idle_current_A=0.5, capacity_mAh=5000.0)
+    b = Battery(spec)
+    p = 200.0
+    e, r = 12.0, 0.02
+    i_load = (e - math.sqrt(e * e - 4 * r * p)) / (2 * r)
+    i = i_load + 0.5
+    dt, n = 0.004, 150_000  # 600 s
+    for _ in range(n):
+        b.step(dt, p)
+    t = dt * n
+    assert b.current_A == pytest.approx(i, rel=1e-12)
+    assert b.voltage_V == pytest.approx(e - r * i, rel=1e-12)
+    assert b.consumed_mAh == pytest.approx(i * t / 3.6, rel=1e-9)
+    assert b.remaining == pytest.approx(1.0 - i * t / 3.6 / 5000.0, rel=1e-9)
+    assert b.time_remaining_s() == pytest.approx((5000.0 * 3.6 - i * t) / i, rel=1e-9)
+    assert b.consumed_J == pytest.approx((e - r * i) * i * t, rel=1e-9)
+
+
+def test_open_circuit_voltage_follows_the_lipo_curve():
+    b = Battery(BatterySpec(cells=4, idle_current_A=0.0, initial_soc=0.5))
+    assert b.open_circuit_V() == pytest.approx(4 * 3.82)
+    assert b.open_circuit_V(1.0) == pytest.approx(4 * 4.20) and b.open_circuit_V(0.0) == pytest.approx(
+        4 * 3.27
+    )
+    assert b.open_circuit_V(0.45) == pytest.approx(4 * (3.79 + 3.82) / 2)  # linear between breakpoints
+    assert len(LIPO_OCV_CELL_V) == 13
+    b.step(0.1, 0.0)
+    assert b.cell_voltage_V == pytest.approx(3.82)
+
+
+def test_charge_states_and_an_empty_pack():
+    spec = flat(capacity_mAh=100.0, internal_resistance_ohm=0.0, idle_current_A=0.0)
+    b = Battery(spec)
+    assert b.charge_state == BatteryState.OK
+    b.step(0.86 * 360.0 / 10.0, 120.0)  # 10 A for 86% of the capacity
+    assert b.remaining == pytest.approx(0.14) and b.charge_state == BatteryState.LOW
+    b.step(0.08 * 36.0, 120.0)
+    assert b.charge_state == BatteryState.CRITICAL
+    b.step(36.0, 120.0)
+    assert b.remaining == 0.0 and b.charge_state == BatteryState.EMERGENCY and b.time_remaining_s() == 0.0
+
+
+def test_spec_validation():
+    with pytest.raises(ValueError, match="ocv_soc"):
+        BatterySpec(ocv_soc=(0.0, 0.7, 0.5, 1.0), ocv_cell_V=(3.3, 3.7, 3.8, 4.2))
+    with pytest.raises(ValueError, match="as many values"):
+        BatterySpec(ocv_soc=(0.0, 1.0), ocv_cell_V=(3.3, 3.7, 4.2))
+    with pytest.raises(ValueError, match="critical_remaining"):
+        BatterySpec(low_remaining=0.05, critical_remaining=0.1)
+
+
+def test_cells_from_the_airframe_voltage():
+    assert spec_for_airframe(11.1).cells == 3
+    assert spec_for_airframe(14.8).cells == 4
+    assert spec_for_airframe(22.2).cells == 6
+
+
+def test_parameters_change_the_pack_and_reject_bad_values():
+    b = Battery(BatterySpec())
+    reg = BatteryParams(b)
+    assert reg.names() == ["BAT1_N_CELLS", "BAT1_CAPACITY", "BAT1_R_INTERNAL"]
+    assert reg.get("BAT1_N_CELLS") == 3 and isinstance(reg.get("BAT1_N_CELLS"), int)
+    b.step(360.0, 0.0)  # 0.5 A idle for 6 min: 50 mAh
+    reg.set("BAT1_CAPACITY", 1000.0)
+    assert b.remaining == pytest.approx(1.0 - 50.0 / 1000.0)
+    with pytest.raises(ValueError, match="BAT1_CAPACITY"):
+        reg.set("BAT1_CAPACITY", -5.0)
+    with pytest.raises(ValueError, match="BAT1_N_CELLS"):
+        reg.set("BAT1_N_CELLS", 20)
+    assert reg.get("BAT1_CAPACITY") == 1000.0
+
+
+def test_motor_power_from_the_physics_at_hover_matches_the_motor_equations():
+    af = load_airframe("pelican")
+    om0 = af.hover_rotor_speed_rad_s
+    m = af.motor
+    i = af.drag_coeff_N_m_s2 * om0**2 / m.torque_constant_N_m_A  # the current that holds Ω0 against drag
+    v = m.back_emf_constant_V_s_rad * om0 + m.resistance_ohm * i
+    expected = af.n_rotors * v * i
+    full = Vehicle(af, level="full")
+    full.reset()
+    full.set_motor_commands(np.full(af.n_rotors, af.hover_command("full")))
+    full.step(2000)  # 2 s: the motors settle at Ω0 (τ ≈ 0.1 s)
+    assert full.omega_rad_s == pytest.approx(np.full(4, om0), rel=1e-3)
+    assert motor_power_W(af, full) == pytest.approx(expected, rel=2e-3)
+    # Level 'simple' has no motor electrics: the steady-state estimate gives the same power.
+    simple = Vehicle(af, level="simple")
+    simple.reset()
+    simple.set_motor_commands(np.full(af.n_rotors, af.hover_command("simple")))
+    simple.step(2000)
+    assert motor_power_W(af, simple) == pytest.approx(expected, rel=2e-3)
+    # The pelican hovers on ~21 A of motor current (5.2 A each): P/V of a 3S pack.
+    assert expected / 11.1 == pytest.approx(4 * i * v / 11.1) and 4 * i == pytest.approx(20.7, abs=0.1)

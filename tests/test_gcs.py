@@ -1,0 +1,632 @@
+"""The GCS link's identity, telemetry and commands, against a fake vehicle over a real loopback socket."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import common as m2
+from test_gcs_helpers import FakeVehicle, GroundStation, exchange, make_link, of_type, texts
+
+from mavsitl.frames import quat_from_euler
+from mavsitl.geodesy import Home, LocalFrame
+from mavsitl.link import gcs
+from mavsitl.link.gcs import GcsOptions, parse_endpoint, px4_custom_mode, px4_mode_name
+
+HOME = Home()
+NAN = math.nan
+
+
+@pytest.fixture
+def rig():
+    gs = GroundStation()
+    veh = FakeVehicle()
+    link = make_link(veh, gs)
+    try:
+        yield veh, link, gs
+    finally:
+        link.close()
+        gs.close()
+
+
+def cmd_long(gs, command, *p, target=(1, 1)):
+    p = list(p) + [0.0] * (7 - len(p))
+    return gs.mav.command_long_encode(target[0], target[1], command, 0, *p)
+
+
+def cmd_int(gs, command, frame, p1=NAN, p2=NAN, p3=NAN, p4=NAN, x=0, y=0, z=NAN, target=(1, 1)):
+    return gs.mav.command_int_encode(target[0], target[1], frame, command, 0, 0, p1, p2, p3, p4, x, y, z)
+
+
+def acks(msgs, command=None):
+    return [m for m in of_type(msgs, "COMMAND_ACK") if command is None or m.command == command]
+
+
+# Identity ----------------------------------------------------------------------------------------------
+
+
+def test_heartbeat_identity_is_px4_quadrotor_from_1_1_in_mavlink2(rig):
+    veh, link, gs = rig
+    msgs = exchange(link, gs, t_us=0)
+    hb = of_type(msgs, "HEARTBEAT")
+    assert len(hb) == 1
+    h = hb[0]
+    assert (h.get_srcSystem(), h.get_srcComponent()) == (1, 1)
+    assert h.get_msgbuf()[0] == 0xFD  # MAVLink 2 magic
+    assert h.type == m2.MAV_TYPE_QUADROTOR and h.autopilot == m2.MAV_AUTOPILOT_PX4
+    assert h.base_mode & m2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+    assert not h.base_mode & m2.MAV_MODE_FLAG_SAFETY_ARMED
+    assert h.custom_mode == 50593792  # AUTO.LOITER, the reference table's value
+    assert h.system_status == m2.MAV_STATE_STANDBY
+
+    veh.snap = dataclasses.replace(
+        veh.snap, armed=True, mode="AUTO.MISSION", custom_mode=px4_custom_mode("AUTO.MISSION")
+    )
+    h = of_type(exchange(link, gs, t_us=1_000_000), "HEARTBEAT")[0]
+    assert h.base_mode & m2.MAV_MODE_FLAG_SAFETY_ARMED and h.system_status == m2.MAV_STATE_ACTIVE
+    assert h.custom_mode == 67371008
+
+
+@pytest.mark.parametrize(
+    "n, mav_type", [(4, m2.MAV_TYPE_QUADROTOR), (6, m2.MAV_TYPE_HEXAROTOR), (8, m2.MAV_TYPE_OCTOROTOR)]
+)
+def test_mav_type_by_rotor_count(n, mav_type):
+    assert gcs.mav_type_for_rotors(n) == mav_type
+
+
+def test_px4_custom_mode_table_matches_the_reference():
+    # The reference document's §2 table.
+    table = {
+        "MANUAL": 65536,
+        "ALTCTL": 131072,
+        "POSCTL": 196608,
+        "AUTO.READY": 17039360,
+        "AUTO.TAKEOFF": 33816576,
+        "AUTO.LOITER": 50593792,
+        "AUTO.MISSION": 67371008,
+        "AUTO.RTL": 84148224,
+        "AUTO.LAND": 100925440,
+        "AUTO.FOLLOW_TARGET": 134479872,
+        "ACRO": 327680,
+        "OFFBOARD": 393216,
+        "STABILIZED": 458752,
+    }
+    for name, value in table.items():
+        assert px4_custom_mode(name) == value
+        assert px4_mode_name(value) == name
+    assert px4_mode_name(99 << 16) is None
+
+
+def test_autopilot_version_on_request_message_and_legacy_request(rig):
+    veh, link, gs = rig
+    for msg in (
+        cmd_long(gs, m2.MAV_CMD_REQUEST_MESSAGE, m2.MAVLINK_MSG_ID_AUTOPILOT_VERSION),
+        cmd_long(gs, m2.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, 1),
+    ):
+        msgs = exchange(link, gs, msg)
+        kinds = [m.get_type() for m in msgs if m.get_type() in ("COMMAND_ACK", "AUTOPILOT_VERSION")]
+        assert kinds == ["COMMAND_ACK", "AUTOPILOT_VERSION"]  # the ACK first, then the message
+        ack = acks(msgs)[0]
+        assert ack.result == m2.MAV_RESULT_ACCEPTED and (ack.target_system, ack.target_component) == (
+            255,
+            190,
+        )
+        av = of_type(msgs, "AUTOPILOT_VERSION")[0]
+        for cap in (
+            m2.MAV_PROTOCOL_CAPABILITY_MISSION_INT,
+            m2.MAV_PROTOCOL_CAPABILITY_COMMAND_INT,
+            m2.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT,
+            m2.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE,
+            m2.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED,
+            m2.MAV_PROTOCOL_CAPABILITY_MAVLINK2,
+        ):
+            assert av.capabilities & cap
+        for cap in (
+            m2.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE,
+            m2.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY,
+            m2.MAV_PROTOCOL_CAPABILITY_FTP,
+        ):
+            assert not av.capabilities & cap  # not implemented, so not advertised
+        assert av.flight_sw_version == (1 << 24) | (15 << 16) | 255  # v1.15.0 official
+
+
+def test_home_position_on_request_and_on_legacy_get_home(rig):
+    veh, link, gs = rig
+    veh.snap = dataclasses.replace(veh.snap, home_ned_m=np.array([3.0, 4.0, -1.0]))
+    lat, lon, alt = LocalFrame(HOME).to_geodetic(3.0, 4.0, -1.0)
+    for msg in (
+        cmd_long(gs, m2.MAV_CMD_REQUEST_MESSAGE, m2.MAVLINK_MSG_ID_HOME_POSITION),
+        cmd_long(gs, m2.MAV_CMD_GET_HOME_POSITION),
+    ):
+        msgs = exchange(link, gs, msg)
+        assert acks(msgs)[0].result == m2.MAV_RESULT_ACCEPTED
+        hp = of_type(msgs, "HOME_POSITION")[-1]
+        assert (hp.latitude, hp.longitude, hp.altitude) == (
+            round(lat * 1e7),
+            round(lon * 1e7),
+            round(alt * 1e3),
+        )
+        assert (hp.x, hp.y, hp.z) == pytest.approx((3.0, 4.0, -1.0))
+
+
+def test_request_message_of_an_unknown_message_is_unsupported_and_nan_is_denied(rig):
+    veh, link, gs = rig
+    assert (
+        acks(exchange(link, gs, cmd_long(gs, m2.MAV_CMD_REQUEST_MESSAGE, 435)))[0].result
+        == m2.MAV_RESULT_UNSUPPORTED
+    )  # AVAILABLE_MODES: QGC moves on at once
+    assert (
+        acks(exchange(link, gs, cmd_long(gs, m2.MAV_CMD_REQUEST_MESSAGE, NAN)))[0].result
+        == m2.MAV_RESULT_DENIED
+    )
+
+
+# Telemetry scheduling ----------------------------------------------------------------------------------
+
+
+def count_over(link, gs, t0_us: int, t1_us: int, step_us: int = 10_000) -> dict[str, int]:
+    gs.drain()
+    counts: dict[str, int] = {}
+    for t in range(t0_us, t1_us + 1, step_us):
+        link.service(t)
+        if t % 200_000 == 0:
+            for m in gs.drain():
+                counts[m.get_type()] = counts.get(m.get_type(), 0) + 1
+    for m in gs.drain():
+        counts[m.get_type()] = counts.get(m.get_type(), 0) + 1
+    return counts
+
+
+def test_default_rates_are_kept_in_simulated_time(rig):
+    veh, link, gs = rig
+    c = count_over(link, gs, 0, 5_000_000)
+    # t = 0 .. 5 s inclusive: n = 5·rate + 1 messages for each stream.
+    assert c["HEARTBEAT"] == 6
+    assert c["ATTITUDE"] == 51
+    assert c["GLOBAL_POSITION_INT"] == 26
+    assert c["SYS_STATUS"] == 6 and c["EXTENDED_SYS_STATE"] == 6 and c["MISSION_CURRENT"] == 6
+    assert c["HOME_POSITION"] == 3  # 0.5 Hz: t = 0, 2, 4 s
+    assert "BATTERY_STATUS" not in c and "GPS_RAW_INT" not in c  # no battery model / GPS given here
+
+
+def test_set_message_interval_changes_disables_and_restores_a_stream(rig):
+    veh, link, gs = rig
+    att = m2.MAVLINK_MSG_ID_ATTITUDE
+    ack = acks(exchange(link, gs, cmd_long(gs, m2.MAV_CMD_SET_MESSAGE_INTERVAL, att, 250_000), t_us=0))[0]
+    assert ack.result == m2.MAV_RESULT_ACCEPTED
+    assert count_over(link, gs, 10_000, 4_010_000)["ATTITUDE"] == 16  # 4 Hz over 4 s
+    exchange(link, gs, cmd_long(gs, m2.MAV_CMD_SET_MESSAGE_INTERVAL, att, -1))
+    assert "ATTITUDE" not in count_over(link, gs, 4_020_000, 6_000_000)
+    exchange(link, gs, cmd_long(gs, m2.MAV_CMD_SET_MESSAGE_INTERVAL, att, 0))
+    assert count_over(link, gs, 6_010_000, 7_000_000)["ATTITUDE"] == 10  # back to the default 10 Hz
+    # MAVSDK's Action plugin asks for EXTENDED_SYS_STATE at 1 Hz:
+    assert (
+        acks(exchange(link, gs, cmd_long(gs, m2.MAV_CMD_SET_MESSAGE_INTERVAL, 245, 1e6)))[0].result
+        == m2.MAV_RESULT_ACCEPTED
+    )
+    for bad in ((31337, 1e5), (NAN, NAN), (att, -5)):
+        assert (
+            acks(exchange(link, gs, cmd_long(gs, m2.MAV_CMD_SET_MESSAGE_INTERVAL, *bad)))[0].result
+            == m2.MAV_RESULT_DENIED
+        )
+
+
+def test_telemetry_values_against_the_state(rig):
+    veh, link, gs = rig
+    q = quat_from_euler(0.1, -0.2, 1.0)
+    veh.snap = dataclasses.replace(
+        veh.snap,
+        p_ned_m=np.array([10.0, -5.0, -20.0]),
+        v_ned_m_s=np.array([3.0, 4.0, -1.5]),
+        q_nb_wxyz=q,
+        w_frd_rad_s=np.array([0.01, -0.02, 0.3]),
+        landed_state=m2.MAV_LANDED_STATE_IN_AIR,
+        throttle=0.55,
+    )
+    msgs = exchange(link, gs, t_us=0)
+    g = of_type(msgs, "GLOBAL_POSITION_INT")[0]
+    lat, lon, alt = LocalFrame(HOME).to_geodetic(10.0, -5.0, -20.0)
+    assert (g.lat, g.lon) == (round(lat * 1e7), round(lon * 1e7))
+    assert g.alt == round(alt * 1e3) and alt == pytest.approx(HOME.alt_msl_m + 20.0, abs=1e-4)
+    assert g.relative_alt == 20000
+    assert (g.vx, g.vy, g.vz) == (300, 400, -150)
+    assert g.hdg == round(math.degrees(1.0) * 100)
+    a = of_type(msgs, "ATTITUDE")[0]
+    assert (a.roll, a.pitch, a.yaw) == pytest.approx((0.1, -0.2, 1.0), abs=1e-6)
+    assert (a.rollspeed, a.pitchspeed, a.yawspeed) == pytest.approx((0.01, -0.02, 0.3), abs=1e-7)
+    aq = of_type(msgs, "ATTITUDE_QUATERNION")[0]
+    assert (aq.q1, aq.q2, aq.q3, aq.q4) == pytest.approx(tuple(q), abs=1e-7)
+    lp = of_type(msgs, "LOCAL_POSITION_NED")[0]
+    assert (lp.x, lp.y, lp.z, lp.vx, lp.vy, lp.vz) == pytest.approx(
+        (10.0, -5.0, -20.0, 3.0, 4.0, -1.5), abs=1e-6
+    )
+    hud = of_type(msgs, "VFR_HUD")[0]
+    assert hud.groundspeed == pytest.approx(5.0) and hud.climb == pytest.approx(1.5) and hud.throttle == 55
+    assert hud.alt == pytest.approx(HOME.alt_msl_m + 20.0)
+    assert of_type(msgs, "EXTENDED_SYS_STATE")[0].landed_state == m2.MAV_LANDED_STATE_IN_AIR
+
+
+def test_sys_status_sensor_bits_and_prearm(rig):
+    veh, link, gs = rig
+    s = of_type(exchange(link, gs, t_us=0), "SYS_STATUS")[0]
+    for bit in (
+        m2.MAV_SYS_STATUS_SENSOR_3D_GYRO,
+        m2.MAV_SYS_STATUS_SENSOR_3D_ACCEL,
+        m2.MAV_SYS_STATUS_SENSOR_3D_MAG,
+        m2.MAV_SYS_STATUS_SENSOR_GPS,
+        m2.MAV_SYS_STATUS_PREARM_CHECK,
+    ):
+        assert s.onboard_control_sensors_present & bit and s.onboard_control_sensors_health & bit
+    assert s.onboard_control_sensors_health & m2.MAV_SYS_STATUS_GEOFENCE  # silences MAVProxy's "fence breach"
+    veh.snap = dataclasses.replace(veh.snap, armable=False, gps_ok=False)
+    s = of_type(exchange(link, gs, t_us=1_000_000), "SYS_STATUS")[0]
+    assert not s.onboard_control_sensors_health & m2.MAV_SYS_STATUS_PREARM_CHECK
+    assert s.onboard_control_sensors_present & m2.MAV_SYS_STATUS_SENSOR_GPS
+    assert not s.onboard_control_sensors_health & m2.MAV_SYS_STATUS_SENSOR_GPS
+
+
+def test_events_become_statustext_and_long_texts_are_chunked(rig):
+    veh, link, gs = rig
+    long_text = "Mission rejected: mission item 3: unsupported command MAV_CMD_31000 (31000); more text"
+    veh.events = [(m2.MAV_SEVERITY_INFO, "Armed by external command"), (m2.MAV_SEVERITY_WARNING, long_text)]
+    st = of_type(exchange(link, gs, t_us=0), "STATUSTEXT")
+    assert st[0].text == "Armed by external command" and st[0].severity == m2.MAV_SEVERITY_INFO
+    chunks = [m for m in st[1:] if m.id != 0]
+    assert [c.chunk_seq for c in chunks] == [0, 1]
+    assert "".join(c.text for c in chunks) == long_text and all(
+        c.severity == m2.MAV_SEVERITY_WARNING for c in chunks
+    )
+
+
+def test_mission_current_on_change_and_item_reached_once_per_item(rig):
+    veh, link, gs = rig
+    exchange(link, gs, t_us=0)
+    veh.snap = dataclasses.replace(
+        veh.snap,
+        mission_count=4,
+        mission_current=1,
+        mission_reached=0,
+        mission_state=m2.MISSION_STATE_ACTIVE,
+        mode="AUTO.MISSION",
+    )
+    msgs = exchange(link, gs, t_us=10_000)
+    mc = of_type(msgs, "MISSION_CURRENT")
+    assert len(mc) == 1 and (mc[0].seq, mc[0].total, mc[0].mission_state, mc[0].mission_mode) == (1, 4, 3, 1)
+    assert [m.seq for m in of_type(msgs, "MISSION_ITEM_REACHED")] == [0]
+    msgs = exchange(link, gs, t_us=20_000)
+    assert not of_type(msgs, "MISSION_ITEM_REACHED") and not of_type(msgs, "MISSION_CURRENT")
+
+
+# Commands ----------------------------------------------------------------------------------------------
+
+
+def test_every_command_gets_an_ack_to_its_sender_and_unknown_ones_are_unsupported(rig):
+    veh, link, gs = rig
+    msgs = exchange(link, gs, cmd_long(gs, 31000, 1, 2, 3))
+    a = acks(msgs)
+    assert len(a) == 1 and a[0].command == 31000 and a[0].result == m2.MAV_RESULT_UNSUPPORTED
+    assert (a[0].target_system, a[0].target_component) == (255, 190)
+    assert (a[0].get_srcSystem(), a[0].get_srcComponent()) == (1, 1)
+
+
+def test_arm_disarm_and_a_rejection_with_its_reason(rig):
+    veh, link, gs = rig
+    assert (
+        acks(exchange(link, gs, cmd_long(gs, m2.MAV_CMD_COMPONENT_ARM_DISARM, 1)))[0].result
+        == m2.MAV_RESULT_ACCEPTED
+    )
+    assert veh.calls == [("arm", False)]
+    veh.answers["disarm"] = (False, "Disarming denied: not landed")
+    msgs = exchange(link, gs, cmd_long(gs, m2.MAV_CMD_COMPONENT_ARM_DISARM, 0))
+    assert acks(msgs)[0].result == m2.MAV_RESULT_DENIED
+    assert texts(msgs) == ["COMPONENT_ARM_DISARM rejected: Disarming denied: not landed"]
+    exchange(link, gs, cmd_long(gs, m2.MAV_CMD_COMPONENT_ARM_DISARM, 0, 21196))
+    assert veh.calls[-1] == ("disarm", True)
+
+
+def test_retries_are_acked_again_but_executed_once(rig):
+    veh, link, gs = rig
+    msg = cmd_long(gs, m2.MAV_CMD_NAV_TAKEOFF, *[NAN] * 7)
+    gs.send(msg)
+    gs.send(msg)  # MAVSDK re-sends after 0.5 s with confirmation still 0
+    msgs = exchange(link, gs)
+    assert [a.result for a in acks(msgs)] == [m2.MAV_RESULT_ACCEPTED] * 2
+    assert veh.calls == [("takeoff", None)]
+
+
+def test_commands_for_another_system_or_component_fail_and_do_nothing(rig):
+    veh, link, gs = rig
+    for target in ((42, 1), (1, 154)):
+        a = acks(exchange(link, gs, cmd_long(gs, m2.MAV_CMD_COMPONENT_ARM_DISARM, 1, target=target)))
+        assert a[0].result == m2.MAV_RESULT_FAILED
+    # Broadcast (0/0) is for us.
+    assert (
+        acks(exchange(link, gs, cmd_long(gs, m2.MAV_CMD_NAV_LAND, target=(0, 0))))[0].result
+        == m2.MAV_RESULT_ACCEPTED
+    )
+    assert veh.calls == [("land",)]
+
+
+def test_nan_everywhere(rig):
+    veh, link, gs = rig
+    expect = {
+        m2.MAV_CMD_COMPONENT_ARM_DISARM: m2.MAV_RESULT_DENIED,
+        m2.MAV_CMD_NAV_TAKEOFF: m2.MAV_RESULT_ACCEPTED,  # NaN altitude: MIS_TAKEOFF_ALT
+        m2.MAV_CMD_NAV_LAND: m2.MAV_RESULT_ACCEPTED,
+        m2.MAV_CMD_NAV_RETURN_TO_LAUNCH: m2.MAV_RESULT_ACCEPTED,
+        m2.MAV_CMD_DO_SET_MODE: m2.MAV_RESULT_DENIED,
+        m2.MAV_CMD_DO_REPOSITION: m2.MAV_RESULT_ACCEPTED,  # all NaN: stop here
+        m2.MAV_CMD_MISSION_START: m2.MAV_RESULT_ACCEPTED,
+        m2.MAV_CMD_DO_CHANGE_SPEED: m2.MAV_RESULT_ACCEPTED,  # no change
+        m2.MAV_CMD_SET_MESSAGE_INTERVAL: m2.MAV_RESULT_DENIED,
+        m2.MAV_CMD_REQUEST_MESSAGE: m2.MAV_RESULT_DENIED,
+    }
+    for command, result in expect.items():
+        a = acks(exchange(link, gs, cmd_long(gs, command, *[NAN] * 7)), command)
+        assert len(a) == 1 and a[0].result == result, mavlink_name(command)
+    assert ("takeoff", None) in veh.calls
+    rep = [c for c in veh.calls if c[0] == "reposition"][0]
+    assert all(math.isnan(v) for v in rep[1:])
+    assert not any(c[0] in ("arm", "disarm", "set_mode", "change_speed") for c in veh.calls)
+
+
+def mavlink_name(command: int) -> str:
+    return m2.enums["MAV_CMD"][command].name
+
+
+def test_takeoff_altitude_frames():
+    gs = GroundStation()
+    veh = FakeVehicle()
+    link = make_link(veh, gs)
+    try:
+        amsl = HOME.alt_msl_m + 10.0
+        cases = [
+            cmd_long(gs, m2.MAV_CMD_NAV_TAKEOFF, -1, 0, 0, NAN, NAN, NAN, amsl),  # QGC: p7 AMSL
+            cmd_int(gs, m2.MAV_CMD_NAV_TAKEOFF, 0, z=amsl),
+            cmd_int(gs, m2.MAV_CMD_NAV_TAKEOFF, 5, z=amsl),
+            cmd_int(gs, m2.MAV_CMD_NAV_TAKEOFF, 3, z=10.0),
+            cmd_int(gs, m2.MAV_CMD_NAV_TAKEOFF, 6, z=10.0),
+        ]
+        for msg in cases:
+            link._cmd_cache.clear()
+            assert acks(exchange(link, gs, msg))[0].result == m2.MAV_RESULT_ACCEPTED
+        alts = [c[1] for c in veh.calls]
+        assert alts == pytest.approx([10.0] * 5, abs=1e-4)
+        for bad in (
+            cmd_int(gs, m2.MAV_CMD_NAV_TAKEOFF, m2.MAV_FRAME_LOCAL_NED, z=10.0),
+            cmd_long(gs, m2.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, NAN, 0, 0, 10.0),
+        ):  # 10 m AMSL: underground
+            msgs = exchange(link, gs, bad)
+            assert acks(msgs)[0].result == m2.MAV_RESULT_DENIED
+            assert of_type(msgs, "STATUSTEXT")
+        assert len(veh.calls) == 5
+    finally:
+        link.close()
+        gs.close()
+
+
+def test_reposition_frames_and_yaw(rig):
+    veh, link, gs = rig
+    lat, lon = 47.3980, 8.5460
+    x, y = round(lat * 1e7), round(lon * 1e7)
+    amsl = HOME.alt_msl_m + 15.0
+    for frame, z in ((0, amsl), (5, amsl), (3, 15.0), (6, 15.0)):
+        link._cmd_cache.clear()
+        a = acks(exchange(link, gs, cmd_int(gs, m2.MAV_CMD_DO_REPOSITION, frame, NAN, 1, NAN, 0.5, x, y, z)))
+        assert a[0].result == m2.MAV_RESULT_ACCEPTED
+    for c in veh.calls:
+        assert c[0] == "reposition"
+        assert c[1:] == pytest.approx((x * 1e-7, y * 1e-7, amsl, 0.5), abs=1e-6)
+    # COMMAND_LONG (QGC without COMMAND_INT): degrees in p5/p6, AMSL in p7; speed in p1.
+    veh.calls.clear()
+    exchange(link, gs, cmd_long(gs, m2.MAV_CMD_DO_REPOSITION, 4.0, 1, 0, NAN, lat, lon, amsl))
+    assert veh.calls[0] == ("change_speed", 4.0)
+    assert veh.calls[1][1:3] == pytest.approx((lat, lon)) and veh.calls[1][3] == pytest.approx(amsl)
+    a = acks(exchange(link, gs, cmd_int(gs, m2.MAV_CMD_DO_REPOSITION, 0, x=int(95e7), y=y, z=amsl)))
+    assert a[0].result == m2.MAV_RESULT_DENIED
+
+
+def test_mode_changes_by_command_and_by_set_mode_message(rig):
+    veh, link, gs = rig
+    # MAVSDK / MAVProxy: DO_SET_MODE p1 = base mode, p2 main, p3 sub.
+    for (main, sub), name in (
+        ((4, 4), "AUTO.MISSION"),
+        ((4, 5), "AUTO.RTL"),
+        ((4, 3), "AUTO.LOITER"),
+        ((6, 0), "OFFBOARD"),
+        ((3, 0), "POSCTL"),
+        ((2, 0), "ALTCTL"),
+    ):
+        a = acks(exchange(link, gs, cmd_long(gs, m2.MAV_CMD_DO_SET_MODE, 129, main, sub)))
+        assert a[0].result == m2.MAV_RESULT_ACCEPTED
+        assert veh.calls[-1] == ("set_mode", name)
+    for bad in ((129, 4, 77), (129, 99, 0), (0, 4, 4)):
+        assert (
+            acks(exchange(link, gs, cmd_long(gs, m2.MAV_CMD_DO_SET_MODE, *bad)))[0].result
+            == m2.MAV_RESULT_DENIED
+        )
+    n = len(veh.calls)
+    # QGroundControl: the SET_MODE message with the full custom_mode, never ACKed.
+    msgs = exchange(link, gs, gs.mav.set_mode_encode(1, m2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 84148224))
+    assert veh.calls[n] == ("set_mode", "AUTO.RTL") and not acks(msgs)
+    exchange(link, gs, gs.mav.set_mode_encode(7, m2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 84148224))  # not us
+    veh.answers["set_mode"] = (False, "Switching to AUTO.MISSION denied: no mission loaded")
+    msgs = exchange(link, gs, gs.mav.set_mode_encode(1, 1, 67371008))
+    assert any("no mission loaded" in t for t in texts(msgs))
+    assert len(veh.calls) == n + 2
+
+
+def test_change_speed_mission_start_and_set_current(rig):
+    veh, link, gs = rig
+    assert (
+        acks(exchange(link, gs, cmd_long(gs, m2.MAV_CMD_DO_CHANGE_SPEED, 1, 7.5, -1, 0)))[0].result
+        == m2.MAV_RESULT_ACCEPTED
+    )
+    assert veh.calls[-1] == ("change_speed", 7.5)
+    assert (
+        acks(exchange(link, gs, cmd_long(gs, m2.MAV_CMD_DO_CHANGE_SPEED, 2, 1.0)))[0].result
+        == m2.MAV_RESULT_DENIED
+    )
+    assert (
+        acks(exchange(link, gs, cmd_long(gs, m2.MAV_CMD_DO_CHANGE_SPEED, 1, -3.0)))[0].result
+        == m2.MAV_RESULT_DENIED
+    )
+    exchange(link, gs, cmd_long(gs, m2.MAV_CMD_MISSION_START, 2, 3))
+    assert veh.calls[-2:] == [("set_mission_current", 2), ("start_mission",)]
+    veh.answers["set_mission_current"] = (False, "Set mission current denied: item 9 does not exist")
+    a = acks(exchange(link, gs, cmd_long(gs, m2.MAV_CMD_MISSION_START, 9, 9)))
+    assert a[0].result == m2.MAV_RESULT_DENIED and veh.calls[-1] == ("set_mission_current", 9)
+
+
+def test_offboard_setpoints_with_type_masks(rig):
+    veh, link, gs = rig
+    # MAVSDK set_position_ned: mask 2552 (ignore velocity, acceleration, yaw rate).
+    exchange(
+        link,
+        gs,
+        gs.mav.set_position_target_local_ned_encode(
+            0, 1, 1, m2.MAV_FRAME_LOCAL_NED, 2552, 1.0, 2.0, -3.0, 9, 9, 9, 9, 9, 9, 0.5, 9
+        ),
+    )
+    sp = veh.calls[-1][1]
+    assert sp.position_ned_m == (1.0, 2.0, -3.0) and sp.velocity_ned_m_s is None
+    assert sp.acceleration_ned_m_s2 is None and sp.yaw_rad == 0.5 and math.isnan(sp.yaw_rate_rad_s)
+    # set_velocity_ned: mask 2503 (ignore position, acceleration, yaw rate).
+    exchange(
+        link,
+        gs,
+        gs.mav.set_position_target_local_ned_encode(
+            0, 1, 1, m2.MAV_FRAME_LOCAL_NED, 2503, 9, 9, 9, 1.0, -1.0, 0.5, 9, 9, 9, 0.0, 9
+        ),
+    )
+    sp = veh.calls[-1][1]
+    assert sp.position_ned_m is None and sp.velocity_ned_m_s == (1.0, -1.0, 0.5)
+    # BODY_NED velocity rotates by the heading: yaw 90° → forward is east.
+    veh.snap = dataclasses.replace(veh.snap, q_nb_wxyz=quat_from_euler(0.0, 0.0, math.pi / 2))
+    exchange(
+        link,
+        gs,
+        gs.mav.set_position_target_local_ned_encode(
+            0, 1, 1, m2.MAV_FRAME_BODY_NED, 3527, 9, 9, 9, 2.0, 0.0, 0.0, 9, 9, 9, 9, 9
+        ),
+    )
+    assert veh.calls[-1][1].velocity_ned_m_s == pytest.approx((0.0, 2.0, 0.0), abs=1e-12)
+    # GLOBAL_INT relative altitude → local NED at the home origin.
+    lat, lon = 47.3979, 8.5458
+    exchange(
+        link,
+        gs,
+        gs.mav.set_position_target_global_int_encode(
+            0,
+            1,
+            1,
+            m2.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+            3576,
+            round(lat * 1e7),
+            round(lon * 1e7),
+            12.0,
+            0,
+            0,
+            0,
+            0,
+            0,
+            0,
+            0,
+            0,
+        ),
+    )
+    n, e, d = LocalFrame(HOME).to_ned(round(lat * 1e7) * 1e-7, round(lon * 1e7) * 1e-7, HOME.alt_msl_m + 12.0)
+    assert veh.calls[-1][1].position_ned_m == pytest.approx((n, e, d), abs=1e-6)
+    # SET_ATTITUDE_TARGET: attitude + thrust, rates ignored (mask 7).
+    q = quat_from_euler(0.1, 0.0, 0.0)
+    exchange(link, gs, gs.mav.set_attitude_target_encode(0, 1, 1, 7, list(q), 0, 0, 0, 0.6))
+    sp = veh.calls[-1][1]
+    assert sp.attitude_q_nb_wxyz == pytest.approx(tuple(q)) and sp.thrust == pytest.approx(0.6)
+    n_calls = len(veh.calls)
+    exchange(link, gs, gs.mav.set_attitude_target_encode(0, 1, 1, 7, [0, 0, 0, 0], 0, 0, 0, 0.6))
+    exchange(
+        link,
+        gs,
+        gs.mav.set_position_target_local_ned_encode(0, 5, 1, 1, 2552, 1, 2, 3, 0, 0, 0, 0, 0, 0, 0, 0),
+    )
+    assert len(veh.calls) == n_calls  # an invalid quaternion, and a setpoint for system 5
+
+
+def test_ping_is_answered_and_garbage_is_survived(rig):
+    veh, link, gs = rig
+    gs.send_raw(b"\xfd\x09\x00\x00garbage" + bytes(range(40)))
+    msgs = exchange(link, gs, gs.mav.ping_encode(123456, 7, 0, 0))
+    p = of_type(msgs, "PING")
+    assert len(p) == 1 and (p[0].time_usec, p[0].seq, p[0].target_system, p[0].target_component) == (
+        123456,
+        7,
+        255,
+        190,
+    )
+    assert acks(exchange(link, gs, cmd_long(gs, m2.MAV_CMD_NAV_LAND)))[0].result == m2.MAV_RESULT_ACCEPTED
+
+
+# Options -----------------------------------------------------------------------------------------------
+
+
+def test_px4_default_ports_and_instance_shift():
+    d0 = GcsOptions.px4_defaults(0)
+    assert [(e.remote_port, e.local_port) for e in d0] == [(14550, 18570), (14540, 14580)]
+    d2 = GcsOptions.px4_defaults(2)
+    assert [(e.remote_port, e.local_port) for e in d2] == [(14550, 18572), (14542, 14582)]
+
+
+def test_options_from_the_command_line(tmp_path):
+    import argparse
+
+    p = argparse.ArgumentParser()
+    p.add_argument("--instance", type=int, default=0)
+    gcs.add_arguments(p)
+    o = gcs.options_from_args(p.parse_args([]))
+    assert o.enabled and o.sysid == 1 and [e.remote_port for e in o.endpoints] == [14550, 14540]
+    o = gcs.options_from_args(
+        p.parse_args(
+            [
+                "--instance",
+                "3",
+                "--gcs-udp",
+                "127.0.0.1:15000",
+                "--gcs-udp",
+                "127.0.0.1:15001:16001",
+                "--params-file",
+                "x.params",
+                "--mission",
+                "m.plan",
+            ]
+        )
+    )
+    assert o.sysid == 4 and [(e.remote_port, e.local_port) for e in o.endpoints] == [
+        (15000, 0),
+        (15001, 16001),
+    ]
+    assert o.params_file == "x.params" and o.mission_file == "m.plan"
+    assert not gcs.options_from_args(p.parse_args(["--no-gcs"])).enabled
+    for bad, why in (
+        ("localhost", "expected HOST:PORT"),
+        ("h:abc", "not a number"),
+        ("h:70000", "out of range"),
+        ("h:0", "must not be 0"),
+    ):
+        with pytest.raises(ValueError, match=why):
+            parse_endpoint(bad)
+
+
+def test_a_busy_local_port_is_reported_with_the_link_name():
+    import socket
+
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    try:
+        opts = GcsOptions(endpoints=(gcs.Endpoint("gcs", "127.0.0.1", 14550, "127.0.0.1", port),))
+        with pytest.raises(OSError, match=f"GCS link 'gcs': local UDP port 127.0.0.1:{port} is in use"):
+            gcs.GcsLink(FakeVehicle(), opts).open()
+    finally:
+        s.close()
