@@ -1,0 +1,82 @@
+"""`mavsitl run` with the built-in autopilot, as a user starts it: a separate process."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import common as mav
+
+
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_demo_mission_flies_the_square_and_lands_at_home(tmp_path):
+    log = tmp_path / "run.npz"
+    port = _free_udp_port()
+    proc = subprocess.run(
+        [sys.executable, "-m", "mavsitl.cli", "run", "--demo", "--speed", "max", "--duration", "120",
+         "--no-zenoh", "--gcs-udp", f"127.0.0.1:{port}", "--log", str(log)],
+        capture_output=True, text=True, timeout=300,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert "demo mission started" in proc.stdout
+    data = np.load(log)
+    p = data["p_ned_m"]
+    assert data["t_s"][-1] == pytest.approx(120.0, abs=0.05)
+    # The square's corners (20 m side at 10 m) were visited ...
+    for corner in ((20, 0), (20, 20), (0, 20)):
+        d = np.min(np.hypot(p[:, 0] - corner[0], p[:, 1] - corner[1]) + np.abs(p[:, 2] + 10.0))
+        assert d < 2.0, f"corner {corner} missed by {d:.2f} m"
+    # ... and the vehicle came back, landed within 1 m of home and disarmed.
+    assert np.hypot(*p[-1, :2]) < 1.0 and p[-1, 2] == 0.0
+    assert data["armed"][-1] == 0 and data["armed"].max() == 1
+
+
+@pytest.mark.realtime
+def test_default_run_is_a_px4_vehicle_for_a_ground_station():
+    """The README's main job in real time: a ground station on the GCS port sees a PX4 quadrotor."""
+    port = _free_udp_port()
+    gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    gcs.bind(("127.0.0.1", port))
+    gcs.settimeout(0.5)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "mavsitl.cli", "run", "--no-zenoh", "--gcs-udp", f"127.0.0.1:{port}"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )
+    try:
+        parser = mav.MAVLink(None)
+        heartbeats = []
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline and len(heartbeats) < 3:
+            try:
+                data = gcs.recv(4096)
+            except TimeoutError:
+                continue
+            for msg in parser.parse_buffer(data) or []:
+                if msg.get_type() == "HEARTBEAT":
+                    heartbeats.append((time.monotonic(), msg))
+        assert len(heartbeats) >= 3
+        hb = heartbeats[-1][1]
+        assert hb.autopilot == mav.MAV_AUTOPILOT_PX4 and hb.type == mav.MAV_TYPE_QUADROTOR
+        assert hb.get_srcSystem() == 1 and hb.get_srcComponent() == 1
+        # Real time: heartbeats at 1 Hz of wall time.
+        assert heartbeats[-1][0] - heartbeats[0][0] == pytest.approx(2.0, abs=0.3)
+    finally:
+        proc.send_signal(signal.SIGINT)
+        try:
+            out, _ = proc.communicate(timeout=20)
+        except subprocess.TimeoutExpired:
+            os.kill(proc.pid, signal.SIGKILL)
+            out, _ = proc.communicate(timeout=10)
+        gcs.close()
+    assert "airframe 'pelican'" in out and "stopped at" in out
