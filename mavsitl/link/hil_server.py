@@ -679,6 +679,11 @@ def run_hil(args: argparse.Namespace) -> int:
         server.open()
     except (UriError, TransportError) as exc:
         return fail(str(exc))
+    try:
+        mirror = _open_mirror(args, options, server)
+    except (ConfigError, ValueError) as exc:
+        server.close()
+        return fail(str(exc))
     tr = server.transport
     host, port = (
         tr.local_address
@@ -712,6 +717,7 @@ def run_hil(args: argparse.Namespace) -> int:
         + (f"{options.status_interval_s:g} s" if options.status_interval_s > 0 else "run (at exit)"),
         flush=True,
     )
+    print("  Zenoh mirror: " + ("on (mavsitl echo --list to see it)" if mirror is not None else "off"), flush=True)
     stop = threading.Event()
     try:
         server.run(stop)
@@ -719,8 +725,47 @@ def run_hil(args: argparse.Namespace) -> int:
         pass
     finally:
         server.close()
+        if mirror is not None:
+            mirror.close()
     print("final: " + server.status_line(), flush=True)
     return 0
+
+
+def _open_mirror(args: argparse.Namespace, options: HilOptions, server: HilServer):
+    """The Zenoh mirror of this HIL run, fed from the server's per-block hook (None when off or failed)."""
+    from mavsitl.link import zenoh_mirror
+
+    zopts = zenoh_mirror.options_from_args(args, options.instance)
+    if not zopts.enabled:
+        return None
+    run_cfg = {"autopilot": "external (HIL)", "hil_uri": options.hil_uri, "seed": options.seed,
+               "speed": options.speed, "instance": options.instance}
+    mirror = zenoh_mirror.ZenohMirror.open(zopts, zenoh_mirror.make_info(server.vehicle.airframe, run_cfg),
+                                           home=server.home)
+    if mirror is None:
+        return None
+    wall0 = time.monotonic()
+    last_armed = [False]
+
+    def status() -> dict:
+        return {"armed": last_armed[0], "mode": "EXTERNAL", "mission_item": -1,
+                "battery_voltage_V": None, "battery_current_A": None, "battery_remaining_pct": None}
+
+    def clock() -> dict:
+        wall = max(time.monotonic() - wall0, 1e-9)
+        return {"wall_time_s": wall, "real_time_factor": server.vehicle.t_us * 1e-6 / wall,
+                "steps": server.vehicle.t_us // server.vehicle.dt_us, "links": server.snapshot()}
+
+    def hook(vehicle: Any, block: HilBlock, u: np.ndarray) -> None:
+        last_armed[0] = bool(block.armed)
+        for kind in ("imu", "mag", "baro", "gps"):
+            sample = getattr(block, kind)
+            if sample is not None:
+                mirror.publish_sensor(kind, sample)
+        mirror.on_step(block.t_us, vehicle, u, status, clock)
+
+    server.on_step = hook
+    return mirror
 
 
 def build_server(
