@@ -128,25 +128,27 @@ def _build_parser() -> tuple[argparse.ArgumentParser, dict[str, Callable[[argpar
     return parser, handlers
 
 
-def _add_optional_arguments(p: argparse.ArgumentParser) -> None:
-    """Options contributed by the link, autopilot and mirror modules (each imported only for its parser)."""
+def _optional_module(modname: str):
+    """The module, or None if that part of mavsitl is not installed (an error inside it still raises)."""
     from importlib import import_module
 
-    for modname, fn in (("mavsitl.link.hil_server", "add_arguments"),
-                        ("mavsitl.runner", "add_arguments"),
-                        ("mavsitl.link.zenoh_mirror", "add_arguments")):
-        try:
-            mod = import_module(modname)
-        except ModuleNotFoundError as exc:
-            if exc.name != modname:
-                raise
-            continue
-        getattr(mod, fn)(p)
+    try:
+        return import_module(modname)
+    except ModuleNotFoundError as exc:
+        if exc.name != modname:
+            raise
+        return None
+
+
+def _add_optional_arguments(p: argparse.ArgumentParser) -> None:
+    """Options contributed by the link, autopilot and mirror modules (each imported only for its parser)."""
+    for modname in ("mavsitl.link.hil_server", "mavsitl.runner", "mavsitl.link.zenoh_mirror"):
+        mod = _optional_module(modname)
+        if mod is not None:
+            mod.add_arguments(p)
 
 
 def _add_optional_subcommands(sub, handlers) -> None:
-    from importlib import import_module
-
     specs = (
         ("autopilot", "mavsitl.autopilot.hil_client", "add_autopilot_arguments", "main_autopilot",
          "run the built-in autopilot as a separate process over the HIL link (as PX4 does)"),
@@ -157,11 +159,8 @@ def _add_optional_subcommands(sub, handlers) -> None:
          "repeat the paper's Fig. 10 experiment and write a PNG"),
     )
     for name, modname, add_fn, main_fn, help_text in specs:
-        try:
-            mod = import_module(modname)
-        except ModuleNotFoundError as exc:
-            if exc.name != modname:
-                raise
+        mod = _optional_module(modname)
+        if mod is None:
             continue
         p = sub.add_parser(name, help=help_text, description=help_text[0].upper() + help_text[1:] + ".")
         getattr(mod, add_fn)(p)

@@ -1,0 +1,188 @@
+"""Control allocation: a body wrench to rotor speeds through the pseudo-inverse of A, then to u.
+
+System input:  wrench (T_N thrust up along −z FRD, τ_frd_N_m about F, R, D).
+System output: normalized motor commands u ∈ [0, 1] per autopilot output channel (PX4 order), and
+               whether the demand had to be reduced (for the controllers' anti-windup).
+Parameters:    the airframe's actuation matrix A (4×n, FRD; ``[T, τ] = A·Ω²``), Ω_max, the motor model
+               of the model level, the channel→rotor map.
+
+Saturation: the squared rotor speeds Ω² = A⁺·[T, τx, τy, τz] must stay in [Ω_min², Ω_max²]. The
+wrench is split into thrust, roll/pitch and yaw parts, each a vector in Ω² space, and reduced in
+this order of priority: first the yaw part is scaled down (yaw is given up first); if thrust plus
+roll/pitch alone do not fit, the collective is shifted (the smallest thrust change that fits the
+roll/pitch spread); only if the spread itself is wider than the rotors' range is roll/pitch scaled.
+
+Motor model: MavFull drives voltages, so u = v/v_max with v the stationary voltage of eq. (31) for
+the wanted Ω (``airframe.stationary_voltage``) as a feed-forward; MavSimple and MavBase take
+u = Ω/Ω_max (the vehicle maps u back the same way).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from mavsitl.physics.airframe import Airframe
+
+LEVEL_CODES = {"base": 0, "simple": 1, "full": 2}
+
+
+@njit(cache=True)
+def _interval_scale(base, d, lo, hi):
+    """The largest s ∈ [0, 1] with lo ≤ base + s·d ≤ hi elementwise (base itself feasible)."""
+    s = 1.0
+    for i in range(base.shape[0]):
+        if d[i] > 1e-300:
+            lim = (hi - base[i]) / d[i]
+            if lim < s:
+                s = lim
+        elif d[i] < -1e-300:
+            lim = (lo - base[i]) / d[i]
+            if lim < s:
+                s = lim
+    return 0.0 if s < 0.0 else s
+
+
+@njit(cache=True)
+def allocate(wrench, pinv, om2_min, om2_max, om2_out):
+    """Ω² for the wrench with yaw given up first; returns a saturation code.
+
+    Codes: 0 none, 1 yaw reduced, 2 collective shifted (and yaw dropped), 3 roll/pitch reduced.
+    """
+    n = pinv.shape[0]
+    t = np.empty(n)
+    rp = np.empty(n)
+    yw = np.empty(n)
+    for i in range(n):
+        t[i] = pinv[i, 0] * wrench[0]
+        rp[i] = pinv[i, 1] * wrench[1] + pinv[i, 2] * wrench[2]
+        yw[i] = pinv[i, 3] * wrench[3]
+    base = t + rp
+    feasible = True
+    for i in range(n):
+        if base[i] < om2_min - 1e-12 or base[i] > om2_max + 1e-12:
+            feasible = False
+            break
+    code = 0
+    if feasible:
+        s = _interval_scale(base, yw, om2_min, om2_max)
+        if s < 1.0:
+            code = 1
+        for i in range(n):
+            om2_out[i] = base[i] + s * yw[i]
+        return code
+    # Thrust + roll/pitch do not fit: find the collective k·c (c = A⁺ e_T, one N of thrust) closest
+    # to the demand with every rotor in range.
+    k_lo = -1e300
+    k_hi = 1e300
+    for i in range(n):
+        c = pinv[i, 0]
+        if c > 1e-300:
+            lo = (om2_min - rp[i]) / c
+            hi = (om2_max - rp[i]) / c
+        elif c < -1e-300:
+            lo = (om2_max - rp[i]) / c
+            hi = (om2_min - rp[i]) / c
+        else:
+            continue
+        if lo > k_lo:
+            k_lo = lo
+        if hi < k_hi:
+            k_hi = hi
+    if k_lo <= k_hi:
+        k = min(max(wrench[0], k_lo), k_hi)
+        for i in range(n):
+            om2_out[i] = pinv[i, 0] * k + rp[i]
+        # With the collective at its limit there may still be room for some yaw.
+        s = _interval_scale(om2_out.copy(), yw, om2_min, om2_max)
+        for i in range(n):
+            om2_out[i] += s * yw[i]
+        return 2
+    # The roll/pitch spread alone exceeds the rotors' range: scale it (bisection on the fraction).
+    lo_r = 0.0
+    hi_r = 1.0
+    k_best = wrench[0]
+    for _ in range(40):
+        r = 0.5 * (lo_r + hi_r)
+        k_lo = -1e300
+        k_hi = 1e300
+        for i in range(n):
+            c = pinv[i, 0]
+            if c > 1e-300:
+                lo = (om2_min - r * rp[i]) / c
+                hi = (om2_max - r * rp[i]) / c
+                if lo > k_lo:
+                    k_lo = lo
+                if hi < k_hi:
+                    k_hi = hi
+        if k_lo <= k_hi:
+            lo_r = r
+            k_best = min(max(wrench[0], k_lo), k_hi)
+        else:
+            hi_r = r
+    for i in range(n):
+        v = pinv[i, 0] * k_best + lo_r * rp[i]
+        om2_out[i] = min(max(v, om2_min), om2_max)
+    return 3
+
+
+@njit(cache=True)
+def omega_to_commands(om2, level, ke, r_d_over_km, vmax, om_max, chan, u_out):
+    """Rotor Ω² (rotor order) → u per output channel (PX4 order)."""
+    n = om2.shape[0]
+    for c in range(n):
+        rotor = chan[c]
+        om = np.sqrt(om2[rotor]) if om2[rotor] > 0.0 else 0.0
+        if level == 2:
+            u = (ke * om + r_d_over_km * om * om) / vmax
+        else:
+            u = om / om_max
+        u_out[c] = min(max(u, 0.0), 1.0)
+
+
+class Allocator:
+    """Wrench → motor commands for one airframe at one model level."""
+
+    def __init__(
+        self, airframe: Airframe, level: str | None = None, *, min_speed_fraction: float = 0.1
+    ) -> None:
+        level = level or airframe.model
+        if level not in LEVEL_CODES:
+            raise ValueError(f"unknown model level {level!r} (expected one of {', '.join(LEVEL_CODES)})")
+        self.airframe = airframe
+        self.level = level
+        self.n = airframe.n_rotors
+        self.A = airframe.actuation_matrix
+        self.pinv = np.ascontiguousarray(np.linalg.pinv(self.A))
+        self.omega_max_rad_s = float(airframe.max_rotor_speed_rad_s)
+        self.om2_max = self.omega_max_rad_s**2
+        self.om2_min = (min_speed_fraction * self.omega_max_rad_s) ** 2
+        m = airframe.motor
+        self._level_code = LEVEL_CODES[level]
+        self._ke = m.back_emf_constant_V_s_rad
+        self._rdkm = m.resistance_ohm * airframe.drag_coeff_N_m_s2 / m.torque_constant_N_m_A
+        self._vmax = m.max_voltage_V
+        self.chan = np.ascontiguousarray(airframe.channel_map.astype(np.int64))
+        self.max_thrust_N = float(self.A[0].sum() * self.om2_max)
+        self._om2 = np.zeros(self.n)
+        self.last_code = 0
+
+    def wrench_to_commands(self, wrench: np.ndarray, u_out: np.ndarray | None = None) -> np.ndarray:
+        """u per output channel for wrench = (T_N, τx, τy, τz) (FRD, N and N·m)."""
+        u = np.zeros(self.n) if u_out is None else u_out
+        self.last_code = allocate(
+            np.asarray(wrench, dtype=float), self.pinv, self.om2_min, self.om2_max, self._om2
+        )
+        omega_to_commands(
+            self._om2, self._level_code, self._ke, self._rdkm, self._vmax, self.omega_max_rad_s, self.chan, u
+        )
+        return u
+
+    def commands_for_omega(self, omega_rotor_rad_s: np.ndarray) -> np.ndarray:
+        """u per output channel that holds the given rotor speeds (rotor order) in steady state."""
+        u = np.zeros(self.n)
+        om = np.asarray(omega_rotor_rad_s, dtype=float)
+        omega_to_commands(
+            om * om, self._level_code, self._ke, self._rdkm, self._vmax, self.omega_max_rad_s, self.chan, u
+        )
+        return u

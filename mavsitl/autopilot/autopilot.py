@@ -1,0 +1,1226 @@
+"""The built-in autopilot: commander (arming, modes, landed detection), navigator, missions, offboard.
+
+System state:  armed, flight mode, landed state, navigation task, mission pointer, estimator and
+               controller states.
+System input:  every 4 ms tick ``update(t_us, readings, truth=None)``: the sensor samples new at t
+               (:class:`~mavsitl.sensors.samples.SensorReadings`), optionally the ground truth
+               (``p_ned_m``, ``v_ned_m_s``, ``a_ned_m_s2``, ``q_nb_wxyz``, ``w_frd_rad_s``) to fly on
+               instead of the estimate; between ticks, commands (:meth:`Autopilot.arm`, ...), each
+               answered by a :class:`CommandResult` ``(accepted, reason)``.
+System output: motor commands u ∈ [0, 1] per output channel (PX4 order); :attr:`Autopilot.status`;
+               :meth:`Autopilot.pop_events` (STATUSTEXT-style messages with MAV_SEVERITY).
+Parameters:    the airframe, :class:`~mavsitl.autopilot.params.AutopilotParams` (PX4 names), the home
+               (origin of the local NED frame, where the vehicle is powered up), the model level.
+
+Behaviour follows PX4 where a ground station can see it: takeoff climbs to MIS_TAKEOFF_ALT (or the
+commanded altitude) and then holds (AUTO.LOITER); Return climbs to RTL_RETURN_ALT, flies home and
+lands; a finished mission loiters; Offboard needs a setpoint stream to be entered and is left for
+Hold when it stops for COM_OF_LOSS_T; the vehicle disarms COM_DISARM_LAND after touchdown and
+COM_DISARM_PRFLT after arming without taking off.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import enum
+import math
+from collections.abc import Sequence
+from typing import NamedTuple
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
+
+from mavsitl import mission as missionlib
+from mavsitl.autopilot import control as C
+from mavsitl.autopilot.control import Controller
+from mavsitl.autopilot.estimator import Ekf, Estimate
+from mavsitl.autopilot.modes import FlightMode
+from mavsitl.autopilot.params import AutopilotParams, ParameterStore, default_params
+from mavsitl.geodesy import Home, LocalFrame
+from mavsitl.mission import MissionError, MissionItem
+from mavsitl.physics.airframe import Airframe
+
+SEV_INFO = mavlink.MAV_SEVERITY_INFO
+SEV_NOTICE = mavlink.MAV_SEVERITY_NOTICE
+SEV_WARNING = mavlink.MAV_SEVERITY_WARNING
+SEV_CRITICAL = mavlink.MAV_SEVERITY_CRITICAL
+
+LAND_DETECT_PERIOD_US = 100_000
+FORCE_MAGIC = 21196  # MAV_CMD_COMPONENT_ARM_DISARM param2 that forces arming/disarming (PX4)
+
+_POSITION_MODES = frozenset(
+    {
+        FlightMode.POSCTL,
+        FlightMode.AUTO_TAKEOFF,
+        FlightMode.AUTO_LOITER,
+        FlightMode.AUTO_MISSION,
+        FlightMode.AUTO_RTL,
+        FlightMode.AUTO_LAND,
+        FlightMode.OFFBOARD,
+        FlightMode.AUTO_READY,
+    }
+)
+
+
+class CommandResult(NamedTuple):
+    accepted: bool
+    reason: str = ""
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class Event:
+    t_us: int
+    severity: int  # MAV_SEVERITY_*
+    text: str
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class OffboardSetpoint:
+    """An offboard setpoint (PX4 trajectory semantics; None/NaN components are not controlled).
+
+    Position and velocity and acceleration are NED; an attitude setpoint (with thrust, a fraction of
+    the maximum collective) takes precedence over them.
+    """
+
+    position_ned_m: tuple[float, float, float] | None = None
+    velocity_ned_m_s: tuple[float, float, float] | None = None
+    acceleration_ned_m_s2: tuple[float, float, float] | None = None
+    yaw_rad: float = math.nan
+    yaw_rate_rad_s: float = math.nan
+    attitude_q_nb_wxyz: tuple[float, float, float, float] | None = None
+    thrust: float = math.nan
+
+
+class MissionState(enum.IntEnum):
+    NO_MISSION = mavlink.MISSION_STATE_NO_MISSION
+    NOT_STARTED = mavlink.MISSION_STATE_NOT_STARTED
+    ACTIVE = mavlink.MISSION_STATE_ACTIVE
+    PAUSED = mavlink.MISSION_STATE_PAUSED
+    COMPLETE = mavlink.MISSION_STATE_COMPLETE
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class SensorHealth:
+    imu: bool
+    mag: bool
+    baro: bool
+    gps: bool
+    gps_fix_type: int
+    gps_satellites: int
+    gps_eph_m: float
+    gps_epv_m: float
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class Status:
+    """A snapshot for telemetry (HEARTBEAT, SYS_STATUS, EXTENDED_SYS_STATE, MISSION_CURRENT, ...)."""
+
+    t_us: int
+    armed: bool
+    mode: FlightMode
+    mode_name: str
+    custom_mode: int
+    landed_state: int  # MAV_LANDED_STATE_*
+    mission_count: int
+    mission_current: int
+    mission_reached: int  # last reached seq, -1 if none
+    mission_state: MissionState
+    home: Home  # geodetic home (set at arming)
+    home_ned_m: tuple[float, float, float]
+    p_ned_m: tuple[float, float, float]
+    v_ned_m_s: tuple[float, float, float]
+    q_nb_wxyz: tuple[float, float, float, float]
+    w_frd_rad_s: tuple[float, float, float]
+    lat_deg: float
+    lon_deg: float
+    alt_msl_m: float
+    alt_rel_m: float
+    heading_deg: float
+    estimate_valid: bool
+    estimate_converged: bool
+    prearm_ok: bool
+    prearm_reason: str
+    sensors: SensorHealth
+    thrust: float  # collective, fraction of maximum
+    cruise_speed_m_s: float
+    battery_voltage_V: float  # placeholders until a battery model exists
+    battery_current_A: float
+    battery_remaining_pct: int
+
+
+# Trajectories ----------------------------------------------------------------------------------------
+
+
+class _Segment:
+    """A straight line A → B flown with a trapezoidal speed profile (speed and acceleration limits)."""
+
+    def __init__(
+        self,
+        a: np.ndarray,
+        b: np.ndarray,
+        *,
+        v_xy: float,
+        v_up: float,
+        v_dn: float,
+        acc_xy: float,
+        acc_z: float,
+        v0: float = 0.0,
+    ) -> None:
+        self.a = np.array(a, dtype=float)
+        self.b = np.array(b, dtype=float)
+        d = self.b - self.a
+        self.length = float(np.linalg.norm(d))
+        self.dir = d / self.length if self.length > 1e-6 else np.zeros(3)
+        h = math.hypot(self.dir[0], self.dir[1])
+        vz = self.dir[2]
+        vmax = math.inf
+        amax = math.inf
+        if h > 1e-9:
+            vmax = min(vmax, v_xy / h)
+            amax = min(amax, acc_xy / h)
+        if vz < -1e-9:
+            vmax = min(vmax, v_up / -vz)
+        elif vz > 1e-9:
+            vmax = min(vmax, v_dn / vz)
+        if abs(vz) > 1e-9:
+            amax = min(amax, acc_z / abs(vz))
+        self.vmax = vmax if math.isfinite(vmax) else 1.0
+        self.amax = amax if math.isfinite(amax) else 1.0
+        self.s = 0.0
+        self.sd = min(max(v0, 0.0), self.vmax)
+        self.done = self.length <= 1e-6
+
+    def set_speed(self, v_xy: float, v_up: float, v_dn: float) -> None:
+        h = math.hypot(self.dir[0], self.dir[1])
+        vmax = math.inf
+        if h > 1e-9:
+            vmax = min(vmax, v_xy / h)
+        if self.dir[2] < -1e-9:
+            vmax = min(vmax, v_up / -self.dir[2])
+        elif self.dir[2] > 1e-9:
+            vmax = min(vmax, v_dn / self.dir[2])
+        self.vmax = vmax if math.isfinite(vmax) else 1.0
+
+    def step(self, dt: float, S: np.ndarray) -> None:
+        if not self.done:
+            rem = self.length - self.s
+            v_tgt = min(self.vmax, math.sqrt(2.0 * self.amax * rem))
+            sd_old = self.sd
+            if self.sd < v_tgt:
+                self.sd = min(v_tgt, self.sd + self.amax * dt)
+            else:
+                self.sd = max(v_tgt, self.sd - self.amax * dt)
+            self.s += 0.5 * (sd_old + self.sd) * dt
+            if self.s >= self.length - 1e-4:
+                self.s = self.length
+                self.sd = 0.0
+                self.done = True
+            acc = (self.sd - sd_old) / dt if dt > 0 else 0.0
+        else:
+            acc = 0.0
+        p = self.a + self.s * self.dir
+        S[C.S_POS : C.S_POS + 3] = p
+        S[C.S_VEL : C.S_VEL + 3] = self.sd * self.dir
+        S[C.S_ACC : C.S_ACC + 3] = acc * self.dir
+
+
+class _Phase(enum.Enum):
+    IDLE = "idle"  # on the ground (armed: rotors idle)
+    HOLD = "hold"  # hold a point
+    GOTO = "goto"  # fly a segment, then hold its end
+    TAKEOFF = "takeoff"  # climb from the ground
+    LAND = "land"  # descend until landed
+
+
+@dataclasses.dataclass(slots=True)
+class _Leg:
+    """A mission NAV item resolved into the local frame."""
+
+    seq: int
+    command: int
+    target_ned: np.ndarray | None  # None: where the vehicle is
+    alt_rel_m: float
+    acceptance_m: float
+    hold_s: float
+    yaw_rad: float
+
+
+class Autopilot:
+    """The built-in PD autopilot; see the module docstring for its inputs and outputs."""
+
+    def __init__(
+        self,
+        airframe: Airframe,
+        params: AutopilotParams | None = None,
+        home: Home | None = None,
+        level: str | None = None,
+        *,
+        start_at_home: bool = True,
+    ) -> None:
+        self.airframe = airframe
+        self.level = level or airframe.model
+        self.origin = home or Home()
+        self.frame = LocalFrame(self.origin)
+        self.params = ParameterStore(params or default_params(airframe, self.level))
+        self._pver = self.params.version
+        self.controller = Controller(airframe, self.params.values, self.level)
+        self.ekf = Ekf(
+            self.params.values,
+            home=self.origin,
+            gravity_m_s2=airframe.gravity_m_s2,
+            mag_field_ned_gauss=self._mag_field_ned(self.origin),
+            start_at_home=start_at_home,
+        )
+        self.estimate: Estimate = self.ekf.est
+        self.t_us = 0
+        self._last_tick_us: int | None = None
+        self.armed = False
+        self.mode = FlightMode.AUTO_LOITER
+        self.landed = True
+        self.landed_state = mavlink.MAV_LANDED_STATE_ON_GROUND
+        self.events: collections.deque[Event] = collections.deque(maxlen=256)
+        self.home_ned = np.zeros(3)
+        self.home = self.origin
+        self.cruise_speed_m_s = self.params.get("MPC_XY_CRUISE")
+        self._S = C.empty_setpoint()
+        self._ctrl = C.CTRL_OFF
+        self.u = np.zeros(airframe.n_rotors)
+        # Navigation state.
+        self._phase = _Phase.IDLE
+        self._hold_p = np.zeros(3)
+        self._hold_yaw = 0.0
+        self._segment: _Segment | None = None
+        self._sp_pos = np.zeros(3)
+        self.reached_log: list[tuple[int, int, float]] = []  # (seq, t_us, horizontal distance m)
+        self._goto_yaw = math.nan
+        self._takeoff_alt = math.nan
+        self._land_xy = np.zeros(2)
+        self._phase_t_us = 0
+        self._pending_takeoff = False
+        # Commander timers.
+        self._landed_since_us: int | None = None
+        self._maybe_landed_since_us: int | None = None
+        self._armed_at_us = 0
+        self._has_flown = False
+        # Offboard.
+        self._offboard: OffboardSetpoint | None = None
+        self._offboard_t_us = -(10**12)
+        # Missions.
+        self.mission: list[MissionItem] = []
+        self._legs: dict[int, _Leg] = {}
+        self.mission_current = 0
+        self.mission_reached = -1
+        self.mission_state = MissionState.NO_MISSION
+        self._jump_counts: dict[int, int] = {}
+        self._item_state = "start"
+        self._item_t_us = 0
+        # RTL.
+        self._rtl_phase = ""
+        # Sensor bookkeeping (health).
+        self._last_imu_us = -(10**12)
+        self._last_mag_us = -(10**12)
+        self._last_baro_us = -(10**12)
+        self._last_gps_us = -(10**12)
+        self._gps_fix = 0
+        self._gps_sats = 0
+        self._gps_eph = math.inf
+        self._gps_epv = math.inf
+        self._truth_mode = False
+
+    @staticmethod
+    def _mag_field_ned(home: Home) -> tuple[float, float, float]:
+        # PX4 looks the field up in its World Magnetic Model tables at the position; so does mavsitl.
+        from mavsitl.sensors.magfield import MagneticFieldModel
+
+        return MagneticFieldModel().field(home.lat_deg, home.lon_deg, home.alt_msl_m).ned_gauss
+
+    # Events --------------------------------------------------------------------------------------------
+
+    def _event(self, severity: int, text: str) -> None:
+        self.events.append(Event(self.t_us, severity, text))
+
+    def pop_events(self) -> list[Event]:
+        out = list(self.events)
+        self.events.clear()
+        return out
+
+    def _reject(self, reason: str, severity: int = SEV_WARNING) -> CommandResult:
+        self._event(severity, reason)
+        return CommandResult(False, reason)
+
+    # The tick --------------------------------------------------------------------------------------------
+
+    def update(self, t_us: int, readings, truth=None) -> np.ndarray:
+        """One 4 ms tick: the readings new at t_us (and the truth with --truth) → u per channel."""
+        self.t_us = int(t_us)
+        dt = (self.t_us - self._last_tick_us) * 1e-6 if self._last_tick_us is not None else 0.004
+        if dt <= 0.0:
+            dt = 0.004
+        self._last_tick_us = self.t_us
+        if self.params.version != self._pver:
+            self._apply_params()
+        self._bookkeep(readings)
+        if truth is not None:
+            self._truth_mode = True
+            self.estimate.copy_from_truth(truth, self.t_us)
+        else:
+            self.ekf.update(self.t_us, readings)
+        est = self.estimate
+        self._commander()
+        ctrl = self._navigate(dt)
+        if not est.valid:
+            ctrl = C.CTRL_OFF if not self.armed else C.CTRL_IDLE
+        self._ctrl = ctrl
+        self.u = self.controller.update(
+            ctrl,
+            est.p_ned_m,
+            est.v_ned_m_s,
+            est.a_ned_m_s2,
+            est.q_nb_wxyz,
+            est.w_frd_rad_s,
+            self._S,
+            dt,
+            integrate=not self.landed,
+        )
+        self._detect_landing()
+        return self.u
+
+    def _apply_params(self) -> None:
+        self._pver = self.params.version
+        self.controller.set_params(self.params.values)
+        self.ekf.set_params(self.params.values)
+
+    def _bookkeep(self, r) -> None:
+        # Arrival ticks, not sample stamps: over HIL the samples carry the block time anyway.
+        t = self.t_us
+        if r.imu is not None:
+            self._last_imu_us = t
+        if r.mag is not None:
+            self._last_mag_us = t
+        if r.baro is not None:
+            self._last_baro_us = t
+        if r.gps is not None:
+            g = r.gps
+            self._last_gps_us = t
+            self._gps_fix, self._gps_sats = g.fix_type, g.satellites_visible
+            self._gps_eph, self._gps_epv = g.eph_m, g.epv_m
+
+    # Health and arming ---------------------------------------------------------------------------------
+
+    def sensor_health(self) -> SensorHealth:
+        t = self.t_us
+        gps_ok = (
+            t - self._last_gps_us <= 1_000_000
+            and self._gps_fix >= 3
+            and self._gps_sats >= 6
+            and self._gps_eph <= 3.0
+            and self._gps_epv <= 5.0
+        )
+        return SensorHealth(
+            imu=t - self._last_imu_us <= 50_000,
+            mag=t - self._last_mag_us <= 1_000_000,
+            baro=t - self._last_baro_us <= 1_000_000,
+            gps=gps_ok,
+            gps_fix_type=self._gps_fix,
+            gps_satellites=self._gps_sats,
+            gps_eph_m=self._gps_eph,
+            gps_epv_m=self._gps_epv,
+        )
+
+    def prearm_check(self) -> tuple[bool, str]:
+        """PX4-style pre-arm checks: (ok, first failure as a 'Preflight Fail: ...' text)."""
+        h = self.sensor_health()
+        if not h.imu:
+            return False, "Preflight Fail: Accel Sensor 0 missing (no IMU data)"
+        if not h.mag:
+            return False, "Preflight Fail: Compass Sensor 0 missing (no magnetometer data)"
+        if not h.baro:
+            return False, "Preflight Fail: barometer 0 missing (no barometer data)"
+        if self.mode in _POSITION_MODES and not h.gps:
+            if self.t_us - self._last_gps_us > 1_000_000:
+                return False, "Preflight Fail: no GPS data"
+            return False, (
+                f"Preflight Fail: GPS fix too low (fix {h.gps_fix_type}, {h.gps_satellites} sats, "
+                f"eph {h.gps_eph_m:.1f} m)"
+            )
+        if not self._truth_mode:
+            ok, why = self.ekf.converged()
+            if not ok:
+                return False, f"Preflight Fail: {why}"
+        if not self.landed:
+            return False, "Preflight Fail: vehicle not landed"
+        return True, ""
+
+    def arm(self, force: bool = False) -> CommandResult:
+        if self.armed:
+            return CommandResult(True, "already armed")
+        if not force:
+            ok, why = self.prearm_check()
+            if not ok:
+                return self._reject(f"Arming denied: {why}", SEV_CRITICAL)
+            if self.mode == FlightMode.MANUAL:
+                return self._reject(
+                    "Arming denied: MANUAL needs RC input, which mavsitl does not have", SEV_CRITICAL
+                )
+        elif not self.estimate.valid:
+            return self._reject("Arming denied: no attitude estimate yet", SEV_CRITICAL)
+        self.armed = True
+        self._armed_at_us = self.t_us
+        self._has_flown = False
+        self.controller.reset()
+        if self.landed:
+            self.home_ned = self.estimate.p_ned_m.copy()
+            lat, lon, alt = self.frame.to_geodetic(*self.home_ned)
+            self.home = Home(lat, lon, alt)
+        self._event(SEV_INFO, "Armed by external command" + (" (forced)" if force else ""))
+        self._enter_mode(self.mode, announce=False)
+        return CommandResult(True, "")
+
+    def disarm(self, force: bool = False) -> CommandResult:
+        if not self.armed:
+            return CommandResult(True, "already disarmed")
+        if not self.landed and not force:
+            return self._reject("Disarming denied: not landed")
+        self._disarm("Disarmed by external command")
+        return CommandResult(True, "")
+
+    def _disarm(self, text: str) -> None:
+        self.armed = False
+        self._pending_takeoff = False
+        self.controller.reset()
+        self._phase = _Phase.IDLE
+        self._event(SEV_INFO, text)
+        if self.mode in (
+            FlightMode.AUTO_LAND,
+            FlightMode.AUTO_RTL,
+            FlightMode.AUTO_TAKEOFF,
+            FlightMode.OFFBOARD,
+        ):
+            self.mode = FlightMode.AUTO_LOITER
+
+    # Commander (per tick) -------------------------------------------------------------------------------
+
+    def _commander(self) -> None:
+        t = self.t_us
+        p = self.params.values
+        if self.armed and self.landed:
+            since = self._landed_since_us
+            if (
+                self._has_flown
+                and since is not None
+                and p.COM_DISARM_LAND >= 0
+                and t - since >= p.COM_DISARM_LAND * 1e6
+            ):
+                self._disarm("Disarmed by landing")
+            elif (
+                not self._has_flown
+                and p.COM_DISARM_PRFLT >= 0
+                and self._phase == _Phase.IDLE
+                and t - self._armed_at_us >= p.COM_DISARM_PRFLT * 1e6
+            ):
+                self._disarm("Disarmed by auto preflight disarming")
+        if self.mode == FlightMode.OFFBOARD and t - self._offboard_t_us > p.COM_OF_LOSS_T * 1e6:
+            self._event(SEV_WARNING, "Offboard signal lost: switching to Hold")
+            self.mode = FlightMode.AUTO_LOITER
+            self._enter_hold_here()
+
+    def _detect_landing(self) -> None:
+        est = self.estimate
+        t = self.t_us
+        if not self.armed:
+            self._maybe_landed_since_us = None
+            return
+        if self.landed:
+            # Lift-off: climbing clear of the ground.
+            if self._phase in (_Phase.TAKEOFF, _Phase.GOTO, _Phase.HOLD) or self.mode == FlightMode.OFFBOARD:
+                if est.p_ned_m[2] < self.home_ned[2] - 0.3 or est.v_ned_m_s[2] < -0.4:
+                    self.landed = False
+                    self._has_flown = True
+                    self._landed_since_us = None
+                    self.landed_state = (
+                        mavlink.MAV_LANDED_STATE_TAKEOFF
+                        if self._phase == _Phase.TAKEOFF
+                        else mavlink.MAV_LANDED_STATE_IN_AIR
+                    )
+                    self._event(SEV_INFO, "Takeoff detected")
+            return
+        # In the air: touchdown is a descent that has stopped with the collective well below hover.
+        # Evaluated at 10 Hz on the absolute clock (PX4's land detector is a slow task too): a
+        # threshold crossing then moves only if it falls across one of these instants, so MAVLink's
+        # rounding on the HIL link does not move the landing by a tick.
+        if t % LAND_DETECT_PERIOD_US:
+            return
+        # A commanded descent (≥ MPC_LAND_SPEED) that has stopped is ground contact; no thrust
+        # threshold, which would move with every rounding of the link (the integrator winds down slowly).
+        descending = self._phase == _Phase.LAND or (
+            self.mode == FlightMode.OFFBOARD and self.controller.thrust_N < 0.8 * self.airframe.weight_N
+        )
+        still = abs(est.v_ned_m_s[2]) < 0.25 and math.hypot(est.v_ned_m_s[0], est.v_ned_m_s[1]) < 0.5
+        if descending and still:
+            if self._maybe_landed_since_us is None:
+                self._maybe_landed_since_us = t
+            elif t - self._maybe_landed_since_us >= 3 * LAND_DETECT_PERIOD_US:
+                self.landed = True
+                self._landed_since_us = t
+                self._maybe_landed_since_us = None
+                self.landed_state = mavlink.MAV_LANDED_STATE_ON_GROUND
+                self._phase = _Phase.IDLE
+                self._event(SEV_INFO, "Landing detected")
+                self._on_landed()
+        else:
+            self._maybe_landed_since_us = None
+
+    def _on_landed(self) -> None:
+        if self.mode == FlightMode.AUTO_MISSION:
+            self.mission_state = MissionState.COMPLETE
+            self._event(SEV_INFO, "Mission finished, landed")
+
+    # Modes ---------------------------------------------------------------------------------------------
+
+    def set_mode(self, name: str | FlightMode) -> CommandResult:
+        """Switch to a PX4 mode by name (``AUTO.LOITER``, ``POSCTL``, ...) or FlightMode."""
+        try:
+            mode = name if isinstance(name, FlightMode) else FlightMode.from_name(name)
+        except ValueError as exc:
+            return self._reject(str(exc))
+        return self._request_mode(mode)
+
+    def set_mode_custom(self, custom_mode: int) -> CommandResult:
+        """Switch by PX4 custom_mode (SET_MODE's value)."""
+        try:
+            return self._request_mode(FlightMode.from_custom_mode(int(custom_mode)))
+        except ValueError as exc:
+            return self._reject(str(exc))
+
+    def set_mode_main_sub(self, main_mode: int, sub_mode: int = 0) -> CommandResult:
+        """Switch by PX4 main and sub mode (DO_SET_MODE params 2 and 3)."""
+        try:
+            return self._request_mode(FlightMode.from_main_sub(int(main_mode), int(sub_mode)))
+        except ValueError as exc:
+            return self._reject(str(exc))
+
+    def _request_mode(self, mode: FlightMode) -> CommandResult:
+        if mode == FlightMode.MANUAL and self.armed and not self.landed:
+            return self._reject("Switching to MANUAL denied: no RC input in flight")
+        if (
+            mode == FlightMode.OFFBOARD
+            and self.t_us - self._offboard_t_us > self.params.get("COM_OF_LOSS_T") * 1e6
+        ):
+            return self._reject("Switching to OFFBOARD denied: no offboard setpoint stream")
+        if mode == FlightMode.AUTO_MISSION and not self.mission:
+            return self._reject("Switching to AUTO.MISSION denied: no mission loaded")
+        if mode in _POSITION_MODES and self.estimate.valid is False and self.armed:
+            return self._reject(f"Switching to {mode.px4_name} denied: no position estimate")
+        if mode == FlightMode.AUTO_TAKEOFF:
+            return self.takeoff(None)
+        self._enter_mode(mode)
+        return CommandResult(True, "")
+
+    def _enter_mode(self, mode: FlightMode, *, announce: bool = True) -> None:
+        prev = self.mode
+        self.mode = mode
+        if announce and prev != mode:
+            self._event(SEV_INFO, f"Mode {mode.px4_name}")
+        if not self.armed:
+            return
+        if mode == FlightMode.AUTO_TAKEOFF:
+            self._start_takeoff(self._takeoff_alt)
+        elif mode == FlightMode.AUTO_LAND:
+            self._start_land(self.estimate.p_ned_m[:2])
+        elif mode == FlightMode.AUTO_RTL:
+            self._start_rtl()
+        elif mode == FlightMode.AUTO_MISSION:
+            self._start_mission_item()
+        elif mode == FlightMode.OFFBOARD:
+            pass
+        elif self.landed:
+            self._phase = _Phase.IDLE
+        else:
+            self._enter_hold_here()
+
+    def takeoff(self, alt_rel_m: float | None = None) -> CommandResult:
+        """AUTO.TAKEOFF to alt_rel_m above home (None/NaN: MIS_TAKEOFF_ALT), then Hold.
+
+        Accepted while disarmed (QGC arms afterwards): the climb starts on arming.
+        """
+        alt = (
+            self.params.get("MIS_TAKEOFF_ALT")
+            if alt_rel_m is None or not math.isfinite(alt_rel_m)
+            else alt_rel_m
+        )
+        if alt <= 0.0:
+            return self._reject(f"Takeoff denied: altitude {alt} m is not above home")
+        if self.armed and not self.estimate.valid:
+            return self._reject("Takeoff denied: no position estimate")
+        self._takeoff_alt = float(alt)
+        prev = self.mode
+        self.mode = FlightMode.AUTO_TAKEOFF
+        if prev != self.mode:
+            self._event(SEV_INFO, f"Mode {self.mode.px4_name}")
+        if self.armed:
+            self._start_takeoff(self._takeoff_alt)
+        return CommandResult(True, "")
+
+    def land(self) -> CommandResult:
+        self._enter_mode(FlightMode.AUTO_LAND)
+        return CommandResult(True, "")
+
+    def return_to_launch(self) -> CommandResult:
+        if not self.armed:
+            self._enter_mode(FlightMode.AUTO_RTL)
+            return CommandResult(True, "")
+        self._enter_mode(FlightMode.AUTO_RTL)
+        return CommandResult(True, "")
+
+    def hold(self) -> CommandResult:
+        self._enter_mode(FlightMode.AUTO_LOITER)
+        if self.armed and not self.landed:
+            self._enter_hold_here()
+        return CommandResult(True, "")
+
+    def reposition(
+        self,
+        lat_deg: float = math.nan,
+        lon_deg: float = math.nan,
+        alt_msl_m: float = math.nan,
+        yaw_rad: float = math.nan,
+    ) -> CommandResult:
+        """Fly to a point and hold there (AUTO.LOITER); NaN components keep the current ones."""
+        if not self.armed or self.landed:
+            return self._reject("Reposition denied: not flying")
+        p = self.estimate.p_ned_m
+        lat0, lon0, alt0 = self.frame.to_geodetic(*p)
+        lat = lat_deg if math.isfinite(lat_deg) else lat0
+        lon = lon_deg if math.isfinite(lon_deg) else lon0
+        alt = alt_msl_m if math.isfinite(alt_msl_m) else alt0
+        target = np.array(self.frame.to_ned(lat, lon, alt))
+        if not all(math.isfinite(v) for v in (lat_deg, lon_deg, alt_msl_m)) and not np.any(
+            np.isfinite([lat_deg, lon_deg, alt_msl_m])
+        ):
+            target = self._stopping_point()
+        self.mode = FlightMode.AUTO_LOITER
+        self._start_goto(target, yaw_rad)
+        return CommandResult(True, "")
+
+    def change_speed(self, speed_m_s: float) -> CommandResult:
+        if not (math.isfinite(speed_m_s) and speed_m_s > 0):
+            return self._reject(f"Change speed denied: {speed_m_s!r} m/s is not a positive speed")
+        self.cruise_speed_m_s = min(float(speed_m_s), self.params.get("MPC_XY_VEL_MAX"))
+        p = self.params.values
+        if self._segment is not None:
+            self._segment.set_speed(self.cruise_speed_m_s, p.MPC_Z_VEL_MAX_UP, p.MPC_Z_VEL_MAX_DN)
+        return CommandResult(True, "")
+
+    # Offboard --------------------------------------------------------------------------------------------
+
+    def set_offboard_setpoint(self, sp: OffboardSetpoint) -> CommandResult:
+        """Stream setpoints (≥ 2 Hz) before and while in OFFBOARD."""
+        self._offboard = sp
+        self._offboard_t_us = self.t_us
+        return CommandResult(True, "")
+
+    def set_offboard_position(self, p_ned_m, yaw_rad: float = math.nan) -> CommandResult:
+        return self.set_offboard_setpoint(OffboardSetpoint(position_ned_m=tuple(p_ned_m), yaw_rad=yaw_rad))
+
+    def set_offboard_velocity(
+        self, v_ned_m_s, yaw_rad: float = math.nan, yaw_rate_rad_s: float = math.nan
+    ) -> CommandResult:
+        return self.set_offboard_setpoint(
+            OffboardSetpoint(
+                velocity_ned_m_s=tuple(v_ned_m_s), yaw_rad=yaw_rad, yaw_rate_rad_s=yaw_rate_rad_s
+            )
+        )
+
+    def set_offboard_acceleration(self, a_ned_m_s2, yaw_rad: float = math.nan) -> CommandResult:
+        return self.set_offboard_setpoint(
+            OffboardSetpoint(acceleration_ned_m_s2=tuple(a_ned_m_s2), yaw_rad=yaw_rad)
+        )
+
+    def set_offboard_attitude(self, q_nb_wxyz, thrust: float) -> CommandResult:
+        if not 0.0 <= thrust <= 1.0:
+            return self._reject(f"Offboard attitude denied: thrust {thrust} outside [0, 1]")
+        return self.set_offboard_setpoint(
+            OffboardSetpoint(attitude_q_nb_wxyz=tuple(q_nb_wxyz), thrust=thrust)
+        )
+
+    # Missions --------------------------------------------------------------------------------------------
+
+    def load_mission(self, items: Sequence[MissionItem]) -> CommandResult:
+        """Validate and store a mission; raises nothing, returns (False, reason) when it cannot be flown.
+
+        Use :func:`mavsitl.mission.validate_mission` to get the :class:`MissionError` itself.
+        """
+        try:
+            items = missionlib.validate_mission(items)
+            legs = self._resolve(items)
+        except MissionError as exc:
+            return self._reject(f"Mission rejected: {exc}")
+        if self.mode == FlightMode.AUTO_MISSION and self.armed and not self.landed:
+            self._enter_hold_here()
+            self.mode = FlightMode.AUTO_LOITER
+        self.mission = items
+        self._legs = legs
+        self.mission_current = 0
+        self.mission_reached = -1
+        self._jump_counts = {}
+        self.mission_state = MissionState.NOT_STARTED if items else MissionState.NO_MISSION
+        self._item_state = "start"
+        return CommandResult(True, "")
+
+    def clear_mission(self) -> CommandResult:
+        return self.load_mission([])
+
+    def _resolve(self, items: list[MissionItem]) -> dict[int, _Leg]:
+        legs: dict[int, _Leg] = {}
+        acc_default = self.params.get("NAV_ACC_RAD")
+        for it in items:
+            if not it.is_nav:
+                continue
+            target = None
+            alt_rel = math.nan
+            if it.command != mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+                alt_rel = it.altitude_relative(self.origin.alt_msl_m) if math.isfinite(it.z) else math.nan
+                if it.has_position:
+                    target = np.array(
+                        self.frame.to_ned(
+                            it.lat_deg,
+                            it.lon_deg,
+                            self.origin.alt_msl_m + (alt_rel if math.isfinite(alt_rel) else 0.0),
+                        )
+                    )
+            acc = (
+                it.param2
+                if it.command == mavlink.MAV_CMD_NAV_WAYPOINT and math.isfinite(it.param2) and it.param2 > 0
+                else acc_default
+            )
+            hold = 0.0
+            if it.command in (
+                mavlink.MAV_CMD_NAV_WAYPOINT,
+                mavlink.MAV_CMD_NAV_LOITER_TIME,
+            ) and math.isfinite(it.param1):
+                hold = max(0.0, it.param1)
+            yaw = (
+                math.radians(it.param4)
+                if it.command == mavlink.MAV_CMD_NAV_WAYPOINT and math.isfinite(it.param4)
+                else math.nan
+            )
+            if it.command == mavlink.MAV_CMD_NAV_TAKEOFF and alt_rel <= 0:
+                raise MissionError(it.seq, f"NAV_TAKEOFF: altitude {alt_rel:.1f} m is not above home")
+            legs[it.seq] = _Leg(it.seq, it.command, target, alt_rel, acc, hold, yaw)
+        return legs
+
+    def start_mission(self) -> CommandResult:
+        if not self.mission:
+            return self._reject("Mission start denied: no mission loaded")
+        if self.mission_state == MissionState.COMPLETE:
+            self.mission_current = 0
+            self._jump_counts = {}
+        self._item_state = "start"
+        self._enter_mode(FlightMode.AUTO_MISSION)
+        return CommandResult(True, "")
+
+    def set_mission_current(self, seq: int) -> CommandResult:
+        if not 0 <= seq < len(self.mission):
+            return self._reject(
+                f"Set mission current denied: item {seq} does not exist "
+                f"(mission has {len(self.mission)} items)"
+            )
+        self.mission_current = int(seq)
+        self._item_state = "start"
+        if self.mission_state == MissionState.COMPLETE:
+            self.mission_state = MissionState.NOT_STARTED
+        if self.mode == FlightMode.AUTO_MISSION and self.armed:
+            self._start_mission_item()
+        return CommandResult(True, "")
+
+    def _start_mission_item(self) -> None:
+        """Begin (or resume) the current item; DO_ items are executed on the spot."""
+        self.mission_state = MissionState.ACTIVE
+        p = self.params.values
+        for _ in range(len(self.mission) + 1):
+            if self.mission_current >= len(self.mission):
+                self.mission_state = MissionState.COMPLETE
+                self._event(SEV_INFO, "Mission finished, loitering")
+                self.mode = FlightMode.AUTO_LOITER
+                if not self.landed:
+                    self._enter_hold_here()
+                return
+            it = self.mission[self.mission_current]
+            if it.command == mavlink.MAV_CMD_DO_CHANGE_SPEED:
+                if it.param2 > 0 and int(it.param1) in (0, 1):
+                    self.change_speed(it.param2)
+                elif it.param2 > 0 and int(it.param1) == 2:
+                    self.params.set("MPC_Z_VEL_MAX_UP", min(it.param2, 8.0))
+                elif it.param2 > 0 and int(it.param1) == 3:
+                    self.params.set("MPC_Z_VEL_MAX_DN", min(it.param2, 4.0))
+                self._reached(it.seq)
+                self.mission_current += 1
+                continue
+            if it.command == mavlink.MAV_CMD_DO_JUMP:
+                target, repeat = int(it.param1), int(it.param2)
+                done = self._jump_counts.get(it.seq, 0)
+                if repeat < 0 or done < repeat:
+                    self._jump_counts[it.seq] = done + 1
+                    self.mission_current = target
+                    # Restart the jump counters of the jumps inside the loop (nested loops).
+                    for s in list(self._jump_counts):
+                        if target <= s < it.seq:
+                            del self._jump_counts[s]
+                else:
+                    self.mission_current += 1
+                continue
+            break
+        leg = self._legs[self.mission_current]
+        self._item_state = "fly"
+        self._item_t_us = self.t_us
+        est = self.estimate
+        if leg.command == mavlink.MAV_CMD_NAV_TAKEOFF:
+            if self.landed:
+                self._start_takeoff(leg.alt_rel_m)
+            else:
+                target = est.p_ned_m.copy()
+                target[2] = self.home_ned[2] - leg.alt_rel_m
+                self._start_goto(target, math.nan)
+        elif leg.command == mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+            self._event(SEV_INFO, f"Mission item {leg.seq}: return to launch")
+            self.mode = FlightMode.AUTO_RTL
+            self._start_rtl()
+        elif leg.command == mavlink.MAV_CMD_NAV_LAND:
+            if leg.target_ned is not None:
+                target = leg.target_ned.copy()
+                target[2] = est.p_ned_m[2]
+                self._start_goto(target, math.nan)
+                self._item_state = "to_land"
+            else:
+                self._start_land(est.p_ned_m[:2])
+                self._item_state = "landing"
+        elif self.landed:
+            # A mission that starts on the ground without a takeoff item: take off first (PX4).
+            alt = max(p.MIS_TAKEOFF_ALT, leg.alt_rel_m if math.isfinite(leg.alt_rel_m) else 0.0)
+            self._start_takeoff(alt)
+            self._item_state = "implicit_takeoff"
+        else:
+            target = leg.target_ned.copy() if leg.target_ned is not None else est.p_ned_m.copy()
+            self._start_goto(target, leg.yaw_rad)
+
+    def _reached(self, seq: int) -> None:
+        self.mission_reached = seq
+        self._event(SEV_INFO, f"Mission item {seq} reached")
+
+    def _mission_tick(self) -> None:
+        if self.mission_state != MissionState.ACTIVE or self.mission_current >= len(self.mission):
+            return
+        leg = self._legs.get(self.mission_current)
+        if leg is None:
+            return
+        est = self.estimate
+        p = self.params.values
+        t = self.t_us
+        if self._item_state == "implicit_takeoff":
+            if self._phase == _Phase.HOLD:
+                self._start_mission_item_after_takeoff(leg)
+            return
+        if self._item_state == "to_land":
+            if self._segment is None or self._segment.done:
+                self._start_land(leg.target_ned[:2])
+                self._item_state = "landing"
+            return
+        if self._item_state == "landing":
+            return  # completion is the landing detection
+        if self._item_state == "fly":
+            if leg.command == mavlink.MAV_CMD_NAV_TAKEOFF:
+                alt = self.home_ned[2] - est.p_ned_m[2]
+                if (
+                    self._phase == _Phase.HOLD
+                    or abs(alt - leg.alt_rel_m) < p.NAV_MC_ALT_RAD
+                    and (self._segment is None or self._segment.done)
+                ):
+                    self._advance(leg)
+                return
+            target = leg.target_ned if leg.target_ned is not None else self._hold_p
+            d = est.p_ned_m - target
+            seg_done = self._segment is None or self._segment.done
+            if seg_done and math.hypot(d[0], d[1]) <= leg.acceptance_m and abs(d[2]) <= p.NAV_MC_ALT_RAD:
+                self._reached(leg.seq)
+                self.reached_log.append((leg.seq, t, math.hypot(d[0], d[1])))
+                self._item_state = "hold"
+                self._item_t_us = t
+            return
+        if self._item_state == "hold":
+            if leg.command == mavlink.MAV_CMD_NAV_LOITER_UNLIM:
+                return
+            if t - self._item_t_us >= leg.hold_s * 1e6:
+                self.mission_current += 1
+                self._item_state = "start"
+                self._start_mission_item()
+
+    def _start_mission_item_after_takeoff(self, leg: _Leg) -> None:
+        target = leg.target_ned.copy() if leg.target_ned is not None else self.estimate.p_ned_m.copy()
+        self._start_goto(target, leg.yaw_rad)
+        self._item_state = "fly"
+
+    def _advance(self, leg: _Leg) -> None:
+        self._reached(leg.seq)
+        self.mission_current += 1
+        self._item_state = "start"
+        self._start_mission_item()
+
+    # RTL -------------------------------------------------------------------------------------------------
+
+    def _start_rtl(self) -> None:
+        if self.landed:
+            self._phase = _Phase.IDLE
+            return
+        p = self.params.values
+        est = self.estimate
+        alt = self.home_ned[2] - est.p_ned_m[2]
+        ret_alt = max(alt, p.RTL_RETURN_ALT)
+        self._rtl_alt = ret_alt
+        self._event(SEV_INFO, f"RTL: climbing to {ret_alt:.1f} m above home, then returning")
+        target = est.p_ned_m.copy()
+        target[2] = self.home_ned[2] - ret_alt
+        self._start_goto(self._stopping_point() if alt >= ret_alt - 0.1 else target, math.nan, keep_yaw=True)
+        self._rtl_phase = "climb"
+
+    def _rtl_tick(self) -> None:
+        p = self.params.values
+        if self._rtl_phase == "climb" and self._segment is not None and self._segment.done:
+            target = self.home_ned.copy()
+            target[2] = self.home_ned[2] - self._rtl_alt
+            self._start_goto(target, math.nan)
+            self._rtl_phase = "return"
+            self._event(SEV_INFO, "RTL: returning home")
+        elif self._rtl_phase == "return" and self._segment is not None and self._segment.done:
+            self._rtl_phase = "delay"
+            self._phase_t_us = self.t_us
+        elif self._rtl_phase == "delay":
+            if p.RTL_LAND_DELAY >= 0 and self.t_us - self._phase_t_us >= p.RTL_LAND_DELAY * 1e6:
+                self._rtl_phase = "land"
+                self._event(SEV_INFO, "RTL: landing")
+                self._start_land(self.home_ned[:2])
+
+    # Navigation tasks -----------------------------------------------------------------------------------
+
+    def _yaw_now(self) -> float:
+        w, x, y, z = self.estimate.q_nb_wxyz
+        return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+    def _stopping_point(self) -> np.ndarray:
+        est = self.estimate
+        v = est.v_ned_m_s
+        a = self.params.get("MPC_ACC_HOR")
+        return est.p_ned_m + v * (np.linalg.norm(v) / (2.0 * a))
+
+    def _enter_hold_here(self) -> None:
+        self._segment = None
+        self._start_goto(self._stopping_point(), math.nan, keep_yaw=True)
+
+    def _start_goto(self, target: np.ndarray, yaw_rad: float, *, keep_yaw: bool = False) -> None:
+        p = self.params.values
+        est = self.estimate
+        # Continue from the last position setpoint when flying one (no jump), else from the estimate.
+        start = (
+            self._sp_pos.copy()
+            if self._phase in (_Phase.GOTO, _Phase.HOLD, _Phase.TAKEOFF)
+            else est.p_ned_m.copy()
+        )
+        if not np.all(np.isfinite(start)) or np.linalg.norm(start - est.p_ned_m) > 5.0:
+            start = est.p_ned_m.copy()
+        d = np.asarray(target, dtype=float) - start
+        v0 = float(np.dot(est.v_ned_m_s, d) / np.linalg.norm(d)) if np.linalg.norm(d) > 1e-6 else 0.0
+        self._segment = _Segment(
+            start,
+            target,
+            v_xy=self.cruise_speed_m_s,
+            v_up=p.MPC_Z_VEL_MAX_UP,
+            v_dn=p.MPC_Z_VEL_MAX_DN,
+            acc_xy=p.MPC_ACC_HOR,
+            acc_z=p.MPC_ACC_UP_MAX * 0.5,
+            v0=v0,
+        )
+        if math.isfinite(yaw_rad):
+            self._goto_yaw = yaw_rad
+        elif not keep_yaw and math.hypot(d[0], d[1]) > 2.0:
+            self._goto_yaw = math.atan2(d[1], d[0])
+        elif self._phase not in (_Phase.GOTO, _Phase.HOLD) or not math.isfinite(self._goto_yaw):
+            self._goto_yaw = self._yaw_now()
+        self._phase = _Phase.GOTO
+
+    def _start_takeoff(self, alt_rel_m: float) -> None:
+        if not math.isfinite(alt_rel_m):
+            alt_rel_m = self.params.get("MIS_TAKEOFF_ALT")
+        p = self.params.values
+        est = self.estimate
+        start = est.p_ned_m.copy()
+        if self.landed:
+            start[2] = max(start[2], self.home_ned[2])
+        target = start.copy()
+        target[2] = self.home_ned[2] - alt_rel_m
+        if target[2] >= start[2] - 0.1 and not self.landed:
+            self._enter_hold_here()
+            return
+        self._segment = _Segment(
+            start,
+            target,
+            v_xy=self.cruise_speed_m_s,
+            v_up=p.MPC_TKO_SPEED,
+            v_dn=p.MPC_Z_VEL_MAX_DN,
+            acc_xy=p.MPC_ACC_HOR,
+            acc_z=p.MPC_ACC_UP_MAX * 0.5,
+        )
+        self._goto_yaw = self._yaw_now()
+        self._phase = _Phase.TAKEOFF
+        self._event(SEV_INFO, f"Takeoff to {alt_rel_m:.1f} m above home")
+
+    def _start_land(self, xy: np.ndarray) -> None:
+        if self.landed:
+            self._phase = _Phase.IDLE
+            return
+        self._land_xy = np.array(xy, dtype=float)
+        self._goto_yaw = self._yaw_now() if not math.isfinite(self._goto_yaw) else self._goto_yaw
+        self._phase = _Phase.LAND
+        self.landed_state = mavlink.MAV_LANDED_STATE_LANDING
+        self._segment = None
+        self._event(SEV_INFO, "Landing")
+
+    def _navigate(self, dt: float) -> int:
+        """Fill the setpoint S for this tick; returns the control mode."""
+        S = self._S
+        S[:] = np.nan
+        if not self.armed:
+            self._phase = _Phase.IDLE
+            return C.CTRL_OFF
+        if self.mode == FlightMode.OFFBOARD:
+            return self._offboard_setpoint(S)
+        if self.mode == FlightMode.AUTO_MISSION:
+            self._mission_tick()
+        elif self.mode == FlightMode.AUTO_RTL:
+            self._rtl_tick()
+        phase = self._phase
+        if phase == _Phase.IDLE:
+            return C.CTRL_IDLE
+        if phase in (_Phase.GOTO, _Phase.TAKEOFF, _Phase.HOLD):
+            seg = self._segment
+            if seg is None:
+                S[C.S_POS : C.S_POS + 3] = self._hold_p
+            else:
+                seg.step(dt, S)
+                if seg.done and phase == _Phase.TAKEOFF:
+                    self._takeoff_done()
+                elif seg.done and phase == _Phase.GOTO:
+                    self._phase = _Phase.HOLD
+                    self._hold_p = seg.b.copy()
+            S[C.S_YAW] = self._goto_yaw
+            self._sp_pos[:] = S[C.S_POS : C.S_POS + 3]
+            return C.CTRL_POS
+        # Land: hold x, y; descend with PX4's speed profile by altitude above home.
+        p = self.params.values
+        alt = self.home_ned[2] - self.estimate.p_ned_m[2]
+        if alt > p.MPC_LAND_ALT1:
+            vz = p.MPC_Z_VEL_MAX_DN
+        elif alt > p.MPC_LAND_ALT2:
+            f = (alt - p.MPC_LAND_ALT2) / max(p.MPC_LAND_ALT1 - p.MPC_LAND_ALT2, 1e-6)
+            vz = p.MPC_LAND_SPEED + f * (p.MPC_Z_VEL_MAX_DN - p.MPC_LAND_SPEED)
+        else:
+            vz = p.MPC_LAND_SPEED
+        S[C.S_POS] = self._land_xy[0]
+        S[C.S_POS + 1] = self._land_xy[1]
+        S[C.S_VEL : C.S_VEL + 3] = (0.0, 0.0, vz)
+        S[C.S_YAW] = self._goto_yaw
+        return C.CTRL_POS
+
+    def _takeoff_done(self) -> None:
+        self._phase = _Phase.HOLD
+        self._hold_p = self._segment.b.copy()
+        self.landed_state = mavlink.MAV_LANDED_STATE_IN_AIR
+        if self.mode == FlightMode.AUTO_TAKEOFF:
+            self._event(SEV_INFO, "Takeoff complete, holding")
+            self.mode = FlightMode.AUTO_LOITER
+
+    def _offboard_setpoint(self, S: np.ndarray) -> int:
+        sp = self._offboard
+        if sp is None:
+            return C.CTRL_IDLE
+        self._phase = _Phase.HOLD
+        if sp.attitude_q_nb_wxyz is not None:
+            S[C.S_Q : C.S_Q + 4] = sp.attitude_q_nb_wxyz
+            S[C.S_THRUST] = sp.thrust
+            S[C.S_YAWRATE] = sp.yaw_rate_rad_s
+            return C.CTRL_ATT
+        if sp.position_ned_m is not None:
+            S[C.S_POS : C.S_POS + 3] = sp.position_ned_m
+        if sp.velocity_ned_m_s is not None:
+            S[C.S_VEL : C.S_VEL + 3] = sp.velocity_ned_m_s
+        if sp.acceleration_ned_m_s2 is not None:
+            S[C.S_ACC : C.S_ACC + 3] = sp.acceleration_ned_m_s2
+        S[C.S_YAW] = (
+            sp.yaw_rad
+            if math.isfinite(sp.yaw_rad)
+            else (math.nan if math.isfinite(sp.yaw_rate_rad_s) else self._yaw_now())
+        )
+        S[C.S_YAWRATE] = sp.yaw_rate_rad_s
+        if self.landed and not self._offboard_wants_up(sp):
+            return C.CTRL_IDLE
+        return C.CTRL_POS
+
+    def _offboard_wants_up(self, sp: OffboardSetpoint) -> bool:
+        if sp.position_ned_m is not None and math.isfinite(sp.position_ned_m[2]):
+            return sp.position_ned_m[2] < self.home_ned[2] - 0.3
+        if sp.velocity_ned_m_s is not None and math.isfinite(sp.velocity_ned_m_s[2]):
+            return sp.velocity_ned_m_s[2] < -0.1
+        if sp.acceleration_ned_m_s2 is not None and math.isfinite(sp.acceleration_ned_m_s2[2]):
+            return sp.acceleration_ned_m_s2[2] < -0.1
+        return False
+
+    # Status ------------------------------------------------------------------------------------------------
+
+    @property
+    def setpoint(self) -> np.ndarray:
+        """The last trajectory setpoint vector (see mavsitl.autopilot.control S_*)."""
+        return self._S
+
+    @property
+    def status(self) -> Status:
+        est = self.estimate
+        p = tuple(float(v) for v in est.p_ned_m)
+        if est.valid:
+            lat, lon, alt = self.frame.to_geodetic(*p)
+        else:
+            lat, lon, alt = math.nan, math.nan, math.nan
+        converged, _ = (True, "") if self._truth_mode else self.ekf.converged()
+        ok, why = self.prearm_check() if not self.armed else (True, "")
+        yaw = math.degrees(self._yaw_now()) % 360.0
+        return Status(
+            t_us=self.t_us,
+            armed=self.armed,
+            mode=self.mode,
+            mode_name=self.mode.px4_name,
+            custom_mode=self.mode.custom_mode,
+            landed_state=self.landed_state,
+            mission_count=len(self.mission),
+            mission_current=self.mission_current,
+            mission_reached=self.mission_reached,
+            mission_state=self.mission_state,
+            home=self.home,
+            home_ned_m=tuple(float(v) for v in self.home_ned),
+            p_ned_m=p,
+            v_ned_m_s=tuple(float(v) for v in est.v_ned_m_s),
+            q_nb_wxyz=tuple(float(v) for v in est.q_nb_wxyz),
+            w_frd_rad_s=tuple(float(v) for v in est.w_frd_rad_s),
+            lat_deg=lat,
+            lon_deg=lon,
+            alt_msl_m=alt,
+            alt_rel_m=float(self.home_ned[2] - p[2]),
+            heading_deg=yaw,
+            estimate_valid=bool(est.valid),
+            estimate_converged=converged,
+            prearm_ok=ok,
+            prearm_reason=why,
+            sensors=self.sensor_health(),
+            thrust=self.controller.thrust_N / self.controller.allocator.max_thrust_N,
+            cruise_speed_m_s=self.cruise_speed_m_s,
+            battery_voltage_V=math.nan,
+            battery_current_A=math.nan,
+            battery_remaining_pct=-1,
+        )

@@ -1,0 +1,527 @@
+"""State estimation from IMU, magnetometer, barometer and GPS: an error-state extended Kalman filter.
+
+System state (nominal, ``X``, 20):  p_ned_m (3), v_ned_m_s (3), q_nb_wxyz (4, FRD → NED),
+    gyro bias b_g (3, rad/s), accelerometer bias b_a (3, m/s², FRD), GPS position drift b_gps (3, m,
+    NED), barometer drift b_baro (1, m, up).
+Error state (``P``, 19×19): the same with the attitude as a small rotation δθ in the world frame
+    (``q_true = exp(δθ) ⊗ q``).
+System input:  IMU specific force (m/s², FRD) and rate (rad/s, FRD) at 250 Hz, the prediction.
+System output: the estimate p, v, q, ω = gyro − b_g, a_ned = R·(f − b_a) + g.
+Measurements:  GPS position (WGS-84 → NED at home, with its drift state) and velocity; barometric
+    height (pressure altitude − the altitude at power-up, with its drift state); the three-axis
+    magnetometer against the World Magnetic Model's field at home.
+Parameters:    :class:`~mavsitl.autopilot.params.AutopilotParams` EKF2_* (PX4 names).
+
+Why an error-state EKF and not a complementary filter: in flight the accelerometer measures the
+specific force, not gravity, so a tilt reference from it is wrong whenever the vehicle accelerates;
+the EKF observes the tilt through the GPS velocity instead (a tilt error δθ makes the predicted
+velocity drift as ``−[R f]× δθ``), which stays right in every manoeuvre.
+
+Why drift states: a receiver's position error wanders slowly (a Gauss–Markov process, τ ~ 1 min,
+σ ~ 0.3 m here) while its velocity error is white and small; a filter that treats the position
+error as white follows the wander. With the drift as a state, and the power-up position known
+(the vehicle stands at home, the origin of the local frame), the filter keeps its position from
+the velocity and the IMU and attributes the slow GPS wander to the drift. The barometer's drift is
+handled the same way. Set ``start_at_home=False`` to initialise the position from the first fix.
+
+Delayed measurements (GPS delay) are compared with the state at their sample time (a short history
+of p and v); the correction is applied to the current state.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from mavsitl.autopilot.params import AutopilotParams
+
+NX = 20
+NE = 19
+X_P, X_V, X_Q, X_BG, X_BA, X_BGPS, X_BBARO = 0, 3, 6, 10, 13, 16, 19
+E_P, E_V, E_TH, E_BG, E_BA, E_BGPS, E_BBARO = 0, 3, 6, 9, 12, 15, 18
+
+# Noise/parameter vector Q.
+Q_GYR, Q_ACC, Q_GYR_B, Q_ACC_B, Q_GPS_DRIFT, Q_GPS_TAU, Q_BARO_DRIFT, Q_BARO_TAU, Q_G = range(9)
+NQ = 9
+
+
+@njit(cache=True)
+def _dcm(q, R):
+    q0, q1, q2, q3 = q[0], q[1], q[2], q[3]
+    R[0, 0] = 1 - 2 * (q2 * q2 + q3 * q3)
+    R[0, 1] = 2 * (q1 * q2 - q0 * q3)
+    R[0, 2] = 2 * (q1 * q3 + q0 * q2)
+    R[1, 0] = 2 * (q1 * q2 + q0 * q3)
+    R[1, 1] = 1 - 2 * (q1 * q1 + q3 * q3)
+    R[1, 2] = 2 * (q2 * q3 - q0 * q1)
+    R[2, 0] = 2 * (q1 * q3 - q0 * q2)
+    R[2, 1] = 2 * (q2 * q3 + q0 * q1)
+    R[2, 2] = 1 - 2 * (q1 * q1 + q2 * q2)
+
+
+@njit(cache=True)
+def predict(X, P, gyro, accel, dt, Q, out_w, out_a):
+    """Propagate the nominal state and the covariance over one IMU interval dt."""
+    R = np.empty((3, 3))
+    q = X[X_Q : X_Q + 4]
+    _dcm(q, R)
+    wx = gyro[0] - X[X_BG]
+    wy = gyro[1] - X[X_BG + 1]
+    wz = gyro[2] - X[X_BG + 2]
+    fx = accel[0] - X[X_BA]
+    fy = accel[1] - X[X_BA + 1]
+    fz = accel[2] - X[X_BA + 2]
+    # Specific force in NED, and the kinematic acceleration.
+    sx = R[0, 0] * fx + R[0, 1] * fy + R[0, 2] * fz
+    sy = R[1, 0] * fx + R[1, 1] * fy + R[1, 2] * fz
+    sz = R[2, 0] * fx + R[2, 1] * fy + R[2, 2] * fz
+    ax, ay, az = sx, sy, sz + Q[Q_G]
+    for k, a in enumerate((ax, ay, az)):
+        X[X_P + k] += X[X_V + k] * dt + 0.5 * a * dt * dt
+        X[X_V + k] += a * dt
+    # q ← q ⊗ exp(ω dt)
+    ang = math.sqrt(wx * wx + wy * wy + wz * wz) * dt
+    if ang > 1e-12:
+        s = math.sin(0.5 * ang) / (ang / dt)
+        d0, d1, d2, d3 = math.cos(0.5 * ang), wx * s, wy * s, wz * s
+    else:
+        d0, d1, d2, d3 = 1.0, 0.5 * wx * dt, 0.5 * wy * dt, 0.5 * wz * dt
+    q0, q1, q2, q3 = q[0], q[1], q[2], q[3]
+    n0 = q0 * d0 - q1 * d1 - q2 * d2 - q3 * d3
+    n1 = q0 * d1 + q1 * d0 + q2 * d3 - q3 * d2
+    n2 = q0 * d2 - q1 * d3 + q2 * d0 + q3 * d1
+    n3 = q0 * d3 + q1 * d2 - q2 * d1 + q3 * d0
+    nn = math.sqrt(n0 * n0 + n1 * n1 + n2 * n2 + n3 * n3)
+    q[0], q[1], q[2], q[3] = n0 / nn, n1 / nn, n2 / nn, n3 / nn
+    phi_gps = math.exp(-dt / Q[Q_GPS_TAU])
+    phi_baro = math.exp(-dt / Q[Q_BARO_TAU])
+    for k in range(3):
+        X[X_BGPS + k] *= phi_gps
+    X[X_BBARO] *= phi_baro
+    out_w[0], out_w[1], out_w[2] = wx, wy, wz
+    out_a[0], out_a[1], out_a[2] = ax, ay, az
+
+    # F = I + Fc·dt, with the nonzero blocks of Fc:
+    #   δṗ = δv;  δv̇ = −[s]× δθ − R δb_a;  δθ̇ = −R δb_g;  drifts decay with their τ.
+    F = np.eye(NE)
+    for k in range(3):
+        F[E_P + k, E_V + k] = dt
+        F[E_BGPS + k, E_BGPS + k] = phi_gps
+    F[E_BBARO, E_BBARO] = phi_baro
+    # −[s]×
+    F[E_V + 0, E_TH + 1] = sz * dt
+    F[E_V + 0, E_TH + 2] = -sy * dt
+    F[E_V + 1, E_TH + 0] = -sz * dt
+    F[E_V + 1, E_TH + 2] = sx * dt
+    F[E_V + 2, E_TH + 0] = sy * dt
+    F[E_V + 2, E_TH + 1] = -sx * dt
+    for i in range(3):
+        for j in range(3):
+            F[E_V + i, E_BA + j] = -R[i, j] * dt
+            F[E_TH + i, E_BG + j] = -R[i, j] * dt
+    # P ← F P Fᵀ + Q, using the sparsity: rows of F have at most 7 nonzeros.
+    FP = np.zeros((NE, NE))
+    for i in range(NE):
+        for k in range(NE):
+            f = F[i, k]
+            if f != 0.0:
+                for j in range(NE):
+                    FP[i, j] += f * P[k, j]
+    for i in range(NE):
+        for j in range(i, NE):
+            acc = 0.0
+            for k in range(NE):
+                f = F[j, k]
+                if f != 0.0:
+                    acc += FP[i, k] * f
+            P[i, j] = acc
+            P[j, i] = acc
+    ga = (Q[Q_GYR] * dt) ** 2
+    aa = (Q[Q_ACC] * dt) ** 2
+    # Bias random walks: the parameters are densities (unit/s/√Hz), so the variance grows as σ²·dt.
+    gb = Q[Q_GYR_B] ** 2 * dt
+    ab = Q[Q_ACC_B] ** 2 * dt
+    qg = Q[Q_GPS_DRIFT] ** 2 * (1.0 - phi_gps * phi_gps)
+    qb = Q[Q_BARO_DRIFT] ** 2 * (1.0 - phi_baro * phi_baro)
+    for k in range(3):
+        P[E_V + k, E_V + k] += aa
+        P[E_TH + k, E_TH + k] += ga
+        P[E_BG + k, E_BG + k] += gb
+        P[E_BA + k, E_BA + k] += ab
+        P[E_BGPS + k, E_BGPS + k] += qg
+    P[E_BBARO, E_BBARO] += qb
+
+
+@njit(cache=True)
+def _inject(X, dx):
+    for k in range(3):
+        X[X_P + k] += dx[E_P + k]
+        X[X_V + k] += dx[E_V + k]
+        X[X_BG + k] += dx[E_BG + k]
+        X[X_BA + k] += dx[E_BA + k]
+        X[X_BGPS + k] += dx[E_BGPS + k]
+    X[X_BBARO] += dx[E_BBARO]
+    # q ← exp(δθ) ⊗ q  (world-frame error)
+    t0, t1, t2 = 0.5 * dx[E_TH], 0.5 * dx[E_TH + 1], 0.5 * dx[E_TH + 2]
+    q0, q1, q2, q3 = X[X_Q], X[X_Q + 1], X[X_Q + 2], X[X_Q + 3]
+    n0 = q0 - t0 * q1 - t1 * q2 - t2 * q3
+    n1 = q1 + t0 * q0 + t1 * q3 - t2 * q2
+    n2 = q2 - t0 * q3 + t1 * q0 + t2 * q1
+    n3 = q3 + t0 * q2 - t1 * q1 + t2 * q0
+    nn = math.sqrt(n0 * n0 + n1 * n1 + n2 * n2 + n3 * n3)
+    X[X_Q], X[X_Q + 1], X[X_Q + 2], X[X_Q + 3] = n0 / nn, n1 / nn, n2 / nn, n3 / nn
+
+
+@njit(cache=True)
+def fuse(X, P, idx, h, innov, var, gate_sigma):
+    """One scalar measurement with sparse H (entries h at error indices idx); returns the test ratio.
+
+    The update is skipped (ratio > 1) when the innovation exceeds gate_sigma standard deviations.
+    """
+    m = idx.shape[0]
+    PHt = np.zeros(NE)
+    for i in range(NE):
+        acc = 0.0
+        for a in range(m):
+            acc += P[i, idx[a]] * h[a]
+        PHt[i] = acc
+    S = var
+    for a in range(m):
+        S += h[a] * PHt[idx[a]]
+    ratio = innov * innov / (gate_sigma * gate_sigma * S)
+    if ratio > 1.0:
+        return ratio
+    K = PHt / S
+    dx = K * innov
+    # Joseph-free form with symmetrization: P ← P − K (H P).
+    for i in range(NE):
+        for j in range(i, NE):
+            v = P[i, j] - K[i] * PHt[j]
+            P[i, j] = v
+            P[j, i] = v
+    _inject(X, dx)
+    return ratio
+
+
+class Estimate:
+    """What the controllers read: NED position, velocity, acceleration, attitude and body rates."""
+
+    __slots__ = ("p_ned_m", "v_ned_m_s", "a_ned_m_s2", "q_nb_wxyz", "w_frd_rad_s", "valid", "t_us")
+
+    def __init__(self) -> None:
+        self.p_ned_m = np.zeros(3)
+        self.v_ned_m_s = np.zeros(3)
+        self.a_ned_m_s2 = np.zeros(3)
+        self.q_nb_wxyz = np.array([1.0, 0.0, 0.0, 0.0])
+        self.w_frd_rad_s = np.zeros(3)
+        self.valid = False
+        self.t_us = 0
+
+    def copy_from_truth(self, truth, t_us: int) -> None:
+        self.p_ned_m[:] = truth.p_ned_m
+        self.v_ned_m_s[:] = truth.v_ned_m_s
+        self.a_ned_m_s2[:] = truth.a_ned_m_s2
+        self.q_nb_wxyz[:] = truth.q_nb_wxyz
+        self.w_frd_rad_s[:] = truth.w_frd_rad_s
+        self.valid = True
+        self.t_us = t_us
+
+
+_HIST = 64  # IMU ticks of p, v history for delayed measurements (256 ms at 250 Hz)
+
+
+class Ekf:
+    """The filter with its alignment phase; feed it SensorReadings in time order."""
+
+    def __init__(
+        self,
+        params: AutopilotParams,
+        *,
+        home,
+        gravity_m_s2: float,
+        mag_field_ned_gauss,
+        start_at_home: bool = True,
+        align_time_s: float = 1.0,
+    ) -> None:
+        from mavsitl.geodesy import LocalFrame
+
+        self.frame = LocalFrame(home)
+        self.home = home
+        self.gravity_m_s2 = gravity_m_s2
+        self.b_ned_gauss = (
+            np.asarray(mag_field_ned_gauss, dtype=float) if mag_field_ned_gauss is not None else None
+        )
+        self.declination_rad = (
+            math.atan2(self.b_ned_gauss[1], self.b_ned_gauss[0]) if self.b_ned_gauss is not None else 0.0
+        )
+        self.start_at_home = start_at_home
+        self.align_us = int(align_time_s * 1e6)
+        self.X = np.zeros(NX)
+        self.X[X_Q] = 1.0
+        self.P = np.zeros((NE, NE))
+        self.Q = np.zeros(NQ)
+        self.set_params(params)
+        self.est = Estimate()
+        self.aligned = False
+        self.pos_valid = False
+        self._acc_sum = np.zeros(3)
+        self._mag_sum = np.zeros(3)
+        self._baro_sum = 0.0
+        self._n_acc = 0
+        self._n_mag = 0
+        self._n_baro = 0
+        self._t_first_us: int | None = None
+        self._t_last_imu_us: int | None = None
+        self.baro_ref_m = math.nan
+        self._hist_t = np.full(_HIST, -1, dtype=np.int64)
+        self._hist_pv = np.zeros((_HIST, 6))
+        self._hist_i = 0
+        self._idx1 = [np.array([k], dtype=np.int64) for k in range(NE)]
+        self._h1 = np.ones(1)
+        self._idx2 = np.zeros(2, dtype=np.int64)
+        self._h2 = np.ones(2)
+        self._idx3 = np.zeros(3, dtype=np.int64)
+        self._h3 = np.zeros(3)
+        self.last_gps_us = -1
+        self.last_baro_us = -1
+        self.last_mag_us = -1
+        self.innovation_ratios = {"gps_pos": 0.0, "gps_vel": 0.0, "baro": 0.0, "heading": 0.0}
+
+    def set_params(self, p: AutopilotParams) -> None:
+        Q = self.Q
+        Q[Q_GYR] = p.EKF2_GYR_NOISE
+        Q[Q_ACC] = p.EKF2_ACC_NOISE
+        Q[Q_GYR_B] = p.EKF2_GYR_B_NOISE
+        Q[Q_ACC_B] = p.EKF2_ACC_B_NOISE
+        Q[Q_GPS_DRIFT] = p.EKF2_GPS_DRIFT
+        Q[Q_GPS_TAU] = p.EKF2_GPS_DRIFT_T
+        Q[Q_BARO_DRIFT] = p.EKF2_BARO_DRIFT
+        Q[Q_BARO_TAU] = p.EKF2_BARO_DRIFT_T
+        Q[Q_G] = self.gravity_m_s2
+        self.params = p
+
+    # Alignment ---------------------------------------------------------------------------------------
+
+    def _align(self, t_us: int) -> None:
+        p = self.params
+        f = self._acc_sum / self._n_acc
+        # At rest the specific force is −g along body z: roll and pitch from its direction.
+        roll = math.atan2(-f[1], -f[2])
+        pitch = math.atan2(f[0], math.hypot(f[1], f[2]))
+        yaw = 0.0
+        if self._n_mag:
+            m = self._mag_sum / self._n_mag
+            yaw = self._heading_from_mag(m, roll, pitch)
+        from mavsitl.frames import quat_from_euler
+
+        X = self.X
+        X[:] = 0.0
+        X[X_Q : X_Q + 4] = quat_from_euler(roll, pitch, yaw)
+        self.P[:] = 0.0
+        P = self.P
+        pos_var = 0.05**2 if self.start_at_home else 10.0**2
+        for k in range(3):
+            P[E_P + k, E_P + k] = pos_var
+            P[E_V + k, E_V + k] = 0.1**2
+            P[E_BG + k, E_BG + k] = p.EKF2_GBIAS_INIT**2
+            P[E_BA + k, E_BA + k] = p.EKF2_ABIAS_INIT**2
+            P[E_BGPS + k, E_BGPS + k] = p.EKF2_GPS_DRIFT**2 if self.start_at_home else 0.01**2
+        P[E_TH, E_TH] = P[E_TH + 1, E_TH + 1] = math.radians(2.0) ** 2
+        P[E_TH + 2, E_TH + 2] = math.radians(10.0) ** 2
+        P[E_BBARO, E_BBARO] = p.EKF2_BARO_DRIFT**2
+        if self._n_baro:
+            # The height reference: the pressure altitude at power-up is home's height (the vehicle
+            # stands at home) — as PX4 references baro height to its first samples.
+            self.baro_ref_m = self._baro_sum / self._n_baro
+            if self.start_at_home:
+                P[E_BBARO, E_BBARO] = 0.05**2
+        self.aligned = True
+
+    def _heading_from_mag(self, m_frd: np.ndarray, roll: float, pitch: float) -> float:
+        cr, sr = math.cos(roll), math.sin(roll)
+        cp, sp = math.cos(pitch), math.sin(pitch)
+        # Level the body field: m_l = Ry(θ)·Rx(φ)·m_b.
+        my = cr * m_frd[1] - sr * m_frd[2]
+        mx = cp * m_frd[0] + sp * (sr * m_frd[1] + cr * m_frd[2])
+        return self.declination_rad - math.atan2(my, mx)
+
+    # Main entry ----------------------------------------------------------------------------------------
+
+    def update(self, t_us: int, readings) -> Estimate:
+        imu, mag, baro, gps = readings.imu, readings.mag, readings.baro, readings.gps
+        if not self.aligned:
+            if imu is not None:
+                if self._t_first_us is None:
+                    self._t_first_us = t_us
+                self._acc_sum += imu.accel_frd_m_s2
+                self._n_acc += 1
+                self._t_last_imu_us = t_us
+            if mag is not None:
+                self._mag_sum += mag.field_frd_gauss
+                self._n_mag += 1
+            if baro is not None:
+                self._baro_sum += baro.pressure_alt_m
+                self._n_baro += 1
+            if self._t_first_us is not None and t_us - self._t_first_us >= self.align_us and self._n_mag:
+                self._align(t_us)
+            return self.est
+        est = self.est
+        if imu is not None:
+            last = self._t_last_imu_us if self._t_last_imu_us is not None else t_us - 4000
+            dt = max(t_us - last, 1) * 1e-6
+            self._t_last_imu_us = t_us
+            predict(
+                self.X,
+                self.P,
+                imu.gyro_frd_rad_s,
+                imu.accel_frd_m_s2,
+                dt,
+                self.Q,
+                est.w_frd_rad_s,
+                est.a_ned_m_s2,
+            )
+            i = self._hist_i = (self._hist_i + 1) % _HIST
+            self._hist_t[i] = t_us
+            self._hist_pv[i, 0:6] = self.X[0:6]
+        # Samples are stamped with their arrival tick and the configured delays (as PX4's EKF2_*_DELAY),
+        # so the filter behaves the same in-process and over HIL, where samples carry no own time.
+        prm = self.params
+        if baro is not None or mag is not None or gps is not None:
+            pv_before = self.X[0:6].copy()
+            if baro is not None:
+                self._fuse_baro(baro, t_us - int(prm.EKF2_BARO_DELAY * 1000))
+                self._shift_history(pv_before)
+            if mag is not None:
+                self._fuse_heading(mag, t_us)
+                self._shift_history(pv_before)
+            if gps is not None:
+                self._fuse_gps(gps, t_us - int(prm.EKF2_GPS_DELAY * 1000))
+                self._shift_history(pv_before)
+        X = self.X
+        est.p_ned_m[:] = X[0:3]
+        est.v_ned_m_s[:] = X[3:6]
+        est.q_nb_wxyz[:] = X[6:10]
+        est.valid = True
+        est.t_us = t_us
+        return est
+
+    def _shift_history(self, pv_before: np.ndarray) -> None:
+        """Apply a correction to the stored past p, v too: a delayed measurement compared with an
+        uncorrected past state would undo the other sensors' corrections (and drive the filter along
+        its least observable direction)."""
+        d = self.X[0:6] - pv_before
+        if d.any():
+            self._hist_pv += d
+            pv_before[:] = self.X[0:6]
+
+    def _past_pv(self, t_us: int) -> np.ndarray:
+        """p, v at the IMU tick nearest before t_us (the current state if not in the history)."""
+        i = self._hist_i
+        for _ in range(_HIST):
+            if self._hist_t[i] <= t_us and self._hist_t[i] >= 0:
+                return self._hist_pv[i]
+            i = (i - 1) % _HIST
+        return self.X[0:6]
+
+    def _fuse_baro(self, baro, t_sample_us: int) -> None:
+        if not math.isfinite(self.baro_ref_m):
+            self.baro_ref_m = baro.pressure_alt_m + self.X[X_P + 2]
+        h_meas = baro.pressure_alt_m - self.baro_ref_m
+        pv = self._past_pv(t_sample_us)
+        innov = h_meas - (-pv[2] + self.X[X_BBARO])
+        self._idx2[0], self._idx2[1] = E_P + 2, E_BBARO
+        self._h2[0], self._h2[1] = -1.0, 1.0
+        self.innovation_ratios["baro"] = fuse(
+            self.X, self.P, self._idx2, self._h2, innov, self.params.EKF2_BARO_NOISE**2, 5.0
+        )
+        self.last_baro_us = t_sample_us
+
+    def _fuse_heading(self, mag, t_sample_us: int) -> None:
+        """Three-axis magnetometer against the WMM field at home: m = R_nbᵀ·B_ned.
+
+        With q_true = exp(δθ)⊗q, m = Rᵀ(I − [δθ]×)B = RᵀB + Rᵀ[B]×δθ, so H = Rᵀ[B]× on δθ. Fusing the
+        vector (not a heading computed with the estimated tilt) keeps the measurement's dependence on
+        the tilt in H: a heading derived with the estimated roll and pitch carries the tilt error,
+        amplified by the field's inclination (tan 63° ≈ 2 at Zurich), as an unmodelled correlated
+        error that makes the tilt, yaw and accelerometer-bias estimates drift together.
+        """
+        B = self.b_ned_gauss
+        if B is None:
+            return
+        R = np.empty((3, 3))
+        dcm = _dcm
+        dcm(self.X[X_Q : X_Q + 4], R)
+        # [B]× and Rᵀ[B]×
+        Bx = np.array([[0.0, -B[2], B[1]], [B[2], 0.0, -B[0]], [-B[1], B[0], 0.0]])
+        H = R.T @ Bx
+        pred = R.T @ B
+        var = self.params.EKF2_MAG_NOISE**2
+        worst = 0.0
+        m = mag.field_frd_gauss
+        idx = self._idx3
+        idx[0], idx[1], idx[2] = E_TH, E_TH + 1, E_TH + 2
+        for k in range(3):
+            self._h3[:] = H[k]
+            innov = float(m[k] - pred[k])
+            worst = max(worst, fuse(self.X, self.P, idx, self._h3, innov, var, 5.0))
+            if k < 2:
+                # The state moved: re-linearize for the next axis (sequential update).
+                dcm(self.X[X_Q : X_Q + 4], R)
+                H = R.T @ Bx
+                pred = R.T @ B
+        self.innovation_ratios["heading"] = worst
+        self.last_mag_us = t_sample_us
+
+    def _fuse_gps(self, gps, t_sample_us: int) -> None:
+        if gps.fix_type < 3:
+            return
+        p_meas = self.frame.to_ned(gps.lat_deg, gps.lon_deg, gps.alt_msl_m)
+        if not self.pos_valid and not self.start_at_home:
+            # First fix: take the position, leave the drift at zero.
+            self.X[X_P : X_P + 3] = p_meas
+        self.pos_valid = True
+        pv = self._past_pv(t_sample_us)
+        prm = self.params
+        var_p = (prm.EKF2_GPS_P_NOISE**2, prm.EKF2_GPS_P_NOISE**2, (1.5 * prm.EKF2_GPS_P_NOISE) ** 2)
+        worst = 0.0
+        for k in range(3):
+            innov = p_meas[k] - (pv[k] + self.X[X_BGPS + k])
+            self._idx2[0], self._idx2[1] = E_P + k, E_BGPS + k
+            self._h2[0], self._h2[1] = 1.0, 1.0
+            worst = max(worst, fuse(self.X, self.P, self._idx2, self._h2, innov, var_p[k], 5.0))
+        self.innovation_ratios["gps_pos"] = worst
+        worst = 0.0
+        var_v = (prm.EKF2_GPS_V_NOISE**2, prm.EKF2_GPS_V_NOISE**2, (1.5 * prm.EKF2_GPS_V_NOISE) ** 2)
+        for k in range(3):
+            innov = gps.vel_ned_m_s[k] - pv[3 + k]
+            worst = max(worst, fuse(self.X, self.P, self._idx1[E_V + k], self._h1, innov, var_v[k], 5.0))
+        self.innovation_ratios["gps_vel"] = worst
+        self.last_gps_us = t_sample_us
+
+    # Health ------------------------------------------------------------------------------------------
+
+    def attitude_sigma_rad(self) -> np.ndarray:
+        return np.sqrt(np.diag(self.P)[E_TH : E_TH + 3])
+
+    def position_sigma_m(self) -> np.ndarray:
+        return np.sqrt(np.diag(self.P)[E_P : E_P + 3])
+
+    def converged(self) -> tuple[bool, str]:
+        """Whether the estimate is good enough to arm on, with the reason when it is not."""
+        if not self.aligned:
+            return False, "estimator still aligning"
+        s = np.degrees(self.attitude_sigma_rad())
+        # At rest a tilt error and an accelerometer bias look alike (both tilt the measured specific
+        # force), so the tilt variance settles near EKF2_ABIAS_INIT/g: the bound allows for that.
+        if s[0] > 2.0 or s[1] > 2.0:
+            return False, f"attitude not converged (tilt sigma {max(s[0], s[1]):.2f} deg > 2 deg)"
+        if s[2] > 5.0:
+            return False, f"heading not converged (sigma {s[2]:.1f} deg > 5 deg)"
+        if not self.pos_valid:
+            return False, "no GPS position fused yet"
+        ps = self.position_sigma_m()
+        if max(ps) > 1.0:
+            return False, f"position not converged (sigma {max(ps):.2f} m > 1 m)"
+        return True, ""

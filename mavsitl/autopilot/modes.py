@@ -1,0 +1,83 @@
+"""PX4 flight modes: names, and the custom_mode encoding of HEARTBEAT / DO_SET_MODE / SET_MODE.
+
+``custom_mode = (sub_mode << 24) | (main_mode << 16)`` with PX4's main and sub modes
+(pymavlink's ``PX4_CUSTOM_MAIN_MODE_*`` / ``PX4_CUSTOM_SUB_MODE_*``); the names are PX4's
+(``commander`` / MAVSDK / QGC), e.g. ``AUTO.LOITER`` shown by QGC as "Hold".
+"""
+
+from __future__ import annotations
+
+import enum
+
+from pymavlink import mavutil
+
+
+class FlightMode(enum.Enum):
+    """value = (main_mode, sub_mode); ``.px4_name`` is PX4's dotted name."""
+
+    MANUAL = (mavutil.PX4_CUSTOM_MAIN_MODE_MANUAL, 0)
+    ALTCTL = (mavutil.PX4_CUSTOM_MAIN_MODE_ALTCTL, 0)
+    POSCTL = (mavutil.PX4_CUSTOM_MAIN_MODE_POSCTL, 0)
+    AUTO_READY = (mavutil.PX4_CUSTOM_MAIN_MODE_AUTO, mavutil.PX4_CUSTOM_SUB_MODE_AUTO_READY)
+    AUTO_TAKEOFF = (mavutil.PX4_CUSTOM_MAIN_MODE_AUTO, mavutil.PX4_CUSTOM_SUB_MODE_AUTO_TAKEOFF)
+    AUTO_LOITER = (mavutil.PX4_CUSTOM_MAIN_MODE_AUTO, mavutil.PX4_CUSTOM_SUB_MODE_AUTO_LOITER)
+    AUTO_MISSION = (mavutil.PX4_CUSTOM_MAIN_MODE_AUTO, mavutil.PX4_CUSTOM_SUB_MODE_AUTO_MISSION)
+    AUTO_RTL = (mavutil.PX4_CUSTOM_MAIN_MODE_AUTO, mavutil.PX4_CUSTOM_SUB_MODE_AUTO_RTL)
+    AUTO_LAND = (mavutil.PX4_CUSTOM_MAIN_MODE_AUTO, mavutil.PX4_CUSTOM_SUB_MODE_AUTO_LAND)
+    OFFBOARD = (mavutil.PX4_CUSTOM_MAIN_MODE_OFFBOARD, 0)
+
+    @property
+    def main_mode(self) -> int:
+        return self.value[0]
+
+    @property
+    def sub_mode(self) -> int:
+        return self.value[1]
+
+    @property
+    def custom_mode(self) -> int:
+        return (self.sub_mode << 24) | (self.main_mode << 16)
+
+    @property
+    def px4_name(self) -> str:
+        return self.name.replace("AUTO_", "AUTO.")
+
+    @classmethod
+    def from_name(cls, name: str) -> FlightMode:
+        """A mode by PX4 name (``AUTO.LOITER``), enum name (``AUTO_LOITER``) or alias (``HOLD``)."""
+        key = name.strip().upper().replace(".", "_").replace(" ", "_")
+        key = _ALIASES.get(key, key)
+        try:
+            return cls[key]
+        except KeyError:
+            names = ", ".join(m.px4_name for m in cls)
+            raise ValueError(f"unknown flight mode {name!r} (expected one of {names})") from None
+
+    @classmethod
+    def from_custom_mode(cls, custom_mode: int) -> FlightMode:
+        main = (custom_mode >> 16) & 0xFF
+        sub = (custom_mode >> 24) & 0xFF
+        return cls.from_main_sub(main, sub)
+
+    @classmethod
+    def from_main_sub(cls, main_mode: int, sub_mode: int = 0) -> FlightMode:
+        for m in cls:
+            if m.main_mode == main_mode and (
+                m.sub_mode == sub_mode or (m.main_mode != mavutil.PX4_CUSTOM_MAIN_MODE_AUTO and sub_mode == 0)
+            ):
+                return m
+        raise ValueError(f"unsupported PX4 mode main={main_mode} sub={sub_mode}")
+
+
+_ALIASES = {
+    "HOLD": "AUTO_LOITER",
+    "LOITER": "AUTO_LOITER",
+    "MISSION": "AUTO_MISSION",
+    "RTL": "AUTO_RTL",
+    "RETURN": "AUTO_RTL",
+    "LAND": "AUTO_LAND",
+    "TAKEOFF": "AUTO_TAKEOFF",
+    "POSITION": "POSCTL",
+    "ALTITUDE": "ALTCTL",
+    "READY": "AUTO_READY",
+}

@@ -1,0 +1,300 @@
+"""The built-in autopilot's parameters: PX4 names and meanings, typed, with units and ranges.
+
+The parameter set is a frozen dataclass (:class:`AutopilotParams`); a :class:`ParameterStore` holds the
+current value and gives get/set by PX4 name for the ground-station parameter protocol. Every field
+carries ``metadata`` with its unit, a one-line meaning and its range; ints stay ints (MAVLink
+PARAM_VALUE sends them as INT32), floats as REAL32.
+
+Navigation and limit parameters keep PX4's defaults. The control gains are in acceleration units
+(as PX4 normalizes them by the hover thrust), so they do not depend on mass; the defaults of the
+attitude and rate loops are derived from the airframe by :func:`default_params` (J, A, the motor's
+time constant), which is how every preset flies without hand tuning.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import numpy as np
+
+from mavsitl.physics.airframe import Airframe
+
+
+class ParamError(ValueError):
+    """An unknown parameter name, a value of the wrong type, or a value out of range."""
+
+
+def _p(default: Any, *, unit: str, doc: str, lo: float, hi: float) -> Any:
+    return dataclasses.field(default=default, metadata={"unit": unit, "doc": doc, "min": lo, "max": hi})
+
+
+@dataclasses.dataclass(frozen=True, slots=True, kw_only=True)
+class AutopilotParams:
+    """Defaults are PX4's (v1.14 multicopter) where a PX4 parameter of that name exists."""
+
+    # Mission, takeoff, return ---------------------------------------------------------------------
+    MIS_TAKEOFF_ALT: float = _p(2.5, unit="m", doc="takeoff altitude above home", lo=0.0, hi=1000.0)
+    RTL_RETURN_ALT: float = _p(
+        60.0, unit="m", doc="RTL: climb to this altitude above home before returning", lo=0.0, hi=1000.0
+    )
+    RTL_DESCEND_ALT: float = _p(
+        30.0, unit="m", doc="RTL: descend to this altitude above home before landing", lo=0.0, hi=1000.0
+    )
+    RTL_LAND_DELAY: float = _p(
+        0.0, unit="s", doc="RTL: hover over home this long before landing (-1: never)", lo=-1.0, hi=300.0
+    )
+    NAV_ACC_RAD: float = _p(
+        10.0, unit="m", doc="default horizontal acceptance radius of a waypoint", lo=0.05, hi=200.0
+    )
+    NAV_MC_ALT_RAD: float = _p(
+        0.8, unit="m", doc="vertical acceptance radius of a waypoint", lo=0.05, hi=200.0
+    )
+    MIS_YAW_TMT: float = _p(
+        -1.0, unit="s", doc="time to reach the waypoint's yaw (-1: do not wait)", lo=-1.0, hi=20.0
+    )
+    # Speeds and accelerations ----------------------------------------------------------------------
+    MPC_XY_CRUISE: float = _p(
+        5.0, unit="m/s", doc="horizontal cruise speed in missions and RTL", lo=0.5, hi=20.0
+    )
+    MPC_XY_VEL_MAX: float = _p(12.0, unit="m/s", doc="maximum horizontal speed", lo=0.5, hi=20.0)
+    MPC_Z_VEL_MAX_UP: float = _p(3.0, unit="m/s", doc="maximum climb rate", lo=0.5, hi=8.0)
+    MPC_Z_VEL_MAX_DN: float = _p(1.5, unit="m/s", doc="maximum descent rate", lo=0.5, hi=4.0)
+    MPC_TKO_SPEED: float = _p(1.5, unit="m/s", doc="takeoff climb rate", lo=0.5, hi=5.0)
+    MPC_LAND_SPEED: float = _p(
+        0.7, unit="m/s", doc="landing descent rate (below MPC_LAND_ALT2)", lo=0.2, hi=2.0
+    )
+    MPC_LAND_ALT1: float = _p(
+        10.0, unit="m", doc="land: start slowing from MPC_Z_VEL_MAX_DN below this", lo=0.0, hi=122.0
+    )
+    MPC_LAND_ALT2: float = _p(
+        5.0, unit="m", doc="land: descend at MPC_LAND_SPEED below this", lo=0.0, hi=122.0
+    )
+    MPC_ACC_HOR: float = _p(
+        3.0, unit="m/s^2", doc="horizontal acceleration of the trajectory", lo=1.0, hi=15.0
+    )
+    MPC_ACC_UP_MAX: float = _p(4.0, unit="m/s^2", doc="maximum upward acceleration", lo=1.0, hi=15.0)
+    MPC_ACC_DOWN_MAX: float = _p(3.0, unit="m/s^2", doc="maximum downward acceleration", lo=1.0, hi=15.0)
+    MPC_TILTMAX_AIR: float = _p(45.0, unit="deg", doc="maximum tilt in the air", lo=20.0, hi=89.0)
+    MPC_THR_MIN: float = _p(
+        0.12, unit="1", doc="minimum collective thrust in the air, fraction of maximum", lo=0.05, hi=1.0
+    )
+    MPC_IDLE_TAKEOFF: float = _p(
+        0.0, unit="1", doc="unused by mavsitl; kept for ground stations", lo=0.0, hi=1.0
+    )
+    # Position and velocity gains (acceleration units: independent of mass) -------------------------
+    MPC_XY_P: float = _p(0.95, unit="1/s", doc="horizontal position error to velocity", lo=0.0, hi=5.0)
+    MPC_Z_P: float = _p(1.0, unit="1/s", doc="vertical position error to velocity", lo=0.0, hi=5.0)
+    MPC_XY_VEL_P_ACC: float = _p(1.8, unit="(m/s^2)/(m/s)", doc="horizontal velocity P", lo=0.0, hi=15.0)
+    MPC_XY_VEL_I_ACC: float = _p(0.4, unit="(m/s^2)/m", doc="horizontal velocity I", lo=0.0, hi=60.0)
+    MPC_XY_VEL_D_ACC: float = _p(0.2, unit="(m/s^2)/(m/s^2)", doc="horizontal velocity D", lo=0.0, hi=2.0)
+    MPC_Z_VEL_P_ACC: float = _p(4.0, unit="(m/s^2)/(m/s)", doc="vertical velocity P", lo=0.0, hi=15.0)
+    MPC_Z_VEL_I_ACC: float = _p(2.0, unit="(m/s^2)/m", doc="vertical velocity I", lo=0.0, hi=15.0)
+    MPC_Z_VEL_D_ACC: float = _p(0.0, unit="(m/s^2)/(m/s^2)", doc="vertical velocity D", lo=0.0, hi=2.0)
+    # Attitude and rate gains (defaults derived from the airframe, see default_params) --------------
+    MC_ROLL_P: float = _p(6.5, unit="1/s", doc="roll angle error to roll rate", lo=0.0, hi=20.0)
+    MC_PITCH_P: float = _p(6.5, unit="1/s", doc="pitch angle error to pitch rate", lo=0.0, hi=20.0)
+    MC_YAW_P: float = _p(2.8, unit="1/s", doc="yaw angle error to yaw rate", lo=0.0, hi=10.0)
+    MC_ROLLRATE_P: float = _p(
+        25.0, unit="1/s", doc="roll rate error to angular acceleration (torque = J·…)", lo=0.0, hi=500.0
+    )
+    MC_PITCHRATE_P: float = _p(
+        25.0, unit="1/s", doc="pitch rate error to angular acceleration", lo=0.0, hi=500.0
+    )
+    MC_YAWRATE_P: float = _p(10.0, unit="1/s", doc="yaw rate error to angular acceleration", lo=0.0, hi=500.0)
+    MC_ROLLRATE_I: float = _p(10.0, unit="1/s^2", doc="roll rate integral gain", lo=0.0, hi=1000.0)
+    MC_PITCHRATE_I: float = _p(10.0, unit="1/s^2", doc="pitch rate integral gain", lo=0.0, hi=1000.0)
+    MC_YAWRATE_I: float = _p(5.0, unit="1/s^2", doc="yaw rate integral gain", lo=0.0, hi=1000.0)
+    MC_ROLLRATE_MAX: float = _p(220.0, unit="deg/s", doc="maximum roll rate", lo=0.0, hi=1800.0)
+    MC_PITCHRATE_MAX: float = _p(220.0, unit="deg/s", doc="maximum pitch rate", lo=0.0, hi=1800.0)
+    MC_YAWRATE_MAX: float = _p(200.0, unit="deg/s", doc="maximum yaw rate", lo=0.0, hi=1800.0)
+    # Commander -------------------------------------------------------------------------------------
+    COM_DISARM_LAND: float = _p(
+        2.0, unit="s", doc="disarm this long after landing (-1: never)", lo=-1.0, hi=20.0
+    )
+    COM_DISARM_PRFLT: float = _p(
+        10.0, unit="s", doc="disarm if no takeoff this long after arming (-1: never)", lo=-1.0, hi=20.0
+    )
+    COM_OF_LOSS_T: float = _p(
+        1.0, unit="s", doc="offboard setpoint timeout: leave Offboard for Hold", lo=0.0, hi=60.0
+    )
+    COM_ARM_WO_GPS: int = _p(
+        1, unit="1", doc="allow arming without GPS in modes that do not need it (0/1)", lo=0, hi=1
+    )
+    # Estimator noise (PX4 EKF2 names, 1-sigma) -----------------------------------------------------
+    EKF2_GYR_NOISE: float = _p(
+        1.0e-2, unit="rad/s", doc="gyro noise for covariance prediction (PX4: 0.015)", lo=1e-4, hi=1.0
+    )
+    EKF2_ACC_NOISE: float = _p(
+        1.0e-1,
+        unit="m/s^2",
+        doc="accelerometer noise for covariance prediction (PX4: 0.35)",
+        lo=1e-2,
+        hi=10.0,
+    )
+    EKF2_GYR_B_NOISE: float = _p(
+        1e-4,
+        unit="rad/s^2/sqrt(Hz)",
+        doc="gyro bias random walk density (PX4: a per-step σ/dt)",
+        lo=0.0,
+        hi=0.01,
+    )
+    EKF2_ACC_B_NOISE: float = _p(
+        1e-2,
+        unit="m/s^3/sqrt(Hz)",
+        doc="accelerometer bias random walk density (PX4: a per-step σ/dt)",
+        lo=0.0,
+        hi=0.1,
+    )
+    EKF2_GPS_P_NOISE: float = _p(
+        0.5, unit="m", doc="GPS position white noise (the fast part)", lo=0.01, hi=10.0
+    )
+    EKF2_GPS_V_NOISE: float = _p(0.1, unit="m/s", doc="GPS velocity noise (PX4: 0.3)", lo=0.01, hi=5.0)
+    EKF2_GPS_DRIFT: float = _p(
+        0.3, unit="m", doc="mavsitl: stationary sigma of the GPS position drift state", lo=0.0, hi=10.0
+    )
+    EKF2_GPS_DRIFT_T: float = _p(
+        60.0, unit="s", doc="mavsitl: correlation time of the GPS position drift", lo=1.0, hi=3600.0
+    )
+    EKF2_BARO_NOISE: float = _p(0.3, unit="m", doc="barometric height noise (PX4: 3.5)", lo=0.01, hi=15.0)
+    EKF2_BARO_DRIFT: float = _p(
+        0.5, unit="m", doc="mavsitl: stationary sigma of the baro height drift state", lo=0.0, hi=10.0
+    )
+    EKF2_BARO_DRIFT_T: float = _p(
+        300.0, unit="s", doc="mavsitl: correlation time of the baro drift", lo=1.0, hi=3600.0
+    )
+    EKF2_GPS_DELAY: float = _p(
+        10.0, unit="ms", doc="GPS measurement delay (PX4 SITL sets 10 ms)", lo=0.0, hi=300.0
+    )
+    EKF2_BARO_DELAY: float = _p(0.0, unit="ms", doc="barometer measurement delay", lo=0.0, hi=300.0)
+    EKF2_MAG_NOISE: float = _p(
+        0.01, unit="gauss", doc="magnetometer noise per axis (PX4: 0.05)", lo=0.001, hi=1.0
+    )
+    EKF2_ABIAS_INIT: float = _p(
+        0.2, unit="m/s^2", doc="initial accelerometer bias uncertainty", lo=0.0, hi=0.5
+    )
+    EKF2_GBIAS_INIT: float = _p(0.1, unit="rad/s", doc="initial gyro bias uncertainty", lo=0.0, hi=0.2)
+
+
+def _meta(name: str) -> dataclasses.Field:
+    for f in dataclasses.fields(AutopilotParams):
+        if f.name == name:
+            return f
+    raise ParamError(f"unknown parameter {name!r}")
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class ParamInfo:
+    name: str
+    type: type
+    default: float | int
+    unit: str
+    doc: str
+    min: float
+    max: float
+
+
+def param_info() -> list[ParamInfo]:
+    """Every parameter with its type, PX4-default, unit, meaning and range, in a stable order."""
+    return [
+        ParamInfo(
+            f.name,
+            int if isinstance(f.default, int) else float,
+            f.default,
+            f.metadata["unit"],
+            f.metadata["doc"],
+            f.metadata["min"],
+            f.metadata["max"],
+        )
+        for f in dataclasses.fields(AutopilotParams)
+    ]
+
+
+def motor_time_constant_s(airframe: Airframe, level: str) -> float:
+    """The rotor speed's small-signal time constant at hover (MavFull: eq. 31 linearized at Ω_0)."""
+    om0 = airframe.hover_rotor_speed_rad_s
+    if level == "full":
+        m = airframe.motor
+        damping = m.torque_constant_N_m_A * m.back_emf_constant_V_s_rad / m.resistance_ohm
+        return airframe.rotor_inertia / (damping + 2.0 * airframe.drag_coeff_N_m_s2 * om0)
+    if level == "simple":
+        return airframe.motor.lag_time_constant_s
+    return 0.0
+
+
+def default_params(airframe: Airframe, level: str | None = None) -> AutopilotParams:
+    """PX4's defaults, with the attitude and rate gains derived from the airframe.
+
+    The rate loop is a P+I on angular acceleration, so its torque gain is J·k and the loop bandwidth
+    is k whatever the inertia. The actuator (rotor speed) lag τ limits it: k = 0.35/τ keeps the phase
+    margin near 60°, capped at 25 rad/s for fast motors. The attitude loop closes at a quarter of the
+    rate bandwidth and yaw (drag-torque limited, d ≪ b·l) at a third of roll's.
+    """
+    level = level or airframe.model
+    tau = motor_time_constant_s(airframe, level)
+    k_rate = min(25.0, 0.55 / tau) if tau > 0 else 25.0
+    k_att = k_rate / 3.2
+    # The yaw authority relative to inertia: Jz / (max yaw torque) against roll's.
+    A = airframe.actuation_matrix
+    om_max2 = float(airframe.max_rotor_speed_rad_s) ** 2
+    J = np.diag(np.asarray(airframe.inertia_kg_m2, dtype=float))
+    yaw_acc = np.abs(A[3]).sum() * om_max2 / 2.0 / J[2]
+    roll_acc = np.abs(A[1]).sum() * om_max2 / 2.0 / J[0]
+    k_yaw_rate = k_rate * min(1.0, max(0.3, math.sqrt(yaw_acc / roll_acc)))
+    return AutopilotParams(
+        MC_ROLLRATE_P=round(k_rate, 4),
+        MC_PITCHRATE_P=round(k_rate, 4),
+        MC_YAWRATE_P=round(k_yaw_rate * 0.6, 4),
+        MC_ROLLRATE_I=round(k_rate * 0.5, 4),
+        MC_PITCHRATE_I=round(k_rate * 0.5, 4),
+        MC_YAWRATE_I=round(k_yaw_rate * 0.2, 4),
+        MC_ROLL_P=round(k_att, 4),
+        MC_PITCH_P=round(k_att, 4),
+        MC_YAW_P=round(min(2.8, k_att / 2), 4),
+    )
+
+
+class ParameterStore:
+    """The current parameter values; get/set by PX4 name with type and range checks."""
+
+    def __init__(self, params: AutopilotParams) -> None:
+        self._values = params
+        self._names = [f.name for f in dataclasses.fields(AutopilotParams)]
+        self.version = 0  # incremented on every change, so users can cache derived values
+
+    @property
+    def values(self) -> AutopilotParams:
+        return self._values
+
+    def names(self) -> list[str]:
+        return list(self._names)
+
+    def __contains__(self, name: str) -> bool:
+        return name in self._names
+
+    def get(self, name: str) -> float | int:
+        if name not in self._names:
+            raise ParamError(f"unknown parameter {name!r}")
+        return getattr(self._values, name)
+
+    def set(self, name: str, value: float | int) -> float | int:
+        """Set one parameter; returns the stored value (ints stay ints). Raises ParamError."""
+        f = _meta(name)
+        is_int = isinstance(f.default, int)
+        if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
+            raise ParamError(f"parameter {name}: expected a number, got {value!r}")
+        if is_int:
+            if float(value) != int(value):
+                raise ParamError(f"parameter {name}: expected an integer, got {value!r}")
+            v: float | int = int(value)
+        else:
+            v = float(value)
+        if not math.isfinite(v) or not (f.metadata["min"] <= v <= f.metadata["max"]):
+            raise ParamError(
+                f"parameter {name}: {v!r} is out of range [{f.metadata['min']}, {f.metadata['max']}] "
+                f"{f.metadata['unit']}"
+            )
+        self._values = dataclasses.replace(self._values, **{name: v})
+        self.version += 1
+        return v

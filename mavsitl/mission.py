@@ -1,0 +1,441 @@
+"""Mission items with MAVLink MISSION_ITEM_INT semantics, their validation, and mission files.
+
+An item is ``(seq, frame, command, param1..4, x, y, z)`` exactly as MISSION_ITEM_INT carries it:
+
+- global frames (MAV_FRAME_GLOBAL 0 / GLOBAL_INT 5: z is AMSL; GLOBAL_RELATIVE_ALT 3 /
+  GLOBAL_RELATIVE_ALT_INT 6: z is above home): x = latitude·1e7, y = longitude·1e7 (int), z in m;
+- MAV_FRAME_MISSION (2), for DO_ commands: x, y, z are params 5–7, unused by the DO_ items here.
+
+Seq 0 is the first real item (PX4 convention; no home item). Supported commands and their params:
+
+====================  =========================================================================
+NAV_TAKEOFF           z: altitude; x = y = 0 takes off where the vehicle stands
+NAV_WAYPOINT          p1 hold time s (NaN = 0), p2 acceptance radius m (0/NaN = NAV_ACC_RAD),
+                      p4 yaw deg (NaN = face the direction of travel)
+NAV_LOITER_TIME       p1 time s; x, y, z the loiter point
+NAV_LOITER_UNLIM      x, y, z: hold there until the mission is changed
+NAV_LAND              x = y = 0 lands where the vehicle is, else at x, y
+NAV_RETURN_TO_LAUNCH  return home and land (RTL)
+DO_CHANGE_SPEED       p1 speed type (0/1 horizontal, 2 climb, 3 descent), p2 speed m/s (−1: unchanged)
+DO_JUMP               p1 target seq, p2 repeat count (−1: forever)
+====================  =========================================================================
+
+:func:`validate_mission` rejects what the autopilot cannot fly with a :class:`MissionError` naming
+the item and the problem, so nothing is skipped silently in flight. Files: QGroundControl ``.plan``
+JSON (:func:`load_plan`) and QGC WPL 110 text (:func:`load_wpl`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from collections.abc import Sequence
+from pathlib import Path
+
+from pymavlink.dialects.v20 import common as mavlink
+
+NAV_COMMANDS = frozenset(
+    {
+        mavlink.MAV_CMD_NAV_TAKEOFF,
+        mavlink.MAV_CMD_NAV_WAYPOINT,
+        mavlink.MAV_CMD_NAV_LOITER_TIME,
+        mavlink.MAV_CMD_NAV_LOITER_UNLIM,
+        mavlink.MAV_CMD_NAV_LAND,
+        mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH,
+    }
+)
+DO_COMMANDS = frozenset({mavlink.MAV_CMD_DO_CHANGE_SPEED, mavlink.MAV_CMD_DO_JUMP})
+SUPPORTED_COMMANDS = NAV_COMMANDS | DO_COMMANDS
+GLOBAL_FRAMES = frozenset(
+    {
+        mavlink.MAV_FRAME_GLOBAL,
+        mavlink.MAV_FRAME_GLOBAL_INT,
+        mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+        mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+    }
+)
+RELATIVE_FRAMES = frozenset(
+    {mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT}
+)
+# Commands whose x = y = 0 means "where the vehicle is".
+_HERE_OK = frozenset({mavlink.MAV_CMD_NAV_TAKEOFF, mavlink.MAV_CMD_NAV_LAND})
+_NO_POSITION = frozenset({mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH})
+
+
+class MissionError(ValueError):
+    """A mission item the autopilot cannot fly; ``index`` is its position (seq), or None for the file."""
+
+    def __init__(self, index: int | None, problem: str) -> None:
+        self.index = index
+        self.problem = problem
+        where = f"mission item {index}" if index is not None else "mission"
+        super().__init__(f"{where}: {problem}")
+
+
+def command_name(command: int) -> str:
+    entry = mavlink.enums["MAV_CMD"].get(command)
+    return entry.name if entry is not None else f"command {command}"
+
+
+def frame_name(frame: int) -> str:
+    entry = mavlink.enums["MAV_FRAME"].get(frame)
+    return entry.name if entry is not None else f"frame {frame}"
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class MissionItem:
+    """One MISSION_ITEM_INT (mission_type MISSION). x, y: degE7 for global frames."""
+
+    seq: int
+    frame: int
+    command: int
+    param1: float = 0.0
+    param2: float = 0.0
+    param3: float = 0.0
+    param4: float = 0.0
+    x: int | float = 0
+    y: int | float = 0
+    z: float = 0.0
+    current: int = 0
+    autocontinue: int = 1
+
+    @property
+    def lat_deg(self) -> float:
+        return self.x * 1e-7
+
+    @property
+    def lon_deg(self) -> float:
+        return self.y * 1e-7
+
+    @property
+    def is_nav(self) -> bool:
+        return self.command in NAV_COMMANDS
+
+    @property
+    def has_position(self) -> bool:
+        """False when the item means "here" (x = y = 0 for TAKEOFF and LAND) or carries none."""
+        if self.command in _NO_POSITION or self.command in DO_COMMANDS:
+            return False
+        return not (self.command in _HERE_OK and self.x == 0 and self.y == 0)
+
+    def altitude_relative(self, home_alt_msl_m: float) -> float:
+        """z as altitude above home (m)."""
+        return self.z if self.frame in RELATIVE_FRAMES else self.z - home_alt_msl_m
+
+    @classmethod
+    def waypoint(
+        cls,
+        seq: int,
+        lat_deg: float,
+        lon_deg: float,
+        alt_rel_m: float,
+        *,
+        hold_s: float = 0.0,
+        acceptance_radius_m: float = 0.0,
+        yaw_deg: float = math.nan,
+    ) -> MissionItem:
+        return cls(
+            seq,
+            mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+            mavlink.MAV_CMD_NAV_WAYPOINT,
+            hold_s,
+            acceptance_radius_m,
+            0.0,
+            yaw_deg,
+            _deg_e7(lat_deg),
+            _deg_e7(lon_deg),
+            alt_rel_m,
+        )
+
+    @classmethod
+    def takeoff(cls, seq: int, alt_rel_m: float, lat_deg: float = 0.0, lon_deg: float = 0.0) -> MissionItem:
+        return cls(
+            seq,
+            mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+            mavlink.MAV_CMD_NAV_TAKEOFF,
+            0.0,
+            0.0,
+            0.0,
+            math.nan,
+            _deg_e7(lat_deg),
+            _deg_e7(lon_deg),
+            alt_rel_m,
+        )
+
+    @classmethod
+    def return_to_launch(cls, seq: int) -> MissionItem:
+        return cls(seq, mavlink.MAV_FRAME_MISSION, mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH)
+
+    @classmethod
+    def land(cls, seq: int, lat_deg: float = 0.0, lon_deg: float = 0.0) -> MissionItem:
+        return cls(
+            seq,
+            mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+            mavlink.MAV_CMD_NAV_LAND,
+            0.0,
+            0.0,
+            0.0,
+            math.nan,
+            _deg_e7(lat_deg),
+            _deg_e7(lon_deg),
+            0.0,
+        )
+
+    @classmethod
+    def change_speed(cls, seq: int, speed_m_s: float, speed_type: int = 1) -> MissionItem:
+        return cls(
+            seq,
+            mavlink.MAV_FRAME_MISSION,
+            mavlink.MAV_CMD_DO_CHANGE_SPEED,
+            float(speed_type),
+            speed_m_s,
+            -1.0,
+            0.0,
+        )
+
+    @classmethod
+    def jump(cls, seq: int, target_seq: int, repeat: int) -> MissionItem:
+        return cls(seq, mavlink.MAV_FRAME_MISSION, mavlink.MAV_CMD_DO_JUMP, float(target_seq), float(repeat))
+
+
+def _deg_e7(deg: float) -> int:
+    if not math.isfinite(deg):
+        raise MissionError(None, f"coordinate {deg!r} is not a finite number")
+    return int(round(deg * 1e7))
+
+
+def _finite(v) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def validate_mission(items: Sequence[MissionItem]) -> list[MissionItem]:
+    """The items, checked; raises MissionError naming the first item that cannot be flown."""
+    items = list(items)
+    n = len(items)
+    for i, it in enumerate(items):
+        if not isinstance(it, MissionItem):
+            raise MissionError(i, f"expected a MissionItem, got {type(it).__name__}")
+        if it.seq != i:
+            raise MissionError(i, f"seq is {it.seq}, expected {i} (items must be numbered 0..{n - 1})")
+        cmd = it.command
+        if cmd not in SUPPORTED_COMMANDS:
+            raise MissionError(
+                i,
+                f"unsupported command {command_name(cmd)} ({cmd}); mavsitl flies "
+                + ", ".join(sorted(command_name(c) for c in SUPPORTED_COMMANDS)),
+            )
+        if cmd in DO_COMMANDS:
+            if it.frame not in GLOBAL_FRAMES and it.frame != mavlink.MAV_FRAME_MISSION:
+                raise MissionError(
+                    i, f"{command_name(cmd)} in unsupported frame {frame_name(it.frame)} ({it.frame})"
+                )
+            _check_do(i, it, n)
+            continue
+        if cmd in _NO_POSITION:
+            if it.frame not in GLOBAL_FRAMES and it.frame != mavlink.MAV_FRAME_MISSION:
+                raise MissionError(
+                    i, f"{command_name(cmd)} in unsupported frame {frame_name(it.frame)} ({it.frame})"
+                )
+            continue
+        if it.frame not in GLOBAL_FRAMES:
+            raise MissionError(
+                i,
+                f"{command_name(cmd)} in unsupported frame {frame_name(it.frame)} ({it.frame}); "
+                "expected GLOBAL (0), GLOBAL_RELATIVE_ALT (3), GLOBAL_INT (5) or "
+                "GLOBAL_RELATIVE_ALT_INT (6)",
+            )
+        for name, v, lim in (("x (latitude degE7)", it.x, 90e7), ("y (longitude degE7)", it.y, 180e7)):
+            if not _finite(v):
+                raise MissionError(i, f"{command_name(cmd)}: {name} is {v!r}, not a finite number")
+            if abs(v) > lim:
+                raise MissionError(i, f"{command_name(cmd)}: {name} = {v} is out of range ±{lim:.0f}")
+        if cmd != mavlink.MAV_CMD_NAV_LAND and not _finite(it.z):
+            raise MissionError(i, f"{command_name(cmd)}: altitude z is {it.z!r}, not a finite number")
+        if cmd == mavlink.MAV_CMD_NAV_WAYPOINT:
+            if _finite(it.param1) and it.param1 < 0:
+                raise MissionError(i, f"NAV_WAYPOINT: hold time param1 = {it.param1} s is negative")
+            if _finite(it.param2) and it.param2 < 0:
+                raise MissionError(i, f"NAV_WAYPOINT: acceptance radius param2 = {it.param2} m is negative")
+        if cmd == mavlink.MAV_CMD_NAV_LOITER_TIME and not (_finite(it.param1) and it.param1 >= 0):
+            raise MissionError(
+                i, f"NAV_LOITER_TIME: time param1 = {it.param1!r} s must be a finite number >= 0"
+            )
+    return items
+
+
+def _check_do(i: int, it: MissionItem, n: int) -> None:
+    if it.command == mavlink.MAV_CMD_DO_JUMP:
+        target = it.param1
+        if not _finite(target) or target != int(target):
+            raise MissionError(i, f"DO_JUMP: target param1 = {target!r} is not an item number")
+        if not 0 <= int(target) < n:
+            raise MissionError(
+                i, f"DO_JUMP: target item {int(target)} does not exist (mission has items 0..{n - 1})"
+            )
+        if int(target) == i:
+            raise MissionError(i, "DO_JUMP: jumps to itself")
+        if not _finite(it.param2) or it.param2 != int(it.param2) or it.param2 < -1:
+            raise MissionError(i, f"DO_JUMP: repeat count param2 = {it.param2!r} must be an integer >= -1")
+    elif it.command == mavlink.MAV_CMD_DO_CHANGE_SPEED:
+        if not _finite(it.param2):
+            raise MissionError(i, f"DO_CHANGE_SPEED: speed param2 = {it.param2!r} is not a finite number")
+        if it.param2 != -1 and it.param2 <= 0:
+            raise MissionError(
+                i, f"DO_CHANGE_SPEED: speed param2 = {it.param2} must be > 0 (or -1: unchanged)"
+            )
+        if _finite(it.param1) and int(it.param1) not in (0, 1, 2, 3):
+            raise MissionError(i, f"DO_CHANGE_SPEED: speed type param1 = {it.param1} is not 0..3")
+
+
+# Files ---------------------------------------------------------------------------------------------
+
+
+def _num(v) -> float:
+    return math.nan if v is None else float(v)
+
+
+def load_plan(path: str | Path) -> list[MissionItem]:
+    """The mission of a QGroundControl ``.plan`` file (simple items; DO_JUMP targets by doJumpId)."""
+    p = Path(path)
+    try:
+        doc = json.loads(p.read_text())
+    except FileNotFoundError:
+        raise MissionError(None, f"{p}: file not found") from None
+    except json.JSONDecodeError as exc:
+        raise MissionError(None, f"{p}: invalid JSON: {exc}") from None
+    if not isinstance(doc, dict) or doc.get("fileType") != "Plan":
+        raise MissionError(None, f'{p}: not a QGroundControl plan (fileType must be "Plan")')
+    mission = doc.get("mission")
+    if not isinstance(mission, dict) or not isinstance(mission.get("items"), list):
+        raise MissionError(None, f"{p}: field 'mission.items': expected a list")
+    raw = mission["items"]
+    jump_ids: dict[int, int] = {}
+    for i, it in enumerate(raw):
+        if not isinstance(it, dict):
+            raise MissionError(i, f"{p}: expected an object, got {it!r}")
+        if it.get("type") != "SimpleItem":
+            raise MissionError(
+                i,
+                f"{p}: item type {it.get('type')!r} "
+                f"({it.get('complexItemType', '')}) is not supported; only SimpleItem",
+            )
+        if "doJumpId" in it:
+            jump_ids[int(it["doJumpId"])] = i
+    items = []
+    for i, it in enumerate(raw):
+        params = it.get("params")
+        if not isinstance(params, list) or len(params) != 7:
+            raise MissionError(i, f"{p}: field 'params': expected a list of 7 values")
+        pv = [_num(v) for v in params]
+        cmd = int(it.get("command", -1))
+        frame = int(it.get("frame", -1))
+        if cmd == mavlink.MAV_CMD_DO_JUMP and _finite(pv[0]):
+            if int(pv[0]) not in jump_ids:
+                raise MissionError(i, f"{p}: DO_JUMP: target doJumpId {int(pv[0])} does not exist")
+            pv[0] = float(jump_ids[int(pv[0])])
+        if frame in GLOBAL_FRAMES:
+            x = _deg_e7_or_nan(pv[4])
+            y = _deg_e7_or_nan(pv[5])
+        else:
+            x, y = pv[4], pv[5]
+        items.append(
+            MissionItem(
+                i,
+                frame,
+                cmd,
+                pv[0],
+                pv[1],
+                pv[2],
+                pv[3],
+                x,
+                y,
+                pv[6],
+                autocontinue=int(bool(it.get("autoContinue", True))),
+            )
+        )
+    return validate_mission(items)
+
+
+def _deg_e7_or_nan(v: float) -> int | float:
+    return int(round(v * 1e7)) if math.isfinite(v) else v
+
+
+def load_wpl(path: str | Path, *, first_is_home: bool = False) -> list[MissionItem]:
+    """A QGC WPL 110 text file (tab-separated: seq current frame command p1..p4 lat lon alt autocontinue).
+
+    Items are taken as PX4 numbers them (seq 0 is the first item); files written for ArduPilot carry
+    the home position as item 0, which ``first_is_home=True`` drops (and renumbers the rest).
+    """
+    p = Path(path)
+    try:
+        lines = [ln.strip() for ln in p.read_text().splitlines()]
+    except FileNotFoundError:
+        raise MissionError(None, f"{p}: file not found") from None
+    lines = [ln for ln in lines if ln]
+    if not lines or not lines[0].startswith("QGC WPL 110"):
+        raise MissionError(None, f"{p}: line 1: expected the header 'QGC WPL 110'")
+    rows = []
+    for ln_no, ln in enumerate(lines[1:], start=2):
+        f = ln.split()
+        if len(f) != 12:
+            raise MissionError(None, f"{p}: line {ln_no}: expected 12 fields, got {len(f)}")
+        try:
+            rows.append(
+                (int(f[0]), int(f[1]), int(f[2]), int(f[3]), *(float(v) for v in f[4:11]), int(f[11]))
+            )
+        except ValueError as exc:
+            raise MissionError(None, f"{p}: line {ln_no}: {exc}") from None
+    if first_is_home:
+        rows = rows[1:]
+    items = []
+    for i, (_seq, cur, frame, cmd, p1, p2, p3, p4, lat, lon, alt, ac) in enumerate(rows):
+        if cmd == mavlink.MAV_CMD_DO_JUMP and first_is_home:
+            p1 -= 1
+        if frame in GLOBAL_FRAMES:
+            x, y = _deg_e7_or_nan(lat), _deg_e7_or_nan(lon)
+        else:
+            x, y = lat, lon
+        items.append(MissionItem(i, frame, cmd, p1, p2, p3, p4, x, y, alt, current=cur, autocontinue=ac))
+    return validate_mission(items)
+
+
+def load_mission_file(path: str | Path) -> list[MissionItem]:
+    """A ``.plan`` (JSON) or WPL 110 (``.waypoints``/``.txt``/``.mission``) file, by content."""
+    p = Path(path)
+    try:
+        head = p.read_text()[:64].lstrip()
+    except FileNotFoundError:
+        raise MissionError(None, f"{p}: file not found") from None
+    if head.startswith("{"):
+        return load_plan(p)
+    return load_wpl(p)
+
+
+def save_wpl(items: Sequence[MissionItem], path: str | Path) -> None:
+    """Write items as QGC WPL 110 (lat/lon in degrees)."""
+    out = ["QGC WPL 110"]
+    for it in items:
+        glob = it.frame in GLOBAL_FRAMES
+        lat = it.x * 1e-7 if glob else it.x
+        lon = it.y * 1e-7 if glob else it.y
+        out.append(
+            "\t".join(
+                str(v)
+                for v in (
+                    it.seq,
+                    it.current,
+                    it.frame,
+                    it.command,
+                    it.param1,
+                    it.param2,
+                    it.param3,
+                    it.param4,
+                    f"{lat:.8f}",
+                    f"{lon:.8f}",
+                    it.z,
+                    it.autocontinue,
+                )
+            )
+        )
+    Path(path).write_text("\n".join(out) + "\n")

@@ -1,0 +1,247 @@
+"""The built-in autopilot: full flights on every preset (sensor-based estimation), commander, modes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import common as mavlink
+
+from mavsitl.autopilot.autopilot import FlightMode
+from mavsitl.autopilot.bench import fly_standard_mission
+from mavsitl.mission import MissionItem
+from mavsitl.sim import Simulator
+
+PRESETS = ["pelican", "iris", "hexa_x", "octa_x"]
+SEED = 7
+
+
+@pytest.fixture(scope="module", params=PRESETS)
+def flight(request):
+    sim, script = fly_standard_mission(request.param, seed=SEED, hold_s=30.0, log_rate_hz=50.0)
+    return request.param, sim, script
+
+
+def test_takeoff_and_hold(flight):
+    _, sim, script = flight
+    lg = sim.log
+    hold = lg.between(script.t_hold_start_us * 1e-6, script.t_mission_start_us * 1e-6)
+    assert hold.t_s[-1] - hold.t_s[0] >= 29.9
+    target = hold.sp_p_ned_m[0]
+    assert target[2] == pytest.approx(-10.0, abs=0.05)  # 10 m above home (home z = 0 at arming)
+    horiz = np.hypot(hold.p_ned_m[:, 0] - target[0], hold.p_ned_m[:, 1] - target[1])
+    assert horiz.max() <= 0.5
+    assert np.abs(hold.p_ned_m[:, 2] - target[2]).max() <= 0.3
+
+
+def test_every_waypoint_reached_within_its_acceptance_radius(flight):
+    _, sim, _ = flight
+    reached = sim.autopilot.reached_log
+    assert [seq for seq, _, _ in reached] == [0, 1, 2, 3]
+    for seq, _, d in reached:
+        assert d <= 2.0, f"waypoint {seq} reached at {d:.2f} m"
+    # Against the truth too: where the vehicle really was when the autopilot declared the waypoint.
+    lg = sim.log
+    for (_, t_us, _), item in zip(reached, sim.autopilot.mission, strict=False):
+        i = int(np.argmin(np.abs(lg.t_s - t_us * 1e-6)))
+        target = np.array(sim.autopilot.frame.to_ned(item.lat_deg, item.lon_deg, sim.home.alt_msl_m + item.z))
+        assert np.hypot(*(lg.p_ned_m[i, :2] - target[:2])) <= 2.0
+
+
+def test_returns_lands_near_home_and_disarms(flight):
+    _, sim, script = flight
+    ap = sim.autopilot
+    assert script.state == "done" and not ap.armed
+    assert sim.vehicle.on_ground and not sim.vehicle.crashed
+    assert np.hypot(*sim.vehicle.p_ned_m[:2]) <= 1.0
+    texts = [e.text for e in ap.events]
+    for expected in (
+        "Armed by external command",
+        "Takeoff detected",
+        "Mission item 3 reached",
+        "RTL: returning home",
+        "Landing detected",
+        "Disarmed by landing",
+    ):
+        assert expected in texts
+    # Disarmed COM_DISARM_LAND (2 s) after the landing was detected.
+    t = {e.text: e.t_us for e in ap.events}
+    assert t["Disarmed by landing"] - t["Landing detected"] == 2_000_000
+
+
+def test_estimator_against_truth_over_the_flight(flight):
+    _, sim, _ = flight
+    lg = sim.log
+    m = lg.armed.astype(bool)
+    att = np.degrees(np.sqrt(np.mean(lg.attitude_error_rad()[m] ** 2)))
+    pos = np.sqrt(np.mean(np.sum((lg.est_p_ned_m[m] - lg.p_ned_m[m]) ** 2, axis=1)))
+    vel = np.sqrt(np.mean(np.sum((lg.est_v_ned_m_s[m] - lg.v_ned_m_s[m]) ** 2, axis=1)))
+    assert att <= 1.0
+    assert pos <= 0.5
+    assert vel <= 0.2
+
+
+# Commander, modes and commands -------------------------------------------------------------------
+
+
+def test_custom_mode_encoding_matches_px4_table():
+    # gcs-vehicle-protocol.md §2, and pymavlink's own PX4 mode map.
+    table = {
+        "MANUAL": 65536,
+        "ALTCTL": 131072,
+        "POSCTL": 196608,
+        "AUTO.TAKEOFF": 33816576,
+        "AUTO.LOITER": 50593792,
+        "AUTO.MISSION": 67371008,
+        "AUTO.RTL": 84148224,
+        "AUTO.LAND": 100925440,
+        "OFFBOARD": 393216,
+    }
+    for name, custom in table.items():
+        m = FlightMode.from_name(name)
+        assert m.custom_mode == custom
+        assert FlightMode.from_custom_mode(custom) is m
+        key = {
+            "AUTO.LOITER": "LOITER",
+            "AUTO.MISSION": "MISSION",
+            "AUTO.RTL": "RTL",
+            "AUTO.LAND": "LAND",
+            "AUTO.TAKEOFF": "TAKEOFF",
+        }.get(name, name)
+        _, main, sub = mavutil.px4_map[key]
+        assert (m.main_mode, m.sub_mode) == (main, sub)
+    with pytest.raises(ValueError, match="unknown flight mode 'AUTO.FLIP'"):
+        FlightMode.from_name("AUTO.FLIP")
+
+
+def _sim(**kw):
+    return Simulator.from_options(airframe="iris", seed=3, log_rate_hz=0, **kw)
+
+
+def test_arming_with_an_unhealthy_sensor_is_refused_with_a_reason():
+    sim = _sim(sensors={"mag": {"enabled": False}})
+    sim.run(until_us=3_000_000)
+    ok, why = sim.autopilot.arm()
+    assert not ok
+    assert "Compass Sensor 0 missing" in why
+    assert sim.autopilot.pop_events()[-1].severity == mavlink.MAV_SEVERITY_CRITICAL
+    sim = _sim(sensors={"gps": {"time_to_first_fix_s": 100.0}})
+    sim.run(until_us=3_000_000)
+    ok, why = sim.autopilot.arm()
+    assert not ok and "no GPS data" in why
+    ok, why = sim.autopilot.arm(force=True)
+    assert ok  # PX4's force-arm (21196) skips the checks
+
+
+def test_arming_before_the_estimate_converged_is_refused():
+    sim = _sim()
+    sim.run(until_us=500_000)
+    ok, why = sim.autopilot.arm()
+    assert not ok and "estimator still aligning" in why
+
+
+def test_takeoff_accepted_while_disarmed_then_climbs_on_arming():
+    sim = _sim(params={"MIS_TAKEOFF_ALT": 4.0})
+    ap = sim.autopilot
+    sim.run(until_us=3_000_000)
+    assert ap.takeoff() == (True, "")
+    assert ap.mode is FlightMode.AUTO_TAKEOFF and not ap.armed
+    assert ap.arm().accepted
+    sim.run(predicate=lambda s: ap.mode is FlightMode.AUTO_LOITER, max_us=20_000_000)
+    assert -sim.vehicle.p_ned_m[2] == pytest.approx(4.0, abs=0.3)
+    assert ap.landed_state == mavlink.MAV_LANDED_STATE_IN_AIR
+    assert ap.disarm() == (False, "Disarming denied: not landed")
+
+
+def test_preflight_auto_disarm():
+    sim = _sim(params={"COM_DISARM_PRFLT": 2.0})
+    ap = sim.autopilot
+    sim.run(until_us=3_000_000)
+    ap.set_mode("AUTO.LOITER")
+    assert ap.arm().accepted
+    sim.run(until_us=4_900_000)
+    assert ap.armed
+    sim.run(until_us=5_200_000)
+    assert not ap.armed
+    assert "Disarmed by auto preflight disarming" in [e.text for e in ap.pop_events()]
+
+
+def test_offboard_needs_a_stream_and_is_left_when_it_stops():
+    sim = _sim(params={"MIS_TAKEOFF_ALT": 5.0})
+    ap = sim.autopilot
+    sim.run(until_us=3_000_000)
+    ap.arm()
+    ap.takeoff()
+    sim.run(predicate=lambda s: ap.mode is FlightMode.AUTO_LOITER, max_us=20_000_000)
+    ok, why = ap.set_mode("OFFBOARD")
+    assert not ok and "no offboard setpoint stream" in why
+    target = (3.0, -2.0, -6.0)
+
+    def stream(s):
+        if s.t_us < t_stop_us and s.ticks % 10 == 0:  # 25 Hz
+            ap.set_offboard_position(target, yaw_rad=0.5)
+
+    t_stop_us = sim.t_us + 8_000_000
+    sim.on_step.append(stream)
+    sim.run_for(0.1)
+    assert ap.set_mode("OFFBOARD").accepted
+    sim.run(until_us=t_stop_us)
+    assert ap.mode is FlightMode.OFFBOARD
+    np.testing.assert_allclose(sim.vehicle.p_ned_m, target, atol=0.3)
+    # Setpoints stop: after COM_OF_LOSS_T (1 s) the vehicle holds where it is.
+    sim.run(until_us=t_stop_us + 1_100_000)
+    assert ap.mode is FlightMode.AUTO_LOITER
+    assert "Offboard signal lost: switching to Hold" in [e.text for e in ap.pop_events()]
+    sim.run_for(3.0)
+    np.testing.assert_allclose(sim.vehicle.p_ned_m, target, atol=0.4)
+
+
+def test_invalid_mission_is_rejected_by_the_autopilot_with_the_reason():
+    sim = _sim()
+    bad = [MissionItem.takeoff(0, 5.0), MissionItem.jump(1, 5, 1)]
+    ok, why = sim.autopilot.load_mission(bad)
+    assert not ok
+    assert (
+        why
+        == "Mission rejected: mission item 1: DO_JUMP: target item 5 does not exist (mission has items 0..1)"
+    )
+    assert sim.autopilot.mission == []
+
+
+def test_mission_with_jump_loiter_and_land_on_truth():
+    # DO_JUMP repeats, NAV_LOITER_TIME waits, DO_CHANGE_SPEED applies, NAV_LAND ends the mission.
+    sim = _sim(truth=True, params={"MIS_TAKEOFF_ALT": 5.0})
+    ap = sim.autopilot
+    fr = ap.frame
+    lat1, lon1, _ = fr.to_geodetic(8.0, 0.0, -5.0)
+    lat2, lon2, _ = fr.to_geodetic(8.0, 8.0, -5.0)
+    items = [
+        MissionItem.takeoff(0, 5.0),
+        MissionItem.change_speed(1, 2.0),
+        MissionItem.waypoint(2, lat1, lon1, 5.0, acceptance_radius_m=1.0),
+        MissionItem(
+            3,
+            mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+            mavlink.MAV_CMD_NAV_LOITER_TIME,
+            2.0,
+            x=int(round(lat2 * 1e7)),
+            y=int(round(lon2 * 1e7)),
+            z=5.0,
+        ),
+        MissionItem.jump(4, 2, 1),
+        MissionItem.land(5),
+    ]
+    assert ap.load_mission(items).accepted
+    sim.run(until_us=1_500_000)
+    assert ap.arm().accepted
+    assert ap.start_mission().accepted
+    sim.run(predicate=lambda s: not ap.armed, max_us=200_000_000)
+    seqs = [s for s, _, _ in ap.reached_log]
+    assert seqs == [2, 3, 2, 3]  # the jump repeated items 2..3 once
+    assert ap.cruise_speed_m_s == 2.0
+    # NAV_LOITER_TIME: the next item starts no earlier than 2 s after the loiter point was reached.
+    (_, t_loiter, _), (_, t_next, _) = ap.reached_log[1], ap.reached_log[2]
+    assert t_next - t_loiter >= 2_000_000 + 8.0 / 2.0 * 1e6
+    assert np.hypot(*(sim.vehicle.p_ned_m[:2] - (8.0, 8.0))) < 0.5  # landed at the loiter point
+    texts = [e.text for e in ap.events]
+    assert "Mission finished, landed" in texts

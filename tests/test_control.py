@@ -1,0 +1,137 @@
+"""Allocation, the control cascade and the gains derived from the airframe."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from mavsitl.autopilot import control as C
+from mavsitl.autopilot.allocation import Allocator
+from mavsitl.autopilot.params import default_params, motor_time_constant_s
+from mavsitl.frames import euler_from_quat, quat_from_euler
+from mavsitl.physics.airframe import load_airframe
+from mavsitl.physics.model import Vehicle
+
+PRESETS = ["pelican", "iris", "hexa_x", "octa_x"]
+
+
+@pytest.mark.parametrize("name", PRESETS)
+def test_hover_wrench_gives_the_airframes_hover_command(name):
+    # Second implementation: Airframe.hover_command (stationary voltage of Ω_0 / v_max).
+    af = load_airframe(name)
+    u = Allocator(af).wrench_to_commands(np.array([af.weight_N, 0.0, 0.0, 0.0]))
+    np.testing.assert_allclose(u, af.hover_command(), rtol=1e-12)
+
+
+@pytest.mark.parametrize("name", PRESETS)
+def test_unsaturated_wrench_is_reproduced_exactly_through_A(name):
+    af = load_airframe(name)
+    alloc = Allocator(af)
+    wrench = np.array([1.2 * af.weight_N, 0.08, -0.05, 0.01])
+    u = alloc.wrench_to_commands(wrench)
+    assert alloc.last_code == 0
+    # Back through the physics' own mapping: MavFull stationary Ω of v = u·v_max, rotor order.
+    om = np.zeros(af.n_rotors)
+    om[af.channel_map] = af.stationary_rotor_speed(u * af.motor.max_voltage_V)
+    np.testing.assert_allclose(af.actuation_matrix @ om**2, wrench, rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("name", PRESETS)
+def test_saturation_gives_up_yaw_and_keeps_thrust_roll_pitch(name):
+    af = load_airframe(name)
+    alloc = Allocator(af)
+    A = af.actuation_matrix
+    yaw_max = np.abs(A[3]).sum() * alloc.om2_max  # far beyond what the rotors can give with this thrust
+    wrench = np.array([1.5 * af.weight_N, 0.05, 0.03, yaw_max])
+    u = alloc.wrench_to_commands(wrench)
+    assert alloc.last_code == 1
+    om = np.zeros(af.n_rotors)
+    om[af.channel_map] = af.stationary_rotor_speed(u * af.motor.max_voltage_V)
+    got = A @ om**2
+    np.testing.assert_allclose(got[:3], wrench[:3], rtol=1e-9)
+    assert 0 < got[3] < wrench[3]  # yaw kept in its direction, reduced
+    assert np.all(u <= 1.0) and np.all(u >= 0.0)
+
+
+def test_collective_is_shifted_before_roll_pitch_is_reduced():
+    af = load_airframe("iris")
+    alloc = Allocator(af)
+    # Full collective with a roll demand: the roll spread fits only if the collective comes down.
+    wrench = np.array([alloc.max_thrust_N, 0.5, 0.0, 0.0])
+    alloc.wrench_to_commands(wrench)
+    assert alloc.last_code == 2
+    om2 = alloc._om2
+    got = af.actuation_matrix @ om2
+    assert got[1] == pytest.approx(0.5, rel=1e-9)
+    assert got[0] < alloc.max_thrust_N
+
+
+@pytest.mark.parametrize("name", PRESETS)
+def test_motor_time_constant_matches_the_physics_step_response(name):
+    # Linearized eq. (31) at Ω_0 against the MavFull model's response to a small voltage step.
+    af = load_airframe(name)
+    tau = motor_time_constant_s(af, "full")
+    v = Vehicle(af, level="full", dt_us=100)
+    om0 = af.hover_rotor_speed_rad_s
+    v.reset(p_ned_m=(0, 0, -100.0), omega_rad_s=om0)
+    v0 = af.stationary_voltage(om0)
+    v.set_voltages(np.full(af.n_rotors, v0 * 1.01))
+    om_end = af.stationary_rotor_speed(v0 * 1.01)
+    v.step(int(round(tau / 1e-4)))
+    frac = (v.omega_rad_s[0] - om0) / (om_end - om0)
+    assert frac == pytest.approx(1 - math.exp(-1), abs=0.01)
+
+
+def test_rate_gains_derived_from_the_motor_lag():
+    pel, iris = load_airframe("pelican"), load_airframe("iris")
+    p = default_params(pel)
+    assert p.MC_ROLLRATE_P == pytest.approx(0.55 / motor_time_constant_s(pel, "full"), rel=1e-3)
+    assert default_params(iris).MC_ROLLRATE_P == 25.0  # fast motors: capped
+
+
+def _fly_attitude(af, q_sp, thrust, seconds, *, level=None):
+    v = Vehicle(af, level=level)
+    v.reset(p_ned_m=(0, 0, -20.0), omega_rad_s=af.hover_rotor_speed_rad_s)
+    ctl = C.Controller(af, default_params(af, level), level)
+    S = C.empty_setpoint()
+    S[C.S_Q : C.S_Q + 4] = q_sp
+    S[C.S_THRUST] = thrust
+    out = []
+    codes = []
+    for _ in range(int(seconds / 0.004)):
+        u = ctl.update(C.CTRL_ATT, v.p_ned_m, v.v_ned_m_s, v.a_ned_m_s2, v.q_nb_wxyz, v.w_frd_rad_s, S, 0.004)
+        v.set_motor_commands(u)
+        v.step(4)
+        out.append(euler_from_quat(v.q_nb_wxyz))
+        codes.append(ctl.allocator.last_code)
+    return np.array(out), np.array(codes), v
+
+
+@pytest.mark.parametrize("name", PRESETS)
+def test_full_yaw_demand_while_climbing_keeps_roll_and_pitch(name):
+    af = load_airframe(name)
+    # Full collective (climbing at > 1.5 g) and a yaw setpoint 179° away: the rate loop asks for the
+    # maximum yaw rate, whose torque the rotors cannot give at this collective.
+    eul, codes, v = _fly_attitude(af, quat_from_euler(0.0, 0.0, math.radians(179.0)), 0.95, 3.0)
+    assert (codes == 1).sum() > 25, "the case must actually saturate the yaw"
+    assert v.v_ned_m_s[2] < -1.0  # climbing
+    assert np.degrees(np.abs(eul[:, :2])).max() <= 2.0
+
+
+@pytest.mark.parametrize("name", PRESETS)
+def test_position_step_settles(name):
+    af = load_airframe(name)
+    v = Vehicle(af)
+    v.reset(p_ned_m=(0, 0, -10.0), omega_rad_s=af.hover_rotor_speed_rad_s)
+    ctl = C.Controller(af, default_params(af))
+    S = C.empty_setpoint()
+    S[C.S_POS : C.S_POS + 3] = (3.0, -2.0, -11.0)
+    S[C.S_YAW] = math.radians(30.0)
+    for _ in range(int(12 / 0.004)):
+        u = ctl.update(C.CTRL_POS, v.p_ned_m, v.v_ned_m_s, v.a_ned_m_s2, v.q_nb_wxyz, v.w_frd_rad_s, S, 0.004)
+        v.set_motor_commands(u)
+        v.step(4)
+    np.testing.assert_allclose(v.p_ned_m, (3.0, -2.0, -11.0), atol=0.02)
+    assert euler_from_quat(v.q_nb_wxyz)[2] == pytest.approx(math.radians(30.0), abs=math.radians(0.2))

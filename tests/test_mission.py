@@ -1,0 +1,228 @@
+"""Mission items: validation with reasons, QGC .plan and WPL 110 files."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+
+import pytest
+from pymavlink.dialects.v20 import common as mavlink
+
+from mavsitl.geodesy import Home
+from mavsitl.mission import (
+    MissionError,
+    MissionItem,
+    load_mission_file,
+    load_plan,
+    load_wpl,
+    save_wpl,
+    validate_mission,
+)
+
+HOME = Home()
+
+
+def _same(a: MissionItem, b: MissionItem) -> bool:
+    """Field-wise equality with NaN == NaN (unset params are NaN in MAVLink)."""
+    for x, y in zip(dataclasses.astuple(a), dataclasses.astuple(b), strict=True):
+        if not (
+            x == y or (isinstance(x, float) and isinstance(y, float) and math.isnan(x) and math.isnan(y))
+        ):
+            return False
+    return True
+
+
+def _square():
+    return [
+        MissionItem.takeoff(0, 10.0),
+        MissionItem.waypoint(1, 47.3980, 8.5456, 10.0, acceptance_radius_m=2.0),
+        MissionItem.waypoint(2, 47.3981, 8.5460, 12.0, hold_s=1.0),
+        MissionItem.change_speed(3, 3.0),
+        MissionItem.jump(4, 1, 2),
+        MissionItem.return_to_launch(5),
+    ]
+
+
+def test_valid_mission_passes():
+    items = _square()
+    assert validate_mission(items) == items
+
+
+def test_unknown_command_is_rejected_with_its_index_and_name():
+    items = _square()
+    items[2] = MissionItem(2, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, mavlink.MAV_CMD_DO_SET_SERVO)
+    with pytest.raises(MissionError) as exc:
+        validate_mission(items)
+    assert exc.value.index == 2
+    assert "unsupported command MAV_CMD_DO_SET_SERVO" in str(exc.value)
+
+
+def test_waypoint_at_nan_is_rejected():
+    items = _square()
+    items[1] = MissionItem(
+        1,
+        mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+        mavlink.MAV_CMD_NAV_WAYPOINT,
+        x=math.nan,
+        y=85456000,
+        z=10.0,
+    )
+    with pytest.raises(
+        MissionError, match=r"mission item 1: MAV_CMD_NAV_WAYPOINT: x \(latitude degE7\) is nan"
+    ):
+        validate_mission(items)
+    items[1] = MissionItem(
+        1,
+        mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+        mavlink.MAV_CMD_NAV_WAYPOINT,
+        x=473980000,
+        y=85456000,
+        z=math.nan,
+    )
+    with pytest.raises(MissionError, match="mission item 1: .*altitude z is nan"):
+        validate_mission(items)
+
+
+def test_do_jump_to_a_missing_item_is_rejected():
+    items = _square()
+    items[4] = MissionItem.jump(4, 17, 1)
+    with pytest.raises(
+        MissionError,
+        match=r"mission item 4: DO_JUMP: target item 17 does not exist \(mission has "
+        r"items 0..5\)",
+    ):
+        validate_mission(items)
+
+
+@pytest.mark.parametrize(
+    "item,problem",
+    [
+        (
+            MissionItem(0, mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_CMD_NAV_WAYPOINT, z=5.0),
+            "unsupported frame",
+        ),
+        (
+            MissionItem(0, mavlink.MAV_FRAME_GLOBAL_INT, mavlink.MAV_CMD_NAV_WAYPOINT, x=95e7, y=0, z=5.0),
+            "out of range",
+        ),
+        (
+            MissionItem(0, mavlink.MAV_FRAME_GLOBAL_INT, mavlink.MAV_CMD_NAV_WAYPOINT, param2=-1.0, z=5.0),
+            "acceptance radius",
+        ),
+        (
+            MissionItem(
+                0, mavlink.MAV_FRAME_GLOBAL_INT, mavlink.MAV_CMD_NAV_LOITER_TIME, param1=math.nan, z=5.0
+            ),
+            "NAV_LOITER_TIME",
+        ),
+        (MissionItem.change_speed(0, -3.0), "must be > 0"),
+        (
+            MissionItem(3, mavlink.MAV_FRAME_MISSION, mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH),
+            "seq is 3, expected 0",
+        ),
+    ],
+)
+def test_other_invalid_items(item, problem):
+    with pytest.raises(MissionError, match=problem):
+        validate_mission([item])
+
+
+def test_frames_and_altitudes():
+    rel = MissionItem(0, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT, mavlink.MAV_CMD_NAV_WAYPOINT, z=20.0)
+    amsl = MissionItem(0, mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_CMD_NAV_WAYPOINT, z=HOME.alt_msl_m + 20.0)
+    assert rel.altitude_relative(HOME.alt_msl_m) == amsl.altitude_relative(HOME.alt_msl_m) == 20.0
+    wp = MissionItem.waypoint(0, 47.1234567, 8.7654321, 5.0)
+    assert (wp.x, wp.y) == (471234567, 87654321)
+    assert wp.lat_deg == pytest.approx(47.1234567, abs=1e-12)
+
+
+def _plan_doc():
+    def simple(cmd, frame, params, jump_id):
+        return {
+            "type": "SimpleItem",
+            "autoContinue": True,
+            "command": cmd,
+            "doJumpId": jump_id,
+            "frame": frame,
+            "params": params,
+        }
+
+    return {
+        "fileType": "Plan",
+        "version": 1,
+        "groundStation": "QGroundControl",
+        "mission": {
+            "version": 2,
+            "firmwareType": 12,
+            "vehicleType": 2,
+            "plannedHomePosition": [47.3977, 8.5456, 488],
+            "items": [
+                simple(22, 3, [0, 0, 0, None, 47.3977, 8.5456, 10], 1),
+                simple(16, 3, [0, 2.0, 0, None, 47.3980, 8.5457, 10], 2),
+                simple(177, 2, [2, 3, 0, 0, 0, 0, 0], 3),
+                simple(20, 2, [0, 0, 0, 0, 0, 0, 0], 4),
+            ],
+        },
+        "geoFence": {},
+        "rallyPoints": {},
+    }
+
+
+def test_load_plan_maps_do_jump_ids_to_sequence_numbers(tmp_path):
+    p = tmp_path / "m.plan"
+    p.write_text(json.dumps(_plan_doc()))
+    items = load_plan(p)
+    assert [it.command for it in items] == [22, 16, 177, 20]
+    assert items[1].x == 473980000 and items[1].y == 85457000 and items[1].param2 == 2.0
+    assert math.isnan(items[1].param4)
+    assert items[2].param1 == 1.0  # doJumpId 2 is item 1
+    assert all(_same(a, b) for a, b in zip(load_mission_file(p), items, strict=False))
+
+
+def test_plan_with_complex_item_or_bad_jump_is_rejected(tmp_path):
+    doc = _plan_doc()
+    doc["mission"]["items"].append({"type": "ComplexItem", "complexItemType": "survey"})
+    p = tmp_path / "a.plan"
+    p.write_text(json.dumps(doc))
+    with pytest.raises(MissionError, match="mission item 4: .*'ComplexItem' \\(survey\\) is not supported"):
+        load_plan(p)
+    doc = _plan_doc()
+    doc["mission"]["items"][2]["params"][0] = 9
+    p.write_text(json.dumps(doc))
+    with pytest.raises(MissionError, match="doJumpId 9 does not exist"):
+        load_plan(p)
+
+
+def test_wpl_roundtrip(tmp_path):
+    items = validate_mission(_square())
+    p = tmp_path / "m.waypoints"
+    save_wpl(items, p)
+    assert p.read_text().startswith("QGC WPL 110\n")
+    back = load_wpl(p)
+    assert len(back) == len(items)
+    for a, b in zip(items, back, strict=False):
+        assert (a.seq, a.frame, a.command, a.x, a.y) == (b.seq, b.frame, b.command, b.x, b.y)
+        assert a.z == b.z
+    assert all(_same(a, b) for a, b in zip(load_mission_file(p), back, strict=False))
+    assert all(_same(a, b) for a, b in zip(items, back, strict=False))
+
+
+def test_wpl_with_home_item_and_errors(tmp_path):
+    p = tmp_path / "ap.txt"
+    p.write_text(
+        "QGC WPL 110\n"
+        "0\t1\t0\t16\t0\t0\t0\t0\t47.3977\t8.5456\t488\t1\n"
+        "1\t0\t3\t22\t0\t0\t0\t0\t0\t0\t10\t1\n"
+        "2\t0\t3\t16\t0\t0\t0\t0\t47.398\t8.546\t10\t1\n"
+        "3\t0\t2\t177\t2\t1\t0\t0\t0\t0\t0\t1\n"
+    )
+    items = load_wpl(p, first_is_home=True)
+    assert [it.command for it in items] == [22, 16, 177]
+    assert items[2].param1 == 1.0  # renumbered jump target
+    p.write_text("QGC WPL 120\n")
+    with pytest.raises(MissionError, match="expected the header 'QGC WPL 110'"):
+        load_wpl(p)
+    p.write_text("QGC WPL 110\n0\t0\t3\t16\t0\n")
+    with pytest.raises(MissionError, match="line 2: expected 12 fields, got 5"):
+        load_wpl(p)
