@@ -735,6 +735,8 @@ def _open_mirror(args: argparse.Namespace, options: HilOptions, server: HilServe
     """The Zenoh mirror of this HIL run, fed from the server's per-block hook (None when off or failed)."""
     from mavsitl.link import zenoh_mirror
 
+    if not hasattr(args, "zenoh_listen"):  # a caller that built its own namespace without mirror options
+        return None
     zopts = zenoh_mirror.options_from_args(args, options.instance)
     if not zopts.enabled:
         return None
