@@ -61,6 +61,12 @@ def _add_common_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration", type=float, default=None, metavar="S",
                    help="stop after S simulated seconds (default: run until Ctrl-C)")
     p.add_argument("--log", default=None, metavar="FILE", help="write a log of the run to FILE")
+    p.add_argument("--home", default=None, metavar="LAT,LON,ALT",
+                   help="home (where the vehicle starts): latitude and longitude in degrees, altitude AMSL in m "
+                        "(default PX4's 47.397742,8.545594,488)")
+    p.add_argument("--sensors", default=None, metavar="FILE",
+                   help="sensor configuration TOML (tables imu, mag, baro, gps, at top level or under [sensors]); "
+                        "applied over the airframe file's own [sensors] table")
 
 
 def parse_speed(text: str) -> float | None:
@@ -76,8 +82,26 @@ def parse_speed(text: str) -> float | None:
     return value
 
 
+def parse_home(text: str | None):
+    """'LAT,LON,ALT' → geodesy.Home; None → PX4's default home."""
+    from mavsitl.geodesy import Home
+
+    if text is None:
+        return Home()
+    parts = text.split(",")
+    try:
+        lat, lon, alt = (float(p) for p in parts)
+    except ValueError:
+        raise UserError(f"--home: expected LAT,LON,ALT in degrees, degrees and m, got {text!r}") from None
+    try:
+        return Home(lat_deg=lat, lon_deg=lon, alt_msl_m=alt)
+    except ValueError as exc:
+        raise UserError(f"--home: {exc}") from None
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
     args.speed_factor = parse_speed(args.speed)
+    args.home_obj = parse_home(args.home)
     if args.autopilot == "px4":
         from mavsitl.link import hil_server
 

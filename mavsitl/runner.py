@@ -24,7 +24,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="model level: full (motor voltages, the presets' default), simple (rotor speeds), "
                         "base (wrench)")
     g.add_argument("--truth", action="store_true", help="fly on ground truth instead of the estimator")
-    g.add_argument("--sensors", default=None, metavar="FILE", help="sensor configuration TOML ([sensors] tables)")
     g.add_argument("--demo", action="store_true",
                    help="arm at start and fly a demo mission (take off to 10 m, a 20 m square, return, land)")
     from mavsitl.link import gcs
@@ -94,8 +93,13 @@ def run_builtin(args: argparse.Namespace) -> int:
     from mavsitl.link import gcs, zenoh_mirror
     from mavsitl.sim import Simulator
 
-    sim = Simulator.from_options(airframe=args.airframe, level=args.model, seed=args.seed,
-                                 sensors=args.sensors, truth=args.truth)
+    from mavsitl.physics.airframe import airframe_path, load_airframe
+    from mavsitl.sensors.config import sensor_config_for_run
+
+    airframe = load_airframe(args.airframe)
+    sensors = sensor_config_for_run(airframe_path(args.airframe), args.sensors)
+    sim = Simulator.from_options(airframe=airframe, level=args.model, seed=args.seed, sensors=sensors,
+                                 truth=args.truth, home=getattr(args, "home_obj", None))
     try:
         gcs_opts = gcs.options_from_args(args)
     except ValueError as exc:

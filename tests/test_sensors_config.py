@@ -68,3 +68,27 @@ def test_bad_field_in_a_file_names_file_and_full_path(tmp_path):
     p.write_text("[sensors.imu]\nrate_hz = -250.0\n")
     with pytest.raises(ConfigError, match=r"bad\.toml: field 'sensors\.imu\.rate_hz': expected a rate"):
         load_sensor_config(p)
+
+
+def test_run_sensors_airframe_table_then_sensors_file(tmp_path):
+    from importlib import resources
+
+    from mavsitl.physics.airframe import load_airframe
+    from mavsitl.sensors.config import sensor_config_for_run
+
+    airframe = tmp_path / "af.toml"
+    airframe.write_text((resources.files("mavsitl.airframes") / "iris.toml").read_text()
+                        + "\n[sensors.mag]\nrate_hz = 50.0\n[sensors.baro]\nrate_hz = 25.0\n")
+    assert load_airframe(airframe).name == "iris"  # the airframe loader leaves [sensors] to the suite
+    cfg = sensor_config_for_run(airframe, None)
+    assert (cfg.mag.rate_hz, cfg.baro.rate_hz, cfg.gps.rate_hz) == (50.0, 25.0, 10.0)
+    run = tmp_path / "run.toml"
+    run.write_text("[baro]\nrate_hz = 20.0\n")
+    cfg = sensor_config_for_run(airframe, run)
+    assert (cfg.mag.rate_hz, cfg.baro.rate_hz) == (50.0, 20.0)
+    run.write_text("[baro]\nrate_hz = 0.0\n")
+    with pytest.raises(ConfigError, match=r"run\.toml: field 'baro\.rate_hz'"):
+        sensor_config_for_run(airframe, run)
+    airframe.write_text(airframe.read_text().replace("rate_hz = 25.0", "rate_hz = -1.0"))
+    with pytest.raises(ConfigError, match=r"af\.toml: field 'sensors\.baro\.rate_hz'"):
+        sensor_config_for_run(airframe, None)

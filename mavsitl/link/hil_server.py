@@ -64,6 +64,8 @@ class HilOptions:
     duration_s: float | None = None  # simulated s, None = until stopped
     utc_epoch_us: int | None = None  # UNIX µs of simulated t = 0 for HIL_GPS; None = wall clock at start
     physics_dt_us: int = 1000
+    home: Any = None  # geodesy.Home; None = PX4's default home
+    sensors_file: str | None = None  # applied over the airframe file's [sensors] table
 
     def __post_init__(self) -> None:
         parse_uri(self.hil_uri)
@@ -613,6 +615,8 @@ def options_from_args(args: argparse.Namespace) -> HilOptions:
         truth_interval_us=_arg(args, "truth_interval", 5000),
         status_interval_s=_arg(args, "status_interval", 10.0),
         duration_s=getattr(args, "duration", None),
+        home=getattr(args, "home_obj", None),
+        sensors_file=getattr(args, "sensors", None),
     )
 
 
@@ -779,16 +783,17 @@ def build_server(
 ) -> HilServer:
     """Airframe, vehicle, sensor suite and server for ``options`` (the transport opens on ``open()``)."""
     from mavsitl.geodesy import Home
-    from mavsitl.physics.airframe import load_airframe
+    from mavsitl.physics.airframe import airframe_path, load_airframe
     from mavsitl.physics.model import Vehicle
-    from mavsitl.sensors.config import SensorConfig
+    from mavsitl.sensors.config import sensor_config_for_run
     from mavsitl.sensors.suite import SensorSuite
 
     af = load_airframe(options.airframe)
     vehicle = Vehicle(af, dt_us=options.physics_dt_us)
-    home = Home()
+    home = options.home if options.home is not None else Home()
     rng = np.random.default_rng(options.seed)
-    sensors = SensorSuite(SensorConfig(), rng, home, af.gravity_m_s2)
+    cfg = sensor_config_for_run(airframe_path(options.airframe), options.sensors_file)
+    sensors = SensorSuite(cfg, rng, home, af.gravity_m_s2)
     return HilServer(
         vehicle, sensors, options, home=home, transport=transport, on_step=on_step, status=status
     )

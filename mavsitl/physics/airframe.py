@@ -246,6 +246,14 @@ def preset_names() -> list[str]:
     return sorted(p.name.removesuffix(".toml") for p in pkg.iterdir() if p.name.endswith(".toml"))
 
 
+def airframe_path(name_or_path: str | Path) -> Path:
+    """The TOML file of a preset name or a path (the file may carry a [sensors] table too)."""
+    s = str(name_or_path)
+    if s in preset_names():
+        return Path(str(resources.files("mavsitl.airframes") / f"{s}.toml"))
+    return Path(s)
+
+
 def load_airframe(name_or_path: str | Path) -> Airframe:
     """A preset by name (``pelican``) or an airframe TOML file by path."""
     s = str(name_or_path)

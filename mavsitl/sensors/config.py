@@ -207,3 +207,23 @@ def load_sensor_config(path: str | Path | None = None, overrides: Mapping[str, A
     if overrides:
         table = _merge(table, overrides)
     return config.build(SensorConfig, table, file=file, prefix=prefix)
+
+
+def sensor_config_for_run(airframe_file: str | Path | None, sensors_file: str | Path | None) -> SensorConfig:
+    """A run's sensors: the defaults, then the airframe file's ``[sensors]`` table, then ``--sensors FILE``.
+
+    Errors name the file that holds the bad field.
+    """
+    base: dict[str, Any] = {}
+    if airframe_file is not None:
+        table = config.load_toml(airframe_file)
+        if "sensors" in table:
+            # Validate the airframe's own table first, so a bad field there names the airframe file.
+            load_sensor_config(airframe_file)
+            base = dict(table["sensors"])
+    if sensors_file is None:
+        return load_sensor_config(None, base) if base else SensorConfig()
+    table = config.load_toml(sensors_file)
+    own = dict(table["sensors"]) if isinstance(table.get("sensors"), Mapping) else table
+    load_sensor_config(sensors_file)  # errors in the file name the file
+    return load_sensor_config(None, _merge(base, own))
