@@ -336,6 +336,26 @@ def test_retries_are_acked_again_but_executed_once(rig):
     assert veh.calls == [("takeoff", None)]
 
 
+def test_a_repeat_is_a_new_command_after_a_refusal_or_once_the_state_moved_on(rig):
+    veh, link, gs = rig
+    offboard = cmd_long(gs, m2.MAV_CMD_DO_SET_MODE, 129, 6, 0)
+    # Refused (no setpoint stream yet), then asked again a moment later: executed again, now accepted.
+    veh.answers["set_mode"] = (False, "Switching to OFFBOARD denied: no offboard setpoint stream")
+    assert acks(exchange(link, gs, offboard))[0].result == m2.MAV_RESULT_DENIED
+    del veh.answers["set_mode"]
+    assert acks(exchange(link, gs, offboard))[0].result == m2.MAV_RESULT_ACCEPTED
+    assert veh.calls == [("set_mode", "OFFBOARD"), ("set_mode", "OFFBOARD")]
+    # Accepted: Hold; the vehicle then leaves Hold by itself (a mission resumed); Hold again is executed.
+    hold = cmd_long(gs, m2.MAV_CMD_DO_SET_MODE, 129, 4, 3)
+    veh.snap = dataclasses.replace(veh.snap, mode="AUTO.LOITER", custom_mode=px4_custom_mode("AUTO.LOITER"))
+    exchange(link, gs, hold)
+    exchange(link, gs, hold)  # a retry: the state is what the first one left
+    assert veh.calls[2:] == [("set_mode", "AUTO.LOITER")]
+    veh.snap = dataclasses.replace(veh.snap, mode="AUTO.MISSION", custom_mode=px4_custom_mode("AUTO.MISSION"))
+    assert acks(exchange(link, gs, hold))[0].result == m2.MAV_RESULT_ACCEPTED
+    assert veh.calls[2:] == [("set_mode", "AUTO.LOITER")] * 2
+
+
 def test_commands_for_another_system_or_component_fail_and_do_nothing(rig):
     veh, link, gs = rig
     for target in ((42, 1), (1, 154)):

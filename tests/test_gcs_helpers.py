@@ -175,3 +175,73 @@ def texts(msgs) -> list[str]:
             out.append("".join(parts.pop(m.id)))
     out.extend("".join(p) for p in parts.values())
     return out
+
+
+def free_udp_port() -> int:
+    """A UDP port nobody on 127.0.0.1 uses right now (bind 0, read it, release it)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def free_tcp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class SimThread:
+    """The simulator ticking in a background thread at ``speed`` × real time until :meth:`close`.
+
+    Every hook (the GCS link's service among them) runs in that thread, so the link answers a client
+    within one tick of wall time, as it does under ``mavsitl run``. An exception in the loop is kept
+    and raised again by :meth:`check` / :meth:`close`, so a broken simulator fails the test loudly.
+    """
+
+    def __init__(self, sim, speed: float) -> None:
+        import threading
+
+        self.sim = sim
+        self.speed = speed
+        self._stop = threading.Event()
+        self.error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, name="mavsitl-sim", daemon=True)
+
+    def _run(self) -> None:
+        try:
+            self.sim.run(predicate=lambda s: self._stop.is_set(), speed=self.speed)
+        except BaseException as exc:  # handed to the test thread
+            self.error = exc
+
+    def start(self) -> SimThread:
+        self._thread.start()
+        return self
+
+    def check(self) -> None:
+        if self.error is not None:
+            raise RuntimeError(f"the simulator thread died at t = {self.sim.t_s:.2f} s") from self.error
+        if not self._thread.is_alive() and not self._stop.is_set():
+            raise RuntimeError("the simulator thread stopped by itself")
+
+    def wait(self, pred, sim_s: float, what: str, poll_s: float = 0.02):
+        """Poll ``pred()`` until it returns a truthy value; fail after ``sim_s`` simulated seconds.
+
+        A wall-clock bound (3× the paced duration + 10 s) catches a simulator that stopped ticking.
+        """
+        t_end_us = self.sim.t_us + int(sim_s * 1e6)
+        wall_end = time.monotonic() + 3.0 * sim_s / self.speed + 10.0
+        while True:
+            self.check()
+            got = pred()
+            if got:
+                return got
+            if self.sim.t_us > t_end_us or time.monotonic() > wall_end:
+                raise AssertionError(f"{what}: not within {sim_s} s simulated (t = {self.sim.t_s:.1f} s)")
+            time.sleep(poll_s)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(10.0)
+        if self._thread.is_alive():
+            raise RuntimeError("the simulator thread did not stop within 10 s")
+        self.check()

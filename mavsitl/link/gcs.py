@@ -29,9 +29,12 @@ mission_state; also on every change). Events: MISSION_ITEM_REACHED once per reac
 for every autopilot event and every rejected command (with its reason).
 
 Commands (COMMAND_LONG and COMMAND_INT; every one is answered by a COMMAND_ACK to its sender within
-the same service call, target fields = the sender; NaN = "unchanged / default"; retries of a
-state-changing command within :data:`RETRY_WINDOW_S` are re-ACKed with the first result and not
-executed twice; a command addressed to another system or component gets FAILED, as PX4 does; an
+the same service call, target fields = the sender; NaN = "unchanged / default"; a repetition
+of an accepted state-changing command (same sender, command and params) within :data:`RETRY_WINDOW_S`
+wall seconds, while the armed state and mode are still what it left, is a client's retry: re-ACKed
+ACCEPTED, not executed twice; a repetition of a refused one, or one after the state moved on, is
+executed as a new command (with the wall-clock window alone, a fast simulation swallowed legitimate
+repeats such as a second OFFBOARD request once the setpoint stream ran); a command addressed to another system or component gets FAILED, as PX4 does; an
 unknown command gets UNSUPPORTED): see :meth:`GcsLink._commands`. The frames of COMMAND_INT: 0 / 5
 (GLOBAL, AMSL) and 3 / 6 (GLOBAL_RELATIVE_ALT, above home). SET_MODE (#11, QGroundControl) changes
 the mode with no ACK (QGC watches the HEARTBEAT).
@@ -1103,7 +1106,7 @@ class GcsLink:
         if cmd in _STATEFUL_COMMANDS:
             key = (src, cmd, is_int, getattr(msg, "frame", -1), struct.pack("<7d", *map(float, params)))
             hit = self._cmd_cache.get(key)
-            if hit is not None and wall - hit[1] < RETRY_WINDOW_S:
+            if hit is not None and wall - hit[1] < RETRY_WINDOW_S and hit[2] == self._state_key():
                 ack(hit[0])
                 return
         handler = self._commands.get(cmd)
@@ -1112,8 +1115,13 @@ class GcsLink:
             return
         self._after_ack = []
         result, reason = handler(self, msg, is_int, params, reply)
-        if key is not None:
-            self._cmd_cache[key] = (result, wall)
+        if result == mavlink.MAV_RESULT_ACCEPTED:
+            self._snap = snapshot_of(self.vehicle.status)
+            if key is not None:
+                self._cmd_cache[key] = (result, wall, self._state_key())
+        elif key is not None:
+            # A refused command changed nothing: its repetition is asked again (it may pass now).
+            self._cmd_cache.pop(key, None)
         ack(result)
         for out in self._after_ack:
             reply(out)
@@ -1124,8 +1132,12 @@ class GcsLink:
             self.statustext(severity, text)
         if result != mavlink.MAV_RESULT_ACCEPTED and reason and not any(reason in t for _, t in events):
             self.statustext(mavlink.MAV_SEVERITY_WARNING, f"{_command_name(cmd)} rejected: {reason}")
-        if result == mavlink.MAV_RESULT_ACCEPTED:
-            self._snap = snapshot_of(self.vehicle.status)
+
+    def _state_key(self) -> tuple[bool, int]:
+        """What a state-changing command changes; a 'retry' after it moved on is a new command."""
+        s = self._snap
+        assert s is not None
+        return (s.armed, s.custom_mode)
 
     def _expire_cache(self, wall: float) -> None:
         if len(self._cmd_cache) > 64:
