@@ -19,7 +19,7 @@ GROUPS: dict[str, tuple[str, str]] = {
     "sensors": ("mavsitl.sensors.bench", "bench_sensors"),
     "hil": ("mavsitl.link.bench_hil", "bench_hil"),
     "mission": ("mavsitl.autopilot.bench", "bench_mission"),
-    "zenoh": ("mavsitl.link.zenoh_mirror", "bench_zenoh"),
+    "zenoh": ("mavsitl.bench", "bench_zenoh_on_the_simulator"),
 }
 
 
@@ -82,6 +82,37 @@ def measure_startup() -> float:
     t0 = time.perf_counter()
     subprocess.run(cmd, check=True, capture_output=True, timeout=120)
     return time.perf_counter() - t0
+
+
+def bench_zenoh_on_the_simulator(quick: bool = False) -> dict:
+    """zenoh_overhead_pct on the loop `mavsitl run` runs: the Simulator (physics, sensors, estimator,
+    autopilot) hovering at 10 m, with the mirror hook of the runner (state, every sensor sample,
+    actuators, status, clock at their default rates) on vs off, a subscriber reading every key."""
+    from mavsitl.link.zenoh_mirror import bench_zenoh
+    from mavsitl.runner import _mirror_hook
+    from mavsitl.sim import BLOCK_US, Simulator
+
+    sim = Simulator.from_options(airframe="pelican", seed=0, log_rate_hz=0)
+    ap = sim.autopilot
+    sim.run(predicate=lambda s: ap.status.prearm_ok, max_us=60_000_000)
+    ap.takeoff(10.0)
+    ap.arm()
+    sim.run_for(15.0)
+    hooks: dict[int, Callable] = {}
+
+    def run_loop(mirror, steps: int) -> None:
+        # steps are 1 ms physics steps, as in the mirror's own bench; one tick is BLOCK_US of them.
+        if mirror is None:
+            sim.on_step[:] = []
+        else:
+            hook = hooks.get(id(mirror)) or hooks.setdefault(id(mirror), _mirror_hook(mirror, sim))
+            sim.on_step[:] = [hook]
+        for _ in range(steps * 1000 // BLOCK_US):
+            sim.tick()
+
+    figures = bench_zenoh(quick=quick, run_loop=run_loop)
+    sim.close()
+    return figures
 
 
 def run(only: list[str] | None = None, quick: bool = False) -> dict:
