@@ -1,0 +1,1243 @@
+"""`mavsitl mission FILE`: scripted missions for CI — headless, faster than real time, with checks.
+
+A scenario file (TOML) names the vehicle and its set-up, the mission, a timeline of actions and the
+checks; see ``docs/scenarios.md`` for every field. The run:
+
+1. :func:`load_scenario` validates the whole file before anything flies (airframe, sensors, PX4
+   parameters, the mission through :func:`mavsitl.mission.validate_mission`, the actions and the
+   checks); a bad file raises :class:`~mavsitl.config.ConfigError` naming the file and the field.
+2. :func:`run_scenario` builds a :class:`~mavsitl.sim.Simulator`, uploads the mission (as a ground
+   station would, before arming) and ticks it. After every 4 ms tick a hook drains the autopilot's
+   events, detects the scenario events (``armed``, ``takeoff_complete``, ...), fires the actions that
+   are due through the autopilot's command surface, and watches for a crash and the end condition.
+   The run stops at the first logged tick after the end condition, a crash or a divergence, or at
+   ``duration_s`` (the time limit), so the log's last row is the vehicle's final state.
+3. :func:`evaluate_checks` computes every check from the log and the run record — the same numbers
+   anyone can recompute from the ``.npz`` log — and :func:`build_report` makes the JSON report;
+   :func:`junit_xml` the JUnit XML (one testcase per check, plus ``run`` for the run itself).
+
+Exit codes of :func:`main`: 0 every check passed and the run completed; 1 a check failed, an action
+was not answered as expected, the vehicle crashed or diverged, or the time limit passed; 2 a bad
+scenario file or option (one line on stderr, no traceback).
+
+Frames and units: positions NED in m from home (the NED origin where the vehicle powers up, on the
+ground plane z = 0), so altitude above home is −p_D; times are simulated seconds unless named
+``wall``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import enum
+import json
+import math
+import os
+import re
+import secrets
+import sys
+import time
+import types
+import xml.etree.ElementTree as ET
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mavsitl import config
+from mavsitl.config import ConfigError, in_range, non_negative, one_of, param, positive
+
+_LOG_RATES_HZ = (250.0, 125.0, 50.0, 25.0, 10.0, 5.0, 2.0, 1.0)  # divisors of the 250 Hz tick
+_END_CONDITIONS = ("disarmed", "landed", "mission_complete", "duration")
+_EVENTS = (
+    "prearm_ok",
+    "armed",
+    "airborne",
+    "takeoff_complete",
+    "mission_started",
+    "item_reached",
+    "mission_complete",
+    "landed",
+    "disarmed",
+)
+_ACTIONS = (
+    "arm",
+    "disarm",
+    "terminate",
+    "takeoff",
+    "start_mission",
+    "set_mode",
+    "land",
+    "rtl",
+    "hold",
+    "change_speed",
+    "set_param",
+)
+_ITEM_COMMANDS = ("takeoff", "waypoint", "loiter_time", "loiter_unlim", "land", "rtl", "change_speed", "jump")
+# The autopilot's STATUSTEXT for MISSION_ITEM_REACHED; two items can be reached in one tick (a
+# takeoff and the DO_CHANGE_SPEED after it), which Status.mission_reached alone would merge.
+_REACHED_RE = re.compile(r"^Mission item (\d+) reached$")
+
+
+# The file ------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True, slots=True, kw_only=True)
+class HomeSpec:
+    lat_deg: float = param(47.397742, unit="deg", doc="home latitude (WGS-84)", check=in_range(-89.9, 89.9))
+    lon_deg: float = param(8.545594, unit="deg", doc="home longitude (WGS-84)", check=in_range(-180.0, 180.0))
+    alt_msl_m: float = param(488.0, unit="m", doc="home altitude above mean sea level", check=config.finite())
+
+
+@dataclasses.dataclass(frozen=True, slots=True, kw_only=True)
+class ItemSpec:
+    """One inline mission item; positions either local (north/east of home) or geodetic."""
+
+    command: str = param(unit="1", doc="mission command", check=one_of(*_ITEM_COMMANDS))
+    north_m: float | None = param(None, unit="m", doc="position north of home", check=config.finite())
+    east_m: float | None = param(None, unit="m", doc="position east of home", check=config.finite())
+    lat_deg: float | None = param(None, unit="deg", doc="latitude", check=in_range(-90.0, 90.0))
+    lon_deg: float | None = param(None, unit="deg", doc="longitude", check=in_range(-180.0, 180.0))
+    alt_m: float | None = param(None, unit="m", doc="altitude above home", check=config.finite())
+    hold_s: float | None = param(None, unit="s", doc="waypoint hold / loiter time", check=non_negative())
+    acceptance_m: float | None = param(None, unit="m", doc="waypoint acceptance radius", check=positive())
+    yaw_deg: float | None = param(None, unit="deg", doc="waypoint heading (none: face the leg)",
+                                  check=config.finite())
+    speed_m_s: float | None = param(None, unit="m/s", doc="change_speed: horizontal speed", check=positive())
+    target: int | None = param(None, unit="1", doc="jump: index of the item to jump to", check=non_negative())
+    repeat: int | None = param(None, unit="1", doc="jump: repeat count (-1: forever)",
+                               check=in_range(-1, 1e9))
+
+
+@dataclasses.dataclass(frozen=True, slots=True, kw_only=True)
+class MissionSpec:
+    items: tuple[ItemSpec, ...] = param((), unit="1", doc="the mission items, in order")
+
+
+@dataclasses.dataclass(frozen=True, slots=True, kw_only=True)
+class ActionSpec:
+    """One step of the timeline: ``do`` at sim time ``at_s``, or ``delay_s`` after event ``on``."""
+
+    do: str = param(unit="1", doc="the command", check=one_of(*_ACTIONS))
+    at_s: float | None = param(None, unit="s", doc="simulated time to act at", check=non_negative())
+    on: str | None = param(None, unit="1", doc="scenario event to act on", check=one_of(*_EVENTS))
+    item: int | None = param(None, unit="1", doc="on = item_reached: the mission item (seq)",
+                             check=non_negative())
+    delay_s: float = param(0.0, unit="s", doc="act this long after the event", check=non_negative())
+    alt_m: float | None = param(None, unit="m", doc="takeoff: altitude above home", check=positive())
+    mode: str | None = param(None, unit="1", doc="set_mode: PX4 mode name (AUTO.LOITER, POSCTL, ...)")
+    speed_m_s: float | None = param(None, unit="m/s", doc="change_speed: horizontal speed", check=positive())
+    value: float | None = param(None, unit="1", doc="set_param: value (in the parameter's unit)",
+                                check=config.finite())
+    expect: str = param("accepted", unit="1", doc="the answer the command must get",
+                        check=one_of("accepted", "rejected"))
+    # Last: the field's name shadows config.param inside the class body.
+    param: str | None = param(None, unit="1", doc="set_param: PX4 parameter name")
+
+
+@dataclasses.dataclass(frozen=True, slots=True, kw_only=True)
+class AssertSpec:
+    """One check evaluated on the run (``[[assert]]``)."""
+
+    check: str = param(unit="1", doc="what to check (see mavsitl.scenario.CHECKS)")
+    limit: float | None = param(None, unit="the check's unit", doc="the limit the measured value is held to",
+                                check=config.finite())
+    name: str | None = param(None, unit="1", doc="test name in the reports (default: the check)")
+    from_s: float | None = param(None, unit="s", doc="evaluate log rows from this time on",
+                                 check=non_negative())
+    to_s: float | None = param(None, unit="s", doc="evaluate log rows up to this time", check=non_negative())
+
+
+@dataclasses.dataclass(frozen=True, slots=True, kw_only=True)
+class ScenarioSpec:
+    """The top level of a scenario file (``sensors``, ``params`` and ``[[assert]]`` are read apart)."""
+
+    name: str | None = param(None, unit="1", doc="scenario name (default: the file's stem)")
+    description: str = param("", unit="1", doc="one line for the report")
+    airframe: str = param("pelican", unit="1", doc="airframe preset or TOML file (relative to this file)")
+    model: str | None = param(None, unit="1", doc="model level (default: the airframe's)",
+                              check=one_of("base", "simple", "full"))
+    seed: int = param(0, unit="1", doc="seed of every random draw")
+    truth: bool = param(False, unit="1", doc="fly on ground truth instead of the estimator")
+    home: HomeSpec = param(HomeSpec(), unit="1", doc="home: origin of NED, where the vehicle powers up")
+    duration_s: float = param(unit="s", doc="time limit of the run (simulated)", check=positive())
+    speed: float | str = param("max", unit="1", doc="pacing: 'max' or a factor of real time")
+    end: str = param("disarmed", unit="1", doc="what ends the run", check=one_of(*_END_CONDITIONS))
+    log_rate_hz: float = param(50.0, unit="Hz", doc="log rate", check=one_of(*_LOG_RATES_HZ))
+    mission_file: str | None = param(None, unit="1", doc="QGC .plan or WPL 110 file (relative to this file)")
+    mission: MissionSpec | None = param(None, unit="1", doc="inline mission ([[mission.items]])")
+    actions: tuple[ActionSpec, ...] = param((), unit="1", doc="the timeline ([[actions]])")
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class Scenario:
+    """A validated scenario: the file's spec and everything resolved from it."""
+
+    path: Path
+    name: str
+    spec: ScenarioSpec
+    checks: tuple[AssertSpec, ...]
+    airframe: Any  # mavsitl.physics.airframe.Airframe
+    level: str
+    sensors: Any  # mavsitl.sensors.config.SensorConfig
+    params: Any  # mavsitl.autopilot.params.AutopilotParams
+    param_overrides: tuple[tuple[str, float], ...]
+    home: Any  # mavsitl.geodesy.Home
+    mission: tuple[Any, ...]  # mavsitl.mission.MissionItem
+    speed: float | None  # None: as fast as possible
+
+    def check_names(self) -> list[str]:
+        return [c.name or c.check for c in self.checks]
+
+
+# Checks ----------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class CheckResult:
+    name: str
+    check: str
+    measured: float | bool | None
+    limit: float | None
+    unit: str
+    passed: bool
+    detail: str = ""
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class _CheckKind:
+    unit: str
+    needs_limit: bool
+    windowed: bool
+    doc: str
+    fn: Callable[..., tuple[float | bool | None, bool, str]]
+
+
+def _rows(log, spec: AssertSpec, *, from_first_arm: bool = False) -> np.ndarray:
+    m = np.ones(log.n, dtype=bool)
+    if spec.from_s is not None:
+        m &= log.t_s >= spec.from_s - 1e-9
+    if spec.to_s is not None:
+        m &= log.t_s <= spec.to_s + 1e-9
+    if from_first_arm:
+        armed = np.nonzero(log.armed)[0]
+        if armed.size:
+            m[: armed[0]] = False
+    return m
+
+
+def _max_of(values: np.ndarray, spec: AssertSpec) -> tuple[float | None, bool, str]:
+    values = values[np.isfinite(values)]
+    if values.size == 0:
+        return None, False, "no log rows in the window"
+    v = float(values.max())
+    return v, v <= spec.limit, ""
+
+
+def tilt_rad(q_nb_wxyz: np.ndarray) -> np.ndarray:
+    """Angle between body z (down) and NED z per row: cos(tilt) = 1 − 2(x² + y²)."""
+    q = np.asarray(q_nb_wxyz, dtype=float)
+    c = 1.0 - 2.0 * (q[:, 1] ** 2 + q[:, 2] ** 2)
+    return np.arccos(np.clip(c, -1.0, 1.0))
+
+
+def _check_landed_near_home(scn, run, spec):
+    from pymavlink.dialects.v20 import common as mav
+
+    lg = run.log
+    if lg.n == 0:
+        return None, False, "empty log"
+    d = float(math.hypot(lg.p_ned_m[-1, 0], lg.p_ned_m[-1, 1]))
+    landed = int(lg.landed_state[-1]) == mav.MAV_LANDED_STATE_ON_GROUND
+    if not landed:
+        return d, False, "not landed at the end"
+    return d, d <= spec.limit, ""
+
+
+def _check_disarmed(scn, run, spec):
+    lg = run.log
+    disarmed = bool(lg.n) and not bool(lg.armed[-1])
+    return disarmed, disarmed, "" if disarmed else "still armed at the end"
+
+
+def _check_items(scn, run, spec):
+    expected = expected_items(scn.mission)
+    if not expected:
+        return 0.0, False, "the scenario has no mission"
+    got = sorted(s for s in run.items_reached if s in expected)
+    missing = [s for s in expected if s not in run.items_reached]
+    detail = f"{len(got)} of {len(expected)} reached" + (f"; missing {missing}" if missing else "")
+    return float(len(got)), not missing, detail
+
+
+def _check_max_alt(scn, run, spec):
+    lg = run.log
+    return _max_of(-lg.p_ned_m[_rows(lg, spec), 2], spec)
+
+
+def _check_max_tilt(scn, run, spec):
+    lg = run.log
+    return _max_of(np.degrees(tilt_rad(lg.q_nb_wxyz[_rows(lg, spec)])), spec)
+
+
+def _check_path_error(scn, run, spec):
+    lg = run.log
+    segs = planned_path_ne_m(scn.mission, scn.home)
+    return _max_of(distance_to_path_m(lg.p_ned_m[_rows(lg, spec), :2], segs), spec)
+
+
+def _check_tracking(scn, run, spec):
+    lg = run.log
+    m = _rows(lg, spec, from_first_arm=True)
+    d = np.hypot(*(lg.p_ned_m[m, :2] - lg.sp_p_ned_m[m, :2]).T)
+    return _max_of(d, spec)
+
+
+def _check_speed(scn, run, spec):
+    lg = run.log
+    m = _rows(lg, spec)
+    return _max_of(np.hypot(lg.v_ned_m_s[m, 0], lg.v_ned_m_s[m, 1]), spec)
+
+
+def _check_touchdown(scn, run, spec):
+    if not run.touchdowns:
+        return None, False, "no touchdown"
+    v = max(td["speed_m_s"] for td in run.touchdowns)
+    return v, v <= spec.limit, f"{len(run.touchdowns)} touchdown(s)"
+
+
+def _check_no_crash(scn, run, spec):
+    n = sum(1 for td in run.touchdowns if td["crashed"])
+    if run.outcome is RunEnd.DIVERGED:
+        return float(n), False, f"physics diverged: {run.failure}"
+    if n:
+        first = next(td for td in run.touchdowns if td["crashed"])
+        return float(n), False, f"crashed at t = {first['t_s']:.3f} s, {first['speed_m_s']:.2f} m/s"
+    return 0.0, True, ""
+
+
+def _check_finished(scn, run, spec):
+    if run.finished_s is None:
+        return None, False, f"did not finish: {run.outcome.value}"
+    return run.finished_s, run.finished_s <= spec.limit, f"end condition '{scn.spec.end}'"
+
+
+def _check_ekf_rms(scn, run, spec):
+    lg = run.log
+    m = _rows(lg, spec, from_first_arm=True)
+    if not m.any():
+        return None, False, "no log rows in the window"
+    e = lg.est_p_ned_m[m] - lg.p_ned_m[m]
+    v = float(np.sqrt(np.mean(np.sum(e * e, axis=1))))
+    return v, v <= spec.limit, ""
+
+
+CHECKS: Mapping[str, _CheckKind] = types.MappingProxyType({
+    "no_crash": _CheckKind("crashes", False, False, "no touchdown faster than the airframe's crash speed, "
+                           "no divergence", _check_no_crash),
+    "disarmed_at_end": _CheckKind("1", False, False, "disarmed in the last log row", _check_disarmed),
+    "all_items_reached": _CheckKind("items", False, False, "every mission item reached (DO_JUMP "
+                                    "excluded; RTL/LAND: landed while it was current)", _check_items),
+    "landed_within_m_of_home": _CheckKind("m", True, False, "landed, horizontally this close to home",
+                                          _check_landed_near_home),
+    "finished_before_s": _CheckKind("s", True, False, "the end condition held by this time", _check_finished),
+    "max_altitude_m": _CheckKind("m", True, True, "altitude above home (truth)", _check_max_alt),
+    "max_tilt_deg": _CheckKind("deg", True, True, "tilt of body z from vertical (truth)", _check_max_tilt),
+    "max_horizontal_error_m": _CheckKind("m", True, True, "horizontal distance from the planned path",
+                                         _check_path_error),
+    "max_tracking_error_m": _CheckKind("m", True, True, "horizontal distance from the position setpoint, "
+                                       "from arming on", _check_tracking),
+    "max_horizontal_speed_m_s": _CheckKind("m/s", True, True, "ground speed (truth)", _check_speed),
+    "max_touchdown_speed_m_s": _CheckKind("m/s", True, False, "fastest touchdown (vertical speed)",
+                                          _check_touchdown),
+    "estimator_position_rms_m": _CheckKind("m", True, True, "RMS of |estimated − true position|, "
+                                           "from arming on", _check_ekf_rms),
+})
+
+
+def expected_items(mission: Sequence[Any]) -> list[int]:
+    """The seqs :func:`all_items_reached` expects: every item but DO_JUMP."""
+    from pymavlink.dialects.v20 import common as mav
+
+    return [it.seq for it in mission if it.command != mav.MAV_CMD_DO_JUMP]
+
+
+def planned_path_ne_m(mission: Sequence[Any], home: Any) -> np.ndarray:
+    """The planned horizontal path as segments (M, 2, 2) [[n0, e0], [n1, e1]], in m from home.
+
+    It starts at home; an item with a position adds a leg to it, RTL a leg back home; takeoff and
+    land without a position stay where the vehicle is; DO_JUMP adds the leg back to its target.
+    Without a mission the path is home itself (a zero-length segment): the check is then the
+    distance from home.
+    """
+    from pymavlink.dialects.v20 import common as mav
+
+    from mavsitl.geodesy import LocalFrame
+
+    frame = LocalFrame(home)
+
+    def pos(it) -> tuple[float, float] | None:
+        if it.command == mav.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+            return (0.0, 0.0)
+        if not it.is_nav or not it.has_position:
+            return None
+        n, e, _ = frame.to_ned(it.lat_deg, it.lon_deg, home.alt_msl_m)
+        return (n, e)
+
+    def first_pos_from(k: int) -> tuple[float, float] | None:
+        for it in mission[k:]:
+            p = pos(it)
+            if p is not None:
+                return p
+        return None
+
+    cur = (0.0, 0.0)
+    segs = [(cur, cur)]
+    for it in mission:
+        if it.command == mav.MAV_CMD_DO_JUMP:
+            p = first_pos_from(int(it.param1))
+            if p is not None:
+                segs.append((cur, p))
+            continue
+        p = pos(it)
+        if p is not None:
+            segs.append((cur, p))
+            cur = p
+    return np.array(segs, dtype=float)
+
+
+def distance_to_path_m(points_ne: np.ndarray, segments: np.ndarray) -> np.ndarray:
+    """Horizontal distance of each point (N, 2) to the nearest of the segments (M, 2, 2)."""
+    p = np.asarray(points_ne, dtype=float)[:, None, :]
+    a, b = segments[None, :, 0, :], segments[None, :, 1, :]
+    ab = b - a
+    den = np.sum(ab * ab, axis=2)
+    s = np.where(den > 0, np.sum((p - a) * ab, axis=2) / np.where(den > 0, den, 1.0), 0.0)
+    q = a + np.clip(s, 0.0, 1.0)[..., None] * ab
+    d = np.sqrt(np.sum((p - q) ** 2, axis=2))
+    return d.min(axis=1) if d.size else np.zeros(p.shape[0])
+
+
+# Loading ---------------------------------------------------------------------------------------------
+
+
+def _err(file: str, where: str, what: str) -> ConfigError:
+    return ConfigError(f"{file}: field '{where}': {what}")
+
+
+def _rel(base: Path, value: str) -> Path:
+    p = Path(value).expanduser()
+    return p if p.is_absolute() else base / p
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Read and validate a scenario file; raises ConfigError naming the file and the field."""
+    from mavsitl.autopilot.params import ParamError, ParameterStore, default_params
+    from mavsitl.geodesy import Home
+    from mavsitl.physics.airframe import load_airframe, preset_names
+    from mavsitl.sensors.config import SensorConfig, load_sensor_config
+
+    p = Path(path)
+    file = str(p)
+    table = dict(config.load_toml(p))
+    base = p.parent
+    known = {f.name for f in dataclasses.fields(ScenarioSpec)} | {"assert", "params", "sensors"}
+    unknown = sorted(set(table) - known)
+    if unknown:
+        raise _err(file, unknown[0], f"unknown key (expected one of: {', '.join(sorted(known))})")
+    raw_asserts = table.pop("assert", [])
+    raw_params = table.pop("params", {})
+    raw_sensors = table.pop("sensors", None)
+    spec: ScenarioSpec = config.build(ScenarioSpec, table, file=file)
+
+    speed = _scenario_speed(spec.speed, file)
+    try:
+        home = Home(spec.home.lat_deg, spec.home.lon_deg, spec.home.alt_msl_m)
+    except ValueError as exc:
+        raise ConfigError(f"{file}: home: {exc}") from None
+
+    af_name = spec.airframe
+    try:
+        airframe = load_airframe(af_name if af_name in preset_names() else _rel(base, af_name))
+    except ConfigError as exc:
+        raise _err(file, "airframe", str(exc)) from None
+    level = spec.model or airframe.model
+
+    if raw_sensors is None:
+        sensors = load_sensor_config(None)
+    elif isinstance(raw_sensors, str):
+        sensors = load_sensor_config(_rel(base, raw_sensors))
+    elif isinstance(raw_sensors, Mapping):
+        sensors = config.build(SensorConfig, raw_sensors, file=file, prefix="sensors")
+    else:
+        raise _err(file, "sensors", f"expected a file name or a table, got {raw_sensors!r}")
+
+    if not isinstance(raw_params, Mapping):
+        raise _err(file, "params", f"expected a table of PX4 parameter names, got {raw_params!r}")
+    store = ParameterStore(default_params(airframe, level))
+    overrides = []
+    for name, value in raw_params.items():
+        try:
+            overrides.append((name, store.set(name, value)))
+        except ParamError as exc:
+            raise _err(file, f"params.{name}", str(exc)) from None
+
+    mission = _load_mission(spec, file, base, home)
+    _check_actions(spec, store, mission, file)
+    checks = _load_asserts(raw_asserts, spec, mission, file)
+    return Scenario(
+        path=p,
+        name=spec.name or p.stem,
+        spec=spec,
+        checks=checks,
+        airframe=airframe,
+        level=level,
+        sensors=sensors,
+        params=store.values,
+        param_overrides=tuple(overrides),
+        home=home,
+        mission=tuple(mission),
+        speed=speed,
+    )
+
+
+def _scenario_speed(value: float | str, file: str) -> float | None:
+    if isinstance(value, str):
+        if value.strip().lower() == "max":
+            return None
+    elif value > 0 and math.isfinite(value):
+        return float(value)
+    raise _err(file, "speed", f"expected a positive number or 'max', got {value!r}")
+
+
+def _load_mission(spec: ScenarioSpec, file: str, base: Path, home: Any) -> list:
+    from mavsitl.mission import MissionError, load_mission_file, validate_mission
+
+    if spec.mission_file is not None and spec.mission is not None:
+        raise _err(file, "mission", "give either mission_file or [[mission.items]], not both")
+    if spec.mission_file is not None:
+        try:
+            return load_mission_file(_rel(base, spec.mission_file))
+        except MissionError as exc:
+            raise _err(file, "mission_file", exc.problem if exc.index is None else str(exc)) from None
+    if spec.mission is None:
+        return []
+    items = [_item(i, it, file, home) for i, it in enumerate(spec.mission.items)]
+    try:
+        return validate_mission(items)
+    except MissionError as exc:
+        where = f"mission.items[{exc.index}]" if exc.index is not None else "mission.items"
+        raise _err(file, where, exc.problem) from None
+
+
+def _item(i: int, it: ItemSpec, file: str, home: Any):
+    from pymavlink.dialects.v20 import common as mav
+
+    from mavsitl.geodesy import LocalFrame
+    from mavsitl.mission import MissionItem
+
+    where = f"mission.items[{i}]"
+    local = (it.north_m, it.east_m)
+    geo = (it.lat_deg, it.lon_deg)
+    for pair, names in ((local, ("north_m", "east_m")), (geo, ("lat_deg", "lon_deg"))):
+        if (pair[0] is None) != (pair[1] is None):
+            given, other = (names[0], names[1]) if pair[0] is not None else (names[1], names[0])
+            raise _err(file, f"{where}.{other}", f"missing (given {given}: a position needs both)")
+    if all(v is not None for v in local) and all(v is not None for v in geo):
+        raise _err(file, f"{where}.lat_deg", "give north_m/east_m or lat_deg/lon_deg, not both")
+    has_pos = all(v is not None for v in local) or all(v is not None for v in geo)
+    lat = lon = 0.0
+    if all(v is not None for v in local):
+        lat, lon, _ = LocalFrame(home).to_geodetic(it.north_m, it.east_m, 0.0)
+    elif has_pos:
+        lat, lon = it.lat_deg, it.lon_deg
+
+    allowed = {
+        "takeoff": {"alt_m", "north_m", "east_m", "lat_deg", "lon_deg"},
+        "waypoint": {"alt_m", "north_m", "east_m", "lat_deg", "lon_deg", "hold_s", "acceptance_m", "yaw_deg"},
+        "loiter_time": {"alt_m", "north_m", "east_m", "lat_deg", "lon_deg", "hold_s"},
+        "loiter_unlim": {"alt_m", "north_m", "east_m", "lat_deg", "lon_deg"},
+        "land": {"north_m", "east_m", "lat_deg", "lon_deg"},
+        "rtl": set(),
+        "change_speed": {"speed_m_s"},
+        "jump": {"target", "repeat"},
+    }[it.command]
+    for f in dataclasses.fields(ItemSpec):
+        if f.name != "command" and getattr(it, f.name) is not None and f.name not in allowed:
+            raise _err(file, f"{where}.{f.name}", f"not used by a '{it.command}' item "
+                       f"(it takes: {', '.join(sorted(allowed)) or 'nothing'})")
+    required = {
+        "waypoint": ("alt_m", "position"),
+        "loiter_time": ("alt_m", "position", "hold_s"),
+        "loiter_unlim": ("alt_m", "position"),
+        "takeoff": ("alt_m",),
+        "change_speed": ("speed_m_s",),
+        "jump": ("target", "repeat"),
+    }.get(it.command, ())
+    for r in required:
+        if r == "position" and not has_pos:
+            raise _err(file, f"{where}.north_m", f"missing: a '{it.command}' item needs north_m/east_m "
+                       "or lat_deg/lon_deg")
+        if r != "position" and getattr(it, r) is None:
+            raise _err(file, f"{where}.{r}", f"missing: a '{it.command}' item needs it")
+
+    if it.command == "takeoff" and not it.alt_m > 0:
+        raise _err(file, f"{where}.alt_m", f"a takeoff altitude must be above home (> 0 m), got {it.alt_m}")
+    rel = mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
+    nan = math.nan
+    e7 = (int(round(lat * 1e7)), int(round(lon * 1e7)))
+    if it.command == "takeoff":
+        return MissionItem(i, rel, mav.MAV_CMD_NAV_TAKEOFF, 0.0, 0.0, 0.0, nan, *e7, it.alt_m)
+    if it.command == "waypoint":
+        return MissionItem(i, rel, mav.MAV_CMD_NAV_WAYPOINT, it.hold_s or 0.0, it.acceptance_m or 0.0, 0.0,
+                           nan if it.yaw_deg is None else it.yaw_deg, *e7, it.alt_m)
+    if it.command == "loiter_time":
+        return MissionItem(i, rel, mav.MAV_CMD_NAV_LOITER_TIME, it.hold_s, 0.0, 0.0, nan, *e7, it.alt_m)
+    if it.command == "loiter_unlim":
+        return MissionItem(i, rel, mav.MAV_CMD_NAV_LOITER_UNLIM, 0.0, 0.0, 0.0, nan, *e7, it.alt_m)
+    if it.command == "land":
+        return MissionItem(i, rel, mav.MAV_CMD_NAV_LAND, 0.0, 0.0, 0.0, nan, *e7, 0.0)
+    if it.command == "rtl":
+        return MissionItem.return_to_launch(i)
+    if it.command == "change_speed":
+        return MissionItem.change_speed(i, it.speed_m_s)
+    return MissionItem.jump(i, it.target, it.repeat)
+
+
+def _check_actions(spec: ScenarioSpec, store: Any, mission: list, file: str) -> None:
+    from mavsitl.autopilot.modes import FlightMode
+    from mavsitl.autopilot.params import ParamError
+
+    needs = {"takeoff": set(), "set_mode": {"mode"}, "change_speed": {"speed_m_s"},
+             "set_param": {"param", "value"}}
+    optional = {"takeoff": {"alt_m"}}
+    payload = ("alt_m", "mode", "speed_m_s", "param", "value")
+    for i, a in enumerate(spec.actions):
+        where = f"actions[{i}]"
+        if (a.at_s is None) == (a.on is None):
+            raise _err(file, f"{where}.at_s", "give exactly one of at_s (a time) or on (an event: "
+                       + ", ".join(_EVENTS) + ")")
+        if a.at_s is not None and a.at_s >= spec.duration_s:
+            raise _err(file, f"{where}.at_s", f"{a.at_s} s is not before duration_s = {spec.duration_s} s")
+        if a.at_s is not None and a.delay_s:
+            raise _err(file, f"{where}.delay_s", "only with on (at_s is already a time)")
+        if a.on == "item_reached":
+            if a.item is None:
+                raise _err(file, f"{where}.item", "missing: on = 'item_reached' needs the item's seq")
+            if a.item not in expected_items(mission):
+                raise _err(file, f"{where}.item", f"the mission has no reachable item {a.item} "
+                           f"(items: {expected_items(mission)})")
+        elif a.item is not None:
+            raise _err(file, f"{where}.item", "only with on = 'item_reached'")
+        if a.do == "start_mission" and not mission:
+            raise _err(file, f"{where}.do", "start_mission, but the scenario has no mission")
+        wanted = needs.get(a.do, set())
+        for name in payload:
+            v = getattr(a, name)
+            if name in wanted and v is None:
+                raise _err(file, f"{where}.{name}", f"missing: '{a.do}' needs it")
+            if v is not None and name not in wanted and name not in optional.get(a.do, set()):
+                raise _err(file, f"{where}.{name}", f"not used by '{a.do}'")
+        if a.do == "set_mode":
+            try:
+                FlightMode.from_name(a.mode)
+            except ValueError as exc:
+                raise _err(file, f"{where}.mode", str(exc)) from None
+        if a.do == "set_param":
+            try:
+                store.get(a.param)
+                probe = type(store)(store.values)  # check the value without changing the scenario's
+                probe.set(a.param, a.value)
+            except ParamError as exc:
+                raise _err(file, f"{where}.param", str(exc)) from None
+
+
+def _load_asserts(raw: Any, spec: ScenarioSpec, mission: list, file: str) -> tuple[AssertSpec, ...]:
+    if not isinstance(raw, list) or not all(isinstance(t, Mapping) for t in raw):
+        raise _err(file, "assert", "expected [[assert]] tables")
+    out = []
+    seen: dict[str, int] = {}
+    for i, t in enumerate(raw):
+        where = f"assert[{i}]"
+        a: AssertSpec = config.build(AssertSpec, t, file=file, prefix=where)
+        kind = CHECKS.get(a.check)
+        if kind is None:
+            raise _err(file, f"{where}.check", f"unknown check {a.check!r} (expected one of: "
+                       + ", ".join(CHECKS) + ")")
+        if kind.needs_limit and a.limit is None:
+            raise _err(file, f"{where}.limit", f"missing: '{a.check}' needs a limit in {kind.unit}")
+        if not kind.needs_limit and a.limit is not None:
+            raise _err(file, f"{where}.limit", f"'{a.check}' takes no limit")
+        if not kind.windowed and (a.from_s is not None or a.to_s is not None):
+            raise _err(file, f"{where}.from_s", f"'{a.check}' is not evaluated over a time window")
+        if a.from_s is not None and a.to_s is not None and a.to_s < a.from_s:
+            raise _err(file, f"{where}.to_s", f"{a.to_s} s is before from_s = {a.from_s} s")
+        if a.check == "all_items_reached" and not mission:
+            raise _err(file, f"{where}.check", "all_items_reached, but the scenario has no mission")
+        name = a.name or a.check
+        if name in seen or name == "run":
+            why = (f"test name {name!r} is already used by assert[{seen[name]}]" if name in seen
+                   else "'run' is the name of the run's own testcase")
+            raise _err(file, f"{where}.name", why)
+        seen[name] = i
+        out.append(a)
+    return tuple(out)
+
+
+# Running ---------------------------------------------------------------------------------------------
+
+
+class RunEnd(enum.Enum):
+    """How a scenario run ended."""
+
+    COMPLETED = "completed"
+    TIME_LIMIT = "time limit reached before the end condition"
+    CRASHED = "the vehicle crashed"
+    DIVERGED = "the physics diverged"
+
+
+@dataclasses.dataclass(slots=True)
+class ActionRecord:
+    index: int
+    do: str
+    trigger: str
+    expect: str
+    due_s: float | None = None
+    fired_s: float | None = None
+    accepted: bool | None = None
+    reason: str = ""
+
+    @property
+    def as_expected(self) -> bool:
+        return self.accepted is not None and self.accepted == (self.expect == "accepted")
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class RunResult:
+    outcome: RunEnd
+    failure: str  # why, when not completed
+    t_end_s: float  # simulated time at the stop (the log's last row)
+    finished_s: float | None  # when the end condition first held
+    wall_s: float
+    seed: int
+    speed: float | None
+    physics_steps: int
+    log: Any  # mavsitl.sim.SimLog
+    actions: tuple[ActionRecord, ...]
+    events: tuple[dict, ...]  # autopilot STATUSTEXTs {t_s, severity, text}
+    milestones: dict[str, float]  # first time of each scenario event
+    items_reached: dict[int, float]  # seq → first time reached
+    touchdowns: tuple[dict, ...]  # {t_s, speed_m_s, crashed}
+
+    @property
+    def real_time_factor(self) -> float:
+        return self.t_end_s / self.wall_s if self.wall_s > 0 else math.inf
+
+    @property
+    def completed(self) -> bool:
+        return self.outcome is RunEnd.COMPLETED
+
+    def run_problems(self) -> list[str]:
+        """Why the run itself failed (empty: it completed and every action got its expected answer)."""
+        out = [] if self.completed else [self.outcome.value + (f": {self.failure}" if self.failure else "")]
+        for a in self.actions:
+            if a.fired_s is None:
+                out.append(f"action {a.index} ({a.do} {a.trigger}) never fired")
+            elif not a.as_expected:
+                got = "accepted" if a.accepted else f"rejected ({a.reason})"
+                out.append(f"action {a.index} ({a.do} {a.trigger}) at t = {a.fired_s:.3f} s: expected "
+                           f"{a.expect}, {got}")
+        return out
+
+
+def _trigger_text(a: ActionSpec) -> str:
+    if a.at_s is not None:
+        return f"at {a.at_s:g} s"
+    ev = f"item_reached {a.item}" if a.on == "item_reached" else a.on
+    return f"on {ev}" + (f" + {a.delay_s:g} s" if a.delay_s else "")
+
+
+def _fire(ap: Any, a: ActionSpec) -> tuple[bool, str]:
+    from mavsitl.autopilot.params import ParamError
+
+    if a.do == "arm":
+        r = ap.arm()
+    elif a.do == "disarm":
+        r = ap.disarm()
+    elif a.do == "terminate":
+        # Flight termination (PX4's kill switch): motors off wherever the vehicle is.
+        r = ap.disarm(force=True)
+    elif a.do == "takeoff":
+        r = ap.takeoff(a.alt_m)
+    elif a.do == "start_mission":
+        r = ap.start_mission()
+    elif a.do == "set_mode":
+        r = ap.set_mode(a.mode)
+    elif a.do == "land":
+        r = ap.land()
+    elif a.do == "rtl":
+        r = ap.return_to_launch()
+    elif a.do == "hold":
+        r = ap.hold()
+    elif a.do == "change_speed":
+        r = ap.change_speed(a.speed_m_s)
+    else:
+        try:
+            ap.params.set(a.param, a.value)
+        except ParamError as exc:
+            return False, str(exc)
+        return True, ""
+    return bool(r[0]), str(r[1])
+
+
+class _Monitor:
+    """The per-tick hook: scenario events, actions, crash and end detection."""
+
+    def __init__(self, scn: Scenario, sim: Any) -> None:
+        from pymavlink.dialects.v20 import common as mav
+
+        self.scn = scn
+        self.end = scn.spec.end
+        self.every = int(round(250.0 / scn.spec.log_rate_hz))
+        self.actions = [ActionRecord(i, a.do, _trigger_text(a), a.expect)
+                        for i, a in enumerate(scn.spec.actions)]
+        for rec, a in zip(self.actions, scn.spec.actions, strict=True):
+            if a.at_s is not None:
+                rec.due_s = a.at_s
+        self.events: list[dict] = []
+        self.milestones: dict[str, float] = {}
+        self.items: dict[int, float] = {}
+        self.finished_s: float | None = None
+        self.crash_s: float | None = None
+        ap = sim.autopilot
+        self._armed, self._landed, self._mode = ap.armed, ap.landed, ap.mode
+        self._mstate = ap.mission_state
+        self._reached = ap.mission_reached
+        self._terminal = frozenset({mav.MAV_CMD_NAV_RETURN_TO_LAUNCH, mav.MAV_CMD_NAV_LAND})
+
+    def _mark(self, name: str, t_s: float) -> None:
+        self.milestones.setdefault(name, t_s)
+        for rec, a in zip(self.actions, self.scn.spec.actions, strict=True):
+            if rec.due_s is None and a.on == name:
+                rec.due_s = t_s + a.delay_s
+
+    def _item(self, seq: int, t_s: float) -> None:
+        if seq in self.items:
+            return
+        self.items[seq] = t_s
+        self.milestones.setdefault(f"item_reached {seq}", t_s)
+        for rec, a in zip(self.actions, self.scn.spec.actions, strict=True):
+            if rec.due_s is None and a.on == "item_reached" and a.item == seq:
+                rec.due_s = t_s + a.delay_s
+
+    def _end_holds(self, sim: Any) -> bool:
+        if self.end == "duration" or self.end not in self.milestones:
+            return False
+        if self.end == "disarmed":
+            # Disarmed in the air (terminate) is not the end: the fall and its touchdown are.
+            return not sim.autopilot.armed and sim.vehicle.on_ground
+        return True
+
+    def __call__(self, sim: Any) -> None:
+        t_s = sim.t_us * 1e-6
+        # An action can cause an event at once (arm → armed): observe again after firing, so the
+        # actions waiting on it are due at this tick, as `delay_s` after the event says.
+        self._observe(sim, t_s)
+        while self._fire_due(sim.autopilot, t_s):
+            self._observe(sim, t_s)
+        if self.crash_s is None and sim.vehicle.crashed:
+            self.crash_s = t_s
+        if self.finished_s is None and self._end_holds(sim):
+            self.finished_s = t_s
+        if (self.crash_s is not None or self.finished_s is not None) and sim.ticks % self.every == 0:
+            sim.stop()
+
+    def _fire_due(self, ap: Any, t_s: float) -> bool:
+        fired = False
+        for rec, a in zip(self.actions, self.scn.spec.actions, strict=True):
+            if rec.fired_s is None and rec.due_s is not None and t_s >= rec.due_s - 1e-9:
+                rec.fired_s = t_s
+                rec.accepted, rec.reason = _fire(ap, a)
+                fired = True
+        return fired
+
+    def _observe(self, sim: Any, t_s: float) -> None:
+        from mavsitl.autopilot.autopilot import MissionState
+        from mavsitl.autopilot.modes import FlightMode
+
+        ap = sim.autopilot
+        for ev in ap.pop_events():
+            self.events.append({"t_s": ev.t_us * 1e-6, "severity": int(ev.severity), "text": ev.text})
+            m = _REACHED_RE.match(ev.text)
+            if m:
+                self._item(int(m.group(1)), ev.t_us * 1e-6)
+        if ap.mission_reached != self._reached and ap.mission_reached >= 0:
+            self._item(int(ap.mission_reached), t_s)
+        self._reached = ap.mission_reached
+        if "prearm_ok" not in self.milestones and not ap.armed and ap.prearm_check()[0]:
+            self._mark("prearm_ok", t_s)
+        if ap.armed and not self._armed:
+            self._mark("armed", t_s)
+        if self._armed and not ap.armed:
+            self._mark("disarmed", t_s)
+        if self._landed and not ap.landed:
+            self._mark("airborne", t_s)
+        if not self._landed and ap.landed:
+            self._mark("landed", t_s)
+            cur = ap.mission_current
+            if ("mission_started" in self.milestones and 0 <= cur < len(ap.mission)
+                    and ap.mission[cur].command in self._terminal):
+                self._item(cur, t_s)
+        if self._mode == FlightMode.AUTO_TAKEOFF and ap.mode == FlightMode.AUTO_LOITER and ap.armed:
+            self._mark("takeoff_complete", t_s)
+        if ap.mission_state != self._mstate:
+            if ap.mission_state == MissionState.ACTIVE:
+                self._mark("mission_started", t_s)
+            elif ap.mission_state == MissionState.COMPLETE:
+                self._mark("mission_complete", t_s)
+        self._armed, self._landed, self._mode, self._mstate = ap.armed, ap.landed, ap.mode, ap.mission_state
+
+
+def run_scenario(
+    scn: Scenario, *, seed: int | None = None, speed: float | None | str = "scenario"
+) -> RunResult:
+    """Fly the scenario; ``seed`` and ``speed`` (None = as fast as possible) override the file's."""
+    from mavsitl.physics.model import DivergenceError
+    from mavsitl.sim import BLOCK_US, Simulator
+
+    seed = scn.spec.seed if seed is None else int(seed)
+    pace = scn.speed if speed == "scenario" else speed
+    sim = Simulator.from_options(airframe=scn.airframe, level=scn.level, seed=seed, sensors=scn.sensors,
+                                 params=scn.params, home=scn.home, truth=scn.spec.truth,
+                                 log_rate_hz=scn.spec.log_rate_hz)
+    with sim:
+        ap = sim.autopilot
+        if scn.mission:
+            ok, reason = ap.load_mission(list(scn.mission))[:2]
+            if not ok:
+                raise ConfigError(f"{scn.path}: the autopilot rejected the mission: {reason}")
+        mon = _Monitor(scn, sim)
+        sim.on_step.append(mon)
+        # The limit on a logged tick, so the last row is the state at the limit.
+        period_us = BLOCK_US * mon.every
+        limit_us = -(-int(round(scn.spec.duration_s * 1e6)) // period_us) * period_us
+        failure = ""
+        wall0 = time.perf_counter()
+        try:
+            how = sim.run(until_us=limit_us, speed=pace)
+        except DivergenceError as exc:
+            how, failure = None, str(exc)
+        wall = time.perf_counter() - wall0
+        if how is None:
+            outcome = RunEnd.DIVERGED
+        elif mon.crash_s is not None:
+            outcome, failure = RunEnd.CRASHED, f"at t = {mon.crash_s:.3f} s"
+        elif scn.spec.end == "duration" or mon.finished_s is not None:
+            outcome = RunEnd.COMPLETED
+        else:
+            outcome, failure = RunEnd.TIME_LIMIT, f"duration_s = {scn.spec.duration_s:g} s"
+        touchdowns = tuple({"t_s": e.t_us * 1e-6, "speed_m_s": float(e.speed_m_s), "crashed": bool(e.crashed)}
+                           for e in sim.vehicle.events)
+        return RunResult(
+            outcome=outcome,
+            failure=failure,
+            t_end_s=sim.t_s,
+            finished_s=None if outcome is not RunEnd.COMPLETED else (
+                sim.t_s if scn.spec.end == "duration" else mon.finished_s),
+            wall_s=wall,
+            seed=seed,
+            speed=pace,
+            physics_steps=sim.physics_steps,
+            log=sim.log,
+            actions=tuple(mon.actions),
+            events=tuple(mon.events),
+            milestones=dict(mon.milestones),
+            items_reached=dict(mon.items),
+            touchdowns=touchdowns,
+        )
+
+
+def evaluate_checks(scn: Scenario, run: RunResult) -> list[CheckResult]:
+    """Every ``[[assert]]`` of the scenario, measured on the run."""
+    out = []
+    for spec in scn.checks:
+        kind = CHECKS[spec.check]
+        measured, passed, detail = kind.fn(scn, run, spec)
+        out.append(CheckResult(spec.name or spec.check, spec.check, measured, spec.limit, kind.unit,
+                               bool(passed), detail))
+    return out
+
+
+# Reports ---------------------------------------------------------------------------------------------
+
+
+def _clean(v: Any) -> Any:
+    """JSON-safe: NaN/Inf → None, numpy scalars → Python."""
+    if isinstance(v, dict):
+        return {str(k): _clean(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_clean(x) for x in v]
+    if isinstance(v, np.generic):
+        v = v.item()
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return v
+
+
+def build_report(scn: Scenario, run: RunResult, checks: Sequence[CheckResult]) -> dict:
+    """The JSON report: scenario, run information, every check, actions, events, touchdowns."""
+    import mavsitl
+
+    problems = run.run_problems()
+    spec = scn.spec
+    return _clean({
+        "mavsitl_version": mavsitl.__version__,
+        "scenario": {"file": str(scn.path), "name": scn.name, "description": spec.description},
+        "passed": not problems and all(c.passed for c in checks),
+        "checks_passed": sum(c.passed for c in checks),
+        "checks_total": len(checks),
+        "run": {
+            "outcome": run.outcome.name.lower(),
+            "outcome_text": run.outcome.value,
+            "problems": problems,
+            "end_condition": spec.end,
+            "finished_s": run.finished_s,
+            "sim_time_s": run.t_end_s,
+            "duration_limit_s": spec.duration_s,
+            "wall_time_s": run.wall_s,
+            "real_time_factor": run.real_time_factor,
+            "speed": "max" if run.speed is None else run.speed,
+            "seed": run.seed,
+            "airframe": scn.airframe.name,
+            "model": scn.level,
+            "truth": spec.truth,
+            "home": dataclasses.asdict(scn.home),
+            "params": dict(scn.param_overrides),
+            "physics_steps": run.physics_steps,
+            "log_rate_hz": spec.log_rate_hz,
+            "log_rows": run.log.n,
+        },
+        "checks": [dataclasses.asdict(c) for c in checks],
+        "mission": {
+            "items": len(scn.mission),
+            "expected": expected_items(scn.mission),
+            "reached": {str(k): v for k, v in sorted(run.items_reached.items())},
+        },
+        "milestones": run.milestones,
+        "actions": [
+            {"index": a.index, "do": a.do, "trigger": a.trigger, "due_s": a.due_s, "fired_s": a.fired_s,
+             "accepted": a.accepted, "reason": a.reason, "expect": a.expect, "as_expected": a.as_expected}
+            for a in run.actions
+        ],
+        "touchdowns": list(run.touchdowns),
+        "events": list(run.events),
+    })
+
+
+def _fmt(v: float | bool | None, unit: str) -> str:
+    if v is None:
+        return "n/a"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    u = "" if unit == "1" else f" {unit}"
+    return f"{v:.3g}{u}" if abs(v) < 1e-3 and v != 0 else f"{v:.3f}".rstrip("0").rstrip(".") + u
+
+
+def check_line(c: CheckResult) -> str:
+    lim = "" if c.limit is None else f"  (limit {_fmt(c.limit, c.unit)})"
+    detail = f"  [{c.detail}]" if c.detail else ""
+    return f"{'PASS' if c.passed else 'FAIL'}  {c.name:<28} {_fmt(c.measured, c.unit):>14}{lim}{detail}"
+
+
+def _failure_message(c: CheckResult) -> str:
+    if c.limit is None:
+        return f"{c.check}: {c.detail or 'failed'}"
+    got = _fmt(c.measured, c.unit)
+    return f"{c.check}: measured {got}, limit {_fmt(c.limit, c.unit)}" + (
+        f" ({c.detail})" if c.detail else "")
+
+
+def junit_xml(scn: Scenario, run: RunResult, checks: Sequence[CheckResult]) -> bytes:
+    """JUnit XML: one testsuite, the testcase ``run`` (the run itself), then one per check."""
+    suite_name = f"mavsitl.mission.{scn.name}"
+    problems = run.run_problems()
+    n_fail = sum(not c.passed for c in checks) + (1 if problems else 0)
+    n_tests = len(checks) + 1
+    attrs = {"name": suite_name, "tests": str(n_tests), "failures": str(n_fail), "errors": "0",
+             "skipped": "0", "time": f"{run.wall_s:.3f}"}
+    root = ET.Element("testsuites", attrs)
+    suite = ET.SubElement(root, "testsuite", {**attrs, "timestamp": time.strftime("%Y-%m-%dT%H:%M:%S")})
+    props = ET.SubElement(suite, "properties")
+    for k, v in (("file", str(scn.path)), ("seed", str(run.seed)), ("airframe", scn.airframe.name),
+                 ("model", scn.level), ("sim_time_s", f"{run.t_end_s:.3f}"),
+                 ("real_time_factor", f"{run.real_time_factor:.1f}"), ("outcome", run.outcome.name.lower())):
+        ET.SubElement(props, "property", {"name": k, "value": v})
+    case = ET.SubElement(suite, "testcase",
+                         {"classname": suite_name, "name": "run", "time": f"{run.wall_s:.3f}"})
+    if problems:
+        f = ET.SubElement(case, "failure", {"message": problems[0], "type": "ScenarioRunFailure"})
+        f.text = "\n".join(problems)
+    for c in checks:
+        case = ET.SubElement(suite, "testcase", {"classname": suite_name, "name": c.name, "time": "0"})
+        if not c.passed:
+            f = ET.SubElement(case, "failure", {"message": _failure_message(c), "type": "CheckFailure"})
+            f.text = check_line(c)
+    out = ET.SubElement(suite, "system-out")
+    out.text = "\n".join(f"{e['t_s']:9.3f} s  {e['text']}" for e in run.events)
+    ET.indent(root)
+    return ET.tostring(root, encoding="utf-8", xml_declaration=True)
+
+
+def write_atomically(path: str | Path, write: Callable[[Any], None]) -> None:
+    """The whole file or nothing: ``write(fh)`` into a temporary file beside the target, then rename."""
+    target = Path(path)
+    # os.open with 0o666 rather than mkstemp (0o600), so the result gets the user's umask like any file.
+    tmp = target.parent / f".{target.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp"
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            write(fh)
+        os.replace(tmp, target)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def write_log(path: str | Path, log: Any) -> None:
+    """The SimLog as .npz (one array per field, the format of ``mavsitl run --log``)."""
+    arrays = {f.name: getattr(log, f.name) for f in dataclasses.fields(log)}
+    write_atomically(path, lambda fh: np.savez(fh, **arrays))
+
+
+def write_plot(path: str | Path, scn: Scenario, run: RunResult) -> None:
+    """A PNG: the track over the planned path (north up) and altitude against time.
+
+    Raises ImportError when matplotlib (the ``plot`` extra) is missing. Uses the object-oriented
+    API with the Agg canvas, so it neither needs a display nor touches pyplot's global state.
+    """
+    import io
+
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    lg = run.log
+    fig = Figure(figsize=(11, 4.8), dpi=100)
+    FigureCanvasAgg(fig)
+    ax1, ax2 = fig.subplots(1, 2, gridspec_kw={"width_ratios": [1, 1.4]})
+    for k, seg in enumerate(planned_path_ne_m(scn.mission, scn.home)):
+        ax1.plot(seg[:, 1], seg[:, 0], "--", color="0.6", lw=1, label="planned" if k == 0 else None)
+    ax1.plot(lg.p_ned_m[:, 1], lg.p_ned_m[:, 0], lw=1.2, label="flown (truth)")
+    ax1.plot([0], [0], "k^", label="home")
+    if lg.n:
+        ax1.plot([lg.p_ned_m[-1, 1]], [lg.p_ned_m[-1, 0]], "rx", label="end")
+    ax1.set_xlabel("east (m)")
+    ax1.set_ylabel("north (m)")
+    ax1.set_aspect("equal", adjustable="datalim")
+    ax1.grid(True, alpha=0.3)
+    ax1.legend(fontsize=8)
+    ax2.plot(lg.t_s, -lg.p_ned_m[:, 2], label="altitude (truth)")
+    ax2.plot(lg.t_s, -lg.est_p_ned_m[:, 2], lw=0.8, label="altitude (estimate)")
+    ax2.plot(lg.t_s, -lg.sp_p_ned_m[:, 2], ":", lw=1, label="setpoint")
+    ax2.set_xlabel("time (s)")
+    ax2.set_ylabel("altitude above home (m)")
+    ax2.grid(True, alpha=0.3)
+    ax2.legend(fontsize=8)
+    fig.suptitle(f"{scn.name}: {run.outcome.value}, seed {run.seed}")
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    write_atomically(path, lambda fh: fh.write(buf.getvalue()))
+
+
+# CLI -------------------------------------------------------------------------------------------------
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("file", metavar="FILE", help="scenario file (TOML; see docs/scenarios.md)")
+    p.add_argument("--report-dir", default=None, metavar="DIR",
+                   help="write DIR/<name>.report.json (and DIR/<name>.png with --plot); created if missing")
+    p.add_argument("--junit", default=None, metavar="FILE", help="write JUnit XML (one testcase per check)")
+    p.add_argument("--log", default=None, metavar="FILE", help="write the log of the run (.npz)")
+    p.add_argument("--plot", action="store_true",
+                   help="write a PNG of the track and the altitude (needs matplotlib: "
+                        "pip install mavsitl[plot])")
+    p.add_argument("--seed", type=int, default=None, help="override the scenario's seed")
+    p.add_argument("--speed", default=None, metavar="X|max",
+                   help="override the scenario's pacing: a factor of real time, or 'max' (the default)")
+
+
+def _writable_parent(opt: str, path: str) -> None:
+    from mavsitl.cli import UserError
+
+    parent = Path(path).expanduser().resolve().parent
+    if not parent.is_dir():
+        raise UserError(f"{opt}: directory {parent} does not exist")
+
+
+def main(args: argparse.Namespace) -> int:
+    from mavsitl.cli import UserError, parse_speed
+
+    scn = load_scenario(args.file)
+    speed: float | None | str = "scenario" if args.speed is None else parse_speed(args.speed)
+    for opt, path in (("--junit", args.junit), ("--log", args.log)):
+        if path is not None:
+            _writable_parent(opt, path)
+    report_dir = None
+    if args.report_dir is not None:
+        report_dir = Path(args.report_dir).expanduser()
+        try:
+            report_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise UserError(f"--report-dir: {exc}") from None
+
+    pace = scn.speed if speed == "scenario" else speed
+    print(f"mavsitl mission {scn.path}: '{scn.name}', airframe {scn.airframe.name} ({scn.level}), seed "
+          f"{scn.spec.seed if args.seed is None else args.seed}, "
+          f"{'as fast as possible' if pace is None else f'{pace:g}x real time'}", flush=True)
+    run = run_scenario(scn, seed=args.seed, speed=speed)
+    checks = evaluate_checks(scn, run)
+    report = build_report(scn, run, checks)
+
+    for a in run.actions:
+        when = "never" if a.fired_s is None else f"t = {a.fired_s:8.3f} s"
+        answer = "" if a.accepted is None else ("accepted" if a.accepted else f"rejected: {a.reason}")
+        flag = "" if a.as_expected else f"   <-- expected {a.expect}"
+        print(f"  {when}  {a.do} ({a.trigger}) {answer}{flag}")
+    problems = run.run_problems()
+    print(f"{'PASS' if not problems else 'FAIL'}  {'run':<28} {run.outcome.name.lower():>14}"
+          + (f"  [{'; '.join(problems)}]" if problems else ""))
+    for c in checks:
+        print(check_line(c))
+    n_fail = sum(not c.passed for c in checks)
+    print(f"run: {run.outcome.value} at t = {run.t_end_s:.3f} s simulated (end: {scn.spec.end}), "
+          f"{run.wall_s:.2f} s wall, real-time factor {run.real_time_factor:.1f}")
+
+    try:
+        if args.log is not None:
+            write_log(args.log, run.log)
+            print(f"log: {args.log}")
+        if report_dir is not None:
+            rpath = report_dir / f"{scn.name}.report.json"
+            text = json.dumps(report, indent=2, allow_nan=False).encode()
+            write_atomically(rpath, lambda fh: fh.write(text))
+            print(f"report: {rpath}")
+        if args.junit is not None:
+            xml = junit_xml(scn, run, checks)
+            write_atomically(args.junit, lambda fh: fh.write(xml))
+            print(f"junit: {args.junit}")
+        if args.plot:
+            ppath = (report_dir or Path(".")) / f"{scn.name}.png"
+            try:
+                write_plot(ppath, scn, run)
+                print(f"plot: {ppath}")
+            except ImportError:
+                print("mavsitl mission: --plot: matplotlib is not installed (pip install 'mavsitl[plot]'); "
+                      "no plot written", file=sys.stderr)
+    except OSError as exc:
+        raise UserError(f"writing the results: {exc}") from None
+
+    passed = report["passed"]
+    print(f"result: {'PASSED' if passed else 'FAILED'} ({len(checks) - n_fail} of {len(checks)} checks passed"
+          + ("" if not problems else "; the run failed") + ")")
+    return 0 if passed else 1
