@@ -184,12 +184,6 @@ def free_udp_port() -> int:
         return s.getsockname()[1]
 
 
-def free_tcp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 class SimThread:
     """The simulator ticking in a background thread at ``speed`` × real time until :meth:`close`.
 

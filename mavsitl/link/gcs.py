@@ -34,10 +34,11 @@ of an accepted state-changing command (same sender, command and params) within :
 wall seconds, while the armed state and mode are still what it left, is a client's retry: re-ACKed
 ACCEPTED, not executed twice; a repetition of a refused one, or one after the state moved on, is
 executed as a new command (with the wall-clock window alone, a fast simulation swallowed legitimate
-repeats such as a second OFFBOARD request once the setpoint stream ran); a command addressed to another system or component gets FAILED, as PX4 does; an
-unknown command gets UNSUPPORTED): see :meth:`GcsLink._commands`. The frames of COMMAND_INT: 0 / 5
-(GLOBAL, AMSL) and 3 / 6 (GLOBAL_RELATIVE_ALT, above home). SET_MODE (#11, QGroundControl) changes
-the mode with no ACK (QGC watches the HEARTBEAT).
+repeats such as a second OFFBOARD request once the setpoint stream ran); a command addressed to
+another system or component gets FAILED, as PX4 does; an unknown command gets UNSUPPORTED): see
+:meth:`GcsLink._commands`. The frames of COMMAND_INT: 0 / 5 (GLOBAL, AMSL) and 3 / 6
+(GLOBAL_RELATIVE_ALT, above home). SET_MODE (#11, QGroundControl) changes the mode with no ACK (QGC
+watches the HEARTBEAT).
 
 Missions: :mod:`mavsitl.link.mission_server`. Parameters: :mod:`mavsitl.link.params`.
 
