@@ -64,11 +64,18 @@ _NO_POSITION = frozenset({mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH})
 
 
 class MissionError(ValueError):
-    """A mission item the autopilot cannot fly; ``index`` is its position (seq), or None for the file."""
+    """A mission item the autopilot cannot fly; ``index`` is its position (seq), or None for the file.
 
-    def __init__(self, index: int | None, problem: str) -> None:
+    ``result`` is the MAV_MISSION_RESULT a ground station is answered with in the MISSION_ACK of an
+    upload: UNSUPPORTED (command), UNSUPPORTED_FRAME, INVALID_SEQUENCE, INVALID_PARAM1..7 (the
+    param, x, y or z at fault), INVALID (the mission as a whole, e.g. a DO_JUMP to a missing item),
+    ERROR (anything else: files, wrong types).
+    """
+
+    def __init__(self, index: int | None, problem: str, result: int = mavlink.MAV_MISSION_ERROR) -> None:
         self.index = index
         self.problem = problem
+        self.result = int(result)
         where = f"mission item {index}" if index is not None else "mission"
         super().__init__(f"{where}: {problem}")
 
@@ -201,7 +208,7 @@ class MissionItem:
 
 def _deg_e7(deg: float) -> int:
     if not math.isfinite(deg):
-        raise MissionError(None, f"coordinate {deg!r} is not a finite number")
+        raise MissionError(None, f"coordinate {deg!r} is not a finite number", mavlink.MAV_MISSION_INVALID)
     return int(round(deg * 1e7))
 
 
@@ -217,25 +224,34 @@ def validate_mission(items: Sequence[MissionItem]) -> list[MissionItem]:
         if not isinstance(it, MissionItem):
             raise MissionError(i, f"expected a MissionItem, got {type(it).__name__}")
         if it.seq != i:
-            raise MissionError(i, f"seq is {it.seq}, expected {i} (items must be numbered 0..{n - 1})")
+            raise MissionError(
+                i,
+                f"seq is {it.seq}, expected {i} (items must be numbered 0..{n - 1})",
+                mavlink.MAV_MISSION_INVALID_SEQUENCE,
+            )
         cmd = it.command
         if cmd not in SUPPORTED_COMMANDS:
             raise MissionError(
                 i,
                 f"unsupported command {command_name(cmd)} ({cmd}); mavsitl flies "
                 + ", ".join(sorted(command_name(c) for c in SUPPORTED_COMMANDS)),
+                mavlink.MAV_MISSION_UNSUPPORTED,
             )
         if cmd in DO_COMMANDS:
             if it.frame not in GLOBAL_FRAMES and it.frame != mavlink.MAV_FRAME_MISSION:
                 raise MissionError(
-                    i, f"{command_name(cmd)} in unsupported frame {frame_name(it.frame)} ({it.frame})"
+                    i,
+                    f"{command_name(cmd)} in unsupported frame {frame_name(it.frame)} ({it.frame})",
+                    mavlink.MAV_MISSION_UNSUPPORTED_FRAME,
                 )
             _check_do(i, it, n)
             continue
         if cmd in _NO_POSITION:
             if it.frame not in GLOBAL_FRAMES and it.frame != mavlink.MAV_FRAME_MISSION:
                 raise MissionError(
-                    i, f"{command_name(cmd)} in unsupported frame {frame_name(it.frame)} ({it.frame})"
+                    i,
+                    f"{command_name(cmd)} in unsupported frame {frame_name(it.frame)} ({it.frame})",
+                    mavlink.MAV_MISSION_UNSUPPORTED_FRAME,
                 )
             continue
         if it.frame not in GLOBAL_FRAMES:
@@ -244,22 +260,40 @@ def validate_mission(items: Sequence[MissionItem]) -> list[MissionItem]:
                 f"{command_name(cmd)} in unsupported frame {frame_name(it.frame)} ({it.frame}); "
                 "expected GLOBAL (0), GLOBAL_RELATIVE_ALT (3), GLOBAL_INT (5) or "
                 "GLOBAL_RELATIVE_ALT_INT (6)",
+                mavlink.MAV_MISSION_UNSUPPORTED_FRAME,
             )
-        for name, v, lim in (("x (latitude degE7)", it.x, 90e7), ("y (longitude degE7)", it.y, 180e7)):
+        for name, v, lim, res in (
+            ("x (latitude degE7)", it.x, 90e7, mavlink.MAV_MISSION_INVALID_PARAM5_X),
+            ("y (longitude degE7)", it.y, 180e7, mavlink.MAV_MISSION_INVALID_PARAM6_Y),
+        ):
             if not _finite(v):
-                raise MissionError(i, f"{command_name(cmd)}: {name} is {v!r}, not a finite number")
+                raise MissionError(i, f"{command_name(cmd)}: {name} is {v!r}, not a finite number", res)
             if abs(v) > lim:
-                raise MissionError(i, f"{command_name(cmd)}: {name} = {v} is out of range ±{lim:.0f}")
+                raise MissionError(i, f"{command_name(cmd)}: {name} = {v} is out of range ±{lim:.0f}", res)
         if cmd != mavlink.MAV_CMD_NAV_LAND and not _finite(it.z):
-            raise MissionError(i, f"{command_name(cmd)}: altitude z is {it.z!r}, not a finite number")
+            raise MissionError(
+                i,
+                f"{command_name(cmd)}: altitude z is {it.z!r}, not a finite number",
+                mavlink.MAV_MISSION_INVALID_PARAM7,
+            )
         if cmd == mavlink.MAV_CMD_NAV_WAYPOINT:
             if _finite(it.param1) and it.param1 < 0:
-                raise MissionError(i, f"NAV_WAYPOINT: hold time param1 = {it.param1} s is negative")
+                raise MissionError(
+                    i,
+                    f"NAV_WAYPOINT: hold time param1 = {it.param1} s is negative",
+                    mavlink.MAV_MISSION_INVALID_PARAM1,
+                )
             if _finite(it.param2) and it.param2 < 0:
-                raise MissionError(i, f"NAV_WAYPOINT: acceptance radius param2 = {it.param2} m is negative")
+                raise MissionError(
+                    i,
+                    f"NAV_WAYPOINT: acceptance radius param2 = {it.param2} m is negative",
+                    mavlink.MAV_MISSION_INVALID_PARAM2,
+                )
         if cmd == mavlink.MAV_CMD_NAV_LOITER_TIME and not (_finite(it.param1) and it.param1 >= 0):
             raise MissionError(
-                i, f"NAV_LOITER_TIME: time param1 = {it.param1!r} s must be a finite number >= 0"
+                i,
+                f"NAV_LOITER_TIME: time param1 = {it.param1!r} s must be a finite number >= 0",
+                mavlink.MAV_MISSION_INVALID_PARAM1,
             )
     return items
 
@@ -268,24 +302,45 @@ def _check_do(i: int, it: MissionItem, n: int) -> None:
     if it.command == mavlink.MAV_CMD_DO_JUMP:
         target = it.param1
         if not _finite(target) or target != int(target):
-            raise MissionError(i, f"DO_JUMP: target param1 = {target!r} is not an item number")
+            raise MissionError(
+                i,
+                f"DO_JUMP: target param1 = {target!r} is not an item number",
+                mavlink.MAV_MISSION_INVALID_PARAM1,
+            )
+        # A target outside the mission, or the jump itself: the mission as a whole is wrong (PX4).
         if not 0 <= int(target) < n:
             raise MissionError(
-                i, f"DO_JUMP: target item {int(target)} does not exist (mission has items 0..{n - 1})"
+                i,
+                f"DO_JUMP: target item {int(target)} does not exist (mission has items 0..{n - 1})",
+                mavlink.MAV_MISSION_INVALID,
             )
         if int(target) == i:
-            raise MissionError(i, "DO_JUMP: jumps to itself")
+            raise MissionError(i, "DO_JUMP: jumps to itself", mavlink.MAV_MISSION_INVALID)
         if not _finite(it.param2) or it.param2 != int(it.param2) or it.param2 < -1:
-            raise MissionError(i, f"DO_JUMP: repeat count param2 = {it.param2!r} must be an integer >= -1")
+            raise MissionError(
+                i,
+                f"DO_JUMP: repeat count param2 = {it.param2!r} must be an integer >= -1",
+                mavlink.MAV_MISSION_INVALID_PARAM2,
+            )
     elif it.command == mavlink.MAV_CMD_DO_CHANGE_SPEED:
         if not _finite(it.param2):
-            raise MissionError(i, f"DO_CHANGE_SPEED: speed param2 = {it.param2!r} is not a finite number")
+            raise MissionError(
+                i,
+                f"DO_CHANGE_SPEED: speed param2 = {it.param2!r} is not a finite number",
+                mavlink.MAV_MISSION_INVALID_PARAM2,
+            )
         if it.param2 != -1 and it.param2 <= 0:
             raise MissionError(
-                i, f"DO_CHANGE_SPEED: speed param2 = {it.param2} must be > 0 (or -1: unchanged)"
+                i,
+                f"DO_CHANGE_SPEED: speed param2 = {it.param2} must be > 0 (or -1: unchanged)",
+                mavlink.MAV_MISSION_INVALID_PARAM2,
             )
         if _finite(it.param1) and int(it.param1) not in (0, 1, 2, 3):
-            raise MissionError(i, f"DO_CHANGE_SPEED: speed type param1 = {it.param1} is not 0..3")
+            raise MissionError(
+                i,
+                f"DO_CHANGE_SPEED: speed type param1 = {it.param1} is not 0..3",
+                mavlink.MAV_MISSION_INVALID_PARAM1,
+            )
 
 
 # Files ---------------------------------------------------------------------------------------------

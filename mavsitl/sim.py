@@ -36,6 +36,7 @@ import numpy as np
 
 from mavsitl.autopilot.autopilot import Autopilot
 from mavsitl.autopilot.params import AutopilotParams, ParameterStore, default_params
+from mavsitl.block import advance_block
 from mavsitl.geodesy import Home
 from mavsitl.physics.airframe import Airframe, load_airframe
 from mavsitl.physics.model import Vehicle
@@ -279,27 +280,8 @@ class Simulator:
     # The tick --------------------------------------------------------------------------------------
 
     def _block(self) -> SensorReadings:
-        """Physics and sensors for one block (the HIL server's ``_block``); the block's newest samples."""
-        v, s = self.vehicle, self.sensors
-        dt = v.dt_us
-        t_end = v.t_us + BLOCK_US
-        imu = mag = baro = gps = None
-        while True:
-            if s.next_event_us() <= v.t_us:
-                r = s.update(v)
-                if r.imu is not None:
-                    imu = r.imu
-                if r.mag is not None:
-                    mag = r.mag
-                if r.baro is not None:
-                    baro = r.baro
-                if r.gps is not None:
-                    gps = r.gps
-            t = v.t_us
-            if t >= t_end:
-                break
-            n = (min(t_end, s.next_event_us()) - t + dt - 1) // dt
-            v.step(n if n > 0 else 1)
+        """Physics and sensors for one block (the HIL server's too); the block's newest samples."""
+        imu, mag, baro, gps = advance_block(self.vehicle, self.sensors, BLOCK_US)
         if imu is None:
             imu = self._last_imu  # a slower IMU: repeat its last sample, as the HIL server does
         self._last_imu = imu

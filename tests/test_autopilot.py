@@ -2,14 +2,17 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
-from mavsitl.autopilot.autopilot import FlightMode
+from mavsitl.autopilot import control as C
+from mavsitl.autopilot.autopilot import FlightMode, OffboardSetpoint
 from mavsitl.autopilot.bench import fly_standard_mission
-from mavsitl.mission import MissionItem
+from mavsitl.mission import MissionError, MissionItem
 from mavsitl.sim import Simulator
 
 PRESETS = ["pelican", "iris", "hexa_x", "octa_x"]
@@ -206,6 +209,16 @@ def test_invalid_mission_is_rejected_by_the_autopilot_with_the_reason():
         == "Mission rejected: mission item 1: DO_JUMP: target item 5 does not exist (mission has items 0..1)"
     )
     assert sim.autopilot.mission == []
+    # The same check with the MAV_MISSION_RESULT for the upload's MISSION_ACK; also what only the
+    # vehicle knows (a takeoff altitude not above home).
+    with pytest.raises(MissionError, match="target item 5 does not exist") as exc:
+        sim.autopilot.validate_mission(bad)
+    assert exc.value.result == mavlink.MAV_MISSION_INVALID
+    low = [MissionItem.takeoff(0, -2.0)]
+    with pytest.raises(MissionError, match="NAV_TAKEOFF: altitude -2.0 m is not above home") as exc:
+        sim.autopilot.validate_mission(low)
+    assert exc.value.result == mavlink.MAV_MISSION_INVALID_PARAM7 and exc.value.index == 0
+    assert sim.autopilot.validate_mission([MissionItem.takeoff(0, 5.0)]) == [MissionItem.takeoff(0, 5.0)]
 
 
 def test_mission_with_jump_loiter_and_land_on_truth():
@@ -235,9 +248,25 @@ def test_mission_with_jump_loiter_and_land_on_truth():
     sim.run(until_us=1_500_000)
     assert ap.arm().accepted
     assert ap.start_mission().accepted
+    announced = []  # what a GCS sends as MISSION_ITEM_REACHED: one per reach, by the count
+    ticks_with_two = []
+
+    def watch(s):
+        new = ap.reached_since(len(announced))
+        assert len(announced) + len(new) == ap.status.mission_reached_count
+        if len(new) > 1:
+            ticks_with_two.append(s.t_us)
+        announced.extend(new)
+
+    sim.on_step.append(watch)
     sim.run(predicate=lambda s: not ap.armed, max_us=200_000_000)
     seqs = [s for s, _, _ in ap.reached_log]
     assert seqs == [2, 3, 2, 3]  # the jump repeated items 2..3 once
+    # Takeoff and DO_CHANGE_SPEED are reached too; the repeated 2 and 3 count again.
+    assert announced == [0, 1, 2, 3, 2, 3]
+    assert len(ticks_with_two) == 1  # takeoff, then DO_CHANGE_SPEED on the spot, in one tick
+    assert ap.reached_since(6) == [] and ap.reached_since(4) == [2, 3]
+    assert ap.status.mission_reached_count == 6 and ap.status.mission_reached == 3
     assert ap.cruise_speed_m_s == 2.0
     # NAV_LOITER_TIME: the next item starts no earlier than 2 s after the loiter point was reached.
     (_, t_loiter, _), (_, t_next, _) = ap.reached_log[1], ap.reached_log[2]
@@ -245,3 +274,39 @@ def test_mission_with_jump_loiter_and_land_on_truth():
     assert np.hypot(*(sim.vehicle.p_ned_m[:2] - (8.0, 8.0))) < 0.5  # landed at the loiter point
     texts = [e.text for e in ap.events]
     assert "Mission finished, landed" in texts
+
+
+def test_offboard_body_rates_are_flown_with_the_given_thrust():
+    # SET_ATTITUDE_TARGET with the attitude ignored: body rates + thrust (PX4 vehicle_rates_setpoint).
+    sim = _sim(truth=True, params={"MIS_TAKEOFF_ALT": 8.0})
+    ap = sim.autopilot
+    sim.run(until_us=2_000_000)
+    ap.arm()
+    ap.takeoff()
+    sim.run(predicate=lambda s: ap.mode is FlightMode.AUTO_LOITER, max_us=20_000_000)
+    hover = sim.airframe.weight_N / ap.controller.G[C.G_THR_MAX]
+    sp = OffboardSetpoint(rates_frd_rad_s=(math.nan, 0.0, 0.5), thrust=hover)  # NaN: held at 0
+
+    def stream(s):
+        if s.ticks % 10 == 0:
+            assert ap.set_offboard_setpoint(sp).accepted
+
+    sim.on_step.append(stream)
+    sim.run_for(0.1)
+    assert ap.set_mode("OFFBOARD").accepted
+    w = []
+    sim.on_step.append(lambda s: w.append(s.vehicle.w_frd_rad_s.copy()))
+    sim.run_for(3.0)
+    w = np.array(w[int(1.5 / 0.004) :])
+    # The yaw rate loop's I tail (≈ +3 % at 1.5 s on iris, decaying) is inside 5 %.
+    assert np.abs(w[:, 2] - 0.5).max() <= 0.05 * 0.5
+    assert np.abs(w[:, :2]).max() <= 0.01
+    assert ap.controller.thrust_N == pytest.approx(sim.airframe.weight_N, rel=1e-12)
+    assert abs(sim.vehicle.v_ned_m_s[2]) < 0.5  # hover thrust, level: no big climb or sink
+    # A rate setpoint needs a thrust in [0, 1].
+    ok, why = ap.set_offboard_setpoint(OffboardSetpoint(rates_frd_rad_s=(0.0, 0.0, 0.0)))
+    assert not ok and why == "Offboard body-rate setpoint denied: thrust nan outside [0, 1]"
+    assert ap.set_offboard_rates((0.1, 0.0, 0.0), 1.5) == (
+        False,
+        "Offboard body-rate setpoint denied: thrust 1.5 outside [0, 1]",
+    )

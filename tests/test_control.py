@@ -9,7 +9,7 @@ import pytest
 
 from mavsitl.autopilot import control as C
 from mavsitl.autopilot.allocation import Allocator
-from mavsitl.autopilot.params import default_params, motor_time_constant_s
+from mavsitl.autopilot.params import default_params, motor_time_constant_s, param_info
 from mavsitl.frames import euler_from_quat, quat_from_euler
 from mavsitl.physics.airframe import load_airframe
 from mavsitl.physics.model import Vehicle
@@ -91,6 +91,15 @@ def test_rate_gains_derived_from_the_motor_lag():
     assert default_params(iris).MC_ROLLRATE_P == 25.0  # fast motors: capped
 
 
+def test_every_parameter_name_fits_a_mavlink_param_id():
+    # PARAM_VALUE / PARAM_SET carry param_id as char[16] (no terminator when all 16 are used).
+    names = [i.name for i in param_info()]
+    too_long = [n for n in names if len(n) > 16]
+    assert too_long == []
+    assert all(n.isascii() and n == n.upper() for n in names)
+    assert len(set(names)) == len(names)
+
+
 def _fly_attitude(af, q_sp, thrust, seconds, *, level=None):
     v = Vehicle(af, level=level)
     v.reset(p_ned_m=(0, 0, -20.0), omega_rad_s=af.hover_rotor_speed_rad_s)
@@ -135,3 +144,55 @@ def test_position_step_settles(name):
         v.step(4)
     np.testing.assert_allclose(v.p_ned_m, (3.0, -2.0, -11.0), atol=0.02)
     assert euler_from_quat(v.q_nb_wxyz)[2] == pytest.approx(math.radians(30.0), abs=math.radians(0.2))
+
+
+def _rate_loop_reference(kp, ki, tau_s, r, seconds, dt=0.004, sub=40):
+    """The rate loop as designed, linear: ω̇ = a, a lags a_cmd by the rotor τ, a_cmd = kp·e + ∫ki·e."""
+    w = a = integ = 0.0
+    out = []
+    h = dt / sub
+    for _ in range(int(round(seconds / dt))):
+        e = r - w
+        a_cmd = kp * e + integ
+        integ += ki * e * dt
+        for _ in range(sub):
+            a = a + (a_cmd - a) * h / tau_s if tau_s > 0 else a_cmd
+            w += a * h
+        out.append(w)
+    return np.array(out)
+
+
+@pytest.mark.parametrize("name", PRESETS)
+@pytest.mark.parametrize(("axis", "rate"), [(0, 0.6), (1, -0.4), (2, 0.5)])
+def test_body_rate_setpoint_is_tracked_with_the_attitude_loop_open(name, axis, rate):
+    # CTRL_RATE (offboard body rates): the rate loop alone, a step from hover on one axis. The
+    # response must be the designed loop's — P+I on angular acceleration behind the rotor lag τ —
+    # with the other axes undisturbed (J, ω×Jω and the allocation decouple them).
+    af = load_airframe(name)
+    p = default_params(af)
+    v = Vehicle(af)
+    v.reset(p_ned_m=(0, 0, -50.0), omega_rad_s=af.hover_rotor_speed_rad_s)
+    ctl = C.Controller(af, p)
+    S = C.empty_setpoint()
+    S[C.S_RATE : C.S_RATE + 3] = [rate if k == axis else math.nan for k in range(3)]  # NaN: hold 0
+    S[C.S_THRUST] = af.weight_N / ctl.G[C.G_THR_MAX]
+    w = []
+    for _ in range(int(2.0 / 0.004)):
+        q_in = v.q_nb_wxyz.copy()
+        u = ctl.update(C.CTRL_RATE, v.p_ned_m, v.v_ned_m_s, v.a_ned_m_s2, q_in, v.w_frd_rad_s, S, 0.004)
+        v.set_motor_commands(u)
+        v.step(4)
+        w.append(v.w_frd_rad_s.copy())
+    w = np.array(w)
+    kp, ki = [
+        (p.MC_ROLLRATE_P, p.MC_ROLLRATE_I),
+        (p.MC_PITCHRATE_P, p.MC_PITCHRATE_I),
+        (p.MC_YAWRATE_P, p.MC_YAWRATE_I),
+    ][axis]
+    ref = _rate_loop_reference(kp, ki, motor_time_constant_s(af, af.model), rate, 2.0)
+    np.testing.assert_allclose(w[:, axis], ref, atol=0.003)
+    assert np.abs(np.delete(w, axis, axis=1)).max() <= 0.002
+    assert abs(w[-1, axis] - rate) <= 0.1 * abs(rate)  # and on its way to the setpoint (the I tail)
+    assert ctl.thrust_N == pytest.approx(af.weight_N, rel=1e-12)
+    # The reported attitude setpoint is the present attitude (nothing to track).
+    np.testing.assert_array_equal(ctl.D[C.D_QSP : C.D_QSP + 4], q_in)

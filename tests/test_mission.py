@@ -56,6 +56,7 @@ def test_unknown_command_is_rejected_with_its_index_and_name():
         validate_mission(items)
     assert exc.value.index == 2
     assert "unsupported command MAV_CMD_DO_SET_SERVO" in str(exc.value)
+    assert exc.value.result == mavlink.MAV_MISSION_UNSUPPORTED
 
 
 def test_waypoint_at_nan_is_rejected():
@@ -70,8 +71,9 @@ def test_waypoint_at_nan_is_rejected():
     )
     with pytest.raises(
         MissionError, match=r"mission item 1: MAV_CMD_NAV_WAYPOINT: x \(latitude degE7\) is nan"
-    ):
+    ) as exc:
         validate_mission(items)
+    assert exc.value.result == mavlink.MAV_MISSION_INVALID_PARAM5_X
     items[1] = MissionItem(
         1,
         mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
@@ -80,8 +82,9 @@ def test_waypoint_at_nan_is_rejected():
         y=85456000,
         z=math.nan,
     )
-    with pytest.raises(MissionError, match="mission item 1: .*altitude z is nan"):
+    with pytest.raises(MissionError, match="mission item 1: .*altitude z is nan") as exc:
         validate_mission(items)
+    assert exc.value.result == mavlink.MAV_MISSION_INVALID_PARAM7
 
 
 def test_do_jump_to_a_missing_item_is_rejected():
@@ -91,41 +94,81 @@ def test_do_jump_to_a_missing_item_is_rejected():
         MissionError,
         match=r"mission item 4: DO_JUMP: target item 17 does not exist \(mission has "
         r"items 0..5\)",
-    ):
+    ) as exc:
         validate_mission(items)
+    assert exc.value.result == mavlink.MAV_MISSION_INVALID
+
+
+R = mavlink
 
 
 @pytest.mark.parametrize(
-    "item,problem",
+    "item,problem,result",
     [
         (
-            MissionItem(0, mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_CMD_NAV_WAYPOINT, z=5.0),
+            MissionItem(0, R.MAV_FRAME_LOCAL_NED, R.MAV_CMD_NAV_WAYPOINT, z=5.0),
             "unsupported frame",
+            R.MAV_MISSION_UNSUPPORTED_FRAME,
         ),
         (
-            MissionItem(0, mavlink.MAV_FRAME_GLOBAL_INT, mavlink.MAV_CMD_NAV_WAYPOINT, x=95e7, y=0, z=5.0),
+            MissionItem(0, R.MAV_FRAME_BODY_FRD, R.MAV_CMD_DO_JUMP, param1=0.0, param2=1.0),
+            "unsupported frame",
+            R.MAV_MISSION_UNSUPPORTED_FRAME,
+        ),
+        (
+            MissionItem(0, R.MAV_FRAME_GLOBAL_INT, R.MAV_CMD_NAV_WAYPOINT, x=95e7, y=0, z=5.0),
             "out of range",
+            R.MAV_MISSION_INVALID_PARAM5_X,
         ),
         (
-            MissionItem(0, mavlink.MAV_FRAME_GLOBAL_INT, mavlink.MAV_CMD_NAV_WAYPOINT, param2=-1.0, z=5.0),
+            MissionItem(0, R.MAV_FRAME_GLOBAL_INT, R.MAV_CMD_NAV_WAYPOINT, x=0, y=-181e7, z=5.0),
+            r"y \(longitude degE7\) = -1810000000.0 is out of range",
+            R.MAV_MISSION_INVALID_PARAM6_Y,
+        ),
+        (
+            MissionItem(0, R.MAV_FRAME_GLOBAL_INT, R.MAV_CMD_NAV_WAYPOINT, param1=-2.0, z=5.0),
+            "hold time",
+            R.MAV_MISSION_INVALID_PARAM1,
+        ),
+        (
+            MissionItem(0, R.MAV_FRAME_GLOBAL_INT, R.MAV_CMD_NAV_WAYPOINT, param2=-1.0, z=5.0),
             "acceptance radius",
+            R.MAV_MISSION_INVALID_PARAM2,
         ),
         (
-            MissionItem(
-                0, mavlink.MAV_FRAME_GLOBAL_INT, mavlink.MAV_CMD_NAV_LOITER_TIME, param1=math.nan, z=5.0
-            ),
+            MissionItem(0, R.MAV_FRAME_GLOBAL_INT, R.MAV_CMD_NAV_LOITER_TIME, param1=math.nan, z=5.0),
             "NAV_LOITER_TIME",
+            R.MAV_MISSION_INVALID_PARAM1,
         ),
-        (MissionItem.change_speed(0, -3.0), "must be > 0"),
+        (MissionItem.change_speed(0, -3.0), "must be > 0", R.MAV_MISSION_INVALID_PARAM2),
+        (MissionItem.change_speed(0, 3.0, speed_type=7), "speed type", R.MAV_MISSION_INVALID_PARAM1),
+        (MissionItem.jump(0, 0, 1), "jumps to itself", R.MAV_MISSION_INVALID),
         (
-            MissionItem(3, mavlink.MAV_FRAME_MISSION, mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH),
-            "seq is 3, expected 0",
+            MissionItem(0, R.MAV_FRAME_MISSION, R.MAV_CMD_DO_JUMP, 0.5, 1.0),
+            "not an item",
+            R.MAV_MISSION_INVALID_PARAM1,
         ),
+        (
+            MissionItem(3, R.MAV_FRAME_MISSION, R.MAV_CMD_NAV_RETURN_TO_LAUNCH),
+            "seq is 3, expected 0",
+            R.MAV_MISSION_INVALID_SEQUENCE,
+        ),
+        ("not an item", "expected a MissionItem, got str", R.MAV_MISSION_ERROR),
     ],
 )
-def test_other_invalid_items(item, problem):
-    with pytest.raises(MissionError, match=problem):
+def test_other_invalid_items(item, problem, result):
+    with pytest.raises(MissionError, match=problem) as exc:
         validate_mission([item])
+    assert exc.value.result == result
+    assert exc.value.index == 0
+
+
+def test_do_jump_repeat_count_is_param2():
+    items = [MissionItem.takeoff(0, 5.0), MissionItem.jump(1, 0, 1)]
+    items[1] = dataclasses.replace(items[1], param2=-3.0)
+    with pytest.raises(MissionError, match="repeat count param2 = -3.0") as exc:
+        validate_mission(items)
+    assert exc.value.result == mavlink.MAV_MISSION_INVALID_PARAM2
 
 
 def test_frames_and_altitudes():
@@ -221,8 +264,9 @@ def test_wpl_with_home_item_and_errors(tmp_path):
     assert [it.command for it in items] == [22, 16, 177]
     assert items[2].param1 == 1.0  # renumbered jump target
     p.write_text("QGC WPL 120\n")
-    with pytest.raises(MissionError, match="expected the header 'QGC WPL 110'"):
+    with pytest.raises(MissionError, match="expected the header 'QGC WPL 110'") as exc:
         load_wpl(p)
+    assert exc.value.index is None and exc.value.result == mavlink.MAV_MISSION_ERROR  # not an item's fault
     p.write_text("QGC WPL 110\n0\t0\t3\t16\t0\n")
     with pytest.raises(MissionError, match="line 2: expected 12 fields, got 5"):
         load_wpl(p)

@@ -15,8 +15,19 @@ Parameters:    the airframe, :class:`~mavsitl.autopilot.params.AutopilotParams` 
 Behaviour follows PX4 where a ground station can see it: takeoff climbs to MIS_TAKEOFF_ALT (or the
 commanded altitude) and then holds (AUTO.LOITER); Return climbs to RTL_RETURN_ALT, flies home and
 lands; a finished mission loiters; Offboard needs a setpoint stream to be entered and is left for
-Hold when it stops for COM_OF_LOSS_T; the vehicle disarms COM_DISARM_LAND after touchdown and
+Hold when it stops for COM_OF_LOSS_T (setpoints: position / velocity / acceleration, attitude +
+thrust, or body rates + thrust); the vehicle disarms COM_DISARM_LAND after touchdown and
 COM_DISARM_PRFLT after arming without taking off.
+
+Manual flight (:meth:`Autopilot.manual_control`, MANUAL_CONTROL from a QGroundControl joystick):
+POSCTL flies the sticks as a horizontal velocity and holds position when they are centred, ALTCTL
+as a tilt; in both the throttle is a climb rate (centre: hold altitude) and the yaw stick a yaw
+rate (see :meth:`Autopilot._manual_setpoint`). Sticks moved beyond COM_RC_STICK_OV in an auto mode
+take over in POSCTL (COM_RC_OVERRIDE). Sticks silent for COM_RC_LOSS_T in POSCTL/ALTCTL flight
+trigger the RC-loss failsafe NAV_RCL_ACT (PX4's default: Return). Without any stick input ever,
+POSCTL and ALTCTL are still accepted and hold (the sticks count as centred) — PX4 would refuse them
+without RC; once a joystick was there and went silent, they are refused until it is back. MANUAL
+(stabilized) is not flown.
 """
 
 from __future__ import annotations
@@ -49,6 +60,7 @@ SEV_CRITICAL = mavlink.MAV_SEVERITY_CRITICAL
 LAND_DETECT_PERIOD_US = 100_000
 FORCE_MAGIC = 21196  # MAV_CMD_COMPONENT_ARM_DISARM param2 that forces arming/disarming (PX4)
 
+_MANUAL_MODES = frozenset({FlightMode.POSCTL, FlightMode.ALTCTL})
 _POSITION_MODES = frozenset(
     {
         FlightMode.POSCTL,
@@ -79,8 +91,11 @@ class Event:
 class OffboardSetpoint:
     """An offboard setpoint (PX4 trajectory semantics; None/NaN components are not controlled).
 
-    Position and velocity and acceleration are NED; an attitude setpoint (with thrust, a fraction of
-    the maximum collective) takes precedence over them.
+    Position and velocity and acceleration are NED. An attitude setpoint (with ``thrust``, a fraction
+    of the maximum collective in [0, 1], and an optional ``yaw_rate_rad_s`` feed-forward) takes
+    precedence over them; body rates ``rates_frd_rad_s`` (FRD, rad/s; a NaN component is held at 0,
+    as PX4's rate controller does) with ``thrust`` come next: SET_ATTITUDE_TARGET with the attitude
+    ignored. Both need a finite thrust.
     """
 
     position_ned_m: tuple[float, float, float] | None = None
@@ -90,6 +105,18 @@ class OffboardSetpoint:
     yaw_rate_rad_s: float = math.nan
     attitude_q_nb_wxyz: tuple[float, float, float, float] | None = None
     thrust: float = math.nan
+    rates_frd_rad_s: tuple[float, float, float] | None = None
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class ManualInput:
+    """The last MANUAL_CONTROL sticks (PX4 semantics) and the tick at which they arrived."""
+
+    pitch: float  # [-1, 1], forward +
+    roll: float  # [-1, 1], right +
+    throttle: float  # [0, 1], 0.5 = centre (hold altitude)
+    yaw: float  # [-1, 1], right (clockwise seen from above) +
+    t_us: int
 
 
 class MissionState(enum.IntEnum):
@@ -125,6 +152,7 @@ class Status:
     mission_count: int
     mission_current: int
     mission_reached: int  # last reached seq, -1 if none
+    mission_reached_count: int  # +1 at every reach (a DO_JUMP that reaches an item again counts again)
     mission_state: MissionState
     home: Home  # geodetic home (set at arming)
     home_ned_m: tuple[float, float, float]
@@ -144,9 +172,13 @@ class Status:
     sensors: SensorHealth
     thrust: float  # collective, fraction of maximum
     cruise_speed_m_s: float
-    battery_voltage_V: float  # placeholders until a battery model exists
+    # Placeholders (NaN, NaN, -1): the autopilot has no battery. The battery model is
+    # mavsitl.battery.Battery, which the GCS link (gcs.attach) feeds and reads directly for SYS_STATUS
+    # and BATTERY_STATUS; these fields stay for callers that unpack Status whole.
+    battery_voltage_V: float
     battery_current_A: float
     battery_remaining_pct: int
+    manual_input: bool  # MANUAL_CONTROL sticks received within COM_RC_LOSS_T
 
 
 # Trajectories ----------------------------------------------------------------------------------------
@@ -225,12 +257,32 @@ class _Segment:
         S[C.S_ACC : C.S_ACC + 3] = acc * self.dir
 
 
+def _clip(x: float, lo: float, hi: float) -> float:
+    return lo if x < lo else hi if x > hi else x
+
+
+def expo_deadzone(x: float, expo: float, deadzone: float) -> float:
+    """PX4's stick shaping (mathlib expo_deadzone): the deadzone rescaled to [−1, 1], then the expo.
+
+    deadzone(x) = (x − sign(x)·dz) / (1 − dz) outside ±dz, else 0; expo(x) = (1 − e)·x + e·x³.
+    Full deflection stays full: expo_deadzone(±1, e, dz) = ±1.
+    """
+    x = _clip(x, -1.0, 1.0)
+    dz = _clip(deadzone, 0.0, 0.99)
+    if abs(x) <= dz:
+        return 0.0
+    x = (x - math.copysign(dz, x)) / (1.0 - dz)
+    e = _clip(expo, 0.0, 1.0)
+    return (1.0 - e) * x + e * x * x * x
+
+
 class _Phase(enum.Enum):
     IDLE = "idle"  # on the ground (armed: rotors idle)
     HOLD = "hold"  # hold a point
     GOTO = "goto"  # fly a segment, then hold its end
     TAKEOFF = "takeoff"  # climb from the ground
     LAND = "land"  # descend until landed
+    MANUAL = "manual"  # POSCTL / ALTCTL flight on the sticks
 
 
 @dataclasses.dataclass(slots=True)
@@ -306,11 +358,19 @@ class Autopilot:
         # Offboard.
         self._offboard: OffboardSetpoint | None = None
         self._offboard_t_us = -(10**12)
+        # Manual flight (POSCTL / ALTCTL).
+        self._sticks: ManualInput | None = None
+        self._rc_lost = False
+        self._man_v_ref = np.zeros(3)  # the sticks' velocity reference, NED
+        self._man_lock = np.full(3, np.nan)  # position held while the sticks are centred, NED
+        self._man_yaw = math.nan  # heading held while the yaw stick is centred
         # Missions.
         self.mission: list[MissionItem] = []
         self._legs: dict[int, _Leg] = {}
         self.mission_current = 0
         self.mission_reached = -1
+        self.mission_reached_count = 0  # never reset: a GCS announces every increase
+        self._reached_seqs: collections.deque[int] = collections.deque(maxlen=64)  # the latest reaches
         self.mission_state = MissionState.NO_MISSION
         self._jump_counts: dict[int, int] = {}
         self._item_state = "start"
@@ -461,7 +521,9 @@ class Autopilot:
                 return self._reject(f"Arming denied: {why}", SEV_CRITICAL)
             if self.mode == FlightMode.MANUAL:
                 return self._reject(
-                    "Arming denied: MANUAL needs RC input, which mavsitl does not have", SEV_CRITICAL
+                    "Arming denied: MANUAL (stabilized) is not flown by the built-in autopilot; "
+                    "use POSCTL or ALTCTL with MANUAL_CONTROL sticks",
+                    SEV_CRITICAL,
                 )
         elif not self.estimate.valid:
             return self._reject("Arming denied: no attitude estimate yet", SEV_CRITICAL)
@@ -524,6 +586,9 @@ class Autopilot:
             self._event(SEV_WARNING, "Offboard signal lost: switching to Hold")
             self.mode = FlightMode.AUTO_LOITER
             self._enter_hold_here()
+        if self._sticks is not None and not self._rc_lost and not self._sticks_fresh():
+            self._rc_lost = True
+            self._rc_loss_failsafe()
 
     def _detect_landing(self) -> None:
         est = self.estimate
@@ -533,7 +598,10 @@ class Autopilot:
             return
         if self.landed:
             # Lift-off: climbing clear of the ground.
-            if self._phase in (_Phase.TAKEOFF, _Phase.GOTO, _Phase.HOLD) or self.mode == FlightMode.OFFBOARD:
+            if (
+                self._phase in (_Phase.TAKEOFF, _Phase.GOTO, _Phase.HOLD, _Phase.MANUAL)
+                or self.mode == FlightMode.OFFBOARD
+            ):
                 if est.p_ned_m[2] < self.home_ned[2] - 0.3 or est.v_ned_m_s[2] < -0.4:
                     self.landed = False
                     self._has_flown = True
@@ -553,8 +621,10 @@ class Autopilot:
             return
         # A commanded descent (≥ MPC_LAND_SPEED) that has stopped is ground contact; no thrust
         # threshold, which would move with every rounding of the link (the integrator winds down slowly).
-        descending = self._phase == _Phase.LAND or (
-            self.mode == FlightMode.OFFBOARD and self.controller.thrust_N < 0.8 * self.airframe.weight_N
+        descending = (
+            self._phase == _Phase.LAND
+            or (self._phase == _Phase.MANUAL and self._man_v_ref[2] > 0.1)  # throttle below centre
+            or (self.mode == FlightMode.OFFBOARD and self.controller.thrust_N < 0.8 * self.airframe.weight_N)
         )
         still = abs(est.v_ned_m_s[2]) < 0.25 and math.hypot(est.v_ned_m_s[0], est.v_ned_m_s[1]) < 0.5
         if descending and still:
@@ -602,7 +672,13 @@ class Autopilot:
 
     def _request_mode(self, mode: FlightMode) -> CommandResult:
         if mode == FlightMode.MANUAL and self.armed and not self.landed:
-            return self._reject("Switching to MANUAL denied: no RC input in flight")
+            return self._reject(
+                "Switching to MANUAL denied: MANUAL (stabilized) is not flown by the built-in "
+                "autopilot; use POSCTL or ALTCTL"
+            )
+        if mode in _MANUAL_MODES and self._sticks is not None and not self._sticks_fresh():
+            # A joystick that was there and went away (PX4: no manual control, no manual mode).
+            return self._reject(f"Switching to {mode.px4_name} denied: manual control lost")
         if (
             mode == FlightMode.OFFBOARD
             and self.t_us - self._offboard_t_us > self.params.get("COM_OF_LOSS_T") * 1e6
@@ -634,6 +710,11 @@ class Autopilot:
             self._start_mission_item()
         elif mode == FlightMode.OFFBOARD:
             pass
+        elif mode in _MANUAL_MODES:
+            if self.landed:
+                self._phase = _Phase.IDLE
+            else:
+                self._start_manual()
         elif self.landed:
             self._phase = _Phase.IDLE
         else:
@@ -716,6 +797,17 @@ class Autopilot:
 
     def set_offboard_setpoint(self, sp: OffboardSetpoint) -> CommandResult:
         """Stream setpoints (≥ 2 Hz) before and while in OFFBOARD."""
+        if sp.attitude_q_nb_wxyz is not None or sp.rates_frd_rad_s is not None:
+            kind = "attitude" if sp.attitude_q_nb_wxyz is not None else "body-rate"
+            if not (math.isfinite(sp.thrust) and 0.0 <= sp.thrust <= 1.0):
+                return self._reject(f"Offboard {kind} setpoint denied: thrust {sp.thrust} outside [0, 1]")
+            if sp.attitude_q_nb_wxyz is None and (
+                len(sp.rates_frd_rad_s) != 3 or any(math.isinf(w) for w in sp.rates_frd_rad_s)
+            ):
+                return self._reject(
+                    f"Offboard body-rate setpoint denied: rates {sp.rates_frd_rad_s} must be 3 finite "
+                    "values (or NaN: 0) in rad/s"
+                )
         self._offboard = sp
         self._offboard_t_us = self.t_us
         return CommandResult(True, "")
@@ -737,6 +829,12 @@ class Autopilot:
             OffboardSetpoint(acceleration_ned_m_s2=tuple(a_ned_m_s2), yaw_rad=yaw_rad)
         )
 
+    def set_offboard_rates(self, w_frd_rad_s, thrust: float) -> CommandResult:
+        """Body rates (FRD, rad/s) with a collective thrust (fraction of the maximum, [0, 1])."""
+        return self.set_offboard_setpoint(
+            OffboardSetpoint(rates_frd_rad_s=tuple(float(w) for w in w_frd_rad_s), thrust=float(thrust))
+        )
+
     def set_offboard_attitude(self, q_nb_wxyz, thrust: float) -> CommandResult:
         if not 0.0 <= thrust <= 1.0:
             return self._reject(f"Offboard attitude denied: thrust {thrust} outside [0, 1]")
@@ -744,12 +842,195 @@ class Autopilot:
             OffboardSetpoint(attitude_q_nb_wxyz=tuple(q_nb_wxyz), thrust=thrust)
         )
 
+    # Manual flight (MANUAL_CONTROL in POSCTL and ALTCTL) ---------------------------------------------
+
+    def manual_control(self, *, pitch: float, roll: float, throttle: float, yaw: float) -> CommandResult:
+        """The sticks of a MANUAL_CONTROL (PX4 semantics), flown in POSCTL and ALTCTL.
+
+        pitch, roll, yaw ∈ [−1, 1] (forward, right, clockwise +); throttle ∈ [0, 1] with 0.5 the
+        centre (hold altitude). Send them at ≥ 1/COM_RC_LOSS_T Hz (QGroundControl sends 25 Hz);
+        when they stop, the RC-loss failsafe NAV_RCL_ACT follows (see :meth:`_rc_loss_failsafe`).
+        """
+        for name, v, lo in (
+            ("pitch", pitch, -1.0),
+            ("roll", roll, -1.0),
+            ("throttle", throttle, 0.0),
+            ("yaw", yaw, -1.0),
+        ):
+            if not (
+                isinstance(v, int | float | np.floating | np.integer) and math.isfinite(v) and lo <= v <= 1.0
+            ):
+                return self._reject(f"Manual control denied: {name} = {v!r} outside [{lo:g}, 1]")
+        self._sticks = ManualInput(float(pitch), float(roll), float(throttle), float(yaw), self.t_us)
+        if self._rc_lost:
+            self._rc_lost = False
+            self._event(SEV_INFO, "Manual control regained")
+        self._stick_override(max(abs(pitch), abs(roll), abs(yaw)))
+        return CommandResult(True, "")
+
+    def _stick_override(self, deflection: float) -> None:
+        """PX4's COM_RC_OVERRIDE: a pilot who moves the sticks in flight takes over in POSCTL.
+
+        Roll, pitch or yaw beyond COM_RC_STICK_OV of full deflection; not the throttle, which a
+        joystick without a centring throttle holds away from the centre all the time. (PX4 looks at
+        the sticks' movement; a deflection is what a MANUAL_CONTROL stream shows of it.)
+        """
+        p = self.params.values
+        if not self.armed or self.landed or deflection <= p.COM_RC_STICK_OV / 100.0:
+            return
+        auto = self.mode.main_mode == FlightMode.AUTO_LOITER.main_mode
+        if (auto and p.COM_RC_OVERRIDE & 1) or (self.mode == FlightMode.OFFBOARD and p.COM_RC_OVERRIDE & 2):
+            self._event(SEV_WARNING, "Pilot took over position control using sticks")
+            self._enter_mode(FlightMode.POSCTL)
+
+    def _sticks_fresh(self) -> bool:
+        st = self._sticks
+        return st is not None and self.t_us - st.t_us <= self.params.get("COM_RC_LOSS_T") * 1e6
+
+    def _rc_loss_failsafe(self) -> None:
+        """Sticks silent for COM_RC_LOSS_T: PX4's RC-loss failsafe, NAV_RCL_ACT, in manual flight.
+
+        Only POSCTL / ALTCTL in the air react (the autonomous modes do not need the sticks, and on the
+        ground the auto-disarm follows): 1 Hold, 2 Return (PX4's default), 3 Land; 0 keeps the mode
+        with the sticks taken as centred (hold position / altitude). The mode does not come back by
+        itself when the sticks return; the pilot switches back, as after a PX4 failsafe.
+        """
+        act = int(self.params.get("NAV_RCL_ACT"))
+        flying = self.armed and not self.landed and self.mode in _MANUAL_MODES
+        if not flying:
+            self._event(SEV_WARNING, "Manual control lost")
+            return
+        target = {1: FlightMode.AUTO_LOITER, 2: FlightMode.AUTO_RTL, 3: FlightMode.AUTO_LAND}.get(act)
+        if target is None:
+            self._event(SEV_WARNING, "Manual control lost: no failsafe (NAV_RCL_ACT 0), holding")
+            return
+        self._event(SEV_CRITICAL, f"Manual control lost: failsafe {target.px4_name}")
+        self._enter_mode(target)
+
+    def _start_manual(self) -> None:
+        # Brake from the present velocity (no setpoint jump), then hold where the vehicle stopped.
+        self._man_v_ref = self.estimate.v_ned_m_s.copy()
+        self._man_lock[:] = np.nan
+        self._man_yaw = self._yaw_now()
+        self._segment = None
+        self._phase = _Phase.MANUAL
+
+    def _manual_setpoint(self, S: np.ndarray, dt: float) -> int:
+        """POSCTL / ALTCTL: the sticks → a trajectory setpoint (PX4 FlightTaskManualPosition/Altitude).
+
+        Throttle: climb rate, ±MPC_Z_VEL_MAX_UP/DN at full deflection, slewed at MPC_ACC_UP_MAX /
+        MPC_ACC_DOWN_MAX; centred, the altitude where the reference stopped is held. Yaw: a yaw rate
+        of up to MPC_MAN_Y_MAX; centred, the heading is held. Roll/pitch, in the heading frame:
+        POSCTL a horizontal velocity of up to MPC_VEL_MANUAL slewed at MPC_ACC_HOR_MAX, the position
+        held once the reference has stopped; ALTCTL a tilt of the stick fraction of MPC_MAN_TILT_MAX
+        (a horizontal acceleration g·tan(tilt) at constant altitude; centred: level, no position hold).
+        Every axis has the deadzone MPC_HOLD_DZ and its expo. Stale sticks count as centred.
+        """
+        p = self.params.values
+        est = self.estimate
+        st = self._sticks if self._sticks_fresh() else None
+        if st is None:
+            sp_x = sp_y = s_z = s_r = 0.0
+        else:
+            sp_x = expo_deadzone(st.pitch, p.MPC_XY_MAN_EXPO, p.MPC_HOLD_DZ)
+            sp_y = expo_deadzone(st.roll, p.MPC_XY_MAN_EXPO, p.MPC_HOLD_DZ)
+            s_z = expo_deadzone(2.0 * st.throttle - 1.0, p.MPC_Z_MAN_EXPO, p.MPC_HOLD_DZ)
+            s_r = expo_deadzone(st.yaw, p.MPC_YAW_EXPO, p.MPC_HOLD_DZ)
+        vz_cmd = -s_z * (p.MPC_Z_VEL_MAX_UP if s_z > 0.0 else p.MPC_Z_VEL_MAX_DN)
+        if self._phase != _Phase.MANUAL:
+            if not self.landed:
+                self._start_manual()
+            elif vz_cmd < 0.0:
+                # Throttle above centre on the ground: take off on the sticks.
+                self._start_manual()
+                self._man_v_ref[:] = 0.0
+                self._man_lock[:2] = est.p_ned_m[:2]
+            else:
+                self._phase = _Phase.IDLE
+                return C.CTRL_IDLE
+        # Vertical.
+        vz = self._man_v_ref[2]
+        lock = self._man_lock
+        if vz_cmd != 0.0 and math.isfinite(lock[2]):
+            vz = _clip(p.MPC_Z_P * (lock[2] - est.p_ned_m[2]), -p.MPC_Z_VEL_MAX_UP, p.MPC_Z_VEL_MAX_DN)
+            lock[2] = math.nan
+        dv = vz_cmd - vz
+        lim = (p.MPC_ACC_UP_MAX if dv < 0.0 else p.MPC_ACC_DOWN_MAX) * dt
+        dv = _clip(dv, -lim, lim)
+        vz += dv
+        self._man_v_ref[2] = vz
+        if vz_cmd == 0.0 and vz == 0.0:
+            if not math.isfinite(lock[2]):
+                lock[2] = est.p_ned_m[2]
+            S[C.S_POS + 2] = lock[2]
+            S[C.S_VEL + 2] = 0.0
+        else:
+            S[C.S_VEL + 2] = vz
+            S[C.S_ACC + 2] = dv / dt
+        # Yaw.
+        yaw_now = self._yaw_now()
+        if s_r != 0.0:
+            S[C.S_YAWRATE] = s_r * math.radians(p.MPC_MAN_Y_MAX)
+            self._man_yaw = math.nan
+        else:
+            if not math.isfinite(self._man_yaw):
+                self._man_yaw = yaw_now
+            S[C.S_YAW] = self._man_yaw
+        # Horizontal, sticks in the heading frame.
+        n = math.hypot(sp_x, sp_y)
+        if n > 1.0:
+            sp_x, sp_y, n = sp_x / n, sp_y / n, 1.0
+        c, sn = math.cos(yaw_now), math.sin(yaw_now)
+        dir_n, dir_e = c * sp_x - sn * sp_y, sn * sp_x + c * sp_y  # |dir| = n
+        if self.mode == FlightMode.ALTCTL:
+            lock[:2] = np.nan
+            if n > 0.0:
+                a_h = self.airframe.gravity_m_s2 * math.tan(n * math.radians(p.MPC_MAN_TILT_MAX))
+                S[C.S_ACC] = a_h * dir_n / n
+                S[C.S_ACC + 1] = a_h * dir_e / n
+            else:
+                S[C.S_ACC : C.S_ACC + 2] = 0.0
+            self._man_v_ref[:2] = est.v_ned_m_s[:2]  # a switch to POSCTL brakes from here
+        else:
+            v_cmd = np.array((dir_n, dir_e)) * p.MPC_VEL_MANUAL
+            v_ref = self._man_v_ref[:2]
+            if n > 0.0 and math.isfinite(lock[0]):
+                # Leaving the hold: start from the velocity the position loop was asking for.
+                v_ref[:] = p.MPC_XY_P * (lock[:2] - est.p_ned_m[:2])
+                lock[:2] = np.nan
+            dvh = v_cmd - v_ref
+            nd = math.hypot(dvh[0], dvh[1])
+            lim = p.MPC_ACC_HOR_MAX * dt
+            if nd > lim:
+                dvh *= lim / nd
+                v_ref += dvh
+            else:
+                v_ref[:] = v_cmd  # exactly: a centred stick ends at exactly zero
+            if n == 0.0 and v_ref[0] == 0.0 and v_ref[1] == 0.0:
+                if not math.isfinite(lock[0]):
+                    lock[:2] = est.p_ned_m[:2]
+                S[C.S_POS : C.S_POS + 2] = lock[:2]
+                S[C.S_VEL : C.S_VEL + 2] = 0.0
+            else:
+                S[C.S_VEL : C.S_VEL + 2] = v_ref
+                S[C.S_ACC : C.S_ACC + 2] = dvh / dt
+        return C.CTRL_POS
+
     # Missions --------------------------------------------------------------------------------------------
+
+    def validate_mission(self, items: Sequence[MissionItem]) -> list[MissionItem]:
+        """The items, checked as :meth:`load_mission` checks them (the item rules of
+        :func:`mavsitl.mission.validate_mission` and what only this vehicle knows, e.g. a takeoff
+        altitude not above home); raises :class:`MissionError`, whose ``result`` is the
+        MAV_MISSION_RESULT to answer. Changes nothing."""
+        items = missionlib.validate_mission(items)
+        self._resolve(items)
+        return items
 
     def load_mission(self, items: Sequence[MissionItem]) -> CommandResult:
         """Validate and store a mission; raises nothing, returns (False, reason) when it cannot be flown.
 
-        Use :func:`mavsitl.mission.validate_mission` to get the :class:`MissionError` itself.
+        Use :meth:`validate_mission` to get the :class:`MissionError` itself (with its ``result``).
         """
         try:
             items = missionlib.validate_mission(items)
@@ -806,9 +1087,25 @@ class Autopilot:
                 else math.nan
             )
             if it.command == mavlink.MAV_CMD_NAV_TAKEOFF and alt_rel <= 0:
-                raise MissionError(it.seq, f"NAV_TAKEOFF: altitude {alt_rel:.1f} m is not above home")
+                raise MissionError(
+                    it.seq,
+                    f"NAV_TAKEOFF: altitude {alt_rel:.1f} m is not above home",
+                    mavlink.MAV_MISSION_INVALID_PARAM7,
+                )
             legs[it.seq] = _Leg(it.seq, it.command, target, alt_rel, acc, hold, yaw)
         return legs
+
+    def reached_since(self, count: int) -> list[int]:
+        """The seqs reached after the ``count``-th reach, oldest first (for MISSION_ITEM_REACHED).
+
+        Several can be reached in one tick (a takeoff, then the DO_ items that follow it); a GCS keeps
+        the ``mission_reached_count`` it announced last and sends one message per seq returned. Only
+        the latest 64 are kept.
+        """
+        n = self.mission_reached_count - int(count)
+        if n <= 0:
+            return []
+        return list(self._reached_seqs)[-min(n, len(self._reached_seqs)) :]
 
     def start_mission(self) -> CommandResult:
         if not self.mission:
@@ -906,6 +1203,8 @@ class Autopilot:
 
     def _reached(self, seq: int) -> None:
         self.mission_reached = seq
+        self.mission_reached_count += 1
+        self._reached_seqs.append(seq)
         self._event(SEV_INFO, f"Mission item {seq} reached")
 
     def _mission_tick(self) -> None:
@@ -1093,6 +1392,8 @@ class Autopilot:
             return C.CTRL_OFF
         if self.mode == FlightMode.OFFBOARD:
             return self._offboard_setpoint(S)
+        if self.mode is FlightMode.POSCTL or self.mode is FlightMode.ALTCTL:  # no Enum.__hash__ per tick
+            return self._manual_setpoint(S, dt)
         if self.mode == FlightMode.AUTO_MISSION:
             self._mission_tick()
         elif self.mode == FlightMode.AUTO_RTL:
@@ -1148,6 +1449,10 @@ class Autopilot:
             S[C.S_THRUST] = sp.thrust
             S[C.S_YAWRATE] = sp.yaw_rate_rad_s
             return C.CTRL_ATT
+        if sp.rates_frd_rad_s is not None:
+            S[C.S_RATE : C.S_RATE + 3] = sp.rates_frd_rad_s
+            S[C.S_THRUST] = sp.thrust
+            return C.CTRL_RATE
         if sp.position_ned_m is not None:
             S[C.S_POS : C.S_POS + 3] = sp.position_ned_m
         if sp.velocity_ned_m_s is not None:
@@ -1201,6 +1506,7 @@ class Autopilot:
             mission_count=len(self.mission),
             mission_current=self.mission_current,
             mission_reached=self.mission_reached,
+            mission_reached_count=self.mission_reached_count,
             mission_state=self.mission_state,
             home=self.home,
             home_ned_m=tuple(float(v) for v in self.home_ned),
@@ -1223,4 +1529,5 @@ class Autopilot:
             battery_voltage_V=math.nan,
             battery_current_A=math.nan,
             battery_remaining_pct=-1,
+            manual_input=self._sticks_fresh(),
         )

@@ -5,7 +5,8 @@ System input:  the estimate (p_ned_m, v_ned_m_s, a_ned_m_s2, q_nb_wxyz, w_frd_ra
                PX4 trajectory-setpoint semantics per axis (a finite position is tracked with the
                velocity as feed-forward; a NaN position leaves that axis to the velocity; a NaN
                velocity leaves it to the acceleration), yaw (rad) and yaw rate (rad/s); or an
-               attitude quaternion with a collective thrust (fraction of the maximum).
+               attitude quaternion with a collective thrust (fraction of the maximum); or body
+               rates (FRD, rad/s) with a collective thrust (the attitude loop open).
 System output: the body wrench (T_N, τ_frd_N_m), then u ∈ [0, 1] per channel through
                :class:`~mavsitl.autopilot.allocation.Allocator`.
 Parameters:    mass, J, gravity of the airframe; the PX4-named gains of
@@ -64,13 +65,15 @@ S_ACC = 6  # 3, NED m/s^2
 S_YAW = 9  # rad
 S_YAWRATE = 10  # rad/s
 S_Q = 11  # 4, attitude setpoint (attitude mode)
-S_THRUST = 15  # collective thrust fraction of max (attitude mode)
-NS = 16
+S_THRUST = 15  # collective thrust fraction of max (attitude and rate modes)
+S_RATE = 16  # 3, body rate setpoint FRD rad/s (rate mode; NaN = 0)
+NS = 19
 
 CTRL_OFF = 0  # motors stopped (disarmed)
 CTRL_IDLE = 1  # armed on the ground: rotors at idle, integrators reset
 CTRL_POS = 2  # position / velocity / acceleration (PX4 trajectory setpoint)
 CTRL_ATT = 3  # attitude + thrust
+CTRL_RATE = 4  # body rates + thrust (PX4 vehicle_rates_setpoint)
 
 # Integrators (I) and diagnostics (D) vectors.
 I_VEL = 0  # 3
@@ -278,15 +281,25 @@ def position_thrust(p, v, a_est, q, S, G, integ, dt, integrate, D):
 @njit(cache=True)
 def control_step(ctrl, p, v, a_est, q, w, S, G, integ, dt, integrate, D, wrench):
     """One control update: fills wrench (T_N, τx, τy, τz) and diagnostics D."""
-    if ctrl == CTRL_POS:
-        position_thrust(p, v, a_est, q, S, G, integ, dt, integrate, D)
-    else:
-        # Attitude mode: the setpoint's quaternion and thrust fraction.
+    rate_sp = np.empty(3)
+    if ctrl == CTRL_RATE:
+        # Rate mode: the attitude loop is open; the attitude "setpoint" reported is the present one.
         D[D_THRUST_N] = min(max(S[S_THRUST], 0.0), 1.0) * G[G_THR_MAX]
         for k in range(4):
-            D[D_QSP + k] = S[S_Q + k]
-    rate_sp = np.empty(3)
-    attitude_rates(q, D[D_QSP], D[D_QSP + 1], D[D_QSP + 2], D[D_QSP + 3], G, S[S_YAWRATE], rate_sp)
+            D[D_QSP + k] = q[k]
+        for k in range(3):
+            r = S[S_RATE + k]
+            lim = G[G_RATE_MAX + k]
+            rate_sp[k] = min(max(r, -lim), lim) if math.isfinite(r) else 0.0
+    else:
+        if ctrl == CTRL_POS:
+            position_thrust(p, v, a_est, q, S, G, integ, dt, integrate, D)
+        else:
+            # Attitude mode: the setpoint's quaternion and thrust fraction.
+            D[D_THRUST_N] = min(max(S[S_THRUST], 0.0), 1.0) * G[G_THR_MAX]
+            for k in range(4):
+                D[D_QSP + k] = S[S_Q + k]
+        attitude_rates(q, D[D_QSP], D[D_QSP + 1], D[D_QSP + 2], D[D_QSP + 3], G, S[S_YAWRATE], rate_sp)
     tau = np.empty(3)
     rate_torque(w, rate_sp, G, integ, dt, integrate, tau)
     wrench[0] = D[D_THRUST_N]

@@ -298,7 +298,7 @@ class Ekf:
         Q[Q_GPS_DRIFT] = p.EKF2_GPS_DRIFT
         Q[Q_GPS_TAU] = p.EKF2_GPS_DRIFT_T
         Q[Q_BARO_DRIFT] = p.EKF2_BARO_DRIFT
-        Q[Q_BARO_TAU] = p.EKF2_BARO_DRIFT_T
+        Q[Q_BARO_TAU] = p.EKF2_BARO_DRFT_T
         Q[Q_G] = self.gravity_m_s2
         self.params = p
 

@@ -83,6 +83,47 @@ class AutopilotParams:
     MPC_IDLE_TAKEOFF: float = _p(
         0.0, unit="1", doc="unused by mavsitl; kept for ground stations", lo=0.0, hi=1.0
     )
+    # Manual flight (MANUAL_CONTROL sticks in POSCTL and ALTCTL) -----------------------------------
+    MPC_VEL_MANUAL: float = _p(
+        10.0, unit="m/s", doc="POSCTL: horizontal speed at full stick deflection", lo=1.0, hi=20.0
+    )
+    MPC_ACC_HOR_MAX: float = _p(
+        5.0, unit="m/s^2", doc="POSCTL: horizontal acceleration of the stick velocity", lo=2.0, hi=15.0
+    )
+    MPC_MAN_TILT_MAX: float = _p(
+        35.0, unit="deg", doc="ALTCTL: tilt at full stick deflection", lo=1.0, hi=89.0
+    )
+    MPC_MAN_Y_MAX: float = _p(
+        150.0, unit="deg/s", doc="POSCTL/ALTCTL: yaw rate at full yaw stick", lo=0.0, hi=400.0
+    )
+    MPC_HOLD_DZ: float = _p(
+        0.1, unit="1", doc="stick deadzone (fraction of full deflection) of every manual axis", lo=0.0, hi=0.9
+    )
+    MPC_XY_MAN_EXPO: float = _p(
+        0.6, unit="1", doc="roll/pitch stick expo (0: linear, 1: cubic)", lo=0.0, hi=1.0
+    )
+    MPC_Z_MAN_EXPO: float = _p(0.6, unit="1", doc="throttle stick expo (0: linear, 1: cubic)", lo=0.0, hi=1.0)
+    MPC_YAW_EXPO: float = _p(0.6, unit="1", doc="yaw stick expo (0: linear, 1: cubic)", lo=0.0, hi=1.0)
+    COM_RC_LOSS_T: float = _p(
+        0.5, unit="s", doc="manual control (stick) timeout: the RC-loss failsafe after this", lo=0.0, hi=35.0
+    )
+    COM_RC_OVERRIDE: int = _p(
+        1,
+        unit="1",
+        doc="sticks take over (POSCTL) when deflected: bit 0 in auto modes, bit 1 in Offboard",
+        lo=0,
+        hi=3,
+    )
+    COM_RC_STICK_OV: float = _p(
+        30.0, unit="%", doc="roll/pitch/yaw deflection that takes over from an auto mode", lo=5.0, hi=80.0
+    )
+    NAV_RCL_ACT: int = _p(
+        2,
+        unit="1",
+        doc="RC-loss failsafe in POSCTL/ALTCTL flight: 0 none (centred sticks), 1 Hold, 2 Return, 3 Land",
+        lo=0,
+        hi=3,
+    )
     # Position and velocity gains (acceleration units: independent of mass) -------------------------
     MPC_XY_P: float = _p(0.95, unit="1/s", doc="horizontal position error to velocity", lo=0.0, hi=5.0)
     MPC_Z_P: float = _p(1.0, unit="1/s", doc="vertical position error to velocity", lo=0.0, hi=5.0)
@@ -161,7 +202,7 @@ class AutopilotParams:
     EKF2_BARO_DRIFT: float = _p(
         0.5, unit="m", doc="mavsitl: stationary sigma of the baro height drift state", lo=0.0, hi=10.0
     )
-    EKF2_BARO_DRIFT_T: float = _p(
+    EKF2_BARO_DRFT_T: float = _p(
         300.0, unit="s", doc="mavsitl: correlation time of the baro drift", lo=1.0, hi=3600.0
     )
     EKF2_GPS_DELAY: float = _p(

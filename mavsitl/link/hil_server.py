@@ -414,28 +414,10 @@ class HilServer:
 
     def _block(self) -> None:
         """Physics and sensors for one 4 ms block, then the messages of its end instant."""
+        from mavsitl.block import advance_block
+
         v = self.vehicle
-        s = self.sensors
-        dt = v.dt_us
-        t_end = v.t_us + BLOCK_US
-        imu = mag = baro = gps = None
-        while True:
-            if s.next_event_us() <= v.t_us:
-                r = s.update(v)
-                if r.imu is not None:
-                    imu = r.imu
-                if r.mag is not None:
-                    mag = r.mag
-                if r.baro is not None:
-                    baro = r.baro
-                if r.gps is not None:
-                    gps = r.gps
-            t = v.t_us
-            if t >= t_end:
-                break
-            # Step straight to the next sensor instant (or the block end): one kernel call, not four.
-            n = (min(t_end, s.next_event_us()) - t + dt - 1) // dt
-            v.step(n if n > 0 else 1)
+        imu, mag, baro, gps = advance_block(v, self.sensors, BLOCK_US)
         if imu is None:
             imu = self._imu  # an IMU slower than 250 Hz: repeat its last sample, as a real driver would
             if imu is None:
