@@ -299,6 +299,85 @@ def test_mission_current_on_change_and_item_reached_once_per_item(rig):
     assert not of_type(msgs, "MISSION_ITEM_REACHED") and not of_type(msgs, "MISSION_CURRENT")
 
 
+def test_sys_status_rc_receiver_bits_follow_the_sticks_as_px4(rig):
+    """PX4 1.14+: present and healthy while sticks are fresh; without them unhealthy but enabled
+    ("No manual control input"); a vehicle that takes no manual input sets none of the bits."""
+    veh, link, gs = rig
+    rc = m2.MAV_SYS_STATUS_SENSOR_RC_RECEIVER
+
+    def bits(t_us):
+        s = of_type(exchange(link, gs, t_us=t_us), "SYS_STATUS")[0]
+        return tuple(
+            bool(v & rc)
+            for v in (
+                s.onboard_control_sensors_present,
+                s.onboard_control_sensors_enabled,
+                s.onboard_control_sensors_health,
+            )
+        )
+
+    assert bits(0) == (False, False, False)  # manual_input None
+    veh.snap = dataclasses.replace(veh.snap, manual_input=False)
+    assert bits(1_000_000) == (False, True, False)
+    veh.snap = dataclasses.replace(veh.snap, manual_input=True)
+    assert bits(2_000_000) == (True, True, True)
+    veh.snap = dataclasses.replace(veh.snap, manual_input=False)
+    assert bits(3_000_000) == (False, True, False)
+
+
+class CountingVehicle(FakeVehicle):
+    """A vehicle that counts reaches (Autopilot.reached_since semantics) and keeps them in order."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.reaches: list[int] = []
+
+    def reach(self, *seqs: int) -> None:
+        self.reaches.extend(seqs)
+        self.snap = dataclasses.replace(
+            self.snap, mission_reached=seqs[-1], mission_reached_count=len(self.reaches)
+        )
+
+    def reached_since(self, count: int) -> list[int]:
+        return self.reaches[count:]
+
+
+def test_item_reached_once_per_reach_in_order_with_a_reach_count():
+    gs = GroundStation()
+    veh = CountingVehicle()
+    veh.snap = dataclasses.replace(veh.snap, mission_count=6, mission_reached_count=0)
+    link = make_link(veh, gs)
+    try:
+        assert not of_type(exchange(link, gs, t_us=0), "MISSION_ITEM_REACHED")
+        # A takeoff and the DO_CHANGE_SPEED after it in one tick: both (a seq comparison saw only 1).
+        veh.reach(0, 1)
+        assert [m.seq for m in of_type(exchange(link, gs, t_us=4000), "MISSION_ITEM_REACHED")] == [0, 1]
+        veh.reach(2)
+        veh.reach(3)
+        assert [m.seq for m in of_type(exchange(link, gs, t_us=8000), "MISSION_ITEM_REACHED")] == [2, 3]
+        # A DO_JUMP back: 2 and 3 again, and 3 is also the last seq announced before.
+        veh.reach(2, 3)
+        assert [m.seq for m in of_type(exchange(link, gs, t_us=12000), "MISSION_ITEM_REACHED")] == [2, 3]
+        assert not of_type(exchange(link, gs, t_us=16000), "MISSION_ITEM_REACHED")
+    finally:
+        link.close()
+        gs.close()
+
+
+def test_a_link_opened_after_reaches_announces_only_the_latest():
+    gs = GroundStation()
+    veh = CountingVehicle()
+    veh.reach(0, 1, 2)
+    link = make_link(veh, gs)
+    try:
+        assert [m.seq for m in of_type(exchange(link, gs, t_us=0), "MISSION_ITEM_REACHED")] == [2]
+        veh.reach(3)
+        assert [m.seq for m in of_type(exchange(link, gs, t_us=4000), "MISSION_ITEM_REACHED")] == [3]
+    finally:
+        link.close()
+        gs.close()
+
+
 # Commands ----------------------------------------------------------------------------------------------
 
 
@@ -572,6 +651,39 @@ def test_offboard_setpoints_with_type_masks(rig):
         gs.mav.set_position_target_local_ned_encode(0, 5, 1, 1, 2552, 1, 2, 3, 0, 0, 0, 0, 0, 0, 0, 0),
     )
     assert len(veh.calls) == n_calls  # an invalid quaternion, and a setpoint for system 5
+
+
+def test_attitude_target_body_rates_and_yaw_rate_feed_forward(rig):
+    veh, link, gs = rig
+    att_ignore = m2.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE
+    q = quat_from_euler(0.0, 0.1, 0.0)
+
+    def send(mask, rates, thrust=0.55, quat=(1.0, 0.0, 0.0, 0.0)):
+        n = len(veh.calls)
+        exchange(link, gs, gs.mav.set_attitude_target_encode(0, 1, 1, mask, list(quat), *rates, thrust))
+        return veh.calls[-1][1] if len(veh.calls) > n else None
+
+    # Attitude ignored (MAVSDK set_attitude_rate): body rates + thrust, no attitude.
+    sp = send(att_ignore, (0.25, -0.5, 1.0))
+    assert sp.attitude_q_nb_wxyz is None and sp.rates_frd_rad_s == (0.25, -0.5, 1.0)
+    assert sp.thrust == pytest.approx(0.55)
+    # Ignored rates are NaN (held at 0 by the rate controller).
+    sp = send(att_ignore | 0b011, (0.25, -0.5, 1.0))
+    assert math.isnan(sp.rates_frd_rad_s[0]) and math.isnan(sp.rates_frd_rad_s[1])
+    assert sp.rates_frd_rad_s[2] == 1.0
+    # Attitude given: the body yaw rate is the feed-forward; ignored, none.
+    sp = send(0, (0.0, 0.0, 0.75), quat=q)
+    assert sp.attitude_q_nb_wxyz == pytest.approx(tuple(q)) and sp.rates_frd_rad_s is None
+    assert sp.yaw_rate_rad_s == 0.75
+    sp = send(0b111, (0.0, 0.0, 0.75), quat=q)
+    assert math.isnan(sp.yaw_rate_rad_s)
+    # Nothing to fly, a thrust outside [0, 1], a throttle ignored: refused with one warning each.
+    for mask, thrust in ((att_ignore | 0b111, 0.5), (att_ignore, 1.5), (att_ignore | 64, 0.5)):
+        assert send(mask, (0.0, 0.0, 0.5), thrust=thrust) is None
+    assert send(att_ignore, (0.0, 0.0, 0.5), thrust=1.5) is None  # the same warning is not repeated
+    warnings = [t for t in texts(gs.received) if t.startswith("SET_ATTITUDE_TARGET")]
+    assert len(warnings) == 3, warnings
+    assert "nothing to fly" in warnings[0] and "thrust 1.5" in warnings[1] and "thrust nan" in warnings[2]
 
 
 def test_ping_is_answered_and_garbage_is_survived(rig):

@@ -278,3 +278,61 @@ def test_a_float_mission_item_is_stored_in_the_int_form(rig):
     it = veh.calls[-1][1][0]
     f32 = [float(np.float32(v)) for v in (LAT0, LON0)]  # what the float32 fields carried
     assert (it.x, it.y, it.z) == (round(f32[0] * 1e7), round(f32[1] * 1e7), 12.0)
+
+
+class ValidatingVehicle(FakeVehicle):
+    """A vehicle with its own validate_mission: its MissionError's result is the answer."""
+
+    def __init__(self, error) -> None:
+        super().__init__()
+        self.error = error
+
+    def validate_mission(self, items):
+        self.calls.append(("validate_mission", list(items)))
+        raise self.error
+
+
+def test_the_vehicles_validate_mission_result_is_the_ack():
+    from mavsitl.mission import MissionError
+
+    gs = GroundStation()
+    # A problem text the text mapping would read as PARAM1: the result carried by the error wins.
+    veh = ValidatingVehicle(MissionError(2, "param1 is fine, the yaw is not", m2.MAV_MISSION_INVALID_PARAM4))
+    link = make_link(veh, gs)
+    try:
+        got = upload(link, gs, items(gs))
+        assert of_type(got, "MISSION_ACK")[-1].type == m2.MAV_MISSION_INVALID_PARAM4
+        assert [c[0] for c in veh.calls] == ["validate_mission"]  # load_mission not called
+        assert any("mission item 2: param1 is fine, the yaw is not" in t for t in texts(got)), texts(got)
+    finally:
+        link.close()
+        gs.close()
+
+
+def test_a_vehicle_only_check_of_the_autopilot_answers_with_its_result():
+    """The built-in autopilot: a NAV_TAKEOFF to 0 m above home passes the item rules but not the
+    vehicle's check (INVALID_PARAM7, the altitude), with one STATUSTEXT; a valid mission is loaded."""
+    from mavsitl.autopilot.autopilot import Autopilot
+    from mavsitl.physics.airframe import load_airframe
+
+    gs = GroundStation()
+    ap = Autopilot(load_airframe("iris"))
+    link = make_link(ap, gs)
+    try:
+
+        def takeoff(alt_m):
+            its = items(gs, 2)
+            its[0] = gs.mav.mission_item_int_encode(1, 1, 0, 6, 22, 1, 1, 0, 0, 0, NAN, 0, 0, alt_m)
+            return its
+
+        got = upload(link, gs, takeoff(0.0))
+        assert of_type(got, "MISSION_ACK")[-1].type == m2.MAV_MISSION_INVALID_PARAM7
+        rejected = [t for t in texts(got) if "Mission rejected" in t]
+        assert rejected == ["Mission rejected: mission item 0: NAV_TAKEOFF: altitude 0.0 m is not above home"]
+        assert ap.mission == []
+        got = upload(link, gs, takeoff(5.0))
+        assert of_type(got, "MISSION_ACK")[-1].type == m2.MAV_MISSION_ACCEPTED
+        assert [it.command for it in ap.mission] == [m2.MAV_CMD_NAV_TAKEOFF, m2.MAV_CMD_NAV_WAYPOINT]
+    finally:
+        link.close()
+        gs.close()

@@ -143,6 +143,64 @@ def test_offboard_follows_setpoints_and_leaves_when_they_stop(flight):
     assert 0.0 < p_hold[0] - (p0[0] + moved[0]) < 6.0
 
 
+def test_body_rate_setpoints_yaw_at_the_commanded_rate(flight):
+    """SET_ATTITUDE_TARGET with the attitude ignored (MAVSDK set_attitude_rate's mask): yaw rate
+    0.5 rad/s, roll and pitch rates 0, hover thrust, streamed at 10 Hz in OFFBOARD. The truth's
+    body rates over 4 s of steady state: yaw 0.5 rad/s ± 5 %, roll and pitch within 0.02 rad/s, the
+    heading advancing at the same rate, the altitude held by the hover thrust to 0.5 m."""
+    from mavsitl.autopilot import control as C
+
+    f, gs, sim = flight, flight.gs, flight.sim
+    ap = sim.autopilot
+    mav = gs.mav
+    f.until(lambda ms: of_type(ms, "HEARTBEAT"), 2.0, "HEARTBEAT")
+    gs.send(mav.param_set_encode(1, 1, b"MIS_TAKEOFF_ALT", 8.0, m2.MAV_PARAM_TYPE_REAL32))
+    f.until(lambda ms: of_type(ms, "PARAM_VALUE"), 0.5, "PARAM_VALUE echo")
+    f.until(
+        lambda ms: any(
+            m.onboard_control_sensors_health & m2.MAV_SYS_STATUS_PREARM_CHECK
+            for m in of_type(ms, "SYS_STATUS")
+        ),
+        40.0,
+        "pre-arm",
+    )
+    assert f.command(m2.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == m2.MAV_RESULT_ACCEPTED
+    assert f.command(m2.MAV_CMD_NAV_TAKEOFF).result == m2.MAV_RESULT_ACCEPTED
+    f.until(
+        lambda ms: any(m.custom_mode == HOLD and m.base_mode & 128 for m in of_type(ms, "HEARTBEAT")),
+        30.0,
+        "Hold",
+    )
+    f.step(500)
+
+    yaw_rate = 0.5
+    # The thrust fraction is of the controller's collective range (G_THR_MAX): hover is the weight.
+    hover = sim.airframe.weight_N / ap.controller.G[C.G_THR_MAX]
+    rates_sp = gs.mav.set_attitude_target_encode(
+        0, 1, 1, m2.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, yaw_rate, hover
+    )
+    stream(f, rates_sp, 0.5)
+    gs.send(rates_sp)
+    assert f.command(m2.MAV_CMD_DO_SET_MODE, 129, 6, 0).result == m2.MAV_RESULT_ACCEPTED
+    # Spin-up and settling: the rate loop's integrator winds up while the yaw torque is limited and
+    # overshoots by ~9 % (0.544 rad/s), decaying with ~2.5 s (see the report on autopilot.py).
+    stream(f, rates_sp, 6.0)
+    z0 = sim.vehicle.p_ned_m[2]
+    w, yaws, ts = [], [], []
+    for _ in range(40):  # 4 s
+        stream(f, rates_sp, 0.1)
+        w.append(sim.vehicle.w_frd_rad_s.copy())
+        yaws.append(float(euler_from_quat(sim.vehicle.q_nb_wxyz)[2]))
+        ts.append(sim.t_s)
+    w = np.array(w)
+    assert ap.status.mode_name == "OFFBOARD"
+    assert np.all(np.abs(w[:, 2] - yaw_rate) <= 0.05 * yaw_rate), w[:, 2]
+    assert np.max(np.abs(w[:, :2])) <= 0.02, np.max(np.abs(w[:, :2]))
+    heading = np.unwrap(yaws)
+    assert (heading[-1] - heading[0]) / (ts[-1] - ts[0]) == pytest.approx(yaw_rate, rel=0.05)
+    assert abs(sim.vehicle.p_ned_m[2] - z0) < 0.5
+
+
 def test_mavsdk_offboard_position_then_velocity_then_stop():
     """MAVSDK's Offboard plugin (in-process libmavsdk) on the simulator ticking at test_mavsdk.SPEED:
     its 20 Hz wall-clock stream is 4 Hz simulated, above PX4's 2 Hz."""

@@ -21,12 +21,14 @@ and the legacy REQUEST_AUTOPILOT_CAPABILITIES (520).
 Telemetry, scheduled in simulated time, per link, changeable by SET_MESSAGE_INTERVAL (µs; 0 = the
 default, −1 = off) — the default rates in Hz are :data:`DEFAULT_RATES_HZ`:
 HEARTBEAT, SYS_STATUS (present/enabled/health bits of gyro, accel, mag, baro, GPS, control loops,
-battery; PREARM_CHECK when armable; the geofence health bit so MAVProxy does not report a breach),
+battery; PREARM_CHECK when armable; the RC receiver present and healthy while MANUAL_CONTROL sticks
+are fresh, as PX4; the geofence health bit so MAVProxy does not report a breach),
 ATTITUDE, ATTITUDE_QUATERNION, GLOBAL_POSITION_INT (alt AMSL, relative_alt above home),
 LOCAL_POSITION_NED, GPS_RAW_INT (the GPS receiver's last fix), VFR_HUD, EXTENDED_SYS_STATE (landed
 state), HOME_POSITION, BATTERY_STATUS (the battery model), MISSION_CURRENT (with total and
-mission_state; also on every change). Events: MISSION_ITEM_REACHED once per reached item, STATUSTEXT
-for every autopilot event and every rejected command (with its reason).
+mission_state; also on every change). Events: MISSION_ITEM_REACHED once per reach in the order
+of the reaches (an item reached again after a DO_JUMP is announced again), STATUSTEXT for every
+autopilot event and every rejected command (with its reason).
 
 Commands (COMMAND_LONG and COMMAND_INT; every one is answered by a COMMAND_ACK to its sender within
 the same service call, target fields = the sender; NaN = "unchanged / default"; a repetition
@@ -44,7 +46,8 @@ Missions: :mod:`mavsitl.link.mission_server`. Parameters: :mod:`mavsitl.link.par
 
 Offboard: SET_POSITION_TARGET_LOCAL_NED (frames LOCAL_NED, LOCAL_OFFSET_NED, BODY_NED,
 BODY_OFFSET_NED, BODY_FRD), SET_POSITION_TARGET_GLOBAL_INT (GLOBAL / GLOBAL_RELATIVE_ALT, *_INT) and
-SET_ATTITUDE_TARGET with their type masks. Manual: MANUAL_CONTROL (x pitch, y roll, z throttle with
+SET_ATTITUDE_TARGET (attitude + thrust with the body yaw rate as feed-forward, or, attitude ignored,
+body rates + thrust) with their type masks. Manual: MANUAL_CONTROL (x pitch, y roll, z throttle with
 500 = centre, r yaw; ±1000).
 
 Timing: :meth:`GcsLink.service` (alias ``poll``) never blocks. It drains the sockets, answers, and
@@ -213,7 +216,10 @@ Result = tuple[bool, str]
 class VehicleApi(Protocol):
     """The built-in autopilot as the link sees it (:class:`mavsitl.autopilot.autopilot.Autopilot`).
 
-    Every command returns ``(accepted, reason)``.
+    Every command returns ``(accepted, reason)``. Used where the vehicle has them (the built-in
+    autopilot does): ``validate_mission(items)`` (raises MissionError with the MISSION_ACK result),
+    ``reached_since(count) -> list[int]`` (MISSION_ITEM_REACHED per reach) and
+    ``manual_control(pitch=, roll=, throttle=, yaw=)`` (MANUAL_CONTROL).
     """
 
     def arm(self, force: bool = False) -> Result: ...
@@ -286,6 +292,10 @@ class Snapshot:
     mag_ok: bool = True
     baro_ok: bool = True
     gps_ok: bool = True
+    # +1 at every reach, never reset (None: the vehicle does not count; the link compares seqs).
+    mission_reached_count: int | None = None
+    # MANUAL_CONTROL sticks fresh (within COM_RC_LOSS_T); None: the vehicle takes no manual input.
+    manual_input: bool | None = None
 
 
 def snapshot_of(status: Any) -> Snapshot:
@@ -313,7 +323,14 @@ def snapshot_of(status: Any) -> Snapshot:
         mag_ok=bool(sensors.mag),
         baro_ok=bool(sensors.baro),
         gps_ok=bool(sensors.gps),
+        mission_reached_count=_optional(status, "mission_reached_count", int),
+        manual_input=_optional(status, "manual_input", bool),
     )
+
+
+def _optional(status: Any, name: str, kind: type) -> Any:
+    v = getattr(status, name, None)
+    return None if v is None else kind(v)
 
 
 def _command_name(cmd: int) -> str:
@@ -392,15 +409,23 @@ def mission_item_to_wire(it) -> WireItem:
 
 
 def load_mission_into(vehicle: VehicleApi, items: Sequence[WireItem]) -> None:
-    """Hand uploaded items to the autopilot; MissionRejected (result + reason) if it cannot fly them."""
+    """Hand uploaded items to the autopilot; MissionRejected (result + reason) if it cannot fly them.
+
+    The autopilot's ``validate_mission`` (item rules and what only the vehicle knows, e.g. a
+    takeoff altitude not above home) raises a MissionError whose ``result`` is the MISSION_ACK's
+    answer. A vehicle without it gets the item rules of :func:`mavsitl.mission.validate_mission`
+    (the same results); a refusal by its ``load_mission``, which carries only a text, is mapped
+    from that text by :func:`mission_result_for`.
+    """
     from mavsitl.link.mission_server import MissionRejected
     from mavsitl.mission import MissionError, validate_mission
 
     mitems = [wire_to_mission_item(w) for w in items]
+    validate = getattr(vehicle, "validate_mission", None) or validate_mission
     try:
-        validate_mission(mitems)
+        validate(mitems)
     except MissionError as exc:
-        raise MissionRejected(str(exc), mission_result_for(exc.problem)) from None
+        raise MissionRejected(str(exc), exc.result) from None
     ok, reason = vehicle.load_mission(mitems)
     if not ok:
         raise MissionRejected(reason.removeprefix("Mission rejected: "), mission_result_for(reason))
@@ -635,6 +660,15 @@ def to_mavlink_sys_status(mav, s: Snapshot, battery: Any):
             health &= ~bits
     # MAVProxy reports a "fence breach" while this health bit is clear; no fence is present.
     health |= mavlink.MAV_SYS_STATUS_GEOFENCE
+    if s.manual_input is not None:
+        # As PX4 1.14+ (SYS_STATUS from the health report): the receiver is present and healthy
+        # while sticks are fresh; without them the "No manual control input" check leaves it
+        # unhealthy, and unhealthy counts as enabled ("required, but missing").
+        rc = mavlink.MAV_SYS_STATUS_SENSOR_RC_RECEIVER
+        enabled |= rc
+        if s.manual_input:
+            present |= rc
+            health |= rc
     if s.armable:
         present |= mavlink.MAV_SYS_STATUS_PREARM_CHECK
         enabled |= mavlink.MAV_SYS_STATUS_PREARM_CHECK
@@ -840,6 +874,7 @@ class GcsLink:
         self._t_us = 0
         self._last_mission: tuple[int, int, int] | None = None
         self._reached = -1
+        self._reached_count: int | None = None
         self._cmd_cache: dict[tuple, tuple[int, float]] = {}
         self._mission_dirty = False
         self.received = 0
@@ -1067,16 +1102,37 @@ class GcsLink:
             self.statustext(*_event_pair(ev))
         s = self._snap
         assert s is not None
-        if s.mission_reached != self._reached:
-            if s.mission_reached >= 0:
-                self.broadcast(self._mav.mission_item_reached_encode(s.mission_reached))
-            self._reached = s.mission_reached
+        self._announce_reached(s)
         key = (s.mission_current, s.mission_count, s.mission_state)
         if key != self._last_mission or self._mission_dirty:
             if self._last_mission is not None or self._mission_dirty:
                 self.broadcast(to_mavlink_mission_current(self._mav, s))
             self._last_mission = key
             self._mission_dirty = False
+
+    def _announce_reached(self, s: Snapshot) -> None:
+        """One MISSION_ITEM_REACHED per reach, in the order the autopilot reached the items.
+
+        By the reach count where the vehicle keeps one: several reaches within one service (a
+        takeoff and the DO_ items after it) and a DO_JUMP back to an item reached before are all
+        announced. Otherwise by the last reached seq, which sees only the latest of them.
+        """
+        since = getattr(self.vehicle, "reached_since", None)
+        count = s.mission_reached_count
+        if count is not None and since is not None:
+            if self._reached_count is None:
+                # A link opened after reaches announces the latest only, as the seq comparison does.
+                self._reached_count = count - 1 if count > 0 and s.mission_reached >= 0 else count
+            if count != self._reached_count:
+                for seq in since(self._reached_count):
+                    self.broadcast(self._mav.mission_item_reached_encode(int(seq)))
+                self._reached_count = count
+            self._reached = s.mission_reached
+            return
+        if s.mission_reached != self._reached:
+            if s.mission_reached >= 0:
+                self.broadcast(self._mav.mission_item_reached_encode(s.mission_reached))
+            self._reached = s.mission_reached
 
     def _mission_changed(self) -> None:
         self._mission_dirty = True
@@ -1411,11 +1467,15 @@ class GcsLink:
         self._offboard(p, v, a, yaw, yaw_rate)
 
     def _attitude_target(self, msg) -> None:
+        """SET_ATTITUDE_TARGET: attitude + thrust (the body yaw rate as feed-forward), or, with the
+        attitude ignored (type_mask bit 7), body rates + thrust; an ignored rate is NaN, which the
+        rate controller holds at 0 (PX4)."""
         if not self._for_us(msg):
             return
         m = msg.type_mask
-        rates = np.array([msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate], dtype=float)
-        rates[[bool(m & (1 << i)) for i in range(3)]] = np.nan
+        rates = [float(msg.body_roll_rate), float(msg.body_pitch_rate), float(msg.body_yaw_rate)]
+        given = [not m & (1 << i) for i in range(3)]
+        rates = [r if g else math.nan for r, g in zip(rates, given, strict=True)]
         q = None if m & mavlink.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE else np.array(msg.q, dtype=float)
         if q is not None:
             nq = float(np.linalg.norm(q))
@@ -1423,18 +1483,25 @@ class GcsLink:
                 self.statustext(mavlink.MAV_SEVERITY_WARNING, "SET_ATTITUDE_TARGET: invalid quaternion")
                 return
             q = q / nq
-        thrust = math.nan if m & mavlink.ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE else float(msg.thrust)
-        if q is None:
-            self._warn_once("SET_ATTITUDE_TARGET: body-rate setpoints are not supported (attitude only)")
+        elif not any(given):
+            self._warn_once("SET_ATTITUDE_TARGET: attitude and all body rates ignored, nothing to fly")
             return
+        elif any(math.isinf(r) for r in rates):
+            self._warn_once(f"SET_ATTITUDE_TARGET: body rates {rates} rad/s are not finite")
+            return
+        thrust = math.nan if m & mavlink.ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE else float(msg.thrust)
         if not 0.0 <= thrust <= 1.0:
             self._warn_once(f"SET_ATTITUDE_TARGET: thrust {thrust} outside [0, 1]")
             return
         from mavsitl.autopilot.autopilot import OffboardSetpoint
 
-        self.vehicle.set_offboard_setpoint(
-            OffboardSetpoint(attitude_q_nb_wxyz=tuple(float(c) for c in q), thrust=thrust)
-        )
+        if q is None:
+            sp = OffboardSetpoint(rates_frd_rad_s=tuple(rates), thrust=thrust)
+        else:
+            sp = OffboardSetpoint(
+                attitude_q_nb_wxyz=tuple(float(c) for c in q), thrust=thrust, yaw_rate_rad_s=rates[2]
+            )
+        self.vehicle.set_offboard_setpoint(sp)
 
     def _offboard(self, p, v, a, yaw: float, yaw_rate: float) -> None:
         from mavsitl.autopilot.autopilot import OffboardSetpoint
