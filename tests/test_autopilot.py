@@ -9,7 +9,6 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
-from mavsitl.autopilot import control as C
 from mavsitl.autopilot.autopilot import FlightMode, OffboardSetpoint
 from mavsitl.autopilot.bench import fly_standard_mission
 from mavsitl.mission import MissionError, MissionItem
@@ -276,6 +275,49 @@ def test_mission_with_jump_loiter_and_land_on_truth():
     assert "Mission finished, landed" in texts
 
 
+def _step_metrics(t_s, y, target, band=0.05):
+    """(overshoot fraction, time of entering the ±band·target tube for good) of a step response."""
+    over = (y.max() - target) / target
+    outside = np.nonzero(np.abs(y - target) > band * abs(target))[0]
+    settle = 0.0 if len(outside) == 0 else t_s[outside[-1] + 1] if outside[-1] + 1 < len(t_s) else math.inf
+    return over, settle
+
+
+def test_offboard_yaw_rate_step_settles_without_overshoot_and_hovers_on_normalized_thrust():
+    # The ground station's case: pelican hovering on the sensors' estimate, OFFBOARD body rates
+    # (0, 0, 0.5 rad/s) streamed at 25 Hz with thrust = weight / maximum collective (PX4's normalized
+    # thrust). The yaw rate must settle like a well-damped loop (measured: overshoot +3.0 % at 2.5 s,
+    # inside 5 % from 0.96 s; with the yaw I gain scaled like kp it was +9.2 % and 3.8 s), the
+    # altitude hold on that thrust alone (measured |v_z| 0.02 m/s: the estimate's tilt), and
+    # Status.thrust (VFR_HUD throttle) must report the setpoint's own number.
+    sim = Simulator.from_options(airframe="pelican", seed=3, log_rate_hz=0, params={"MIS_TAKEOFF_ALT": 8.0})
+    ap = sim.autopilot
+    sim.run(until_us=2_000_000)
+    assert ap.arm().accepted and ap.takeoff().accepted
+    sim.run(predicate=lambda s: ap.mode is FlightMode.AUTO_LOITER, max_us=30_000_000)
+    sim.run_for(2.0)
+    hover = sim.airframe.weight_N / ap.controller.max_thrust_N
+
+    def stream(s):
+        if s.ticks % 10 == 0:
+            assert ap.set_offboard_rates((0.0, 0.0, 0.5), hover).accepted
+
+    sim.on_step.append(stream)
+    sim.run_for(0.1)
+    assert ap.set_mode("OFFBOARD").accepted
+    rec = []
+    sim.on_step.append(lambda s: rec.append((s.t_us, s.vehicle.w_frd_rad_s[2], s.vehicle.v_ned_m_s[2])))
+    sim.run_for(4.0)
+    r = np.array(rec)
+    t_s = (r[:, 0] - r[0, 0]) * 1e-6 + 0.004  # the first sample is one tick after the switch
+    over, settle = _step_metrics(t_s, r[:, 1], 0.5)
+    assert over <= 0.05
+    assert settle <= 1.5
+    assert np.abs(r[t_s >= 3.0, 2]).max() <= 0.05
+    assert ap.status.thrust == pytest.approx(hover, rel=1e-12)
+    assert ap.controller.thrust_N == pytest.approx(sim.airframe.weight_N, rel=1e-12)
+
+
 def test_offboard_body_rates_are_flown_with_the_given_thrust():
     # SET_ATTITUDE_TARGET with the attitude ignored: body rates + thrust (PX4 vehicle_rates_setpoint).
     sim = _sim(truth=True, params={"MIS_TAKEOFF_ALT": 8.0})
@@ -284,7 +326,7 @@ def test_offboard_body_rates_are_flown_with_the_given_thrust():
     ap.arm()
     ap.takeoff()
     sim.run(predicate=lambda s: ap.mode is FlightMode.AUTO_LOITER, max_us=20_000_000)
-    hover = sim.airframe.weight_N / ap.controller.G[C.G_THR_MAX]
+    hover = sim.airframe.weight_N / ap.controller.max_thrust_N  # normalized thrust: of the maximum
     sp = OffboardSetpoint(rates_frd_rad_s=(math.nan, 0.0, 0.5), thrust=hover)  # NaN: held at 0
 
     def stream(s):
@@ -298,10 +340,11 @@ def test_offboard_body_rates_are_flown_with_the_given_thrust():
     sim.on_step.append(lambda s: w.append(s.vehicle.w_frd_rad_s.copy()))
     sim.run_for(3.0)
     w = np.array(w[int(1.5 / 0.004) :])
-    # The yaw rate loop's I tail (≈ +3 % at 1.5 s on iris, decaying) is inside 5 %.
+    # The yaw rate loop's I tail (≈ +1.8 % at 1.3 s on iris, decaying) is inside 5 %.
     assert np.abs(w[:, 2] - 0.5).max() <= 0.05 * 0.5
     assert np.abs(w[:, :2]).max() <= 0.01
     assert ap.controller.thrust_N == pytest.approx(sim.airframe.weight_N, rel=1e-12)
+    assert ap.status.thrust == pytest.approx(hover, rel=1e-12)  # VFR_HUD throttle: the same scale
     assert abs(sim.vehicle.v_ned_m_s[2]) < 0.5  # hover thrust, level: no big climb or sink
     # A rate setpoint needs a thrust in [0, 1].
     ok, why = ap.set_offboard_setpoint(OffboardSetpoint(rates_frd_rad_s=(0.0, 0.0, 0.0)))

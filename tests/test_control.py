@@ -53,6 +53,23 @@ def test_saturation_gives_up_yaw_and_keeps_thrust_roll_pitch(name):
     np.testing.assert_allclose(got[:3], wrench[:3], rtol=1e-9)
     assert 0 < got[3] < wrench[3]  # yaw kept in its direction, reduced
     assert np.all(u <= 1.0) and np.all(u >= 0.0)
+    # The saturation the rate loop's anti-windup reads: only yaw short, upwards, by what A·Ω² lacks.
+    np.testing.assert_allclose(alloc.unallocated, [0.0, 0.0, 0.0, wrench[3] - got[3]], rtol=1e-6, atol=0)
+    alloc.wrench_to_commands(-wrench * np.array([-1.0, 1.0, 1.0, 1.0]))  # the same, yaw the other way
+    assert alloc.unallocated[3] < 0 and np.all(alloc.unallocated[:3] == 0.0)
+    alloc.wrench_to_commands(np.array([af.weight_N, 0.01, 0.0, 0.0]))
+    assert alloc.last_code == 0 and np.all(alloc.unallocated == 0.0)
+
+
+def test_collective_shift_is_reported_as_thrust_short_and_torques_delivered():
+    af = load_airframe("iris")
+    alloc = Allocator(af)
+    wrench = np.array([alloc.max_thrust_N, 0.5, 0.0, 0.0])
+    alloc.wrench_to_commands(wrench)
+    got = af.actuation_matrix @ alloc._om2
+    assert alloc.last_code == 2
+    assert alloc.unallocated[0] == pytest.approx(wrench[0] - got[0], rel=1e-9) and alloc.unallocated[0] > 0
+    np.testing.assert_array_equal(alloc.unallocated[1:], 0.0)  # roll (and zero yaw) delivered
 
 
 def test_collective_is_shifted_before_roll_pitch_is_reduced():
@@ -146,6 +163,75 @@ def test_position_step_settles(name):
     assert euler_from_quat(v.q_nb_wxyz)[2] == pytest.approx(math.radians(30.0), abs=math.radians(0.2))
 
 
+def _rate_tick(ctl, w_frd, rate_sp, unallocated):
+    """One CTRL_RATE update from hover with the allocator's previous-tick shortfall preset."""
+    af = ctl.airframe
+    S = C.empty_setpoint()
+    S[C.S_RATE : C.S_RATE + 3] = rate_sp
+    S[C.S_THRUST] = af.weight_N / ctl.max_thrust_N
+    ctl.allocator.unallocated[:] = unallocated
+    q = np.array([1.0, 0.0, 0.0, 0.0])
+    ctl.update(C.CTRL_RATE, np.zeros(3), np.zeros(3), np.zeros(3), q, np.asarray(w_frd, float), S, 0.004)
+
+
+def test_rate_integrator_freezes_on_the_axis_and_sign_the_allocator_saturated():
+    # PX4 RateControl: saturation_positive stops integrating positive errors, saturation_negative
+    # negative ones, per axis; the other sign and the other axes integrate ki·e·dt as usual.
+    af = load_airframe("pelican")
+    p = default_params(af)
+    ki = np.array([p.MC_ROLLRATE_I, p.MC_PITCHRATE_I, p.MC_YAWRATE_I])
+    e = np.array([0.2, -0.3, 0.5])
+    ctl = C.Controller(af, p)
+    _rate_tick(ctl, np.zeros(3), e, [0.0, 0.0, 0.0, 0.0])
+    np.testing.assert_allclose(ctl.I[C.I_RATE : C.I_RATE + 3], ki * e * 0.004, rtol=1e-12)
+    # Yaw short upwards (its positive error frozen), pitch short downwards (its negative frozen),
+    # roll short downwards while its error is positive (integrates: that unwinds the saturation).
+    ctl = C.Controller(af, p)
+    _rate_tick(ctl, np.zeros(3), e, [0.0, -0.01, -0.01, 0.01])
+    np.testing.assert_allclose(ctl.I[C.I_RATE : C.I_RATE + 3], [ki[0] * e[0] * 0.004, 0.0, 0.0], rtol=1e-12)
+    # Yaw short upwards with a negative error: integrates.
+    ctl = C.Controller(af, p)
+    _rate_tick(ctl, np.zeros(3), -e, [0.0, 0.0, 0.0, 0.01])
+    assert ctl.I[C.I_RATE + 2] == pytest.approx(-ki[2] * e[2] * 0.004, rel=1e-12)
+    # The allocator's flags of this tick are what the next tick reads; a reset clears them.
+    ctl.reset()
+    assert np.all(ctl.allocator.unallocated == 0.0)
+
+
+@pytest.mark.parametrize("name", PRESETS)
+def test_rate_integrator_limit_is_a_fraction_of_each_axis_full_scale(name):
+    # PX4's MC_*R_INT_LIM = 0.3 of the normalized (full-scale) torque, here as angular acceleration:
+    # full scale = half the rotors at Ω_max and half stopped, Σ|A_k|·Ω_max²/2, over J_kk.
+    af = load_airframe(name)
+    ctl = C.Controller(af, default_params(af))
+    A = af.actuation_matrix
+    full = np.abs(A[1:]).sum(axis=1) * float(af.max_rotor_speed_rad_s) ** 2 / 2.0
+    lim = 0.3 * full / np.diag(np.asarray(af.inertia_kg_m2, dtype=float))
+    np.testing.assert_allclose(ctl.G[C.G_RATE_ILIM : C.G_RATE_ILIM + 3], lim, rtol=1e-12)
+    ctl.I[C.I_RATE : C.I_RATE + 3] = lim * np.array([1.0, -1.0, 1.0])
+    _rate_tick(ctl, np.zeros(3), [1.0, -1.0, 1.0], [0.0, 0.0, 0.0, 0.0])  # pushing further out
+    np.testing.assert_array_equal(ctl.I[C.I_RATE : C.I_RATE + 3], lim * np.array([1.0, -1.0, 1.0]))
+
+
+@pytest.mark.parametrize("ctrl", [C.CTRL_RATE, C.CTRL_ATT])
+def test_setpoint_thrust_is_a_fraction_of_the_maximum_clamped_for_headroom(ctrl):
+    # PX4's normalized thrust: T = thrust·max_thrust_N (every rotor at Ω_max); above 0.9 of it the
+    # controller's ceiling G_THR_MAX holds (attitude authority at full collective).
+    af = load_airframe("iris")
+    ctl = C.Controller(af, default_params(af))
+    t_max = Allocator(af).max_thrust_N
+    full = af.actuation_matrix[0].sum() * af.max_rotor_speed_rad_s**2
+    assert ctl.max_thrust_N == t_max == pytest.approx(full, rel=1e-12)
+    q = np.array([1.0, 0.0, 0.0, 0.0])
+    for thrust, want in [(0.0, 0.0), (0.37, 0.37), (0.9, 0.9), (0.95, 0.9), (1.0, 0.9)]:
+        S = C.empty_setpoint()
+        S[C.S_THRUST] = thrust
+        S[C.S_Q : C.S_Q + 4] = q
+        ctl.update(ctrl, np.zeros(3), np.zeros(3), np.zeros(3), q, np.zeros(3), S, 0.004)
+        assert ctl.thrust_N == pytest.approx(want * t_max, rel=1e-12)
+        assert ctl.thrust == pytest.approx(want, rel=1e-12)
+
+
 def _rate_loop_reference(kp, ki, tau_s, r, seconds, dt=0.004, sub=40):
     """The rate loop as designed, linear: ω̇ = a, a lags a_cmd by the rotor τ, a_cmd = kp·e + ∫ki·e."""
     w = a = integ = 0.0
@@ -175,7 +261,7 @@ def test_body_rate_setpoint_is_tracked_with_the_attitude_loop_open(name, axis, r
     ctl = C.Controller(af, p)
     S = C.empty_setpoint()
     S[C.S_RATE : C.S_RATE + 3] = [rate if k == axis else math.nan for k in range(3)]  # NaN: hold 0
-    S[C.S_THRUST] = af.weight_N / ctl.G[C.G_THR_MAX]
+    S[C.S_THRUST] = af.weight_N / ctl.max_thrust_N  # normalized thrust: hover
     w = []
     for _ in range(int(2.0 / 0.004)):
         q_in = v.q_nb_wxyz.copy()

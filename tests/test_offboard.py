@@ -148,7 +148,6 @@ def test_body_rate_setpoints_yaw_at_the_commanded_rate(flight):
     0.5 rad/s, roll and pitch rates 0, hover thrust, streamed at 10 Hz in OFFBOARD. The truth's
     body rates over 4 s of steady state: yaw 0.5 rad/s ± 5 %, roll and pitch within 0.02 rad/s, the
     heading advancing at the same rate, the altitude held by the hover thrust to 0.5 m."""
-    from mavsitl.autopilot import control as C
 
     f, gs, sim = flight, flight.gs, flight.sim
     ap = sim.autopilot
@@ -174,16 +173,15 @@ def test_body_rate_setpoints_yaw_at_the_commanded_rate(flight):
     f.step(500)
 
     yaw_rate = 0.5
-    # The thrust fraction is of the controller's collective range (G_THR_MAX): hover is the weight.
-    hover = sim.airframe.weight_N / ap.controller.G[C.G_THR_MAX]
+    # Offboard thrust is normalized to the maximum collective thrust: hover is weight / maximum.
+    hover = sim.airframe.weight_N / ap.controller.max_thrust_N
     rates_sp = gs.mav.set_attitude_target_encode(
         0, 1, 1, m2.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, yaw_rate, hover
     )
     stream(f, rates_sp, 0.5)
     gs.send(rates_sp)
     assert f.command(m2.MAV_CMD_DO_SET_MODE, 129, 6, 0).result == m2.MAV_RESULT_ACCEPTED
-    # Spin-up and settling: the rate loop's integrator winds up while the yaw torque is limited and
-    # overshoots by ~9 % (0.544 rad/s), decaying with ~2.5 s (see the report on autopilot.py).
+    # Spin-up and settling: the yaw-rate step overshoots by ~3 % and settles within 5 % in about 1 s.
     stream(f, rates_sp, 6.0)
     z0 = sim.vehicle.p_ned_m[2]
     w, yaws, ts = [], [], []

@@ -2,7 +2,9 @@
 
 System input:  wrench (T_N thrust up along −z FRD, τ_frd_N_m about F, R, D).
 System output: normalized motor commands u ∈ [0, 1] per autopilot output channel (PX4 order), and
-               whether the demand had to be reduced (for the controllers' anti-windup).
+               what of the demand could not be given (PX4's control_allocator_status): a code and,
+               per axis, the unallocated wrench (demand − what A·Ω² delivers), whose signs are the
+               saturation flags the rate controller's anti-windup reads on the next tick.
 Parameters:    the airframe's actuation matrix A (4×n, FRD; ``[T, τ] = A·Ω²``), Ω_max, the motor model
                of the model level, the channel→rotor map.
 
@@ -127,6 +129,27 @@ def allocate(wrench, pinv, om2_min, om2_max, om2_out):
 
 
 @njit(cache=True)
+def unallocated_wrench(wrench, A, om2, code, scale, out):
+    """out = demand − A·Ω² per axis (T, τx, τy, τz), zeroed below 1e-9 of the axis's full scale.
+
+    Code 0 means the demand was met exactly: zeros without arithmetic, so the rounding of A·A⁺ can
+    never raise a flag where nothing saturated.
+    """
+    for k in range(4):
+        out[k] = 0.0
+    if code == 0:
+        return
+    n = om2.shape[0]
+    for k in range(4):
+        got = 0.0
+        for i in range(n):
+            got += A[k, i] * om2[i]
+        d = wrench[k] - got
+        if abs(d) > 1e-9 * scale[k]:
+            out[k] = d
+
+
+@njit(cache=True)
 def omega_to_commands(om2, level, ke, r_d_over_km, vmax, om_max, chan, u_out):
     """Rotor Ω² (rotor order) → u per output channel (PX4 order)."""
     n = om2.shape[0]
@@ -164,15 +187,22 @@ class Allocator:
         self._vmax = m.max_voltage_V
         self.chan = np.ascontiguousarray(airframe.channel_map.astype(np.int64))
         self.max_thrust_N = float(self.A[0].sum() * self.om2_max)
+        # Full scale per axis: every rotor at Ω_max for thrust; half of them at Ω_max, half stopped,
+        # for a torque (the mixer's normalized ±1, as PX4 scales torque).
+        self.full_scale = np.ascontiguousarray(np.abs(self.A).sum(axis=1) * self.om2_max)
+        self.full_scale[1:] *= 0.5
+        self._A = np.ascontiguousarray(self.A, dtype=float)
         self._om2 = np.zeros(self.n)
         self.last_code = 0
+        # Demand − delivered (T_N, τ_frd_N_m) of the last call: > 0 the axis is saturated upwards.
+        self.unallocated = np.zeros(4)
 
     def wrench_to_commands(self, wrench: np.ndarray, u_out: np.ndarray | None = None) -> np.ndarray:
         """u per output channel for wrench = (T_N, τx, τy, τz) (FRD, N and N·m)."""
         u = np.zeros(self.n) if u_out is None else u_out
-        self.last_code = allocate(
-            np.asarray(wrench, dtype=float), self.pinv, self.om2_min, self.om2_max, self._om2
-        )
+        w = np.asarray(wrench, dtype=float)
+        self.last_code = allocate(w, self.pinv, self.om2_min, self.om2_max, self._om2)
+        unallocated_wrench(w, self._A, self._om2, self.last_code, self.full_scale, self.unallocated)
         omega_to_commands(
             self._om2, self._level_code, self._ke, self._rdkm, self._vmax, self.omega_max_rad_s, self.chan, u
         )

@@ -91,11 +91,17 @@ class Event:
 class OffboardSetpoint:
     """An offboard setpoint (PX4 trajectory semantics; None/NaN components are not controlled).
 
-    Position and velocity and acceleration are NED. An attitude setpoint (with ``thrust``, a fraction
-    of the maximum collective in [0, 1], and an optional ``yaw_rate_rad_s`` feed-forward) takes
-    precedence over them; body rates ``rates_frd_rad_s`` (FRD, rad/s; a NaN component is held at 0,
-    as PX4's rate controller does) with ``thrust`` come next: SET_ATTITUDE_TARGET with the attitude
-    ignored. Both need a finite thrust.
+    Position and velocity and acceleration are NED. An attitude setpoint (with ``thrust`` and an
+    optional ``yaw_rate_rad_s`` feed-forward) takes precedence over them; body rates
+    ``rates_frd_rad_s`` (FRD, rad/s; a NaN component is held at 0, as PX4's rate controller does)
+    with ``thrust`` come next: SET_ATTITUDE_TARGET with the attitude ignored. Both need a finite
+    thrust.
+
+    ``thrust`` is PX4's normalized thrust: the collective as a fraction in [0, 1] of the rotors'
+    maximum (``Controller.max_thrust_N``, every rotor at Ω_max), the scale :attr:`Status.thrust`
+    (VFR_HUD throttle) reports in. Hover is ``weight_N / max_thrust_N``. The controller then clamps
+    the collective to 0.9 of the maximum (``G[G_THR_MAX]``) to keep attitude authority: a thrust
+    above 0.9 flies, and is reported, as 0.9.
     """
 
     position_ned_m: tuple[float, float, float] | None = None
@@ -170,7 +176,7 @@ class Status:
     prearm_ok: bool
     prearm_reason: str
     sensors: SensorHealth
-    thrust: float  # collective, fraction of maximum
+    thrust: float  # commanded collective, fraction of the rotors' maximum (OffboardSetpoint.thrust's scale)
     cruise_speed_m_s: float
     # Placeholders (NaN, NaN, -1): the autopilot has no battery. The battery model is
     # mavsitl.battery.Battery, which the GCS link (gcs.attach) feeds and reads directly for SYS_STATUS
@@ -830,7 +836,7 @@ class Autopilot:
         )
 
     def set_offboard_rates(self, w_frd_rad_s, thrust: float) -> CommandResult:
-        """Body rates (FRD, rad/s) with a collective thrust (fraction of the maximum, [0, 1])."""
+        """Body rates (FRD, rad/s) with a collective thrust (normalized: of the maximum, [0, 1])."""
         return self.set_offboard_setpoint(
             OffboardSetpoint(rates_frd_rad_s=tuple(float(w) for w in w_frd_rad_s), thrust=float(thrust))
         )
@@ -1524,7 +1530,7 @@ class Autopilot:
             prearm_ok=ok,
             prearm_reason=why,
             sensors=self.sensor_health(),
-            thrust=self.controller.thrust_N / self.controller.allocator.max_thrust_N,
+            thrust=self.controller.thrust,
             cruise_speed_m_s=self.cruise_speed_m_s,
             battery_voltage_V=math.nan,
             battery_current_A=math.nan,

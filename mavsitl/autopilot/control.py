@@ -5,8 +5,11 @@ System input:  the estimate (p_ned_m, v_ned_m_s, a_ned_m_s2, q_nb_wxyz, w_frd_ra
                PX4 trajectory-setpoint semantics per axis (a finite position is tracked with the
                velocity as feed-forward; a NaN position leaves that axis to the velocity; a NaN
                velocity leaves it to the acceleration), yaw (rad) and yaw rate (rad/s); or an
-               attitude quaternion with a collective thrust (fraction of the maximum); or body
-               rates (FRD, rad/s) with a collective thrust (the attitude loop open).
+               attitude quaternion with a collective thrust; or body rates (FRD, rad/s) with a
+               collective thrust (the attitude loop open). A thrust is a fraction of the rotors'
+               maximum collective (PX4's normalized thrust), then clamped to the controller's own
+               ceiling G_THR_MAX (0.9 of it, attitude headroom at full collective).
+               The allocator's unallocated torque of the previous tick (its saturation flags).
 System output: the body wrench (T_N, τ_frd_N_m), then u ∈ [0, 1] per channel through
                :class:`~mavsitl.autopilot.allocation.Allocator`.
 Parameters:    mass, J, gravity of the airframe; the PX4-named gains of
@@ -16,7 +19,10 @@ The position and velocity loops are PX4's (mc_pos_control: P on position, PID on
 acceleration, tilt limit, vertical thrust priority). The attitude loop is PX4's quaternion controller
 with yaw de-prioritized (the tilt is corrected along the shortest arc; the yaw error only by the
 ratio MC_YAW_P/MC_ROLL_P of it). The rate loop outputs an angular acceleration, turned into torque
-through J with the gyroscopic term ω × Jω, so its gains are the same for every airframe.
+through J with the gyroscopic term ω × Jω, so its gains are the same for every airframe. Its
+integrator is PX4's anti-windup: an axis whose torque the allocator could not give in one sign on the
+previous tick integrates only errors of the other sign (yaw is given up first when the rotors run
+out), and it is clamped to RATE_INT_LIM_FRACTION of the axis's full-scale angular acceleration.
 
 :class:`Fig10Controller` is the paper's Section 4 controller: a PD on the altitude and PD loops on
 the Euler angles directly, through the same allocation.
@@ -50,13 +56,19 @@ G_VUP_MAX = 20
 G_VDN_MAX = 21
 G_TILT_MAX = 22
 G_THR_MIN = 23  # N
-G_THR_MAX = 24  # N
+G_THR_MAX = 24  # N, the most collective the controller commands (headroom for attitude kept)
 G_ATT_P = 25  # 3
 G_RATE_P = 28  # 3
 G_RATE_I = 31  # 3
 G_RATE_MAX = 34  # 3
 G_YAW_W = 37
-NG = 38
+G_RATE_ILIM = 38  # 3, rad/s^2
+G_THR_FULL = 41  # N, the rotors' maximum collective: what a thrust fraction 1 means
+NG = 42
+
+# The rate integrators' limit as a fraction of each axis's full-scale angular acceleration (PX4's
+# MC_RR_INT_LIM, MC_PR_INT_LIM, MC_YR_INT_LIM default 0.3 of its normalized torque).
+RATE_INT_LIM_FRACTION = 0.3
 
 # Setpoint vector S (NaN = not set).
 S_POS = 0  # 3, NED m
@@ -65,7 +77,7 @@ S_ACC = 6  # 3, NED m/s^2
 S_YAW = 9  # rad
 S_YAWRATE = 10  # rad/s
 S_Q = 11  # 4, attitude setpoint (attitude mode)
-S_THRUST = 15  # collective thrust fraction of max (attitude and rate modes)
+S_THRUST = 15  # collective thrust, fraction of G_THR_FULL (attitude and rate modes)
 S_RATE = 16  # 3, body rate setpoint FRD rad/s (rate mode; NaN = 0)
 NS = 19
 
@@ -186,16 +198,26 @@ def attitude_rates(q, qd0, qd1, qd2, qd3, G, yawrate_ff, rate_sp):
 
 
 @njit(cache=True)
-def rate_torque(w, rate_sp, G, integ, dt, integrate, tau):
-    """Rate loop: angular acceleration P+I on the rate error, through J with ω × Jω."""
+def rate_torque(w, rate_sp, G, integ, dt, integrate, unalloc, tau):
+    """Rate loop: angular acceleration P+I on the rate error, through J with ω × Jω.
+
+    unalloc: the allocator's demand − delivered (T, τx, τy, τz) of the previous tick; a torque axis
+    short upwards (> 0) stops integrating positive errors, short downwards negative ones (PX4
+    RateControl's saturation_positive / saturation_negative).
+    """
     J = G[G_J : G_J + 9]
     acc = np.empty(3)
     for k in range(3):
         e = rate_sp[k] - w[k]
         acc[k] = G[G_RATE_P + k] * e + integ[I_RATE + k]
         if integrate:
-            lim = 0.3 * G[G_RATE_P + k] + 1.0
-            integ[I_RATE + k] = min(max(integ[I_RATE + k] + G[G_RATE_I + k] * e * dt, -lim), lim)
+            ei = e
+            if unalloc[1 + k] > 0.0 and ei > 0.0:
+                ei = 0.0
+            elif unalloc[1 + k] < 0.0 and ei < 0.0:
+                ei = 0.0
+            lim = G[G_RATE_ILIM + k]
+            integ[I_RATE + k] = min(max(integ[I_RATE + k] + G[G_RATE_I + k] * ei * dt, -lim), lim)
     Lx = J[0] * w[0] + J[1] * w[1] + J[2] * w[2]
     Ly = J[3] * w[0] + J[4] * w[1] + J[5] * w[2]
     Lz = J[6] * w[0] + J[7] * w[1] + J[8] * w[2]
@@ -279,12 +301,15 @@ def position_thrust(p, v, a_est, q, S, G, integ, dt, integrate, D):
 
 
 @njit(cache=True)
-def control_step(ctrl, p, v, a_est, q, w, S, G, integ, dt, integrate, D, wrench):
-    """One control update: fills wrench (T_N, τx, τy, τz) and diagnostics D."""
+def control_step(ctrl, p, v, a_est, q, w, S, G, integ, dt, integrate, unalloc, D, wrench):
+    """One control update: fills wrench (T_N, τx, τy, τz) and diagnostics D.
+
+    unalloc: the allocator's unallocated wrench of the previous tick (rate-loop anti-windup).
+    """
     rate_sp = np.empty(3)
     if ctrl == CTRL_RATE:
         # Rate mode: the attitude loop is open; the attitude "setpoint" reported is the present one.
-        D[D_THRUST_N] = min(max(S[S_THRUST], 0.0), 1.0) * G[G_THR_MAX]
+        D[D_THRUST_N] = min(min(max(S[S_THRUST], 0.0), 1.0) * G[G_THR_FULL], G[G_THR_MAX])
         for k in range(4):
             D[D_QSP + k] = q[k]
         for k in range(3):
@@ -296,12 +321,12 @@ def control_step(ctrl, p, v, a_est, q, w, S, G, integ, dt, integrate, D, wrench)
             position_thrust(p, v, a_est, q, S, G, integ, dt, integrate, D)
         else:
             # Attitude mode: the setpoint's quaternion and thrust fraction.
-            D[D_THRUST_N] = min(max(S[S_THRUST], 0.0), 1.0) * G[G_THR_MAX]
+            D[D_THRUST_N] = min(min(max(S[S_THRUST], 0.0), 1.0) * G[G_THR_FULL], G[G_THR_MAX])
             for k in range(4):
                 D[D_QSP + k] = S[S_Q + k]
         attitude_rates(q, D[D_QSP], D[D_QSP + 1], D[D_QSP + 2], D[D_QSP + 3], G, S[S_YAWRATE], rate_sp)
     tau = np.empty(3)
-    rate_torque(w, rate_sp, G, integ, dt, integrate, tau)
+    rate_torque(w, rate_sp, G, integ, dt, integrate, unalloc, tau)
     wrench[0] = D[D_THRUST_N]
     wrench[1] = tau[0]
     wrench[2] = tau[1]
@@ -352,6 +377,7 @@ class Controller:
         G[G_VDN_MAX] = params.MPC_Z_VEL_MAX_DN
         G[G_TILT_MAX] = math.radians(params.MPC_TILTMAX_AIR)
         # Keep a tenth of the thrust range for attitude authority at full collective.
+        G[G_THR_FULL] = self.allocator.max_thrust_N
         G[G_THR_MAX] = 0.9 * self.allocator.max_thrust_N
         G[G_THR_MIN] = params.MPC_THR_MIN * self.allocator.max_thrust_N
         G[G_ATT_P : G_ATT_P + 3] = (params.MC_ROLL_P, params.MC_PITCH_P, params.MC_YAW_P)
@@ -360,11 +386,14 @@ class Controller:
         G[G_RATE_MAX : G_RATE_MAX + 3] = np.radians(
             (params.MC_ROLLRATE_MAX, params.MC_PITCHRATE_MAX, params.MC_YAWRATE_MAX)
         )
+        J_diag = np.diag(np.asarray(af.inertia_kg_m2, dtype=float))
+        G[G_RATE_ILIM : G_RATE_ILIM + 3] = RATE_INT_LIM_FRACTION * self.allocator.full_scale[1:] / J_diag
         rp = max(params.MC_ROLL_P, 1e-6)
         G[G_YAW_W] = min(max(params.MC_YAW_P / rp, 0.0), 1.0)
 
     def reset(self) -> None:
         self.I[:] = 0.0
+        self.allocator.unallocated[:] = 0.0
 
     def update(
         self,
@@ -379,13 +408,9 @@ class Controller:
         integrate: bool = True,
     ) -> np.ndarray:
         """u per output channel for the control mode (CTRL_*) and setpoint (S_* vector)."""
-        if ctrl == CTRL_OFF:
-            self.u[:] = 0.0
-            self.I[:] = 0.0
-            return self.u
-        if ctrl == CTRL_IDLE:
-            self.u[:] = self.u_idle
-            self.I[:] = 0.0
+        if ctrl == CTRL_OFF or ctrl == CTRL_IDLE:
+            self.u[:] = 0.0 if ctrl == CTRL_OFF else self.u_idle
+            self.reset()
             return self.u
         control_step(
             ctrl,
@@ -399,6 +424,7 @@ class Controller:
             self.I,
             dt_s,
             integrate,
+            self.allocator.unallocated,  # of the previous tick, before this allocation
             self.D,
             self.wrench,
         )
@@ -412,6 +438,16 @@ class Controller:
     @property
     def hover_thrust_N(self) -> float:
         return self.airframe.weight_N
+
+    @property
+    def max_thrust_N(self) -> float:
+        """The rotors' maximum collective: a thrust fraction (setpoint, Status.thrust) is of this."""
+        return self.allocator.max_thrust_N
+
+    @property
+    def thrust(self) -> float:
+        """The commanded collective as a fraction of :attr:`max_thrust_N`."""
+        return float(self.D[D_THRUST_N]) / self.allocator.max_thrust_N
 
 
 # The paper's Section 4 controller ------------------------------------------------------------------

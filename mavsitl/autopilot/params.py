@@ -271,6 +271,11 @@ def default_params(airframe: Airframe, level: str | None = None) -> AutopilotPar
     is k whatever the inertia. The actuator (rotor speed) lag τ limits it: k = 0.35/τ keeps the phase
     margin near 60°, capped at 25 rad/s for fast motors. The attitude loop closes at a quarter of the
     rate bandwidth and yaw (drag-torque limited, d ≪ b·l) at a third of roll's.
+
+    The I gains keep one shape, ki/kp² = 0.5/k_rate (roll's), on every axis. On a body without rate
+    damping the integral of a step's rate error must come back to zero, so a PI loop overshoots by
+    about ki/kp²: an I gain scaled like kp (ki ∝ k instead of k²) made the slower yaw loop overshoot
+    a rate step by 9 % for 4 s on the Pelican; with the shape kept it is 3 %, settled in 1 s.
     """
     level = level or airframe.model
     tau = motor_time_constant_s(airframe, level)
@@ -289,7 +294,7 @@ def default_params(airframe: Airframe, level: str | None = None) -> AutopilotPar
         MC_YAWRATE_P=round(k_yaw_rate * 0.6, 4),
         MC_ROLLRATE_I=round(k_rate * 0.5, 4),
         MC_PITCHRATE_I=round(k_rate * 0.5, 4),
-        MC_YAWRATE_I=round(k_yaw_rate * 0.2, 4),
+        MC_YAWRATE_I=round(0.5 * (k_yaw_rate * 0.6) ** 2 / k_rate, 4),
         MC_ROLL_P=round(k_att, 4),
         MC_PITCH_P=round(k_att, 4),
         MC_YAW_P=round(min(2.8, k_att / 2), 4),
