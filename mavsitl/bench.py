@@ -86,10 +86,9 @@ def measure_startup() -> float:
 
 def bench_zenoh_on_the_simulator(quick: bool = False) -> dict:
     """zenoh_overhead_pct on the loop `mavsitl run` runs: the Simulator (physics, sensors, estimator,
-    autopilot) hovering at 10 m, with the mirror hook of the runner (state, every sensor sample,
-    actuators, status, clock at their default rates) on vs off, a subscriber reading every key."""
-    from mavsitl.link.zenoh_mirror import bench_zenoh
-    from mavsitl.runner import _mirror_hook
+    autopilot) hovering at 10 m, with the mirror's simulator hook (state, every sensor sample in
+    batches, actuators, status, clock at their default rates) on vs off, a subscriber reading every key."""
+    from mavsitl.link.zenoh_mirror import bench_zenoh, simulator_hook
     from mavsitl.sim import BLOCK_US, Simulator
 
     sim = Simulator.from_options(airframe="pelican", seed=0, log_rate_hz=0)
@@ -105,7 +104,7 @@ def bench_zenoh_on_the_simulator(quick: bool = False) -> dict:
         if mirror is None:
             sim.on_step[:] = []
         else:
-            hook = hooks.get(id(mirror)) or hooks.setdefault(id(mirror), _mirror_hook(mirror, sim))
+            hook = hooks.get(id(mirror)) or hooks.setdefault(id(mirror), simulator_hook(mirror, sim))
             sim.on_step[:] = [hook]
         for _ in range(steps * 1000 // BLOCK_US):
             sim.tick()

@@ -117,7 +117,7 @@ def run_builtin(args: argparse.Namespace) -> int:
             mirror = zenoh_mirror.ZenohMirror.open(zopts, zenoh_mirror.make_info(sim.airframe, run_cfg),
                                                    home=sim.home)
         if mirror is not None:
-            sim.on_step.append(_mirror_hook(mirror, sim))
+            sim.on_step.append(zenoh_mirror.simulator_hook(mirror, sim, battery=getattr(link, "battery", None)))
         print(_startup_block(sim, link, mirror, args), flush=True)
         if args.demo:
             _demo_mission(sim)
@@ -140,29 +140,6 @@ def run_builtin(args: argparse.Namespace) -> int:
         if mirror is not None:
             mirror.close()
         sim.close()
-
-
-def _mirror_hook(mirror: Any, sim: Any):
-    wall0 = time.monotonic()
-
-    def status() -> dict:
-        st = sim.autopilot.status
-        return {"armed": bool(st.armed), "mode": str(st.mode_name), "mission_item": int(st.mission_current),
-                "battery_voltage_V": None, "battery_current_A": None, "battery_remaining_pct": None}
-
-    def clock() -> dict:
-        wall = max(time.monotonic() - wall0, 1e-9)
-        return {"wall_time_s": wall, "real_time_factor": sim.t_s / wall, "steps": sim.physics_steps, "links": {}}
-
-    def hook(s: Any) -> None:
-        r = s.readings
-        for kind in ("imu", "mag", "baro", "gps"):
-            sample = getattr(r, kind)
-            if sample is not None and sample.t_us > s.t_us - 4000:
-                mirror.publish_sensor(kind, sample)
-        mirror.on_step(s.t_us, s.vehicle, s.u, status, clock)
-
-    return hook
 
 
 def _startup_block(sim: Any, link: Any, mirror: Any, args: argparse.Namespace) -> str:

@@ -163,6 +163,28 @@ def by_key(flight, suffix: str) -> list[dict]:
     return [p for k, p in flight["samples"] if k == f"mavsitl/v1/{suffix}"]
 
 
+def sensor_samples(flight, kind: str) -> list[dict]:
+    """The samples of every batch of a sensor key, in arrival order."""
+    return [s for batch in by_key(flight, f"sensor/{kind}") for s in batch["samples"]]
+
+
+def test_sensor_batches_carry_every_sample_once_in_order(flight):
+    # The publisher hands in IMU every 4 ms, mag 10 ms, baro 20 ms, GPS 100 ms over SIM_S (t = 0 included).
+    for kind, every_us in (("imu", 4000), ("mag", 10_000), ("baro", 20_000), ("gps", 100_000)):
+        t_us = [s["t_us"] for s in sensor_samples(flight, kind)]
+        assert t_us == list(range(0, int(SIM_S * 1e6) + 1, every_us)), kind
+        for batch in by_key(flight, f"sensor/{kind}"):
+            assert batch["t_us"] == batch["samples"][-1]["t_us"], "top-level t_us is the newest sample's"
+            # One batch per 20 ms grid point (the state's), holding the samples since the previous one.
+            assert batch["t_us"] - batch["samples"][0]["t_us"] < 20_000
+    imu = sensor_samples(flight, "imu")
+    assert len(by_key(flight, "sensor/imu")) == 501 and len(imu) == 2501
+    g = load_airframe("iris").gravity_m_s2
+    at_rest = imu[0]  # on the ground at t = 0: the specific force is -g along body z, no rotation
+    np.testing.assert_allclose(at_rest["accel_frd_m_s2"], [0.0, 0.0, -g], rtol=0, atol=1e-12)
+    assert at_rest["gyro_frd_rad_s"] == [0.0, 0.0, 0.0]
+
+
 def test_state_arrives_at_its_rate_on_simulated_time(flight):
     states = by_key(flight, "state")
     t_us = np.array([s["t_us"] for s in states])
@@ -203,16 +225,28 @@ def test_payloads_match_the_documented_schema(flight):
     received["info"] = flight["info"]
     assert set(received) == set(documented), "documented keys and published keys differ"
     for suffix, fields in documented.items():
-        names = [f for f, _t, _u in fields]
+        top, sample_fields = S.split_batch_fields(fields)
+        names = [f for f, _t, _u in top]
+        sample_names = [f for f, _t, _u in sample_fields]
+        assert bool(sample_fields) == suffix.startswith("sensor/"), suffix
         for payload in received[suffix]:
             assert list(payload) == names, f"{suffix}: payload fields {list(payload)} != documented {names}"
-            for name, type_, _unit in fields:
+            for name, type_, _unit in top:
                 assert S.value_matches(type_, payload[name], n), \
                     f"{suffix}.{name}={payload[name]!r} is not {type_}"
-    # Per-key counts over SIM_S at the documented default rates (sensors at the script's own rates).
-    expected = {"state": 501, "actuators": 501, "status": 101, "clock": 11, "sensor/imu": 2501,
-                "sensor/mag": 1001, "sensor/baro": 501, "sensor/gps": 101}
+            for sample in payload.get(S.SAMPLES, []) if sample_fields else []:
+                assert list(sample) == sample_names, f"{suffix}: sample fields {list(sample)}"
+                for name, type_, _unit in sample_fields:
+                    assert S.value_matches(type_, sample[name], n), \
+                        f"{suffix}.samples[].{name}={sample[name]!r} is not {type_}"
+    # Per-key message counts over SIM_S at the documented default rates: sensor batches on the 50 Hz
+    # grid (GPS only where a fix arrived), and inside them every sample at the script's own rates.
+    expected = {"state": 501, "actuators": 501, "status": 101, "clock": 11, "sensor/imu": 501,
+                "sensor/mag": 501, "sensor/baro": 501, "sensor/gps": 101}
     assert {k: len(v) for k, v in received.items() if k != "info"} == expected
+    in_batches = {k: sum(len(b["samples"]) for b in received[f"sensor/{k}"])
+                  for k in ("imu", "mag", "baro", "gps")}
+    assert in_batches == {"imu": 2501, "mag": 1001, "baro": 501, "gps": 101}
 
 
 def test_info_answers_the_airframe_parameters(flight):

@@ -150,6 +150,7 @@ def test_on_step_publishes_what_is_due(mirror):
         mirror.on_step(t, v, [0.5] * 4, status, clock)
     # 2 s: state 101, actuators 101 (50 Hz), status 9 (4 Hz), clock 3 (1 Hz) — built only when due.
     assert calls == {"status": 9, "clock": 3}
+    mirror.flush()  # this loop outruns real time: the last burst may still be waiting
     assert mirror.published - before == 101 + 101 + 9 + 3
     assert mirror.dropped == 0
 
@@ -164,6 +165,7 @@ def test_undocumented_sample_fields_warn_once(mirror):
 
     for t in range(3):
         assert mirror.publish_sensor("imu", OddImu(t, np.zeros(3), np.zeros(3), 20.0))
+        mirror.flush()  # the check runs when a sample class is first encoded
     assert len(mirror.test_log) == 1 and "undocumented ['temperature_degC']" in mirror.test_log[0]
 
 
@@ -179,6 +181,136 @@ def test_state_payload_of_a_tilted_moving_vehicle(mirror):
     p = mirror.state_payload(v.t_us, v)
     np.testing.assert_allclose(p["rpy_rad"], euler_from_quat(v.q_nb_wxyz), rtol=0, atol=1e-14)
     assert p["lat_deg"] is None  # no home, no geodesy
-    assert p["voltage_V"].tolist() == v.inp[:4].tolist()
     decoded = json.loads(mirror._encode(p))
-    assert decoded["p_ned_m"] == v.p_ned_m.tolist() and decoded["omega_rad_s"] == v.omega_rad_s.tolist()
+    # The reader's lists (one tolist() per model array) equal the Vehicle's own properties exactly.
+    for name in ("p_ned_m", "v_ned_m_s", "a_ned_m_s2", "q_nb_wxyz", "w_frd_rad_s", "omega_rad_s", "current_A",
+                 "voltage_V"):
+        assert decoded[name] == getattr(v, name).tolist(), name
+    for name in ("power_W", "on_ground", "crashed"):
+        assert decoded[name] == getattr(v, name), name
+    assert mirror._truth.calls == []  # every array field came from the fast path
+
+
+def test_state_voltages_are_clamped_like_the_model():
+    """Commanded voltages outside [0, v_max] (set_voltages) come out as Vehicle.voltage_V clamps them."""
+    af = load_airframe("iris")
+    v = Vehicle(af, level="full")
+    r = M._TruthReader(v)
+    vmax = af.motor.max_voltage_V
+    assert r.vmax == vmax
+    for volts in ([-1.0, 0.0, vmax, vmax + 3.0], [0.5, 1e-300, -0.0, vmax * 0.999]):
+        v.set_voltages(np.array(volts))
+        assert r.read()["voltage_V"] == v.voltage_V.tolist() == np.clip(volts, 0.0, vmax).tolist()
+
+
+def test_a_replaced_state_array_is_noticed():
+    v = Vehicle(load_airframe("iris"))
+    r = M._TruthReader(v)
+    assert r.owners == ["x", "aux"]
+    v.x = v.x.copy()  # a model that reallocates its state must not be read from the stale array
+    assert r.read() is None
+
+
+
+def _sample_as_json(sample) -> dict:
+    """A second encoding of a sample: field by field with tolist(), as the issue defines the payload."""
+    return {f.name: (getattr(sample, f.name).tolist() if hasattr(getattr(sample, f.name), "tolist")
+                     else getattr(sample, f.name)) for f in dataclasses.fields(sample)}
+
+
+@pytest.mark.parametrize("imu_hz", [250.0, 200.0])
+def test_simulator_hook_publishes_every_sample_the_autopilot_got_once_and_unaltered(imu_hz):
+    """A Simulator flies 3 s with the hook; a subscriber in this process gets every sensor sample the
+    autopilot received exactly once (a 200 Hz IMU repeats samples across 250 Hz ticks), bit for bit,
+    state on the 20 ms grid equal to the vehicle at those ticks, and the status from the autopilot."""
+    zenoh = pytest.importorskip("zenoh")
+    from mavsitl.sim import Simulator
+
+    port = M.free_loopback_port()
+    sim = Simulator.from_options(airframe="pelican", seed=3, log_rate_hz=0,
+                                 sensors={"imu": {"rate_hz": imu_hz}})
+    mirror = M.ZenohMirror.open(M.ZenohOptions(vehicle="hook", listen=(f"tcp/127.0.0.1:{port}",)), INFO,
+                                home=sim.home)
+    assert mirror is not None
+    got: list[tuple[str, dict]] = []
+    session = zenoh.open(M.session_config(zenoh, listen=(), connect=(f"tcp/127.0.0.1:{port}",),
+                                          config_file=None, mode="client"))
+    try:
+        sub = session.declare_subscriber(
+            "mavsitl/hook/**", lambda s: got.append((str(s.key_expr), json.loads(s.payload.to_bytes()))))
+        assert mirror.wait_for_subscribers(10.0)
+        import time
+
+        time.sleep(0.3)  # every key's subscription, not only the state's
+        seen: dict[str, list] = {"imu": [], "mag": [], "baro": [], "gps": []}
+        truth: dict[int, dict] = {}  # t_us → the vehicle, commands and autopilot status at that tick
+
+        def record(s):  # runs before the mirror's hook, on the same tick
+            for kind, lst in seen.items():
+                x = getattr(s.readings, kind)
+                if x is not None and (not lst or lst[-1] is not x):
+                    lst.append(x)
+            v = s.vehicle  # every tick: the mirror's grid is checked against it below
+            st = s.autopilot.status
+            truth[s.t_us] = {"p_ned_m": v.p_ned_m.tolist(), "q_nb_wxyz": v.q_nb_wxyz.tolist(),
+                             "omega_rad_s": v.omega_rad_s.tolist(), "u_channels": s.u.tolist(),
+                             "armed": st.armed, "mode": st.mode_name}
+
+        sim.on_step.append(record)
+        sim.on_step.append(M.simulator_hook(mirror, sim))
+        sim.autopilot.takeoff(5.0)
+        sim.run_for(3.0)
+        mirror.flush()
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and not any(
+                k.endswith("/state") and p["t_us"] == max(truth) for k, p in list(got)):
+            time.sleep(0.05)
+        sub.undeclare()
+    finally:
+        session.close()
+        mirror.close()
+    received = {kind: [s for k, p in got if k == f"mavsitl/hook/sensor/{kind}" for s in p["samples"]]
+                for kind in seen}
+    n_ticks = 3_000_000 // 4000
+    assert len(seen["imu"]) == (n_ticks if imu_hz == 250.0 else 600 + 1)  # 200 Hz over 3 s, t = 0 too
+    for kind, samples in seen.items():
+        assert samples, kind
+        assert received[kind] == [_sample_as_json(x) for x in samples], kind
+    states = {p["t_us"]: p for k, p in got if k.endswith("/state")}
+    acts = {p["t_us"]: p for k, p in got if k.endswith("/actuators")}
+    # The first step (t = 4 ms) publishes, then the 20 ms grid of simulated time.
+    assert sorted(states) == [4000, *range(20_000, 3_000_001, 20_000)]
+    for t in states:
+        row = truth[t]
+        for name in ("p_ned_m", "q_nb_wxyz", "omega_rad_s"):
+            assert states[t][name] == row[name], (t, name)
+        assert acts[t]["u_channels"] == row["u_channels"]
+    statuses = [p for k, p in got if k.endswith("/status")]
+    assert [p["t_us"] for p in statuses] == [4000, *range(100_000, 3_000_001, 100_000)]
+    for p in statuses:
+        row = truth[p["t_us"]]
+        assert (p["armed"], p["mode"]) == (row["armed"], row["mode"])
+        assert p["mission_item"] is None and p["battery_voltage_V"] is None
+
+
+def test_echo_table_shows_one_row_per_sample_of_a_batch():
+    from mavsitl.link import zenoh_echo as E
+
+    batch = {"t_us": 8000, "samples": [{"t_us": 4000, "pressure_hPa": 1013.0},
+                                       {"t_us": 8000, "pressure_hPa": 1012.5}]}
+    assert E._rows(batch) == batch["samples"]
+    state = {"t_us": 20000, "p_ned_m": [0.0, 0.0, -1.0]}
+    assert E._rows(state) == [state]
+    assert E._rows({"t_us": 1, "samples": [], "x": 2}) == [{"t_us": 1, "samples": [], "x": 2}]
+    assert E._rows([1, 2]) == [{"value": [1, 2]}]
+
+
+def test_echo_json_line_copies_a_json_payload_and_wraps_anything_else():
+    from mavsitl.link import zenoh_echo as E
+
+    raw = b'{"t_us":8000,"samples":[{"t_us":8000,"pressure_hPa":1012.5}]}'
+    line = E._json_line("mavsitl/0/sensor/baro", raw)
+    assert line.endswith("\n")
+    assert json.loads(line) == {"key": "mavsitl/0/sensor/baro", "payload": json.loads(raw)}
+    assert json.loads(E._json_line('odd"key', b"\xff not json")) == {"key": 'odd"key',
+                                                                     "payload": {"raw": "\ufffd not json"}}

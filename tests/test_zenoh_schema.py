@@ -33,15 +33,32 @@ def test_parsed_docs_equal_the_schema_module():
     documented = S.parse_markdown(DOC.read_text())
     assert list(documented) == [k.suffix for k in S.KEYS]
     for k in S.KEYS:
-        assert documented[k.suffix] == [(f.name, f.type, f.unit) for f in k.fields], k.suffix
+        rows = [(f.name, f.type, f.unit) for f in k.fields]
+        rows += [(S.SAMPLE_PREFIX + f.name, f.type, f.unit) for f in k.sample_fields]
+        assert documented[k.suffix] == rows, k.suffix
+
+
+def test_sensor_keys_are_batches_of_documented_samples():
+    for k in S.KEYS:
+        assert k.batched == k.suffix.startswith("sensor/"), k.suffix
+        if k.batched:
+            assert [f.name for f in k.fields] == ["t_us", S.SAMPLES] and k.fields[1].type == "object[]"
+            assert k.sample_fields[0].name == "t_us"
+    documented = S.parse_markdown(DOC.read_text())
+    top, sample = S.split_batch_fields(documented["sensor/imu"])
+    assert top == [("t_us", "int", "µs"), ("samples", "object[]", "1")]
+    assert sample == [("t_us", "int", "µs"), ("accel_frd_m_s2", "float[3]", "m/s^2"),
+                      ("gyro_frd_rad_s", "float[3]", "rad/s")]
+    assert S.value_matches("object[]", [{"t_us": 1}], 4) and not S.value_matches("object[]", [1], 4)
 
 
 def test_every_key_starts_with_t_us_and_names_carry_units():
     for k in S.KEYS:
-        assert k.fields[0].name == "t_us" and k.fields[0].unit == "µs"
-        names = [f.name for f in k.fields]
+        for fields in (k.fields, k.sample_fields) if k.batched else (k.fields,):
+            assert fields[0].name == "t_us" and fields[0].unit == "µs"
+        names = [f.name for f in k.fields] + [S.SAMPLE_PREFIX + f.name for f in k.sample_fields]
         assert len(set(names)) == len(names), f"{k.suffix}: duplicate field"
-        for f in k.fields:
+        for f in (*k.fields, *k.sample_fields):
             if f.unit in _NAME_SUFFIX:
                 assert f.name.endswith(_NAME_SUFFIX[f.unit]), \
                     f"{k.suffix}.{f.name}: unit {f.unit} not in the name"

@@ -1,7 +1,8 @@
 """A stand-in simulator for the Zenoh tests: steps a Vehicle at 1 kHz and calls the mirror as the loop will.
 
 Run by tests/test_zenoh.py in its own process. It prints ``READY`` once the mirror is open, flies
-``--sim-s`` seconds of simulated time at ``--speed`` × real time (0: as fast as possible), writes its
+``--sim-s`` seconds of simulated time (sensor samples handed in before each step's
+``on_step``, as ``simulator_hook`` does) at ``--speed`` × real time (0: as fast as possible), writes its
 own JSON-lines log of the truth at every 20 ms of simulated time (the state rate's grid) and stays
 alive ``--linger`` seconds for queries. With ``--rtf-window S`` it prints one JSON line per S seconds
 of wall time with the real-time factor achieved in that window.
@@ -124,9 +125,6 @@ def main() -> int:
             v.step(1)
         t = v.t_us
         u_list = u.tolist()
-        c0 = time.perf_counter()
-        mirror.on_step(t, v, u_list, status, clock)
-        worst_call_s = max(worst_call_s, time.perf_counter() - c0)
         if log is not None and t % 20000 == 0:
             lat, lon, alt = frame.to_geodetic(*v.p_ned_m.tolist())
             log.write(json.dumps({
@@ -159,6 +157,10 @@ def main() -> int:
                 mirror.publish_sensor("gps", GpsSample(
                     t, lat, lon, alt, vel, float(math.hypot(vel[0], vel[1])),
                     math.degrees(math.atan2(vel[1], vel[0])) % 360.0, 0.3, 0.4, 3, 10))
+        # After the step's sensor samples, as the simulator's hook does: a batch due now carries them.
+        c0 = time.perf_counter()
+        mirror.on_step(t, v, u_list, status, clock)
+        worst_call_s = max(worst_call_s, time.perf_counter() - c0)
         if a.speed > 0:
             ahead_s = v.t_us * 1e-6 / a.speed - (time.perf_counter() - wall0)
             if ahead_s > 0.002:
@@ -171,6 +173,7 @@ def main() -> int:
                 win_t0, win_sim0, worst_call_s = now, v.t_us, 0.0
     if log is not None:
         log.close()
+    mirror.flush()
     print(json.dumps({"done": True, "t_us": v.t_us, "published": mirror.published, "dropped": mirror.dropped,
                       "wall_s": time.perf_counter() - wall0}), flush=True)
     time.sleep(a.linger)

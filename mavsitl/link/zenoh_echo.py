@@ -1,8 +1,9 @@
 """`mavsitl echo [KEY]`: print the Zenoh mirror, as a table for humans or JSON lines for scripts.
 
 ``mavsitl echo`` subscribes to ``mavsitl/**`` (or KEY, any Zenoh key expression) and prints one row per
-sample: key, simulated time and the payload's fields. ``--json`` prints ``{"key": ..., "payload": {...}}``
-per line instead. ``--list`` asks ``mavsitl/*/info`` and prints the vehicles that answer.
+sample: key, simulated time and the payload's fields; a sensor batch prints one row per sample it holds.
+``--json`` prints ``{"key": ..., "payload": {...}}`` per message instead (a batch as published), and
+``--count`` counts messages. ``--list`` asks ``mavsitl/*/info`` and prints the vehicles that answer.
 
 By default it joins as a Zenoh client of ``tcp/127.0.0.1:<7447+instance>`` (the simulator's default
 listener), multicast scouting and gossip off; ``--zenoh-connect`` points it at a router instead (as a
@@ -14,12 +15,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import queue
 import sys
 import time
 from typing import Any
 
 from mavsitl.link import zenoh_mirror as M
+from mavsitl.link import zenoh_schema as S
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -62,11 +63,33 @@ def _fmt(value: Any) -> str:
     return json.dumps(value) if isinstance(value, str) else str(value)
 
 
+def _json_line(key: str, raw: bytes) -> str:
+    """``{"key": ..., "payload": ...}``: a JSON payload is copied as is (parsed only to check it)."""
+    try:
+        import orjson
+
+        orjson.loads(raw)
+        return f'{{"key": {json.dumps(key)}, "payload": {raw.decode()}}}\n'
+    except (ImportError, ValueError, UnicodeDecodeError):
+        return json.dumps({"key": key, "payload": _decode(raw)}) + "\n"
+
+
 def _decode(payload: bytes) -> Any:
     try:
         return json.loads(payload)
     except (UnicodeDecodeError, json.JSONDecodeError):
         return {"raw": payload.decode("utf-8", "replace")}
+
+
+def _rows(payload: Any) -> list[dict]:
+    """The rows a table shows for one message: each sample of a batch, or the payload itself."""
+    if not isinstance(payload, dict):
+        return [{"value": payload}]
+    samples = payload.get(S.SAMPLES)
+    if list(payload) == ["t_us", S.SAMPLES] and isinstance(samples, list) and samples \
+            and all(isinstance(x, dict) for x in samples):
+        return samples
+    return [payload]
 
 
 def _list(args: argparse.Namespace, zenoh: Any, session: Any, out: Any) -> int:
@@ -101,30 +124,38 @@ def main(args: argparse.Namespace, out: Any = None) -> int:
     try:
         if args.list:
             return _list(args, zenoh, session, out)
-        samples: queue.SimpleQueue = queue.SimpleQueue()
-        sub = session.declare_subscriber(
-            args.key, lambda s: samples.put((str(s.key_expr), s.payload.to_bytes())))
+        # A FIFO drained by this thread: no GIL hand-over from Zenoh's thread per sample (a callback
+        # costs the echo, and so a loaded machine's simulator, ~3x more CPU per message).
+        sub = session.declare_subscriber(args.key, zenoh.handlers.FifoChannel(4096))
         deadline = time.monotonic() + args.duration if args.duration is not None else None
         n = 0
         if not args.json:
             print(f"{'key':<32} {'t [s]':>12}  fields", file=out, flush=True)
+        flushed = time.monotonic()
         while args.count is None or n < args.count:
-            wait = None if deadline is None else deadline - time.monotonic()
-            if wait is not None and wait <= 0:
-                break
-            try:
-                key, raw = samples.get(timeout=0.2 if wait is None else min(wait, 0.2))
-            except queue.Empty:
+            sample = sub.try_recv()
+            now = time.monotonic()
+            if sample is None or now - flushed > 0.05:
+                out.flush()
+                flushed = now
+            if sample is None:
+                if deadline is not None and now >= deadline:
+                    break
+                time.sleep(0.002)
                 continue
-            payload = _decode(raw)
+            key, raw = str(sample.key_expr), sample.payload.to_bytes()
             n += 1
             if args.json:
-                print(json.dumps({"key": key, "payload": payload}), file=out, flush=True)
+                out.write(_json_line(key, raw))
             else:
-                t = payload.get("t_us") if isinstance(payload, dict) else None
-                ts = f"{t * 1e-6:12.6f}" if isinstance(t, int) else f"{'':>12}"
-                fields = "  ".join(f"{k}={_fmt(v)}" for k, v in payload.items() if k != "t_us")
-                print(f"{key:<32} {ts}  {fields}", file=out, flush=True)
+                for row in _rows(_decode(raw)):
+                    t = row.get("t_us")
+                    ts = f"{t * 1e-6:12.6f}" if isinstance(t, int) else f"{'':>12}"
+                    fields = "  ".join(f"{k}={_fmt(v)}" for k, v in row.items() if k != "t_us")
+                    print(f"{key:<32} {ts}  {fields}", file=out)
+            if deadline is not None and now >= deadline:
+                break
+        out.flush()
         sub.undeclare()
         return 0 if n else 1
     except KeyboardInterrupt:

@@ -1,16 +1,23 @@
 """The Zenoh mirror: every vehicle's truth, sensor samples, actuator commands, status and clock on Zenoh.
 
 Wire contract
-    Keys ``mavsitl/<vehicle>/{state, sensor/imu, sensor/mag, sensor/baro, sensor/gps, actuators, status,
-    clock}`` carry one JSON object per sample (encoding ``application/json``), ``t_us`` (simulated time,
-    integer µs) first; the queryable ``mavsitl/<vehicle>/info`` answers the airframe, its parameters and
-    the run's configuration. Fields, units, types and default rates: :mod:`mavsitl.link.zenoh_schema`
-    (rendered in docs/zenoh.md). ``<vehicle>`` defaults to the instance number.
+    Keys ``mavsitl/<vehicle>/{state, actuators, status, clock}`` carry one JSON object per sample
+    (encoding ``application/json``), ``t_us`` (simulated time, integer µs) first. The sensor keys
+    ``mavsitl/<vehicle>/sensor/{imu, mag, baro, gps}`` carry *batches*: ``{"t_us": <newest sample>,
+    "samples": [<sample>, ...]}``, every sample the autopilot received since the previous batch, oldest
+    first, each with its own ``t_us``. The queryable ``mavsitl/<vehicle>/info`` answers the airframe,
+    its parameters and the run's configuration. Fields, units, types and default rates:
+    :mod:`mavsitl.link.zenoh_schema` (rendered in docs/zenoh.md). ``<vehicle>`` defaults to the
+    instance number.
 
 Rates
     Rate limits run on *simulated* time, on a fixed grid: at 50 Hz the state is published at the first
     step with ``t_us >= k·20000``, so a run faster or slower than real time keeps its per-sim-second
-    rate. Rate 0 publishes every sample handed in (the sensors' default: they publish at their own rates).
+    rate. Rate 0 takes every sample handed in (the sensors' default: they sample at their own rates).
+    Sensor batches go out on the same kind of grid (``batch_hz``, default 50 Hz, the state's grid), in
+    the same burst as the state: per message Zenoh costs its I/O threads and every subscriber far more
+    than the encoding costs the loop (bench_zenoh), so 4 sensor batches replace ~410 sensor messages
+    per simulated second, and no sample is lost or altered.
 
 Session defaults (``ZenohOptions``)
     A peer that listens on ``tcp/127.0.0.1:<7447 + instance>`` only, with multicast scouting and gossip
@@ -21,8 +28,11 @@ Session defaults (``ZenohOptions``)
 Never blocking
     Publishers use ``CongestionControl.DROP`` and the transmit queue's ``wait_before_drop`` is set to 0:
     a congested or stopped subscriber makes Zenoh drop samples instead of stalling ``put``. When nothing is
-    due, a per-step call costs one sim-time comparison. A Zenoh failure at start prints one warning and
-    the simulation goes on without a mirror (``ZenohMirror.open`` returns None). Serialization uses
+    due, a per-step call costs one sim-time comparison; a sensor sample costs one list append (samples
+    are immutable, so the loop hands over the object and encoding waits for the batch). Messages are
+    captured on the loop (copies of the truth) and encoded and put in bursts, at most every
+    ``burst_interval_s`` of wall time or MAX_BURST messages. A Zenoh failure at start prints one warning
+    and the simulation goes on without a mirror (``ZenohMirror.open`` returns None). Serialization uses
     orjson when it is installed (≈4× cheaper than the standard library for arrays of floats); both write
     the shortest repr that round-trips a float64 exactly.
 """
@@ -46,6 +56,9 @@ from mavsitl.config import ConfigError
 from mavsitl.link import zenoh_schema as S
 
 BASE_PORT = 7447
+# Captured messages that force a release even inside burst_interval_s: a burst must fit Zenoh's
+# transmit queue (DROP, no wait) or its tail is dropped; 64 messages ≈ 12 grid points ≈ 30 KB.
+MAX_BURST = 64
 GeodeticFn = Callable[[Sequence[float]], tuple[float, float, float]]
 
 
@@ -76,8 +89,15 @@ class ZenohOptions:
     config_file: str | None = None
     rates_hz: Mapping[str, float] = dataclasses.field(default_factory=default_rates_hz)
     encoding: str = "json"
-    # Hand payloads to a background thread instead of calling Zenoh from the loop (measured costlier:
-    # see bench_zenoh; kept for loops that must never enter native code).
+    # Sensor batches per simulated second; 0: a batch at every step that has new samples (lowest latency).
+    batch_hz: float = 50.0
+    # Wall-clock seconds between two releases of captured messages to Zenoh. At real time or slower
+    # every message goes out at its step; a loop that outruns real time publishes in bursts (each
+    # wake-up of Zenoh's I/O and of every subscriber costs the loop ~30 µs, whatever the burst holds).
+    burst_interval_s: float = 0.01
+    # Hand payloads to a background thread instead of calling Zenoh from the loop. Measured worse on a
+    # busy loop: the thread needs the GIL back after every put, gets it once per switch interval (5 ms),
+    # falls behind and drops; kept for loops that must never enter native code.
     publish_thread: bool = False
     queue_size: int = 4096
 
@@ -102,6 +122,12 @@ class ZenohOptions:
         object.__setattr__(self, "rates_hz", types.MappingProxyType(rates))
         if self.encoding != "json":
             raise ValueError(f"zenoh encoding {self.encoding!r}: only 'json' is supported")
+        hz = self.batch_hz
+        if not (isinstance(hz, int | float) and math.isfinite(hz) and hz >= 0):
+            raise ValueError(f"zenoh sensor batch rate (--zenoh-batch-hz) {self.batch_hz!r}: "
+                             "expected a rate >= 0 Hz (0 = a batch at every step)")
+        if not (isinstance(self.burst_interval_s, int | float) and 0 <= self.burst_interval_s <= 1):
+            raise ValueError(f"burst_interval_s: expected 0..1 s, got {self.burst_interval_s!r}")
         if self.queue_size < 1:
             raise ValueError(f"queue_size: expected >= 1, got {self.queue_size}")
 
@@ -128,6 +154,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="publication rate on simulated time, 0 = every sample; "
                         f"KEY in {', '.join(S.rate_names())} "
                         "(repeatable; defaults: state 50, actuators 50, status 10, clock 1, sensors 0)")
+    g.add_argument("--zenoh-batch-hz", type=float, default=None, metavar="HZ",
+                   help="sensor batches per simulated second (default 50; 0 = a batch at every step)")
 
 
 def add_session_arguments(g: Any) -> None:
@@ -171,6 +199,7 @@ def options_from_args(args: argparse.Namespace, instance: int | None = None) -> 
             connect=tuple(args.zenoh_connect),
             config_file=config_file,
             rates_hz=_parse_rates(getattr(args, "zenoh_rate", [])),
+            **({} if getattr(args, "zenoh_batch_hz", None) is None else {"batch_hz": args.zenoh_batch_hz}),
         )
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
@@ -193,6 +222,9 @@ def session_config(zenoh: Any, *, listen: tuple[str, ...] | None, connect: Seque
         cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
     # DROP publishers otherwise wait up to 1 ms for queue space before dropping; the loop never waits.
     cfg.insert_json5("transport/link/tx/queue/congestion_control/drop/wait_before_drop", "0")
+    # Room for a burst (MAX_BURST messages, ≲ 64 KB) while the previous batch is still being written
+    # (Zenoh's default is 2 batches); allocated lazily, so an idle link costs nothing.
+    cfg.insert_json5("transport/link/tx/queue/size/data", "4")
     return cfg
 
 
@@ -282,6 +314,98 @@ class _ThreadSink:
         self._thread.join(timeout_s)
 
 
+# The Vehicle properties the state carries that are views into the model's flat state arrays.
+_TRUTH_VIEWS = ("p_ned_m", "v_ned_m_s", "a_ned_m_s2", "q_nb_wxyz", "w_frd_rad_s", "omega_rad_s", "current_A")
+
+
+class _TruthReader:
+    """A vehicle's truth as Python lists with one ``tolist()`` per underlying array.
+
+    Nine property calls and nine numpy views cost ~6 µs per state sample on the loop (numpy's per-call
+    overhead with cold caches); one ``tolist()`` per flat array and list slices cost ~1 µs. The layout
+    is read from the properties' own views (owner array, offset, the vehicle attribute holding the
+    owner) when the reader is built, so it follows the model; a property that is not a plain view of a
+    float64 array is called instead, and an owner array that was replaced makes :meth:`read` return
+    None (the caller builds a new reader).
+    """
+
+    def __init__(self, vehicle: Any) -> None:
+        import numpy as np
+
+        self.vehicle = vehicle
+        self.bases: list[Any] = []
+        self.owners: list[str] = []  # per owner array, the vehicle attribute that holds it
+        self.slices: list[tuple[str, int, int, int]] = []
+        self.calls: list[str] = []
+        for name in _TRUTH_VIEWS:
+            a = getattr(vehicle, name)
+            base = a.base if isinstance(a, np.ndarray) else None
+            ok = (base is not None and isinstance(base, np.ndarray) and a.dtype == np.float64
+                  and base.dtype == np.float64 and a.ndim == 1 and base.ndim == 1
+                  and a.flags.c_contiguous and base.flags.c_contiguous)
+            if ok:
+                offset = a.ctypes.data - base.ctypes.data
+                start, stop = offset // 8, offset // 8 + a.size
+                ok = offset % 8 == 0 and 0 <= start and stop <= base.size and \
+                    base.tolist()[start:stop] == a.tolist()
+            if not ok:
+                self.calls.append(name)
+                continue
+            for i, b in enumerate(self.bases):  # noqa: B007 — i is the index of the owner found
+                if b is base:
+                    break
+            else:
+                attr = next((k for k, val in vars(vehicle).items() if val is base), None)
+                if attr is None:  # not held by the vehicle itself: cannot tell when it is replaced
+                    self.calls.append(name)
+                    continue
+                i = len(self.bases)
+                self.bases.append(base)
+                self.owners.append(attr)
+            self.slices.append((name, i, start, stop))
+        # MavFull's voltages are its input clamped to [0, v_max] (Vehicle.voltage_V, np.clip: ~4 µs);
+        # the same clamp on floats, checked against the property here and in the tests.
+        self.vmax: float | None = None
+        n = getattr(vehicle, "n", 0)
+        full = getattr(vehicle, "level", None) == "full"
+        if full and isinstance(getattr(vehicle, "inp", None), np.ndarray):
+            vmax = float(vehicle.airframe.motor.max_voltage_V)
+            volt = getattr(vehicle, "voltage_V", None)
+            clamp = [min(max(u, 0.0), vmax) for u in vehicle.inp.tolist()[:n]]
+            if volt is not None and clamp == volt.tolist():
+                self.vmax = vmax
+        # One generated dict display: a comprehension over the slices costs ~2 µs with cold caches.
+        items = [f"{name!r}: L[{i}][{a}:{b}]" for name, i, a, b in self.slices]
+        if self.vmax is not None:
+            vm = repr(self.vmax)
+            items.append("'voltage_V': [" + ", ".join(
+                f"(0.0 if u[{k}] < 0.0 else {vm} if u[{k}] > {vm} else u[{k}])" for k in range(n)) + "]")
+        self._build = eval(f"lambda L, u: {{{', '.join(items)}}}", {})  # noqa: S307 — names/ints above
+
+    def read(self) -> dict[str, Any] | None:
+        v = self.vehicle
+        lists = []
+        for base, attr in zip(self.bases, self.owners, strict=True):
+            if getattr(v, attr) is not base:
+                return None
+            lists.append(base.tolist())
+        out = self._build(lists, v.inp.tolist() if self.vmax is not None else None)
+        for name in self.calls:
+            out[name] = _copy(getattr(v, name))
+        if self.vmax is None:
+            volt = getattr(v, "voltage_V", None)
+            if volt is None and getattr(v, "level", None) == "full":
+                volt = v.inp[: v.n]  # MavFull's input is the armature voltage
+            out["voltage_V"] = _copy(volt)
+        return out
+
+
+def _copy(value: Any) -> Any:
+    """A value that later steps cannot change (numpy arrays and views become lists)."""
+    tolist = getattr(value, "tolist", None)
+    return tolist() if tolist is not None else value
+
+
 def make_info(airframe: Any, run: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """The caller's part of the info answer: airframe name, every airframe parameter, the run config."""
     from mavsitl import config
@@ -334,6 +458,18 @@ class ZenohMirror:
         self._state_period_us = self._period_us["state"]
         self._state_next_us = -1
         self._next_any_us = -1
+        # Sensor samples waiting for their batch; the lists are never replaced, so a loop may keep
+        # their bound ``append`` (see simulator_hook).
+        self._pending: dict[str, list] = {k.name: [] for k in S.KEYS if k.batched}
+        self._batches = tuple((self._pending[name], self._pubs[name], name) for name in self._pending)
+        self._row_of: dict[type, Callable[[Any], dict]] = {}
+        self._batch_period_us = round(1e6 / options.batch_hz) if options.batch_hz > 0 else 0
+        self._batch_next_us = -1
+        self._truth: _TruthReader | None = None
+        # Messages captured on the sim-time grid, encoded and handed to Zenoh at the next release.
+        self._out: list[tuple[Any, Callable[[Any], bytes], Any]] = []
+        self._burst_s = options.burst_interval_s
+        self._released_at = -math.inf
         self._info_key = S.key_expr(self.vehicle, "info")
         self._info = self._full_info(info)
         self._queryable = session.declare_queryable(self._info_key, self._answer_info)
@@ -420,38 +556,66 @@ class ZenohMirror:
     def on_step(self, t_us: int, vehicle: Any, u_channels: Any = None,
                 status: Callable[[], Mapping[str, Any]] | None = None,
                 clock: Callable[[], Mapping[str, Any]] | None = None) -> None:
-        """The loop's one call per step: state, actuators, status and clock, each when due.
+        """The loop's one call per step: state, sensor batches, actuators, status and clock, each when due.
 
         ``status``/``clock`` are callables returning the payload dicts, called only when due, so a step
-        where nothing is due costs one comparison (~60 ns).
+        where nothing is due costs one comparison (~60 ns). Call it after handing in the step's sensor
+        samples (:meth:`publish_sensor`), so a batch due now carries them.
         """
         if t_us < self._next_any_us:
             return
         self.maybe_publish_state(t_us, vehicle)
+        if t_us >= self._batch_next_us:
+            self._batch(t_us)
+        nxt = self._next_us
+        nearest = min(self._state_next_us, self._batch_next_us)
         if u_channels is not None:
             self.publish_actuators(t_us, u_channels)
-        if status is not None and t_us >= self._next_us["status"]:
-            self.publish_status(t_us, status())
-        if clock is not None and t_us >= self._next_us["clock"]:
-            self.publish_clock(t_us, clock())
-        nxt = self._next_us
-        self._next_any_us = min(self._state_next_us, nxt["actuators"], nxt["status"], nxt["clock"])
+            nearest = min(nearest, nxt["actuators"])
+        if status is not None:
+            if t_us >= nxt["status"]:
+                self.publish_status(t_us, status())
+            nearest = min(nearest, nxt["status"])
+        if clock is not None:
+            if t_us >= nxt["clock"]:
+                self.publish_clock(t_us, clock())
+            nearest = min(nearest, nxt["clock"])
+        self._next_any_us = nearest
+        self._maybe_release()  # the sensor batches
+
+    # Capture (on the loop, on the sim-time grid) -----------------------------------------------------
 
     def maybe_publish_state(self, t_us: int, vehicle: Any) -> bool:
-        """Publish the vehicle's truth if the state rate says so; ~0.1 µs when nothing is due."""
+        """Capture the vehicle's truth if the state rate says so; ~0.1 µs when nothing is due."""
         if t_us < self._state_next_us:
             return False
         p = self._state_period_us
         if p:
             self._state_next_us = (t_us // p + 1) * p
         self.last_t_us = t_us
-        self._sink.put(self._state_pub, self._encode(self.state_payload(t_us, vehicle)))
+        self._out.append((self._state_pub, self._state_bytes, (t_us, self._capture(vehicle))))
+        self._maybe_release()
         return True
+
+    def _capture(self, vehicle: Any) -> dict[str, Any]:
+        """The vehicle's truth now, as Python values (copies: the model's arrays change every step)."""
+        reader = self._truth
+        truth = reader.read() if reader is not None and reader.vehicle is vehicle else None
+        if truth is None:
+            reader = self._truth = _TruthReader(vehicle)
+            truth = reader.read()
+        truth["power_W"] = vehicle.power_W
+        truth["on_ground"] = vehicle.on_ground
+        truth["crashed"] = vehicle.crashed
+        return truth
 
     def state_payload(self, t_us: int, vehicle: Any) -> dict[str, Any]:
         """The state sample of a :class:`mavsitl.physics.model.Vehicle` (the schema's ``state`` fields)."""
-        p = vehicle.p_ned_m.tolist()
-        q = vehicle.q_nb_wxyz.tolist()
+        return self._state_dict(t_us, self._capture(vehicle))
+
+    def _state_dict(self, t_us: int, truth: Mapping[str, Any]) -> dict[str, Any]:
+        p = truth["p_ned_m"]
+        q = truth["q_nb_wxyz"]
         w, x, y, z = q
         # Same ZYX formulas as mavsitl.frames.euler_from_quat, on floats (numpy scalars cost ~10× more).
         rpy = [
@@ -467,43 +631,82 @@ class ZenohMirror:
                 self._warn_once("geodetic",
                                 f"warning: Zenoh mirror: geodetic position off ({_first_line(exc)})")
                 self._geodetic = None
-        volt = getattr(vehicle, "voltage_V", None)
-        if volt is None and getattr(vehicle, "level", None) == "full":
-            volt = vehicle.inp[: vehicle.n]  # MavFull's input is the armature voltage
         return {
             "t_us": t_us,
             "p_ned_m": p,
             "lat_deg": lat, "lon_deg": lon, "alt_msl_m": alt,
-            "v_ned_m_s": vehicle.v_ned_m_s,
-            "a_ned_m_s2": vehicle.a_ned_m_s2,
+            "v_ned_m_s": truth["v_ned_m_s"],
+            "a_ned_m_s2": truth["a_ned_m_s2"],
             "q_nb_wxyz": q,
             "rpy_rad": rpy,
-            "w_frd_rad_s": vehicle.w_frd_rad_s,
-            "omega_rad_s": vehicle.omega_rad_s,
-            "voltage_V": volt,
-            "current_A": vehicle.current_A,
-            "power_W": vehicle.power_W,
-            "on_ground": vehicle.on_ground,
-            "crashed": vehicle.crashed,
+            "w_frd_rad_s": truth["w_frd_rad_s"],
+            "omega_rad_s": truth["omega_rad_s"],
+            "voltage_V": truth["voltage_V"],
+            "current_A": truth["current_A"],
+            "power_W": truth["power_W"],
+            "on_ground": truth["on_ground"],
+            "crashed": truth["crashed"],
         }
 
+    def _state_bytes(self, arg: tuple[int, Mapping[str, Any]]) -> bytes:
+        return self._encode(self._state_dict(*arg))
+
     def publish_sensor(self, kind: str, sample: Any) -> bool:
-        """A sensor sample (a dataclass with ``t_us`` and SI fields) as the autopilot received it."""
+        """Queue a sensor sample (an immutable dataclass with ``t_us`` first and SI fields) as the
+        autopilot received it, for the next batch of ``kind``; False when its rate limit skips it.
+
+        The sample object itself is kept until the batch is encoded, so it must not change afterwards
+        (the sensors' samples are frozen dataclasses; pass copies of arrays that are reused).
+        """
         if not self._take(kind, sample.t_us):
             return False
-        cls = type(sample)
-        names = self._sample_fields.get(cls)
-        if names is None:
-            names = tuple(f.name for f in dataclasses.fields(sample))
-            self._sample_fields[cls] = names
-            self._check_fields(kind, names)
-        self._sink.put(self._pubs[kind], self._encode({n: getattr(sample, n) for n in names}))
+        self._pending[kind].append(sample)
         return True
+
+    def _batch(self, t_us: int) -> None:
+        """Close every non-empty sensor batch (on the batch grid); they go out at the next release."""
+        self.last_t_us = max(self.last_t_us, t_us)
+        p = self._batch_period_us
+        if p:
+            self._batch_next_us = (t_us // p + 1) * p
+        for pending, pub, kind in self._batches:
+            if pending:
+                self._out.append((pub, self._batch_bytes, (kind, pending[:])))
+                pending.clear()
+
+    def _batch_bytes(self, arg: tuple[str, list]) -> bytes:
+        kind, samples = arg
+        rows = self._row_of
+        try:
+            out = [rows[type(sample)](sample) for sample in samples]
+        except KeyError:  # a sample class seen for the first time
+            for sample in samples:
+                if type(sample) not in rows:
+                    self._row_function(kind, type(sample))
+            out = [rows[type(sample)](sample) for sample in samples]
+        return self._encode({"t_us": samples[-1].t_us, "samples": out})
+
+    def _row_function(self, kind: str, cls: type) -> Callable[[Any], dict]:
+        """A compiled ``sample -> {field: value}`` for one sample class (checked against the schema).
+
+        A generated dict display costs ~0.15 µs per sample, a third of a loop over the fields or of
+        orjson's own dataclass path (measured on the Simulator loop, see docs/zenoh.md).
+        """
+        names = tuple(f.name for f in dataclasses.fields(cls))
+        if not names or not all(n.isidentifier() for n in names):
+            raise TypeError(f"{kind} sample {cls.__name__} has no serializable fields")
+        self._check_fields(kind, names, S.key_spec(kind).sample_fields)
+        body = ", ".join(f"{n!r}: s.{n}" for n in names)
+        row = eval(f"lambda s: {{{body}}}", {})  # noqa: S307 — identifiers of a dataclass, checked above
+        self._row_of[cls] = row
+        return row
 
     def publish_actuators(self, t_us: int, u_channels: Any) -> bool:
         if not self._take("actuators", t_us):
             return False
-        self._sink.put(self._pubs["actuators"], self._encode({"t_us": t_us, "u_channels": u_channels}))
+        u = u_channels.tolist() if hasattr(u_channels, "tolist") else list(u_channels)
+        self._out.append((self._pubs["actuators"], self._encode, {"t_us": t_us, "u_channels": u}))
+        self._maybe_release()
         return True
 
     def publish_status(self, t_us: int, status: Mapping[str, Any]) -> bool:
@@ -512,7 +715,8 @@ class ZenohMirror:
             return False
         if "status" not in self._warned:
             self._check_fields("status", ("t_us", *status))
-        self._sink.put(self._pubs["status"], self._encode({"t_us": t_us, **status}))
+        self._out.append((self._pubs["status"], self._encode, {"t_us": t_us, **status}))
+        self._maybe_release()
         return True
 
     def publish_clock(self, t_us: int, clock: Mapping[str, Any]) -> bool:
@@ -523,11 +727,42 @@ class ZenohMirror:
         counters = {"zenoh_published": self._sink.published, "zenoh_dropped": self._sink.dropped}
         if "clock" not in self._warned:
             self._check_fields("clock", ("t_us", *clock, *counters))
-        self._sink.put(self._pubs["clock"], self._encode({"t_us": t_us, **clock, **counters}))
+        self._out.append((self._pubs["clock"], self._encode, {"t_us": t_us, **clock, **counters}))
+        self._maybe_release()
         return True
 
-    def _check_fields(self, name: str, got: Sequence[str]) -> None:
-        want = [f.name for f in S.key_spec(name).fields]
+    # Release (encoding and the Zenoh puts, in bursts) ------------------------------------------------
+
+    def _maybe_release(self) -> None:
+        out = self._out
+        if out and (len(out) >= MAX_BURST or time.perf_counter() - self._released_at >= self._burst_s):
+            self._release()
+
+    def flush(self) -> int:
+        """Close the sensor batches and hand every captured message to Zenoh now; how many went out."""
+        self._batch(self.last_t_us)
+        return self._release()
+
+    def _release(self) -> int:
+        out, self._out = self._out, []
+        self._released_at = time.perf_counter()
+        put = self._sink.put
+        n = 0
+        for pub, encode, arg in out:
+            try:
+                payload = encode(arg)
+            except Exception as exc:  # noqa: BLE001 — a sample the mirror cannot encode must not stop the loop
+                self._sink.dropped += 1
+                self._warn_once(f"encode:{pub.key_expr}",
+                                f"warning: Zenoh mirror: cannot encode a {pub.key_expr} message "
+                                f"({_first_line(exc)}); dropped")
+                continue
+            put(pub, payload)
+            n += 1
+        return n
+
+    def _check_fields(self, name: str, got: Sequence[str], fields: Sequence[S.Field] | None = None) -> None:
+        want = [f.name for f in (S.key_spec(name).fields if fields is None else fields)]
         if list(got) != want and set(got) != set(want):
             missing = sorted(set(want) - set(got))
             extra = sorted(set(got) - set(want))
@@ -564,6 +799,7 @@ class ZenohMirror:
         if self._closed:
             return
         self._closed = True
+        self.flush()
         self._sink.close(timeout_s)
         close_session(self._session, timeout_s)
 
@@ -572,6 +808,78 @@ class ZenohMirror:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def simulator_hook(mirror: ZenohMirror, sim: Any, *, battery: Any = None,
+                   links: Callable[[], Mapping[str, Any]] | None = None) -> Callable[[Any], None]:
+    """The ``Simulator.on_step`` hook that feeds ``mirror`` (``sim.on_step.append(simulator_hook(m, sim))``).
+
+    Per tick it hands over the sensor samples the autopilot got (``sim.readings``; each sample once,
+    also when a slower IMU repeats its previous one) and, only when something is due on the simulated
+    time grid, the state of ``sim.vehicle``, the commands ``sim.u``, the autopilot's status (armed,
+    mode, mission item; ``battery``, a :class:`mavsitl.battery.Battery`, adds its voltage, current and
+    remaining charge) and the clock (``links()`` returns its per-link counters). A tick with nothing
+    due costs ~0.5 µs: four identity tests, the samples' list appends and one time comparison.
+    """
+    vehicle = sim.vehicle
+    ap = sim.autopilot
+    u = sim.u  # updated in place every tick; encoded at once when due
+    adds = []
+    for kind in ("imu", "mag", "baro", "gps"):
+        if mirror.options.rates_hz[kind] > 0:
+            adds.append(lambda sample, kind=kind: mirror.publish_sensor(kind, sample))
+        else:
+            adds.append(mirror._pending[kind].append)  # every sample: the rate limit has nothing to do
+    add_imu, add_mag, add_baro, add_gps = adds
+    last_imu = last_mag = last_baro = last_gps = None
+    wall0 = time.monotonic()
+    clock_prev = [wall0, vehicle.t_us]
+
+    def status() -> dict:
+        # The autopilot's own fields, not its Status snapshot (~20 µs: estimate, pre-arm checks, ...).
+        return {
+            "armed": bool(ap.armed),
+            "mode": str(ap.mode.px4_name),
+            "mission_item": int(ap.mission_current) if len(ap.mission) else None,
+            "battery_voltage_V": None if battery is None else float(battery.voltage_V),
+            "battery_current_A": None if battery is None else float(battery.current_A),
+            "battery_remaining_pct": None if battery is None else float(battery.remaining) * 100.0,
+        }
+
+    def clock() -> dict:
+        now, t_us = time.monotonic(), vehicle.t_us
+        wall_prev, t_prev = clock_prev
+        clock_prev[:] = [now, t_us]
+        rtf = (t_us - t_prev) * 1e-6 / (now - wall_prev) if now > wall_prev else 0.0
+        return {"wall_time_s": now - wall0, "real_time_factor": rtf, "steps": t_us // vehicle.dt_us,
+                "links": dict(links()) if links is not None else {}}
+
+    on_step = mirror.on_step
+
+    def hook(s: Any) -> None:
+        nonlocal last_imu, last_mag, last_baro, last_gps
+        r = s.readings
+        x = r.imu
+        if x is not last_imu and x is not None:
+            last_imu = x
+            add_imu(x)
+        x = r.mag
+        if x is not last_mag and x is not None:
+            last_mag = x
+            add_mag(x)
+        x = r.baro
+        if x is not last_baro and x is not None:
+            last_baro = x
+            add_baro(x)
+        x = r.gps
+        if x is not last_gps and x is not None:
+            last_gps = x
+            add_gps(x)
+        t_us = vehicle.t_us
+        if t_us >= mirror._next_any_us:
+            on_step(t_us, vehicle, u, status, clock)
+
+    return hook
 
 
 def _first_line(exc: BaseException) -> str:

@@ -5,10 +5,14 @@
 payloads a running mirror publishes, so the documentation cannot drift from the wire.
 
 Every payload is one JSON object (UTF-8, Zenoh encoding ``application/json``) with ``t_us``, the
-simulated time in integer microseconds, as its first field. Field names carry their unit (``_m``,
+simulated time in integer microseconds, as its first field. The sensor keys are *batched*: their object
+is ``{"t_us": <newest sample's t_us>, "samples": [...]}``, every sample received since the previous
+batch, oldest first, each sample an object with its own ``t_us`` first (the table lists a sample's
+fields as ``samples[].<field>``). Field names carry their unit (``_m``,
 ``_m_s``, ``_rad_s``, ``_deg``, ``_hPa`` ...) and, where it could be confused, their frame (``_ned``,
 ``_frd``). Types: ``int``, ``float``, ``bool``, ``str``, ``float[3]`` (a JSON array of 3 numbers),
-``float[n]`` (one number per rotor, rotor order, or per output channel), ``object`` (a JSON object);
+``float[n]`` (one number per rotor, rotor order, or per output channel), ``object`` (a JSON object),
+``object[]`` (a JSON array of objects);
 ``T or null`` marks a field that is ``null`` when the simulator does not know the value.
 """
 
@@ -44,6 +48,12 @@ class KeySpec:
     doc: str
     fields: tuple[Field, ...]
     queryable: bool = False
+    # A batched key's payload is {t_us, samples: [...]}; sample_fields are the fields of one sample.
+    sample_fields: tuple[Field, ...] = ()
+
+    @property
+    def batched(self) -> bool:
+        return bool(self.sample_fields)
 
 
 def _f(name: str, type_: str, unit: str, doc: str) -> Field:
@@ -51,6 +61,16 @@ def _f(name: str, type_: str, unit: str, doc: str) -> Field:
 
 
 _T = _f("t_us", "int", "µs", "simulated time of the sample")
+SAMPLES = "samples"
+SAMPLE_PREFIX = "samples[]."
+
+
+def _batch(what: str) -> tuple[Field, ...]:
+    return (
+        _f("t_us", "int", "µs", "simulated time of the newest sample in the batch"),
+        _f(SAMPLES, "object[]", "1", f"every {what} sample since the previous batch, oldest first"),
+    )
+
 
 KEYS: tuple[KeySpec, ...] = (
     KeySpec(
@@ -76,23 +96,26 @@ KEYS: tuple[KeySpec, ...] = (
         ),
     ),
     KeySpec(
-        name="imu", suffix="sensor/imu", rate_hz=0.0, rate_doc="every sample (IMU rate)",
-        doc="IMU sample as the autopilot received it",
-        fields=(
+        name="imu", suffix="sensor/imu", rate_hz=0.0, rate_doc="every sample (IMU rate), in batches",
+        doc="IMU samples as the autopilot received them",
+        fields=_batch("IMU"),
+        sample_fields=(
             _T,
             _f("accel_frd_m_s2", "float[3]", "m/s^2", "specific force, FRD"),
             _f("gyro_frd_rad_s", "float[3]", "rad/s", "angular rate, FRD"),
         ),
     ),
     KeySpec(
-        name="mag", suffix="sensor/mag", rate_hz=0.0, rate_doc="every sample (magnetometer rate)",
-        doc="magnetometer sample as the autopilot received it",
-        fields=(_T, _f("field_frd_gauss", "float[3]", "gauss", "magnetic field, FRD")),
+        name="mag", suffix="sensor/mag", rate_hz=0.0, rate_doc="every sample (magnetometer rate), in batches",
+        doc="magnetometer samples as the autopilot received them",
+        fields=_batch("magnetometer"),
+        sample_fields=(_T, _f("field_frd_gauss", "float[3]", "gauss", "magnetic field, FRD")),
     ),
     KeySpec(
-        name="baro", suffix="sensor/baro", rate_hz=0.0, rate_doc="every sample (barometer rate)",
-        doc="barometer sample as the autopilot received it",
-        fields=(
+        name="baro", suffix="sensor/baro", rate_hz=0.0, rate_doc="every sample (barometer rate), in batches",
+        doc="barometer samples as the autopilot received them",
+        fields=_batch("barometer"),
+        sample_fields=(
             _T,
             _f("pressure_hPa", "float", "hPa", "absolute pressure"),
             _f("temperature_degC", "float", "degC", "air temperature"),
@@ -100,9 +123,10 @@ KEYS: tuple[KeySpec, ...] = (
         ),
     ),
     KeySpec(
-        name="gps", suffix="sensor/gps", rate_hz=0.0, rate_doc="every sample (GPS rate)",
-        doc="GPS fix as the autopilot received it",
-        fields=(
+        name="gps", suffix="sensor/gps", rate_hz=0.0, rate_doc="every sample (GPS rate), in batches",
+        doc="GPS fixes as the autopilot received them",
+        fields=_batch("GPS"),
+        sample_fields=(
             _T,
             _f("lat_deg", "float", "deg", "latitude (WGS-84)"),
             _f("lon_deg", "float", "deg", "longitude (WGS-84)"),
@@ -146,8 +170,8 @@ KEYS: tuple[KeySpec, ...] = (
             _f("real_time_factor", "float", "1", "simulated time / wall time over the last period"),
             _f("steps", "int", "1", "physics steps taken"),
             _f("links", "object", "1", "per link: counters {name: integer count}"),
-            _f("zenoh_published", "int", "1", "samples this mirror handed to Zenoh"),
-            _f("zenoh_dropped", "int", "1", "samples this mirror dropped (congestion, never blocking)"),
+            _f("zenoh_published", "int", "1", "messages (samples, batches) this mirror handed to Zenoh"),
+            _f("zenoh_dropped", "int", "1", "messages this mirror dropped (congestion, never blocking)"),
         ),
     ),
     KeySpec(
@@ -198,15 +222,18 @@ def markdown_table() -> str:
         "|---|---|---|---|---|---|",
     ]
     for k in KEYS:
-        for i, f in enumerate(k.fields):
+        rows = [(f.name, f) for f in k.fields] + [(SAMPLE_PREFIX + f.name, f) for f in k.sample_fields]
+        for i, (name, f) in enumerate(rows):
             key = f"`mavsitl/<vehicle>/{k.suffix}`" if i == 0 else ""
             rate = k.rate_doc if i == 0 else ""
-            lines.append(f"| {key} | {rate} | `{f.name}` | {f.type} | {f.unit} | {f.doc} |")
+            lines.append(f"| {key} | {rate} | `{name}` | {f.type} | {f.unit} | {f.doc} |")
     return "\n".join(lines) + "\n"
 
 
 def parse_markdown(text: str) -> dict[str, list[tuple[str, str, str]]]:
     """The table between the marker comments of a document → {suffix: [(field, type, unit), ...]}.
+
+    A batched key's sample fields keep their ``samples[].`` prefix (see :func:`split_batch_fields`).
 
     Raises ValueError naming the line when the table is missing or malformed, so a hand edit of the
     documentation that breaks the table fails the schema test with a clear message.
@@ -238,6 +265,15 @@ def parse_markdown(text: str) -> dict[str, list[tuple[str, str, str]]]:
     return out
 
 
+def split_batch_fields(
+        fields: list[tuple[str, str, str]]) -> tuple[list[tuple[str, str, str]], list[tuple[str, str, str]]]:
+    """A parsed key's rows → (payload fields, one sample's fields without the ``samples[].`` prefix)."""
+    top = [f for f in fields if not f[0].startswith(SAMPLE_PREFIX)]
+    sample = [(f[0].removeprefix(SAMPLE_PREFIX), f[1], f[2])
+              for f in fields if f[0].startswith(SAMPLE_PREFIX)]
+    return top, sample
+
+
 def value_matches(type_: str, value: object, n: int) -> bool:
     """Whether a decoded JSON value fits a documented type; ``n`` is the rotor/channel count."""
     alternatives = type_.split(" or ")
@@ -253,6 +289,8 @@ def value_matches(type_: str, value: object, n: int) -> bool:
         if t == "str" and isinstance(value, str):
             return True
         if t == "object" and isinstance(value, dict):
+            return True
+        if t == "object[]" and isinstance(value, list) and all(isinstance(v, dict) for v in value):
             return True
         m = re.fullmatch(r"float\[(\d+|n)\]", t)
         if m and isinstance(value, list):
