@@ -8,6 +8,7 @@ URI, a busy port) print one line and exit with code 2, never a traceback.
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import sys
 from collections.abc import Callable, Sequence
@@ -199,6 +200,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_USAGE
     from mavsitl.config import ConfigError
 
+    # Everything imported so far lives for the whole run. Moved out of the collector's sight, it is not
+    # re-scanned by every full collection the loop's small allocations trigger (one such scan of the
+    # imported heap cost the sensor loop ~40 ms, a third of its measured speed).
+    gc.freeze()
     try:
         return int(handlers[args.command](args) or 0)
     except (ConfigError, UserError) as exc:

@@ -8,6 +8,7 @@ command surface. Everything binds to 127.0.0.1 unless the user asks for another 
 from __future__ import annotations
 
 import argparse
+import gc
 import os
 import sys
 import tempfile
@@ -119,6 +120,7 @@ def run_builtin(args: argparse.Namespace) -> int:
         if mirror is not None:
             sim.on_step.append(zenoh_mirror.simulator_hook(mirror, sim, battery=getattr(link, "battery", None)))
         print(_startup_block(sim, link, mirror, args), flush=True)
+        gc.freeze()  # the simulator's long-lived objects, out of the collector's scans (see cli.main)
         if args.demo:
             _demo_mission(sim)
         until = None if args.duration is None else sim.t_us + int(round(args.duration * 1e6))

@@ -30,6 +30,7 @@ from __future__ import annotations
 import argparse
 import collections
 import dataclasses
+import gc
 import logging
 import sys
 import threading
@@ -704,6 +705,7 @@ def run_hil(args: argparse.Namespace) -> int:
         flush=True,
     )
     print("  Zenoh mirror: " + ("on (mavsitl echo --list to see it)" if mirror is not None else "off"), flush=True)
+    gc.freeze()  # the run's long-lived objects, out of the collector's scans (see mavsitl.cli.main)
     stop = threading.Event()
     try:
         server.run(stop)

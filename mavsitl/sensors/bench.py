@@ -47,7 +47,9 @@ def bench_sensors(sim_seconds: float = 20.0, seed: int = 0, quick: bool = False)
 
     veh = _hovering_vehicle()
     suite = SensorSuite(SensorConfig(), np.random.default_rng(seed), Home(), veh.airframe.gravity_m_s2)
-    run_sensors(veh, suite, 1_000_000)  # warm-up: first-call costs (WMM coefficients, noise blocks)
+    # Warm-up over the whole span: first-call costs (WMM coefficients, the first GPS fix, first noise
+    # blocks, lazily compiled paths) belong to start-up, not to the steady rate measured below.
+    run_sensors(veh, suite, until_us)
     veh = _hovering_vehicle()
     suite = SensorSuite(SensorConfig(), np.random.default_rng(seed), Home(), veh.airframe.gravity_m_s2)
     t0 = time.perf_counter()
