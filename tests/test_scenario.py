@@ -370,11 +370,13 @@ def test_end_duration_runs_to_the_limit(tmp_path):
 
 @pytest.mark.realtime
 def test_speed_option_paces_the_run(tmp_path, capsys):
-    p = _write(tmp_path, "duration_s = 0.4\nend = 'duration'\n")
+    # 2 s simulated at 2x: 1 s of wall time. The tolerance covers the stalls of a shared 2-core VM
+    # (the pacer re-anchors after one instead of bursting), not a wrong speed (0.5 s or 2 s).
+    p = _write(tmp_path, "duration_s = 2.0\nend = 'duration'\n")
     assert _mission(p, "--speed", "2", "--report-dir", str(tmp_path)) == 0
     rep = json.loads((tmp_path / "scn.report.json").read_text())
-    assert rep["run"]["speed"] == 2.0 and rep["run"]["sim_time_s"] == pytest.approx(0.4, abs=1e-9)
-    assert rep["run"]["wall_time_s"] == pytest.approx(0.2, abs=0.05)
+    assert rep["run"]["speed"] == 2.0 and rep["run"]["sim_time_s"] == pytest.approx(2.0, abs=1e-9)
+    assert rep["run"]["wall_time_s"] == pytest.approx(1.0, abs=0.15)
     assert "2x real time" in capsys.readouterr().out
 
 
