@@ -250,21 +250,10 @@ class TcpServerTransport(Transport):
 
     def recv(self, timeout_s: float) -> bytes:
         assert self._poll is not None and self._listener is not None, "open() first"
-        peer = self._peer
-        if peer is not None:
+        if self._peer is not None:
             # Fast path: data is usually already there in lockstep.
-            try:
-                data = peer.recv(_RECV_BYTES)
-            except (BlockingIOError, InterruptedError):
-                data = None
-            except OSError as exc:
-                self._lose_peer(exc.strerror or str(exc))
-                return b""
+            data = self._read_peer()
             if data is not None:
-                if not data:
-                    self._lose_peer("closed by peer")
-                    return b""
-                self.counters.bytes_in += len(data)
                 return data
         deadline = time.monotonic() + timeout_s
         lfd = self._listener.fileno()
@@ -278,21 +267,26 @@ class TcpServerTransport(Transport):
                         return b""  # a new peer: let the caller start streaming at once
             peer = self._peer
             if peer is not None and any(fd == peer.fileno() for fd, _ in events):
-                try:
-                    data = peer.recv(_RECV_BYTES)
-                except (BlockingIOError, InterruptedError):
-                    data = None
-                except OSError as exc:
-                    self._lose_peer(exc.strerror or str(exc))
-                    return b""
+                data = self._read_peer()
                 if data is not None:
-                    if not data:
-                        self._lose_peer("closed by peer")
-                        return b""
-                    self.counters.bytes_in += len(data)
                     return data
             if time.monotonic() >= deadline:
                 return b""
+
+    def _read_peer(self) -> bytes | None:
+        """One non-blocking read: the bytes, b"" when the peer is gone (it is dropped), None if none yet."""
+        try:
+            data = self._peer.recv(_RECV_BYTES)
+        except (BlockingIOError, InterruptedError):
+            return None
+        except OSError as exc:
+            self._lose_peer(exc.strerror or str(exc))
+            return b""
+        if not data:
+            self._lose_peer("closed by peer")
+            return b""
+        self.counters.bytes_in += len(data)
+        return data
 
     def send(self, data: bytes) -> bool:
         peer = self._peer
