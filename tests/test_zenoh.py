@@ -107,8 +107,35 @@ def socket_census(pid: int) -> list[tuple[str, str, str, str, int]]:
     return out
 
 
-def assert_loopback_only(pid: int) -> list:
-    census = socket_census(pid)
+def descendants(pid: int) -> list[int]:
+    """Every live descendant of pid (the mirror's publisher process, the resource tracker ...)."""
+    children: dict[int, list[int]] = {}
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        with contextlib.suppress(OSError):
+            with open(f"/proc/{entry}/stat") as fh:
+                ppid = int(fh.read().rsplit(")", 1)[1].split()[1])
+            children.setdefault(ppid, []).append(int(entry))
+    out, todo = [], [pid]
+    while todo:
+        for c in children.get(todo.pop(), []):
+            out.append(c)
+            todo.append(c)
+    return out
+
+
+def process_tree_census(pid: int) -> list[tuple[str, str, str, str, int]]:
+    """socket_census of pid and of every descendant: the mirror's sockets live in its child process."""
+    out = socket_census(pid)
+    for c in descendants(pid):
+        with contextlib.suppress(OSError):  # a descendant that exited meanwhile
+            out += socket_census(c)
+    return out
+
+
+def assert_loopback_only(pid: int, tree: bool = True) -> list:
+    census = process_tree_census(pid) if tree else socket_census(pid)
     for proto, local, remote, _state, _txq in census:
         assert proto in ("tcp", "tcp6"), \
             f"pid {pid} holds a {proto} socket {local} → {remote} (no UDP allowed)"
@@ -121,15 +148,17 @@ def assert_loopback_only(pid: int) -> list:
 
 # One 10-s flight, observed from this process -------------------------------------------------------------
 
-@pytest.fixture(scope="module")
-def flight(tmp_path_factory):
-    """Fly SIM_S of simulated time at 10× real time with every key published; collect all samples."""
+@pytest.fixture(scope="module", params=[True, False], ids=["process", "in_process"])
+def flight(request, tmp_path_factory):
+    """Fly SIM_S of simulated time at 10× real time with every key published; collect all samples.
+    Once with the mirror's publisher process (the default), once in process."""
     port = free_loopback_port()
     log = tmp_path_factory.mktemp("zenoh") / "truth.jsonl"
     samples: list[tuple[str, dict]] = []
     lock = threading.Lock()
+    mode = ("--process",) if request.param else ()
     with publisher("v1", port, "--sim-s", str(SIM_S), "--speed", "10", "--sensors", "--log", str(log),
-                   "--wait-sub", "20", "--linger", "30") as pub:
+                   "--wait-sub", "20", "--linger", "30", *mode) as pub:
         assert read_line(pub, 60) == "READY"
         session = open_session(connect=[f"tcp/127.0.0.1:{port}"])
         try:
@@ -147,7 +176,9 @@ def flight(tmp_path_factory):
                         break
                 time.sleep(0.05)
             census = {"publisher": assert_loopback_only(pub.pid),
-                      "subscriber": assert_loopback_only(os.getpid())}
+                      "publisher_parent": socket_census(pub.pid),
+                      "publisher_children": descendants(pub.pid),
+                      "subscriber": assert_loopback_only(os.getpid(), tree=False)}
             replies = list(session.get("mavsitl/v1/info", timeout=5.0))
             info = [json.loads(r.ok.payload.to_bytes()) for r in replies if r.ok is not None]
             sub.undeclare()
@@ -156,7 +187,7 @@ def flight(tmp_path_factory):
     truth = [json.loads(line) for line in log.read_text().splitlines()]
     with lock:
         return {"samples": list(samples), "truth": truth, "census": census, "info": info, "port": port,
-                "done": done}
+                "done": done, "process": request.param}
 
 
 def by_key(flight, suffix: str) -> list[dict]:
@@ -266,6 +297,12 @@ def test_socket_census_is_loopback_only_without_udp(flight):
     listening = [c for c in pub if c[3] == "0A"]
     assert [c[1] for c in listening] == [f"127.0.0.1:{flight['port']}"], pub
     assert any(c[3] == "01" for c in pub), "the publisher had no established connection: census is vacuous"
+    if flight["process"]:
+        # Process mode: the simulator's own process holds no socket, its publisher child all.
+        assert flight["census"]["publisher_children"], "no publisher process under the simulator"
+        assert flight["census"]["publisher_parent"] == [], flight["census"]["publisher_parent"]
+    else:
+        assert sorted(flight["census"]["publisher_parent"]) == sorted(pub)
     assert all(c[0] in ("tcp", "tcp6") for c in flight["census"]["subscriber"])
 
 
@@ -320,7 +357,7 @@ def test_a_subscriber_that_stops_reading_leaves_the_real_time_factor_unchanged()
                     os.kill(echo.pid, signal.SIGSTOP)
                     stopped_at = row["wall_s"]
                 if stopped_at is not None:
-                    txq = [c[4] for c in socket_census(pub.pid) if c[3] == "01"]
+                    txq = [c[4] for c in process_tree_census(pub.pid) if c[3] == "01"]
                     max_txq = max([max_txq, *txq])
             assert stopped_at is not None
     before = [w["rtf"] for w in windows if 0.5 < w["wall_s"] < stopped_at]

@@ -79,14 +79,18 @@ def test_config_file_keeps_its_settings_and_scouting_stays_off(tmp_path):
     assert json.loads(cfg.get_json("scouting/gossip/enabled")) is True     # set in the file: kept
 
 
-def test_port_in_use_is_one_warning_and_no_mirror():
+@pytest.mark.parametrize("process", [True, False], ids=["process", "in_process"])
+def test_port_in_use_is_one_warning_and_no_mirror(process):
+    import multiprocessing
+
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         s.listen()
         port = s.getsockname()[1]
         lines: list[str] = []
-        m = M.ZenohMirror.open(M.ZenohOptions(vehicle="x", listen=(f"tcp/127.0.0.1:{port}",)), INFO,
-                               log=lines.append)
+        opts = M.ZenohOptions(vehicle="x", listen=(f"tcp/127.0.0.1:{port}",), process=process)
+        m = M.ZenohMirror.open(opts, INFO, log=lines.append)
+    assert not [p for p in multiprocessing.active_children() if p.name.startswith("mavsitl-zenoh")]
     assert m is None
     assert len(lines) == 1 and "\n" not in lines[0] and lines[0].startswith("warning: Zenoh mirror off")
     assert f"tcp/127.0.0.1:{port}" in lines[0]
@@ -104,11 +108,21 @@ def test_zenoh_is_imported_lazily():
     assert out.stdout.strip() == "False"
 
 
-@pytest.fixture
-def mirror():
+def test_in_process_is_the_default_and_options_are_checked():
+    assert M.ZenohOptions().process is False
+    assert M.ZenohOptions(process=True).process is True  # this test machine is x86-64
+    for kw, message in (({"start_timeout_s": 0}, "start_timeout_s"),
+                        ({"poll_interval_s": 2.0}, "poll_interval_s"), ({"ring_rows": 1}, "ring_rows")):
+        with pytest.raises(ValueError, match=message):
+            M.ZenohOptions(**kw)
+
+
+@pytest.fixture(params=[True, False], ids=["process", "in_process"])
+def mirror(request):
     lines: list[str] = []
     m = M.ZenohMirror.open(M.ZenohOptions(vehicle="unit", listen=(f"tcp/127.0.0.1:{M.free_loopback_port()}",),
-                                          rates_hz={"status": 4.0}), INFO, log=lines.append)
+                                          rates_hz={"status": 4.0}, process=request.param), INFO,
+                           log=lines.append)
     assert m is not None, lines
     m.test_log = lines
     try:
@@ -218,8 +232,8 @@ def _sample_as_json(sample) -> dict:
                      else getattr(sample, f.name)) for f in dataclasses.fields(sample)}
 
 
-@pytest.mark.parametrize("imu_hz", [250.0, 200.0])
-def test_simulator_hook_publishes_every_sample_the_autopilot_got_once_and_unaltered(imu_hz):
+@pytest.mark.parametrize(("imu_hz", "process"), [(250.0, True), (200.0, True), (250.0, False)])
+def test_simulator_hook_publishes_every_sample_the_autopilot_got_once_and_unaltered(imu_hz, process):
     """A Simulator flies 3 s with the hook; a subscriber in this process gets every sensor sample the
     autopilot received exactly once (a 200 Hz IMU repeats samples across 250 Hz ticks), bit for bit,
     state on the 20 ms grid equal to the vehicle at those ticks, and the status from the autopilot."""
@@ -229,8 +243,8 @@ def test_simulator_hook_publishes_every_sample_the_autopilot_got_once_and_unalte
     port = M.free_loopback_port()
     sim = Simulator.from_options(airframe="pelican", seed=3, log_rate_hz=0,
                                  sensors={"imu": {"rate_hz": imu_hz}})
-    mirror = M.ZenohMirror.open(M.ZenohOptions(vehicle="hook", listen=(f"tcp/127.0.0.1:{port}",)), INFO,
-                                home=sim.home)
+    opts = M.ZenohOptions(vehicle="hook", listen=(f"tcp/127.0.0.1:{port}",), process=process)
+    mirror = M.ZenohMirror.open(opts, INFO, home=sim.home)
     assert mirror is not None
     got: list[tuple[str, dict]] = []
     session = zenoh.open(M.session_config(zenoh, listen=(), connect=(f"tcp/127.0.0.1:{port}",),
@@ -314,3 +328,11 @@ def test_echo_json_line_copies_a_json_payload_and_wraps_anything_else():
     assert json.loads(line) == {"key": "mavsitl/0/sensor/baro", "payload": json.loads(raw)}
     assert json.loads(E._json_line('odd"key', b"\xff not json")) == {"key": 'odd"key',
                                                                      "payload": {"raw": "\ufffd not json"}}
+
+
+def test_process_mode_is_refused_off_x86_64(monkeypatch):
+    # Its lock-free rings rely on x86-64 store ordering; elsewhere the user gets the reason, not a race.
+    monkeypatch.setattr(M.platform, "machine", lambda: "aarch64")
+    with pytest.raises(ValueError, match="x86-64.*aarch64"):
+        M.ZenohOptions(process=True)
+    assert M.ZenohOptions().process is False

@@ -35,12 +35,21 @@ Never blocking
     and the simulation goes on without a mirror (``ZenohMirror.open`` returns None). Serialization uses
     orjson when it is installed (≈4× cheaper than the standard library for arrays of floats); both write
     the shortest repr that round-trips a float64 exactly.
+
+Two modes (``ZenohOptions.process``)
+    By default (``process=False``) everything runs on the loop's thread (this module's
+    :class:`ZenohMirror`). ``process=True`` (``--zenoh-process``, x86-64 only) returns a
+    :class:`mavsitl.link.zenoh_process.ProcessMirror`: the loop copies raw numbers into shared-memory
+    rings and a child process owns the session, encodes the same JSON and puts it; it costs the loop
+    about a third less, but its lock-free rings rely on x86-64 store ordering and it adds a process and
+    ~9 MB of shared memory, so it is opt-in. Both take the same calls and publish the same bytes.
 """
 
 from __future__ import annotations
 
 import argparse
 import collections
+import platform
 import dataclasses
 import math
 import socket
@@ -100,8 +109,21 @@ class ZenohOptions:
     # falls behind and drops; kept for loops that must never enter native code.
     publish_thread: bool = False
     queue_size: int = 4096
+    # Encode and publish in a child process fed through shared-memory rings (mavsitl.link.zenoh_process):
+    # the loop only copies raw numbers. False (default): everything on the loop's own thread.
+    process: bool = False
+    # Process mode: how long the child may take to open its session and report; its poll period; the
+    # rows of each key's ring (a stalled child loses the oldest rows, counted in zenoh_dropped).
+    start_timeout_s: float = 30.0
+    poll_interval_s: float = 0.004
+    ring_rows: int = 4096
 
     def __post_init__(self) -> None:
+        if self.process and platform.machine().lower() not in ("x86_64", "amd64"):
+            raise ValueError(
+                f"--zenoh-process: the publisher process's lock-free rings need x86-64 store ordering; "
+                f"this machine is {platform.machine()}: use the default in-process mirror"
+            )
         if self.instance < 0:
             raise ValueError(f"instance: expected >= 0, got {self.instance}")
         S.check_vehicle_name(self.vehicle_name)
@@ -130,6 +152,12 @@ class ZenohOptions:
             raise ValueError(f"burst_interval_s: expected 0..1 s, got {self.burst_interval_s!r}")
         if self.queue_size < 1:
             raise ValueError(f"queue_size: expected >= 1, got {self.queue_size}")
+        if not (isinstance(self.start_timeout_s, int | float) and self.start_timeout_s > 0):
+            raise ValueError(f"start_timeout_s: expected > 0 s, got {self.start_timeout_s!r}")
+        if not (isinstance(self.poll_interval_s, int | float) and 0 < self.poll_interval_s <= 1):
+            raise ValueError(f"poll_interval_s: expected 0..1 s, got {self.poll_interval_s!r}")
+        if not (isinstance(self.ring_rows, int) and self.ring_rows >= 2):
+            raise ValueError(f"ring_rows: expected an integer >= 2, got {self.ring_rows!r}")
 
     @property
     def vehicle_name(self) -> str:
@@ -163,6 +191,9 @@ def add_session_arguments(g: Any) -> None:
                    help="connect to a Zenoh router or peer, e.g. tcp/10.0.0.5:7447 (repeatable)")
     g.add_argument("--zenoh-listen", action="append", default=[], metavar="ENDPOINT",
                    help="listen on ENDPOINT instead of tcp/127.0.0.1:<7447+instance> (repeatable)")
+    g.add_argument("--zenoh-process", action="store_true",
+                   help="encode and publish in a child process fed through shared memory (x86-64 only; "
+                        "about a third cheaper for the loop)")
     g.add_argument("--zenoh-config", default=None, metavar="FILE",
                    help="a full Zenoh JSON5 configuration (TLS, access control); "
                         "--zenoh-listen/--zenoh-connect override its endpoints")
@@ -199,6 +230,7 @@ def options_from_args(args: argparse.Namespace, instance: int | None = None) -> 
             connect=tuple(args.zenoh_connect),
             config_file=config_file,
             rates_hz=_parse_rates(getattr(args, "zenoh_rate", [])),
+            process=bool(getattr(args, "zenoh_process", False)),
             **({} if getattr(args, "zenoh_batch_hz", None) is None else {"batch_hz": args.zenoh_batch_hz}),
         )
     except ValueError as exc:
@@ -374,13 +406,8 @@ class _TruthReader:
             clamp = [min(max(u, 0.0), vmax) for u in vehicle.inp.tolist()[:n]]
             if volt is not None and clamp == volt.tolist():
                 self.vmax = vmax
-        # One generated dict display: a comprehension over the slices costs ~2 µs with cold caches.
-        items = [f"{name!r}: L[{i}][{a}:{b}]" for name, i, a, b in self.slices]
-        if self.vmax is not None:
-            vm = repr(self.vmax)
-            items.append("'voltage_V': [" + ", ".join(
-                f"(0.0 if u[{k}] < 0.0 else {vm} if u[{k}] > {vm} else u[{k}])" for k in range(n)) + "]")
-        self._build = eval(f"lambda L, u: {{{', '.join(items)}}}", {})  # noqa: S307 — names/ints above
+        self.n = n
+        self._build = truth_builder(self.slices, n, self.vmax)
 
     def read(self) -> dict[str, Any] | None:
         v = self.vehicle
@@ -400,6 +427,59 @@ class _TruthReader:
         return out
 
 
+def truth_builder(slices: Sequence[tuple[str, int, int, int]], n: int,
+                  vmax: float | None) -> Callable[[list, list | None], dict[str, Any]]:
+    """``(owner lists, input list) -> {field: list}`` for a :class:`_TruthReader`'s layout (also used by
+    the publisher process on its ring rows, so both modes build the same lists)."""
+    # One generated dict display: a comprehension over the slices costs ~2 µs with cold caches.
+    items = [f"{name!r}: L[{int(i)}][{int(a)}:{int(b)}]" for name, i, a, b in slices]
+    if vmax is not None:
+        vm = repr(float(vmax))
+        items.append("'voltage_V': [" + ", ".join(
+            f"(0.0 if u[{k}] < 0.0 else {vm} if u[{k}] > {vm} else u[{k}])" for k in range(int(n))) + "]")
+    for name, *_ in slices:
+        if not name.isidentifier():
+            raise ValueError(f"truth field {name!r} is not an identifier")
+    return eval(f"lambda L, u: {{{', '.join(items)}}}", {})  # noqa: S307 — identifiers and ints, checked
+
+
+def state_fields(t_us: int, truth: Mapping[str, Any], lat: float | None, lon: float | None,
+                 alt: float | None) -> dict[str, Any]:
+    """The state payload (schema order) from captured truth lists; Euler angles computed here."""
+    p = truth["p_ned_m"]
+    q = truth["q_nb_wxyz"]
+    w, x, y, z = q
+    # Same ZYX formulas as mavsitl.frames.euler_from_quat, on floats (numpy scalars cost ~10× more).
+    rpy = [
+        math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y)),
+        math.asin(min(1.0, max(-1.0, 2.0 * (w * y - z * x)))),
+        math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z)),
+    ]
+    return {
+        "t_us": t_us,
+        "p_ned_m": p,
+        "lat_deg": lat, "lon_deg": lon, "alt_msl_m": alt,
+        "v_ned_m_s": truth["v_ned_m_s"],
+        "a_ned_m_s2": truth["a_ned_m_s2"],
+        "q_nb_wxyz": q,
+        "rpy_rad": rpy,
+        "w_frd_rad_s": truth["w_frd_rad_s"],
+        "omega_rad_s": truth["omega_rad_s"],
+        "voltage_V": truth["voltage_V"],
+        "current_A": truth["current_A"],
+        "power_W": truth["power_W"],
+        "on_ground": truth["on_ground"],
+        "crashed": truth["crashed"],
+    }
+
+
+def geodetic_of(home: Any) -> GeodeticFn:
+    from mavsitl.geodesy import LocalFrame
+
+    frame = LocalFrame(home)
+    return lambda p: frame.to_geodetic(p[0], p[1], p[2])
+
+
 def _copy(value: Any) -> Any:
     """A value that later steps cannot change (numpy arrays and views become lists)."""
     tolist = getattr(value, "tolist", None)
@@ -417,6 +497,30 @@ def make_info(airframe: Any, run: Mapping[str, Any] | None = None) -> dict[str, 
     }
 
 
+def full_info(options: ZenohOptions, info: Mapping[str, Any]) -> dict[str, Any]:
+    """The info answer without its ``t_us`` (the caller's part plus keys, rates, encoding, version)."""
+    from mavsitl import __version__
+
+    vehicle = options.vehicle_name
+    keys = {S.key_expr(vehicle, k.suffix): options.rates_hz[k.name] for k in S.KEYS if not k.queryable}
+    return {
+        "vehicle": vehicle,
+        "airframe": info["airframe"],
+        "airframe_params": info["airframe_params"],
+        "run": info["run"],
+        "keys": keys,
+        "encoding": options.encoding,
+        "mavsitl_version": __version__,
+    }
+
+
+def options_to_kwargs(options: ZenohOptions) -> dict[str, Any]:
+    """Plain keyword arguments that rebuild ``options`` (it holds a mappingproxy, which cannot be pickled)."""
+    out = {f.name: getattr(options, f.name) for f in dataclasses.fields(options)}
+    out["rates_hz"] = dict(options.rates_hz)
+    return out
+
+
 def free_loopback_port() -> int:
     """A TCP port free on 127.0.0.1 now (the kernel's pick for port 0)."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
@@ -424,118 +528,28 @@ def free_loopback_port() -> int:
         return s.getsockname()[1]
 
 
-class ZenohMirror:
-    """One vehicle's publications on one Zenoh session. Build it with :meth:`open`."""
+class _RateGrid:
+    """Rate limits on the simulated-time grid and the loop's one call per step (shared by both modes)."""
 
-    def __init__(self, *, session: Any, zenoh: Any, options: ZenohOptions, info: Mapping[str, Any],
-                 geodetic: GeodeticFn | None, log: Callable[[str], None]) -> None:
-        self.options = options
-        self.vehicle = options.vehicle_name
-        self._session = session
-        self._log = log
-        self._encode = _encoder()
-        self._geodetic = geodetic
-        self._sink = _ThreadSink(options.queue_size) if options.publish_thread else _DirectSink()
-        self._warned: set[str] = set()
-        self._sample_fields: dict[type, tuple[str, ...]] = {}
-        self._closed = False
-        self.last_t_us = 0
-        enc = zenoh.Encoding.APPLICATION_JSON
-        self._enc = enc
-        self._pubs: dict[str, Any] = {}
+    options: ZenohOptions
+
+    def _init_rates(self, options: ZenohOptions) -> None:
         self._period_us: dict[str, int] = {}
         self._next_us: dict[str, int] = {}
         for k in S.KEYS:
             if k.queryable:
                 continue
-            self._pubs[k.name] = session.declare_publisher(
-                S.key_expr(self.vehicle, k.suffix), encoding=enc,
-                congestion_control=zenoh.CongestionControl.DROP)
             hz = options.rates_hz[k.name]
             self._period_us[k.name] = round(1e6 / hz) if hz > 0 else 0
             self._next_us[k.name] = -1
-        self._state_pub = self._pubs["state"]
         self._state_period_us = self._period_us["state"]
         self._state_next_us = -1
         self._next_any_us = -1
-        # Sensor samples waiting for their batch; the lists are never replaced, so a loop may keep
-        # their bound ``append`` (see simulator_hook).
-        self._pending: dict[str, list] = {k.name: [] for k in S.KEYS if k.batched}
-        self._batches = tuple((self._pending[name], self._pubs[name], name) for name in self._pending)
-        self._row_of: dict[type, Callable[[Any], dict]] = {}
         self._batch_period_us = round(1e6 / options.batch_hz) if options.batch_hz > 0 else 0
         self._batch_next_us = -1
-        self._truth: _TruthReader | None = None
-        # Messages captured on the sim-time grid, encoded and handed to Zenoh at the next release.
-        self._out: list[tuple[Any, Callable[[Any], bytes], Any]] = []
-        self._burst_s = options.burst_interval_s
-        self._released_at = -math.inf
-        self._info_key = S.key_expr(self.vehicle, "info")
-        self._info = self._full_info(info)
-        self._queryable = session.declare_queryable(self._info_key, self._answer_info)
 
-    # Construction ----------------------------------------------------------------------------------
-
-    @classmethod
-    def open(cls, options: ZenohOptions, info: Mapping[str, Any], *, log: Callable[[str], None] = _warn,
-             geodetic: GeodeticFn | None = None, home: Any = None) -> ZenohMirror | None:
-        """Open the session and declare everything; None (after one warning line) if Zenoh fails.
-
-        ``info`` holds at least ``airframe``, ``airframe_params`` and ``run`` (see :func:`make_info`).
-        Geodetic state comes from ``geodetic(p_ned_m) -> (lat_deg, lon_deg, alt_msl_m)`` or, given a
-        ``mavsitl.geodesy.Home``, from its local tangent plane; without either those fields are null.
-        """
-        if not options.enabled:
-            return None
-        missing = {"airframe", "airframe_params", "run"} - set(info)
-        if missing:
-            raise ValueError(f"Zenoh info: missing {', '.join(sorted(missing))} (build it with make_info())")
-        if geodetic is None and home is not None:
-            from mavsitl.geodesy import LocalFrame
-
-            frame = LocalFrame(home)
-            geodetic = lambda p: frame.to_geodetic(p[0], p[1], p[2])  # noqa: E731
-        where = ", ".join(options.listen_endpoints or ("the config file's endpoints",))
-        try:
-            import zenoh
-
-            cfg = session_config(zenoh, listen=options.listen_endpoints, connect=options.connect,
-                                 config_file=options.config_file)
-            session = zenoh.open(cfg)
-        except Exception as exc:  # noqa: BLE001 — any Zenoh failure at start is one warning, not an exit
-            log(f"warning: Zenoh mirror off (could not open a session listening on {where}: "
-                f"{_first_line(exc)}); pass --zenoh-listen ENDPOINT, --zenoh-connect ENDPOINT or --no-zenoh")
-            return None
-        try:
-            return cls(session=session, zenoh=zenoh, options=options, info=info, geodetic=geodetic, log=log)
-        except Exception as exc:  # noqa: BLE001
-            close_session(session, 2.0)
-            log(f"warning: Zenoh mirror off (declaring mavsitl/{options.vehicle_name}/... failed: "
-                f"{_first_line(exc)})")
-            return None
-
-    def _full_info(self, info: Mapping[str, Any]) -> dict[str, Any]:
-        from mavsitl import __version__
-
-        keys = {S.key_expr(self.vehicle, k.suffix): self.options.rates_hz[k.name]
-                for k in S.KEYS if not k.queryable}
-        return {
-            "vehicle": self.vehicle,
-            "airframe": info["airframe"],
-            "airframe_params": info["airframe_params"],
-            "run": info["run"],
-            "keys": keys,
-            "encoding": self.options.encoding,
-            "mavsitl_version": __version__,
-        }
-
-    def _answer_info(self, query: Any) -> None:
-        # Runs on a Zenoh thread; the answer carries the latest simulated time the loop handed in.
-        payload = self._encode({"t_us": self.last_t_us, **self._info})
-        try:
-            query.reply(self._info_key, payload, encoding=self._enc)
-        except Exception as exc:  # noqa: BLE001
-            self._warn_once("info", f"warning: Zenoh info reply failed: {_first_line(exc)}")
+    def _maybe_release(self) -> None:
+        pass
 
     # Rate limiting ---------------------------------------------------------------------------------
 
@@ -583,6 +597,101 @@ class ZenohMirror:
         self._next_any_us = nearest
         self._maybe_release()  # the sensor batches
 
+
+
+class ZenohMirror(_RateGrid):
+    """One vehicle's publications on one Zenoh session. Build it with :meth:`open`."""
+
+    def __init__(self, *, session: Any, zenoh: Any, options: ZenohOptions, info: Mapping[str, Any],
+                 geodetic: GeodeticFn | None, log: Callable[[str], None]) -> None:
+        self.options = options
+        self.vehicle = options.vehicle_name
+        self._session = session
+        self._log = log
+        self._encode = _encoder()
+        self._geodetic = geodetic
+        self._sink = _ThreadSink(options.queue_size) if options.publish_thread else _DirectSink()
+        self._warned: set[str] = set()
+        self._sample_fields: dict[type, tuple[str, ...]] = {}
+        self._closed = False
+        self.last_t_us = 0
+        enc = zenoh.Encoding.APPLICATION_JSON
+        self._enc = enc
+        self._pubs: dict[str, Any] = {}
+        for k in S.KEYS:
+            if k.queryable:
+                continue
+            self._pubs[k.name] = session.declare_publisher(
+                S.key_expr(self.vehicle, k.suffix), encoding=enc,
+                congestion_control=zenoh.CongestionControl.DROP)
+        self._init_rates(options)
+        self._state_pub = self._pubs["state"]
+        # Sensor samples waiting for their batch; the lists are never replaced, so a loop may keep
+        # their bound ``append`` (see simulator_hook).
+        self._pending: dict[str, list] = {k.name: [] for k in S.KEYS if k.batched}
+        self._batches = tuple((self._pending[name], self._pubs[name], name) for name in self._pending)
+        self._row_of: dict[type, Callable[[Any], dict]] = {}
+        self._truth: _TruthReader | None = None
+        # Messages captured on the sim-time grid, encoded and handed to Zenoh at the next release.
+        self._out: list[tuple[Any, Callable[[Any], bytes], Any]] = []
+        self._burst_s = options.burst_interval_s
+        self._released_at = -math.inf
+        self._info_key = S.key_expr(self.vehicle, "info")
+        self._info = self._full_info(info)
+        self._queryable = session.declare_queryable(self._info_key, self._answer_info)
+
+    # Construction ----------------------------------------------------------------------------------
+
+    @classmethod
+    def open(cls, options: ZenohOptions, info: Mapping[str, Any], *, log: Callable[[str], None] = _warn,
+             geodetic: GeodeticFn | None = None, home: Any = None) -> ZenohMirror | None:
+        """Open the session and declare everything; None (after one warning line) if Zenoh fails.
+
+        ``info`` holds at least ``airframe``, ``airframe_params`` and ``run`` (see :func:`make_info`).
+        Geodetic state comes from ``geodetic(p_ned_m) -> (lat_deg, lon_deg, alt_msl_m)`` or, given a
+        ``mavsitl.geodesy.Home``, from its local tangent plane; without either those fields are null.
+        """
+        if not options.enabled:
+            return None
+        missing = {"airframe", "airframe_params", "run"} - set(info)
+        if missing:
+            raise ValueError(f"Zenoh info: missing {', '.join(sorted(missing))} (build it with make_info())")
+        if options.process:
+            from mavsitl.link.zenoh_process import ProcessMirror
+
+            return ProcessMirror.open(options, info, log=log, geodetic=geodetic, home=home)
+        if geodetic is None and home is not None:
+            geodetic = geodetic_of(home)
+        where = ", ".join(options.listen_endpoints or ("the config file's endpoints",))
+        try:
+            import zenoh
+
+            cfg = session_config(zenoh, listen=options.listen_endpoints, connect=options.connect,
+                                 config_file=options.config_file)
+            session = zenoh.open(cfg)
+        except Exception as exc:  # noqa: BLE001 — any Zenoh failure at start is one warning, not an exit
+            log(f"warning: Zenoh mirror off (could not open a session listening on {where}: "
+                f"{_first_line(exc)}); pass --zenoh-listen ENDPOINT, --zenoh-connect ENDPOINT or --no-zenoh")
+            return None
+        try:
+            return cls(session=session, zenoh=zenoh, options=options, info=info, geodetic=geodetic, log=log)
+        except Exception as exc:  # noqa: BLE001
+            close_session(session, 2.0)
+            log(f"warning: Zenoh mirror off (declaring mavsitl/{options.vehicle_name}/... failed: "
+                f"{_first_line(exc)})")
+            return None
+
+    def _full_info(self, info: Mapping[str, Any]) -> dict[str, Any]:
+        return full_info(self.options, info)
+
+    def _answer_info(self, query: Any) -> None:
+        # Runs on a Zenoh thread; the answer carries the latest simulated time the loop handed in.
+        payload = self._encode({"t_us": self.last_t_us, **self._info})
+        try:
+            query.reply(self._info_key, payload, encoding=self._enc)
+        except Exception as exc:  # noqa: BLE001
+            self._warn_once("info", f"warning: Zenoh info reply failed: {_first_line(exc)}")
+
     # Capture (on the loop, on the sim-time grid) -----------------------------------------------------
 
     def maybe_publish_state(self, t_us: int, vehicle: Any) -> bool:
@@ -614,39 +723,15 @@ class ZenohMirror:
         return self._state_dict(t_us, self._capture(vehicle))
 
     def _state_dict(self, t_us: int, truth: Mapping[str, Any]) -> dict[str, Any]:
-        p = truth["p_ned_m"]
-        q = truth["q_nb_wxyz"]
-        w, x, y, z = q
-        # Same ZYX formulas as mavsitl.frames.euler_from_quat, on floats (numpy scalars cost ~10× more).
-        rpy = [
-            math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y)),
-            math.asin(min(1.0, max(-1.0, 2.0 * (w * y - z * x)))),
-            math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z)),
-        ]
         lat = lon = alt = None
         if self._geodetic is not None:
             try:
-                lat, lon, alt = self._geodetic(p)
+                lat, lon, alt = self._geodetic(truth["p_ned_m"])
             except Exception as exc:  # noqa: BLE001
                 self._warn_once("geodetic",
                                 f"warning: Zenoh mirror: geodetic position off ({_first_line(exc)})")
                 self._geodetic = None
-        return {
-            "t_us": t_us,
-            "p_ned_m": p,
-            "lat_deg": lat, "lon_deg": lon, "alt_msl_m": alt,
-            "v_ned_m_s": truth["v_ned_m_s"],
-            "a_ned_m_s2": truth["a_ned_m_s2"],
-            "q_nb_wxyz": q,
-            "rpy_rad": rpy,
-            "w_frd_rad_s": truth["w_frd_rad_s"],
-            "omega_rad_s": truth["omega_rad_s"],
-            "voltage_V": truth["voltage_V"],
-            "current_A": truth["current_A"],
-            "power_W": truth["power_W"],
-            "on_ground": truth["on_ground"],
-            "crashed": truth["crashed"],
-        }
+        return state_fields(t_us, truth, lat, lon, alt)
 
     def _state_bytes(self, arg: tuple[int, Mapping[str, Any]]) -> bytes:
         return self._encode(self._state_dict(*arg))
@@ -662,6 +747,12 @@ class ZenohMirror:
             return False
         self._pending[kind].append(sample)
         return True
+
+    def sensor_sink(self, kind: str) -> Callable[[Any], Any]:
+        """The cheapest ``sample -> None`` that hands ``kind`` samples to the mirror (simulator_hook)."""
+        if self.options.rates_hz[kind] > 0:
+            return lambda sample: self.publish_sensor(kind, sample)
+        return self._pending[kind].append  # every sample: the rate limit has nothing to do
 
     def _batch(self, t_us: int) -> None:
         """Close every non-empty sensor batch (on the batch grid); they go out at the next release."""
@@ -824,13 +915,7 @@ def simulator_hook(mirror: ZenohMirror, sim: Any, *, battery: Any = None,
     vehicle = sim.vehicle
     ap = sim.autopilot
     u = sim.u  # updated in place every tick; encoded at once when due
-    adds = []
-    for kind in ("imu", "mag", "baro", "gps"):
-        if mirror.options.rates_hz[kind] > 0:
-            adds.append(lambda sample, kind=kind: mirror.publish_sensor(kind, sample))
-        else:
-            adds.append(mirror._pending[kind].append)  # every sample: the rate limit has nothing to do
-    add_imu, add_mag, add_baro, add_gps = adds
+    add_imu, add_mag, add_baro, add_gps = (mirror.sensor_sink(kind) for kind in ("imu", "mag", "baro", "gps"))
     last_imu = last_mag = last_baro = last_gps = None
     wall0 = time.monotonic()
     clock_prev = [wall0, vehicle.t_us]
@@ -932,7 +1017,7 @@ def _iris_loop() -> Callable[[ZenohMirror | None, int], None]:
 
 def bench_zenoh(quick: bool = False, *, run_loop: Callable[[ZenohMirror | None, int], None] | None = None,
                 steps: int | None = None, repeats: int | None = None, subscriber: bool = True,
-                options: ZenohOptions | None = None) -> dict:
+                options: ZenohOptions | None = None, process: bool | None = None) -> dict:
     """zenoh_overhead_pct: a loop's throughput with the mirror on at default rates vs off.
 
     ``run_loop(mirror_or_None, steps)`` runs ``steps`` loop steps calling the mirror as the simulator
@@ -944,7 +1029,8 @@ def bench_zenoh(quick: bool = False, *, run_loop: Callable[[ZenohMirror | None, 
     repeats = repeats or (3 if quick else 7)
     loop = run_loop or _iris_loop()
     port = free_loopback_port()
-    opts = options or ZenohOptions(vehicle="bench", listen=(f"tcp/127.0.0.1:{port}",))
+    opts = options or ZenohOptions(vehicle="bench", listen=(f"tcp/127.0.0.1:{port}",),
+                                   **({} if process is None else {"process": process}))
     info = {"airframe": "bench", "airframe_params": {}, "run": {"bench": True}}
     messages: list[str] = []
     mirror = ZenohMirror.open(opts, info, log=messages.append)
@@ -985,4 +1071,5 @@ def bench_zenoh(quick: bool = False, *, run_loop: Callable[[ZenohMirror | None, 
         # What the mirror costs per simulated second, to set against any loop's own cost per second.
         "zenoh_cost_us_per_sim_s": round((t_on - t_off) / (steps * 1e-3) * 1e6, 1),
         "zenoh_subscriber": sub is not None,
+        "zenoh_process_mode": opts.process,
     }

@@ -1,0 +1,229 @@
+"""The mirror's publisher process: ring overflow, stuck children, start-up timeout, no orphans.
+
+Every process is started here (or by a process started here) and ended by PID in a finally; every wait
+has a timeout. Zenoh sessions are loopback-only with scouting off.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import json
+import multiprocessing
+import os
+import signal
+import sys
+import time
+
+import numpy as np
+import pytest
+from test_zenoh import PUBLISHER, descendants, process, read_line
+
+from mavsitl.geodesy import Home
+from mavsitl.link import zenoh_mirror as M
+from mavsitl.physics.airframe import load_airframe
+from mavsitl.physics.model import Vehicle
+
+zenoh = pytest.importorskip("zenoh")
+
+INFO = {"airframe": "iris", "airframe_params": {}, "run": {}}
+
+
+def _gone(pid: int) -> bool:
+    """No such process, or only its zombie entry (it has exited; its reaper has not run yet)."""
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().rsplit(")", 1)[1].split()[0] == "Z"
+    except OSError:
+        return True
+
+
+def _wait_gone(pids: list[int], timeout_s: float) -> list[int]:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        left = [p for p in pids if not _gone(p)]
+        if not left:
+            return []
+        time.sleep(0.05)
+    return [p for p in pids if not _gone(p)]
+
+
+@contextlib.contextmanager
+def stopped(pid: int):
+    os.kill(pid, signal.SIGSTOP)
+    try:
+        yield
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(pid, signal.SIGCONT)
+
+
+@pytest.fixture
+def mirror_and_subscriber():
+    port = M.free_loopback_port()
+    m = M.ZenohMirror.open(M.ZenohOptions(vehicle="ring", listen=(f"tcp/127.0.0.1:{port}",), ring_rows=64,
+                                          process=True), INFO)
+    assert m is not None
+    got: list[tuple[str, dict]] = []
+    session = zenoh.open(M.session_config(zenoh, listen=(), connect=(f"tcp/127.0.0.1:{port}",),
+                                          config_file=None, mode="client"))
+    try:
+        sub = session.declare_subscriber(
+            "mavsitl/ring/**", lambda s: got.append((str(s.key_expr), json.loads(s.payload.to_bytes()))))
+        assert m.wait_for_subscribers(10.0) and m.wait_for_subscribers(10.0, "clock")
+        yield m, got
+        sub.undeclare()
+    finally:
+        session.close()
+        m.close()
+
+
+def test_a_stalled_publisher_process_loses_the_oldest_rows_counted_in_the_clock(mirror_and_subscriber):
+    """The child is stopped while the loop writes 200 states into a 64-row ring: the loop never waits,
+    the child publishes the newest 64, and the 136 overwritten ones are counted and reported."""
+    m, got = mirror_and_subscriber
+    v = Vehicle(load_airframe("iris"))
+    with stopped(m.child_pid):
+        t0 = time.perf_counter()
+        grid = [t for t in range(0, 200 * 20_000, 1000) if m.maybe_publish_state(t, v)]
+        wrote_s = time.perf_counter() - t0
+    assert len(grid) == 200 and wrote_s < 0.5, wrote_s
+    m.flush()
+    assert m.dropped == 136
+    m.publish_clock(grid[-1] + 1000, {"wall_time_s": 1.0, "real_time_factor": 1.0, "steps": 1, "links": {}})
+    m.flush()
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline and not any(k.endswith("/clock") for k, _ in list(got)):
+        time.sleep(0.05)
+    states = [p["t_us"] for k, p in got if k.endswith("/state")]
+    assert states == grid[-64:]  # the newest rows, in order, each once
+    clock = [p for k, p in got if k.endswith("/clock")]
+    assert len(clock) == 1
+    assert clock[0]["zenoh_dropped"] == 136 and clock[0]["zenoh_published"] == 64
+
+
+def test_close_ends_a_stuck_publisher_process_within_its_timeout():
+    port = M.free_loopback_port()
+    m = M.ZenohMirror.open(M.ZenohOptions(vehicle="stuck", listen=(f"tcp/127.0.0.1:{port}",), process=True),
+                           INFO)
+    assert m is not None
+    pid = m.child_pid
+    try:
+        os.kill(pid, signal.SIGSTOP)  # never answers, never drains, SIGTERM stays pending
+        t0 = time.monotonic()
+        m.close(timeout_s=1.0)
+        took_s = time.monotonic() - t0
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(pid, signal.SIGKILL)
+    # close's own timeout, one second for SIGTERM, then SIGKILL (which a stopped process does not block).
+    assert took_s < 3.5, took_s
+    assert _gone(pid)
+
+
+def test_a_publisher_process_that_does_not_report_in_time_is_one_warning_and_no_child():
+    lines: list[str] = []
+    before = {p.pid for p in multiprocessing.active_children()}
+    m = M.ZenohMirror.open(M.ZenohOptions(vehicle="slow", listen=(f"tcp/127.0.0.1:{M.free_loopback_port()}",),
+                                          process=True, start_timeout_s=0.001), INFO, log=lines.append)
+    assert m is None
+    assert len(lines) == 1 and lines[0].startswith("warning: Zenoh mirror off") and "0.001 s" in lines[0]
+    assert {p.pid for p in multiprocessing.active_children()} == before
+
+
+def test_the_publisher_process_exits_when_the_simulator_is_killed():
+    """SIGKILL the simulator (no close, no atexit): its publisher process notices and exits."""
+    port = M.free_loopback_port()
+    with process([sys.executable, str(PUBLISHER), "--vehicle", "orphan", "--listen", f"tcp/127.0.0.1:{port}",
+                  "--sim-s", "0.2", "--linger", "60", "--process"]) as pub:
+        assert read_line(pub, 60) == "READY"
+        assert json.loads(read_line(pub, 60))["done"]
+        kids = descendants(pub.pid)
+        spawned = []
+        for pid in kids:
+            with contextlib.suppress(OSError), open(f"/proc/{pid}/cmdline", "rb") as fh:
+                if b"multiprocessing" in fh.read():
+                    spawned.append(pid)
+        assert spawned, f"no publisher process under pid {pub.pid}: {kids}"
+        try:
+            os.kill(pub.pid, signal.SIGKILL)
+            pub.wait(10)
+            assert _wait_gone(kids, 10.0) == [], "a child of the killed simulator is still running"
+        finally:
+            for pid in kids:
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(pid, signal.SIGKILL)
+
+
+def _keep_bytes(out: list, sample) -> None:
+    out.append((str(sample.key_expr), sample.payload.to_bytes()))
+
+
+def test_process_and_in_process_mirrors_publish_the_same_bytes():
+    """The same calls into both modes: every payload byte for byte (one encoder, two capture paths)."""
+    from mavsitl.sensors.samples import BaroSample, GpsSample, ImuSample
+
+    af = load_airframe("pelican")
+    out: dict[bool, list[tuple[str, bytes]]] = {}
+    for proc in (True, False):
+        port = M.free_loopback_port()
+        opts = M.ZenohOptions(vehicle="same", listen=(f"tcp/127.0.0.1:{port}",), process=proc)
+        m = M.ZenohMirror.open(opts, INFO, home=Home())
+        assert m is not None
+        got: list[tuple[str, bytes]] = []
+        on_sample = functools.partial(_keep_bytes, got)
+        session = zenoh.open(M.session_config(zenoh, listen=(), connect=(f"tcp/127.0.0.1:{port}",),
+                                              config_file=None, mode="client"))
+        try:
+            sub = session.declare_subscriber("mavsitl/same/**", on_sample)
+            assert m.wait_for_subscribers(10.0)
+            time.sleep(0.3)
+            v = Vehicle(af, level="full")
+            rng = np.random.default_rng(7)
+            modes = ["MANUAL", "POSCTL", "AUTO.MISSION"]
+            for i in range(600):
+                u = np.clip(0.55 + 0.1 * rng.standard_normal(af.n_rotors), 0, 1)
+                v.set_motor_commands(u)
+                v.step(1)
+                t = v.t_us
+                if i % 4 == 0:
+                    m.publish_sensor("imu", ImuSample(t, rng.standard_normal(3), rng.standard_normal(3)))
+                    last_imu_us = t
+                if i % 20 == 0:
+                    m.publish_sensor("baro", BaroSample(t, 1013.25 + rng.standard_normal(), 15.0, float(i)))
+                if i % 100 == 0:
+                    m.publish_sensor("gps", GpsSample(t, 47.4 + 1e-7 * i, 8.5, 488.0, rng.standard_normal(3),
+                                                      1.5, 359.9, 0.3, 0.4, 3, 11))
+
+                def status(i=i, mode=modes[i // 250]):
+                    return {"armed": i > 100, "mode": mode, "mission_item": None if i < 300 else 2,
+                            "battery_voltage_V": 12.1, "battery_current_A": None,
+                            "battery_remaining_pct": 80.0}
+
+                def clock(t=t):
+                    return {"wall_time_s": 0.5, "real_time_factor": 2.0, "steps": t // 1000,
+                            "links": {"gcs": {"rx": 3, "tx": 4}, "hil": {}}}
+
+                m.on_step(t, v, u, status, clock)
+            m.flush()
+            deadline = time.monotonic() + 10
+            last = {"state": v.t_us, "sensor/imu": last_imu_us}  # the final message of two keys
+            while time.monotonic() < deadline and not all(
+                    any(k.endswith(suffix) and json.loads(p)["t_us"] == t for k, p in list(got))
+                    for suffix, t in last.items()):
+                time.sleep(0.05)
+            time.sleep(0.2)  # the other keys' last messages went out in the same burst
+            sub.undeclare()
+        finally:
+            session.close()
+            m.close()
+        out[proc] = got
+    for proc in out:  # the counters differ by design: which mode handed over how many so far
+        out[proc] = [(k, p) for k, p in out[proc] if not k.endswith("/clock")]
+    by_key = {proc: {} for proc in out}
+    for proc, msgs in out.items():
+        for k, p in msgs:
+            by_key[proc].setdefault(k, []).append(p)
+    assert set(by_key[True]) == set(by_key[False]) and len(by_key[True]) == 6
+    for k in by_key[True]:
+        assert by_key[True][k] == by_key[False][k], k
