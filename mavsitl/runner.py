@@ -101,6 +101,9 @@ def run_builtin(args: argparse.Namespace) -> int:
     sensors = sensor_config_for_run(airframe_path(args.airframe), args.sensors)
     sim = Simulator.from_options(airframe=airframe, level=args.model, seed=args.seed, sensors=sensors,
                                  truth=args.truth, home=getattr(args, "home_obj", None))
+    # One tick before the clock starts: it loads (or, on the very first run, compiles) the compiled
+    # kernels, which would otherwise stall the first real-time seconds and cost the pacer a re-anchor.
+    sim.tick()
     try:
         gcs_opts = gcs.options_from_args(args)
     except ValueError as exc:
