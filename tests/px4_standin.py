@@ -277,6 +277,8 @@ def main(argv=None) -> int:
                     now = time.perf_counter()
                     if stats["sensor"] == 0:
                         stats["first_sensor_after_connect_s"] = now - link.connected_wall
+                        # perf_counter is CLOCK_MONOTONIC, comparable with the test process's clock.
+                        stats["first_sensor_wall"] = now
                         stats["first_sensor_before_reply"] = stats["replies"] == 0
                     stats["sensor"] += 1
                     t = msg.time_usec

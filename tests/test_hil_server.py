@@ -52,7 +52,9 @@ def session(
         o = HilOptions(
             hil_uri=uri, speed=speed, airframe=airframe, utc_epoch_us=EPOCH_US, status_interval_s=0, **opts
         )
-        srv = build_server(o, on_step=on_step).start()
+        srv = build_server(o, on_step=on_step)
+        opened_wall = time.perf_counter()
+        srv.start()
         if kind != "udpout":
             port = srv.transport.local_address[1]
             scheme = "tcp" if kind == "tcp" else "udpout"
@@ -66,7 +68,13 @@ def session(
         def finish() -> dict:
             out, err = proc.communicate(timeout=timeout_s)
             assert proc.returncode == 0, err
-            return json.loads(out.strip().splitlines()[-1])
+            stats = json.loads(out.strip().splitlines()[-1])
+            # udpout: the stand-in bound first and waits; mavsitl "connects" when it opens its link, so
+            # the latency counts from there, not from the stand-in's bind (which includes building the
+            # server in this test).
+            if kind == "udpout" and stats.get("first_sensor_wall") is not None:
+                stats["first_sensor_after_connect_s"] = stats["first_sensor_wall"] - opened_wall
+            return stats
 
         yield srv, finish
     finally:
