@@ -56,8 +56,8 @@ def test_default_run_is_a_px4_vehicle_for_a_ground_station():
     try:
         parser = mav.MAVLink(None)
         heartbeats = []
-        deadline = time.monotonic() + 20
-        while time.monotonic() < deadline and len(heartbeats) < 3:
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and len(heartbeats) < 6:
             try:
                 data = gcs.recv(4096)
             except TimeoutError:
@@ -65,12 +65,14 @@ def test_default_run_is_a_px4_vehicle_for_a_ground_station():
             for msg in parser.parse_buffer(data) or []:
                 if msg.get_type() == "HEARTBEAT":
                     heartbeats.append((time.monotonic(), msg))
-        assert len(heartbeats) >= 3
+        assert len(heartbeats) >= 6
         hb = heartbeats[-1][1]
         assert hb.autopilot == mav.MAV_AUTOPILOT_PX4 and hb.type == mav.MAV_TYPE_QUADROTOR
         assert hb.get_srcSystem() == 1 and hb.get_srcComponent() == 1
-        # Real time: heartbeats at 1 Hz of wall time.
-        assert heartbeats[-1][0] - heartbeats[0][0] == pytest.approx(2.0, abs=0.3)
+        # Real time: heartbeats at 1 Hz of wall time, not at the speed of the machine. Counted after the
+        # first (start-up) beat over 4 s; ±20 % tells 1x from 2x or 0.5x, and holds on this VM, whose
+        # sleeps stall up to ~0.1 s and make a 1x run go ~0.93x (the pacer re-anchors after a stall).
+        assert heartbeats[-1][0] - heartbeats[1][0] == pytest.approx(4.0, rel=0.2)
     finally:
         proc.send_signal(signal.SIGINT)
         try:
