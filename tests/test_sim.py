@@ -93,9 +93,11 @@ def test_speed_paces_against_the_wall_clock():
 
     sim = Simulator.from_options(airframe="iris", log_rate_hz=0)
     sim.run(until_us=40_000)  # compile caches warm
+    # 2 s simulated at 2x: 1 s of wall time. The tolerance covers this VM's stalls (~1 per second of
+    # 20-90 ms, after which the pacer re-anchors), not a wrong speed (0.5 s or 2 s).
     t0 = time.perf_counter()
-    sim.run(until_us=sim.t_us + 400_000, speed=2.0)
-    assert time.perf_counter() - t0 == pytest.approx(0.2, abs=0.03)
+    sim.run(until_us=sim.t_us + 2_000_000, speed=2.0)
+    assert time.perf_counter() - t0 == pytest.approx(1.0, abs=0.15)
 
 
 def test_bad_options_are_named():
