@@ -366,9 +366,13 @@ def test_a_subscriber_that_stops_reading_leaves_the_real_time_factor_unchanged()
     assert abs(ref - 10.0) < 0.5, f"the paced loop did not reach its target before the stall: {before}"
     assert len(after) >= 8
     assert abs(np.mean(after) / ref - 1.0) <= 0.05, f"RTF before {ref:.3f}, after {after}"
-    # No mirror call blocked on the stalled subscriber: the slowest single call (state publish with
-    # encoding, or an IMU sample) stays far below a pacing period, whatever the machine's other load.
-    worst_ms = max(w["worst_mirror_call_ms"] for w in windows if w["wall_s"] > stopped_at)
-    assert worst_ms < 50.0, f"a mirror call took {worst_ms:.1f} ms while the subscriber was stopped"
+    # No mirror call blocked on the stalled subscriber. A blocking publisher would stall every call once
+    # Zenoh's queue is full (hundreds per window); this VM alone stalls the process for 20-100 ms about
+    # once a second, whatever runs, and such a stall lands in a mirror call now and then.
+    after_windows = [w for w in windows if w["wall_s"] > stopped_at]
+    slow = sum(w["slow_mirror_calls"] for w in after_windows)
+    worst_ms = max(w["worst_mirror_call_ms"] for w in after_windows)
+    assert slow <= 3, f"{slow} mirror calls over 20 ms while the subscriber was stopped"
+    assert worst_ms < 250.0, f"a mirror call took {worst_ms:.1f} ms while the subscriber was stopped"
     # The stall was real: the publisher's socket to the stopped subscriber had data queued it could not send.
     assert max_txq > 64 * 1024, f"max send queue {max_txq} B: the subscriber never congested"

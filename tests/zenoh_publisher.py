@@ -109,6 +109,13 @@ def main() -> int:
     t0_status = time.perf_counter()
     u_applied = np.zeros(af.n_rotors)
     worst_call_s = 0.0  # the longest single mirror call in the current window
+    slow_calls = [0]  # mirror calls over 20 ms in the current window
+
+    def timed(c0: float) -> float:
+        d = time.perf_counter() - c0
+        if d > 0.02:
+            slow_calls[0] += 1
+        return d
 
     def status() -> dict:
         return {"armed": True, "mode": "OFFBOARD", "mission_item": 2, "battery_voltage_V": 12.1,
@@ -145,7 +152,7 @@ def main() -> int:
                 f = rotate_ned_to_frd(v.q_nb_wxyz, v.a_ned_m_s2 - np.array([0.0, 0.0, g]))
                 c0 = time.perf_counter()
                 mirror.publish_sensor("imu", ImuSample(t, f, v.w_frd_rad_s.copy()))
-                worst_call_s = max(worst_call_s, time.perf_counter() - c0)
+                worst_call_s = max(worst_call_s, timed(c0))
             if i % 10 == 0:
                 field_ned_gauss = np.array([0.21, 0.01, 0.43])
                 mirror.publish_sensor("mag", MagSample(t, rotate_ned_to_frd(v.q_nb_wxyz, field_ned_gauss)))
@@ -162,7 +169,7 @@ def main() -> int:
         # After the step's sensor samples, as the simulator's hook does: a batch due now carries them.
         c0 = time.perf_counter()
         mirror.on_step(t, v, u_list, status, clock)
-        worst_call_s = max(worst_call_s, time.perf_counter() - c0)
+        worst_call_s = max(worst_call_s, timed(c0))
         if a.speed > 0:
             ahead_s = v.t_us * 1e-6 / a.speed - (time.perf_counter() - wall0)
             if ahead_s > 0.002:
@@ -171,8 +178,9 @@ def main() -> int:
             now = time.perf_counter()
             if now - win_t0 >= a.rtf_window:
                 print(json.dumps({"wall_s": now - wall0, "rtf": (v.t_us - win_sim0) * 1e-6 / (now - win_t0),
-                                  "worst_mirror_call_ms": worst_call_s * 1e3}), flush=True)
-                win_t0, win_sim0, worst_call_s = now, v.t_us, 0.0
+                                  "worst_mirror_call_ms": worst_call_s * 1e3,
+                                  "slow_mirror_calls": slow_calls[0]}), flush=True)
+                win_t0, win_sim0, worst_call_s, slow_calls[0] = now, v.t_us, 0.0, 0
     if log is not None:
         log.close()
     mirror.flush()
