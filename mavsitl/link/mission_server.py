@@ -312,48 +312,14 @@ class MissionServer:
             return
         it = items[msg.seq]
         current = 1 if it.seq == self._current() else 0
-        sysid, compid = msg.get_srcSystem(), msg.get_srcComponent()
+        head = (msg.get_srcSystem(), msg.get_srcComponent(), it.seq, it.frame, it.command, current,
+                it.autocontinue, it.param1, it.param2, it.param3, it.param4)
         if msg.get_type() == "MISSION_REQUEST_INT":
-            reply(
-                self._mav.mission_item_int_encode(
-                    sysid,
-                    compid,
-                    it.seq,
-                    it.frame,
-                    it.command,
-                    current,
-                    it.autocontinue,
-                    it.param1,
-                    it.param2,
-                    it.param3,
-                    it.param4,
-                    it.x,
-                    it.y,
-                    it.z,
-                    it.mission_type,
-                )
-            )
+            reply(self._mav.mission_item_int_encode(*head, it.x, it.y, it.z, it.mission_type))
         else:
+            # Legacy MISSION_ITEM carries x, y as float degrees (or local metres): undo the int scaling.
             scale = 1e-7 if it.frame in _INT_FRAMES else 1e-4
-            reply(
-                self._mav.mission_item_encode(
-                    sysid,
-                    compid,
-                    it.seq,
-                    it.frame,
-                    it.command,
-                    current,
-                    it.autocontinue,
-                    it.param1,
-                    it.param2,
-                    it.param3,
-                    it.param4,
-                    it.x * scale,
-                    it.y * scale,
-                    it.z,
-                    it.mission_type,
-                )
-            )
+            reply(self._mav.mission_item_encode(*head, it.x * scale, it.y * scale, it.z, it.mission_type))
 
     # Clear, set current ------------------------------------------------------------------------------
     def _on_clear(self, msg, reply, partner, now_s) -> None:
