@@ -7,6 +7,7 @@ Everything is checked on what arrives over the wire.
 
 from __future__ import annotations
 
+import contextlib
 import math
 
 import numpy as np
@@ -71,19 +72,26 @@ class Flight:
         return [m for m in self.all if m.get_type() == name][-1]
 
 
-@pytest.fixture
-def flight():
+@contextlib.contextmanager
+def flight_session(*, seed: int, link_name: str):
+    """A pelican Simulator with one GCS link (named as PX4's) to a pymavlink ground station."""
     gs = GroundStation()
-    sim = Simulator.from_options(airframe="pelican", seed=3, log_rate_hz=0)
-    opts = gcs.GcsOptions(endpoints=(gcs.Endpoint("gcs", "127.0.0.1", gs.port, "127.0.0.1", 0),))
+    sim = Simulator.from_options(airframe="pelican", seed=seed, log_rate_hz=0)
+    opts = gcs.GcsOptions(endpoints=(gcs.Endpoint(link_name, "127.0.0.1", gs.port, "127.0.0.1", 0),))
     link = gcs.attach(sim, opts)
-    gs.vehicle_addr = link.local_addresses["gcs"]
+    gs.vehicle_addr = link.local_addresses[link_name]
     try:
         yield Flight(sim, link, gs)
     finally:
         link.close()
         sim.close()
         gs.close()
+
+
+@pytest.fixture
+def flight():
+    with flight_session(seed=3, link_name="gcs") as f:
+        yield f
 
 
 def square(frame: LocalFrame, side_m: float, alt_m: float, gs) -> list:

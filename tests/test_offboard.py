@@ -14,12 +14,11 @@ import math
 import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as m2
-from test_gcs_flight import Flight
-from test_gcs_helpers import GroundStation, of_type, texts
+from test_gcs_flight import Flight, flight_session
+from test_gcs_helpers import of_type, texts
 
 from mavsitl.frames import euler_from_quat
 from mavsitl.link import gcs
-from mavsitl.sim import Simulator
 
 NAN = math.nan
 MASK_POSITION_YAW = 2552  # MAVSDK set_position_ned: ignore velocity, acceleration, yaw rate
@@ -31,17 +30,9 @@ HOLD = gcs.px4_custom_mode("AUTO.LOITER")
 
 @pytest.fixture
 def flight():
-    gs = GroundStation()
-    sim = Simulator.from_options(airframe="pelican", seed=5, log_rate_hz=0)
-    opts = gcs.GcsOptions(endpoints=(gcs.Endpoint("api", "127.0.0.1", gs.port, "127.0.0.1", 0),))
-    link = gcs.attach(sim, opts)
-    gs.vehicle_addr = link.local_addresses["api"]
-    try:
-        yield Flight(sim, link, gs)
-    finally:
-        link.close()
-        sim.close()
-        gs.close()
+    # The offboard API link (MAVSDK's, 14540 in PX4 SITL).
+    with flight_session(seed=5, link_name="api") as f:
+        yield f
 
 
 def setpoint(gs, mask: int, p=(0.0, 0.0, 0.0), v=(0.0, 0.0, 0.0), yaw: float = 0.0):
