@@ -88,7 +88,7 @@ def bench_zenoh_on_the_simulator(quick: bool = False) -> dict:
     """zenoh_overhead_pct on the loop `mavsitl run` runs: the Simulator (physics, sensors, estimator,
     autopilot) hovering at 10 m, with the mirror's simulator hook (state, every sensor sample in
     batches, actuators, status, clock at their default rates) on vs off, a subscriber reading every key."""
-    from mavsitl.link.zenoh_mirror import bench_zenoh, simulator_hook
+    from mavsitl.link.zenoh_mirror import attach_simulator, bench_zenoh
     from mavsitl.sim import BLOCK_US, Simulator
 
     sim = Simulator.from_options(airframe="pelican", seed=0, log_rate_hz=0)
@@ -97,17 +97,16 @@ def bench_zenoh_on_the_simulator(quick: bool = False) -> dict:
     ap.takeoff(10.0)
     ap.arm()
     sim.run_for(15.0)
-    hooks: dict[int, Callable] = {}
 
     def run_loop(mirror, steps: int) -> None:
         # steps are 1 ms physics steps, as in the mirror's own bench; one tick is BLOCK_US of them.
-        if mirror is None:
-            sim.on_step[:] = []
-        else:
-            hook = hooks.get(id(mirror)) or hooks.setdefault(id(mirror), simulator_hook(mirror, sim))
-            sim.on_step[:] = [hook]
-        for _ in range(steps * 1000 // BLOCK_US):
-            sim.tick()
+        detach = None if mirror is None else attach_simulator(mirror, sim)
+        try:
+            for _ in range(steps * 1000 // BLOCK_US):
+                sim.tick()
+        finally:
+            if detach is not None:
+                detach()
 
     figures = bench_zenoh(quick=quick, run_loop=run_loop)
     sim.close()

@@ -112,7 +112,7 @@ def run_builtin(args: argparse.Namespace) -> int:
         link = gcs.attach(sim, gcs_opts)
     except OSError as exc:
         raise UserError(f"ground-station link: {exc}") from None
-    mirror = None
+    mirror = detach_mirror = None
     try:
         zopts = zenoh_mirror.options_from_args(args, args.instance)
         if zopts.enabled:
@@ -121,7 +121,7 @@ def run_builtin(args: argparse.Namespace) -> int:
             mirror = zenoh_mirror.ZenohMirror.open(zopts, zenoh_mirror.make_info(sim.airframe, run_cfg),
                                                    home=sim.home)
         if mirror is not None:
-            sim.on_step.append(zenoh_mirror.simulator_hook(mirror, sim, battery=getattr(link, "battery", None)))
+            detach_mirror = zenoh_mirror.attach_simulator(mirror, sim, battery=getattr(link, "battery", None))
         print(_startup_block(sim, link, mirror, args), flush=True)
         gc.freeze()  # the simulator's long-lived objects, out of the collector's scans (see cli.main)
         if args.demo:
@@ -142,6 +142,8 @@ def run_builtin(args: argparse.Namespace) -> int:
         return 0
     finally:
         link.close()
+        if detach_mirror is not None:
+            detach_mirror()  # the last ticks' sensor samples reach the mirror's final flush
         if mirror is not None:
             mirror.close()
         sim.close()

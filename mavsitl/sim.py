@@ -4,7 +4,8 @@ System state:  the vehicle (physics truth), the sensor suite, the autopilot, the
 System input:  commands to ``sim.autopilot`` between ticks (the ground-station link does this from an
                ``on_step`` hook); the run limits of :meth:`Simulator.run`.
 System output: :class:`SimLog` (truth, estimate, setpoints and commands, time-aligned, with units),
-               the ``on_step`` callbacks after every tick.
+               the ``on_step`` callbacks after every tick, the :meth:`Simulator.add_timer` callbacks
+               on their own simulated-time grid, the kept readings (:meth:`Simulator.keep_readings`).
 Parameters:    :meth:`Simulator.from_options` (airframe, model level, seed, sensor configuration,
                autopilot parameters, home, ``truth``, log rate, physics step).
 
@@ -15,7 +16,11 @@ built-in autopilot flies the same trajectory in-process and as ``mavsitl autopil
    up to each sensor event, and the sensor suite samples at each event;
 2. at the block's end t the autopilot receives the samples new in the block (IMU at t; mag, baro,
    GPS when new) — what HIL_SENSOR(time_usec = t) and HIL_GPS carry — and returns u;
-3. the hooks run; u is applied to the motors for the next block.
+3. the hooks run, then the timers that are due; u is applied to the motors for the next block.
+
+A consumer that needs something only every few ticks (the Zenoh mirror: state at 50 Hz, sensor
+batches) registers a timer rather than an ``on_step`` hook: a Python call per tick costs ~0.2 µs,
+1.5 % of a tick at --speed max, while a due-time comparison costs ~40 ns.
 
 Random numbers: ``numpy.random.default_rng(seed)`` is handed to the sensor suite, which spawns one
 independent child per sensor (``SeedSequence.spawn``), so adding a sensor leaves the others'
@@ -42,7 +47,7 @@ from mavsitl.physics.airframe import Airframe, load_airframe
 from mavsitl.physics.model import Vehicle
 from mavsitl.sensors.config import SensorConfig, load_sensor_config
 from mavsitl.sensors.samples import SensorReadings
-from mavsitl.sensors.suite import SensorSuite
+from mavsitl.sensors.suite import NEVER_US, SensorSuite
 
 BLOCK_US = 4000  # one HIL_SENSOR period (250 Hz), the autopilot's tick
 
@@ -194,6 +199,9 @@ class Simulator:
         self.autopilot = Autopilot(airframe, params, self.home, self.level, start_at_home=start_at_home)
         self.truth = bool(truth)
         self.on_step: list[Callable[[Simulator], None]] = []
+        self._timers: list[list] = []  # [due_us, callback], see add_timer
+        self._timer_due_us = NEVER_US
+        self._kept_readings: list[SensorReadings] | None = None
         self.u = np.zeros(airframe.n_rotors)
         self.ticks = 0
         self._stop = False
@@ -258,6 +266,45 @@ class Simulator:
 
     def close(self) -> None:
         self.on_step.clear()
+        self._timers.clear()
+        self._timer_due_us = NEVER_US
+        self._kept_readings = None
+
+    # Timers and kept readings -----------------------------------------------------------------------
+
+    def add_timer(self, callback: Callable[[Simulator], int], first_us: int = 0) -> Callable[[], None]:
+        """Call ``callback(sim)`` after the first tick that ends at ``t_us >= first_us``; it returns the
+        simulated µs at which it wants its next call. Returns a function that removes the timer."""
+        entry = [int(first_us), callback]
+        self._timers.append(entry)
+        self._timer_due_us = min(self._timer_due_us, entry[0])
+
+        def remove() -> None:
+            if entry in self._timers:
+                self._timers.remove(entry)
+                self._timer_due_us = min((e[0] for e in self._timers), default=NEVER_US)
+
+        return remove
+
+    def _run_timers(self) -> None:
+        t = self.vehicle.t_us
+        for entry in list(self._timers):
+            if entry[0] <= t:
+                nxt = int(entry[1](self))
+                entry[0] = nxt if nxt > t else t + 1  # a callback cannot hold the loop on one tick
+        self._timer_due_us = min((e[0] for e in self._timers), default=NEVER_US)
+
+    def keep_readings(self) -> list[SensorReadings]:
+        """From now on every tick appends what the autopilot got (``sim.readings``) to the returned
+        list, which its one consumer empties (a timer does, on its own grid); see release_readings."""
+        if self._kept_readings is not None:
+            raise RuntimeError("Simulator.keep_readings: the readings are already kept for another consumer")
+        self._kept_readings = []
+        return self._kept_readings
+
+    def release_readings(self) -> None:
+        """Stop keeping readings (the consumer of keep_readings is gone)."""
+        self._kept_readings = None
 
     # Clock -----------------------------------------------------------------------------------------
 
@@ -290,6 +337,9 @@ class Simulator:
     def tick(self) -> None:
         """One 4 ms block: physics + sensors with u held, then the autopilot, then the hooks."""
         readings = self.readings = self._block()
+        kept = self._kept_readings
+        if kept is not None:
+            kept.append(readings)
         v = self.vehicle
         u = self.autopilot.update(v.t_us, readings, v if self.truth else None)
         self.u[:] = u
@@ -300,6 +350,8 @@ class Simulator:
             self._log = None
         for hook in self.on_step:
             hook(self)
+        if v.t_us >= self._timer_due_us:
+            self._run_timers()
 
     def run(
         self,

@@ -112,3 +112,35 @@ def test_bad_options_are_named():
         Simulator.from_options(sensors={"gps": {"rate_hz": -1.0}})
     with pytest.raises(ValueError, match="physics_dt_us"):
         Simulator.from_options(physics_dt_us=3000)
+
+
+def test_timers_run_on_their_own_grid_and_kept_readings_are_every_ticks():
+    """A timer asking for every 20 ms runs at the first tick at or after each multiple (4 ms ticks:
+    exactly on it); one returning a past time runs again at the next tick; a removed timer stops. The
+    kept readings are the objects the autopilot got, one per tick, in order."""
+    with Simulator.from_options(airframe="iris", seed=2, log_rate_hz=0) as sim:
+        grid, eager, seen = [], [], []
+        sim.on_step.append(lambda s: seen.append(s.readings))
+
+        def every_20ms(s):
+            grid.append(s.t_us)
+            return (s.t_us // 20_000 + 1) * 20_000
+
+        def behind(s):
+            eager.append(s.t_us)
+            return 0  # in the past: the simulator calls it again at the next tick, not in a loop
+
+        sim.add_timer(every_20ms, first_us=20_000)
+        remove = sim.add_timer(behind)
+        kept = sim.keep_readings()
+        with pytest.raises(RuntimeError, match="already kept"):
+            sim.keep_readings()
+        sim.run(until_us=40_000)
+        remove()
+        sim.run(until_us=200_000)
+        assert grid == list(range(20_000, 200_001, 20_000))
+        assert eager == list(range(BLOCK_US, 40_001, BLOCK_US))
+        assert len(kept) == len(seen) == 50 and all(a is b for a, b in zip(kept, seen, strict=True))
+        sim.release_readings()
+        sim.run(until_us=204_000)
+        assert len(kept) == 50

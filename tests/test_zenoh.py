@@ -206,10 +206,10 @@ def test_sensor_batches_carry_every_sample_once_in_order(flight):
         assert t_us == list(range(0, int(SIM_S * 1e6) + 1, every_us)), kind
         for batch in by_key(flight, f"sensor/{kind}"):
             assert batch["t_us"] == batch["samples"][-1]["t_us"], "top-level t_us is the newest sample's"
-            # One batch per 20 ms grid point (the state's), holding the samples since the previous one.
-            assert batch["t_us"] - batch["samples"][0]["t_us"] < 20_000
+            # One batch per 100 ms grid point (batch_hz 10), holding the samples since the previous one.
+            assert batch["t_us"] - batch["samples"][0]["t_us"] < 100_000
     imu = sensor_samples(flight, "imu")
-    assert len(by_key(flight, "sensor/imu")) == 501 and len(imu) == 2501
+    assert len(by_key(flight, "sensor/imu")) == round(SIM_S * 10) + 1 and len(imu) == 2501
     g = load_airframe("iris").gravity_m_s2
     at_rest = imu[0]  # on the ground at t = 0: the specific force is -g along body z, no rotation
     np.testing.assert_allclose(at_rest["accel_frd_m_s2"], [0.0, 0.0, -g], rtol=0, atol=1e-12)
@@ -270,10 +270,10 @@ def test_payloads_match_the_documented_schema(flight):
                 for name, type_, _unit in sample_fields:
                     assert S.value_matches(type_, sample[name], n), \
                         f"{suffix}.samples[].{name}={sample[name]!r} is not {type_}"
-    # Per-key message counts over SIM_S at the documented default rates: sensor batches on the 50 Hz
+    # Per-key message counts over SIM_S at the documented default rates: sensor batches on the 10 Hz
     # grid (GPS only where a fix arrived), and inside them every sample at the script's own rates.
-    expected = {"state": 501, "actuators": 501, "status": 101, "clock": 11, "sensor/imu": 501,
-                "sensor/mag": 501, "sensor/baro": 501, "sensor/gps": 101}
+    expected = {"state": 501, "actuators": 501, "status": 101, "clock": 11, "sensor/imu": 101,
+                "sensor/mag": 101, "sensor/baro": 101, "sensor/gps": 101}
     assert {k: len(v) for k, v in received.items() if k != "info"} == expected
     in_batches = {k: sum(len(b["samples"]) for b in received[f"sensor/{k}"])
                   for k in ("imu", "mag", "baro", "gps")}

@@ -233,7 +233,7 @@ def _sample_as_json(sample) -> dict:
 
 
 @pytest.mark.parametrize(("imu_hz", "process"), [(250.0, True), (200.0, True), (250.0, False)])
-def test_simulator_hook_publishes_every_sample_the_autopilot_got_once_and_unaltered(imu_hz, process):
+def test_attached_simulator_publishes_every_sample_the_autopilot_got_once_and_unaltered(imu_hz, process):
     """A Simulator flies 3 s with the hook; a subscriber in this process gets every sensor sample the
     autopilot received exactly once (a 200 Hz IMU repeats samples across 250 Hz ticks), bit for bit,
     state on the 20 ms grid equal to the vehicle at those ticks, and the status from the autopilot."""
@@ -271,7 +271,7 @@ def test_simulator_hook_publishes_every_sample_the_autopilot_got_once_and_unalte
                              "armed": st.armed, "mode": st.mode_name}
 
         sim.on_step.append(record)
-        sim.on_step.append(M.simulator_hook(mirror, sim))
+        M.attach_simulator(mirror, sim)
         sim.autopilot.takeoff(5.0)
         sim.run_for(3.0)
         mirror.flush()

@@ -2,7 +2,7 @@
 
 Run by tests/test_zenoh.py in its own process. It prints ``READY`` once the mirror is open, flies
 ``--sim-s`` seconds of simulated time (sensor samples handed in before each step's
-``on_step``, as ``simulator_hook`` does) at ``--speed`` × real time (0: as fast as possible), writes its
+``on_step``, as ``attach_simulator`` does) at ``--speed`` × real time (0: as fast as possible), writes its
 own JSON-lines log of the truth at every 20 ms of simulated time (the state rate's grid) and stays
 alive ``--linger`` seconds for queries. With ``--rtf-window S`` it prints one JSON line per S seconds
 of wall time with the real-time factor achieved in that window.

@@ -14,10 +14,10 @@ Rates
     Rate limits run on *simulated* time, on a fixed grid: at 50 Hz the state is published at the first
     step with ``t_us >= k·20000``, so a run faster or slower than real time keeps its per-sim-second
     rate. Rate 0 takes every sample handed in (the sensors' default: they sample at their own rates).
-    Sensor batches go out on the same kind of grid (``batch_hz``, default 50 Hz, the state's grid), in
-    the same burst as the state: per message Zenoh costs its I/O threads and every subscriber far more
-    than the encoding costs the loop (bench_zenoh), so 4 sensor batches replace ~410 sensor messages
-    per simulated second, and no sample is lost or altered.
+    Sensor batches go out on the same kind of grid (``batch_hz``, default 10 Hz), in the same burst as
+    the state: per message Zenoh costs its I/O threads and every subscriber far more than the encoding
+    costs the loop (bench_zenoh), so 40 sensor batches replace ~410 sensor messages per simulated
+    second (at 50 Hz batches the mirror cost the loop ~4 points more), and no sample is lost or altered.
 
 Session defaults (``ZenohOptions``)
     A peer that listens on ``tcp/127.0.0.1:<7447 + instance>`` only, with multicast scouting and gossip
@@ -68,6 +68,7 @@ BASE_PORT = 7447
 # Captured messages that force a release even inside burst_interval_s: a burst must fit Zenoh's
 # transmit queue (DROP, no wait) or its tail is dropped; 64 messages ≈ 12 grid points ≈ 30 KB.
 MAX_BURST = 64
+NEVER_DUE_US = 2**62
 GeodeticFn = Callable[[Sequence[float]], tuple[float, float, float]]
 
 
@@ -99,7 +100,7 @@ class ZenohOptions:
     rates_hz: Mapping[str, float] = dataclasses.field(default_factory=default_rates_hz)
     encoding: str = "json"
     # Sensor batches per simulated second; 0: a batch at every step that has new samples (lowest latency).
-    batch_hz: float = 50.0
+    batch_hz: float = 10.0
     # Wall-clock seconds between two releases of captured messages to Zenoh. At real time or slower
     # every message goes out at its step; a loop that outruns real time publishes in bursts (each
     # wake-up of Zenoh's I/O and of every subscriber costs the loop ~30 µs, whatever the burst holds).
@@ -183,7 +184,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         f"KEY in {', '.join(S.rate_names())} "
                         "(repeatable; defaults: state 50, actuators 50, status 10, clock 1, sensors 0)")
     g.add_argument("--zenoh-batch-hz", type=float, default=None, metavar="HZ",
-                   help="sensor batches per simulated second (default 50; 0 = a batch at every step)")
+                   help="sensor batches per simulated second (default 10; 0 = a batch at every step)")
 
 
 def add_session_arguments(g: Any) -> None:
@@ -410,20 +411,33 @@ class _TruthReader:
         self._build = truth_builder(self.slices, n, self.vmax)
 
     def read(self) -> dict[str, Any] | None:
+        raw = self.raw()
+        return None if raw is None else self.build(raw)
+
+    def raw(self) -> tuple | None:
+        """The truth now as copies of the owner arrays (one ``tolist()`` each) and the values of the
+        other properties: cheap on the loop; :meth:`build` makes the fields from it later."""
         v = self.vehicle
         lists = []
         for base, attr in zip(self.bases, self.owners, strict=True):
             if getattr(v, attr) is not base:
                 return None
             lists.append(base.tolist())
-        out = self._build(lists, v.inp.tolist() if self.vmax is not None else None)
-        for name in self.calls:
-            out[name] = _copy(getattr(v, name))
+        called = {name: _copy(getattr(v, name)) for name in self.calls} if self.calls else None
+        if self.vmax is not None:
+            return lists, v.inp.tolist(), called, None
+        volt = getattr(v, "voltage_V", None)
+        if volt is None and getattr(v, "level", None) == "full":
+            volt = v.inp[: v.n]  # MavFull's input is the armature voltage
+        return lists, None, called, _copy(volt)
+
+    def build(self, raw: tuple) -> dict[str, Any]:
+        lists, inp, called, volt = raw
+        out = self._build(lists, inp)
+        if called:
+            out.update(called)
         if self.vmax is None:
-            volt = getattr(v, "voltage_V", None)
-            if volt is None and getattr(v, "level", None) == "full":
-                volt = v.inp[: v.n]  # MavFull's input is the armature voltage
-            out["voltage_V"] = _copy(volt)
+            out["voltage_V"] = volt
         return out
 
 
@@ -547,6 +561,10 @@ class _RateGrid:
         self._next_any_us = -1
         self._batch_period_us = round(1e6 / options.batch_hz) if options.batch_hz > 0 else 0
         self._batch_next_us = -1
+        # The grid every rate's grid lies on (capture_tick's calls); 0: every step.
+        periods = [self._period_us[k] for k in ("state", "actuators", "status", "clock")]
+        periods.append(self._batch_period_us)
+        self._grid_us = 0 if 0 in periods else math.gcd(*periods)
 
     def _maybe_release(self) -> None:
         pass
@@ -627,13 +645,16 @@ class ZenohMirror(_RateGrid):
         self._init_rates(options)
         self._state_pub = self._pubs["state"]
         # Sensor samples waiting for their batch; the lists are never replaced, so a loop may keep
-        # their bound ``append`` (see simulator_hook).
+        # their bound ``append`` (see attach_simulator).
         self._pending: dict[str, list] = {k.name: [] for k in S.KEYS if k.batched}
         self._batches = tuple((self._pending[name], self._pubs[name], name) for name in self._pending)
         self._row_of: dict[type, Callable[[Any], dict]] = {}
         self._truth: _TruthReader | None = None
         # Messages captured on the sim-time grid, encoded and handed to Zenoh at the next release.
         self._out: list[tuple[Any, Callable[[Any], bytes], Any]] = []
+        self._out_messages = 0  # messages in _out: a tick record (pub None) expands to several
+        # The newest sample of each sensor already handed to a batch (a slower IMU's repeats are skipped).
+        self._last_samples: list[Any] = [None, None, None, None]
         self._burst_s = options.burst_interval_s
         self._released_at = -math.inf
         self._info_key = S.key_expr(self.vehicle, "info")
@@ -702,21 +723,33 @@ class ZenohMirror(_RateGrid):
         if p:
             self._state_next_us = (t_us // p + 1) * p
         self.last_t_us = t_us
-        self._out.append((self._state_pub, self._state_bytes, (t_us, self._capture(vehicle))))
+        self._out.append((self._state_pub, self._state_bytes, (t_us, self._capture_raw(vehicle))))
         self._maybe_release()
         return True
 
-    def _capture(self, vehicle: Any) -> dict[str, Any]:
-        """The vehicle's truth now, as Python values (copies: the model's arrays change every step)."""
+    def _capture_raw(self, vehicle: Any) -> tuple:
+        """The vehicle's truth now as copies (the model's arrays change every step), unprocessed: the
+        fields are built at the release, where a burst's samples run through warm code one after the
+        other (cold, on the loop, building them cost ~3× more; see docs/zenoh.md)."""
         reader = self._truth
-        truth = reader.read() if reader is not None and reader.vehicle is vehicle else None
-        if truth is None:
+        raw = reader.raw() if reader is not None and reader.vehicle is vehicle else None
+        if raw is None:
             reader = self._truth = _TruthReader(vehicle)
-            truth = reader.read()
-        truth["power_W"] = vehicle.power_W
-        truth["on_ground"] = vehicle.on_ground
-        truth["crashed"] = vehicle.crashed
+            raw = reader.raw()
+        return reader, raw, vehicle.power_W, vehicle.on_ground, vehicle.crashed
+
+    @staticmethod
+    def _truth_of(captured: tuple) -> dict[str, Any]:
+        reader, raw, power_W, on_ground, crashed = captured
+        truth = reader.build(raw)
+        truth["power_W"] = power_W
+        truth["on_ground"] = on_ground
+        truth["crashed"] = crashed
         return truth
+
+    def _capture(self, vehicle: Any) -> dict[str, Any]:
+        """The vehicle's truth now, as Python values."""
+        return self._truth_of(self._capture_raw(vehicle))
 
     def state_payload(self, t_us: int, vehicle: Any) -> dict[str, Any]:
         """The state sample of a :class:`mavsitl.physics.model.Vehicle` (the schema's ``state`` fields)."""
@@ -733,8 +766,9 @@ class ZenohMirror(_RateGrid):
                 self._geodetic = None
         return state_fields(t_us, truth, lat, lon, alt)
 
-    def _state_bytes(self, arg: tuple[int, Mapping[str, Any]]) -> bytes:
-        return self._encode(self._state_dict(*arg))
+    def _state_bytes(self, arg: tuple[int, tuple]) -> bytes:
+        t_us, captured = arg
+        return self._encode(self._state_dict(t_us, self._truth_of(captured)))
 
     def publish_sensor(self, kind: str, sample: Any) -> bool:
         """Queue a sensor sample (an immutable dataclass with ``t_us`` first and SI fields) as the
@@ -749,7 +783,7 @@ class ZenohMirror(_RateGrid):
         return True
 
     def sensor_sink(self, kind: str) -> Callable[[Any], Any]:
-        """The cheapest ``sample -> None`` that hands ``kind`` samples to the mirror (simulator_hook)."""
+        """The cheapest ``sample -> None`` that hands ``kind`` samples to the mirror (attach_simulator)."""
         if self.options.rates_hz[kind] > 0:
             return lambda sample: self.publish_sensor(kind, sample)
         return self._pending[kind].append  # every sample: the rate limit has nothing to do
@@ -822,11 +856,119 @@ class ZenohMirror(_RateGrid):
         self._maybe_release()
         return True
 
+    # The simulator's timer (attach_simulator) ------------------------------------------------------
+
+    def capture_tick(self, t_us: int, vehicle: Any, u_channels: Any, kept: list,
+                     status: Callable[[], Mapping[str, Any]] | None = None,
+                     clock: Callable[[], Mapping[str, Any]] | None = None) -> int:
+        """What :meth:`on_step` publishes, captured as one record of raw copies; the next due time.
+
+        Called on the common grid of every rate (the state's 20 ms by default; every step when a rate
+        is 0). ``kept`` holds the readings of the ticks since the previous call
+        (``Simulator.keep_readings``); it is emptied when a sensor batch is due. The status and clock
+        callables run here, when due, since they read live objects; the state and commands are copied
+        raw at every call and the release decides from ``t_us`` which of them the rates publish.
+        Everything else (Euler angles, geodetic position, sample dicts, field checks, JSON) waits for
+        the release, where a burst's records run through warm code: on the loop, between two 4 ms
+        ticks of physics and autopilot, every cache is cold and each call of the per-message path cost
+        ~4 µs (measured, docs/zenoh.md).
+        """
+        nxt = self._next_us
+        readings = st = ck = None
+        if t_us >= self._batch_next_us:
+            p = self._batch_period_us
+            if p:
+                self._batch_next_us = (t_us // p + 1) * p
+            if kept:
+                readings = kept[:]
+                kept.clear()
+        if status is not None and t_us >= nxt["status"]:
+            st = status()
+            p = self._period_us["status"]
+            nxt["status"] = (t_us // p + 1) * p if p else t_us + 1
+        if clock is not None and t_us >= nxt["clock"]:
+            ck = clock()
+            p = self._period_us["clock"]
+            nxt["clock"] = (t_us // p + 1) * p if p else t_us + 1
+        self.last_t_us = t_us
+        self._out.append((None, None, (t_us, self._capture_raw(vehicle), u_channels.tolist(), readings, st, ck)))
+        # Messages beyond the record's one: actuators (with the state), 4 sensor batches, status, clock.
+        self._out_messages += 1 + (4 if readings is not None else 0) + (st is not None) + (ck is not None)
+        g = self._grid_us
+        self._next_any_us = nearest = (t_us // g + 1) * g if g else t_us + 1
+        out = self._out
+        if len(out) + self._out_messages >= MAX_BURST or time.perf_counter() - self._released_at >= self._burst_s:
+            self._release()
+        return nearest
+
+    def hand_over(self, readings: Sequence[Any]) -> None:
+        """Queue the new samples of ``readings`` (SensorReadings of consecutive ticks) for their batches."""
+        for kind, samples in self._new_samples(readings).items():
+            sink = self.sensor_sink(kind)
+            for x in samples:
+                sink(x)
+
+    def _new_samples(self, readings: Sequence[Any]) -> dict[str, list]:
+        """Per sensor, the samples of ``readings`` not handed over before, each once, in order, within
+        the sensor's rate limit."""
+        imu, mag, baro, gps = self._last_samples
+        out: dict[str, list] = {"imu": [], "mag": [], "baro": [], "gps": []}
+        a_imu, a_mag, a_baro, a_gps = (out[k].append for k in ("imu", "mag", "baro", "gps"))
+        for r in readings:
+            x = r.imu
+            if x is not imu and x is not None:
+                imu = x
+                a_imu(x)
+            x = r.mag
+            if x is not mag and x is not None:
+                mag = x
+                a_mag(x)
+            x = r.baro
+            if x is not baro and x is not None:
+                baro = x
+                a_baro(x)
+            x = r.gps
+            if x is not gps and x is not None:
+                gps = x
+                a_gps(x)
+        self._last_samples[:] = [imu, mag, baro, gps]
+        for kind, samples in out.items():
+            if samples and self.options.rates_hz[kind] > 0:
+                out[kind] = [x for x in samples if self._take(kind, x.t_us)]
+        return out
+
+    def _expanded(self, out: list) -> Any:
+        """The messages of ``out``, tick records expanded (in the order on_step would capture them)."""
+        pubs, encode = self._pubs, self._encode
+        for item in out:
+            if item[0] is not None:
+                yield item
+                continue
+            t_us, state, act, readings, st, ck = item[2]
+            if self._take("state", t_us):
+                yield self._state_pub, self._state_bytes, (t_us, state)
+            if readings is not None:
+                for kind, samples in self._new_samples(readings).items():
+                    if samples:
+                        yield pubs[kind], self._batch_bytes, (kind, samples)
+            if self._take("actuators", t_us):
+                yield pubs["actuators"], encode, {"t_us": t_us, "u_channels": act}
+            if st is not None:
+                if "status" not in self._warned:
+                    self._check_fields("status", ("t_us", *st))
+                yield pubs["status"], encode, {"t_us": t_us, **st}
+            if ck is not None:
+                counters = {"zenoh_published": self._sink.published, "zenoh_dropped": self._sink.dropped}
+                if "clock" not in self._warned:
+                    self._check_fields("clock", ("t_us", *ck, *counters))
+                yield pubs["clock"], encode, {"t_us": t_us, **ck, **counters}
+
     # Release (encoding and the Zenoh puts, in bursts) ------------------------------------------------
 
     def _maybe_release(self) -> None:
         out = self._out
-        if out and (len(out) >= MAX_BURST or time.perf_counter() - self._released_at >= self._burst_s):
+        if out and (len(out) + self._out_messages >= MAX_BURST
+                    or time.perf_counter() - self._released_at >= self._burst_s):
             self._release()
 
     def flush(self) -> int:
@@ -836,10 +978,11 @@ class ZenohMirror(_RateGrid):
 
     def _release(self) -> int:
         out, self._out = self._out, []
+        self._out_messages = 0
         self._released_at = time.perf_counter()
         put = self._sink.put
         n = 0
-        for pub, encode, arg in out:
+        for pub, encode, arg in self._expanded(out):
             try:
                 payload = encode(arg)
             except Exception as exc:  # noqa: BLE001 — a sample the mirror cannot encode must not stop the loop
@@ -901,22 +1044,25 @@ class ZenohMirror(_RateGrid):
         self.close()
 
 
-def simulator_hook(mirror: ZenohMirror, sim: Any, *, battery: Any = None,
-                   links: Callable[[], Mapping[str, Any]] | None = None) -> Callable[[Any], None]:
-    """The ``Simulator.on_step`` hook that feeds ``mirror`` (``sim.on_step.append(simulator_hook(m, sim))``).
+def attach_simulator(mirror: ZenohMirror, sim: Any, *, battery: Any = None,
+                     links: Callable[[], Mapping[str, Any]] | None = None) -> Callable[[], None]:
+    """Feed ``mirror`` from ``sim`` (a :class:`mavsitl.sim.Simulator`); returns the function that detaches it.
 
-    Per tick it hands over the sensor samples the autopilot got (``sim.readings``; each sample once,
-    also when a slower IMU repeats its previous one) and, only when something is due on the simulated
-    time grid, the state of ``sim.vehicle``, the commands ``sim.u``, the autopilot's status (armed,
-    mode, mission item; ``battery``, a :class:`mavsitl.battery.Battery`, adds its voltage, current and
-    remaining charge) and the clock (``links()`` returns its per-link counters). A tick with nothing
-    due costs ~0.5 µs: four identity tests, the samples' list appends and one time comparison.
+    The mirror runs as a simulator timer, only at the steps where something is due on its simulated
+    time grid (50 Hz by default), never between: the simulator keeps every tick's readings
+    (``Simulator.keep_readings``) and the timer hands over the sensor samples the autopilot got since
+    its last call (each sample once, also when a slower IMU repeats its previous one), then the state
+    of ``sim.vehicle``, the commands ``sim.u``, the autopilot's status (armed, mode, mission item;
+    ``battery``, a :class:`mavsitl.battery.Battery`, adds its voltage, current and remaining charge)
+    and the clock (``links()`` returns its per-link counters). A tick with nothing due costs the loop
+    one list append and one time comparison (~60 ns) instead of a Python call (~0.2 µs cold).
     """
     vehicle = sim.vehicle
     ap = sim.autopilot
     u = sim.u  # updated in place every tick; encoded at once when due
     add_imu, add_mag, add_baro, add_gps = (mirror.sensor_sink(kind) for kind in ("imu", "mag", "baro", "gps"))
-    last_imu = last_mag = last_baro = last_gps = None
+    last = [None, None, None, None]  # the newest sample of each sensor handed over
+    kept = sim.keep_readings()
     wall0 = time.monotonic()
     clock_prev = [wall0, vehicle.t_us]
 
@@ -939,32 +1085,54 @@ def simulator_hook(mirror: ZenohMirror, sim: Any, *, battery: Any = None,
         return {"wall_time_s": now - wall0, "real_time_factor": rtf, "steps": t_us // vehicle.dt_us,
                 "links": dict(links()) if links is not None else {}}
 
+    def hand_over() -> None:
+        imu, mag, baro, gps = last
+        for r in kept:
+            x = r.imu
+            if x is not imu and x is not None:
+                imu = x
+                add_imu(x)
+            x = r.mag
+            if x is not mag and x is not None:
+                mag = x
+                add_mag(x)
+            x = r.baro
+            if x is not baro and x is not None:
+                baro = x
+                add_baro(x)
+            x = r.gps
+            if x is not gps and x is not None:
+                gps = x
+                add_gps(x)
+        kept.clear()
+        last[:] = [imu, mag, baro, gps]
+
+    capture = getattr(mirror, "capture_tick", None)
     on_step = mirror.on_step
 
-    def hook(s: Any) -> None:
-        nonlocal last_imu, last_mag, last_baro, last_gps
-        r = s.readings
-        x = r.imu
-        if x is not last_imu and x is not None:
-            last_imu = x
-            add_imu(x)
-        x = r.mag
-        if x is not last_mag and x is not None:
-            last_mag = x
-            add_mag(x)
-        x = r.baro
-        if x is not last_baro and x is not None:
-            last_baro = x
-            add_baro(x)
-        x = r.gps
-        if x is not last_gps and x is not None:
-            last_gps = x
-            add_gps(x)
-        t_us = vehicle.t_us
-        if t_us >= mirror._next_any_us:
-            on_step(t_us, vehicle, u, status, clock)
+    if capture is not None:  # the in-process mirror: one raw record per due step, built at the release
+        def due(s: Any) -> int:
+            return capture(vehicle.t_us, vehicle, u, kept, status, clock)
+    else:  # the publisher process's rings: the samples, then the per-message calls
+        def due(s: Any) -> int:
+            hand_over()
+            on_step(vehicle.t_us, vehicle, u, status, clock)
+            return mirror._next_any_us
 
-    return hook
+    remove = sim.add_timer(due)
+
+    def detach() -> None:
+        remove()
+        # The samples of the ticks since the last call still reach the final batch.
+        if capture is not None:
+            mirror.flush()  # the records first, so a repeated sample is recognised across the boundary
+            mirror.hand_over(kept)
+            kept.clear()
+        else:
+            hand_over()
+        sim.release_readings()
+
+    return detach
 
 
 def _first_line(exc: BaseException) -> str:
@@ -1022,11 +1190,14 @@ def bench_zenoh(quick: bool = False, *, run_loop: Callable[[ZenohMirror | None, 
 
     ``run_loop(mirror_or_None, steps)`` runs ``steps`` loop steps calling the mirror as the simulator
     does (default: an iris at 1 kHz publishing state, actuators, status and clock, no sensors). Off and
-    on runs alternate and the best of each is kept, which cancels most of the noise of a shared machine.
+    on runs alternate, short (0.1–0.2 s), and the figure compares the fastest of each: this kind of
+    shared VM stalls the process for 20–100 ms about once a second, which a short run mostly misses
+    and a long one never does (best of 7 runs of 0.6 s gave 11–23 % for the same code, best of 31
+    runs of 0.15 s gives ±0.3 points).
     With ``subscriber`` a `mavsitl echo --json` process reads every key, so Zenoh really transmits.
     """
-    steps = steps or (10_000 if quick else 40_000)
-    repeats = repeats or (3 if quick else 7)
+    steps = steps or (4_000 if quick else 10_000)
+    repeats = repeats or (9 if quick else 31)
     loop = run_loop or _iris_loop()
     port = free_loopback_port()
     opts = options or ZenohOptions(vehicle="bench", listen=(f"tcp/127.0.0.1:{port}",),
@@ -1048,13 +1219,12 @@ def bench_zenoh(quick: bool = False, *, run_loop: Callable[[ZenohMirror | None, 
         loop(mirror, steps // 10)  # warm-up: compile caches, first-publish checks
         off, on = [], []
         published0 = mirror.published
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            loop(None, steps)
-            off.append(time.perf_counter() - t0)
-            t0 = time.perf_counter()
-            loop(mirror, steps)
-            on.append(time.perf_counter() - t0)
+        for i in range(repeats):
+            # Alternate which runs first, so a pair's second run's warmer caches favour neither.
+            for with_mirror in ((False, True) if i % 2 == 0 else (True, False)):
+                t0 = time.perf_counter()
+                loop(mirror if with_mirror else None, steps)
+                (on if with_mirror else off).append(time.perf_counter() - t0)
         per_run = (mirror.published - published0) / repeats
         t_off, t_on = min(off), min(on)
     finally:

@@ -123,7 +123,7 @@ class ProcessMirror(M._RateGrid):
         self._final: tuple[int, int] | None = None
         self._truth: M._TruthReader | None = None
         self._state_writer: Callable[[memoryview, int, int, Any], bool] | None = None
-        # Sensor samples waiting for their batch (the lists are never replaced: simulator_hook keeps
+        # Sensor samples waiting for their batch (the lists are never replaced: attach_simulator keeps
         # their bound append), and per kind the generated row writer of each sample class.
         self._pending: dict[str, list] = {k: [] for k in SENSORS}
         self._marks: list[tuple[int, ...]] = []  # (t_us, pending length per sensor) not yet released
@@ -356,7 +356,7 @@ class ProcessMirror(M._RateGrid):
         return True
 
     def sensor_sink(self, kind: str) -> Callable[[Any], Any]:
-        """The cheapest ``sample -> None`` that hands ``kind`` samples to the mirror (simulator_hook)."""
+        """The cheapest ``sample -> None`` that hands ``kind`` samples to the mirror (attach_simulator)."""
         if self.options.rates_hz[kind] > 0:
             return lambda sample: self.publish_sensor(kind, sample)
         return self._pending[kind].append  # every sample: the rate limit has nothing to do
