@@ -4,9 +4,10 @@ System input:  the simulated time (integer µs) at which the caller wants to act
 System output: a wait until the wall-clock instant that maps to it, and statistics of how far the
                actual instants fell from that schedule (jitter) and how fast simulated time ran.
 Parameters:    ``speed`` (simulated seconds per wall second; None = as fast as possible),
-               ``spin_s`` (the last part of each wait is spent polling the clock, because
-               ``time.sleep`` overshoots by ~0.1 ms on Linux; this buys sub-0.1 ms jitter for a
-               few % of one core at 250 Hz).
+               ``spin_s`` (the last 0.1 ms of each wait is spent polling the clock, because
+               ``time.sleep`` overshoots by 50–60 µs on Linux (the default timer slack); at
+               250 Hz the spin costs 2.5 % of one core; 0.25 ms cost 6 % and bought nothing on a VM
+               whose sleeps overshoot by milliseconds).
 
 The schedule is ``wall(t_sim) = wall_0 + (t_sim − t_sim_0) / speed``. When the caller falls behind by
 more than ``resync_s`` (20 ms: an autopilot that stalled, a debugger, a descheduled VM), the schedule
@@ -19,6 +20,7 @@ wall-clock timeouts (data-link and RC loss) scale with it.
 
 from __future__ import annotations
 
+import math
 import time
 
 import numpy as np
@@ -63,7 +65,7 @@ class Pacer:
         self,
         speed: float | None = 1.0,
         *,
-        spin_s: float = 2.5e-4,
+        spin_s: float = 1e-4,
         resync_s: float = 0.02,
         clock=time.perf_counter,
         sleep=time.sleep,
@@ -136,3 +138,34 @@ class Pacer:
             return float("nan")
         wall = self._clock() - self._start_wall
         return (sim_t_us - self._start_sim_us) * 1e-6 / wall if wall > 0 else float("nan")
+
+
+def measure_stalls(duration_s: float, *, period_s: float = 0.004, threshold_s: float = 5e-4,
+                   clock=time.perf_counter) -> dict:
+    """How often the machine stops a process that never sleeps: busy-read the clock for ``duration_s``
+    and collect the gaps between consecutive readings longer than ``threshold_s``.
+
+    A busy loop reads the clock every ~0.1 µs, so a longer gap is time the process was not running
+    (a VM's vCPU descheduled by its host, another task on the core). ``late_sends_pct`` is the share
+    of the instants of a ``period_s`` schedule (HIL_SENSOR at 250 Hz) that fall inside a gap at least
+    ``threshold_s`` before its end: a send due then goes out more than ``threshold_s`` late whatever
+    the pacer does, sleeping or spinning. When it exceeds 1 %, the 99th percentile of send jitter
+    cannot be below ``threshold_s`` on that machine.
+    """
+    t0 = prev = clock()
+    t_end = t0 + duration_s
+    gaps: list[tuple[float, float]] = []
+    while prev < t_end:
+        now = clock()
+        if now - prev > threshold_s:
+            gaps.append((prev - t0, now - t0))
+        prev = now
+    wall = prev - t0
+    # Schedule instants k·period_s with a < k·period_s < b − threshold_s, per gap (a, b).
+    late = sum(max(0, math.ceil((b - threshold_s) / period_s) - math.floor(a / period_s) - 1) for a, b in gaps)
+    return {
+        "stalls_per_s": len(gaps) / wall,
+        "stalled_ms_per_s": sum(b - a for a, b in gaps) * 1e3 / wall,
+        "longest_stall_ms": max((b - a for a, b in gaps), default=0.0) * 1e3,
+        "late_sends_pct": 100.0 * late / max(1, int(wall / period_s)),
+    }

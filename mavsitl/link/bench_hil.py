@@ -4,6 +4,9 @@
   full sensor suite, HIL_STATE_QUATERNION at PX4's 5000 µs; simulated s per wall s once lockstep runs.
 - ``realtime_jitter_p99_ms``: at 1×, the 99th percentile of |send time − schedule| of HIL_SENSOR.
 - ``realtime_cpu_pct``: this process's CPU time over the same window, % of one core.
+- ``machine_late_sends_pct``: the share of a 250 Hz schedule's instants at which the machine had
+  stopped even a busy process for long enough to make that send > 0.5 ms late
+  (``mavsitl.clock.measure_stalls``): the floor under the jitter figure, whatever the pacer does.
 
 The echo autopilot is ``tests/px4_standin.py --mode echo`` when the source tree is present, else an
 equivalent built-in copy of its loop (``_echo_main``) run with ``python -m mavsitl.link.bench_hil``.
@@ -73,6 +76,8 @@ def _measure(speed: float | None, sim_s: float) -> dict:
             "rtf": (t1 - t0) * 1e-6 / (wall1 - wall0),
             "cpu_pct": 100.0 * (cpu1 - cpu0) / (wall1 - wall0),
             "jitter_p99_ms": server.pacer.jitter.percentile_ms(99),
+            "jitter_p90_ms": server.pacer.jitter.percentile_ms(90),
+            "jitter_p50_ms": server.pacer.jitter.percentile_ms(50),
             "jitter_max_ms": server.pacer.jitter.max_ms(),
             "snapshot": server.snapshot(),
         }
@@ -85,14 +90,24 @@ def bench_hil(quick: bool = False, realtime_s: float | None = None) -> dict:
     lock = _measure(None, 10.0 if quick else 60.0)
     rt_s = realtime_s if realtime_s is not None else (5.0 if quick else 30.0)
     rt = _measure(1.0, rt_s)
+    from mavsitl.clock import measure_stalls
+
+    stalls = measure_stalls(2.0 if quick else 5.0)
     return {
         "hil_lockstep_realtime_factor": round(lock["rtf"], 1),
         "hil_exchange_us": round(1e6 * 0.004 / lock["rtf"], 1),
         "realtime_jitter_p99_ms": round(rt["jitter_p99_ms"], 3),
+        "realtime_jitter_p90_ms": round(rt["jitter_p90_ms"], 3),
+        "realtime_jitter_p50_ms": round(rt["jitter_p50_ms"], 3),
         "realtime_cpu_pct": round(rt["cpu_pct"], 1),
         "realtime_jitter_max_ms": round(rt["jitter_max_ms"], 3),
         "realtime_resyncs": rt["snapshot"]["pacer_resyncs"],
         "realtime_window_s": rt_s,
+        # The machine itself: how often it stops a busy process (see clock.measure_stalls); above 1 %
+        # late sends, realtime_jitter_p99_ms <= 0.5 is out of any pacer's reach.
+        "machine_stalls_per_s": round(stalls["stalls_per_s"], 1),
+        "machine_late_sends_pct": round(stalls["late_sends_pct"], 2),
+        "machine_longest_stall_ms": round(stalls["longest_stall_ms"], 1),
     }
 
 
