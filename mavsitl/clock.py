@@ -9,10 +9,14 @@ Parameters:    ``speed`` (simulated seconds per wall second; None = as fast as p
                250 Hz the spin costs 2.5 % of one core; 0.25 ms cost 6 % and bought nothing on a VM
                whose sleeps overshoot by milliseconds).
 
-The schedule is ``wall(t_sim) = wall_0 + (t_sim − t_sim_0) / speed``. When the caller falls behind by
-more than ``resync_s`` (20 ms: an autopilot that stalled, a debugger, a descheduled VM), the schedule
-is re-anchored at the present instead of bursting the missed messages to catch up; the late sample is
-recorded in the jitter statistics and every re-anchor is counted in ``resyncs``.
+The schedule is ``wall(t_sim) = wall_0 + (t_sim − t_sim_0) / speed``. A caller that falls behind by
+up to ``resync_s`` (0.5 s) catches up: the blocks due meanwhile run back to back, so simulated time
+keeps the wall's pace on average (a VM that stops the process for 20–100 ms several times a second
+made a 1× run go 0.93–0.96× when every stall over 20 ms re-anchored the schedule). An autopilot in
+lockstep only sees simulated time, so the burst is invisible to it. Further behind (a debugger, a
+suspended process), the schedule is re-anchored at the present instead of bursting seconds of
+blocks; the late sample is recorded in the jitter statistics and every re-anchor is counted in
+``resyncs``.
 
 PX4 must be told the same factor: ``PX4_SIM_SPEED_FACTOR=<speed>`` in its environment, so that its
 wall-clock timeouts (data-link and RC loss) scale with it.
@@ -66,7 +70,7 @@ class Pacer:
         speed: float | None = 1.0,
         *,
         spin_s: float = 1e-4,
-        resync_s: float = 0.02,
+        resync_s: float = 0.5,
         clock=time.perf_counter,
         sleep=time.sleep,
     ) -> None:

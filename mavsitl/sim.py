@@ -273,24 +273,29 @@ class Simulator:
     # Timers and kept readings -----------------------------------------------------------------------
 
     def add_timer(self, callback: Callable[[Simulator], int], first_us: int = 0) -> Callable[[], None]:
-        """Call ``callback(sim)`` after the first tick that ends at ``t_us >= first_us``; it returns the
-        simulated µs at which it wants its next call. Returns a function that removes the timer."""
+        """Call ``callback(sim)`` after the first tick that ends at ``t_us >= first_us`` (a timer added
+        by a timer runs from the next tick on); it returns the simulated µs at which it wants its next
+        call. Returns a function that removes the timer, also from inside a callback."""
         entry = [int(first_us), callback]
         self._timers.append(entry)
         self._timer_due_us = min(self._timer_due_us, entry[0])
 
         def remove() -> None:
-            if entry in self._timers:
-                self._timers.remove(entry)
-                self._timer_due_us = min((e[0] for e in self._timers), default=NEVER_US)
+            for i, e in enumerate(self._timers):
+                if e is entry:
+                    del self._timers[i]
+                    break
+            entry[1] = None  # a pass that is running skips it
+            self._timer_due_us = min((e[0] for e in self._timers), default=NEVER_US)
 
         return remove
 
     def _run_timers(self) -> None:
         t = self.vehicle.t_us
         for entry in list(self._timers):
-            if entry[0] <= t:
-                nxt = int(entry[1](self))
+            callback = entry[1]
+            if callback is not None and entry[0] <= t:
+                nxt = int(callback(self))
                 entry[0] = nxt if nxt > t else t + 1  # a callback cannot hold the loop on one tick
         self._timer_due_us = min((e[0] for e in self._timers), default=NEVER_US)
 

@@ -73,23 +73,27 @@ def test_pacer_keeps_the_schedule_at_a_speed_factor():
     assert pacer.realtime_factor(400_000) == pytest.approx(2.0, rel=1e-4)
 
 
-def test_pacer_reanchors_after_a_stall_instead_of_bursting():
+def test_pacer_catches_up_a_short_stall_and_reanchors_after_a_long_one():
     t = FakeTime()
     pacer = Pacer(1.0, clock=t.clock, sleep=t.sleep)
     pacer.start(0)
+    start = t.now
     pacer.wait_until(4000)
-    t.now += 0.050  # the process was stopped for 50 ms
+    t.now += 0.100  # a VM stall of 100 ms, under resync_s (0.5 s): the schedule is kept
     late = pacer.wait_until(8000)
-    assert late == pytest.approx(0.050 - 0.004, abs=1e-4) and pacer.resyncs == 1
-    # The next block is due 4 ms after the late one, not at once (no catch-up burst).
+    assert late == pytest.approx(0.100 - 0.004, abs=1e-4) and pacer.resyncs == 0
+    # The blocks due during the stall run back to back, then the pace is the wall's again: 1 s of
+    # simulated time still takes 1 s of wall time.
+    for k in range(3, 251):
+        pacer.wait_until(k * 4000)
+    assert t.now - start == pytest.approx(1.0, abs=1e-4)
+    # A 2 s pause (a debugger): re-anchored at the present, counted, the next block 4 ms later.
+    t.now += 2.0
+    late = pacer.wait_until(1_004_000)
+    assert late == pytest.approx(2.0 - 0.004, abs=1e-4) and pacer.resyncs == 1
     before = t.now
-    assert pacer.wait_until(12_000) < 5e-6
+    assert pacer.wait_until(1_008_000) < 5e-6
     assert t.now - before == pytest.approx(0.004, abs=1e-5)
-    # A 10 ms stall, under resync_s (20 ms), keeps the schedule: the next blocks are due at once.
-    t.now += 0.010
-    pacer.wait_until(16_000)
-    assert pacer.resyncs == 1
-    assert pacer.target_wall(20_000) - t.now == pytest.approx(0.004 - 0.006, abs=1e-4)
 
 
 def test_pacer_rejects_a_bad_speed():

@@ -144,3 +144,23 @@ def test_timers_run_on_their_own_grid_and_kept_readings_are_every_ticks():
         sim.release_readings()
         sim.run(until_us=204_000)
         assert len(kept) == 50
+
+
+def test_a_timer_removed_by_another_during_a_pass_does_not_run():
+    with Simulator.from_options(airframe="iris", seed=2, log_rate_hz=0) as sim:
+        calls = []
+        removers = {}
+
+        def first(s):
+            calls.append(("first", s.t_us))
+            removers["second"]()
+            return s.t_us + BLOCK_US
+
+        def second(s):
+            calls.append(("second", s.t_us))
+            return s.t_us + BLOCK_US
+
+        sim.add_timer(first)
+        removers["second"] = sim.add_timer(second)
+        sim.run(until_us=3 * BLOCK_US)
+        assert calls == [("first", t) for t in (4000, 8000, 12000)]

@@ -232,18 +232,26 @@ def _sample_as_json(sample) -> dict:
                      else getattr(sample, f.name)) for f in dataclasses.fields(sample)}
 
 
-@pytest.mark.parametrize(("imu_hz", "process"), [(250.0, True), (200.0, True), (250.0, False)])
-def test_attached_simulator_publishes_every_sample_the_autopilot_got_once_and_unaltered(imu_hz, process):
-    """A Simulator flies 3 s with the hook; a subscriber in this process gets every sensor sample the
-    autopilot received exactly once (a 200 Hz IMU repeats samples across 250 Hz ticks), bit for bit,
-    state on the 20 ms grid equal to the vehicle at those ticks, and the status from the autopilot."""
+@pytest.mark.parametrize(("imu_hz", "process", "imu_rate_hz", "finish"),
+                         [(250.0, True, 0.0, "detach"), (200.0, True, 0.0, "detach"),
+                          (250.0, False, 0.0, "detach"), (200.0, False, 0.0, "flush"),
+                          (250.0, False, 100.0, "detach"), (250.0, True, 100.0, "detach")])
+def test_attached_simulator_publishes_every_sample_the_autopilot_got_once_and_unaltered(
+        imu_hz, process, imu_rate_hz, finish):
+    """A Simulator flies 3.05 s (off the batch grid) with the mirror attached; a subscriber in this
+    process gets every sensor sample the autopilot received exactly once (a 200 Hz IMU repeats samples
+    across 250 Hz ticks), bit for bit, the last ticks' samples too; with an IMU rate limit, the first
+    sample at or after each multiple of its period. State on the 20 ms grid equals the vehicle at those
+    ticks, and the status comes from the autopilot. The in-process mirror's flush() alone also takes
+    the last ticks' samples; the publisher process's needs the detach."""
     zenoh = pytest.importorskip("zenoh")
     from mavsitl.sim import Simulator
 
     port = M.free_loopback_port()
     sim = Simulator.from_options(airframe="pelican", seed=3, log_rate_hz=0,
                                  sensors={"imu": {"rate_hz": imu_hz}})
-    opts = M.ZenohOptions(vehicle="hook", listen=(f"tcp/127.0.0.1:{port}",), process=process)
+    opts = M.ZenohOptions(vehicle="hook", listen=(f"tcp/127.0.0.1:{port}",), process=process,
+                          rates_hz={"imu": imu_rate_hz})
     mirror = M.ZenohMirror.open(opts, INFO, home=sim.home)
     assert mirror is not None
     got: list[tuple[str, dict]] = []
@@ -271,13 +279,13 @@ def test_attached_simulator_publishes_every_sample_the_autopilot_got_once_and_un
                              "armed": st.armed, "mode": st.mode_name}
 
         sim.on_step.append(record)
-        M.attach_simulator(mirror, sim)
+        detach = M.attach_simulator(mirror, sim)
         sim.autopilot.takeoff(5.0)
-        sim.run_for(3.0)
-        mirror.flush()
+        sim.run_for(3.05)
+        detach() if finish == "detach" else mirror.flush()
         deadline = time.monotonic() + 10
         while time.monotonic() < deadline and not any(
-                k.endswith("/state") and p["t_us"] == max(truth) for k, p in list(got)):
+                k.endswith("/state") and p["t_us"] == max(truth) // 20_000 * 20_000 for k, p in list(got)):
             time.sleep(0.05)
         sub.undeclare()
     finally:
@@ -285,22 +293,32 @@ def test_attached_simulator_publishes_every_sample_the_autopilot_got_once_and_un
         mirror.close()
     received = {kind: [s for k, p in got if k == f"mavsitl/hook/sensor/{kind}" for s in p["samples"]]
                 for kind in seen}
-    n_ticks = 3_000_000 // 4000
-    assert len(seen["imu"]) == (n_ticks if imu_hz == 250.0 else 600 + 1)  # 200 Hz over 3 s, t = 0 too
+    t_end = sim.t_us
+    assert t_end == 3_052_000
+    n_ticks = t_end // 4000
+    assert len(seen["imu"]) == (n_ticks if imu_hz == 250.0 else 3_050_000 // 5000 + 1)  # 200 Hz: t = 0 too
+    if imu_rate_hz:  # the first sample at or after each 10 ms
+        limited, next_us = [], 0
+        for x in seen["imu"]:
+            if x.t_us >= next_us:
+                limited.append(x)
+                next_us = (x.t_us // 10_000 + 1) * 10_000
+        seen["imu"] = limited
+        assert len(limited) == 3_050_000 // 10_000 + 1
     for kind, samples in seen.items():
         assert samples, kind
         assert received[kind] == [_sample_as_json(x) for x in samples], kind
     states = {p["t_us"]: p for k, p in got if k.endswith("/state")}
     acts = {p["t_us"]: p for k, p in got if k.endswith("/actuators")}
     # The first step (t = 4 ms) publishes, then the 20 ms grid of simulated time.
-    assert sorted(states) == [4000, *range(20_000, 3_000_001, 20_000)]
+    assert sorted(states) == [4000, *range(20_000, t_end + 1, 20_000)]
     for t in states:
         row = truth[t]
         for name in ("p_ned_m", "q_nb_wxyz", "omega_rad_s"):
             assert states[t][name] == row[name], (t, name)
         assert acts[t]["u_channels"] == row["u_channels"]
     statuses = [p for k, p in got if k.endswith("/status")]
-    assert [p["t_us"] for p in statuses] == [4000, *range(100_000, 3_000_001, 100_000)]
+    assert [p["t_us"] for p in statuses] == [4000, *range(100_000, t_end + 1, 100_000)]
     for p in statuses:
         row = truth[p["t_us"]]
         assert (p["armed"], p["mode"]) == (row["armed"], row["mode"])

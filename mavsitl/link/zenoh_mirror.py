@@ -17,7 +17,7 @@ Rates
     Sensor batches go out on the same kind of grid (``batch_hz``, default 10 Hz), in the same burst as
     the state: per message Zenoh costs its I/O threads and every subscriber far more than the encoding
     costs the loop (bench_zenoh), so 40 sensor batches replace ~410 sensor messages per simulated
-    second (at 50 Hz batches the mirror cost the loop ~4 points more), and no sample is lost or altered.
+    second (at 50 Hz batches the mirror cost the loop 2–4 points more), and no sample is lost or altered.
 
 Session defaults (``ZenohOptions``)
     A peer that listens on ``tcp/127.0.0.1:<7447 + instance>`` only, with multicast scouting and gossip
@@ -68,7 +68,6 @@ BASE_PORT = 7447
 # Captured messages that force a release even inside burst_interval_s: a burst must fit Zenoh's
 # transmit queue (DROP, no wait) or its tail is dropped; 64 messages ≈ 12 grid points ≈ 30 KB.
 MAX_BURST = 64
-NEVER_DUE_US = 2**62
 GeodeticFn = Callable[[Sequence[float]], tuple[float, float, float]]
 
 
@@ -655,6 +654,7 @@ class ZenohMirror(_RateGrid):
         self._out_messages = 0  # messages in _out: a tick record (pub None) expands to several
         # The newest sample of each sensor already handed to a batch (a slower IMU's repeats are skipped).
         self._last_samples: list[Any] = [None, None, None, None]
+        self._kept: list | None = None  # the attached simulator's kept readings (see capture_tick)
         self._burst_s = options.burst_interval_s
         self._released_at = -math.inf
         self._info_key = S.key_expr(self.vehicle, "info")
@@ -875,6 +875,7 @@ class ZenohMirror(_RateGrid):
         """
         nxt = self._next_us
         readings = st = ck = None
+        self._kept = kept
         if t_us >= self._batch_next_us:
             p = self._batch_period_us
             if p:
@@ -901,37 +902,10 @@ class ZenohMirror(_RateGrid):
             self._release()
         return nearest
 
-    def hand_over(self, readings: Sequence[Any]) -> None:
-        """Queue the new samples of ``readings`` (SensorReadings of consecutive ticks) for their batches."""
-        for kind, samples in self._new_samples(readings).items():
-            sink = self.sensor_sink(kind)
-            for x in samples:
-                sink(x)
-
     def _new_samples(self, readings: Sequence[Any]) -> dict[str, list]:
         """Per sensor, the samples of ``readings`` not handed over before, each once, in order, within
-        the sensor's rate limit."""
-        imu, mag, baro, gps = self._last_samples
-        out: dict[str, list] = {"imu": [], "mag": [], "baro": [], "gps": []}
-        a_imu, a_mag, a_baro, a_gps = (out[k].append for k in ("imu", "mag", "baro", "gps"))
-        for r in readings:
-            x = r.imu
-            if x is not imu and x is not None:
-                imu = x
-                a_imu(x)
-            x = r.mag
-            if x is not mag and x is not None:
-                mag = x
-                a_mag(x)
-            x = r.baro
-            if x is not baro and x is not None:
-                baro = x
-                a_baro(x)
-            x = r.gps
-            if x is not gps and x is not None:
-                gps = x
-                a_gps(x)
-        self._last_samples[:] = [imu, mag, baro, gps]
+        the sensor's rate limit (applied here, once per sample)."""
+        out = new_samples(readings, self._last_samples)
         for kind, samples in out.items():
             if samples and self.options.rates_hz[kind] > 0:
                 out[kind] = [x for x in samples if self._take(kind, x.t_us)]
@@ -958,6 +932,7 @@ class ZenohMirror(_RateGrid):
                     self._check_fields("status", ("t_us", *st))
                 yield pubs["status"], encode, {"t_us": t_us, **st}
             if ck is not None:
+                # The counters as of this release (the messages before it in the burst not yet put).
                 counters = {"zenoh_published": self._sink.published, "zenoh_dropped": self._sink.dropped}
                 if "clock" not in self._warned:
                     self._check_fields("clock", ("t_us", *ck, *counters))
@@ -972,9 +947,18 @@ class ZenohMirror(_RateGrid):
             self._release()
 
     def flush(self) -> int:
-        """Close the sensor batches and hand every captured message to Zenoh now; how many went out."""
+        """Close the sensor batches and hand every captured message to Zenoh now; how many went out.
+
+        The readings kept since the last capture_tick (an attached simulator's) go into the final
+        batches, after the records, so a sample repeated across the boundary is still recognised."""
+        n = self._release()
+        kept = self._kept
+        if kept:
+            for kind, samples in self._new_samples(kept).items():
+                self._pending[kind].extend(samples)
+            kept.clear()
         self._batch(self.last_t_us)
-        return self._release()
+        return n + self._release()
 
     def _release(self) -> int:
         out, self._out = self._out, []
@@ -1044,6 +1028,34 @@ class ZenohMirror(_RateGrid):
         self.close()
 
 
+def new_samples(readings: Sequence[Any], last: list) -> dict[str, list]:
+    """Per sensor, the samples of ``readings`` (SensorReadings of consecutive ticks) that differ from
+    the previous one, in order; ``last`` holds the newest sample of each sensor seen so far (imu, mag,
+    baro, gps) and is updated. A slower IMU's sample repeated across ticks is the same object."""
+    imu, mag, baro, gps = last
+    out: dict[str, list] = {"imu": [], "mag": [], "baro": [], "gps": []}
+    a_imu, a_mag, a_baro, a_gps = (out[k].append for k in ("imu", "mag", "baro", "gps"))
+    for r in readings:
+        x = r.imu
+        if x is not imu and x is not None:
+            imu = x
+            a_imu(x)
+        x = r.mag
+        if x is not mag and x is not None:
+            mag = x
+            a_mag(x)
+        x = r.baro
+        if x is not baro and x is not None:
+            baro = x
+            a_baro(x)
+        x = r.gps
+        if x is not gps and x is not None:
+            gps = x
+            a_gps(x)
+    last[:] = [imu, mag, baro, gps]
+    return out
+
+
 def attach_simulator(mirror: ZenohMirror, sim: Any, *, battery: Any = None,
                      links: Callable[[], Mapping[str, Any]] | None = None) -> Callable[[], None]:
     """Feed ``mirror`` from ``sim`` (a :class:`mavsitl.sim.Simulator`); returns the function that detaches it.
@@ -1056,12 +1068,14 @@ def attach_simulator(mirror: ZenohMirror, sim: Any, *, battery: Any = None,
     ``battery``, a :class:`mavsitl.battery.Battery`, adds its voltage, current and remaining charge)
     and the clock (``links()`` returns its per-link counters). A tick with nothing due costs the loop
     one list append and one time comparison (~60 ns) instead of a Python call (~0.2 µs cold).
+
+    Call the returned function before closing the mirror: it removes the timer, hands the samples of
+    the ticks since the last call to the final batches and flushes. (The in-process mirror's own
+    ``flush``/``close`` take those samples too; the publisher process's need the detach.)
     """
     vehicle = sim.vehicle
     ap = sim.autopilot
     u = sim.u  # updated in place every tick; encoded at once when due
-    add_imu, add_mag, add_baro, add_gps = (mirror.sensor_sink(kind) for kind in ("imu", "mag", "baro", "gps"))
-    last = [None, None, None, None]  # the newest sample of each sensor handed over
     kept = sim.keep_readings()
     wall0 = time.monotonic()
     clock_prev = [wall0, vehicle.t_us]
@@ -1085,51 +1099,33 @@ def attach_simulator(mirror: ZenohMirror, sim: Any, *, battery: Any = None,
         return {"wall_time_s": now - wall0, "real_time_factor": rtf, "steps": t_us // vehicle.dt_us,
                 "links": dict(links()) if links is not None else {}}
 
-    def hand_over() -> None:
-        imu, mag, baro, gps = last
-        for r in kept:
-            x = r.imu
-            if x is not imu and x is not None:
-                imu = x
-                add_imu(x)
-            x = r.mag
-            if x is not mag and x is not None:
-                mag = x
-                add_mag(x)
-            x = r.baro
-            if x is not baro and x is not None:
-                baro = x
-                add_baro(x)
-            x = r.gps
-            if x is not gps and x is not None:
-                gps = x
-                add_gps(x)
-        kept.clear()
-        last[:] = [imu, mag, baro, gps]
-
     capture = getattr(mirror, "capture_tick", None)
-    on_step = mirror.on_step
-
     if capture is not None:  # the in-process mirror: one raw record per due step, built at the release
         def due(s: Any) -> int:
             return capture(vehicle.t_us, vehicle, u, kept, status, clock)
     else:  # the publisher process's rings: the samples, then the per-message calls
+        sinks = {kind: mirror.sensor_sink(kind) for kind in ("imu", "mag", "baro", "gps")}
+        last = [None, None, None, None]  # the newest sample of each sensor handed over
+
+        def hand_over() -> None:
+            for kind, samples in new_samples(kept, last).items():
+                sink = sinks[kind]
+                for x in samples:
+                    sink(x)
+            kept.clear()
+
         def due(s: Any) -> int:
             hand_over()
-            on_step(vehicle.t_us, vehicle, u, status, clock)
+            mirror.on_step(vehicle.t_us, vehicle, u, status, clock)
             return mirror._next_any_us
 
     remove = sim.add_timer(due)
 
     def detach() -> None:
         remove()
-        # The samples of the ticks since the last call still reach the final batch.
-        if capture is not None:
-            mirror.flush()  # the records first, so a repeated sample is recognised across the boundary
-            mirror.hand_over(kept)
-            kept.clear()
-        else:
+        if capture is None:
             hand_over()
+        mirror.flush()  # with the last ticks' samples (the in-process mirror's flush takes them itself)
         sim.release_readings()
 
     return detach
@@ -1192,8 +1188,10 @@ def bench_zenoh(quick: bool = False, *, run_loop: Callable[[ZenohMirror | None, 
     does (default: an iris at 1 kHz publishing state, actuators, status and clock, no sensors). Off and
     on runs alternate, short (0.1–0.2 s), and the figure compares the fastest of each: this kind of
     shared VM stalls the process for 20–100 ms about once a second, which a short run mostly misses
-    and a long one never does (best of 7 runs of 0.6 s gave 11–23 % for the same code, best of 31
-    runs of 0.15 s gives ±0.3 points).
+    and a long one never does (best of 7 runs of 0.6 s gave 11–23 % for the same code; best of 31
+    runs of 0.15 s repeats within about ±1.5 points). Each run ends with the mirror flushed (timed)
+    and a 20 ms pause (untimed), so the Zenoh I/O and the subscriber's work for one run's last burst
+    does not fall into the next run.
     With ``subscriber`` a `mavsitl echo --json` process reads every key, so Zenoh really transmits.
     """
     steps = steps or (4_000 if quick else 10_000)
@@ -1224,7 +1222,10 @@ def bench_zenoh(quick: bool = False, *, run_loop: Callable[[ZenohMirror | None, 
             for with_mirror in ((False, True) if i % 2 == 0 else (True, False)):
                 t0 = time.perf_counter()
                 loop(mirror if with_mirror else None, steps)
+                if with_mirror:
+                    mirror.flush()
                 (on if with_mirror else off).append(time.perf_counter() - t0)
+                time.sleep(0.02)
         per_run = (mirror.published - published0) / repeats
         t_off, t_on = min(off), min(on)
     finally:
