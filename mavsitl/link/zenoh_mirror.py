@@ -52,6 +52,7 @@ import collections
 import platform
 import dataclasses
 import math
+import operator
 import socket
 import subprocess
 import sys
@@ -68,6 +69,7 @@ BASE_PORT = 7447
 # Captured messages that force a release even inside burst_interval_s: a burst must fit Zenoh's
 # transmit queue (DROP, no wait) or its tail is dropped; 64 messages ≈ 12 grid points ≈ 30 KB.
 MAX_BURST = 64
+SENSOR_KINDS = ("imu", "mag", "baro", "gps")  # SensorReadings' fields, in last[] order
 GeodeticFn = Callable[[Sequence[float]], tuple[float, float, float]]
 
 
@@ -1032,27 +1034,15 @@ def new_samples(readings: Sequence[Any], last: list) -> dict[str, list]:
     """Per sensor, the samples of ``readings`` (SensorReadings of consecutive ticks) that differ from
     the previous one, in order; ``last`` holds the newest sample of each sensor seen so far (imu, mag,
     baro, gps) and is updated. A slower IMU's sample repeated across ticks is the same object."""
-    imu, mag, baro, gps = last
-    out: dict[str, list] = {"imu": [], "mag": [], "baro": [], "gps": []}
-    a_imu, a_mag, a_baro, a_gps = (out[k].append for k in ("imu", "mag", "baro", "gps"))
-    for r in readings:
-        x = r.imu
-        if x is not imu and x is not None:
-            imu = x
-            a_imu(x)
-        x = r.mag
-        if x is not mag and x is not None:
-            mag = x
-            a_mag(x)
-        x = r.baro
-        if x is not baro and x is not None:
-            baro = x
-            a_baro(x)
-        x = r.gps
-        if x is not gps and x is not None:
-            gps = x
-            a_gps(x)
-    last[:] = [imu, mag, baro, gps]
+    out: dict[str, list] = {}
+    for k, kind in enumerate(SENSOR_KINDS):
+        prev, got = last[k], []
+        for x in map(operator.attrgetter(kind), readings):  # one pass per sensor: C-level reads
+            if x is not prev and x is not None:
+                prev = x
+                got.append(x)
+        last[k] = prev
+        out[kind] = got
     return out
 
 
@@ -1104,7 +1094,7 @@ def attach_simulator(mirror: ZenohMirror, sim: Any, *, battery: Any = None,
         def due(s: Any) -> int:
             return capture(vehicle.t_us, vehicle, u, kept, status, clock)
     else:  # the publisher process's rings: the samples, then the per-message calls
-        sinks = {kind: mirror.sensor_sink(kind) for kind in ("imu", "mag", "baro", "gps")}
+        sinks = {kind: mirror.sensor_sink(kind) for kind in SENSOR_KINDS}
         last = [None, None, None, None]  # the newest sample of each sensor handed over
 
         def hand_over() -> None:
