@@ -419,3 +419,28 @@ def test_batch_equals_single_vehicles_bit_for_bit():
     for j, s in enumerate(singles):
         s.step(500)
         np.testing.assert_array_equal(batch.X[j], s.x)
+
+
+@pytest.mark.parametrize("name", ["pelican", "iris", "hexa_x", "octa_x"])
+@pytest.mark.parametrize("level", ["full", "simple", "base"])
+def test_motor_commands_match_a_plain_reference_mapping(name, level):
+    """set_motor_commands against the plain formula: clamp each channel to [0, 1], put channel i on
+    rotor channel_map[i] (rotors of missing channels get 0), scale by v_max (MavFull) or the top rotor
+    speed (MavSimple), or form the wrench A·(u·ω_max)² (MavBase); bit for bit, NaN kept."""
+    af = load_airframe(name)
+    v = Vehicle(af, level=level)
+    rng = np.random.default_rng(7)
+    for _ in range(100):
+        u = rng.uniform(-0.5, 1.5, rng.integers(1, af.n_rotors + 3))
+        if rng.random() < 0.2:
+            u[rng.integers(len(u))] = np.nan
+        v.set_motor_commands(u)
+        rotor = np.zeros(af.n_rotors)
+        for i, x in enumerate(u[: af.n_rotors]):
+            rotor[af.channel_map[i]] = x if np.isnan(x) else min(max(x, 0.0), 1.0)
+        if level == "full":
+            np.testing.assert_array_equal(v.inp[: af.n_rotors], rotor * af.motor.max_voltage_V)
+        elif level == "simple":
+            np.testing.assert_array_equal(v.inp[: af.n_rotors], rotor * af.max_rotor_speed_rad_s)
+        else:
+            np.testing.assert_array_equal(v.inp[:4], af.actuation_matrix @ (rotor * af.max_rotor_speed_rad_s) ** 2)

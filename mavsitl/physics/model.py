@@ -87,6 +87,8 @@ class Vehicle:
         self._work = np.zeros((6, self.x.shape[0]))
         self._chan = airframe.channel_map
         self._omega_max = float(airframe.max_rotor_speed_rad_s)
+        self._rotor_u = np.zeros(self.n)
+        self._inp_rotors = self.inp[: self.n]  # a view: inp is only ever written in place
         self.t_us = 0
         self.events: list[ContactEvent] = []
         self.reset()
@@ -171,14 +173,21 @@ class Vehicle:
     # Inputs ----------------------------------------------------------------------------------------
 
     def set_motor_commands(self, u_channels: np.ndarray) -> None:
-        """Normalized commands per autopilot output channel (PX4 order), each clamped to [0, 1]."""
-        u = np.clip(np.asarray(u_channels, dtype=float)[: self.n], 0.0, 1.0)
-        rotor_u = np.zeros(self.n)
+        """Normalized commands per autopilot output channel (PX4 order), each clamped to [0, 1]; a
+        rotor whose channel is not given gets 0."""
+        # Called once per 4 ms block: ufuncs into preallocated buffers (1.8 µs) instead of np.clip and
+        # fresh arrays (3.6 µs, 5 % of a Simulator tick).
+        u = np.asarray(u_channels, dtype=float)[: self.n]
+        rotor_u = self._rotor_u
+        if len(u) < self.n:
+            rotor_u[:] = 0.0
         rotor_u[self._chan[: len(u)]] = u
+        np.maximum(rotor_u, 0.0, out=rotor_u)  # NaN stays NaN, as with np.clip
+        np.minimum(rotor_u, 1.0, out=rotor_u)
         if self.level == "full":
-            self.inp[: self.n] = rotor_u * self.P[K.P_VMAX]
+            np.multiply(rotor_u, self.P[K.P_VMAX], out=self._inp_rotors)
         elif self.level == "simple":
-            self.inp[: self.n] = rotor_u * self._omega_max
+            np.multiply(rotor_u, self._omega_max, out=self._inp_rotors)
         else:
             self.set_wrench(*(self.airframe.actuation_matrix @ (rotor_u * self._omega_max) ** 2))
 
