@@ -584,6 +584,29 @@ class _RateGrid:
             self._next_us[name] = (t_us // p + 1) * p
         return True
 
+    # Sensor samples (both modes keep them in ``_pending`` until their batch closes) ------------------
+
+    _pending: dict[str, list]
+
+    def publish_sensor(self, kind: str, sample: Any) -> bool:
+        """Queue a sensor sample (an immutable dataclass with ``t_us`` first and SI fields) as the
+        autopilot received it, for the next batch of ``kind``; False when its rate limit skips it.
+
+        The sample object itself is kept until its batch is encoded (in process) or copied into the
+        ring (publisher process), so it must not change afterwards (the sensors' samples are frozen
+        dataclasses; pass copies of arrays that are reused).
+        """
+        if not self._take(kind, sample.t_us):
+            return False
+        self._pending[kind].append(sample)
+        return True
+
+    def sensor_sink(self, kind: str) -> Callable[[Any], Any]:
+        """The cheapest ``sample -> None`` that hands ``kind`` samples to the mirror (attach_simulator)."""
+        if self.options.rates_hz[kind] > 0:
+            return lambda sample: self.publish_sensor(kind, sample)
+        return self._pending[kind].append  # every sample: the rate limit has nothing to do
+
     # Publications (called by the loop) -------------------------------------------------------------
 
     def on_step(self, t_us: int, vehicle: Any, u_channels: Any = None,
@@ -772,24 +795,6 @@ class ZenohMirror(_RateGrid):
         t_us, captured = arg
         return self._encode(self._state_dict(t_us, self._truth_of(captured)))
 
-    def publish_sensor(self, kind: str, sample: Any) -> bool:
-        """Queue a sensor sample (an immutable dataclass with ``t_us`` first and SI fields) as the
-        autopilot received it, for the next batch of ``kind``; False when its rate limit skips it.
-
-        The sample object itself is kept until the batch is encoded, so it must not change afterwards
-        (the sensors' samples are frozen dataclasses; pass copies of arrays that are reused).
-        """
-        if not self._take(kind, sample.t_us):
-            return False
-        self._pending[kind].append(sample)
-        return True
-
-    def sensor_sink(self, kind: str) -> Callable[[Any], Any]:
-        """The cheapest ``sample -> None`` that hands ``kind`` samples to the mirror (attach_simulator)."""
-        if self.options.rates_hz[kind] > 0:
-            return lambda sample: self.publish_sensor(kind, sample)
-        return self._pending[kind].append  # every sample: the rate limit has nothing to do
-
     def _batch(self, t_us: int) -> None:
         """Close every non-empty sensor batch (on the batch grid); they go out at the next release."""
         self.last_t_us = max(self.last_t_us, t_us)
@@ -875,7 +880,6 @@ class ZenohMirror(_RateGrid):
         ticks of physics and autopilot, every cache is cold and each call of the per-message path cost
         ~4 µs (measured, docs/zenoh.md).
         """
-        nxt = self._next_us
         readings = st = ck = None
         self._kept = kept
         if t_us >= self._batch_next_us:
@@ -885,23 +889,17 @@ class ZenohMirror(_RateGrid):
             if kept:
                 readings = kept[:]
                 kept.clear()
-        if status is not None and t_us >= nxt["status"]:
+        if status is not None and self._take("status", t_us):
             st = status()
-            p = self._period_us["status"]
-            nxt["status"] = (t_us // p + 1) * p if p else t_us + 1
-        if clock is not None and t_us >= nxt["clock"]:
+        if clock is not None and self._take("clock", t_us):
             ck = clock()
-            p = self._period_us["clock"]
-            nxt["clock"] = (t_us // p + 1) * p if p else t_us + 1
         self.last_t_us = t_us
         self._out.append((None, None, (t_us, self._capture_raw(vehicle), u_channels.tolist(), readings, st, ck)))
         # Messages beyond the record's one: actuators (with the state), 4 sensor batches, status, clock.
         self._out_messages += 1 + (4 if readings is not None else 0) + (st is not None) + (ck is not None)
         g = self._grid_us
         self._next_any_us = nearest = (t_us // g + 1) * g if g else t_us + 1
-        out = self._out
-        if len(out) + self._out_messages >= MAX_BURST or time.perf_counter() - self._released_at >= self._burst_s:
-            self._release()
+        self._maybe_release()
         return nearest
 
     def _new_samples(self, readings: Sequence[Any]) -> dict[str, list]:

@@ -345,22 +345,6 @@ class ProcessMirror(M._RateGrid):
             lat, lon, alt = self._geodetic(truth["p_ned_m"])
         return M.state_fields(t_us, truth, lat, lon, alt)
 
-    def publish_sensor(self, kind: str, sample: Any) -> bool:
-        """Queue a sensor sample (an immutable dataclass with ``t_us`` first and numeric fields) for the
-        next batch of ``kind``; False when its rate limit skips it. The sample is copied into the ring
-        when its batch closes (with the others: a warm loop costs a third of one copy per step), so it
-        must not change until then, as for :class:`mavsitl.link.zenoh_mirror.ZenohMirror`."""
-        if not self._take(kind, sample.t_us):
-            return False
-        self._pending[kind].append(sample)
-        return True
-
-    def sensor_sink(self, kind: str) -> Callable[[Any], Any]:
-        """The cheapest ``sample -> None`` that hands ``kind`` samples to the mirror (attach_simulator)."""
-        if self.options.rates_hz[kind] > 0:
-            return lambda sample: self.publish_sensor(kind, sample)
-        return self._pending[kind].append  # every sample: the rate limit has nothing to do
-
     def _copy_pending(self, kind: str, pending: list, idx: int, end: int) -> None:
         """Copy a closed batch's samples into the kind's ring: one generated loop per sample class
         writes a run of samples of its class (a call per sample would cost as much as its copy)."""
