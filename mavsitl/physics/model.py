@@ -170,6 +170,24 @@ class Vehicle:
     def t_s(self) -> float:
         return self.t_us * 1e-6
 
+    def truth_layout(self) -> dict[str, tuple[str, int, int]]:
+        """Where each truth property lives in the flat float64 arrays ``x``, ``aux`` and ``inp``: name →
+        (attribute, start, stop). A mirror copies the arrays whole on the loop (one buffer copy) and
+        rebuilds the quantities elsewhere. ``on_ground`` and ``crashed`` are flags (value > 0.5),
+        ``power_W`` one value; ``voltage_V`` (MavFull only) is ``inp`` clamped to
+        [0, airframe.motor.max_voltage_V], as the kernel applies it."""
+        n = self.n
+        out = {
+            "p_ned_m": ("x", 0, 3), "v_ned_m_s": ("x", 3, 6), "q_nb_wxyz": ("x", 6, 10),
+            "w_frd_rad_s": ("x", 10, 13), "omega_rad_s": ("x", 13, 13 + n),
+            "on_ground": ("x", 13 + n, 14 + n), "crashed": ("x", 14 + n, 15 + n),
+            "a_ned_m_s2": ("aux", 0, 3), "wdot_frd_rad_s2": ("aux", 3, 6),
+            "current_A": ("aux", 7, 7 + n), "power_W": ("aux", 7 + n, 8 + n),
+        }
+        if self.level == "full":
+            out["voltage_V"] = ("inp", 0, n)
+        return out
+
     # Inputs ----------------------------------------------------------------------------------------
 
     def set_motor_commands(self, u_channels: np.ndarray) -> None:
