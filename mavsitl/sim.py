@@ -292,6 +292,18 @@ class Simulator:
 
     def _run_timers(self) -> None:
         t = self.vehicle.t_us
+        timers = self._timers
+        if len(timers) == 1:  # one consumer (the mirror): no copy, no min() (~1 µs cold, 50 Hz)
+            entry = timers[0]
+            callback = entry[1]
+            if callback is not None and entry[0] <= t:
+                nxt = int(callback(self))
+                entry[0] = nxt if nxt > t else t + 1
+            if len(timers) == 1 and timers[0] is entry:
+                self._timer_due_us = entry[0]
+                return
+            self._timer_due_us = min((e[0] for e in timers), default=NEVER_US)
+            return
         for entry in list(self._timers):
             callback = entry[1]
             if callback is not None and entry[0] <= t:
