@@ -86,8 +86,9 @@ def measure_startup() -> float:
 
 def bench_zenoh_on_the_simulator(quick: bool = False) -> dict:
     """zenoh_overhead_pct on the loop `mavsitl run` runs: the Simulator (physics, sensors, estimator,
-    autopilot) hovering at 10 m, with the mirror's simulator hook (state, every sensor sample in
-    batches, actuators, status, clock at their default rates) on vs off, a subscriber reading every key."""
+    autopilot) hovering at 10 m, with the mirror attached (state, every sensor sample in batches,
+    actuators, status, clock at their default rates) on vs off, a subscriber reading every key; in the
+    mode `mavsitl run` uses by default here (the publisher process on x86-64), then in the other."""
     from mavsitl.link.zenoh_mirror import attach_simulator, bench_zenoh
     from mavsitl.sim import BLOCK_US, Simulator
 
@@ -108,7 +109,12 @@ def bench_zenoh_on_the_simulator(quick: bool = False) -> dict:
             if detach is not None:
                 detach()
 
-    figures = bench_zenoh(quick=quick, run_loop=run_loop)
+    figures = bench_zenoh(quick=quick, run_loop=run_loop)  # the mode `mavsitl run` uses here
+    if not quick:  # and the other one, for comparison
+        other = bench_zenoh(run_loop=run_loop, process=not figures.get("zenoh_process_mode", False))
+        mode = "process" if other.get("zenoh_process_mode") else "in_process"
+        figures[f"zenoh_overhead_{mode}_pct"] = other.get("zenoh_overhead_pct")
+        figures[f"zenoh_cost_us_per_sim_s_{mode}"] = other.get("zenoh_cost_us_per_sim_s")
     sim.close()
     return figures
 

@@ -362,7 +362,7 @@ def test_a_subscriber_that_stops_reading_leaves_the_real_time_factor_unchanged()
             assert stopped_at is not None
     before = [w["rtf"] for w in windows if 0.5 < w["wall_s"] < stopped_at]
     after = [w["rtf"] for w in windows if w["wall_s"] > stopped_at + 1.0]
-    ref = float(np.median(before))
+    ref = float(np.mean(before))  # a stall caught up makes one window slow and the next fast
     assert abs(ref - 10.0) < 0.5, f"the paced loop did not reach its target before the stall: {before}"
     assert len(after) >= 8
     assert abs(np.mean(after) / ref - 1.0) <= 0.05, f"RTF before {ref:.3f}, after {after}"

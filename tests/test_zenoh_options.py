@@ -235,15 +235,16 @@ def _sample_as_json(sample) -> dict:
 @pytest.mark.parametrize(("imu_hz", "process", "imu_rate_hz", "finish"),
                          [(250.0, True, 0.0, "detach"), (200.0, True, 0.0, "detach"),
                           (250.0, False, 0.0, "detach"), (200.0, False, 0.0, "flush"),
-                          (250.0, False, 100.0, "detach"), (250.0, True, 100.0, "detach")])
+                          (250.0, False, 100.0, "detach"), (250.0, True, 100.0, "detach"),
+                          (200.0, True, 0.0, "flush")])
 def test_attached_simulator_publishes_every_sample_the_autopilot_got_once_and_unaltered(
         imu_hz, process, imu_rate_hz, finish):
     """A Simulator flies 3.05 s (off the batch grid) with the mirror attached; a subscriber in this
     process gets every sensor sample the autopilot received exactly once (a 200 Hz IMU repeats samples
     across 250 Hz ticks), bit for bit, the last ticks' samples too; with an IMU rate limit, the first
     sample at or after each multiple of its period. State on the 20 ms grid equals the vehicle at those
-    ticks, and the status comes from the autopilot. The in-process mirror's flush() alone also takes
-    the last ticks' samples; the publisher process's needs the detach."""
+    ticks, and the status comes from the autopilot. Either mirror's flush() alone also takes the last
+    ticks' samples."""
     zenoh = pytest.importorskip("zenoh")
     from mavsitl.sim import Simulator
 

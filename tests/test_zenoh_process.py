@@ -121,14 +121,23 @@ def test_close_ends_a_stuck_publisher_process_within_its_timeout():
     assert _gone(pid)
 
 
-def test_a_publisher_process_that_does_not_report_in_time_is_one_warning_and_no_child():
+def test_a_publisher_process_that_does_not_report_in_time_is_one_warning_and_the_in_process_mirror():
+    """The process cannot start in time: one warning, no child left, and the mirror runs on the loop."""
     lines: list[str] = []
     before = {p.pid for p in multiprocessing.active_children()}
     m = M.ZenohMirror.open(M.ZenohOptions(vehicle="slow", listen=(f"tcp/127.0.0.1:{M.free_loopback_port()}",),
                                           process=True, start_timeout_s=0.001), INFO, log=lines.append)
-    assert m is None
-    assert len(lines) == 1 and lines[0].startswith("warning: Zenoh mirror off") and "0.001 s" in lines[0]
-    assert {p.pid for p in multiprocessing.active_children()} == before
+    try:
+        assert type(m) is M.ZenohMirror and not m.options.process
+        assert len(lines) == 1 and "0.001 s" in lines[0] and "from the simulation loop instead" in lines[0]
+        assert {p.pid for p in multiprocessing.active_children()} == before
+        v = Vehicle(load_airframe("iris"))
+        assert [m.maybe_publish_state(t, v) for t in (0, 10_000, 20_000)] == [True, False, True]
+        m.flush()
+        assert m.published == 2 and m.dropped == 0
+    finally:
+        if m is not None:
+            m.close()
 
 
 def test_the_publisher_process_exits_when_the_simulator_is_killed():
@@ -227,3 +236,51 @@ def test_process_and_in_process_mirrors_publish_the_same_bytes():
     assert set(by_key[True]) == set(by_key[False]) and len(by_key[True]) == 6
     for k in by_key[True]:
         assert by_key[True][k] == by_key[False][k], k
+
+
+def test_both_modes_attached_to_a_simulator_publish_the_same_bytes():
+    """Two simulators with one seed fly the same take-off, one mirrored in process, one by the
+    publisher process (its truth rows, bulk sensor copies and flat status records): every payload but
+    the clock's counters is the same, byte for byte, and the state is on the 20 ms grid."""
+    from mavsitl.sim import Simulator
+
+    out: dict[bool, dict[str, list[bytes]]] = {}
+    for proc in (True, False):
+        port = M.free_loopback_port()
+        sim = Simulator.from_options(airframe="hexa_x", seed=11, log_rate_hz=0)
+        opts = M.ZenohOptions(vehicle="twin", listen=(f"tcp/127.0.0.1:{port}",), process=proc)
+        m = M.ZenohMirror.open(opts, INFO, home=sim.home)
+        assert m is not None and (type(m) is not M.ZenohMirror) == proc
+        got: list[tuple[str, bytes]] = []
+        session = zenoh.open(M.session_config(zenoh, listen=(), connect=(f"tcp/127.0.0.1:{port}",),
+                                              config_file=None, mode="client"))
+        try:
+            sub = session.declare_subscriber("mavsitl/twin/**", functools.partial(_keep_bytes, got))
+            assert m.wait_for_subscribers(10.0)
+            time.sleep(0.3)
+            detach = M.attach_simulator(m, sim)
+            sim.autopilot.takeoff(4.0)
+            sim.run_for(2.5)
+            detach()
+            deadline = time.monotonic() + 10
+            while time.monotonic() < deadline and not any(
+                    k.endswith("/state") and json.loads(p)["t_us"] == 2_500_000 for k, p in list(got)):
+                time.sleep(0.05)
+            time.sleep(0.3)  # the other keys' last messages went out in the same burst
+            sub.undeclare()
+        finally:
+            session.close()
+            m.close()
+            sim.close()
+        keys: dict[str, list[bytes]] = {}
+        for k, p in got:
+            if not k.endswith("/clock"):  # its counters differ by design
+                keys.setdefault(k, []).append(p)
+        out[proc] = keys
+    assert set(out[True]) == set(out[False]) and len(out[True]) == 7
+    for k in out[True]:
+        assert out[True][k] == out[False][k], k
+    states = [json.loads(p)["t_us"] for p in out[True]["mavsitl/twin/state"]]
+    assert states == [4000, *range(20_000, 2_500_001, 20_000)]
+    imu = [s["t_us"] for p in out[True]["mavsitl/twin/sensor/imu"] for s in json.loads(p)["samples"]]
+    assert imu == list(range(4000, 2_500_001, 4000))  # one 250 Hz sample per 4 ms tick, as the autopilot got

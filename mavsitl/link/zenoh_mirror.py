@@ -77,6 +77,11 @@ def default_rates_hz() -> Mapping[str, float]:
     return types.MappingProxyType({k.name: k.rate_hz for k in S.KEYS if not k.queryable})
 
 
+def process_mode_supported() -> bool:
+    """Whether the publisher process can run here: its lock-free rings rely on x86-64 store ordering."""
+    return platform.machine().lower() in ("x86_64", "amd64")
+
+
 def default_listen(instance: int) -> tuple[str, ...]:
     return (f"tcp/127.0.0.1:{BASE_PORT + instance}",)
 
@@ -121,7 +126,7 @@ class ZenohOptions:
     ring_rows: int = 4096
 
     def __post_init__(self) -> None:
-        if self.process and platform.machine().lower() not in ("x86_64", "amd64"):
+        if self.process and not process_mode_supported():
             raise ValueError(
                 f"--zenoh-process: the publisher process's lock-free rings need x86-64 store ordering; "
                 f"this machine is {platform.machine()}: use the default in-process mirror"
@@ -186,6 +191,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "(repeatable; defaults: state 50, actuators 50, status 10, clock 1, sensors 0)")
     g.add_argument("--zenoh-batch-hz", type=float, default=None, metavar="HZ",
                    help="sensor batches per simulated second (default 10; 0 = a batch at every step)")
+    g.add_argument("--zenoh-process", dest="zenoh_process", action="store_true", default=None,
+                   help="encode and publish in a child process fed through shared memory (the default "
+                        "on x86-64; costs the loop about a third less)")
+    g.add_argument("--zenoh-in-process", dest="zenoh_process", action="store_false",
+                   help="encode and publish on the loop's own thread (the default elsewhere)")
 
 
 def add_session_arguments(g: Any) -> None:
@@ -193,9 +203,6 @@ def add_session_arguments(g: Any) -> None:
                    help="connect to a Zenoh router or peer, e.g. tcp/10.0.0.5:7447 (repeatable)")
     g.add_argument("--zenoh-listen", action="append", default=[], metavar="ENDPOINT",
                    help="listen on ENDPOINT instead of tcp/127.0.0.1:<7447+instance> (repeatable)")
-    g.add_argument("--zenoh-process", action="store_true",
-                   help="encode and publish in a child process fed through shared memory (x86-64 only; "
-                        "about a third cheaper for the loop)")
     g.add_argument("--zenoh-config", default=None, metavar="FILE",
                    help="a full Zenoh JSON5 configuration (TLS, access control); "
                         "--zenoh-listen/--zenoh-connect override its endpoints")
@@ -232,7 +239,8 @@ def options_from_args(args: argparse.Namespace, instance: int | None = None) -> 
             connect=tuple(args.zenoh_connect),
             config_file=config_file,
             rates_hz=_parse_rates(getattr(args, "zenoh_rate", [])),
-            process=bool(getattr(args, "zenoh_process", False)),
+            process=(process_mode_supported() if getattr(args, "zenoh_process", None) is None
+                     else bool(args.zenoh_process)),
             **({} if getattr(args, "zenoh_batch_hz", None) is None else {"batch_hz": args.zenoh_batch_hz}),
         )
     except ValueError as exc:
@@ -566,6 +574,9 @@ class _RateGrid:
         periods = [self._period_us[k] for k in ("state", "actuators", "status", "clock")]
         periods.append(self._batch_period_us)
         self._grid_us = 0 if 0 in periods else math.gcd(*periods)
+        # The newest sample of each sensor already handed to a batch (a slower IMU's repeats are skipped).
+        self._last_samples: list[Any] = [None, None, None, None]
+        self._kept: list | None = None  # the attached simulator's kept readings (see capture_tick)
 
     def _maybe_release(self) -> None:
         pass
@@ -586,6 +597,15 @@ class _RateGrid:
 
     # Sensor samples (both modes keep them in ``_pending`` until their batch closes) ------------------
 
+    def _new_samples(self, readings: Sequence[Any]) -> dict[str, list]:
+        """Per sensor, the samples of ``readings`` not handed over before, each once, in order, within
+        the sensor's rate limit (applied here, once per sample)."""
+        out = new_samples(readings, self._last_samples)
+        for kind, samples in out.items():
+            if samples and self.options.rates_hz[kind] > 0:
+                out[kind] = [x for x in samples if self._take(kind, x.t_us)]
+        return out
+
     _pending: dict[str, list]
 
     def publish_sensor(self, kind: str, sample: Any) -> bool:
@@ -600,12 +620,6 @@ class _RateGrid:
             return False
         self._pending[kind].append(sample)
         return True
-
-    def sensor_sink(self, kind: str) -> Callable[[Any], Any]:
-        """The cheapest ``sample -> None`` that hands ``kind`` samples to the mirror (attach_simulator)."""
-        if self.options.rates_hz[kind] > 0:
-            return lambda sample: self.publish_sensor(kind, sample)
-        return self._pending[kind].append  # every sample: the rate limit has nothing to do
 
     # Publications (called by the loop) -------------------------------------------------------------
 
@@ -677,9 +691,6 @@ class ZenohMirror(_RateGrid):
         # Messages captured on the sim-time grid, encoded and handed to Zenoh at the next release.
         self._out: list[tuple[Any, Callable[[Any], bytes], Any]] = []
         self._out_messages = 0  # messages in _out: a tick record (pub None) expands to several
-        # The newest sample of each sensor already handed to a batch (a slower IMU's repeats are skipped).
-        self._last_samples: list[Any] = [None, None, None, None]
-        self._kept: list | None = None  # the attached simulator's kept readings (see capture_tick)
         self._burst_s = options.burst_interval_s
         self._released_at = -math.inf
         self._info_key = S.key_expr(self.vehicle, "info")
@@ -705,7 +716,10 @@ class ZenohMirror(_RateGrid):
         if options.process:
             from mavsitl.link.zenoh_process import ProcessMirror
 
-            return ProcessMirror.open(options, info, log=log, geodetic=geodetic, home=home)
+            in_process = dataclasses.replace(options, process=False)
+            return ProcessMirror.open(options, info, log=log, geodetic=geodetic, home=home,
+                                      fallback=lambda: cls.open(in_process, info, log=log,
+                                                                geodetic=geodetic, home=home))
         if geodetic is None and home is not None:
             geodetic = geodetic_of(home)
         where = ", ".join(options.listen_endpoints or ("the config file's endpoints",))
@@ -902,15 +916,6 @@ class ZenohMirror(_RateGrid):
         self._maybe_release()
         return nearest
 
-    def _new_samples(self, readings: Sequence[Any]) -> dict[str, list]:
-        """Per sensor, the samples of ``readings`` not handed over before, each once, in order, within
-        the sensor's rate limit (applied here, once per sample)."""
-        out = new_samples(readings, self._last_samples)
-        for kind, samples in out.items():
-            if samples and self.options.rates_hz[kind] > 0:
-                out[kind] = [x for x in samples if self._take(kind, x.t_us)]
-        return out
-
     def _expanded(self, out: list) -> Any:
         """The messages of ``out``, tick records expanded (in the order on_step would capture them)."""
         pubs, encode = self._pubs, self._encode
@@ -1058,8 +1063,8 @@ def attach_simulator(mirror: ZenohMirror, sim: Any, *, battery: Any = None,
     one list append and one time comparison (~60 ns) instead of a Python call (~0.2 µs cold).
 
     Call the returned function before closing the mirror: it removes the timer, hands the samples of
-    the ticks since the last call to the final batches and flushes. (The in-process mirror's own
-    ``flush``/``close`` take those samples too; the publisher process's need the detach.)
+    the ticks since the last call to the final batches and flushes (the mirror's own ``flush`` and
+    ``close`` take those samples too).
     """
     vehicle = sim.vehicle
     ap = sim.autopilot
@@ -1087,33 +1092,16 @@ def attach_simulator(mirror: ZenohMirror, sim: Any, *, battery: Any = None,
         return {"wall_time_s": now - wall0, "real_time_factor": rtf, "steps": t_us // vehicle.dt_us,
                 "links": dict(links()) if links is not None else {}}
 
-    capture = getattr(mirror, "capture_tick", None)
-    if capture is not None:  # the in-process mirror: one raw record per due step, built at the release
-        def due(s: Any) -> int:
-            return capture(vehicle.t_us, vehicle, u, kept, status, clock)
-    else:  # the publisher process's rings: the samples, then the per-message calls
-        sinks = {kind: mirror.sensor_sink(kind) for kind in SENSOR_KINDS}
-        last = [None, None, None, None]  # the newest sample of each sensor handed over
+    capture = mirror.capture_tick  # one record of raw copies per due step (both modes)
 
-        def hand_over() -> None:
-            for kind, samples in new_samples(kept, last).items():
-                sink = sinks[kind]
-                for x in samples:
-                    sink(x)
-            kept.clear()
-
-        def due(s: Any) -> int:
-            hand_over()
-            mirror.on_step(vehicle.t_us, vehicle, u, status, clock)
-            return mirror._next_any_us
+    def due(s: Any) -> int:
+        return capture(vehicle.t_us, vehicle, u, kept, status, clock)
 
     remove = sim.add_timer(due)
 
     def detach() -> None:
         remove()
-        if capture is None:
-            hand_over()
-        mirror.flush()  # with the last ticks' samples (the in-process mirror's flush takes them itself)
+        mirror.flush()  # with the samples of the ticks since the last call
         sim.release_readings()
 
     return detach
@@ -1187,7 +1175,7 @@ def bench_zenoh(quick: bool = False, *, run_loop: Callable[[ZenohMirror | None, 
     loop = run_loop or _iris_loop()
     port = free_loopback_port()
     opts = options or ZenohOptions(vehicle="bench", listen=(f"tcp/127.0.0.1:{port}",),
-                                   **({} if process is None else {"process": process}))
+                                   process=process_mode_supported() if process is None else process)
     info = {"airframe": "bench", "airframe_params": {}, "run": {"bench": True}}
     messages: list[str] = []
     mirror = ZenohMirror.open(opts, info, log=messages.append)

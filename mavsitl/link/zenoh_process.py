@@ -34,6 +34,7 @@ Lifetime
 from __future__ import annotations
 
 import math
+import operator
 import os
 import sys
 import time
@@ -65,6 +66,8 @@ HEADER_SLOTS = 24
 MAX_MARKS = 64
 # Record leaf kinds (status, clock): how a column's float becomes a JSON value again.
 K_NULL, K_BOOL, K_INT, K_FLOAT, K_STR, K_EMPTY = range(6)
+# The value types of a flat record's fast path and their leaf kinds (bool before int: exact types).
+_FLAT_KINDS = {type(None): K_NULL, bool: K_BOOL, int: K_INT, float: K_FLOAT, str: K_STR}
 
 
 def ring_rows(name: str, rows: int) -> int:
@@ -83,6 +86,19 @@ def _ring_offsets(rows: int) -> tuple[dict[str, int], int]:
 def _views(buf: Any) -> tuple[memoryview, memoryview]:
     raw = memoryview(buf)
     return raw[: HEADER_SLOTS * 8].cast("q"), raw[HEADER_SLOTS * 8:].cast("d")
+
+
+def _ring_arrays(buf: Any, rows: int) -> dict[str, Any]:
+    """Each ring as a (rows, width) float64 array over the block (both sides)."""
+    import numpy as np
+
+    offsets, _ = _ring_offsets(rows)
+    out = {}
+    for name in RINGS:
+        cap = ring_rows(name, rows)
+        out[name] = np.frombuffer(buf, dtype=np.float64, count=cap * WIDTH[name],
+                                  offset=HEADER_SLOTS * 8 + offsets[name] * 8).reshape(cap, WIDTH[name])
+    return out
 
 
 # Parent side --------------------------------------------------------------------------------------
@@ -117,16 +133,24 @@ class ProcessMirror(M._RateGrid):
         self._hdr, self._mv = _views(self._shm.buf)
         # Touch every page now: a first write to a fresh shared page faults (~1 µs) on the loop.
         self._shm.buf[:] = bytes(size)
+        self._rings = _ring_arrays(self._shm.buf, self._rows)  # the sensor rings, for the bulk copy
         self._layouts: dict[Any, int] = {}   # layout key -> id (ids are shared by every ring)
         self._strings: dict[str, int] = {}
         self._own_dropped = 0                # rows the parent could not write (bad samples, too wide)
         self._final: tuple[int, int] | None = None
         self._truth: M._TruthReader | None = None
         self._state_writer: Callable[[memoryview, int, int, Any], bool] | None = None
+        self._plan: tuple | None = None  # _capture_truth's arrays and row views
+        self._status_keys: tuple | None = None
+        self._flat_records: dict[tuple, tuple | None] = {}  # _record's fast path per keys and value types
         # Sensor samples waiting for their batch (the lists are never replaced: attach_simulator keeps
         # their bound append), and per kind the generated row writer of each sample class.
         self._pending: dict[str, list] = {k: [] for k in SENSORS}
         self._marks: list[tuple[int, ...]] = []  # (t_us, pending length per sensor) not yet released
+        # capture_tick's closed batches, (t_us, the readings kept since the previous one), not yet released.
+        self._kept_batches: list[tuple[int, list]] = []
+        # Per kind and sample class: (layout id, fields, columns used) for the bulk copy.
+        self._layouts_of: dict[str, dict[type, tuple[int, tuple, int]]] = {k: {} for k in SENSORS}
         self._burst_s = options.burst_interval_s
         self._released_at = -math.inf
         self._writers: dict[str, dict[type, Callable]] = {k: {} for k in SENSORS}
@@ -154,30 +178,36 @@ class ProcessMirror(M._RateGrid):
 
     @classmethod
     def open(cls, options: M.ZenohOptions, info: Mapping[str, Any], *, log: Callable[[str], None] = M._warn,
-             geodetic: M.GeodeticFn | None = None, home: Any = None) -> ProcessMirror | None:
-        """Start the publisher process; None (after one warning line) if it or Zenoh fails to start."""
+             geodetic: M.GeodeticFn | None = None, home: Any = None,
+             fallback: Callable[[], Any] | None = None) -> Any:
+        """Start the publisher process; None (after one warning line) if it or Zenoh fails to start.
+
+        When the process itself cannot start or report (no shared memory, a spawn that fails or hangs)
+        and ``fallback`` is given, the warning says so and ``fallback()`` (the in-process mirror) is
+        returned instead; a Zenoh session that cannot open fails the same way in process, so not then.
+        """
         where = ", ".join(options.listen_endpoints or ("the config file's endpoints",))
         try:
             m = cls(options=options, info=info, geodetic=geodetic, home=home, log=log)
         except Exception as exc:  # noqa: BLE001 — no shared memory, no process: one warning, no mirror
-            log(f"warning: Zenoh mirror off (could not start its publisher process: {M._first_line(exc)})")
-            return None
+            return _not_started(log, f"could not start its publisher process: {M._first_line(exc)}", fallback)
         reply = m._recv(options.start_timeout_s)
         if reply is not None and reply[0] == "ready":
             return m
-        if reply is None and not m._proc.is_alive():
-            msg = ("warning: Zenoh mirror off (its publisher process exited at start, "
-                   f"code {m._proc.exitcode})")
-        elif reply is None:
-            msg = (f"warning: Zenoh mirror off (its publisher process did not report within "
-                   f"{options.start_timeout_s:g} s)")
-        elif reply[0] == "failed" and reply[1] == "session":
-            msg = (f"warning: Zenoh mirror off (could not open a session listening on {where}: {reply[2]}); "
-                   "pass --zenoh-listen ENDPOINT, --zenoh-connect ENDPOINT or --no-zenoh")
-        else:
-            msg = f"warning: Zenoh mirror off ({reply[2] if len(reply) > 2 else reply!r})"
+        exited = not m._proc.is_alive()
         m._stop(2.0)
-        log(msg)
+        if reply is None and exited:
+            return _not_started(log, f"its publisher process exited at start, code {m._proc.exitcode}", fallback)
+        if reply is None:
+            return _not_started(log, f"its publisher process did not report within {options.start_timeout_s:g} s",
+                                fallback)
+        if reply[0] == "failed" and reply[1] == "session":
+            log(f"warning: Zenoh mirror off (could not open a session listening on {where}: {reply[2]}); "
+                "pass --zenoh-listen ENDPOINT, --zenoh-connect ENDPOINT or --no-zenoh")
+            return None
+        if reply[0] == "failed" and reply[1] == "shm":
+            return _not_started(log, str(reply[2]), fallback)
+        log(f"warning: Zenoh mirror off ({reply[2] if len(reply) > 2 else reply!r})")
         return None
 
     @property
@@ -266,6 +296,71 @@ class ProcessMirror(M._RateGrid):
         self._set_last_t(t_us)
         if self._closed:
             return True
+        self._write_state(t_us, vehicle)
+        return True
+
+    def _capture_truth(self, t_us: int, vehicle: Any, u_channels: Any) -> None:
+        """State and commands, each when due, as one row: the vehicle's flat arrays and the commands
+        copied by one ``numpy.concatenate`` (~2 µs on the loop, against ~8 µs for the per-field
+        state writer and the actuators row); vehicles without ``truth_layout`` take those paths."""
+        bits = 0
+        if t_us >= self._state_next_us:
+            p = self._state_period_us
+            if p:
+                self._state_next_us = (t_us // p + 1) * p
+            self._set_last_t(t_us)
+            bits = 1
+        if self._take("actuators", t_us):
+            bits |= 2
+        if not bits or self._closed:
+            return
+        plan = self._plan
+        if plan is None or plan[0] is not vehicle or plan[1] is not u_channels or \
+                vehicle.x is not plan[2][1] or vehicle.aux is not plan[2][2] or vehicle.inp is not plan[2][3]:
+            plan = self._plan = self._truth_plan(vehicle, u_channels)
+        if plan is None:  # not a Vehicle, or commands that are not one float64 array
+            if bits & 1:
+                self._write_state(t_us, vehicle)
+            if bits & 2:
+                self._write_actuators(t_us, u_channels)
+            return
+        _, _, parts, outs, meta, concatenate = plan
+        meta[1] = t_us
+        meta[2] = bits
+        k = self._k["state"]
+        n = self._hdr[k]
+        concatenate(parts, out=outs[n % len(outs)])
+        self._hdr[k] = n + 1
+
+    def _truth_plan(self, vehicle: Any, u_channels: Any) -> tuple | None:
+        """(vehicle, commands, the arrays to concatenate, a row view per ring slot, the row's head,
+        numpy.concatenate) for :meth:`_capture_truth`, with the layout sent to the child; None when it
+        does not apply."""
+        import numpy as np
+
+        layout_of = getattr(vehicle, "truth_layout", None)
+        arrays = [getattr(vehicle, a, None) for a in ("x", "aux", "inp")]
+        if layout_of is None or not all(_plain(a) for a in (*arrays, u_channels)):
+            return None
+        layout = layout_of()
+        col, j = {}, 3  # head: layout id, t_us, due bits (1 state, 2 actuators)
+        for name, a in zip(("x", "aux", "inp"), arrays, strict=True):
+            col[name] = j
+            j += a.size
+        u_cols = (j, j + u_channels.size)
+        j += u_channels.size
+        if j > WIDTH["state"] or any(attr not in col for attr, _, _ in layout.values()):
+            return None
+        fields = tuple(sorted((name, col[attr] + a, col[attr] + b) for name, (attr, a, b) in layout.items()))
+        vmax = float(vehicle.airframe.motor.max_voltage_V) if "voltage_V" in layout else None
+        spec = ("truth", fields, vmax, u_cols)
+        lid = self._layout_id(("truth", spec, j), "state", spec)
+        meta = np.array([float(lid), 0.0, 0.0])
+        ring = self._rings["state"]
+        outs = [ring[i, :j] for i in range(ring.shape[0])]
+        return vehicle, u_channels, (meta, *arrays, u_channels), outs, meta, np.concatenate
+
+    def _write_state(self, t_us: int, vehicle: Any) -> None:
         w = self._state_writer
         if w is None or self._truth is None or self._truth.vehicle is not vehicle or \
                 not w(self._mv, self._slot("state"), t_us, vehicle):
@@ -273,9 +368,8 @@ class ProcessMirror(M._RateGrid):
             if w is None or not w(self._mv, self._slot("state"), t_us, vehicle):
                 self._drop("state-layout", "warning: Zenoh mirror: this vehicle's state does not fit the "
                                            "process mode's ring; state dropped")
-                return True
+                return
         self._commit("state")
-        return True
 
     def _new_state_writer(self, vehicle: Any) -> Callable[[memoryview, int, int, Any], bool] | None:
         """A generated ``(mv, row, t_us, vehicle) -> bool`` copying the model's flat arrays whole (one
@@ -375,6 +469,34 @@ class ProcessMirror(M._RateGrid):
         """A generated loop copying the run of ``sample``'s class from a pending list into the ring (rows
         committed at the end), checked against the schema once; returns the index after the run, or
         ``~index`` of a sample it could not copy (its exception appended to ``errors``)."""
+        lid, fields, lines = self._sample_layout(kind, sample)
+        env: dict[str, Any] = {"_put": _put_floats, "CLS": type(sample)}
+        body = "\n".join("            " + line.strip() for line in lines)
+        src = (
+            "def w(mv, hdr, k, base, rows, width, ss, idx, end, errors):\n"
+            "    n = hdr[k]\n"
+            "    try:\n"
+            "        while idx < end:\n"
+            "            s = ss[idx]\n"
+            "            if s.__class__ is not CLS:\n"
+            "                break\n"
+            "            i = base + (n % rows) * width\n"
+            f"            mv[i] = {float(lid)!r}\n"
+            f"{body}\n"
+            "            n += 1\n"
+            "            idx += 1\n"
+            "    except Exception as exc:\n"
+            "        errors.append(exc)\n"
+            "        idx = ~idx\n"
+            "    hdr[k] = n\n"
+            "    return idx\n"
+        )
+        exec(src, env)  # noqa: S102 — dataclass field identifiers (checked) and integers
+        return env["w"]
+
+    def _sample_layout(self, kind: str, sample: Any) -> tuple[int, tuple, list[str]]:
+        """The layout id of ``sample``'s class in the kind's ring, its fields ``(name, tag, column,
+        width)`` (checked against the schema once) and the per-sample writer's statements."""
         import dataclasses
 
         import numpy as np
@@ -385,7 +507,6 @@ class ProcessMirror(M._RateGrid):
             raise TypeError(f"{kind} sample {cls.__name__} has no serializable fields")
         self._check_fields(kind, names, S.key_spec(kind).sample_fields)
         lines, fields, j = [], [], 1
-        env: dict[str, Any] = {"_put": _put_floats}
         for name in names:
             value = getattr(sample, name)
             if isinstance(value, bool | np.bool_):
@@ -410,29 +531,53 @@ class ProcessMirror(M._RateGrid):
         if j > WIDTH[kind]:
             raise TypeError(f"{cls.__name__} needs {j} columns, the ring has {WIDTH[kind]}")
         lid = self._layout_id(("sample", kind, cls, tuple(fields)), kind, ("sample", tuple(fields)))
-        env["CLS"] = cls
-        body = "\n".join("            " + line.strip() for line in lines)
-        src = (
-            "def w(mv, hdr, k, base, rows, width, ss, idx, end, errors):\n"
-            "    n = hdr[k]\n"
-            "    try:\n"
-            "        while idx < end:\n"
-            "            s = ss[idx]\n"
-            "            if s.__class__ is not CLS:\n"
-            "                break\n"
-            "            i = base + (n % rows) * width\n"
-            f"            mv[i] = {float(lid)!r}\n"
-            f"{body}\n"
-            "            n += 1\n"
-            "            idx += 1\n"
-            "    except Exception as exc:\n"
-            "        errors.append(exc)\n"
-            "        idx = ~idx\n"
-            "    hdr[k] = n\n"
-            "    return idx\n"
-        )
-        exec(src, env)  # noqa: S102 — dataclass field identifiers (checked) and integers
-        return env["w"]
+        return lid, tuple(fields), lines
+
+    def _copy_bulk(self, kind: str, samples: list) -> bool:
+        """Copy ``samples`` (one class) into the kind's ring, a few C-level passes per field and one block
+        write, then commit them; False, with nothing committed, when a field does not convert (the
+        per-sample writers then copy them and name the bad one). ~0.3 µs per IMU sample, against ~1 µs
+        for the generated per-sample copy."""
+        import numpy as np
+
+        cls = type(samples[0])
+        spec = self._layouts_of[kind].get(cls)
+        if spec is None:
+            try:
+                lid, fields, _ = self._sample_layout(kind, samples[0])
+            except Exception:  # noqa: BLE001 — the per-sample path reports it
+                return False
+            used = max((j + width for _, _, j, width in fields), default=1)
+            spec = self._layouts_of[kind][cls] = (lid, fields, used)
+        lid, fields, used = spec
+        m = len(samples)
+        block = np.empty((m, used))
+        block[:, 0] = lid
+        try:
+            for name, _tag, j, width in fields:
+                values = list(map(operator.attrgetter(name), samples))
+                if width == 1:
+                    block[:, j] = values  # numbers: bool, int, float
+                elif set(map(len, values)) == {width}:
+                    block[:, j:j + width] = np.concatenate(values).reshape(m, width)
+                else:
+                    return False
+        except Exception:  # noqa: BLE001
+            return False
+        ring = self._rings[kind]
+        cap = ring.shape[0]
+        k = self._k[kind]
+        n = int(self._hdr[k])
+        if m > cap:  # the child reads at most a ring's rows; the older ones count as lost there
+            block = block[m - cap:]
+        rows = len(block)
+        first = (n + m - rows) % cap
+        head = min(rows, cap - first)
+        ring[first:first + head, :used] = block[:head]
+        if head < rows:
+            ring[:rows - head, :used] = block[head:]
+        self._hdr[k] = n + m
+        return True
 
     def _batch(self, t_us: int) -> None:
         """A mark on the batch grid: the child closes each sensor's batch there. The samples are copied
@@ -451,36 +596,105 @@ class ProcessMirror(M._RateGrid):
             self._release()
 
     def _release(self) -> None:
-        """Copy the marked samples into their rings, then commit each mark with the rings' write counts."""
+        """Copy the marked samples into their rings, then commit each mark with the rings' write counts.
+
+        A sensor's samples of the whole burst go in one bulk copy when they are of one class (the
+        mark's counts follow from the lengths); otherwise, or when the bulk copy refuses them, per mark
+        with the per-sample writers, which drop and name a bad sample."""
         self._released_at = time.perf_counter()
+        pending = self._pending
+        for t_us, readings in self._kept_batches:
+            for kind, samples in self._new_samples(readings).items():
+                if samples:
+                    pending[kind].extend(samples)
+            self._marks.append((t_us, *(len(pending[kind]) for kind in SENSORS)))
+        self._kept_batches = []
         marks, self._marks = self._marks, []
-        pending, hdr, mv, k = self._pending, self._hdr, self._mv, self._k
-        start = [0] * len(SENSORS)
-        for t_us, *ends in marks:
-            for c, kind in enumerate(SENSORS):
-                if ends[c] > start[c]:
-                    self._copy_pending(kind, pending[kind], start[c], ends[c])
-                    start[c] = ends[c]
+        if not marks:
+            return
+        hdr, mv, k = self._hdr, self._mv, self._k
+        counts: list[list[int]] = []  # per sensor, its ring's write count at each mark
+        for c, kind in enumerate(SENSORS):
+            todo = pending[kind]
+            end = marks[-1][1 + c]
+            n0 = int(hdr[k[kind]])
+            if end and len(set(map(type, todo[:end]))) == 1 and self._copy_bulk(kind, todo[:end]):
+                counts.append([n0 + mark[1 + c] for mark in marks])
+                continue
+            at, start = [], 0
+            for mark in marks:
+                if mark[1 + c] > start:
+                    self._copy_pending(kind, todo, start, mark[1 + c])
+                    start = mark[1 + c]
+                at.append(int(hdr[k[kind]]))
+            counts.append(at)
+        for m, mark in enumerate(marks):
             i = self._slot("marks")
             mv[i] = 0.0
-            mv[i + 1] = t_us
-            for c, kind in enumerate(SENSORS):
-                mv[i + 2 + c] = hdr[k[kind]]
+            mv[i + 1] = mark[0]
+            for c in range(len(SENSORS)):
+                mv[i + 2 + c] = counts[c][m]
             self._commit("marks")
         for c, kind in enumerate(SENSORS):
-            if start[c]:
-                del pending[kind][:start[c]]
+            if marks[-1][1 + c]:
+                del pending[kind][:marks[-1][1 + c]]
+
+    def capture_tick(self, t_us: int, vehicle: Any, u_channels: Any, kept: list,
+                     status: Callable[[], Mapping[str, Any]] | None = None,
+                     clock: Callable[[], Mapping[str, Any]] | None = None) -> int:
+        """attach_simulator's timer, on the common grid of every rate; the next due time.
+
+        The state and commands go into their rings when due (a buffer copy per array), status and clock
+        records likewise; at a batch boundary the readings ``kept`` since the last one are kept as they
+        are (references: the samples are immutable). Picking out each sensor's new samples and copying
+        them into the rings waits for the release, where a whole burst's go in one bulk copy per sensor:
+        on the loop, one call per sample cost ~1 µs each, about 0.4 ms per simulated second.
+        """
+        self._kept = kept
+        self._capture_truth(t_us, vehicle, u_channels)
+        if t_us >= self._batch_next_us:
+            p = self._batch_period_us
+            if p:
+                self._batch_next_us = (t_us // p + 1) * p
+            self._set_last_t(max(self.last_t_us, t_us))
+            if kept:
+                self._kept_batches.append((t_us, kept[:]))
+                kept.clear()
+        nxt = self._next_us
+        if status is not None and t_us >= nxt["status"]:
+            self.publish_status(t_us, status())
+        if clock is not None and t_us >= nxt["clock"]:
+            self.publish_clock(t_us, clock())
+        g = self._grid_us
+        self._next_any_us = nearest = (t_us // g + 1) * g if g else t_us + 1
+        if self._kept_batches and (len(self._kept_batches) >= MAX_MARKS
+                                   or time.perf_counter() - self._released_at >= self._burst_s):
+            self._release()
+        return nearest
+
+    def _close_batches(self) -> None:
+        """The readings kept since the last capture_tick and the samples handed in go into final batches."""
+        kept = self._kept
+        if kept:
+            self._kept_batches.append((self.last_t_us, kept[:]))
+            kept.clear()
+        self._release()
+        self._batch(self.last_t_us)
+        self._release()
 
     def publish_actuators(self, t_us: int, u_channels: Any) -> bool:
         if not self._take("actuators", t_us):
             return False
-        if self._closed:
-            return True
+        if not self._closed:
+            self._write_actuators(t_us, u_channels)
+        return True
+
+    def _write_actuators(self, t_us: int, u_channels: Any) -> None:
         n = len(u_channels)
         if 2 + n > WIDTH["actuators"]:
             self._drop("actuators",
                        f"warning: Zenoh mirror: {n} actuator channels do not fit the ring; dropped")
-            return True
+            return
         i = self._slot("actuators")
         mv = self._mv
         mv[i] = float(self._layout_id(("actuators", n), "actuators", ("floats", "u_channels", n)))
@@ -490,14 +704,15 @@ class ProcessMirror(M._RateGrid):
         except (TypeError, ValueError, BufferError):
             _put_floats(mv, i + 2, u_channels, n)
         self._commit("actuators")
-        return True
 
     def publish_status(self, t_us: int, status: Mapping[str, Any]) -> bool:
         """armed, mode, mission_item, battery_voltage_V, battery_current_A, battery_remaining_pct."""
         if not self._take("status", t_us):
             return False
-        if "status" not in self._warned:
-            self._check_fields("status", ("t_us", *status))
+        keys = tuple(status)
+        if keys != self._status_keys:  # checked once per set of keys, not at every message
+            self._status_keys = keys
+            self._check_fields("status", ("t_us", *keys))
         self._record("status", t_us, status)
         return True
 
@@ -514,6 +729,22 @@ class ProcessMirror(M._RateGrid):
     def _record(self, ring: str, t_us: int, record: Mapping[str, Any]) -> None:
         """A status/clock dict flattened to (path, kind) leaves; strings become ids (10 Hz, ~5 µs)."""
         if self._closed:
+            return
+        # A flat record of plain values (the status at 10 Hz): its layout is known from the keys and
+        # the value types, and one generated call converts it (~2 µs on the loop against ~10 µs).
+        sig = (ring, tuple(record), tuple(map(type, record.values())))
+        flat = self._flat_records.get(sig)
+        if flat is None and all(t in _FLAT_KINDS for t in sig[2]):
+            flat = self._flat_records[sig] = self._flat_converter(ring, sig[1], sig[2])
+        if flat is not None:
+            lid, convert = flat
+            values = convert(record, self._string_id)
+            i = self._slot(ring)
+            mv = self._mv
+            mv[i] = lid
+            mv[i + 1] = t_us
+            mv[i + 2:i + 2 + len(values)] = memoryview(_floats(values))
+            self._commit(ring)
             return
         paths: list[tuple[tuple[str, ...], int]] = []
         values: list[float] = []
@@ -535,6 +766,19 @@ class ProcessMirror(M._RateGrid):
         mv[i + 1] = t_us
         mv[i + 2:i + 2 + len(values)] = memoryview(_floats(values))
         self._commit(ring)
+
+    def _flat_converter(self, ring: str, keys: tuple[str, ...],
+                        types_: tuple[type, ...]) -> tuple[float, Callable[..., list[float]]] | None:
+        """(layout id, ``(record, string_id) -> floats``) for a flat record of these keys and value
+        types, with the same layout as :meth:`_flatten` gives it; None if it does not fit the ring."""
+        if 2 + len(keys) > WIDTH[ring] or not all(isinstance(k, str) for k in keys):
+            return None
+        paths = tuple(((k,), _FLAT_KINDS[t]) for k, t in zip(keys, types_, strict=True))
+        lid = float(self._layout_id((ring, paths), ring, ("record", paths)))
+        conv = {K_NULL: "0.0", K_BOOL: "float(d[{k}])", K_INT: "float(d[{k}])", K_FLOAT: "d[{k}]",
+                K_STR: "float(sid(d[{k}]))"}
+        body = ", ".join(conv[kind].format(k=repr(path[0])) for path, kind in paths)
+        return lid, eval(f"lambda d, sid: [{body}]", {})  # noqa: S307 — reprs of str keys, fixed templates
 
     def _flatten(self, d: Mapping[str, Any], prefix: tuple[str, ...], paths: list, values: list) -> None:
         for name, v in d.items():
@@ -577,8 +821,7 @@ class ProcessMirror(M._RateGrid):
         """Close the sensor batches and wait until the child has published every row; how many went out."""
         if self._closed:
             return 0
-        self._batch(self.last_t_us)
-        self._release()
+        self._close_batches()
         before = self.published
         if self._send(("flush",)):
             self._recv(timeout_s, "flushed")
@@ -595,8 +838,7 @@ class ProcessMirror(M._RateGrid):
         """Flush, let the child close its session and exit; terminate, then kill it by PID if it hangs."""
         if self._closed:
             return
-        self._batch(self.last_t_us)
-        self._release()
+        self._close_batches()
         self._closed = True
         self._stop(timeout_s)
 
@@ -621,6 +863,8 @@ class ProcessMirror(M._RateGrid):
 
     def _release_shm(self) -> None:
         hdr, mv = self._hdr, self._mv
+        self._rings = {}  # numpy views of the block: the mapping cannot close while they exist
+        self._plan = None
         # Keep counters readable after close (closures may still hold the views): small plain copies.
         self._hdr = memoryview(bytearray(HEADER_SLOTS * 8)).cast("q")
         self._mv = memoryview(bytearray(8 * WIDTH["state"])).cast("d")
@@ -640,6 +884,21 @@ class ProcessMirror(M._RateGrid):
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _not_started(log: Callable[[str], None], why: str, fallback: Callable[[], Any] | None) -> Any:
+    if fallback is None:
+        log(f"warning: Zenoh mirror off ({why})")
+        return None
+    log(f"warning: Zenoh mirror: {why}; publishing from the simulation loop instead")
+    return fallback()
+
+
+def _plain(a: Any) -> bool:
+    """A 1-D C-contiguous float64 numpy array (one buffer copy moves it)."""
+    import numpy as np
+
+    return isinstance(a, np.ndarray) and a.dtype == np.float64 and a.ndim == 1 and a.flags.c_contiguous
 
 
 def _floats(values: Sequence[float]) -> Any:
@@ -737,9 +996,7 @@ class _Publisher:
         self.hdr, self.mv = _views(buf)
         offsets, _ = _ring_offsets(rows)
         self.caps = {name: ring_rows(name, rows) for name in RINGS}
-        self.rings = {name: np.frombuffer(self.mv, dtype=np.float64, count=self.caps[name] * WIDTH[name],
-                                          offset=offsets[name] * 8).reshape(self.caps[name], WIDTH[name])
-                      for name in RINGS}
+        self.rings = _ring_arrays(buf, rows)
         self.read = dict.fromkeys(RINGS, 0)
         self.encode = M._encoder()
         self.geodetic = geodetic if geodetic is not None or home is None else M.geodetic_of(home)
@@ -901,11 +1158,16 @@ class _Publisher:
         for name in ("state", "actuators", "status", "clock"):
             for row in self.take(name)[1]:
                 d = self.decode(name, row)
-                if d is not None:
-                    if name == "clock":  # this process's counters, as of now
-                        d["zenoh_published"] = self.published
-                        d["zenoh_dropped"] = self.dropped + int(self.hdr[H_PARENT_DROPPED])
-                    self.put(name, d)
+                if d is None:
+                    continue
+                if isinstance(d, list):  # a truth row: its state and/or actuators message
+                    for key, payload in d:
+                        self.put(key, payload)
+                    continue
+                if name == "clock":  # this process's counters, as of now
+                    d["zenoh_published"] = self.published
+                    d["zenoh_dropped"] = self.dropped + int(self.hdr[H_PARENT_DROPPED])
+                self.put(name, d)
         self.counters()
 
     def put(self, name: str, payload: dict) -> None:
@@ -957,6 +1219,8 @@ class _Publisher:
             return self._record_decoder(spec[1])
         if kind == "state":
             return self._state_decoder(*spec[1:])
+        if kind == "truth":
+            return self._truth_decoder(*spec[1:])
         raise ValueError(f"unknown layout {kind!r}")
 
     @staticmethod
@@ -992,6 +1256,49 @@ class _Publisher:
 
         return decode
 
+    def _geodetic(self, p_ned_m: Sequence[float]) -> tuple[Any, Any, Any]:
+        if self.geodetic is not None:
+            try:
+                return self.geodetic(p_ned_m)
+            except Exception as exc:  # noqa: BLE001
+                self.warn_once("geodetic", f"warning: Zenoh mirror: geodetic position off "
+                                           f"({M._first_line(exc)})")
+                self.geodetic = None
+        return None, None, None
+
+    def _truth_decoder(self, fields: tuple, vmax: float | None,
+                       u_cols: tuple[int, int]) -> Callable[[list[float]], list[tuple[str, dict]]]:
+        """A truth row (ProcessMirror._capture_truth) → its state and/or actuators message."""
+        items = []
+        for name, a, b in fields:
+            if not name.isidentifier():
+                raise ValueError(f"truth field {name!r} is not an identifier")
+            a, b = int(a), int(b)
+            if name in ("on_ground", "crashed"):
+                items.append(f"{name!r}: r[{a}] > 0.5")
+            elif name == "power_W":
+                items.append(f"{name!r}: r[{a}]")
+            elif name == "voltage_V" and vmax is not None:
+                vm = repr(float(vmax))  # the kernel's clamp, as _TruthReader applies it
+                items.append(f"{name!r}: [(0.0 if u < 0.0 else {vm} if u > {vm} else u) for u in r[{a}:{b}]]")
+            else:
+                items.append(f"{name!r}: r[{a}:{b}]")
+        if vmax is None:
+            items.append("'voltage_V': None")
+        build = eval(f"lambda r: {{{', '.join(items)}}}", {})  # noqa: S307 — identifiers and numbers
+        u0, u1 = int(u_cols[0]), int(u_cols[1])
+
+        def decode(r: list[float]) -> list[tuple[str, dict]]:
+            t_us, bits, out = int(r[1]), int(r[2]), []
+            if bits & 1:
+                truth = build(r)
+                out.append(("state", M.state_fields(t_us, truth, *self._geodetic(truth["p_ned_m"]))))
+            if bits & 2:
+                out.append(("actuators", {"t_us": t_us, "u_channels": r[u0:u1]}))
+            return out
+
+        return decode
+
     def _state_decoder(self, slices: tuple, bases: list, inp: tuple | None, n: int, vmax: float | None,
                        calls: tuple, volt: int | None) -> Callable[[list[float]], dict]:
         build = M.truth_builder(slices, n, vmax)
@@ -1005,14 +1312,6 @@ class _Publisher:
             truth["power_W"] = r[2]
             truth["on_ground"] = r[3] != 0.0
             truth["crashed"] = r[4] != 0.0
-            lat = lon = alt = None
-            if self.geodetic is not None:
-                try:
-                    lat, lon, alt = self.geodetic(truth["p_ned_m"])
-                except Exception as exc:  # noqa: BLE001
-                    self.warn_once("geodetic", f"warning: Zenoh mirror: geodetic position off "
-                                               f"({M._first_line(exc)})")
-                    self.geodetic = None
-            return M.state_fields(int(r[1]), truth, lat, lon, alt)
+            return M.state_fields(int(r[1]), truth, *self._geodetic(truth["p_ned_m"]))
 
         return decode
