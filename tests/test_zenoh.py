@@ -335,11 +335,13 @@ def test_two_simulators_on_one_router_are_both_listed():
 
 
 @pytest.mark.realtime
-def test_a_subscriber_that_stops_reading_leaves_the_real_time_factor_unchanged():
-    """SIGSTOP a `mavsitl echo` reading every key at 10 kHz of IMU; the paced loop's RTF stays put."""
+@pytest.mark.parametrize("mode", [(), ("--process",)], ids=["in-process", "publisher-process"])
+def test_a_subscriber_that_stops_reading_leaves_the_real_time_factor_unchanged(mode):
+    """SIGSTOP a `mavsitl echo` reading every key at 10 kHz of IMU; the paced loop's RTF stays put, in
+    either mirror mode (the publisher process is what `mavsitl run` uses on x86-64)."""
     port = free_loopback_port()
     with publisher("v2", port, "--sim-s", "90", "--speed", "10", "--sensors", "--imu-hz", "1000",
-                   "--wait-sub", "20", "--rtf-window", "0.5") as pub:
+                   "--wait-sub", "20", "--rtf-window", "0.5", *mode) as pub:
         assert read_line(pub, 60) == "READY"
         with process([sys.executable, "-m", "mavsitl.link.zenoh_echo", "--json",
                       "--zenoh-connect", f"tcp/127.0.0.1:{port}"]) as echo:

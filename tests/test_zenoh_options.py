@@ -52,6 +52,19 @@ def test_cli_options():
     assert not M.options_from_args(parse(["--no-zenoh"]), 0).enabled
 
 
+def test_mavsitl_run_uses_the_publisher_process_where_it_can_run(monkeypatch):
+    """x86-64: the publisher process unless --zenoh-in-process; elsewhere in process, and asking for
+    the process there is an error naming the machine."""
+    monkeypatch.setattr(M.platform, "machine", lambda: "x86_64")
+    assert M.options_from_args(parse([]), 0).process is True
+    assert M.options_from_args(parse(["--zenoh-in-process"]), 0).process is False
+    assert M.options_from_args(parse(["--zenoh-process"]), 0).process is True
+    monkeypatch.setattr(M.platform, "machine", lambda: "aarch64")
+    assert M.options_from_args(parse([]), 0).process is False
+    with pytest.raises(ConfigError, match="aarch64"):
+        M.options_from_args(parse(["--zenoh-process"]), 0)
+
+
 @pytest.mark.parametrize(("argv", "message"), [
     (["--zenoh-rate", "state"], "expected KEY=HZ"),
     (["--zenoh-rate", "stat=5"], "unknown key 'stat'"),

@@ -37,12 +37,13 @@ Never blocking
     the shortest repr that round-trips a float64 exactly.
 
 Two modes (``ZenohOptions.process``)
-    By default (``process=False``) everything runs on the loop's thread (this module's
-    :class:`ZenohMirror`). ``process=True`` (``--zenoh-process``, x86-64 only) returns a
+    ``process=False`` (the library default; ``--zenoh-in-process``) runs everything on the loop's
+    thread (this module's :class:`ZenohMirror`). ``process=True`` (x86-64 only; what ``mavsitl run``
+    uses there unless told otherwise, see :func:`options_from_args`) returns a
     :class:`mavsitl.link.zenoh_process.ProcessMirror`: the loop copies raw numbers into shared-memory
     rings and a child process owns the session, encodes the same JSON and puts it; it costs the loop
-    about a third less, but its lock-free rings rely on x86-64 store ordering and it adds a process and
-    ~9 MB of shared memory, so it is opt-in. Both take the same calls and publish the same bytes.
+    about a third less (docs/zenoh.md), at the price of a process and ~9 MB of shared memory, and its
+    lock-free rings rely on x86-64 store ordering. Both take the same calls and publish the same bytes.
 """
 
 from __future__ import annotations
@@ -117,7 +118,8 @@ class ZenohOptions:
     publish_thread: bool = False
     queue_size: int = 4096
     # Encode and publish in a child process fed through shared-memory rings (mavsitl.link.zenoh_process):
-    # the loop only copies raw numbers. False (default): everything on the loop's own thread.
+    # the loop only copies raw numbers. False: everything on the loop's own thread. `mavsitl run` picks
+    # True where process_mode_supported(); the library keeps False, so a caller opts in explicitly.
     process: bool = False
     # Process mode: how long the child may take to open its session and report; its poll period; the
     # rows of each key's ring (a stalled child loses the oldest rows, counted in zenoh_dropped).
