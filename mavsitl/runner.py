@@ -89,6 +89,26 @@ def _demo_mission(sim: Any) -> None:
     sim.on_step.append(hook)
 
 
+def _compile_ahead(simulator: Any, options: dict) -> None:
+    """Fly a scratch copy of the vehicle through its pre-arm checks, a take-off and 2 s of climb before
+    the clock starts, so that numba compiles (first run after an install) or loads from its cache
+    (later runs, ~60 ms) every kernel a flight calls: compiled lazily, the estimator's and the
+    controllers' kernels stalled a fresh install's first 20 s of `mavsitl run` to 0.91x real time."""
+    try:
+        scratch = simulator.from_options(**options, log_rate_hz=0)
+    except Exception:  # noqa: BLE001 — the real simulator is built next and reports any error itself
+        return
+    try:
+        ap = scratch.autopilot
+        scratch.run(predicate=lambda s: ap.status.prearm_ok, max_us=30_000_000)
+        if ap.arm().accepted and ap.takeoff(3.0).accepted:
+            scratch.run_for(2.0)
+    except Exception:  # noqa: BLE001 — an airframe that cannot take off still runs; only the warm-up is lost
+        pass
+    finally:
+        scratch.close()
+
+
 def run_builtin(args: argparse.Namespace) -> int:
     from mavsitl.cli import UserError
     from mavsitl.link import gcs, zenoh_mirror
@@ -99,10 +119,10 @@ def run_builtin(args: argparse.Namespace) -> int:
 
     airframe = load_airframe(args.airframe)
     sensors = sensor_config_for_run(airframe_path(args.airframe), args.sensors)
-    sim = Simulator.from_options(airframe=airframe, level=args.model, seed=args.seed, sensors=sensors,
-                                 truth=args.truth, home=getattr(args, "home_obj", None))
-    # One tick before the clock starts: it loads (or, on the very first run, compiles) the compiled
-    # kernels, which would otherwise stall the first real-time seconds and cost the pacer a re-anchor.
+    options = {"airframe": airframe, "level": args.model, "seed": args.seed, "sensors": sensors,
+               "truth": args.truth, "home": getattr(args, "home_obj", None)}
+    _compile_ahead(Simulator, options)
+    sim = Simulator.from_options(**options)
     sim.tick()
     try:
         gcs_opts = gcs.options_from_args(args)

@@ -82,3 +82,41 @@ def test_default_run_is_a_px4_vehicle_for_a_ground_station():
             out, _ = proc.communicate(timeout=10)
         gcs.close()
     assert "airframe 'pelican'" in out and "stopped at" in out
+
+
+def test_the_run_compiles_every_flight_kernel_before_its_clock_starts():
+    """In a fresh interpreter, _compile_ahead leaves no numba entry point of physics, estimator, control
+    or allocation that a take-off calls still to compile (or load) during the real-time run: the ones a
+    flight calls afterwards are exactly those already compiled."""
+    script = """
+import importlib, json
+from numba.core.registry import CPUDispatcher
+from mavsitl import runner
+from mavsitl.sim import Simulator
+MODS = ["mavsitl.physics.kernel", "mavsitl.autopilot.estimator", "mavsitl.autopilot.control",
+        "mavsitl.autopilot.allocation"]
+def compiled():
+    out = {}
+    for m in MODS:
+        for name, obj in vars(importlib.import_module(m)).items():
+            if isinstance(obj, CPUDispatcher):
+                out[m.rsplit(".", 1)[1] + "." + name] = len(obj.signatures)
+    return out
+runner._compile_ahead(Simulator, {"airframe": "iris", "level": None, "seed": 4, "sensors": None,
+                                  "truth": False, "home": None})
+before = compiled()
+sim = Simulator.from_options(airframe="iris", seed=4)
+ap = sim.autopilot
+sim.run(predicate=lambda s: ap.status.prearm_ok, max_us=30_000_000)
+ap.arm(); ap.takeoff(8.0); sim.run_for(15.0)
+print(json.dumps([before, compiled()]))
+"""
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    import json
+
+    before, after = json.loads(out.stdout.strip().splitlines()[-1])
+    assert after == before
+    for name in ("kernel.rk4_steps", "estimator.predict", "estimator.fuse", "control.control_step",
+                 "allocation.allocate", "allocation.unallocated_wrench"):
+        assert before[name] >= 1, name
