@@ -238,17 +238,21 @@ def test_process_and_in_process_mirrors_publish_the_same_bytes():
         assert by_key[True][k] == by_key[False][k], k
 
 
-def test_both_modes_attached_to_a_simulator_publish_the_same_bytes():
+@pytest.mark.parametrize(("ring_rows", "speed"), [(4096, None), (128, 2.0)], ids=["as-fast", "rings-wrap"])
+def test_both_modes_attached_to_a_simulator_publish_the_same_bytes(ring_rows, speed):
     """Two simulators with one seed fly the same take-off, one mirrored in process, one by the
     publisher process (its truth rows, bulk sensor copies and flat status records): every payload but
-    the clock's counters is the same, byte for byte, and the state is on the 20 ms grid."""
+    the clock's counters is the same, byte for byte, and the state is on the 20 ms grid. With 128-row
+    rings the sensor rings wrap around up to five times; paced at 2x, they hold 256 ms of the child's
+    lag (this VM stops a process for up to ~100 ms), so nothing is lost."""
     from mavsitl.sim import Simulator
 
     out: dict[bool, dict[str, list[bytes]]] = {}
     for proc in (True, False):
         port = M.free_loopback_port()
         sim = Simulator.from_options(airframe="hexa_x", seed=11, log_rate_hz=0)
-        opts = M.ZenohOptions(vehicle="twin", listen=(f"tcp/127.0.0.1:{port}",), process=proc)
+        opts = M.ZenohOptions(vehicle="twin", listen=(f"tcp/127.0.0.1:{port}",), process=proc,
+                              ring_rows=ring_rows)
         m = M.ZenohMirror.open(opts, INFO, home=sim.home)
         assert m is not None and (type(m) is not M.ZenohMirror) == proc
         got: list[tuple[str, bytes]] = []
@@ -260,8 +264,10 @@ def test_both_modes_attached_to_a_simulator_publish_the_same_bytes():
             time.sleep(0.3)
             detach = M.attach_simulator(m, sim)
             sim.autopilot.takeoff(4.0)
-            sim.run_for(2.5)
+            sim.run_for(2.5, speed=speed)
             detach()
+            if proc:
+                assert m.dropped == 0
             deadline = time.monotonic() + 10
             while time.monotonic() < deadline and not any(
                     k.endswith("/state") and json.loads(p)["t_us"] == 2_500_000 for k, p in list(got)):
