@@ -420,3 +420,56 @@ def test_latest_holds_the_newest_of_each():
     latest = suite.latest
     for k in out:
         assert getattr(latest, k) is out[k][-1][1]
+
+
+def _flat(sample) -> list[float]:
+    return [float(v) for f in dataclasses.fields(sample) for v in np.atleast_1d(getattr(sample, f.name)).tolist()]
+
+
+@pytest.mark.parametrize("start_s", [0.004, 0.5])
+def test_sensor_tapes_hold_exactly_the_samples_the_autopilot_got(start_s):
+    """Started after the first tick (and at 0.5 s, with a GPS fix in the 10 ms delay line), each tape's
+    released rows are the samples the simulator's autopilot received, bit for bit, in order: the
+    delivered sample objects flattened field by field; the declared fields are the dataclass's."""
+    from mavsitl.sensors.suite import SAMPLE_CLASSES, TAPE_FIELDS
+    from mavsitl.sim import Simulator
+
+    for kind, cls in SAMPLE_CLASSES.items():
+        assert [name for name, _, _ in TAPE_FIELDS[kind]] == [f.name for f in dataclasses.fields(cls)]
+    sim = Simulator.from_options(airframe="hexa_x", seed=9, log_rate_hz=0,
+                                 sensors={"baro": {"delay_s": 0.006}})
+    assert sim.sensors.start_tape(250.0) is None  # the first block also takes the t = 0 samples
+    sim.run_for(start_s)
+    tapes = sim.sensors.start_tape(250.0)
+    assert sorted(tapes) == ["baro", "gps", "imu", "mag"]
+    got: dict[str, list] = {k: [] for k in tapes}
+    last: dict[str, object] = {}
+    sim.autopilot.takeoff(3.0)
+    sim.autopilot.arm()
+    for _ in range(1500):
+        sim.tick()
+        for k in tapes:
+            x = getattr(sim.readings, k)
+            if x is not None and last.get(k) is not x:
+                last[k] = x
+                got[k].append(x)
+    for k, tape in tapes.items():
+        n = tape.released()
+        assert n == len(got[k]) > 0, k
+        half = n // 2  # taken in two parts: take() cuts what it returns
+        rows = np.concatenate([np.frombuffer(tape.take(half)), np.frombuffer(tape.take(n))]).reshape(n, tape.width)
+        np.testing.assert_array_equal(rows, np.array([_flat(x) for x in got[k]]), err_msg=k)
+    sim.sensors.stop_tape()
+    lengths = {k: len(t.rows) for k, t in tapes.items()}  # rows of samples still in a delay line
+    sim.run_for(0.2)
+    assert {k: len(t.rows) for k, t in tapes.items()} == lengths  # stopped: nothing appended any more
+
+
+def test_no_sensor_tape_when_a_sensor_outruns_the_block():
+    """A 1 kHz IMU puts four samples in each 4 ms block and the autopilot gets the newest only."""
+    from mavsitl.sim import Simulator
+
+    sim = Simulator.from_options(airframe="iris", seed=1, log_rate_hz=0, sensors={"imu": {"rate_hz": 1000.0}})
+    sim.tick()
+    assert sim.sensors.start_tape(250.0) is None
+    assert sim.sensors.start_tape(1000.0) is not None

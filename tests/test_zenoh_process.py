@@ -238,13 +238,18 @@ def test_process_and_in_process_mirrors_publish_the_same_bytes():
         assert by_key[True][k] == by_key[False][k], k
 
 
-@pytest.mark.parametrize(("ring_rows", "speed"), [(4096, None), (128, 2.0)], ids=["as-fast", "rings-wrap"])
-def test_both_modes_attached_to_a_simulator_publish_the_same_bytes(ring_rows, speed):
+@pytest.mark.parametrize(("ring_rows", "speed", "first_tick"),
+                         [(4096, None, False), (4096, None, True), (128, 2.0, True)],
+                         ids=["readings", "tapes", "tapes-rings-wrap"])
+def test_both_modes_attached_to_a_simulator_publish_the_same_bytes(ring_rows, speed, first_tick):
     """Two simulators with one seed fly the same take-off, one mirrored in process, one by the
-    publisher process (its truth rows, bulk sensor copies and flat status records): every payload but
-    the clock's counters is the same, byte for byte, and the state is on the 20 ms grid. With 128-row
-    rings the sensor rings wrap around up to five times; paced at 2x, they hold 256 ms of the child's
-    lag (this VM stops a process for up to ~100 ms), so nothing is lost."""
+    publisher process (its truth rows, sensor samples and flat status records): every payload but
+    the clock's counters is the same, byte for byte, and the state is on the 20 ms grid. Attached
+    before the first tick, the process reads the sensor samples from the kept readings (bulk copies);
+    after it, from the sensor suite's tapes (its first block also holds the t = 0 samples, which the
+    autopilot does not all get). With 128-row rings the sensor rings wrap around up to five times;
+    paced at 2x, they hold 256 ms of the child's lag (this VM stops a process for up to ~100 ms), so
+    nothing is lost."""
     from mavsitl.sim import Simulator
 
     out: dict[bool, dict[str, list[bytes]]] = {}
@@ -262,9 +267,13 @@ def test_both_modes_attached_to_a_simulator_publish_the_same_bytes(ring_rows, sp
             sub = session.declare_subscriber("mavsitl/twin/**", functools.partial(_keep_bytes, got))
             assert m.wait_for_subscribers(10.0)
             time.sleep(0.3)
+            if first_tick:
+                sim.tick()
             detach = M.attach_simulator(m, sim)
+            if proc:
+                assert (m._tapes is not None) == first_tick
             sim.autopilot.takeoff(4.0)
-            sim.run_for(2.5, speed=speed)
+            sim.run_for(2.5 - sim.t_s, speed=speed)
             detach()
             if proc:
                 assert m.dropped == 0
@@ -287,6 +296,7 @@ def test_both_modes_attached_to_a_simulator_publish_the_same_bytes(ring_rows, sp
     for k in out[True]:
         assert out[True][k] == out[False][k], k
     states = [json.loads(p)["t_us"] for p in out[True]["mavsitl/twin/state"]]
-    assert states == [4000, *range(20_000, 2_500_001, 20_000)]
+    assert states == [8000 if first_tick else 4000, *range(20_000, 2_500_001, 20_000)]
     imu = [s["t_us"] for p in out[True]["mavsitl/twin/sensor/imu"] for s in json.loads(p)["samples"]]
-    assert imu == list(range(4000, 2_500_001, 4000))  # one 250 Hz sample per 4 ms tick, as the autopilot got
+    # One 250 Hz sample per 4 ms tick, as the autopilot got it, from the first tick after attaching.
+    assert imu == list(range(8000 if first_tick else 4000, 2_500_001, 4000))

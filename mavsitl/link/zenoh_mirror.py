@@ -1071,7 +1071,18 @@ def attach_simulator(mirror: ZenohMirror, sim: Any, *, battery: Any = None,
     vehicle = sim.vehicle
     ap = sim.autopilot
     u = sim.u  # updated in place every tick; encoded at once when due
-    kept = sim.keep_readings()
+    # The publisher process takes every sensor's numbers from the suite's tapes (one buffer copy per
+    # burst) when they are exactly what the autopilot gets and no sensor key is rate-limited; else the
+    # readings of every tick are kept and their samples read at the batches.
+    use_tapes = getattr(mirror, "use_tapes", None)
+    tapes = None
+    if use_tapes is not None and not any(mirror.options.rates_hz[k] for k in SENSOR_KINDS):
+        from mavsitl.sim import BLOCK_US
+
+        tapes = sim.sensors.start_tape(1e6 / BLOCK_US)
+    if tapes is not None:
+        use_tapes(tapes)
+    kept = sim.keep_readings() if tapes is None else None
     wall0 = time.monotonic()
     clock_prev = [wall0, vehicle.t_us]
 
@@ -1104,7 +1115,11 @@ def attach_simulator(mirror: ZenohMirror, sim: Any, *, battery: Any = None,
     def detach() -> None:
         remove()
         mirror.flush()  # with the samples of the ticks since the last call
-        sim.release_readings()
+        if tapes is not None:
+            use_tapes(None)
+            sim.sensors.stop_tape()
+        else:
+            sim.release_readings()
 
     return detach
 

@@ -149,6 +149,11 @@ class ProcessMirror(M._RateGrid):
         self._marks: list[tuple[int, ...]] = []  # (t_us, pending length per sensor) not yet released
         # capture_tick's closed batches, (t_us, the readings kept since the previous one), not yet released.
         self._kept_batches: list[tuple[int, list]] = []
+        # use_tapes: (ring index, kind, SensorTape) per enabled sensor, their row layouts, and the marks
+        # (t_us, released rows per sensor) not yet released.
+        self._tapes: list[tuple[int, str, Any]] | None = None
+        self._tape_layouts: dict[str, tuple[float, int]] = {}
+        self._tape_marks: list[tuple[int, ...]] = []
         # Per kind and sample class: (layout id, fields, columns used) for the bulk copy.
         self._layouts_of: dict[str, dict[type, tuple[int, tuple, int]]] = {k: {} for k in SENSORS}
         self._burst_s = options.burst_interval_s
@@ -564,10 +569,16 @@ class ProcessMirror(M._RateGrid):
                     return False
         except Exception:  # noqa: BLE001
             return False
+        self._write_rows(kind, block)
+        return True
+
+    def _write_rows(self, kind: str, block: Any) -> None:
+        """Rows (layout id first) into the kind's ring after its last one, wrapping around, then commit."""
         ring = self._rings[kind]
         cap = ring.shape[0]
         k = self._k[kind]
         n = int(self._hdr[k])
+        m, used = block.shape
         if m > cap:  # the child reads at most a ring's rows; the older ones count as lost there
             block = block[m - cap:]
         rows = len(block)
@@ -577,7 +588,69 @@ class ProcessMirror(M._RateGrid):
         if head < rows:
             ring[:rows - head, :used] = block[head:]
         self._hdr[k] = n + m
-        return True
+
+    # Sensor tapes (attach_simulator, when the suite keeps them) --------------------------------------
+
+    def use_tapes(self, tapes: Mapping[str, Any] | None) -> None:
+        """Take the sensor samples from ``tapes`` (``SensorSuite.start_tape``: each sample's numbers as
+        its model took it) instead of the kept readings: at a batch boundary capture_tick notes how many
+        rows each sensor has released, and the release copies them with one buffer copy per sensor
+        (the readings path reads every sample object, ~1 µs each on the loop). None: stop."""
+        if tapes is None:
+            if self._tapes is not None:
+                self._close_batches()
+            self._tapes = None
+            return
+        layouts = {}
+        for kind, tape in tapes.items():
+            fields, j = [], 1
+            for name, tag, width in tape.fields:
+                fields.append((name, tag, j, width))
+                j += width
+            self._check_fields(kind, [f[0] for f in fields], S.key_spec(kind).sample_fields)
+            lid = self._layout_id(("sample", kind, tape.sample_class, tuple(fields)), kind,
+                                  ("sample", tuple(fields)))
+            layouts[kind] = (float(lid), j)
+        self._tape_layouts = layouts
+        self._tapes = [(SENSORS.index(kind), kind, tape) for kind, tape in tapes.items()]
+
+    def _tape_mark(self, t_us: int) -> None:
+        counts = [0] * len(SENSORS)
+        for c, _, tape in self._tapes:
+            counts[c] = tape.released()
+        self._tape_marks.append((t_us, *counts))
+
+    def _release_tapes(self) -> None:
+        """Each sensor's rows up to the last tape mark into its ring, then the marks with the counts."""
+        import numpy as np
+
+        marks, self._tape_marks = self._tape_marks, []
+        if not marks:
+            return
+        hdr, k = self._hdr, self._k
+        counts = [[int(hdr[k[kind]])] * len(marks) for kind in SENSORS]
+        for c, kind, tape in self._tapes:
+            start, n0 = tape.taken, int(hdr[k[kind]])
+            upto = marks[-1][1 + c]
+            if upto > start:
+                lid, used = self._tape_layouts[kind]
+                rows = np.frombuffer(tape.take(upto), dtype=np.float64).reshape(upto - start, used - 1)
+                block = np.empty((upto - start, used))
+                block[:, 0] = lid
+                block[:, 1:] = rows
+                self._write_rows(kind, block)
+            counts[c] = [n0 + mark[1 + c] - start for mark in marks]
+        self._write_marks(marks, counts)
+
+    def _write_marks(self, marks: Sequence[tuple[int, ...]], counts: Sequence[Sequence[int]]) -> None:
+        mv = self._mv
+        for m, mark in enumerate(marks):
+            i = self._slot("marks")
+            mv[i] = 0.0
+            mv[i + 1] = mark[0]
+            for c in range(len(SENSORS)):
+                mv[i + 2 + c] = counts[c][m]
+            self._commit("marks")
 
     def _batch(self, t_us: int) -> None:
         """A mark on the batch grid: the child closes each sensor's batch there. The samples are copied
@@ -602,6 +675,8 @@ class ProcessMirror(M._RateGrid):
         mark's counts follow from the lengths); otherwise, or when the bulk copy refuses them, per mark
         with the per-sample writers, which drop and name a bad sample."""
         self._released_at = time.perf_counter()
+        if self._tape_marks:
+            self._release_tapes()
         pending = self._pending
         for t_us, readings in self._kept_batches:
             for kind, samples in self._new_samples(readings).items():
@@ -612,7 +687,7 @@ class ProcessMirror(M._RateGrid):
         marks, self._marks = self._marks, []
         if not marks:
             return
-        hdr, mv, k = self._hdr, self._mv, self._k
+        hdr, k = self._hdr, self._k
         counts: list[list[int]] = []  # per sensor, its ring's write count at each mark
         for c, kind in enumerate(SENSORS):
             todo = pending[kind]
@@ -628,25 +703,19 @@ class ProcessMirror(M._RateGrid):
                     start = mark[1 + c]
                 at.append(int(hdr[k[kind]]))
             counts.append(at)
-        for m, mark in enumerate(marks):
-            i = self._slot("marks")
-            mv[i] = 0.0
-            mv[i + 1] = mark[0]
-            for c in range(len(SENSORS)):
-                mv[i + 2 + c] = counts[c][m]
-            self._commit("marks")
+        self._write_marks(marks, counts)
         for c, kind in enumerate(SENSORS):
             if marks[-1][1 + c]:
                 del pending[kind][:marks[-1][1 + c]]
 
-    def capture_tick(self, t_us: int, vehicle: Any, u_channels: Any, kept: list,
+    def capture_tick(self, t_us: int, vehicle: Any, u_channels: Any, kept: list | None,
                      status: Callable[[], Mapping[str, Any]] | None = None,
                      clock: Callable[[], Mapping[str, Any]] | None = None) -> int:
         """attach_simulator's timer, on the common grid of every rate; the next due time.
 
         The state and commands go into their rings when due (a buffer copy per array), status and clock
-        records likewise; at a batch boundary the readings ``kept`` since the last one are kept as they
-        are (references: the samples are immutable). Picking out each sensor's new samples and copying
+        records likewise; at a batch boundary the tapes' released row counts (:meth:`use_tapes`) or else
+        the readings ``kept`` since the last one, as they are (references: the samples are immutable). Picking out each sensor's new samples and copying
         them into the rings waits for the release, where a whole burst's go in one bulk copy per sensor:
         on the loop, one call per sample cost ~1 µs each, about 0.4 ms per simulated second.
         """
@@ -657,7 +726,9 @@ class ProcessMirror(M._RateGrid):
             if p:
                 self._batch_next_us = (t_us // p + 1) * p
             self._set_last_t(max(self.last_t_us, t_us))
-            if kept:
+            if self._tapes is not None:
+                self._tape_mark(t_us)
+            elif kept:
                 self._kept_batches.append((t_us, kept[:]))
                 kept.clear()
         nxt = self._next_us
@@ -667,15 +738,18 @@ class ProcessMirror(M._RateGrid):
             self.publish_clock(t_us, clock())
         g = self._grid_us
         self._next_any_us = nearest = (t_us // g + 1) * g if g else t_us + 1
-        if self._kept_batches and (len(self._kept_batches) >= MAX_MARKS
-                                   or time.perf_counter() - self._released_at >= self._burst_s):
+        waiting = len(self._kept_batches) + len(self._tape_marks)
+        if waiting and (waiting >= MAX_MARKS or time.perf_counter() - self._released_at >= self._burst_s):
             self._release()
         return nearest
 
     def _close_batches(self) -> None:
-        """The readings kept since the last capture_tick and the samples handed in go into final batches."""
+        """The readings kept since the last capture_tick (or the tapes' rows since) and the samples
+        handed in go into final batches."""
         kept = self._kept
-        if kept:
+        if self._tapes is not None:
+            self._tape_mark(self.last_t_us)
+        elif kept:
             self._kept_batches.append((self.last_t_us, kept[:]))
             kept.clear()
         self._release()

@@ -18,6 +18,7 @@ order, whether enabled or not), so each stream depends only on the seed and its 
 
 from __future__ import annotations
 
+import array
 from collections import deque
 from fractions import Fraction
 
@@ -27,7 +28,7 @@ from mavsitl.geodesy import Home, LocalFrame
 from mavsitl.sensors.config import SensorConfig
 from mavsitl.sensors.magfield import MagneticField
 from mavsitl.sensors.models import Barometer, Gps, Imu, Magnetometer
-from mavsitl.sensors.samples import NOTHING, SensorReadings
+from mavsitl.sensors.samples import NOTHING, BaroSample, GpsSample, ImuSample, MagSample, SensorReadings
 
 NEVER_US = 2**62
 G_M_S2 = 9.80665
@@ -82,6 +83,56 @@ class _Channel:
         return out
 
 
+# Each sensor's tape row: its sample's fields in order, (name, kind, width); kind 'i' an integer, 'f' a
+# float, 'F' a float array of that width (flattened). The row is t_us then the values.
+TAPE_FIELDS: dict[str, tuple[tuple[str, str, int], ...]] = {
+    "imu": (("t_us", "i", 1), ("accel_frd_m_s2", "F", 3), ("gyro_frd_rad_s", "F", 3)),
+    "mag": (("t_us", "i", 1), ("field_frd_gauss", "F", 3)),
+    "baro": (("t_us", "i", 1), ("pressure_hPa", "f", 1), ("temperature_degC", "f", 1),
+             ("pressure_alt_m", "f", 1)),
+    "gps": (("t_us", "i", 1), ("lat_deg", "f", 1), ("lon_deg", "f", 1), ("alt_msl_m", "f", 1),
+            ("vel_ned_m_s", "F", 3), ("ground_speed_m_s", "f", 1), ("course_deg", "f", 1),
+            ("eph_m", "f", 1), ("epv_m", "f", 1), ("fix_type", "i", 1), ("satellites_visible", "i", 1)),
+}
+SAMPLE_CLASSES = {"imu": ImuSample, "mag": MagSample, "baro": BaroSample, "gps": GpsSample}
+
+
+class SensorTape:
+    """One sensor's samples as rows of float64 numbers, appended by its model as it takes them (see
+    :meth:`SensorSuite.start_tape`); the consumer takes the released rows in order."""
+
+    def __init__(self, kind: str, channel: _Channel) -> None:
+        self.kind = kind
+        self.fields = TAPE_FIELDS[kind]
+        self.sample_class = SAMPLE_CLASSES[kind]
+        self.width = sum(w for _, _, w in self.fields)
+        self.rows = array.array("d")
+        self.taken = 0  # rows handed to the consumer (and cut from the front of ``rows``)
+        self._channel = channel
+
+    def append_sample(self, sample) -> None:
+        """A sample object's numbers as its model would have appended them."""
+        for name, _, width in self.fields:
+            value = getattr(sample, name)
+            if width == 1:
+                self.rows.append(value)
+            else:
+                self.rows.extend(np.asarray(value, dtype=np.float64).tolist())
+
+    def released(self) -> int:
+        """How many rows so far are samples the suite has released (taken, not in its delay line)."""
+        return self.taken + len(self.rows) // self.width - len(self._channel.pending)
+
+    def take(self, upto: int) -> array.array:
+        """The rows from the last one taken up to row ``upto`` (a count from the start), flat; they are
+        cut from the tape."""
+        n = (upto - self.taken) * self.width
+        out = self.rows[:n]
+        del self.rows[:n]
+        self.taken = upto
+        return out
+
+
 class SensorSuite:
     """IMU, magnetometer, barometer and GPS of one vehicle; see the module docstring for the protocol."""
 
@@ -105,6 +156,32 @@ class SensorSuite:
         ]
         self._slots = [(i, c) for i, c in enumerate(self._channels) if c is not None]
         self._next_event = min((c.next_event_us for _, c in self._slots), default=NEVER_US)
+        self._updated = False  # see start_tape
+
+    def start_tape(self, max_rate_hz: float) -> dict[str, SensorTape] | None:
+        """Have every enabled sensor append each sample's numbers to its :class:`SensorTape` as it takes
+        it (~0.2 µs a sample): a consumer that wants the numbers of many samples copies them in bulk
+        instead of reading the sample objects one by one (the Zenoh mirror's publisher process).
+
+        With every sensor at most at ``max_rate_hz`` (the caller's block rate, e.g. 250 Hz), each
+        released sample is the newest of its block, so the released rows are exactly the samples the
+        autopilot gets; a faster sensor has samples the block skips, and then there is no tape (None).
+        Nor before the first update: the first block also takes the samples at its start (t = 0).
+        """
+        if not self._updated or any(c.num * max_rate_hz < c.den * 1_000_000 for _, c in self._slots):
+            return None
+        tapes = {}
+        for i, c in self._slots:
+            kind = ("imu", "mag", "baro", "gps")[i]  # the _channels order
+            tape = tapes[kind] = SensorTape(kind, c)
+            for sample in c.pending:  # taken before the tape, released after it started
+                tape.append_sample(sample)
+            c.model.tape = tape.rows
+        return tapes
+
+    def stop_tape(self) -> None:
+        for _, c in self._slots:
+            c.model.tape = None
 
     # The WMM reference at home, for links and tests that check HIL values against it.
     @property
@@ -124,6 +201,7 @@ class SensorSuite:
         t = truth.t_us
         if t < self._next_event:
             return NOTHING
+        self._updated = True
         got = [None, None, None, None]
         nxt = NEVER_US
         for i, c in self._slots:
