@@ -17,7 +17,9 @@ Rings (one ``multiprocessing.shared_memory`` block)
     call, so the compiler cannot reorder them).
     Sensor batches: on the batch grid the parent writes a *mark* (``t_us`` and the four sensor write
     counts); the child publishes each sensor's rows up to the mark's count as one batch, as the in-process
-    mirror closes its pending lists at the same steps.
+    mirror closes its pending lists at the same steps. Attached to a simulator, the parent copies the
+    sensor rows from the sensor suite's tapes (``SensorSuite.start_tape``; one buffer copy per sensor
+    and burst) or, where they do not apply, from the kept readings (bulk copies per field).
 
 Layouts and strings
     What a row's columns mean (a sample class's fields, the vehicle's truth arrays, a status/clock
