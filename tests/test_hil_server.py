@@ -284,7 +284,10 @@ def test_twenty_reconnects_keep_state_and_leak_nothing():
                 for m in mav.parse_buffer(s.recv(65536)) or []:
                     if m.get_msgId() == m2.MAVLINK_MSG_ID_HIL_SENSOR:
                         if not got:
-                            assert time.perf_counter() - t0 < 0.1
+                            # At the first 50 ms receive poll after the accept: a reconnect that waits
+                            # for a lockstep timeout (5 s) or several polls fails this; this VM's own
+                            # stalls of up to ~0.1 s (0.127 s measured once in CI) do not.
+                            assert time.perf_counter() - t0 < 0.25
                         got.append(m.time_usec)
                         s.sendall(
                             hil.to_mavlink_hil_actuator_controls(m.time_usec, [0.0] * 4, False).pack(mav)
