@@ -28,9 +28,13 @@ NAN = math.nan
 # command timeout less a margin: what a client needs.
 TYPICAL_LATENCY_S = 0.015
 MAX_LATENCY_S = 0.4
-# A HEARTBEAT is never early (no bursts after a stall: the pacer re-anchors) and at most one stall
-# late; MAVSDK declares a system lost after 3 s without one.
-HEARTBEAT_GAP_S = (0.985, 1.4)
+# HEARTBEAT follows simulated time. After a VM stall of up to Pacer.resync_s (0.5 s) the pacer catches
+# up, so the heartbeat due during the stall goes out late and the next one on schedule: one gap grows
+# by the stall and the next shrinks by it (0.77 s seen in CI), never to a burst (the stream keeps its
+# phase, one message per due time). MAVSDK declares a system lost after 3 s without one. The median gap
+# is the schedule itself.
+HEARTBEAT_GAP_S = (0.5, 1.5)
+HEARTBEAT_MEDIAN_GAP_S = (0.985, 1.015)
 
 pytestmark = pytest.mark.realtime
 
@@ -86,6 +90,7 @@ def test_acks_statustexts_and_heartbeat_in_wall_time(rt):
     t_hb = [t for t, m in hb if m.get_type() == "HEARTBEAT"]
     gaps = [b - a for a, b in zip(t_hb, t_hb[1:], strict=False)]
     assert all(HEARTBEAT_GAP_S[0] < g < HEARTBEAT_GAP_S[1] for g in gaps), gaps
+    assert HEARTBEAT_MEDIAN_GAP_S[0] < statistics.median(gaps) < HEARTBEAT_MEDIAN_GAP_S[1], gaps
 
     # 20 requests: each ACK, and the requested message after it, within one tick or so.
     lat = []

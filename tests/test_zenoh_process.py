@@ -300,3 +300,29 @@ def test_both_modes_attached_to_a_simulator_publish_the_same_bytes(ring_rows, sp
     imu = [s["t_us"] for p in out[True]["mavsitl/twin/sensor/imu"] for s in json.loads(p)["samples"]]
     # One 250 Hz sample per 4 ms tick, as the autopilot got it, from the first tick after attaching.
     assert imu == list(range(8000 if first_tick else 4000, 2_500_001, 4000))
+
+
+def test_a_mirror_closed_while_attached_lets_the_simulator_fly_on():
+    """close() before the detach (an error path of a caller): the timer keeps being called, nothing
+    more is published or kept, and the detach afterwards is harmless."""
+    from mavsitl.sim import Simulator
+
+    sim = Simulator.from_options(airframe="iris", seed=2, log_rate_hz=0)
+    m = M.ZenohMirror.open(M.ZenohOptions(vehicle="early", listen=(f"tcp/127.0.0.1:{M.free_loopback_port()}",),
+                                          process=True), INFO)
+    assert m is not None
+    try:
+        sim.tick()
+        detach = M.attach_simulator(m, sim)
+        sim.run_for(0.3)
+        m.close()
+        published = m.published
+        assert published >= 15 + 15  # 50 Hz state and actuators for 0.3 s
+        t_before = sim.t_us
+        sim.run_for(0.3)
+        assert sim.t_us == t_before + 300_000
+        detach()
+        assert m.published == published and len(sim.sensors.start_tape(250.0)["imu"].rows) == 0
+    finally:
+        m.close()
+        sim.close()

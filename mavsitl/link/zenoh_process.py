@@ -599,7 +599,7 @@ class ProcessMirror(M._RateGrid):
         rows each sensor has released, and the release copies them with one buffer copy per sensor
         (the readings path reads every sample object, ~1 µs each on the loop). None: stop."""
         if tapes is None:
-            if self._tapes is not None:
+            if self._tapes is not None and not self._closed:
                 self._close_batches()
             self._tapes = None
             return
@@ -721,6 +721,11 @@ class ProcessMirror(M._RateGrid):
         them into the rings waits for the release, where a whole burst's go in one bulk copy per sensor:
         on the loop, one call per sample cost ~1 µs each, about 0.4 ms per simulated second.
         """
+        g = self._grid_us
+        if self._closed:  # closed while still attached: nothing more goes out, nothing piles up
+            if kept:
+                kept.clear()
+            return (t_us // g + 1) * g if g else t_us + 1
         self._kept = kept
         self._capture_truth(t_us, vehicle, u_channels)
         if t_us >= self._batch_next_us:
@@ -738,7 +743,6 @@ class ProcessMirror(M._RateGrid):
             self.publish_status(t_us, status())
         if clock is not None and t_us >= nxt["clock"]:
             self.publish_clock(t_us, clock())
-        g = self._grid_us
         self._next_any_us = nearest = (t_us // g + 1) * g if g else t_us + 1
         waiting = len(self._kept_batches) + len(self._tape_marks)
         if waiting and (waiting >= MAX_MARKS or time.perf_counter() - self._released_at >= self._burst_s):
