@@ -138,8 +138,8 @@ class Imu:
             p, q, r = m[0] * p + m[1] * q + m[2] * r, m[3] * p + m[4] * q + m[5] * r, m[6] * p + m[7] * q + m[8] * r
         acc = self._acc_fin.apply(fx, fy, fz, self._acc_err.row(k))
         gyro = self._gyro_fin.apply(p, q, r, self._gyro_err.row(k))
-        if self.tape is not None:
-            self.tape.extend((t_us, *acc, *gyro))
+        if self.tape is not None:  # SensorSuite.start_tape; fromlist costs half of extend(tuple)
+            self.tape.fromlist([t_us, *acc, *gyro])
         return ImuSample(t_us, np.array(acc), np.array(gyro))
 
 
@@ -184,7 +184,7 @@ class Magnetometer:
                 m[6] * bx + m[7] * by + m[8] * bz
         field = self._fin.apply(bx, by, bz, self._err.row(k))
         if self.tape is not None:
-            self.tape.extend((t_us, *field))
+            self.tape.fromlist([t_us, *field])
         return MagSample(t_us, np.array(field))
 
 
@@ -215,7 +215,7 @@ class Barometer:
         t_K = atmosphere.isa_temperature_K(alt, self._dT) + et
         p_hPa, t_degC, alt_p = p_Pa * 0.01, t_K - 273.15, atmosphere.pressure_altitude_m(p_Pa)
         if self.tape is not None:
-            self.tape.extend((t_us, p_hPa, t_degC, alt_p))
+            self.tape.fromlist([t_us, p_hPa, t_degC, alt_p])
         return BaroSample(t_us, p_hPa, t_degC, alt_p)
 
 
@@ -260,8 +260,8 @@ class Gps:
         cfg = self.cfg
         speed = math.hypot(vn, ve)
         if self.tape is not None:
-            self.tape.extend((t_us, lat, lon, alt, vn, ve, vd, speed, course, self.eph_m, self.epv_m,
-                              cfg.fix_type, cfg.satellites_visible))
+            self.tape.fromlist([t_us, lat, lon, alt, vn, ve, vd, speed, course, self.eph_m, self.epv_m,
+                                cfg.fix_type, cfg.satellites_visible])
         return GpsSample(t_us, lat, lon, alt, np.array((vn, ve, vd)), speed, course,
                          self.eph_m, self.epv_m, cfg.fix_type, cfg.satellites_visible)
 
