@@ -141,7 +141,8 @@ def run_builtin(args: argparse.Namespace) -> int:
             mirror = zenoh_mirror.ZenohMirror.open(zopts, zenoh_mirror.make_info(sim.airframe, run_cfg),
                                                    home=sim.home)
         if mirror is not None:
-            detach_mirror = zenoh_mirror.attach_simulator(mirror, sim, battery=getattr(link, "battery", None))
+            detach_mirror = zenoh_mirror.attach_simulator(mirror, sim, battery=getattr(link, "battery", None),
+                                                          links=getattr(link, "counters", None))
         print(_startup_block(sim, link, mirror, args), flush=True)
         gc.freeze()  # the simulator's long-lived objects, out of the collector's scans (see cli.main)
         if args.demo:

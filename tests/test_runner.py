@@ -120,3 +120,67 @@ print(json.dumps([before, compiled()]))
     for name in ("kernel.rk4_steps", "estimator.predict", "estimator.fuse", "control.control_step",
                  "allocation.allocate", "allocation.unallocated_wrench"):
         assert before[name] >= 1, name
+
+
+def test_the_zenoh_clock_carries_each_gcs_links_counters():
+    """`mavsitl run` with a ground station that sends HEARTBEATs: the clock key's ``links`` holds the
+    gcs link's counters, never decreasing, its datagrams sent equal to what the station got up to the
+    last clock (within the ticks after it), its messages received at most the station's heartbeats."""
+    import json
+
+    zenoh = pytest.importorskip("zenoh")
+    from mavsitl.link.zenoh_mirror import free_loopback_port, session_config
+
+    gs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    gs.bind(("127.0.0.1", 0))
+    gs.settimeout(0.05)
+    zport = free_loopback_port()
+    session = zenoh.open(session_config(zenoh, listen=(), connect=(f"tcp/127.0.0.1:{zport}",), config_file=None))
+    clocks: list[dict] = []
+    sub = session.declare_subscriber("mavsitl/lk/clock", lambda s: clocks.append(json.loads(s.payload.to_bytes())))
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "mavsitl.cli", "run", "--speed", "2", "--duration", "6", "--vehicle", "lk",
+         "--zenoh-listen", f"tcp/127.0.0.1:{zport}", "--gcs-udp", f"127.0.0.1:{gs.getsockname()[1]}"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    got, heartbeats, vehicle = 0, 0, None
+    me = mav.MAVLink(None, srcSystem=255, srcComponent=190)
+    try:
+        deadline = time.monotonic() + 60
+        next_hb = 0.0
+        while proc.poll() is None and time.monotonic() < deadline:
+            try:
+                _, vehicle = gs.recvfrom(65536)
+                got += 1
+            except TimeoutError:
+                pass
+            if vehicle is not None and time.monotonic() >= next_hb:
+                gs.sendto(me.heartbeat_encode(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, 0).pack(me), vehicle)
+                heartbeats += 1
+                next_hb = time.monotonic() + 0.25
+        out, err = proc.communicate(timeout=30)
+        while True:  # what was still queued when the run ended
+            try:
+                gs.recvfrom(65536)
+                got += 1
+            except TimeoutError:
+                break
+    finally:
+        if proc.poll() is None:
+            os.kill(proc.pid, signal.SIGKILL)
+            proc.wait(10)
+        sub.undeclare()
+        session.close()
+        gs.close()
+    assert proc.returncode == 0, err
+    links = [c["links"]["gcs"] for c in clocks]
+    assert len(links) >= 4, clocks
+    for name in ("sent", "received", "send_errors", "bad", "peers"):
+        values = [c[name] for c in links]
+        assert values == sorted(values) or name == "peers", (name, values)
+    last = links[-1]
+    # The last clock is the run's last due step (6 s); what the station got after it is the one tick
+    # that follows (the streams send ~40 messages per simulated second).
+    assert clocks[-1]["t_us"] == 6_000_000
+    assert got - 10 <= last["sent"] <= got
+    assert 1 <= last["received"] <= heartbeats and last["bad"] == 0 and last["peers"] == 1
+    assert last["send_errors"] == 0

@@ -769,6 +769,8 @@ class _Link:
         self.next_us: dict[int, int] = {}
         self.sent = 0
         self.send_errors = 0
+        self.received = 0  # MAVLink messages from a peer (not our own looped back)
+        self.bad = 0  # datagrams or frames that did not parse
 
     @property
     def default_intervals_us(self) -> dict[int, int]:
@@ -910,6 +912,12 @@ class GcsLink:
     def local_addresses(self) -> dict[str, tuple[str, int]]:
         return {ln.ep.name: ln.local_address for ln in self._links if ln.sock is not None}
 
+    def counters(self) -> dict[str, dict[str, int]]:
+        """Per link: datagrams sent, failed sends, messages received, unparsable input, peers heard
+        from (the Zenoh clock key's ``links``)."""
+        return {ln.ep.name: {"sent": ln.sent, "send_errors": ln.send_errors, "received": ln.received,
+                             "bad": ln.bad, "peers": len(ln.peers)} for ln in self._links}
+
     def startup_lines(self) -> list[str]:
         """The start-up block: where each client connects."""
         lines = [f"MAVLink vehicle: system {self.sysid}, component 1, PX4 identity, MAVLink 2"]
@@ -965,13 +973,16 @@ class GcsLink:
             try:
                 msgs = ln.rx.parse_buffer(data) or []
             except mavlink.MAVError:
+                ln.bad += 1
                 continue
             for msg in msgs:
                 if msg.get_type() == "BAD_DATA":
+                    ln.bad += 1
                     continue
                 if msg.get_srcSystem() == self.sysid and msg.get_srcComponent() == COMPID:
                     continue  # our own traffic looped back, or a second vehicle with our id
                 ln.peers[addr] = wall
+                ln.received += 1
                 self.received += 1
                 try:
                     self._dispatch(msg, ln, addr, wall)
