@@ -245,19 +245,22 @@ def _sample_as_json(sample) -> dict:
                      else getattr(sample, f.name)) for f in dataclasses.fields(sample)}
 
 
-@pytest.mark.parametrize(("imu_hz", "process", "imu_rate_hz", "finish"),
-                         [(250.0, True, 0.0, "detach"), (200.0, True, 0.0, "detach"),
-                          (250.0, False, 0.0, "detach"), (200.0, False, 0.0, "flush"),
-                          (250.0, False, 100.0, "detach"), (250.0, True, 100.0, "detach"),
-                          (200.0, True, 0.0, "flush")])
+@pytest.mark.parametrize(("imu_hz", "process", "imu_rate_hz", "finish", "first_tick"),
+                         [(250.0, True, 0.0, "detach", False), (200.0, True, 0.0, "detach", False),
+                          (250.0, False, 0.0, "detach", False), (200.0, False, 0.0, "flush", False),
+                          (250.0, False, 100.0, "detach", False), (250.0, True, 100.0, "detach", False),
+                          (200.0, True, 0.0, "flush", False),
+                          (200.0, False, 0.0, "flush", True), (250.0, True, 0.0, "detach", True),
+                          (200.0, True, 0.0, "flush", True)])
 def test_attached_simulator_publishes_every_sample_the_autopilot_got_once_and_unaltered(
-        imu_hz, process, imu_rate_hz, finish):
+        imu_hz, process, imu_rate_hz, finish, first_tick):
     """A Simulator flies 3.05 s (off the batch grid) with the mirror attached; a subscriber in this
     process gets every sensor sample the autopilot received exactly once (a 200 Hz IMU repeats samples
     across 250 Hz ticks), bit for bit, the last ticks' samples too; with an IMU rate limit, the first
     sample at or after each multiple of its period. State on the 20 ms grid equals the vehicle at those
     ticks, and the status comes from the autopilot. Either mirror's flush() alone also takes the last
-    ticks' samples."""
+    ticks' samples. Attached after the first tick (and without a rate limit) the publisher process
+    takes the samples from the sensor suite's tapes, not the sample objects."""
     zenoh = pytest.importorskip("zenoh")
     from mavsitl.sim import Simulator
 
@@ -292,10 +295,13 @@ def test_attached_simulator_publishes_every_sample_the_autopilot_got_once_and_un
                              "omega_rad_s": v.omega_rad_s.tolist(), "u_channels": s.u.tolist(),
                              "armed": st.armed, "mode": st.mode_name}
 
+        if first_tick:
+            sim.tick()
         sim.on_step.append(record)
         detach = M.attach_simulator(mirror, sim)
+        assert (getattr(mirror, "_tapes", None) is not None) == (first_tick and process)
         sim.autopilot.takeoff(5.0)
-        sim.run_for(3.05)
+        sim.run(until_us=3_052_000)
         detach() if finish == "detach" else mirror.flush()
         deadline = time.monotonic() + 10
         while time.monotonic() < deadline and not any(
@@ -309,8 +315,9 @@ def test_attached_simulator_publishes_every_sample_the_autopilot_got_once_and_un
                 for kind in seen}
     t_end = sim.t_us
     assert t_end == 3_052_000
-    n_ticks = t_end // 4000
-    assert len(seen["imu"]) == (n_ticks if imu_hz == 250.0 else 3_050_000 // 5000 + 1)  # 200 Hz: t = 0 too
+    n_ticks = t_end // 4000 - first_tick  # the ticks seen (the first one's samples come before)
+    # 200 Hz: the sample at t = 0 too, which the first tick delivers.
+    assert len(seen["imu"]) == (n_ticks if imu_hz == 250.0 else 3_050_000 // 5000 + 1 - first_tick)
     if imu_rate_hz:  # the first sample at or after each 10 ms
         limited, next_us = [], 0
         for x in seen["imu"]:
@@ -324,15 +331,16 @@ def test_attached_simulator_publishes_every_sample_the_autopilot_got_once_and_un
         assert received[kind] == [_sample_as_json(x) for x in samples], kind
     states = {p["t_us"]: p for k, p in got if k.endswith("/state")}
     acts = {p["t_us"]: p for k, p in got if k.endswith("/actuators")}
-    # The first step (t = 4 ms) publishes, then the 20 ms grid of simulated time.
-    assert sorted(states) == [4000, *range(20_000, t_end + 1, 20_000)]
+    # The first step after attaching (t = 4 or 8 ms) publishes, then the 20 ms grid of simulated time.
+    t_first = 8000 if first_tick else 4000
+    assert sorted(states) == [t_first, *range(20_000, t_end + 1, 20_000)]
     for t in states:
         row = truth[t]
         for name in ("p_ned_m", "q_nb_wxyz", "omega_rad_s"):
             assert states[t][name] == row[name], (t, name)
         assert acts[t]["u_channels"] == row["u_channels"]
     statuses = [p for k, p in got if k.endswith("/status")]
-    assert [p["t_us"] for p in statuses] == [4000, *range(100_000, t_end + 1, 100_000)]
+    assert [p["t_us"] for p in statuses] == [t_first, *range(100_000, t_end + 1, 100_000)]
     for p in statuses:
         row = truth[p["t_us"]]
         assert (p["armed"], p["mode"]) == (row["armed"], row["mode"])
