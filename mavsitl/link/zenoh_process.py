@@ -597,10 +597,9 @@ class ProcessMirror(M._RateGrid):
         """Take the sensor samples from ``tapes`` (``SensorSuite.start_tape``: each sample's numbers as
         its model took it) instead of the kept readings: at a batch boundary capture_tick notes how many
         rows each sensor has released, and the release copies them with one buffer copy per sensor
-        (the readings path reads every sample object, ~1 µs each on the loop). None: stop."""
+        (the readings path reads every sample object, ~1 µs each on the loop). None: stop; flush first,
+        or the rows released since the last batch are not published (attach_simulator's detach does)."""
         if tapes is None:
-            if self._tapes is not None and not self._closed:
-                self._close_batches()
             self._tapes = None
             return
         layouts = {}
@@ -715,11 +714,12 @@ class ProcessMirror(M._RateGrid):
                      clock: Callable[[], Mapping[str, Any]] | None = None) -> int:
         """attach_simulator's timer, on the common grid of every rate; the next due time.
 
-        The state and commands go into their rings when due (a buffer copy per array), status and clock
-        records likewise; at a batch boundary the tapes' released row counts (:meth:`use_tapes`) or else
-        the readings ``kept`` since the last one, as they are (references: the samples are immutable). Picking out each sensor's new samples and copying
-        them into the rings waits for the release, where a whole burst's go in one bulk copy per sensor:
-        on the loop, one call per sample cost ~1 µs each, about 0.4 ms per simulated second.
+        The state and commands go into their rings when due (one concatenate), status and clock records
+        likewise. At a batch boundary it notes the tapes' released row counts (:meth:`use_tapes`), or
+        else keeps the readings ``kept`` since the last one as they are (references: the samples are
+        immutable). Copying the samples into the rings waits for the release, where a whole burst's go
+        in one copy per sensor (tapes) or a few per field (readings): on the loop, one call per sample
+        cost ~1 µs each, about 0.4 ms per simulated second.
         """
         g = self._grid_us
         if self._closed:  # closed while still attached: nothing more goes out, nothing piles up
@@ -818,13 +818,7 @@ class ProcessMirror(M._RateGrid):
             flat = self._flat_records[sig] = self._flat_converter(ring, sig[1], sig[2])
         if flat is not None:
             lid, convert = flat
-            values = convert(record, self._string_id)
-            i = self._slot(ring)
-            mv = self._mv
-            mv[i] = lid
-            mv[i + 1] = t_us
-            mv[i + 2:i + 2 + len(values)] = memoryview(_floats(values))
-            self._commit(ring)
+            self._write_record(ring, lid, t_us, convert(record, self._string_id))
             return
         paths: list[tuple[tuple[str, ...], int]] = []
         values: list[float] = []
@@ -840,9 +834,12 @@ class ProcessMirror(M._RateGrid):
             return
         key = (ring, tuple(paths))
         lid = self._layout_id(key, ring, ("record", tuple(paths)))
+        self._write_record(ring, float(lid), t_us, values)
+
+    def _write_record(self, ring: str, lid: float, t_us: int, values: Sequence[float]) -> None:
         i = self._slot(ring)
         mv = self._mv
-        mv[i] = float(lid)
+        mv[i] = lid
         mv[i + 1] = t_us
         mv[i + 2:i + 2 + len(values)] = memoryview(_floats(values))
         self._commit(ring)
