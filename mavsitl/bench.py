@@ -107,7 +107,7 @@ def bench_zenoh_on_the_simulator(quick: bool = False) -> dict:
                 sim.tick()
         finally:
             if detach is not None:
-                detach()
+                detach(wait=False)  # bench_zenoh waits for a publisher process outside the timing
 
     figures = bench_zenoh(quick=quick, run_loop=run_loop)  # the mode `mavsitl run` uses here
     if not quick:  # and the other one, for comparison

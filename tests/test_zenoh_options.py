@@ -251,7 +251,7 @@ def _sample_as_json(sample) -> dict:
                           (250.0, False, 100.0, "detach", False), (250.0, True, 100.0, "detach", False),
                           (200.0, True, 0.0, "flush", False),
                           (200.0, False, 0.0, "flush", True), (250.0, True, 0.0, "detach", True),
-                          (200.0, True, 0.0, "flush", True)])
+                          (200.0, True, 0.0, "flush", True), (250.0, True, 0.0, "nowait", True)])
 def test_attached_simulator_publishes_every_sample_the_autopilot_got_once_and_unaltered(
         imu_hz, process, imu_rate_hz, finish, first_tick):
     """A Simulator flies 3.05 s (off the batch grid) with the mirror attached; a subscriber in this
@@ -259,7 +259,8 @@ def test_attached_simulator_publishes_every_sample_the_autopilot_got_once_and_un
     across 250 Hz ticks), bit for bit, the last ticks' samples too; with an IMU rate limit, the first
     sample at or after each multiple of its period. State on the 20 ms grid equals the vehicle at those
     ticks, and the status comes from the autopilot. Either mirror's flush() alone also takes the last
-    ticks' samples. Attached after the first tick (and without a rate limit) the publisher process
+    ticks' samples; so does a detach that does not wait for the publisher process (the bench's).
+    Attached after the first tick (and without a rate limit) the publisher process
     takes the samples from the sensor suite's tapes, not the sample objects."""
     zenoh = pytest.importorskip("zenoh")
     from mavsitl.sim import Simulator
@@ -302,10 +303,17 @@ def test_attached_simulator_publishes_every_sample_the_autopilot_got_once_and_un
         assert (getattr(mirror, "_tapes", None) is not None) == (first_tick and process)
         sim.autopilot.takeoff(5.0)
         sim.run(until_us=3_052_000)
-        detach() if finish == "detach" else mirror.flush()
+        if finish == "flush":
+            mirror.flush()
+        else:
+            detach(wait=finish != "nowait")
+        # The last state and, when the detach did not wait, the last IMU batch (the child may put the
+        # final batches a poll after the state).
+        last = {"state": max(truth) // 20_000 * 20_000, "sensor/imu": seen["imu"][-1].t_us}
+        wanted = ("state",) if finish != "nowait" else ("state", "sensor/imu")
         deadline = time.monotonic() + 10
-        while time.monotonic() < deadline and not any(
-                k.endswith("/state") and p["t_us"] == max(truth) // 20_000 * 20_000 for k, p in list(got)):
+        while time.monotonic() < deadline and not all(
+                any(k.endswith("/" + w) and p["t_us"] == last[w] for k, p in list(got)) for w in wanted):
             time.sleep(0.05)
         sub.undeclare()
     finally:

@@ -55,6 +55,7 @@ import dataclasses
 import math
 import operator
 import socket
+import statistics
 import subprocess
 import sys
 import threading
@@ -953,11 +954,13 @@ class ZenohMirror(_RateGrid):
                     or time.perf_counter() - self._released_at >= self._burst_s):
             self._release()
 
-    def flush(self) -> int:
+    def flush(self, *, wait: bool = True) -> int:
         """Close the sensor batches and hand every captured message to Zenoh now; how many went out.
 
         The readings kept since the last capture_tick (an attached simulator's) go into the final
-        batches, after the records, so a sample repeated across the boundary is still recognised."""
+        batches, after the records, so a sample repeated across the boundary is still recognised.
+        ``wait`` is for the publisher process's flush; here the encoding and the puts are the loop's
+        own work, done before returning either way."""
         n = self._release()
         kept = self._kept
         if kept:
@@ -1066,7 +1069,8 @@ def attach_simulator(mirror: ZenohMirror, sim: Any, *, battery: Any = None,
 
     Call the returned function before closing the mirror: it removes the timer, hands the samples of
     the ticks since the last call to the final batches and flushes (the mirror's own ``flush`` and
-    ``close`` take those samples too).
+    ``close`` take those samples too); ``detach(wait=False)`` does not wait for a publisher process
+    to publish them (see ``flush``).
     """
     vehicle = sim.vehicle
     ap = sim.autopilot
@@ -1112,9 +1116,9 @@ def attach_simulator(mirror: ZenohMirror, sim: Any, *, battery: Any = None,
 
     remove = sim.add_timer(due)
 
-    def detach() -> None:
+    def detach(wait: bool = True) -> None:
         remove()
-        mirror.flush()  # with the samples of the ticks since the last call
+        mirror.flush(wait=wait)  # with the samples of the ticks since the last call
         if tapes is not None:
             use_tapes(None)
             sim.sensors.stop_tape()
@@ -1182,9 +1186,13 @@ def bench_zenoh(quick: bool = False, *, run_loop: Callable[[ZenohMirror | None, 
     on runs alternate, short (0.1–0.2 s), and the figure compares the fastest of each: this kind of
     shared VM stalls the process for 20–100 ms about once a second, which a short run mostly misses
     and a long one never does (best of 7 runs of 0.6 s gave 11–23 % for the same code; best of 31
-    runs of 0.15 s repeats within about ±1.5 points). Each run ends with the mirror flushed (timed)
-    and a 20 ms pause (untimed), so the Zenoh I/O and the subscriber's work for one run's last burst
-    does not fall into the next run.
+    runs of 0.15 s repeats within about ±1.5 points). Each run ends with the mirror's batches closed
+    and handed over (timed: in process that is the encoding and the puts, the loop's own work), then,
+    untimed, a wait until a publisher process has published them and a 20 ms pause, so the Zenoh I/O
+    and the subscriber's work for one run's last burst do not fall into the next run. The publisher
+    process works on its own core while the loop runs on: its wait is no loop time
+    (``zenoh_publisher_wait_ms``, the median per run), and ``zenoh_dropped`` (rows or messages lost
+    during the runs) shows that it kept up.
     With ``subscriber`` a `mavsitl echo --json` process reads every key, so Zenoh really transmits.
     """
     steps = steps or (4_000 if quick else 10_000)
@@ -1208,18 +1216,24 @@ def bench_zenoh(quick: bool = False, *, run_loop: Callable[[ZenohMirror | None, 
             mirror.wait_for_subscribers(10.0)
         loop(None, steps // 10)
         loop(mirror, steps // 10)  # warm-up: compile caches, first-publish checks
-        off, on = [], []
-        published0 = mirror.published
+        mirror.flush()
+        off, on, waits = [], [], []
+        published0, dropped0 = mirror.published, mirror.dropped
         for i in range(repeats):
             # Alternate which runs first, so a pair's second run's warmer caches favour neither.
             for with_mirror in ((False, True) if i % 2 == 0 else (True, False)):
                 t0 = time.perf_counter()
                 loop(mirror if with_mirror else None, steps)
                 if with_mirror:
+                    mirror.flush(wait=False)
+                t1 = time.perf_counter()
+                (on if with_mirror else off).append(t1 - t0)
+                if with_mirror:
                     mirror.flush()
-                (on if with_mirror else off).append(time.perf_counter() - t0)
+                    waits.append(time.perf_counter() - t1)
                 time.sleep(0.02)
         per_run = (mirror.published - published0) / repeats
+        dropped = mirror.dropped - dropped0
         t_off, t_on = min(off), min(on)
     finally:
         mirror.close()
@@ -1234,6 +1248,8 @@ def bench_zenoh(quick: bool = False, *, run_loop: Callable[[ZenohMirror | None, 
         "zenoh_publishes_per_sim_s": round(per_run / (steps * 1e-3), 1),
         # What the mirror costs per simulated second, to set against any loop's own cost per second.
         "zenoh_cost_us_per_sim_s": round((t_on - t_off) / (steps * 1e-3) * 1e6, 1),
+        "zenoh_publisher_wait_ms": round(statistics.median(waits) * 1e3, 2),
+        "zenoh_dropped": dropped,
         "zenoh_subscriber": sub is not None,
         "zenoh_process_mode": opts.process,
     }

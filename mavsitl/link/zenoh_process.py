@@ -894,11 +894,16 @@ class ProcessMirror(M._RateGrid):
         child = self._final[1] if self._final is not None else int(self._hdr[H_DROPPED])
         return child + self._own_dropped
 
-    def flush(self, timeout_s: float = 10.0) -> int:
-        """Close the sensor batches and wait until the child has published every row; how many went out."""
+    def flush(self, timeout_s: float = 10.0, *, wait: bool = True) -> int:
+        """Close the sensor batches and wait until the child has published every row; how many went out.
+
+        ``wait=False`` only hands the rows over (the loop's share of a flush) and returns 0: the child
+        publishes them on its own core, as it does the rows of every burst."""
         if self._closed:
             return 0
         self._close_batches()
+        if not wait:
+            return 0
         before = self.published
         if self._send(("flush",)):
             self._recv(timeout_s, "flushed")
