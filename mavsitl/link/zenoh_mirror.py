@@ -919,6 +919,17 @@ class ZenohMirror(_RateGrid):
         self._maybe_release()
         return nearest
 
+    def simulator_timer(self, vehicle: Any, u_channels: Any, kept: list,
+                        status: Callable[[], Mapping[str, Any]] | None = None,
+                        clock: Callable[[], Mapping[str, Any]] | None = None) -> Callable[[Any], int]:
+        """attach_simulator's timer: :meth:`capture_tick` at ``vehicle.t_us``."""
+        capture = self.capture_tick
+
+        def due(_sim: Any) -> int:
+            return capture(vehicle.t_us, vehicle, u_channels, kept, status, clock)
+
+        return due
+
     def _expanded(self, out: list) -> Any:
         """The messages of ``out``, tick records expanded (in the order on_step would capture them)."""
         pubs, encode = self._pubs, self._encode
@@ -1109,12 +1120,7 @@ def attach_simulator(mirror: ZenohMirror, sim: Any, *, battery: Any = None,
         return {"wall_time_s": now - wall0, "real_time_factor": rtf, "steps": t_us // vehicle.dt_us,
                 "links": dict(links()) if links is not None else {}}
 
-    capture = mirror.capture_tick  # one record of raw copies per due step (both modes)
-
-    def due(s: Any) -> int:
-        return capture(vehicle.t_us, vehicle, u, kept, status, clock)
-
-    remove = sim.add_timer(due)
+    remove = sim.add_timer(mirror.simulator_timer(vehicle, u, kept, status, clock))
 
     def detach(wait: bool = True) -> None:
         remove()

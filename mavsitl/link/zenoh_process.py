@@ -142,14 +142,14 @@ class ProcessMirror(M._RateGrid):
         self._final: tuple[int, int] | None = None
         self._truth: M._TruthReader | None = None
         self._state_writer: Callable[[memoryview, int, int, Any], bool] | None = None
-        self._plan: tuple | None = None  # _capture_truth's arrays and row views
+        self._plan: tuple | None = None  # simulator_timer's arrays and row views
         self._status_keys: tuple | None = None
-        self._flat_records: dict[tuple, tuple | None] = {}  # _record's fast path per keys and value types
+        self._flat_records: dict[tuple, Callable | None] = {}  # _record's row writer per keys and value types
         # Sensor samples waiting for their batch (the lists are never replaced: attach_simulator keeps
         # their bound append), and per kind the generated row writer of each sample class.
         self._pending: dict[str, list] = {k: [] for k in SENSORS}
         self._marks: list[tuple[int, ...]] = []  # (t_us, pending length per sensor) not yet released
-        # capture_tick's closed batches, (t_us, the readings kept since the previous one), not yet released.
+        # simulator_timer's closed batches, (t_us, the readings kept since the previous one), not yet released.
         self._kept_batches: list[tuple[int, list]] = []
         # use_tapes: (ring index, kind, SensorTape) per enabled sensor, their row layouts, and the marks
         # (t_us, released rows per sensor) not yet released.
@@ -306,51 +306,20 @@ class ProcessMirror(M._RateGrid):
         self._write_state(t_us, vehicle)
         return True
 
-    def _capture_truth(self, t_us: int, vehicle: Any, u_channels: Any) -> None:
-        """State and commands, each when due, as one row: the vehicle's flat arrays and the commands
-        copied by one ``numpy.concatenate`` (~2 µs on the loop, against ~8 µs for the per-field
-        state writer and the actuators row); vehicles without ``truth_layout`` take those paths."""
-        bits = 0
-        if t_us >= self._state_next_us:
-            p = self._state_period_us
-            if p:
-                self._state_next_us = (t_us // p + 1) * p
-            self._set_last_t(t_us)
-            bits = 1
-        if self._take("actuators", t_us):
-            bits |= 2
-        if not bits or self._closed:
-            return
-        plan = self._plan
-        if plan is None or plan[0] is not vehicle or plan[1] is not u_channels or \
-                vehicle.x is not plan[2][1] or vehicle.aux is not plan[2][2] or vehicle.inp is not plan[2][3]:
-            plan = self._plan = self._truth_plan(vehicle, u_channels)
-        if plan is None:  # not a Vehicle, or commands that are not one float64 array
-            if bits & 1:
-                self._write_state(t_us, vehicle)
-            if bits & 2:
-                self._write_actuators(t_us, u_channels)
-            return
-        _, _, parts, outs, meta, concatenate = plan
-        meta[1] = t_us
-        meta[2] = bits
-        k = self._k["state"]
-        n = self._hdr[k]
-        concatenate(parts, out=outs[n % len(outs)])
-        self._hdr[k] = n + 1
-
     def _truth_plan(self, vehicle: Any, u_channels: Any) -> tuple | None:
-        """(vehicle, commands, the arrays to concatenate, a row view per ring slot, the row's head,
-        numpy.concatenate) for :meth:`_capture_truth`, with the layout sent to the child; None when it
-        does not apply."""
-        import numpy as np
+        """(``write(row, t_us, bits)``, a float64 memoryview of each state ring slot's row) for
+        :meth:`simulator_timer`, with the layout sent to the child; None when it does not apply.
 
+        ``write`` fills a row with the layout id, t_us, the due bits (1 state, 2 actuators) and the
+        vehicle's flat arrays and the commands, each by one memoryview slice copy (0.3 µs in a warm
+        loop, against 0.95 µs for numpy.concatenate of the same arrays and the head). The arrays are
+        only ever written in place (Vehicle, Simulator.u), so their views stay current."""
         layout_of = getattr(vehicle, "truth_layout", None)
         arrays = [getattr(vehicle, a, None) for a in ("x", "aux", "inp")]
         if layout_of is None or not all(_plain(a) for a in (*arrays, u_channels)):
             return None
         layout = layout_of()
-        col, j = {}, 3  # head: layout id, t_us, due bits (1 state, 2 actuators)
+        col, j = {}, 3  # head: layout id, t_us, due bits
         for name, a in zip(("x", "aux", "inp"), arrays, strict=True):
             col[name] = j
             j += a.size
@@ -362,10 +331,15 @@ class ProcessMirror(M._RateGrid):
         vmax = float(vehicle.airframe.motor.max_voltage_V) if "voltage_V" in layout else None
         spec = ("truth", fields, vmax, u_cols)
         lid = self._layout_id(("truth", spec, j), "state", spec)
-        meta = np.array([float(lid), 0.0, 0.0])
-        ring = self._rings["state"]
-        outs = [ring[i, :j] for i in range(ring.shape[0])]
-        return vehicle, u_channels, (meta, *arrays, u_channels), outs, meta, np.concatenate
+        env, lines, at = {}, [f"    r[0] = {float(lid)!r}; r[1] = t; r[2] = bits"], 3
+        for i, a in enumerate((*arrays, u_channels)):
+            env[f"A{i}"] = memoryview(a)
+            lines.append(f"    r[{at}:{at + a.size}] = A{i}")
+            at += a.size
+        exec("def write(r, t, bits):\n" + "\n".join(lines), env)  # noqa: S102 — fixed templates, int offsets
+        off, width = self._offsets["state"], WIDTH["state"]
+        rows = [self._mv[off + i * width:off + i * width + j] for i in range(self._ring_rows["state"])]
+        return env["write"], rows
 
     def _write_state(self, t_us: int, vehicle: Any) -> None:
         w = self._state_writer
@@ -574,28 +548,32 @@ class ProcessMirror(M._RateGrid):
         self._write_rows(kind, block)
         return True
 
-    def _write_rows(self, kind: str, block: Any) -> None:
-        """Rows (layout id first) into the kind's ring after its last one, wrapping around, then commit."""
+    def _write_rows(self, kind: str, block: Any, lid: float | None = None) -> None:
+        """Rows into the kind's ring after its last one, wrapping around, then commit them. The block's
+        rows start with their layout id, or, given ``lid``, they are the columns after it."""
         ring = self._rings[kind]
-        cap = ring.shape[0]
+        cap = len(ring)
         k = self._k[kind]
-        n = int(self._hdr[k])
-        m, used = block.shape
+        hdr = self._hdr
+        n = hdr[k]
+        m = len(block)
         if m > cap:  # the child reads at most a ring's rows; the older ones count as lost there
             block = block[m - cap:]
-        rows = len(block)
-        first = (n + m - rows) % cap
-        head = min(rows, cap - first)
-        ring[first:first + head, :used] = block[:head]
-        if head < rows:
-            ring[:rows - head, :used] = block[head:]
-        self._hdr[k] = n + m
+        first = (n + m - len(block)) % cap
+        end = first + len(block)
+        parts = ((first, block),) if end <= cap else ((first, block[:cap - first]), (0, block[cap - first:]))
+        j = 0 if lid is None else 1
+        for at, part in parts:
+            if lid is not None:
+                ring[at:at + len(part), 0] = lid
+            ring[at:at + len(part), j:j + part.shape[1]] = part
+        hdr[k] = n + m
 
     # Sensor tapes (attach_simulator, when the suite keeps them) --------------------------------------
 
     def use_tapes(self, tapes: Mapping[str, Any] | None) -> None:
         """Take the sensor samples from ``tapes`` (``SensorSuite.start_tape``: each sample's numbers as
-        its model took it) instead of the kept readings: at a batch boundary capture_tick notes how many
+        its model took it) instead of the kept readings: at a batch boundary the timer notes how many
         rows each sensor has released, and the release copies them with one buffer copy per sensor
         (the readings path reads every sample object, ~1 µs each on the loop). None: stop; flush first,
         or the rows released since the last batch are not published (attach_simulator's detach does)."""
@@ -629,29 +607,23 @@ class ProcessMirror(M._RateGrid):
         if not marks:
             return
         hdr, k = self._hdr, self._k
-        counts = [[int(hdr[k[kind]])] * len(marks) for kind in SENSORS]
+        counts = [[hdr[k[kind]]] * len(marks) for kind in SENSORS]  # a disabled sensor's stay put
         for c, kind, tape in self._tapes:
             start, n0 = tape.taken, int(hdr[k[kind]])
             upto = marks[-1][1 + c]
             if upto > start:
                 lid, used = self._tape_layouts[kind]
                 rows = np.frombuffer(tape.take(upto), dtype=np.float64).reshape(upto - start, used - 1)
-                block = np.empty((upto - start, used))
-                block[:, 0] = lid
-                block[:, 1:] = rows
-                self._write_rows(kind, block)
+                self._write_rows(kind, rows, lid)
             counts[c] = [n0 + mark[1 + c] - start for mark in marks]
         self._write_marks(marks, counts)
 
     def _write_marks(self, marks: Sequence[tuple[int, ...]], counts: Sequence[Sequence[int]]) -> None:
-        mv = self._mv
-        for m, mark in enumerate(marks):
-            i = self._slot("marks")
-            mv[i] = 0.0
-            mv[i + 1] = mark[0]
-            for c in range(len(SENSORS)):
-                mv[i + 2 + c] = counts[c][m]
-            self._commit("marks")
+        """One row per mark (t_us, each sensor ring's write count there), all in one block."""
+        import numpy as np
+
+        rows = [(mark[0], *at) for mark, at in zip(marks, zip(*counts, strict=True), strict=True)]
+        self._write_rows("marks", np.array(rows, dtype=np.float64), 0.0)
 
     def _batch(self, t_us: int) -> None:
         """A mark on the batch grid: the child closes each sensor's batch there. The samples are copied
@@ -709,48 +681,108 @@ class ProcessMirror(M._RateGrid):
             if marks[-1][1 + c]:
                 del pending[kind][:marks[-1][1 + c]]
 
-    def capture_tick(self, t_us: int, vehicle: Any, u_channels: Any, kept: list | None,
-                     status: Callable[[], Mapping[str, Any]] | None = None,
-                     clock: Callable[[], Mapping[str, Any]] | None = None) -> int:
-        """attach_simulator's timer, on the common grid of every rate; the next due time.
+    def simulator_timer(self, vehicle: Any, u_channels: Any, kept: list | None,
+                        status: Callable[[], Mapping[str, Any]] | None = None,
+                        clock: Callable[[], Mapping[str, Any]] | None = None) -> Callable[[Any], int]:
+        """attach_simulator's timer (called with the simulator, at ``vehicle.t_us`` on the common grid of
+        every rate); it returns the next due time.
 
-        The state and commands go into their rings when due (one concatenate), status and clock records
-        likewise. At a batch boundary it notes the tapes' released row counts (:meth:`use_tapes`), or
-        else keeps the readings ``kept`` since the last one as they are (references: the samples are
-        immutable). Copying the samples into the rings waits for the release, where a whole burst's go
-        in one copy per sensor (tapes) or a few per field (readings): on the loop, one call per sample
-        cost ~1 µs each, about 0.4 ms per simulated second.
+        The state and commands go into their ring when due as one row: the vehicle's flat arrays and
+        the commands copied by one ``numpy.concatenate`` (vehicles without ``truth_layout`` take the
+        per-field writers); status and clock records likewise. At a batch boundary it notes the tapes'
+        released row counts (:meth:`use_tapes`), or else keeps the readings ``kept`` since the last one
+        as they are (references: the samples are immutable). Copying the samples into the rings waits
+        for the release, where a whole burst's go in one copy per sensor (tapes) or a few per field
+        (readings): on the loop, one call per sample cost ~1 µs each, about 0.4 ms per simulated second.
+
+        Everything the common due step needs is bound here once: between two ticks of physics and
+        autopilot every cache is cold, and each method call and dict lookup on the way cost the loop
+        ~3× its price in a warm loop (the timer took 9.4 µs per call as methods, 50 times a second).
         """
         g = self._grid_us
+        # The shared block's views are read from self at each call: close() must be able to drop them.
+        self._plan = None if self._closed else self._truth_plan(vehicle, u_channels)
+        nxt = self._next_us
+        state_p, act_p = self._state_period_us, self._period_us["actuators"]
+        k_state = self._k["state"]
+        other_next = -1  # the batch, status or clock, whichever is due first (self._timer_other)
+
+        def due(_sim: Any) -> int:
+            nonlocal other_next
+            t_us = vehicle.t_us
+            if t_us >= self._state_next_us or t_us >= nxt["actuators"]:
+                self._timer_truth(t_us, vehicle, u_channels, state_p, act_p, k_state)
+            if t_us >= other_next:
+                other_next = self._timer_other(t_us, kept, status, clock)
+            return (t_us // g + 1) * g if g else t_us + 1
+
+        return due
+
+    def _timer_truth(self, t_us: int, vehicle: Any, u_channels: Any, state_p: int, act_p: int,
+                     k_state: int) -> None:
+        """The state and/or commands due at t_us: one row of the vehicle's flat arrays and the commands."""
+        bits = 0
+        if t_us >= self._state_next_us:
+            self._state_next_us = (t_us // state_p + 1) * state_p if state_p else t_us + 1
+            self.last_t_us = t_us
+            bits = 1
+        nxt = self._next_us
+        if t_us >= nxt["actuators"]:
+            nxt["actuators"] = (t_us // act_p + 1) * act_p if act_p else t_us + 1
+            bits |= 2
+        if self._closed:
+            return
+        hdr = self._hdr
+        if bits & 1:
+            hdr[H_LAST_T] = t_us
+        plan = self._plan
+        if plan is None:  # not a Vehicle, or commands that are not one float64 array
+            if bits & 1:
+                self._write_state(t_us, vehicle)
+            if bits & 2:
+                self._write_actuators(t_us, u_channels)
+            return
+        write, rows = plan
+        n = hdr[k_state]
+        write(rows[n % len(rows)], t_us, bits)
+        hdr[k_state] = n + 1
+
+    def _timer_other(self, t_us: int, kept: list | None, status: Callable[[], Mapping[str, Any]] | None,
+                     clock: Callable[[], Mapping[str, Any]] | None) -> int:
+        """The sensor batch, status and clock due at t_us, a release if one is due; when the first of
+        them is due next."""
+        nxt = self._next_us
         if self._closed:  # closed while still attached: nothing more goes out, nothing piles up
             if kept:
                 kept.clear()
-            return (t_us // g + 1) * g if g else t_us + 1
-        self._kept = kept
-        self._capture_truth(t_us, vehicle, u_channels)
-        if t_us >= self._batch_next_us:
-            p = self._batch_period_us
-            if p:
-                self._batch_next_us = (t_us // p + 1) * p
-            self._set_last_t(max(self.last_t_us, t_us))
-            if self._tapes is not None:
-                self._tape_mark(t_us)
-            elif kept:
-                self._kept_batches.append((t_us, kept[:]))
-                kept.clear()
-        nxt = self._next_us
-        if status is not None and t_us >= nxt["status"]:
-            self.publish_status(t_us, status())
-        if clock is not None and t_us >= nxt["clock"]:
-            self.publish_clock(t_us, clock())
-        self._next_any_us = nearest = (t_us // g + 1) * g if g else t_us + 1
-        waiting = len(self._kept_batches) + len(self._tape_marks)
-        if waiting and (waiting >= MAX_MARKS or time.perf_counter() - self._released_at >= self._burst_s):
-            self._release()
-        return nearest
+        else:
+            self._kept = kept
+            if t_us >= self._batch_next_us:
+                p = self._batch_period_us
+                self._batch_next_us = (t_us // p + 1) * p if p else t_us + 1
+                if t_us > self.last_t_us:
+                    self._set_last_t(t_us)
+                if self._tapes is not None:
+                    self._tape_mark(t_us)
+                elif kept:
+                    self._kept_batches.append((t_us, kept[:]))
+                    kept.clear()
+            if status is not None and t_us >= nxt["status"]:
+                self.publish_status(t_us, status())
+            if clock is not None and t_us >= nxt["clock"]:
+                self.publish_clock(t_us, clock())
+            waiting = len(self._kept_batches) + len(self._tape_marks)
+            if waiting and (waiting >= MAX_MARKS or time.perf_counter() - self._released_at >= self._burst_s):
+                self._release()
+        due = [self._batch_next_us]
+        if status is not None:
+            due.append(nxt["status"])
+        if clock is not None:
+            due.append(nxt["clock"])
+        return min(due)
 
     def _close_batches(self) -> None:
-        """The readings kept since the last capture_tick (or the tapes' rows since) and the samples
+        """The readings kept since the timer's last call (or the tapes' rows since) and the samples
         handed in go into final batches."""
         kept = self._kept
         if self._tapes is not None:
@@ -817,8 +849,11 @@ class ProcessMirror(M._RateGrid):
         if flat is None and all(t in _FLAT_KINDS for t in sig[2]):
             flat = self._flat_records[sig] = self._flat_converter(ring, sig[1], sig[2])
         if flat is not None:
-            lid, convert = flat
-            self._write_record(ring, lid, t_us, convert(record, self._string_id))
+            k = self._k[ring]
+            n = self._hdr[k]
+            flat(self._mv[self._offsets[ring] + (n % self._ring_rows[ring]) * WIDTH[ring]:], record,
+                 self._string_id, t_us)
+            self._hdr[k] = n + 1
             return
         paths: list[tuple[tuple[str, ...], int]] = []
         values: list[float] = []
@@ -845,17 +880,20 @@ class ProcessMirror(M._RateGrid):
         self._commit(ring)
 
     def _flat_converter(self, ring: str, keys: tuple[str, ...],
-                        types_: tuple[type, ...]) -> tuple[float, Callable[..., list[float]]] | None:
-        """(layout id, ``(record, string_id) -> floats``) for a flat record of these keys and value
-        types, with the same layout as :meth:`_flatten` gives it; None if it does not fit the ring."""
+                        types_: tuple[type, ...]) -> Callable[..., None] | None:
+        """``(row, record, string_id, t_us)`` writing a flat record of these keys and value types into a
+        float64 memoryview (layout id, t_us, the values; ~0.3 µs against ~1.5 µs through a list and a
+        numpy row), with the same layout as :meth:`_flatten` gives it; None if it does not fit the ring."""
         if 2 + len(keys) > WIDTH[ring] or not all(isinstance(k, str) for k in keys):
             return None
         paths = tuple(((k,), _FLAT_KINDS[t]) for k, t in zip(keys, types_, strict=True))
         lid = float(self._layout_id((ring, paths), ring, ("record", paths)))
-        conv = {K_NULL: "0.0", K_BOOL: "float(d[{k}])", K_INT: "float(d[{k}])", K_FLOAT: "d[{k}]",
-                K_STR: "float(sid(d[{k}]))"}
-        body = ", ".join(conv[kind].format(k=repr(path[0])) for path, kind in paths)
-        return lid, eval(f"lambda d, sid: [{body}]", {})  # noqa: S307 — reprs of str keys, fixed templates
+        conv = {K_NULL: "0.0", K_BOOL: "d[{k}]", K_INT: "d[{k}]", K_FLOAT: "d[{k}]", K_STR: "sid(d[{k}])"}
+        lines = [f"    r[0] = {lid!r}; r[1] = t"]
+        lines += [f"    r[{2 + i}] = " + conv[kind].format(k=repr(path[0])) for i, (path, kind) in enumerate(paths)]
+        env: dict[str, Any] = {}
+        exec("def write(r, d, sid, t):\n" + "\n".join(lines), env)  # noqa: S102 — reprs of str keys, fixed templates
+        return env["write"]
 
     def _flatten(self, d: Mapping[str, Any], prefix: tuple[str, ...], paths: list, values: list) -> None:
         for name, v in d.items():
