@@ -307,13 +307,15 @@ def test_attached_simulator_publishes_every_sample_the_autopilot_got_once_and_un
             mirror.flush()
         else:
             detach(wait=finish != "nowait")
-        # The last state and, when the detach did not wait, the last IMU batch (the child may put the
-        # final batches a poll after the state).
-        last = {"state": max(truth) // 20_000 * 20_000, "sensor/imu": seen["imu"][-1].t_us}
-        wanted = ("state",) if finish != "nowait" else ("state", "sensor/imu")
+        # The last state and the last IMU batch: the publisher process writes the state rows as they
+        # come and the samples at its releases, so the final batches may arrive well after the state.
+        last_imu_us = seen["imu"][-1].t_us
+        if imu_rate_hz:  # the newest sample at or after a multiple of the 10 ms period
+            last_imu_us = next(x.t_us for x in seen["imu"] if x.t_us >= last_imu_us // 10_000 * 10_000)
+        last = {"state": max(truth) // 20_000 * 20_000, "sensor/imu": last_imu_us}
         deadline = time.monotonic() + 10
         while time.monotonic() < deadline and not all(
-                any(k.endswith("/" + w) and p["t_us"] == last[w] for k, p in list(got)) for w in wanted):
+                any(k.endswith("/" + w) and p["t_us"] == t for k, p in list(got)) for w, t in last.items()):
             time.sleep(0.05)
         sub.undeclare()
     finally:

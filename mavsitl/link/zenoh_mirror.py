@@ -111,8 +111,10 @@ class ZenohOptions:
     batch_hz: float = 10.0
     # Wall-clock seconds between two releases of captured messages to Zenoh. At real time or slower
     # every message goes out at its step; a loop that outruns real time publishes in bursts (each
-    # wake-up of Zenoh's I/O and of every subscriber costs the loop ~30 µs, whatever the burst holds).
-    burst_interval_s: float = 0.01
+    # wake-up of Zenoh's I/O and of every subscriber costs the loop ~30 µs, whatever the burst holds;
+    # in the publisher process a release costs the loop ~40 µs plus ~3 µs per batch: 50 ms measured
+    # ~1 point of zenoh_overhead_pct below 10 ms there, and the same in process).
+    burst_interval_s: float = 0.05
     # Hand payloads to a background thread instead of calling Zenoh from the loop. Measured worse on a
     # busy loop: the thread needs the GIL back after every put, gets it once per switch interval (5 ms),
     # falls behind and drops; kept for loops that must never enter native code.

@@ -144,6 +144,7 @@ class ProcessMirror(M._RateGrid):
         self._state_writer: Callable[[memoryview, int, int, Any], bool] | None = None
         self._plan: tuple | None = None  # simulator_timer's arrays and row views
         self._status_keys: tuple | None = None
+        self._clock_keys: tuple | None = None
         self._flat_records: dict[tuple, Callable | None] = {}  # _record's row writer per keys and value types
         # Sensor samples waiting for their batch (the lists are never replaced: attach_simulator keeps
         # their bound append), and per kind the generated row writer of each sample class.
@@ -833,8 +834,10 @@ class ProcessMirror(M._RateGrid):
         if not self._take("clock", t_us):
             return False
         self._set_last_t(t_us)
-        if "clock" not in self._warned:
-            self._check_fields("clock", ("t_us", *clock, "zenoh_published", "zenoh_dropped"))
+        keys = tuple(clock)
+        if keys != self._clock_keys:  # checked once per set of keys, as the status's
+            self._clock_keys = keys
+            self._check_fields("clock", ("t_us", *keys, "zenoh_published", "zenoh_dropped"))
         self._record("clock", t_us, clock)
         return True
 
