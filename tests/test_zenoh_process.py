@@ -238,10 +238,11 @@ def test_process_and_in_process_mirrors_publish_the_same_bytes():
         assert by_key[True][k] == by_key[False][k], k
 
 
-@pytest.mark.parametrize(("ring_rows", "speed", "first_tick"),
-                         [(4096, None, False), (4096, None, True), (128, 2.0, True)],
-                         ids=["readings", "tapes", "tapes-rings-wrap"])
-def test_both_modes_attached_to_a_simulator_publish_the_same_bytes(ring_rows, speed, first_tick):
+@pytest.mark.parametrize(("ring_rows", "speed", "first_tick", "reattach"),
+                         [(4096, None, False, False), (4096, None, True, False), (128, 2.0, True, False),
+                          (4096, None, False, True)],
+                         ids=["readings", "tapes", "tapes-rings-wrap", "reattached"])
+def test_both_modes_attached_to_a_simulator_publish_the_same_bytes(ring_rows, speed, first_tick, reattach):
     """Two simulators with one seed fly the same take-off, one mirrored in process, one by the
     publisher process (its truth rows, sensor samples and flat status records): every payload but
     the clock's counters is the same, byte for byte, and the state is on the 20 ms grid. Attached
@@ -249,7 +250,8 @@ def test_both_modes_attached_to_a_simulator_publish_the_same_bytes(ring_rows, sp
     after it, from the sensor suite's tapes (its first block also holds the t = 0 samples, which the
     autopilot does not all get). With 128-row rings the sensor rings wrap around up to five times;
     paced at 2x, they hold 256 ms of the child's lag (this VM stops a process for up to ~100 ms), so
-    nothing is lost."""
+    nothing is lost. Detached at 1.2 s and attached again (the process mode reuses its row writer,
+    now with tapes), the streams go on without a gap or a repeat."""
     from mavsitl.sim import Simulator
 
     out: dict[bool, dict[str, list[bytes]]] = {}
@@ -273,6 +275,12 @@ def test_both_modes_attached_to_a_simulator_publish_the_same_bytes(ring_rows, sp
             if proc:
                 assert (m._tapes is not None) == first_tick
             sim.autopilot.takeoff(4.0)
+            if reattach:
+                sim.run_for(1.2 - sim.t_s, speed=speed)
+                detach()
+                detach = M.attach_simulator(m, sim)
+                if proc:
+                    assert m._tapes is not None
             sim.run_for(2.5 - sim.t_s, speed=speed)
             detach()
             if proc:

@@ -142,7 +142,9 @@ class ProcessMirror(M._RateGrid):
         self._final: tuple[int, int] | None = None
         self._truth: M._TruthReader | None = None
         self._state_writer: Callable[[memoryview, int, int, Any], bool] | None = None
-        self._plan: tuple | None = None  # simulator_timer's arrays and row views
+        self._plan: tuple | None = None  # simulator_timer's row writer and row views
+        self._state_rows: dict[int, list[memoryview]] = {}  # per row width, a view of each state ring slot
+        self._last_plan: tuple | None = None  # (the vehicle, commands and arrays, their plan)
         self._status_keys: tuple | None = None
         self._clock_keys: tuple | None = None
         self._flat_records: dict[tuple, Callable | None] = {}  # _record's row writer per keys and value types
@@ -319,6 +321,10 @@ class ProcessMirror(M._RateGrid):
         arrays = [getattr(vehicle, a, None) for a in ("x", "aux", "inp")]
         if layout_of is None or not all(_plain(a) for a in (*arrays, u_channels)):
             return None
+        inputs = (vehicle, u_channels, *arrays)
+        last = self._last_plan  # a re-attach (the bench's every run) reuses it: no exec, no layout
+        if last is not None and all(a is b for a, b in zip(last[0], inputs, strict=True)):
+            return last[1]
         layout = layout_of()
         col, j = {}, 3  # head: layout id, t_us, due bits
         for name, a in zip(("x", "aux", "inp"), arrays, strict=True):
@@ -338,9 +344,14 @@ class ProcessMirror(M._RateGrid):
             lines.append(f"    r[{at}:{at + a.size}] = A{i}")
             at += a.size
         exec("def write(r, t, bits):\n" + "\n".join(lines), env)  # noqa: S102 — fixed templates, int offsets
-        off, width = self._offsets["state"], WIDTH["state"]
-        rows = [self._mv[off + i * width:off + i * width + j] for i in range(self._ring_rows["state"])]
-        return env["write"], rows
+        rows = self._state_rows.get(j)
+        if rows is None:  # ~1 ms for 4096 slots: once per mirror, not at every attach
+            off, width = self._offsets["state"], WIDTH["state"]
+            rows = self._state_rows[j] = [self._mv[off + i * width:off + i * width + j]
+                                          for i in range(self._ring_rows["state"])]
+        plan = env["write"], rows
+        self._last_plan = inputs, plan
+        return plan
 
     def _write_state(self, t_us: int, vehicle: Any) -> None:
         w = self._state_writer
@@ -988,6 +999,8 @@ class ProcessMirror(M._RateGrid):
         hdr, mv = self._hdr, self._mv
         self._rings = {}  # numpy views of the block: the mapping cannot close while they exist
         self._plan = None
+        self._state_rows = {}
+        self._last_plan = None
         # Keep counters readable after close (closures may still hold the views): small plain copies.
         self._hdr = memoryview(bytearray(HEADER_SLOTS * 8)).cast("q")
         self._mv = memoryview(bytearray(8 * WIDTH["state"])).cast("d")

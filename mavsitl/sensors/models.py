@@ -27,8 +27,8 @@ so a stream depends only on the seed and the schedule.
 
 from __future__ import annotations
 
-import array
 import math
+from collections.abc import Callable
 
 import numpy as np
 
@@ -110,7 +110,8 @@ class Imu:
         self._gyro_fin = _Finish(g.scale_factor_error, g.quantization_rad_s, g.saturation_rad_s)
         self._r = None if not any(cfg.mount_position_frd_m) else tuple(float(v) for v in cfg.mount_position_frd_m)
         self._mt = _mount_transpose(cfg.mount_rpy_deg)
-        self.tape: array.array | None = None  # see SensorSuite.start_tape
+        # SensorSuite.start_tape: the bound fromlist of the tape's array (one attribute load per sample)
+        self.tape_put: Callable[[list], None] | None = None
 
     @property
     def accel_errors(self) -> ErrorStream:
@@ -138,8 +139,8 @@ class Imu:
             p, q, r = m[0] * p + m[1] * q + m[2] * r, m[3] * p + m[4] * q + m[5] * r, m[6] * p + m[7] * q + m[8] * r
         acc = self._acc_fin.apply(fx, fy, fz, self._acc_err.row(k))
         gyro = self._gyro_fin.apply(p, q, r, self._gyro_err.row(k))
-        if self.tape is not None:  # SensorSuite.start_tape; fromlist costs half of extend(tuple)
-            self.tape.fromlist([t_us, *acc, *gyro])
+        if self.tape_put is not None:  # SensorSuite.start_tape; fromlist costs half of extend(tuple)
+            self.tape_put([t_us, *acc, *gyro])
         return ImuSample(t_us, np.array(acc), np.array(gyro))
 
 
@@ -160,7 +161,7 @@ class Magnetometer:
                                  offset=cfg.hard_iron_offset_gauss)
         self._fin = _Finish(cfg.scale_factor_error, cfg.quantization_gauss, cfg.saturation_gauss)
         self._mt = _mount_transpose(cfg.mount_rpy_deg)
-        self.tape: array.array | None = None
+        self.tape_put: Callable[[list], None] | None = None
 
     @property
     def field_ned_gauss(self) -> tuple[float, float, float]:
@@ -183,8 +184,8 @@ class Magnetometer:
             bx, by, bz = m[0] * bx + m[1] * by + m[2] * bz, m[3] * bx + m[4] * by + m[5] * bz, \
                 m[6] * bx + m[7] * by + m[8] * bz
         field = self._fin.apply(bx, by, bz, self._err.row(k))
-        if self.tape is not None:
-            self.tape.fromlist([t_us, *field])
+        if self.tape_put is not None:
+            self.tape_put([t_us, *field])
         return MagSample(t_us, np.array(field))
 
 
@@ -201,7 +202,7 @@ class Barometer:
                                 offset=[cfg.offset_Pa, 0.0])
         self._dT = cfg.temperature_offset_K
         self._lsb = cfg.quantization_Pa
-        self.tape: array.array | None = None
+        self.tape_put: Callable[[list], None] | None = None
 
     @property
     def errors(self) -> ErrorStream:
@@ -214,8 +215,8 @@ class Barometer:
         p_Pa = quantize(atmosphere.isa_pressure_Pa(alt, self._dT) + ep, self._lsb)
         t_K = atmosphere.isa_temperature_K(alt, self._dT) + et
         p_hPa, t_degC, alt_p = p_Pa * 0.01, t_K - 273.15, atmosphere.pressure_altitude_m(p_Pa)
-        if self.tape is not None:
-            self.tape.fromlist([t_us, p_hPa, t_degC, alt_p])
+        if self.tape_put is not None:
+            self.tape_put([t_us, p_hPa, t_degC, alt_p])
         return BaroSample(t_us, p_hPa, t_degC, alt_p)
 
 
@@ -237,7 +238,7 @@ class Gps:
                                                           cfg.vertical_velocity_noise_sigma_m_s])
         self.eph_m = math.sqrt(2.0 * (cfg.horizontal_drift_sigma_m ** 2 + cfg.horizontal_noise_sigma_m ** 2))
         self.epv_m = math.hypot(cfg.vertical_drift_sigma_m, cfg.vertical_noise_sigma_m)
-        self.tape: array.array | None = None
+        self.tape_put: Callable[[list], None] | None = None
 
     @property
     def position_errors(self) -> ErrorStream:
@@ -259,8 +260,8 @@ class Gps:
             course = 0.0
         cfg = self.cfg
         speed = math.hypot(vn, ve)
-        if self.tape is not None:
-            self.tape.fromlist([t_us, lat, lon, alt, vn, ve, vd, speed, course, self.eph_m, self.epv_m,
+        if self.tape_put is not None:
+            self.tape_put([t_us, lat, lon, alt, vn, ve, vd, speed, course, self.eph_m, self.epv_m,
                                 cfg.fix_type, cfg.satellites_visible])
         return GpsSample(t_us, lat, lon, alt, np.array((vn, ve, vd)), speed, course,
                          self.eph_m, self.epv_m, cfg.fix_type, cfg.satellites_visible)

@@ -176,12 +176,12 @@ class SensorSuite:
             tape = tapes[kind] = SensorTape(kind, c)
             for sample in c.pending:  # taken before the tape, released after it started
                 tape.append_sample(sample)
-            c.model.tape = tape.rows
+            c.model.tape_put = tape.rows.fromlist
         return tapes
 
     def stop_tape(self) -> None:
         for _, c in self._slots:
-            c.model.tape = None
+            c.model.tape_put = None
 
     # The WMM reference at home, for links and tests that check HIL values against it.
     @property
