@@ -334,3 +334,41 @@ def test_a_mirror_closed_while_attached_lets_the_simulator_fly_on():
     finally:
         m.close()
         sim.close()
+
+
+def test_the_largest_release_reaches_a_subscriber_whole():
+    """Releases held back for a whole second of wall time are cut at MAX_MARKS batch marks (6.4 s of
+    simulated time at 10 batches a second, ~300 KB of sensor batches put at once): a subscriber that
+    reads on gets every IMU sample of 20 simulated seconds at full speed, none lost in Zenoh's
+    transmit queue (its tail was dropped silently with the loop's queue: 4 batches, no wait)."""
+    from mavsitl.link.zenoh_process import MAX_MARKS
+    from mavsitl.sim import Simulator
+
+    assert MAX_MARKS == 64
+    sim = Simulator.from_options(airframe="pelican", seed=3, log_rate_hz=0)
+    port = M.free_loopback_port()
+    m = M.ZenohMirror.open(M.ZenohOptions(vehicle="burst", listen=(f"tcp/127.0.0.1:{port}",), process=True,
+                                          burst_interval_s=1.0), INFO, home=sim.home)
+    assert m is not None
+    got: list[bytes] = []
+    session = zenoh.open(M.session_config(zenoh, listen=(), connect=(f"tcp/127.0.0.1:{port}",),
+                                          config_file=None, mode="client"))
+    try:
+        sub = session.declare_subscriber("mavsitl/burst/sensor/imu", lambda s: got.append(s.payload.to_bytes()))
+        assert m.wait_for_subscribers(10.0, "imu")
+        sim.tick()  # attached after the first tick: the tapes, one batch per 100 ms mark
+        t0 = sim.t_us
+        detach = M.attach_simulator(m, sim)
+        sim.run_for(20.0)
+        detach()
+        want = list(range(t0 + 4000, sim.t_us + 1, 4000))
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and sum(len(json.loads(p)["samples"]) for p in list(got)) < len(want):
+            time.sleep(0.05)
+        sub.undeclare()
+        assert m.dropped == 0
+    finally:
+        session.close()
+        m.close()
+        sim.close()
+    assert [s["t_us"] for p in got for s in json.loads(p)["samples"]] == want

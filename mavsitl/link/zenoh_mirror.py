@@ -253,8 +253,12 @@ def options_from_args(args: argparse.Namespace, instance: int | None = None) -> 
 
 
 def session_config(zenoh: Any, *, listen: tuple[str, ...] | None, connect: Sequence[str],
-                   config_file: str | None, mode: str = "peer") -> Any:
-    """A zenoh.Config: the file's (if any), endpoints overridden, multicast/gossip off unless it says."""
+                   config_file: str | None, mode: str = "peer", tx_batches: int = 4,
+                   wait_before_drop_us: int = 0) -> Any:
+    """A zenoh.Config: the file's (if any), endpoints overridden, multicast/gossip off unless it says.
+
+    ``tx_batches`` and ``wait_before_drop_us`` size the transmit queue of a DROP publisher: the loop's
+    own session never waits; the publisher process, which is not the loop, can."""
     import json
 
     cfg = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
@@ -268,10 +272,11 @@ def session_config(zenoh: Any, *, listen: tuple[str, ...] | None, connect: Seque
     if connect or not config_file:
         cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
     # DROP publishers otherwise wait up to 1 ms for queue space before dropping; the loop never waits.
-    cfg.insert_json5("transport/link/tx/queue/congestion_control/drop/wait_before_drop", "0")
+    cfg.insert_json5("transport/link/tx/queue/congestion_control/drop/wait_before_drop",
+                     str(int(wait_before_drop_us)))
     # Room for a burst (MAX_BURST messages, ≲ 64 KB) while the previous batch is still being written
     # (Zenoh's default is 2 batches); allocated lazily, so an idle link costs nothing.
-    cfg.insert_json5("transport/link/tx/queue/size/data", "4")
+    cfg.insert_json5("transport/link/tx/queue/size/data", str(int(tx_batches)))
     return cfg
 
 

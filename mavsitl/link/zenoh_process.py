@@ -66,6 +66,12 @@ H_DROPPED = 17                    # child: rows lost to a full ring, puts that f
 HEADER_SLOTS = 24
 # Sensor batch marks held back before a release copies their samples (≈ 1.3 simulated seconds at 50 Hz).
 MAX_MARKS = 64
+# The child puts a whole release at once: up to MAX_MARKS batches of each sensor, ~300 KB at the
+# default rates. Zenoh's transmit queue (4 batches of 64 KB, no wait: the loop's own session) dropped
+# the tail of such bursts silently (600 of 10 000 IMU samples lost at 0.2 s releases, 2 runs in 3);
+# 16 batches and Zenoh's default 1 ms wait lost none. The child is not the loop: it may wait.
+CHILD_TX_BATCHES = 16
+CHILD_WAIT_BEFORE_DROP_US = 1000
 # Record leaf kinds (status, clock): how a column's float becomes a JSON value again.
 K_NULL, K_BOOL, K_INT, K_FLOAT, K_STR, K_EMPTY = range(6)
 # The value types of a flat record's fast path and their leaf kinds (bool before int: exact types).
@@ -728,7 +734,31 @@ class ProcessMirror(M._RateGrid):
                 other_next = self._timer_other(t_us, kept, status, clock)
             return (t_us // g + 1) * g if g else t_us + 1
 
-        return due
+        if self._plan is None or state_p != act_p or not state_p or not g:
+            return due
+        # The default rates (state and commands both at 50 Hz, each row holding both): the due step
+        # inlined, 40 of its 50 calls a second have nothing else to do (~1.5 µs less per call than
+        # through _timer_truth). A closed mirror has no plan.
+        rows_of = len(self._plan[1])
+
+        def due_same_rate(_sim: Any) -> int:
+            nonlocal other_next
+            t_us = vehicle.t_us
+            if t_us >= self._state_next_us:
+                self._state_next_us = nxt["actuators"] = (t_us // state_p + 1) * state_p
+                self.last_t_us = t_us
+                plan = self._plan
+                if plan is not None:
+                    hdr = self._hdr
+                    hdr[H_LAST_T] = t_us
+                    n = hdr[k_state]
+                    plan[0](plan[1][n % rows_of], t_us, 3)
+                    hdr[k_state] = n + 1
+            if t_us >= other_next:
+                other_next = self._timer_other(t_us, kept, status, clock)
+            return (t_us // g + 1) * g
+
+        return due_same_rate
 
     def _timer_truth(self, t_us: int, vehicle: Any, u_channels: Any, state_p: int, act_p: int,
                      k_state: int) -> None:
@@ -1096,7 +1126,8 @@ def child_main(conn: Any, shm_name: str, size: int, rows: int, options_kw: dict,
         import zenoh
 
         cfg = M.session_config(zenoh, listen=options.listen_endpoints, connect=options.connect,
-                               config_file=options.config_file)
+                               config_file=options.config_file,
+                               tx_batches=CHILD_TX_BATCHES, wait_before_drop_us=CHILD_WAIT_BEFORE_DROP_US)
         session = zenoh.open(cfg)
     except Exception as exc:  # noqa: BLE001 — reported to the parent, which prints the one warning
         conn.send(("failed", "session", M._first_line(exc)))
