@@ -35,6 +35,7 @@ Lifetime
 
 from __future__ import annotations
 
+import array
 import math
 import operator
 import os
@@ -920,7 +921,7 @@ class ProcessMirror(M._RateGrid):
         mv = self._mv
         mv[i] = lid
         mv[i + 1] = t_us
-        mv[i + 2:i + 2 + len(values)] = memoryview(_floats(values))
+        mv[i + 2:i + 2 + len(values)] = array.array("d", values)
         self._commit(ring)
 
     def _flat_converter(self, ring: str, keys: tuple[str, ...],
@@ -942,7 +943,7 @@ class ProcessMirror(M._RateGrid):
     def _flatten(self, d: Mapping[str, Any], prefix: tuple[str, ...], paths: list, values: list) -> None:
         for name, v in d.items():
             path = (*prefix, str(name))
-            if isinstance(v, Mapping):
+            if type(v) is dict or isinstance(v, Mapping):  # the type test first: an ABC check is ~1 µs
                 if v:
                     self._flatten(v, path, paths, values)
                     continue
@@ -1065,12 +1066,6 @@ def _plain(a: Any) -> bool:
     import numpy as np
 
     return isinstance(a, np.ndarray) and a.dtype == np.float64 and a.ndim == 1 and a.flags.c_contiguous
-
-
-def _floats(values: Sequence[float]) -> Any:
-    import array
-
-    return array.array("d", values)
 
 
 def _put_floats(mv: memoryview, j: int, value: Any, width: int) -> None:
