@@ -707,8 +707,8 @@ class ProcessMirror(M._RateGrid):
         every rate); it returns the next due time.
 
         The state and commands go into their ring when due as one row: the vehicle's flat arrays and
-        the commands copied by one ``numpy.concatenate`` (vehicles without ``truth_layout`` take the
-        per-field writers); status and clock records likewise. At a batch boundary it notes the tapes'
+        the commands, one memoryview slice copy each (:meth:`_truth_plan`; vehicles without
+        ``truth_layout`` take the per-field writers); status and clock records likewise. At a batch boundary it notes the tapes'
         released row counts (:meth:`use_tapes`), or else keeps the readings ``kept`` since the last one
         as they are (references: the samples are immutable). Copying the samples into the rings waits
         for the release, where a whole burst's go in one copy per sensor (tapes) or a few per field
