@@ -930,6 +930,7 @@ class ZenohMirror(_RateGrid):
                         status: Callable[[], Mapping[str, Any]] | None = None,
                         clock: Callable[[], Mapping[str, Any]] | None = None) -> Callable[[Any], int]:
         """attach_simulator's timer: :meth:`capture_tick` at ``vehicle.t_us``."""
+        self._kept = kept  # a flush before the first call closes these readings' batches too
         capture = self.capture_tick
 
         def due(_sim: Any) -> int:

@@ -719,6 +719,7 @@ class ProcessMirror(M._RateGrid):
         ~3× its price in a warm loop (the timer took 9.4 µs per call as methods, 50 times a second).
         """
         g = self._grid_us
+        self._kept = kept  # a flush before the first call closes these readings' batches too
         # The shared block's views are read from self at each call: close() must be able to drop them.
         self._plan = None if self._closed else self._truth_plan(vehicle, u_channels)
         nxt = self._next_us
