@@ -354,7 +354,8 @@ def test_the_largest_release_reaches_a_subscriber_whole():
     session = zenoh.open(M.session_config(zenoh, listen=(), connect=(f"tcp/127.0.0.1:{port}",),
                                           config_file=None, mode="client"))
     try:
-        sub = session.declare_subscriber("mavsitl/burst/sensor/imu", lambda s: got.append(s.payload.to_bytes()))
+        sub = session.declare_subscriber("mavsitl/burst/sensor/imu",
+                                         lambda s: got.append(s.payload.to_bytes()))
         assert m.wait_for_subscribers(10.0, "imu")
         sim.tick()  # attached after the first tick: the tapes, one batch per 100 ms mark
         t0 = sim.t_us
@@ -363,7 +364,8 @@ def test_the_largest_release_reaches_a_subscriber_whole():
         detach()
         want = list(range(t0 + 4000, sim.t_us + 1, 4000))
         deadline = time.monotonic() + 10
-        while time.monotonic() < deadline and sum(len(json.loads(p)["samples"]) for p in list(got)) < len(want):
+        while time.monotonic() < deadline and \
+                sum(len(json.loads(p)["samples"]) for p in list(got)) < len(want):
             time.sleep(0.05)
         sub.undeclare()
         assert m.dropped == 0

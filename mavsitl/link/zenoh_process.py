@@ -708,9 +708,9 @@ class ProcessMirror(M._RateGrid):
 
         The state and commands go into their ring when due as one row: the vehicle's flat arrays and
         the commands, one memoryview slice copy each (:meth:`_truth_plan`; vehicles without
-        ``truth_layout`` take the per-field writers); status and clock records likewise. At a batch boundary it notes the tapes'
-        released row counts (:meth:`use_tapes`), or else keeps the readings ``kept`` since the last one
-        as they are (references: the samples are immutable). Copying the samples into the rings waits
+        ``truth_layout`` take the per-field writers); status and clock records likewise. At a batch
+        boundary it notes the tapes' released row counts (:meth:`use_tapes`), or else keeps the
+        readings ``kept`` since the last one as they are (references: the samples are immutable). Copying the samples into the rings waits
         for the release, where a whole burst's go in one copy per sensor (tapes) or a few per field
         (readings): on the loop, one call per sample cost ~1 µs each, about 0.4 ms per simulated second.
 
@@ -936,9 +936,11 @@ class ProcessMirror(M._RateGrid):
         lid = float(self._layout_id((ring, paths), ring, ("record", paths)))
         conv = {K_NULL: "0.0", K_BOOL: "d[{k}]", K_INT: "d[{k}]", K_FLOAT: "d[{k}]", K_STR: "sid(d[{k}])"}
         lines = [f"    r[0] = {lid!r}; r[1] = t"]
-        lines += [f"    r[{2 + i}] = " + conv[kind].format(k=repr(path[0])) for i, (path, kind) in enumerate(paths)]
+        lines += [f"    r[{2 + i}] = " + conv[kind].format(k=repr(path[0]))
+                  for i, (path, kind) in enumerate(paths)]
         env: dict[str, Any] = {}
-        exec("def write(r, d, sid, t):\n" + "\n".join(lines), env)  # noqa: S102 — reprs of str keys, fixed templates
+        # The source holds only the keys' reprs and fixed templates.
+        exec("def write(r, d, sid, t):\n" + "\n".join(lines), env)  # noqa: S102
         return env["write"]
 
     def _flatten(self, d: Mapping[str, Any], prefix: tuple[str, ...], paths: list, values: list) -> None:
