@@ -238,11 +238,13 @@ def test_process_and_in_process_mirrors_publish_the_same_bytes():
         assert by_key[True][k] == by_key[False][k], k
 
 
-@pytest.mark.parametrize(("ring_rows", "speed", "first_tick", "reattach"),
-                         [(4096, None, False, False), (4096, None, True, False), (128, 2.0, True, False),
-                          (4096, None, False, True)],
-                         ids=["readings", "tapes", "tapes-rings-wrap", "reattached"])
-def test_both_modes_attached_to_a_simulator_publish_the_same_bytes(ring_rows, speed, first_tick, reattach):
+@pytest.mark.parametrize(("ring_rows", "speed", "first_tick", "reattach", "rates"),
+                         [(4096, None, False, False, {}), (4096, None, True, False, {}),
+                          (128, 2.0, True, False, {}), (4096, None, False, True, {}),
+                          (4096, None, True, False, {"state": 100.0, "actuators": 25.0})],
+                         ids=["readings", "tapes", "tapes-rings-wrap", "reattached", "state-100-actuators-25"])
+def test_both_modes_attached_to_a_simulator_publish_the_same_bytes(ring_rows, speed, first_tick, reattach,
+                                                                   rates):
     """Two simulators with one seed fly the same take-off, one mirrored in process, one by the
     publisher process (its truth rows, sensor samples and flat status records): every payload but
     the clock's counters is the same, byte for byte, and the state is on the 20 ms grid. Attached
@@ -251,7 +253,8 @@ def test_both_modes_attached_to_a_simulator_publish_the_same_bytes(ring_rows, sp
     autopilot does not all get). With 128-row rings the sensor rings wrap around up to five times;
     paced at 2x, they hold 256 ms of the child's lag (this VM stops a process for up to ~100 ms), so
     nothing is lost. Detached at 1.2 s and attached again (the process mode reuses its row writer,
-    now with tapes), the streams go on without a gap or a repeat."""
+    now with tapes), the streams go on without a gap or a repeat. With the state and the commands on
+    different grids the process mode's timer takes its general path (rows with either or both)."""
     from mavsitl.sim import Simulator
 
     out: dict[bool, dict[str, list[bytes]]] = {}
@@ -259,7 +262,7 @@ def test_both_modes_attached_to_a_simulator_publish_the_same_bytes(ring_rows, sp
         port = M.free_loopback_port()
         sim = Simulator.from_options(airframe="hexa_x", seed=11, log_rate_hz=0)
         opts = M.ZenohOptions(vehicle="twin", listen=(f"tcp/127.0.0.1:{port}",), process=proc,
-                              ring_rows=ring_rows)
+                              ring_rows=ring_rows, rates_hz=rates)
         m = M.ZenohMirror.open(opts, INFO, home=sim.home)
         assert m is not None and (type(m) is not M.ZenohMirror) == proc
         got: list[tuple[str, bytes]] = []
@@ -274,6 +277,8 @@ def test_both_modes_attached_to_a_simulator_publish_the_same_bytes(ring_rows, sp
             detach = M.attach_simulator(m, sim)
             if proc:
                 assert (m._tapes is not None) == first_tick
+                # which of the timer's two paths runs (the inlined one needs one grid for both keys)
+                assert sim._timers[0][1].__name__ == ("due" if rates else "due_same_rate")
             sim.autopilot.takeoff(4.0)
             if reattach:
                 sim.run_for(1.2 - sim.t_s, speed=speed)
@@ -303,8 +308,14 @@ def test_both_modes_attached_to_a_simulator_publish_the_same_bytes(ring_rows, sp
     assert set(out[True]) == set(out[False]) and len(out[True]) == 7
     for k in out[True]:
         assert out[True][k] == out[False][k], k
+    first_us = 8000 if first_tick else 4000
+    state_us = round(1e6 / rates.get("state", 50.0))
     states = [json.loads(p)["t_us"] for p in out[True]["mavsitl/twin/state"]]
-    assert states == [8000 if first_tick else 4000, *range(20_000, 2_500_001, 20_000)]
+    # On the 4 ms ticks: the first tick at or after each multiple of the period.
+    assert states == sorted({first_us, *(-(-t // 4000) * 4000 for t in range(state_us, 2_500_001, state_us))})
+    act_us = round(1e6 / rates.get("actuators", 50.0))
+    actuators = [json.loads(p)["t_us"] for p in out[True]["mavsitl/twin/actuators"]]
+    assert actuators == [first_us, *range(act_us, 2_500_001, act_us)]
     imu = [s["t_us"] for p in out[True]["mavsitl/twin/sensor/imu"] for s in json.loads(p)["samples"]]
     # One 250 Hz sample per 4 ms tick, as the autopilot got it, from the first tick after attaching.
     assert imu == list(range(8000 if first_tick else 4000, 2_500_001, 4000))
