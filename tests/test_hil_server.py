@@ -106,7 +106,10 @@ def test_stream_rates_clock_and_ground_values(kind, tmp_path):
     ) as (srv, finish):
         stats = finish()
         sensors = srv.sensors
-    assert stats["first_sensor_after_connect_s"] < 0.1 and stats["first_sensor_before_reply"]
+    # The simulator speaks first, at its first 50 ms receive poll after the connection: waiting for a
+    # reply or a lockstep timeout (5 s) fails this; this VM's own stalls of up to ~0.1 s (0.137 s seen
+    # in CI, as in the reconnect test below) do not.
+    assert stats["first_sensor_after_connect_s"] < 0.25 and stats["first_sensor_before_reply"]
     assert stats["sensor"] == 2500 and stats["time_steps_bad"] == 0 and stats["time_steps_ok"] == 2499
     assert abs(stats["mag_flagged"] - 1000) <= 1 and abs(stats["baro_flagged"] - 500) <= 1
     assert abs(stats["gps"] - 100) <= 1
