@@ -586,7 +586,7 @@ class _RateGrid:
         self._grid_us = 0 if 0 in periods else math.gcd(*periods)
         # The newest sample of each sensor already handed to a batch (a slower IMU's repeats are skipped).
         self._last_samples: list[Any] = [None, None, None, None]
-        self._kept: list | None = None  # the attached simulator's kept readings (see capture_tick)
+        self._kept: list | None = None  # the attached simulator's kept readings (simulator_timer)
 
     def _maybe_release(self) -> None:
         pass

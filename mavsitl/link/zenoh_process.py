@@ -303,17 +303,22 @@ class ProcessMirror(M._RateGrid):
         if not self._closed:
             self._hdr[H_LAST_T] = t_us
 
-    def maybe_publish_state(self, t_us: int, vehicle: Any) -> bool:
-        """Copy the vehicle's truth into the state ring if the state rate says so (~1 µs)."""
+    def _state_due(self, t_us: int) -> bool:
+        """Whether the state rate publishes at t_us; if so, its next time is set and t_us is the latest."""
         if t_us < self._state_next_us:
             return False
         p = self._state_period_us
         if p:
             self._state_next_us = (t_us // p + 1) * p
         self._set_last_t(t_us)
-        if self._closed:
-            return True
-        self._write_state(t_us, vehicle)
+        return True
+
+    def maybe_publish_state(self, t_us: int, vehicle: Any) -> bool:
+        """Copy the vehicle's truth into the state ring if the state rate says so (~1 µs)."""
+        if not self._state_due(t_us):
+            return False
+        if not self._closed:
+            self._write_state(t_us, vehicle)
         return True
 
     def _truth_plan(self, vehicle: Any, u_channels: Any) -> tuple | None:
@@ -731,7 +736,7 @@ class ProcessMirror(M._RateGrid):
             nonlocal other_next
             t_us = vehicle.t_us
             if t_us >= self._state_next_us or t_us >= nxt["actuators"]:
-                self._timer_truth(t_us, vehicle, u_channels, state_p, act_p, k_state)
+                self._timer_truth(t_us, vehicle, u_channels, k_state)
             if t_us >= other_next:
                 other_next = self._timer_other(t_us, kept, status, clock)
             return (t_us // g + 1) * g if g else t_us + 1
@@ -762,23 +767,12 @@ class ProcessMirror(M._RateGrid):
 
         return due_same_rate
 
-    def _timer_truth(self, t_us: int, vehicle: Any, u_channels: Any, state_p: int, act_p: int,
-                     k_state: int) -> None:
+    def _timer_truth(self, t_us: int, vehicle: Any, u_channels: Any, k_state: int) -> None:
         """The state and/or commands due at t_us: one row of the vehicle's flat arrays and the commands."""
-        bits = 0
-        if t_us >= self._state_next_us:
-            self._state_next_us = (t_us // state_p + 1) * state_p if state_p else t_us + 1
-            self.last_t_us = t_us
-            bits = 1
-        nxt = self._next_us
-        if t_us >= nxt["actuators"]:
-            nxt["actuators"] = (t_us // act_p + 1) * act_p if act_p else t_us + 1
-            bits |= 2
-        if self._closed:
+        bits = (1 if self._state_due(t_us) else 0) | (2 if self._take("actuators", t_us) else 0)
+        if not bits or self._closed:
             return
         hdr = self._hdr
-        if bits & 1:
-            hdr[H_LAST_T] = t_us
         plan = self._plan
         if plan is None:  # not a Vehicle, or commands that are not one float64 array
             if bits & 1:
