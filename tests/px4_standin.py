@@ -110,17 +110,20 @@ class Link:
             raise EOFError
         return data
 
-    def send(self, data: bytes) -> None:
+    def send(self, data: bytes) -> bool:
+        """False when the datagram could not leave (no peer yet, or the port was refused)."""
         if self.scheme == "tcp":
             self.sock.sendall(data)
         elif self.scheme == "udpin":
-            if self.peer is not None:
-                self.sock.sendto(data, self.peer)
+            if self.peer is None:
+                return False
+            self.sock.sendto(data, self.peer)
         else:
             try:
                 self.sock.send(data)
             except ConnectionRefusedError:
-                pass
+                return False
+        return True
 
 
 def garbage_frames(rng: np.random.Generator, mav: m2.MAVLink, k: int) -> list[bytes]:
@@ -234,13 +237,15 @@ def main(argv=None) -> int:
     ) + m2.MAVLink_command_long_message(
         0, 0, m2.MAV_CMD_SET_MESSAGE_INTERVAL, 0, 115, args.truth_us, 0, 0, 0, 0, 0
     ).pack(mav)
-    link.send(hello)
     stats = {
         "sensor": 0,
         "gps": 0,
         "truth": 0,
         "heartbeat": 0,
         "ack": 0,
+        # The hello is repeated until the first HIL_SENSOR comes, and each COMMAND_LONG sent is owed its
+        # own COMMAND_ACK; how many went out depends on timing.
+        "commands_sent": 0,
         "replies": 0,
         "bad": 0,
         "first_sensor_after_connect_s": None,
@@ -250,6 +255,11 @@ def main(argv=None) -> int:
         "time_steps_bad": 0,
         "garbage_sent": 0,
     }
+
+    def say_hello() -> None:
+        stats["commands_sent"] += link.send(hello)
+
+    say_hello()
     last_t = None
     wall_end = time.monotonic() + args.max_wall_s
     withhold_until = None
@@ -264,11 +274,11 @@ def main(argv=None) -> int:
                 break
             if not data:
                 if link.scheme == "udpout" and stats["sensor"] == 0 and time.monotonic() > hello_again:
-                    link.send(hello)
+                    say_hello()
                     hello_again = time.monotonic() + 0.2
                 continue
             if link.scheme == "udpin" and stats["sensor"] == 0:
-                link.send(hello)  # PX4 -u learns the simulator's address from its first datagram
+                say_hello()  # PX4 -u learns the simulator's address from its first datagram
             msgs = mav.parse_buffer(data) or []
             done = False
             for msg in msgs:

@@ -163,7 +163,8 @@ def test_stream_rates_clock_and_ground_values(kind, tmp_path):
             and abs(r["lon"] * 1e-7 - 8.545594) * 75_000 < 0.01
         )
         assert abs(r["alt"] * 1e-3 - 488.0) < 0.01 and r["q"] == [1.0, 0.0, 0.0, 0.0]
-    assert stats["ack"] == 1 and stats["ack_result"] == m2.MAV_RESULT_ACCEPTED and stats["heartbeat"] >= 10
+    assert stats["commands_sent"] >= 1 and stats["ack"] == stats["commands_sent"]
+    assert stats["ack_result"] == m2.MAV_RESULT_ACCEPTED and stats["heartbeat"] >= 10
 
 
 @pytest.mark.parametrize("kind", ["tcp", "udpout"])
