@@ -427,10 +427,15 @@ def _flat(sample) -> list[float]:
 
 
 @pytest.mark.parametrize("start_s", [0.004, 0.5])
-def test_sensor_tapes_hold_exactly_the_samples_the_autopilot_got(start_s):
+@pytest.mark.parametrize("chunk_rows", [1024, 3])
+def test_sensor_tapes_hold_exactly_the_samples_the_autopilot_got(start_s, chunk_rows):
     """Started after the first tick (and at 0.5 s, with a GPS fix in the 10 ms delay line), each tape's
     released rows are the samples the simulator's autopilot received, bit for bit, in order: the
-    delivered sample objects flattened field by field; the declared fields are the dataclass's."""
+    delivered sample objects flattened field by field; the declared fields are the dataclass's. The
+    samples' arrays are views of those rows, so no row is ever written twice: every sample still holds
+    the numbers it was delivered with (3-row chunks: a new chunk every few samples, a delay line that
+    starts in the previous one; the IMU's 1500 samples also cross a 1024-row chunk)."""
+    from mavsitl.sensors.models import SampleRows
     from mavsitl.sensors.suite import SAMPLE_CLASSES, TAPE_FIELDS
     from mavsitl.sim import Simulator
 
@@ -438,11 +443,15 @@ def test_sensor_tapes_hold_exactly_the_samples_the_autopilot_got(start_s):
         assert [name for name, _, _ in TAPE_FIELDS[kind]] == [f.name for f in dataclasses.fields(cls)]
     sim = Simulator.from_options(airframe="hexa_x", seed=9, log_rate_hz=0,
                                  sensors={"baro": {"delay_s": 0.006}})
+    for kind in SAMPLE_CLASSES:
+        model = getattr(sim.sensors, kind)
+        model.rows = SampleRows(sum(w for _, _, w in TAPE_FIELDS[kind]), chunk_rows=chunk_rows)
     assert sim.sensors.start_tape(250.0) is None  # the first block also takes the t = 0 samples
     sim.run_for(start_s)
     tapes = sim.sensors.start_tape(250.0)
     assert sorted(tapes) == ["baro", "gps", "imu", "mag"]
     got: dict[str, list] = {k: [] for k in tapes}
+    numbers: dict[str, list] = {k: [] for k in tapes}  # as delivered
     last: dict[str, object] = {}
     sim.autopilot.takeoff(3.0)
     sim.autopilot.arm()
@@ -453,16 +462,20 @@ def test_sensor_tapes_hold_exactly_the_samples_the_autopilot_got(start_s):
             if x is not None and last.get(k) is not x:
                 last[k] = x
                 got[k].append(x)
+                numbers[k].append(_flat(x))
     for k, tape in tapes.items():
         n = tape.released()
         assert n == len(got[k]) > 0, k
-        half = n // 2  # taken in two parts: take() cuts what it returns
-        rows = np.concatenate([np.frombuffer(tape.take(half)), np.frombuffer(tape.take(n))]).reshape(n, tape.width)
-        np.testing.assert_array_equal(rows, np.array([_flat(x) for x in got[k]]), err_msg=k)
+        half = n // 2  # taken in two parts
+        rows = np.concatenate([tape.take(half), tape.take(n)]).reshape(n, tape.width)
+        np.testing.assert_array_equal(rows, np.array(numbers[k]), err_msg=k)
+        np.testing.assert_array_equal(np.array([_flat(x) for x in got[k]]), np.array(numbers[k]), err_msg=k)
     sim.sensors.stop_tape()
-    lengths = {k: len(t.rows) for k, t in tapes.items()}  # rows of samples still in a delay line
     sim.run_for(0.2)
-    assert {k: len(t.rows) for k, t in tapes.items()} == lengths  # stopped: nothing appended any more
+    for tape in tapes.values():
+        assert tape.released() == tape.taken  # stopped: nothing more comes onto it
+    with pytest.raises(ValueError, match="imu tape: cannot take up to row"):
+        tapes["imu"].take(tapes["imu"].taken + 1)
 
 
 def test_no_sensor_tape_when_a_sensor_outruns_the_block():

@@ -341,7 +341,7 @@ def test_a_mirror_closed_while_attached_lets_the_simulator_fly_on():
         sim.run_for(0.3)
         assert sim.t_us == t_before + 300_000
         detach()
-        assert m.published == published and len(sim.sensors.start_tape(250.0)["imu"].rows) == 0
+        assert m.published == published and sim.sensors.start_tape(250.0)["imu"].released() == 0
     finally:
         m.close()
         sim.close()

@@ -18,7 +18,6 @@ order, whether enabled or not), so each stream depends only on the seed and its 
 
 from __future__ import annotations
 
-import array
 from collections import deque
 from fractions import Fraction
 
@@ -97,40 +96,72 @@ TAPE_FIELDS: dict[str, tuple[tuple[str, str, int], ...]] = {
 SAMPLE_CLASSES = {"imu": ImuSample, "mag": MagSample, "baro": BaroSample, "gps": GpsSample}
 
 
-class SensorTape:
-    """One sensor's samples as rows of float64 numbers, appended by its model as it takes them (see
-    :meth:`SensorSuite.start_tape`); the consumer takes the released rows in order."""
+class _RowsSoFar:
+    """A stopped tape's end: the chunk and offset its model's rows had reached."""
 
-    def __init__(self, kind: str, channel: _Channel) -> None:
+    __slots__ = ("width", "flat", "at")
+
+    def __init__(self, width: int, flat: np.ndarray, at: int) -> None:
+        self.width, self.flat, self.at = width, flat, at
+
+
+class SensorTape:
+    """One sensor's samples since the tape started, as the float64 rows its model wrote them
+    (:class:`~mavsitl.sensors.models.SampleRows`, laid out as ``TAPE_FIELDS``); the consumer takes the
+    released ones in order. Nothing is copied until it takes them."""
+
+    def __init__(self, kind: str, channel: _Channel, store, kept: list, start: int) -> None:
         self.kind = kind
         self.fields = TAPE_FIELDS[kind]
         self.sample_class = SAMPLE_CLASSES[kind]
-        self.width = sum(w for _, _, w in self.fields)
-        self.rows = array.array("d")
-        self.taken = 0  # rows handed to the consumer (and cut from the front of ``rows``)
+        self.width = store.width
+        self.taken = 0  # rows handed to the consumer
         self._channel = channel
+        self._store = store
+        self._kept = kept  # the store's full chunks since the start, oldest first; the first is read from _pos
+        self._pos = start  # offset of the next row to take, in _kept[0] if any, else in the store's chunk
+        self._final: int | None = None  # released() when stopped
 
-    def append_sample(self, sample) -> None:
-        """A sample object's numbers as its model would have appended them."""
-        for name, _, width in self.fields:
-            value = getattr(sample, name)
-            if width == 1:
-                self.rows.append(value)
-            else:
-                self.rows.extend(np.asarray(value, dtype=np.float64).tolist())
+    def stop(self) -> None:
+        """Take no rows written from now on (SensorSuite.stop_tape): those released so far stay."""
+        self._final = self.released()
+        store = self._store
+        self._store = _RowsSoFar(store.width, store.flat, store.at)
+
+    def _unread(self) -> int:
+        """Floats written and not taken yet."""
+        kept, store = self._kept, self._store
+        if not kept:
+            return store.at - self._pos
+        return sum(map(len, kept)) - self._pos + store.at
 
     def released(self) -> int:
         """How many rows so far are samples the suite has released (taken, not in its delay line)."""
-        return self.taken + len(self.rows) // self.width - len(self._channel.pending)
+        if self._final is not None:
+            return self._final
+        return self.taken + self._unread() // self.width - len(self._channel.pending)
 
-    def take(self, upto: int) -> array.array:
-        """The rows from the last one taken up to row ``upto`` (a count from the start), flat; they are
-        cut from the tape."""
-        n = (upto - self.taken) * self.width
-        out = self.rows[:n]
-        del self.rows[:n]
+    def take(self, upto: int) -> np.ndarray:
+        """The rows from the last one taken up to row ``upto`` (a count from the start), flat (a view
+        when they lie in one chunk)."""
+        need = (upto - self.taken) * self.width
+        if need < 0 or need > self._unread():
+            raise ValueError(f"{self.kind} tape: cannot take up to row {upto} (taken {self.taken}, "
+                             f"written {self.taken + self._unread() // self.width})")
+        kept, parts = self._kept, []
+        while need:
+            flat = kept[0] if kept else self._store.flat
+            n = min(need, (len(flat) if kept else self._store.at) - self._pos)
+            parts.append(flat[self._pos:self._pos + n])
+            self._pos += n
+            need -= n
+            if kept and self._pos == len(flat):
+                del kept[0]
+                self._pos = 0
         self.taken = upto
-        return out
+        if len(parts) == 1:
+            return parts[0]
+        return np.concatenate(parts) if parts else np.empty(0)
 
 
 class SensorSuite:
@@ -157,31 +188,49 @@ class SensorSuite:
         self._slots = [(i, c) for i, c in enumerate(self._channels) if c is not None]
         self._next_event = min((c.next_event_us for _, c in self._slots), default=NEVER_US)
         self._updated = False  # see start_tape
+        self._tapes: list[SensorTape] = []
 
     def start_tape(self, max_rate_hz: float) -> dict[str, SensorTape] | None:
-        """Have every enabled sensor append each sample's numbers to its :class:`SensorTape` as it takes
-        it (~0.2 µs a sample): a consumer that wants the numbers of many samples copies them in bulk
-        instead of reading the sample objects one by one (the Zenoh mirror's publisher process).
+        """A :class:`SensorTape` per enabled sensor: the rows its model writes for every sample anyway,
+        from the samples still in its delay line on: a consumer that wants the numbers of many samples
+        copies them in bulk, and the loop does nothing more per sample (the Zenoh mirror's publisher
+        process). One tape per suite at a time: starting again replaces the last ones.
 
         With every sensor at most at ``max_rate_hz`` (the caller's block rate, e.g. 250 Hz), each
         released sample is the newest of its block, so the released rows are exactly the samples the
         autopilot gets; a faster sensor has samples the block skips, and then there is no tape (None).
-        Nor before the first update: the first block also takes the samples at its start (t = 0).
+        Nor before the first update: the first block also takes the samples at its start (t = 0); nor
+        when a delay line holds more samples than a chunk of rows.
         """
         if not self._updated or any(c.num * max_rate_hz < c.den * 1_000_000 for _, c in self._slots):
             return None
+        starts = {}
+        for i, c in self._slots:
+            # The samples in the delay line were taken last: their rows end the model's rows.
+            store, back = c.model.rows, len(c.pending) * c.model.rows.width
+            if back <= store.at:
+                starts[i] = ([], store.at - back)
+            elif store.prev is not None and back - store.at <= len(store.prev):
+                starts[i] = ([store.prev], len(store.prev) - (back - store.at))
+            else:
+                return None
+        self.stop_tape()
         tapes = {}
         for i, c in self._slots:
             kind = ("imu", "mag", "baro", "gps")[i]  # the _channels order
-            tape = tapes[kind] = SensorTape(kind, c)
-            for sample in c.pending:  # taken before the tape, released after it started
-                tape.append_sample(sample)
-            c.model.tape_put = tape.rows.fromlist
+            kept, start = starts[i]
+            c.model.rows.kept = kept
+            tapes[kind] = SensorTape(kind, c, c.model.rows, kept, start)
+        self._tapes = list(tapes.values())
         return tapes
 
     def stop_tape(self) -> None:
+        """The tapes take no more rows; the models keep no chunks for them."""
+        for tape in self._tapes:
+            tape.stop()
+        self._tapes = []
         for _, c in self._slots:
-            c.model.tape_put = None
+            c.model.rows.kept = None
 
     # The WMM reference at home, for links and tests that check HIL values against it.
     @property
