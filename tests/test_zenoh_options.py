@@ -233,7 +233,7 @@ def test_state_voltages_are_clamped_like_the_model():
 def test_a_replaced_state_array_is_noticed():
     v = Vehicle(load_airframe("iris"))
     r = M._TruthReader(v)
-    assert r.owners == ["x", "aux"]
+    assert r.read()["p_ned_m"] == v.p_ned_m.tolist()
     v.x = v.x.copy()  # a model that reallocates its state must not be read from the stale array
     assert r.read() is None
 

@@ -415,6 +415,10 @@ class _TruthReader:
                 self.bases.append(base)
                 self.owners.append(attr)
             self.slices.append((name, i, start, stop))
+        # The vehicle's other arrays that are views of an owner (Vehicle's x, aux and inp of its one
+        # state buffer): a model that replaces one of them no longer writes the owner.
+        self.views = [(k, val) for k, val in vars(vehicle).items()
+                      if isinstance(val, np.ndarray) and any(val.base is b for b in self.bases)]
         # MavFull's voltages are its input clamped to [0, v_max] (Vehicle.voltage_V, np.clip: ~4 µs);
         # the same clamp on floats, checked against the property here and in the tests.
         self.vmax: float | None = None
@@ -438,6 +442,9 @@ class _TruthReader:
         other properties: cheap on the loop; :meth:`build` makes the fields from it later."""
         v = self.vehicle
         lists = []
+        for attr, view in self.views:
+            if getattr(v, attr) is not view:
+                return None
         for base, attr in zip(self.bases, self.owners, strict=True):
             if getattr(v, attr) is not base:
                 return None

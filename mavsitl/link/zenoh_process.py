@@ -351,7 +351,7 @@ class ProcessMirror(M._RateGrid):
         spec = ("truth", fields, vmax, u_cols)
         lid = self._layout_id(("truth", spec, j), "state", spec)
         env, lines, at = {}, [f"    r[0] = {float(lid)!r}; r[1] = t; r[2] = bits"], 3
-        for i, a in enumerate((*arrays, u_channels)):
+        for i, a in enumerate(_joined((*arrays, u_channels))):
             env[f"A{i}"] = memoryview(a)
             lines.append(f"    r[{at}:{at + a.size}] = A{i}")
             at += a.size
@@ -389,7 +389,10 @@ class ProcessMirror(M._RateGrid):
                     and a.flags.c_contiguous)
 
         lines, env = [], {"_put": _put_floats, "_volt": _voltage_values}
-        checks = " or ".join(f"v.{attr} is not B{i}" for i, attr in enumerate(r.owners)) or "False"
+        for i, (_, view) in enumerate(r.views):
+            env[f"V{i}"] = view
+        checks = " or ".join([*(f"v.{attr} is not B{i}" for i, attr in enumerate(r.owners)),
+                              *(f"v.{attr} is not V{i}" for i, (attr, _) in enumerate(r.views))]) or "False"
         lines.append(f"    if {checks}: return False")
         lines.append("    mv[i] = LID; mv[i + 1] = t; mv[i + 2] = v.power_W; mv[i + 3] = v.on_ground; "
                      "mv[i + 4] = v.crashed")
@@ -1056,6 +1059,22 @@ def _not_started(log: Callable[[str], None], why: str, fallback: Callable[[], An
         return None
     log(f"warning: Zenoh mirror: {why}; publishing from the simulation loop instead")
     return fallback()
+
+
+def _joined(arrays: Sequence[Any]) -> list[Any]:
+    """``arrays`` (plain float64, in row order) with each run of neighbours in one buffer (views of one
+    base array, each ending where the next begins: Vehicle's x, aux, inp) as one view: one slice copy
+    moves them (~0.25 µs on the loop per copy saved)."""
+    out = [arrays[0]]
+    for a in arrays[1:]:
+        last = out[-1]
+        base = last.base if last.base is not None else last
+        if a.base is base and _plain(base) and last.ctypes.data + last.nbytes == a.ctypes.data:
+            start = (last.ctypes.data - base.ctypes.data) // 8
+            out[-1] = base[start:start + last.size + a.size]
+        else:
+            out.append(a)
+    return out
 
 
 def _plain(a: Any) -> bool:

@@ -80,9 +80,13 @@ class Vehicle:
         self.n = airframe.n_rotors
         self.dt_us = int(dt_us)
         self.P, self.A5 = pack_params(airframe, self.level, wind_ned_m_s=wind_ned_m_s)
-        self.x = np.zeros(K.NX_BASE + self.n)
-        self.inp = np.zeros(max(self.n, 5))
-        self.aux = np.zeros(K.NAUX_BASE + self.n)
+        # x, aux and inp are neighbours in one buffer, in that order: the Zenoh mirror's state row
+        # copies them with one slice copy instead of three.
+        nx, naux = K.NX_BASE + self.n, K.NAUX_BASE + self.n
+        self._flat_state = np.zeros(nx + naux + max(self.n, 5))
+        self.x = self._flat_state[:nx]
+        self.aux = self._flat_state[nx:nx + naux]
+        self.inp = self._flat_state[nx + naux:]
         self._status = np.zeros(1, dtype=np.int64)
         self._work = np.zeros((6, self.x.shape[0]))
         self._chan = airframe.channel_map
