@@ -13,6 +13,10 @@ import sys
 import time
 from collections.abc import Callable
 from importlib import import_module
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from mavsitl.sim import Simulator
 
 GROUPS: dict[str, tuple[str, str]] = {
     "physics": ("mavsitl.bench", "bench_physics"),
@@ -84,13 +88,10 @@ def measure_startup() -> float:
     return time.perf_counter() - t0
 
 
-def bench_zenoh_on_the_simulator(quick: bool = False) -> dict:
-    """zenoh_overhead_pct on the loop `mavsitl run` runs: the Simulator (physics, sensors, estimator,
-    autopilot) hovering at 10 m, with the mirror attached (state, every sensor sample in batches,
-    actuators, status, clock at their default rates) on vs off, a subscriber reading every key; in the
-    mode `mavsitl run` uses by default here (the publisher process on x86-64), then in the other."""
-    from mavsitl.link.zenoh_mirror import attach_simulator, bench_zenoh
-    from mavsitl.sim import BLOCK_US, Simulator
+def hovering_simulator() -> Simulator:
+    """The zenoh group's loop: a pelican (seed 0, no log) past its pre-arm checks, 15 s after a
+    take-off to 10 m (also tools/mirror_callgrind.py's twins)."""
+    from mavsitl.sim import Simulator
 
     sim = Simulator.from_options(airframe="pelican", seed=0, log_rate_hz=0)
     ap = sim.autopilot
@@ -98,6 +99,18 @@ def bench_zenoh_on_the_simulator(quick: bool = False) -> dict:
     ap.takeoff(10.0)
     ap.arm()
     sim.run_for(15.0)
+    return sim
+
+
+def bench_zenoh_on_the_simulator(quick: bool = False) -> dict:
+    """zenoh_overhead_pct on the loop `mavsitl run` runs: the Simulator (physics, sensors, estimator,
+    autopilot) hovering at 10 m, with the mirror attached (state, every sensor sample in batches,
+    actuators, status, clock at their default rates) on vs off, a subscriber reading every key; in the
+    mode `mavsitl run` uses by default here (the publisher process on x86-64), then in the other."""
+    from mavsitl.link.zenoh_mirror import attach_simulator, bench_zenoh
+    from mavsitl.sim import BLOCK_US
+
+    sim = hovering_simulator()
 
     def run_loop(mirror, steps: int) -> None:
         # steps are 1 ms physics steps, as in the mirror's own bench; one tick is BLOCK_US of them.

@@ -64,22 +64,13 @@ def _measure(helper: str, phases: int, seconds: float, rtf: float) -> None:
 
     import mavsitl.link.zenoh_mirror as M
     import mavsitl.link.zenoh_process as P
-    from mavsitl.sim import BLOCK_US, Simulator
+    from mavsitl.bench import hovering_simulator
+    from mavsitl.sim import BLOCK_US
 
     vg = ctypes.CDLL(helper)
-
-    def flying() -> Simulator:
-        sim = Simulator.from_options(airframe="pelican", seed=0, log_rate_hz=0)
-        ap = sim.autopilot
-        sim.run(predicate=lambda s: ap.status.prearm_ok, max_us=60_000_000)
-        ap.takeoff(10.0)
-        ap.arm()
-        sim.run_for(15.0)
-        return sim
-
-    # Twins: the workload drifts with the flight by ~2 % from phase to phase, so each phase pair runs
-    # the same simulated seconds, one twin always off, the other always on.
-    sim_off, sim_on = flying(), flying()
+    # Twins (the bench's loop): the workload drifts with the flight by ~2 % from phase to phase, so
+    # each phase pair runs the same simulated seconds, one twin always off, the other always on.
+    sim_off, sim_on = hovering_simulator(), hovering_simulator()
 
     class EmulatedWall:
         def __getattr__(self, name: str):

@@ -67,6 +67,15 @@ class SampleRows:
         self.prev: np.ndarray | None = None
         self.kept: list[np.ndarray] | None = None
 
+    def put(self, *values: float) -> int:
+        """Write one sample's row (``width`` numbers); its offset in ``flat``, read after the call."""
+        at = self.at
+        if at == self.end:
+            at = self.new_chunk()
+        self.at = at + self.width
+        self.pack_into(self.flat, at * 8, *values)
+        return at
+
     def new_chunk(self) -> int:
         """Start a new chunk (the current one is full); the offset of its first row (0)."""
         if self.kept is not None:
@@ -174,6 +183,7 @@ class Imu:
             p, q, r = m[0] * p + m[1] * q + m[2] * r, m[3] * p + m[4] * q + m[5] * r, m[6] * p + m[7] * q + m[8] * r
         acc = self._acc_fin.apply(fx, fy, fz, self._acc_err.row(k))
         gyro = self._gyro_fin.apply(p, q, r, self._gyro_err.row(k))
+        # SampleRows.put inlined: a method call here costs +2 500 instructions a sample (+6 %), 250 a second.
         rows = self.rows
         at = rows.at
         if at == rows.end:
@@ -224,7 +234,7 @@ class Magnetometer:
             bx, by, bz = m[0] * bx + m[1] * by + m[2] * bz, m[3] * bx + m[4] * by + m[5] * bz, \
                 m[6] * bx + m[7] * by + m[8] * bz
         field = self._fin.apply(bx, by, bz, self._err.row(k))
-        rows = self.rows
+        rows = self.rows  # SampleRows.put inlined, as in Imu.measure (100 a second)
         at = rows.at
         if at == rows.end:
             at = rows.new_chunk()
@@ -260,12 +270,7 @@ class Barometer:
         p_Pa = quantize(atmosphere.isa_pressure_Pa(alt, self._dT) + ep, self._lsb)
         t_K = atmosphere.isa_temperature_K(alt, self._dT) + et
         p_hPa, t_degC, alt_p = p_Pa * 0.01, t_K - 273.15, atmosphere.pressure_altitude_m(p_Pa)
-        rows = self.rows
-        at = rows.at
-        if at == rows.end:
-            at = rows.new_chunk()
-        rows.at = at + 4
-        rows.pack_into(rows.flat, at * 8, t_us, p_hPa, t_degC, alt_p)
+        self.rows.put(t_us, p_hPa, t_degC, alt_p)
         return BaroSample(t_us, p_hPa, t_degC, alt_p)
 
 
@@ -310,13 +315,9 @@ class Gps:
         cfg = self.cfg
         speed = math.hypot(vn, ve)
         rows = self.rows
-        at = rows.at
-        if at == rows.end:
-            at = rows.new_chunk()
-        rows.at = at + 13
+        at = rows.put(t_us, lat, lon, alt, vn, ve, vd, speed, course, self.eph_m, self.epv_m, cfg.fix_type,
+                      cfg.satellites_visible)
         flat = rows.flat
-        rows.pack_into(flat, at * 8, t_us, lat, lon, alt, vn, ve, vd, speed, course, self.eph_m, self.epv_m,
-                       cfg.fix_type, cfg.satellites_visible)
         return GpsSample(t_us, lat, lon, alt, flat[at + 4:at + 7], speed, course,
                          self.eph_m, self.epv_m, cfg.fix_type, cfg.satellites_visible)
 
