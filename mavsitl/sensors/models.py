@@ -49,6 +49,9 @@ class SampleRows:
     copying each sample's numbers again. Writing a row and slicing the IMU's two views costs what the
     two ``np.array`` of its lists cost (~0.5 µs).
 
+    A sample kept for long keeps its chunk alive (the IMU's holds 1024 samples, 57 KB): whoever keeps a
+    few samples of many should copy their arrays.
+
     ``flat`` is the current chunk, ``at`` the offset of the next row in it; ``prev`` the chunk before
     (its newest samples may still be in a delay line); ``kept``, while a tape is on, the full chunks
     since the tape started, oldest first (the tape drops those it has read)."""
