@@ -340,7 +340,7 @@ def test_a_subscriber_that_stops_reading_leaves_the_real_time_factor_unchanged(m
     """SIGSTOP a `mavsitl echo` reading every key at 10 kHz of IMU; the paced loop's RTF stays put, in
     either mirror mode (the publisher process is what `mavsitl run` uses on x86-64)."""
     port = free_loopback_port()
-    with publisher("v2", port, "--sim-s", "90", "--speed", "10", "--sensors", "--imu-hz", "1000",
+    with publisher("v2", port, "--sim-s", "110", "--speed", "10", "--sensors", "--imu-hz", "1000",
                    "--wait-sub", "20", "--rtf-window", "0.5", *mode) as pub:
         assert read_line(pub, 60) == "READY"
         with process([sys.executable, "-m", "mavsitl.link.zenoh_echo", "--json",
@@ -355,7 +355,9 @@ def test_a_subscriber_that_stops_reading_leaves_the_real_time_factor_unchanged(m
                 if "done" in row:
                     break
                 windows.append(row)
-                if stopped_at is None and row["wall_s"] >= 2.0:
+                # 7 windows before the stop: one VM stall and its catch-up (5.95, 14.04 seen) do not
+                # move their mean by 0.5 when a third window also falls in a stall (8.30, in CI).
+                if stopped_at is None and row["wall_s"] >= 4.0:
                     os.kill(echo.pid, signal.SIGSTOP)
                     stopped_at = row["wall_s"]
                 if stopped_at is not None:
