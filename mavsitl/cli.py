@@ -8,10 +8,13 @@ URI, a busy port) print one line and exit with code 2, never a traceback.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import gc
 import json
+import signal
 import sys
-from collections.abc import Callable, Sequence
+import threading
+from collections.abc import Callable, Iterator, Sequence
 
 from mavsitl import __version__
 
@@ -20,6 +23,22 @@ EXIT_USAGE = 2
 
 class UserError(Exception):
     """An error the user can fix; printed as one line, exit code 2."""
+
+
+@contextlib.contextmanager
+def stop_on_sigterm(stop: Callable[[], None]) -> Iterator[None]:
+    """While inside, SIGTERM (``docker stop``, systemd, a CI timeout, ``Popen.terminate``) calls
+    ``stop`` as Ctrl-C ends a run: the loop ends at its next step and the run closes its links, writes
+    its log and drains its mirror, where the default action would kill it with all of that undone.
+    Only the main thread can own a signal handler; elsewhere this does nothing."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGTERM, lambda signum, frame: stop())
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def _cmd_airframes(args: argparse.Namespace) -> int:

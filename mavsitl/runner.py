@@ -110,7 +110,7 @@ def _compile_ahead(simulator: Any, options: dict) -> None:
 
 
 def run_builtin(args: argparse.Namespace) -> int:
-    from mavsitl.cli import UserError
+    from mavsitl.cli import UserError, stop_on_sigterm
     from mavsitl.link import gcs, zenoh_mirror
     from mavsitl.sim import Simulator
 
@@ -150,8 +150,9 @@ def run_builtin(args: argparse.Namespace) -> int:
         until = None if args.duration is None else sim.t_us + int(round(args.duration * 1e6))
         wall0 = time.monotonic()
         try:
-            sim.run(until_us=until, predicate=None if until is not None else (lambda s: False),
-                    speed=args.speed_factor)
+            with stop_on_sigterm(sim.stop):
+                sim.run(until_us=until, predicate=None if until is not None else (lambda s: False),
+                        speed=args.speed_factor)
         except KeyboardInterrupt:
             pass
         wall = max(time.monotonic() - wall0, 1e-9)

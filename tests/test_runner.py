@@ -12,6 +12,7 @@ import time
 import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mav
+from test_zenoh import read_line
 
 
 def _free_udp_port() -> int:
@@ -184,3 +185,78 @@ def test_the_zenoh_clock_carries_each_gcs_links_counters():
     assert got - 10 <= last["sent"] <= got
     assert 1 <= last["received"] <= heartbeats and last["bad"] == 0 and last["peers"] == 1
     assert last["send_errors"] == 0
+
+
+def _free_tcp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _gone(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().rsplit(")", 1)[1].split()[0] == "Z"
+    except OSError:
+        return True
+
+
+def test_sigterm_ends_a_run_as_ctrl_c_does(tmp_path):
+    """`docker stop`, systemd and CI timeouts send SIGTERM: the run stops at its next tick, prints its
+    summary, writes its whole log, and its Zenoh publisher process drains and exits (no shared memory
+    left for Python's resource tracker to reclaim), with exit code 0, as after Ctrl-C."""
+    log = tmp_path / "run.npz"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "mavsitl.cli", "run", "--speed", "max", "--duration", "100000",
+         "--gcs-udp", f"127.0.0.1:{_free_udp_port()}", "--zenoh-listen", f"tcp/127.0.0.1:{_free_tcp_port()}",
+         "--log", str(log)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )
+    child = None
+    try:
+        lines = [read_line(proc, 60)]
+        while "Ctrl-C stops" not in lines[-1]:
+            lines.append(read_line(proc, 60))
+        mirror_line = next(x for x in lines if x.startswith("Zenoh mirror:"))
+        assert "published by process" in mirror_line, mirror_line
+        child = int(mirror_line.split("published by process ")[1].split()[0])
+        time.sleep(1.0)  # a few hundred simulated seconds at full speed
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate(timeout=10)
+        if child is not None and not _gone(child):
+            os.kill(child, signal.SIGKILL)
+    assert proc.returncode == 0, err
+    assert "leaked shared_memory" not in err, err
+    assert child is not None and _gone(child)
+    stopped = [x for x in out.splitlines() if x.startswith("mavsitl: stopped at t = ")]
+    assert len(stopped) == 1 and f"log written to {log}" in out
+    t_stop_s = float(stopped[0].split("t = ")[1].split()[0])
+    t_log_s = np.load(log)["t_s"]
+    assert t_stop_s > 10.0  # it ran at full speed until the signal
+    assert t_log_s[-1] <= t_stop_s and t_stop_s - t_log_s[-1] < 0.2  # the log reaches the stop
+
+
+def test_sigterm_ends_a_px4_run_waiting_for_its_autopilot():
+    """`mavsitl run --autopilot px4` waits for PX4 on its HIL port; SIGTERM ends the wait as Ctrl-C
+    does: the server closes and prints its final counters, exit code 0."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "mavsitl.cli", "run", "--autopilot", "px4", "--no-zenoh",
+         "--hil", f"tcpin:127.0.0.1:{_free_tcp_port()}", "--gcs-udp", f"127.0.0.1:{_free_udp_port()}"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )
+    try:
+        while "Zenoh mirror:" not in read_line(proc, 60):  # the startup block's last line
+            pass
+        time.sleep(0.3)
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate(timeout=10)
+    assert proc.returncode == 0, err
+    assert any(x.startswith("final: ") for x in out.splitlines()), out

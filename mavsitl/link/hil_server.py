@@ -706,9 +706,12 @@ def run_hil(args: argparse.Namespace) -> int:
     )
     print("  Zenoh mirror: " + ("on (mavsitl echo --list to see it)" if mirror is not None else "off"), flush=True)
     gc.freeze()  # the run's long-lived objects, out of the collector's scans (see mavsitl.cli.main)
+    from mavsitl.cli import stop_on_sigterm
+
     stop = threading.Event()
     try:
-        server.run(stop)
+        with stop_on_sigterm(stop.set):
+            server.run(stop)
     except KeyboardInterrupt:
         pass
     finally:
