@@ -42,13 +42,23 @@ def process(args: list[str], **kw):
     try:
         yield p
     finally:
-        with contextlib.suppress(ProcessLookupError):
-            os.kill(p.pid, signal.SIGCONT)
-            os.kill(p.pid, signal.SIGKILL)
+        if p.poll() is None:  # once reaped, its PID may be another process's
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(p.pid, signal.SIGCONT)
+                os.kill(p.pid, signal.SIGKILL)
         p.wait(10)
         for stream in (p.stdout, p.stderr):
             if stream:
                 stream.close()
+
+
+def gone(pid: int) -> bool:
+    """No such process, or only its zombie entry (it has exited; its reaper has not run yet)."""
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().rsplit(")", 1)[1].split()[0] == "Z"
+    except OSError:
+        return True
 
 
 def read_line(p: subprocess.Popen, timeout_s: float) -> str:

@@ -17,7 +17,7 @@ import time
 
 import numpy as np
 import pytest
-from test_zenoh import PUBLISHER, descendants, process, read_line
+from test_zenoh import PUBLISHER, descendants, gone, process, read_line
 
 from mavsitl.geodesy import Home
 from mavsitl.link import zenoh_mirror as M
@@ -29,23 +29,14 @@ zenoh = pytest.importorskip("zenoh")
 INFO = {"airframe": "iris", "airframe_params": {}, "run": {}}
 
 
-def _gone(pid: int) -> bool:
-    """No such process, or only its zombie entry (it has exited; its reaper has not run yet)."""
-    try:
-        with open(f"/proc/{pid}/stat") as fh:
-            return fh.read().rsplit(")", 1)[1].split()[0] == "Z"
-    except OSError:
-        return True
-
-
 def _wait_gone(pids: list[int], timeout_s: float) -> list[int]:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
-        left = [p for p in pids if not _gone(p)]
+        left = [p for p in pids if not gone(p)]
         if not left:
             return []
         time.sleep(0.05)
-    return [p for p in pids if not _gone(p)]
+    return [p for p in pids if not gone(p)]
 
 
 @contextlib.contextmanager
@@ -118,7 +109,7 @@ def test_close_ends_a_stuck_publisher_process_within_its_timeout():
             os.kill(pid, signal.SIGKILL)
     # close's own timeout, one second for SIGTERM, then SIGKILL (which a stopped process does not block).
     assert took_s < 3.5, took_s
-    assert _gone(pid)
+    assert gone(pid)
 
 
 def test_a_publisher_process_that_does_not_report_in_time_is_one_warning_and_the_in_process_mirror():
