@@ -326,8 +326,9 @@ class ProcessMirror(M._RateGrid):
         :meth:`simulator_timer`, with the layout sent to the child; None when it does not apply.
 
         ``write`` fills a row with the layout id, t_us, the due bits (1 state, 2 actuators) and the
-        vehicle's flat arrays and the commands, each by one memoryview slice copy (0.3 µs in a warm
-        loop, against 0.95 µs for numpy.concatenate of the same arrays and the head). The arrays are
+        vehicle's flat arrays and the commands, each by one memoryview slice copy, neighbours in one
+        buffer by one copy together (:func:`_joined`; 0.3 µs in a warm loop, against 0.95 µs for
+        numpy.concatenate of the same arrays and the head). The arrays are
         only ever written in place (Vehicle, Simulator.u), so their views stay current."""
         layout_of = getattr(vehicle, "truth_layout", None)
         arrays = [getattr(vehicle, a, None) for a in ("x", "aux", "inp")]
@@ -715,7 +716,7 @@ class ProcessMirror(M._RateGrid):
         every rate); it returns the next due time.
 
         The state and commands go into their ring when due as one row: the vehicle's flat arrays and
-        the commands, one memoryview slice copy each (:meth:`_truth_plan`; vehicles without
+        the commands, by memoryview slice copies (:meth:`_truth_plan`; vehicles without
         ``truth_layout`` take the per-field writers); status and clock records likewise. At a batch
         boundary it notes the tapes' released row counts (:meth:`use_tapes`), or else keeps the
         readings ``kept`` since the last one as they are (references: the samples are immutable). Copying the samples into the rings waits
