@@ -10,3 +10,19 @@ from mavsitl.physics.airframe import load_airframe, preset_names
 @pytest.fixture(params=preset_names())
 def preset(request):
     return load_airframe(request.param)
+
+
+def pytest_terminal_summary(terminalreporter, exitstatus, config):
+    """The versions this run tested, also under -q (a fresh install takes the newest: README "Tested
+    with"), so that a CI log says what it ran with."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    names = ("numpy", "scipy", "numba", "pymavlink", "eclipse-zenoh", "pygeomag", "pymap3d", "orjson",
+             "mavsdk", "mavsdk-grpc", "MAVProxy", "matplotlib")
+    found = []
+    for name in names:
+        try:
+            found.append(f"{name} {version(name)}")
+        except PackageNotFoundError:
+            found.append(f"{name} (not installed)")
+    terminalreporter.write_line("mavsitl dependencies: " + ", ".join(found))

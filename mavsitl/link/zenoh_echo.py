@@ -8,13 +8,17 @@ sample: key, simulated time and the payload's fields; a sensor batch prints one 
 By default it joins as a Zenoh client of ``tcp/127.0.0.1:<7447+instance>`` (the simulator's default
 listener), multicast scouting and gossip off; ``--zenoh-connect`` points it at a router instead (as a
 client it sees every simulator behind the router); ``--zenoh-listen`` makes it a peer.
-Exit codes: 0 ok, 1 nothing received / no vehicle answered, 2 Zenoh could not be opened.
+A simulator that is not up yet is waited for (one line on stderr says so), for ever or ``--timeout``
+seconds; one that restarts is reconnected to by Zenoh itself.
+Exit codes: 0 ok, 1 nothing received / no vehicle answered, 2 Zenoh could not be opened (a bad
+endpoint or configuration, or no simulator within ``--timeout``).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from typing import Any
@@ -31,26 +35,58 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
     parser.add_argument("--list", action="store_true",
                         help="list the vehicles on the network (query mavsitl/*/info)")
-    parser.add_argument("--timeout", type=float, default=2.0, metavar="S",
-                        help="how long --list waits for answers (default 2 s)")
+    parser.add_argument("--timeout", type=_seconds, default=None, metavar="S",
+                        help="give up after S seconds without a simulator to connect to (exit 2; default: "
+                             "wait for it, like tail -f); with --list, how long to wait for answers "
+                             f"(default {LIST_WAIT_S:g} s)")
     parser.add_argument("--instance", type=int, default=0, metavar="N",
                         help="connect to the simulator instance N on this machine (tcp/127.0.0.1:7447+N) "
                              "when no --zenoh-connect/--zenoh-config is given")
     M.add_session_arguments(parser)
 
 
-def _open(args: argparse.Namespace) -> Any:
+LIST_WAIT_S = 2.0
+
+
+def _seconds(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of seconds >= 0, got {text!r}") from None
+    if not (value >= 0 and math.isfinite(value)):
+        raise argparse.ArgumentTypeError(f"expected a number of seconds >= 0, got {text!r}")
+    return value
+
+
+def _open(args: argparse.Namespace, on_wait: Any = None) -> Any:
+    """A client of the simulator (or router), waiting for it as long as --timeout allows: a viewer is
+    usually started first, and Zenoh reconnects the client by itself when the simulator restarts."""
     import zenoh
 
-    connect = tuple(args.zenoh_connect)
-    if not connect and not args.zenoh_config and not args.zenoh_listen:
-        connect = M.default_listen(args.instance)
+    connect = _endpoints(args)
     listen = tuple(args.zenoh_listen) if args.zenoh_listen else (None if args.zenoh_config else ())
     # A client reaches the simulators both directly and through a router; a peer behind a router would
     # need gossip (off) to find the simulators' peers.
     mode = "peer" if listen else "client"
     cfg = M.session_config(zenoh, listen=listen, connect=connect, config_file=args.zenoh_config, mode=mode)
-    return zenoh, zenoh.open(cfg)
+    return zenoh, M.open_session(zenoh, cfg, wait_s=_connect_wait_s(args), endpoints=connect,
+                                 on_wait=on_wait)
+
+
+def _endpoints(args: argparse.Namespace) -> tuple[str, ...]:
+    connect = tuple(args.zenoh_connect)
+    if not connect and not args.zenoh_config and not args.zenoh_listen:
+        connect = M.default_listen(args.instance)
+    return connect
+
+
+def _connect_wait_s(args: argparse.Namespace) -> float | None:
+    """--timeout; else a --list or --duration bounds the wait too; else wait for ever."""
+    if args.timeout is not None:
+        return args.timeout
+    if args.list:
+        return LIST_WAIT_S
+    return args.duration
 
 
 def _fmt(value: Any) -> str:
@@ -93,7 +129,8 @@ def _rows(payload: Any) -> list[dict]:
 
 
 def _list(args: argparse.Namespace, zenoh: Any, session: Any, out: Any) -> int:
-    replies = session.get("mavsitl/*/info", timeout=args.timeout,
+    wait_s = LIST_WAIT_S if args.timeout is None else args.timeout
+    replies = session.get("mavsitl/*/info", timeout=wait_s,
                           consolidation=zenoh.ConsolidationMode.NONE)
     found = []
     for reply in replies:
@@ -117,9 +154,17 @@ def _list(args: argparse.Namespace, zenoh: Any, session: Any, out: Any) -> int:
 def main(args: argparse.Namespace, out: Any = None) -> int:
     out = out or sys.stdout
     try:
-        zenoh, session = _open(args)
+        zenoh, session = _open(args, on_wait=lambda line: print(f"mavsitl echo: {line}", file=sys.stderr,
+                                                                 flush=True))
+    except KeyboardInterrupt:
+        return 130
     except Exception as exc:  # noqa: BLE001 — report, do not trace back, on a bad endpoint or config
-        print(f"mavsitl echo: cannot open Zenoh: {exc}", file=sys.stderr)
+        if M.unreachable(exc):
+            print(f"mavsitl echo: nothing answered at {', '.join(_endpoints(args)) or 'the configured endpoints'} "
+                  f"within {_connect_wait_s(args):g} s (is the simulator running? --timeout waits longer)",
+                  file=sys.stderr)
+        else:
+            print(f"mavsitl echo: cannot open Zenoh: {M.first_line(exc)}", file=sys.stderr)
         return 2
     try:
         if args.list:

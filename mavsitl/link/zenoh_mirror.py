@@ -71,6 +71,10 @@ BASE_PORT = 7447
 # Captured messages that force a release even inside burst_interval_s: a burst must fit Zenoh's
 # transmit queue (DROP, no wait) or its tail is dropped; 64 messages ≈ 12 grid points ≈ 30 KB.
 MAX_BURST = 64
+RECONNECT_FIRST_S = 0.1  # first retry of an endpoint that is not up yet, doubling up to
+RECONNECT_MAX_S = 1.0    # this (zenoh.open here, Zenoh's own connect retry in session_config)
+RECONNECT_RETRY_JSON5 = (f"{{period_init_ms: {int(RECONNECT_FIRST_S * 1000)}, "
+                         f"period_max_ms: {int(RECONNECT_MAX_S * 1000)}, period_increase_factor: 2}}")
 SENSOR_KINDS = ("imu", "mag", "baro", "gps")  # SensorReadings' fields, in last[] order
 GeodeticFn = Callable[[Sequence[float]], tuple[float, float, float]]
 
@@ -271,6 +275,11 @@ def session_config(zenoh: Any, *, listen: tuple[str, ...] | None, connect: Seque
         cfg.insert_json5("listen/endpoints", json.dumps(list(listen)))
     if connect or not config_file:
         cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    if not config_file or cfg.get_json("connect/retry") == "null":
+        # Zenoh retries a connect endpoint that is not up yet (a simulator started after its viewer, or
+        # restarted under it) every 1 s doubling to 4 s: a run of a few seconds ends unseen. Retry every
+        # 0.1 s doubling to 1 s, so a restarted peer is found within a second.
+        cfg.insert_json5("connect/retry", RECONNECT_RETRY_JSON5)
     # DROP publishers otherwise wait up to 1 ms for queue space before dropping; the loop never waits.
     cfg.insert_json5("transport/link/tx/queue/congestion_control/drop/wait_before_drop",
                      str(int(wait_before_drop_us)))
@@ -278,6 +287,34 @@ def session_config(zenoh: Any, *, listen: tuple[str, ...] | None, connect: Seque
     # (Zenoh's default is 2 batches); allocated lazily, so an idle link costs nothing.
     cfg.insert_json5("transport/link/tx/queue/size/data", str(int(tx_batches)))
     return cfg
+
+
+def unreachable(exc: BaseException) -> bool:
+    """Whether zenoh.open failed only because no endpoint answered yet (a client's connect)."""
+    return "Unable to connect" in str(exc)
+
+
+def open_session(zenoh: Any, cfg: Any, *, wait_s: float | None, endpoints: Sequence[str] = (),
+                 on_wait: Callable[[str], None] | None = None) -> Any:
+    """``zenoh.open(cfg)``, retried while its connect endpoints are not up yet, for at most ``wait_s``
+    seconds (None: until one is). A Zenoh client refuses to open without a peer; a viewer started before
+    its simulator must wait for it instead. ``on_wait`` gets one line when the first attempt fails;
+    any other error, or the last refusal at the deadline, raises."""
+    deadline = None if wait_s is None else time.monotonic() + wait_s
+    delay_s = RECONNECT_FIRST_S
+    said = False
+    while True:
+        try:
+            return zenoh.open(cfg)
+        except Exception as exc:
+            if not unreachable(exc) or (deadline is not None and time.monotonic() >= deadline):
+                raise
+            if on_wait is not None and not said:
+                on_wait(f"waiting for {', '.join(endpoints) or 'a Zenoh peer'} ...")
+                said = True
+        pause = delay_s if deadline is None else min(delay_s, max(deadline - time.monotonic(), 0.0))
+        time.sleep(pause)
+        delay_s = min(delay_s * 2, RECONNECT_MAX_S)
 
 
 def _encoder() -> Callable[[Any], bytes]:
@@ -748,14 +785,14 @@ class ZenohMirror(_RateGrid):
             session = zenoh.open(cfg)
         except Exception as exc:  # noqa: BLE001 — any Zenoh failure at start is one warning, not an exit
             log(f"warning: Zenoh mirror off (could not open a session listening on {where}: "
-                f"{_first_line(exc)}); pass --zenoh-listen ENDPOINT, --zenoh-connect ENDPOINT or --no-zenoh")
+                f"{first_line(exc)}); pass --zenoh-listen ENDPOINT, --zenoh-connect ENDPOINT or --no-zenoh")
             return None
         try:
             return cls(session=session, zenoh=zenoh, options=options, info=info, geodetic=geodetic, log=log)
         except Exception as exc:  # noqa: BLE001
             close_session(session, 2.0)
             log(f"warning: Zenoh mirror off (declaring mavsitl/{options.vehicle_name}/... failed: "
-                f"{_first_line(exc)})")
+                f"{first_line(exc)})")
             return None
 
     def _full_info(self, info: Mapping[str, Any]) -> dict[str, Any]:
@@ -767,7 +804,7 @@ class ZenohMirror(_RateGrid):
         try:
             query.reply(self._info_key, payload, encoding=self._enc)
         except Exception as exc:  # noqa: BLE001
-            self._warn_once("info", f"warning: Zenoh info reply failed: {_first_line(exc)}")
+            self._warn_once("info", f"warning: Zenoh info reply failed: {first_line(exc)}")
 
     # Capture (on the loop, on the sim-time grid) -----------------------------------------------------
 
@@ -818,7 +855,7 @@ class ZenohMirror(_RateGrid):
                 lat, lon, alt = self._geodetic(truth["p_ned_m"])
             except Exception as exc:  # noqa: BLE001
                 self._warn_once("geodetic",
-                                f"warning: Zenoh mirror: geodetic position off ({_first_line(exc)})")
+                                f"warning: Zenoh mirror: geodetic position off ({first_line(exc)})")
                 self._geodetic = None
         return state_fields(t_us, truth, lat, lon, alt)
 
@@ -1009,7 +1046,7 @@ class ZenohMirror(_RateGrid):
                 self._sink.dropped += 1
                 self._warn_once(f"encode:{pub.key_expr}",
                                 f"warning: Zenoh mirror: cannot encode a {pub.key_expr} message "
-                                f"({_first_line(exc)}); dropped")
+                                f"({first_line(exc)}); dropped")
                 continue
             put(pub, payload)
             n += 1
@@ -1149,7 +1186,7 @@ def attach_simulator(mirror: ZenohMirror, sim: Any, *, battery: Any = None,
     return detach
 
 
-def _first_line(exc: BaseException) -> str:
+def first_line(exc: BaseException) -> str:
     text = str(exc).strip().splitlines()
     return f"{type(exc).__name__}: {text[0] if text else ''}"
 

@@ -207,7 +207,7 @@ class ProcessMirror(M._RateGrid):
         try:
             m = cls(options=options, info=info, geodetic=geodetic, home=home, log=log)
         except Exception as exc:  # noqa: BLE001 — no shared memory, no process: one warning, no mirror
-            return _not_started(log, f"could not start its publisher process: {M._first_line(exc)}", fallback)
+            return _not_started(log, f"could not start its publisher process: {M.first_line(exc)}", fallback)
         reply = m._recv(options.start_timeout_s)
         if reply is not None and reply[0] == "ready":
             return m
@@ -468,7 +468,7 @@ class ProcessMirror(M._RateGrid):
             if r < 0:  # the sample at ~r could not be copied
                 exc = errors.pop()
                 self._drop(f"sample:{kind}:{type(pending[~r]).__name__}",
-                           f"warning: Zenoh mirror: cannot copy a {kind} sample ({M._first_line(exc)}); "
+                           f"warning: Zenoh mirror: cannot copy a {kind} sample ({M.first_line(exc)}); "
                            "dropped")
                 idx = ~r + 1
             else:
@@ -1132,7 +1132,7 @@ def child_main(conn: Any, shm_name: str, size: int, rows: int, options_kw: dict,
         options = M.ZenohOptions(**options_kw)
         buf = _attach(shm_name, size)
     except Exception as exc:  # noqa: BLE001
-        conn.send(("failed", "shm", f"could not map the shared rings: {M._first_line(exc)}"))
+        conn.send(("failed", "shm", f"could not map the shared rings: {M.first_line(exc)}"))
         return
     try:
         import zenoh
@@ -1142,14 +1142,14 @@ def child_main(conn: Any, shm_name: str, size: int, rows: int, options_kw: dict,
                                tx_batches=CHILD_TX_BATCHES, wait_before_drop_us=CHILD_WAIT_BEFORE_DROP_US)
         session = zenoh.open(cfg)
     except Exception as exc:  # noqa: BLE001 — reported to the parent, which prints the one warning
-        conn.send(("failed", "session", M._first_line(exc)))
+        conn.send(("failed", "session", M.first_line(exc)))
         return
     try:
         pub = _Publisher(conn, buf, rows, session, zenoh, options, info, home, geodetic)
     except Exception as exc:  # noqa: BLE001
         M.close_session(session, 2.0)
         conn.send(("failed", "declare",
-                   f"declaring mavsitl/{options.vehicle_name}/... failed: {M._first_line(exc)}"))
+                   f"declaring mavsitl/{options.vehicle_name}/... failed: {M.first_line(exc)}"))
         return
     conn.send(("ready",))
     try:
@@ -1207,7 +1207,7 @@ class _Publisher:
         try:
             query.reply(self.info_key, payload, encoding=self.enc)
         except Exception as exc:  # noqa: BLE001
-            self.warn_once("info", f"warning: Zenoh info reply failed: {M._first_line(exc)}")
+            self.warn_once("info", f"warning: Zenoh info reply failed: {M.first_line(exc)}")
 
     # Control ------------------------------------------------------------------------------------------
 
@@ -1355,7 +1355,7 @@ class _Publisher:
         except Exception as exc:  # noqa: BLE001
             self.dropped += 1
             self.warn_once(f"encode:{name}", f"warning: Zenoh mirror: cannot encode a {name} message "
-                                             f"({M._first_line(exc)}); dropped")
+                                             f"({M.first_line(exc)}); dropped")
             return
         try:
             self.pubs[name].put(data)
@@ -1380,7 +1380,7 @@ class _Publisher:
                     continue
                 exc_text = "unknown string id"
             except Exception as exc:  # noqa: BLE001 — one bad row must not end the publisher
-                exc_text = M._first_line(exc)
+                exc_text = M.first_line(exc)
             self.dropped += 1
             self.warn_once(f"decode:{ring}",
                            f"warning: Zenoh mirror: cannot decode a {ring} row ({exc_text}); dropped")
@@ -1441,7 +1441,7 @@ class _Publisher:
                 return self.geodetic(p_ned_m)
             except Exception as exc:  # noqa: BLE001
                 self.warn_once("geodetic", f"warning: Zenoh mirror: geodetic position off "
-                                           f"({M._first_line(exc)})")
+                                           f"({M.first_line(exc)})")
                 self.geodetic = None
         return None, None, None
 
