@@ -1,0 +1,484 @@
+"""The run log as rows of a fixed schema: kept in memory in numpy chunks, or streamed to a file.
+
+A :class:`LogSchema` names the columns (a scalar or a fixed-width vector each, with unit and doc) and
+gives the numpy structured dtype of one row. Rows go in with ``add(values)``, the values in column
+order (arrays or scalars; each is copied into the row, so the caller may reuse its arrays).
+
+- :class:`MemoryLog` keeps the rows for a consumer that reads arrays at the end (a scenario's checks, a
+  test): preallocated structured chunks, ``itemsize`` bytes per row and nothing per value.
+- :class:`LogWriter` is what a file format implements; :func:`open_log_writer` picks one by the file's
+  extension. :class:`NpzLogWriter` (``.npz``) streams the rows to a spool ``<path>.partial.npy`` one
+  chunk at a time, so memory stays flat however long the run, and writes the ``.npz`` at ``close()``.
+- :func:`load_log` reads a ``.npz`` log, or the spool a killed run left behind.
+
+Cost per row (17 columns as in SimLog with 4 rotors, 337 bytes; timeit with process_time, best of
+15 x 20000, on a shared 2-core VM at load 5): ``MemoryLog.add`` 5.7 µs, ``NpzLogWriter.add`` 5.5 µs
+(its chunk writes included), a bare ``chunk[i] = values`` 4.7 µs; medians 7-8 µs. Filling a record
+view field by field (what a ``row()`` API would ask of the caller) measured 15.5 µs, so there is
+none: ``chunk[i] = values`` converts the whole tuple in one C loop over the fields.
+"""
+
+from __future__ import annotations
+
+import abc
+import dataclasses
+import json
+import os
+import secrets
+import struct
+import zipfile
+from collections.abc import Callable, Iterable, Iterator, Mapping
+from pathlib import Path
+from typing import IO, Any, ClassVar
+
+import numpy as np
+
+__all__ = [
+    "Column",
+    "LogSchema",
+    "LogWriter",
+    "MemoryLog",
+    "NpzLogWriter",
+    "check_log_path",
+    "load_log",
+    "load_log_metadata",
+    "open_log_writer",
+    "write_atomically",
+]
+
+METADATA_KEY = "metadata_json"
+SPOOL_SUFFIX = ".partial.npy"
+SPOOL_METADATA_SUFFIX = ".partial.json"
+_FORMAT = "mavsitl-log"
+_FORMAT_VERSION = 1
+# A row count of up to 19 digits fits the spool's header, so rewriting the count never moves the data.
+_MAX_ROWS = 2**63 - 1
+# np.load refuses longer headers unless told (a guard against hostile files); ours are our own.
+_MAX_HEADER_SIZE = 1 << 24
+# The spool is read back in blocks of about this many bytes when the .npz is written: bounded memory.
+_READ_BLOCK_BYTES = 1 << 21
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class Column:
+    """One log column: a scalar per row (``width`` 0) or ``width`` values per row."""
+
+    name: str
+    width: int = 0
+    unit: str = ""
+    doc: str = ""
+    dtype: np.dtype = np.dtype(np.float64)
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.name, str) and self.name.isidentifier()) or self.name == METADATA_KEY:
+            raise ValueError(f"log column name: expected an identifier other than {METADATA_KEY!r}, "
+                             f"got {self.name!r}")
+        if isinstance(self.width, bool) or not isinstance(self.width, int | np.integer) or self.width < 0:
+            raise ValueError(f"log column {self.name}: width: expected an int >= 0, got {self.width!r}")
+        dt = np.dtype(self.dtype)
+        # bool, int and float only: each has a .npy and a text form (the later .csv / .mcap writers).
+        if dt.kind not in "biuf" or dt.shape or dt.names is not None:
+            raise ValueError(f"log column {self.name}: dtype: expected bool, int or float, got {dt}")
+        object.__setattr__(self, "width", int(self.width))
+        object.__setattr__(self, "dtype", dt)
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        """Shape of one row's value: () or (width,)."""
+        return (self.width,) if self.width else ()
+
+
+@dataclasses.dataclass(frozen=True, slots=True, init=False)
+class LogSchema:
+    """Ordered columns; ``row_dtype`` is the structured dtype of one row (one field per column)."""
+
+    columns: tuple[Column, ...]
+    row_dtype: np.dtype = dataclasses.field(compare=False, repr=False)
+
+    def __init__(self, columns: Iterable[Column]) -> None:
+        cols = tuple(columns)
+        if not cols:
+            raise ValueError("log schema: expected at least one column")
+        names = [c.name for c in cols]
+        dup = sorted({n for n in names if names.count(n) > 1})
+        if dup:
+            raise ValueError(f"log schema: duplicate column names {dup}")
+        object.__setattr__(self, "columns", cols)
+        object.__setattr__(self, "row_dtype", np.dtype(
+            [(c.name, c.dtype, c.shape) if c.width else (c.name, c.dtype) for c in cols]))
+
+    @classmethod
+    def from_fields(
+        cls,
+        datacls: Any,
+        widths: Mapping[str, int],
+        dtypes: Mapping[str, Any] | None = None,
+    ) -> LogSchema:
+        """A schema from a dataclass whose fields carry ``metadata={"unit": ..., "doc": ...}`` (SimLog):
+        one column per field in field order, widths from ``widths`` (absent: 0), dtypes float64 unless
+        ``dtypes`` says otherwise."""
+        dtypes = dtypes or {}
+        fields = dataclasses.fields(datacls)
+        unknown = sorted((set(widths) | set(dtypes)) - {f.name for f in fields})
+        if unknown:
+            raise ValueError(f"log schema: {datacls.__name__} has no fields {unknown}")
+        return cls(Column(f.name, int(widths.get(f.name, 0)), f.metadata.get("unit", ""),
+                          f.metadata.get("doc", ""), np.dtype(dtypes.get(f.name, np.float64)))
+                   for f in fields)
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return tuple(c.name for c in self.columns)
+
+    def describe(self) -> dict[str, dict[str, Any]]:
+        """Per column: unit, doc, width and dtype (the JSON a log file carries)."""
+        return {c.name: {"unit": c.unit, "doc": c.doc, "width": c.width, "dtype": c.dtype.str}
+                for c in self.columns}
+
+
+def _empty_arrays(schema: LogSchema) -> dict[str, np.ndarray]:
+    return {c.name: np.zeros((0, *c.shape), c.dtype) for c in schema.columns}
+
+
+class MemoryLog:
+    """The rows of a run in memory, for a consumer that reads arrays (``arrays()``) at the end.
+
+    Rows live in preallocated structured chunks of ``chunk_rows`` rows, allocated as they are needed
+    (the first at the first ``add``), so the log holds ``row_dtype.itemsize`` bytes per row plus less
+    than one chunk, and nothing when no row was added.
+    """
+
+    def __init__(self, schema: LogSchema, chunk_rows: int = 1024) -> None:
+        if int(chunk_rows) < 1:
+            raise ValueError(f"chunk_rows: expected an int >= 1, got {chunk_rows!r}")
+        self.schema = schema
+        self._dtype = schema.row_dtype
+        self._chunk_rows = int(chunk_rows)
+        self._chunks: list[np.ndarray] = []
+        self._buf: np.ndarray | None = None
+        self._i = self._chunk_rows  # "the current chunk is full": the first add allocates one
+
+    @property
+    def n(self) -> int:
+        return (len(self._chunks) - 1) * self._chunk_rows + self._i
+
+    def add(self, values: tuple) -> None:
+        """Append one row: ``values`` in column order (a tuple; arrays or scalars, copied)."""
+        i = self._i
+        if i == self._chunk_rows:
+            # np.zeros is calloc: the kernel backs a fresh chunk's pages as rows are written, not before.
+            self._buf = np.zeros(self._chunk_rows, self._dtype)
+            self._chunks.append(self._buf)
+            self._i = i = 0
+        self._buf[i] = values  # type: ignore[index]
+        self._i = i + 1
+
+    def close(self) -> None:
+        """Nothing to release; here so that a MemoryLog and a LogWriter take the same calls."""
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """Column name -> contiguous array of shape (n,) or (n, width). Each call copies the rows."""
+        if not self._chunks:
+            return _empty_arrays(self.schema)
+        parts = [*self._chunks[:-1], self._chunks[-1][: self._i]]
+        return {name: np.concatenate([p[name] for p in parts]) for name in self.schema.names}
+
+
+class LogWriter(abc.ABC):
+    """A log file format: rows in (``add``), a whole file out at ``close()``.
+
+    The constructor validates the path, so a bad ``--log`` fails before the simulation starts (a
+    ValueError naming the path). ``close()`` is idempotent; as a context manager the writer closes
+    on exceptions too. Implementations are picked by :func:`open_log_writer` from ``suffix``.
+    """
+
+    suffix: ClassVar[str]
+    path: Path
+    schema: LogSchema
+
+    @property
+    @abc.abstractmethod
+    def n(self) -> int:
+        """Rows added so far."""
+
+    @abc.abstractmethod
+    def add(self, values: tuple) -> None:
+        """Append one row, ``values`` in column order (arrays or scalars)."""
+
+    @abc.abstractmethod
+    def close(self) -> None:
+        """Write the file whole; later calls do nothing."""
+
+    def __enter__(self) -> LogWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def check_log_path(path: str | os.PathLike[str], suffix: str) -> Path:
+    """``path`` as a Path, or a ValueError naming it: the extension is ``suffix``, it is not a
+    directory, its directory exists and is writable."""
+    p = Path(path)
+    if p.suffix.lower() != suffix:
+        raise ValueError(f"log file {str(path)!r}: expected a name ending in {suffix}, got "
+                         f"{p.suffix or 'no extension'}")
+    if p.is_dir():
+        raise ValueError(f"log file {str(path)!r}: is a directory")
+    parent = p.parent
+    if not parent.exists():
+        raise ValueError(f"log file {str(path)!r}: directory {str(parent)!r} does not exist")
+    if not parent.is_dir():
+        raise ValueError(f"log file {str(path)!r}: {str(parent)!r} is not a directory")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise ValueError(f"log file {str(path)!r}: directory {str(parent)!r} is not writable")
+    return p
+
+
+def write_atomically(path: Path, write: Callable[[IO[bytes]], None]) -> None:
+    """The whole file or nothing: ``write(fh)`` into a temporary file beside ``path``, then rename."""
+    # os.open with 0o666 rather than mkstemp (0o600), so the file gets the user's umask like any other.
+    tmp = path.parent / f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp"
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            write(fh)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def _json_default(obj: Any) -> Any:
+    # numpy scalars and arrays are the usual non-JSON values in run metadata (a seed, a home position).
+    if isinstance(obj, np.generic | np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, os.PathLike):
+        return os.fspath(obj)
+    raise TypeError(f"log metadata: {type(obj).__name__} is not JSON-serializable: {obj!r}")
+
+
+def _metadata_text(schema: LogSchema, metadata: Mapping[str, Any] | None) -> str:
+    doc = {"format": _FORMAT, "version": _FORMAT_VERSION, "metadata": dict(metadata or {}),
+           "columns": schema.describe()}
+    # allow_nan=False: the text is JSON any reader takes, not Python's NaN extension.
+    return json.dumps(doc, default=_json_default, allow_nan=False, ensure_ascii=False)
+
+
+def _npy_header(dtype: np.dtype, shape: tuple[int, ...], room: int = 0) -> bytes:
+    """A .npy version 1.0 (or 2.0, for a longer header) header, at least ``room`` bytes long and padded
+    to 64 bytes (the alignment numpy writes)."""
+    text = repr({"descr": np.lib.format.dtype_to_descr(dtype), "fortran_order": False, "shape": shape})
+    body = len(text) + 1  # the header ends in a newline
+    version, fmt = ((1, 0), "<H") if body + 64 <= 0xFFFF else ((2, 0), "<I")
+    prefix = len(np.lib.format.MAGIC_PREFIX) + 2 + struct.calcsize(fmt)
+    total = max(room, -(-(prefix + body) // 64) * 64)
+    hlen = total - prefix
+    return (np.lib.format.MAGIC_PREFIX + bytes(version) + struct.pack(fmt, hlen)
+            + text.encode("latin1").ljust(hlen - 1) + b"\n")
+
+
+def _pwrite_all(fd: int, data: Any, offset: int) -> None:
+    view = memoryview(data).cast("B")
+    while view:
+        k = os.pwrite(fd, view, offset)
+        view, offset = view[k:], offset + k
+
+
+class NpzLogWriter(LogWriter):
+    """Streams rows to ``<path>.partial.npy`` chunk by chunk; writes ``path`` (.npz) at ``close()``.
+
+    The spool is a valid ``.npy`` of ``schema.row_dtype``. After each chunk of ``chunk_rows`` rows the
+    chunk goes to the end of the data and then the row count in the header is rewritten in place
+    (the header has room for any count, so the data never moves). Both are ``pwrite`` calls on an
+    unbuffered file, so the bytes are in the kernel when ``add`` returns: ``np.load(spool)`` at any
+    moment, also after a SIGKILL, gives every completed chunk (no fsync: a power cut may lose more).
+    A run killed while writing a chunk leaves extra bytes after the counted rows, which readers ignore.
+
+    ``<path>.partial.json`` holds the metadata from the start, for a spool that outlives its run.
+
+    ``close()`` writes the last rows to the spool, then the ``.npz`` atomically (a temporary file in the
+    same directory, then ``os.replace``): one array per column, shape (n,) or (n, width) in the
+    column's dtype, plus ``metadata_json``, a 0-d unicode array holding
+    ``{"format", "version", "metadata": metadata, "columns": {name: {unit, doc, width, dtype}}}``.
+    Then it deletes the spool and its JSON. It reads the spool back one column at a time in blocks of
+    about 2 MiB, so memory stays flat at the end too; that is one read of the spool per column (500k
+    rows, 160 MiB: 1.5 s on this VM idle, 5 s at load 5). If writing the .npz fails, or the process is
+    killed meanwhile, the spool stays, for :func:`load_log`.
+
+    The default ``chunk_rows`` (250) is 5 s of log at 50 Hz: what a SIGKILL may lose at most.
+    """
+
+    suffix = ".npz"
+
+    def __init__(
+        self,
+        path: str | os.PathLike[str],
+        schema: LogSchema,
+        metadata: Mapping[str, Any] | None = None,
+        *,
+        chunk_rows: int = 250,
+    ) -> None:
+        if int(chunk_rows) < 1:
+            raise ValueError(f"chunk_rows: expected an int >= 1, got {chunk_rows!r}")
+        self.path = check_log_path(path, self.suffix)
+        self.schema = schema
+        self.metadata = dict(metadata or {})
+        self._text = _metadata_text(schema, self.metadata)
+        self.spool_path = self.path.with_name(self.path.name + SPOOL_SUFFIX)
+        self._meta_path = self.path.with_name(self.path.name + SPOOL_METADATA_SUFFIX)
+        self._dtype = schema.row_dtype
+        self._chunk_rows = int(chunk_rows)
+        self._header_len = len(_npy_header(self._dtype, (_MAX_ROWS,)))
+        self._flushed = 0  # rows in the spool, as its header says
+        self._i = 0  # rows in the buffer after those
+        self._closed = False
+        try:
+            # Exclusive: a spool left by a killed run holds its rows, and a second run on the same path
+            # would interleave its chunks with this one's.
+            self._fh = open(self.spool_path, "xb+", buffering=0)
+        except FileExistsError:
+            raise ValueError(f"log file {str(path)!r}: {str(self.spool_path)!r} exists (a run still "
+                             "writing it, or one that was killed: load_log reads it); remove it "
+                             "first") from None
+        except OSError as e:
+            raise ValueError(f"log file {str(path)!r}: cannot create {str(self.spool_path)!r}: "
+                             f"{e.strerror}") from None
+        try:
+            self._write_header()
+            write_atomically(self._meta_path, lambda fh: fh.write(self._text.encode()))
+        except BaseException:
+            self._fh.close()
+            self.spool_path.unlink(missing_ok=True)
+            raise
+        self._buf = np.zeros(self._chunk_rows, self._dtype)
+
+    @property
+    def n(self) -> int:
+        return self._flushed + self._i
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def add(self, values: tuple) -> None:
+        if self._closed:
+            raise ValueError(f"log file {str(self.path)!r}: add() after close()")
+        if self._i == self._chunk_rows:  # the last flush failed (disk full?): try again first
+            self._flush()
+        self._buf[self._i] = values
+        self._i += 1
+        if self._i == self._chunk_rows:
+            self._flush()
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            if self._i:
+                self._flush()
+            write_atomically(self.path, self._write_npz)
+        finally:
+            self._fh.close()
+        # Only now: until the .npz is in place the spool is the only copy of the rows.
+        self.spool_path.unlink(missing_ok=True)
+        self._meta_path.unlink(missing_ok=True)
+
+    def _write_header(self) -> None:
+        _pwrite_all(self._fh.fileno(), _npy_header(self._dtype, (self._flushed,), self._header_len), 0)
+
+    def _flush(self) -> None:
+        # Data before count: a kill between the two leaves uncounted bytes, never a count without data.
+        offset = self._header_len + self._flushed * self._dtype.itemsize
+        _pwrite_all(self._fh.fileno(), self._buf[: self._i].view(np.uint8), offset)
+        self._flushed += self._i
+        self._i = 0
+        self._write_header()
+
+    def _spool_blocks(self) -> Iterator[np.ndarray]:
+        rows = max(1, _READ_BLOCK_BYTES // self._dtype.itemsize)
+        buf = np.empty(rows, self._dtype)
+        raw = buf.view(np.uint8)
+        fd, size = self._fh.fileno(), self._dtype.itemsize
+        for start in range(0, self._flushed, rows):
+            k = min(rows, self._flushed - start)
+            view, offset = memoryview(raw)[: k * size], self._header_len + start * size
+            while view:
+                got = os.preadv(fd, [view], offset)
+                if got == 0:
+                    raise OSError(f"{self.spool_path}: ends before its {self._flushed} rows")
+                view, offset = view[got:], offset + got
+            yield buf[:k]
+
+    def _write_npz(self, fh: IO[bytes]) -> None:
+        # The layout np.savez writes (stored members "<name>.npy"), so np.load reads it as ever.
+        with zipfile.ZipFile(fh, "w", zipfile.ZIP_STORED, allowZip64=True) as zf:
+            for col in self.schema.columns:
+                with zf.open(col.name + ".npy", "w", force_zip64=True) as out:
+                    out.write(_npy_header(col.dtype, (self._flushed, *col.shape)))
+                    for block in self._spool_blocks():
+                        out.write(np.ascontiguousarray(block[col.name]))
+            with zf.open(METADATA_KEY + ".npy", "w", force_zip64=True) as out:
+                np.lib.format.write_array(out, np.array(self._text))
+
+
+# Extension -> writer class; a later format (.csv, .tlog, .mcap) is one more entry.
+_WRITERS: tuple[tuple[str, type[LogWriter]], ...] = ((".npz", NpzLogWriter),)
+
+
+def open_log_writer(
+    path: str | os.PathLike[str],
+    schema: LogSchema,
+    metadata: Mapping[str, Any] | None = None,
+    **options: Any,
+) -> LogWriter:
+    """The writer for ``path``'s extension (``options`` go to it), or a ValueError naming the path and
+    the supported extensions."""
+    suffix = Path(path).suffix.lower()
+    for ext, writer in _WRITERS:
+        if suffix == ext:
+            return writer(path, schema, metadata, **options)
+    supported = ", ".join(ext for ext, _ in _WRITERS)
+    raise ValueError(f"log file {str(path)!r}: unsupported extension {suffix or '(none)'} "
+                     f"(supported: {supported})")
+
+
+def _spool_of(path: Path) -> Path:
+    return path.with_name(path.name + SPOOL_SUFFIX)
+
+
+def load_log(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
+    """Column name -> array, from a ``.npz`` log (``metadata_json`` left out) or from a spool
+    ``<log>.partial.npy`` (every chunk a killed run completed)."""
+    p = Path(path)
+    if p.name.endswith(SPOOL_SUFFIX):
+        rows = np.load(p, mmap_mode="r", max_header_size=_MAX_HEADER_SIZE)
+        if rows.ndim != 1 or rows.dtype.names is None:
+            raise ValueError(f"{str(path)!r}: not a log spool (expected a 1-d structured array, got "
+                             f"shape {rows.shape} of {rows.dtype})")
+        # Copies out of the mapping: contiguous columns, and the file is not held open by the result.
+        out = {name: np.array(rows[name]) for name in rows.dtype.names}
+        del rows
+        return out
+    if p.suffix.lower() != ".npz":
+        raise ValueError(f"{str(path)!r}: expected a .npz log or a {SPOOL_SUFFIX} spool")
+    if not p.exists() and _spool_of(p).exists():
+        raise FileNotFoundError(f"{str(path)!r} does not exist; the run writing it did not finish: its "
+                                f"rows so far are in {str(_spool_of(p))!r} (load_log reads it)")
+    with np.load(p, allow_pickle=False, max_header_size=_MAX_HEADER_SIZE) as z:
+        return {k: z[k] for k in z.files if k != METADATA_KEY}
+
+
+def load_log_metadata(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """The JSON a log carries: ``{"format", "version", "metadata", "columns": {name: {unit, doc, width,
+    dtype}}}``, from a ``.npz`` or from the ``.partial.json`` beside a spool."""
+    p = Path(path)
+    if p.name.endswith(SPOOL_SUFFIX):
+        side = p.with_name(p.name[: -len(SPOOL_SUFFIX)] + SPOOL_METADATA_SUFFIX)
+        return json.loads(side.read_text(encoding="utf-8"))
+    with np.load(p, allow_pickle=False, max_header_size=_MAX_HEADER_SIZE) as z:
+        if METADATA_KEY not in z.files:
+            raise ValueError(f"{str(path)!r}: no {METADATA_KEY} (a log written before the recorder)")
+        return json.loads(str(z[METADATA_KEY][()]))
+
