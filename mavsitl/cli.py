@@ -122,17 +122,11 @@ def parse_home(text: str | None):
 def _cmd_run(args: argparse.Namespace) -> int:
     args.speed_factor = parse_speed(args.speed)
     args.home_obj = parse_home(args.home)
-    if args.autopilot == "px4":
-        from mavsitl.link import hil_server
-
-        if args.airframe is None:
-            args.airframe = "iris"
-        return hil_server.run_hil(args)
+    if args.airframe is None:
+        args.airframe = "iris" if args.autopilot == "px4" else "pelican"
     from mavsitl import runner
 
-    if args.airframe is None:
-        args.airframe = "pelican"
-    return runner.run_builtin(args)
+    return runner.run(args)
 
 
 def _build_parser() -> tuple[argparse.ArgumentParser, dict[str, Callable[[argparse.Namespace], int]]]:
@@ -186,7 +180,7 @@ def _optional_module(modname: str):
 
 def _add_optional_arguments(p: argparse.ArgumentParser) -> None:
     """Options contributed by the link, autopilot and mirror modules (each imported only for its parser)."""
-    for modname in ("mavsitl.link.hil_server", "mavsitl.runner", "mavsitl.link.zenoh_mirror"):
+    for modname in ("mavsitl.runner", "mavsitl.link.zenoh_mirror"):
         mod = _optional_module(modname)
         if mod is not None:
             mod.add_arguments(p)

@@ -1,22 +1,23 @@
-"""`mavsitl run` with the built-in autopilot: the simulator, the ground-station links and the Zenoh mirror.
+"""`mavsitl run`: the engine with the chosen autopilot backend, and everything attached to it.
 
-The Simulator (physics + sensors + autopilot) owns the clock; the GCS link and the mirror hang on its
-``on_step`` hooks, so neither can change what the vehicle does except through the autopilot's
-command surface. Everything binds to 127.0.0.1 unless the user asks for another address.
+One path for every backend: the engine (physics, sensors, clock, battery) runs the built-in autopilot
+in process or an external one (PX4 SITL, `mavsitl autopilot --hil`) over the PX4 simulator API; the
+log (``--log``) and the Zenoh mirror are attached to the engine, so they work for both; the
+ground-station links and the demo mission are the built-in autopilot's (PX4 opens its own). An option
+that cannot apply to the chosen backend is refused with one line naming it, never ignored.
+Everything binds to 127.0.0.1 unless the user asks for another address.
 """
 
 from __future__ import annotations
 
 import argparse
 import gc
-import os
 import sys
-import tempfile
+import threading
 import time
-from pathlib import Path
 from typing import Any
 
-import numpy as np
+from mavsitl.link.hil_backend import DEFAULT_TCP_URI, HilOptions
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -30,22 +31,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     from mavsitl.link import gcs
 
     gcs.add_arguments(p)
-
-
-def _write_log_atomically(path: str, log: Any) -> None:
-    """The whole log or nothing: write a temporary file beside the target, then rename."""
-    import dataclasses
-
-    target = Path(path)
-    arrays = {f.name: getattr(log, f.name) for f in dataclasses.fields(log)}
-    fd, tmp = tempfile.mkstemp(prefix=target.name + ".", suffix=".npz", dir=target.parent or ".")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            np.savez(fh, **arrays)
-        os.replace(tmp, target)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    add_hil_arguments(p)
 
 
 def demo_mission_items(home: Any, side_m: float = 20.0, alt_m: float = 10.0) -> list:
@@ -109,66 +95,371 @@ def _compile_ahead(simulator: Any, options: dict) -> None:
         scratch.close()
 
 
-def run_builtin(args: argparse.Namespace) -> int:
-    from mavsitl.cli import UserError, stop_on_sigterm
-    from mavsitl.link import gcs, zenoh_mirror
-    from mavsitl.sim import Simulator
+# Options that belong to one backend: (attribute, flag, the default that means "not given").
+BUILTIN_ONLY = (("truth", "--truth", False), ("demo", "--demo", False), ("gcs_udp", "--gcs-udp", None),
+                ("no_gcs", "--no-gcs", False), ("params_file", "--params-file", None),
+                ("mission", "--mission", None))
+EXTERNAL_ONLY = (("hil", "--hil", None), ("lockstep_timeout", "--lockstep-timeout", None),
+                 ("truth_interval", "--truth-interval", None), ("status_interval", "--status-interval", None))
 
+
+def refuse_inapplicable(args: argparse.Namespace) -> None:
+    """One UserError naming every option the chosen backend cannot honour."""
+    from mavsitl.cli import UserError
+
+    external = args.autopilot == "px4"
+    others = BUILTIN_ONLY if external else EXTERNAL_ONLY
+    given = [flag for name, flag, unset in others if getattr(args, name, unset) not in (unset, [])]
+    if not given:
+        return
+    names, verb = ", ".join(given), "applies" if len(given) == 1 else "apply"
+    if external:
+        raise UserError(f"{names} {verb} to the built-in autopilot only (PX4 opens its own ground-station "
+                        "links on UDP 14550 and 14540 + N and keeps its own parameters and missions)")
+    raise UserError(f"{names} {verb} to an external autopilot only (--autopilot px4)")
+
+
+def check_log_path(path: str | None) -> None:
+    """Refuse a log the run could not write, before the first block (not after an hour of flight)."""
+    if path is None:
+        return
+    from mavsitl.cli import UserError
+    from mavsitl.engine.recorder import check_log_path as check
+
+    try:
+        check(path, ".npz")
+    except ValueError as exc:
+        raise UserError(f"--log: {exc}") from None
+
+
+def run(args: argparse.Namespace) -> int:
+    """`mavsitl run` for either backend; the exit code (user errors raise UserError)."""
+    from mavsitl.cli import UserError
+
+    refuse_inapplicable(args)
+    check_log_path(args.log)
+    if args.autopilot == "px4":
+        engine, handle = _build_external(args)
+    else:
+        engine, handle = _build_builtin(args)
+    log_writer = None
+    mirror = detach_mirror = None
+    try:
+        if args.log:
+            log_writer = engine.open_log(args.log)
+        mirror, detach_mirror = _attach_mirror(args, engine, handle)
+        print(handle.startup_block(mirror), flush=True)
+        gc.freeze()  # the run's long-lived objects, out of the collector's scans (see cli.main)
+        handle.before_run()
+        from mavsitl.cli import stop_on_sigterm
+
+        until = None if args.duration is None else engine.t_us + int(round(args.duration * 1e6))
+        stop = threading.Event()
+        wall0 = time.monotonic()
+        try:
+            with stop_on_sigterm(stop.set):
+                engine.run(until_us=until, stop_event=stop, speed=args.speed_factor)
+        except KeyboardInterrupt:
+            pass
+        wall = max(time.monotonic() - wall0, 1e-9)
+        print(handle.summary(wall), flush=True)
+        return 0
+    except (OSError, ValueError) as exc:
+        raise UserError(str(exc)) from None
+    finally:
+        handle.close()
+        if detach_mirror is not None:
+            detach_mirror()  # the last blocks' sensor samples reach the mirror's final flush
+        if mirror is not None:
+            mirror.close()
+        engine.close()  # closes the log: written whole, also after Ctrl-C or SIGTERM
+        if log_writer is not None and log_writer.closed:
+            print(f"mavsitl: log written to {args.log} ({log_writer.n} rows)", flush=True)
+
+
+def _attach_mirror(args: argparse.Namespace, engine: Any, handle: Any) -> tuple[Any, Any]:
+    from mavsitl.config import ConfigError
+    from mavsitl.link import zenoh_mirror
+
+    try:
+        zopts = zenoh_mirror.options_from_args(args, args.instance)
+    except (ConfigError, ValueError) as exc:
+        from mavsitl.cli import UserError
+
+        raise UserError(str(exc)) from None
+    if not zopts.enabled:
+        return None, None
+    mirror = zenoh_mirror.ZenohMirror.open(zopts, zenoh_mirror.make_info(engine.airframe, handle.run_config()),
+                                           home=engine.home)
+    if mirror is None:
+        return None, None
+    backend = engine.backend
+    battery = engine.battery
+
+    def status() -> dict:
+        return {
+            "armed": bool(backend.armed),
+            "mode": str(backend.mode_name),
+            "mission_item": backend.mission_item,
+            "battery_voltage_V": None if battery is None else float(battery.voltage_V),
+            "battery_current_A": None if battery is None else float(battery.current_A),
+            "battery_remaining_pct": None if battery is None else float(battery.remaining) * 100.0,
+        }
+
+    detach = zenoh_mirror.attach_simulator(mirror, engine, battery=battery, links=handle.link_counters,
+                                           status=status)
+    return mirror, detach
+
+
+class _Builtin:
+    """What `mavsitl run` adds to the engine for the built-in autopilot: its ground-station links and
+    the demo mission."""
+
+    def __init__(self, args: argparse.Namespace, sim: Any, link: Any) -> None:
+        self.args, self.sim, self.link = args, sim, link
+
+    def run_config(self) -> dict:
+        a = self.args
+        return {"autopilot": "builtin", "seed": a.seed, "speed": a.speed, "model": self.sim.level,
+                "instance": a.instance, "truth": a.truth}
+
+    def link_counters(self) -> dict:
+        return self.link.counters() if hasattr(self.link, "counters") else {}
+
+    def startup_block(self, mirror: Any) -> str:
+        return _startup_block(self.sim, self.link, mirror, self.args)
+
+    def before_run(self) -> None:
+        if self.args.demo:
+            _demo_mission(self.sim)
+
+    def summary(self, wall: float) -> str:
+        sim = self.sim
+        return (f"mavsitl: stopped at t = {sim.t_s:.3f} s simulated, {wall:.1f} s wall "
+                f"(real-time factor {sim.t_s / wall:.2f}); {sim.physics_steps} physics steps")
+
+    def close(self) -> None:
+        self.link.close()
+
+
+def _build_builtin(args: argparse.Namespace) -> tuple[Any, _Builtin]:
+    from mavsitl.battery import Battery, spec_for_airframe
+    from mavsitl.cli import UserError
+    from mavsitl.link import gcs
     from mavsitl.physics.airframe import airframe_path, load_airframe
     from mavsitl.sensors.config import sensor_config_for_run
+    from mavsitl.sim import Simulator
 
     airframe = load_airframe(args.airframe)
     sensors = sensor_config_for_run(airframe_path(args.airframe), args.sensors)
     options = {"airframe": airframe, "level": args.model, "seed": args.seed, "sensors": sensors,
                "truth": args.truth, "home": getattr(args, "home_obj", None)}
-    _compile_ahead(Simulator, options)
-    sim = Simulator.from_options(**options)
-    sim.tick()
     try:
         gcs_opts = gcs.options_from_args(args)
     except ValueError as exc:
         raise UserError(str(exc)) from None
+    _compile_ahead(Simulator, options)
+    battery = Battery(spec_for_airframe(airframe.motor.max_voltage_V)) if airframe.motor is not None else None
+    sim = Simulator.from_options(**options, log_rate_hz=50.0 if args.log else 0.0, battery=battery)
+    sim.tick()
     try:
         link = gcs.attach(sim, gcs_opts)
     except OSError as exc:
-        raise UserError(f"ground-station link: {exc}") from None
-    mirror = detach_mirror = None
-    try:
-        zopts = zenoh_mirror.options_from_args(args, args.instance)
-        if zopts.enabled:
-            run_cfg = {"autopilot": "builtin", "seed": args.seed, "speed": args.speed, "model": sim.level,
-                       "instance": args.instance, "truth": args.truth}
-            mirror = zenoh_mirror.ZenohMirror.open(zopts, zenoh_mirror.make_info(sim.airframe, run_cfg),
-                                                   home=sim.home)
-        if mirror is not None:
-            detach_mirror = zenoh_mirror.attach_simulator(mirror, sim, battery=getattr(link, "battery", None),
-                                                          links=getattr(link, "counters", None))
-        print(_startup_block(sim, link, mirror, args), flush=True)
-        gc.freeze()  # the simulator's long-lived objects, out of the collector's scans (see cli.main)
-        if args.demo:
-            _demo_mission(sim)
-        until = None if args.duration is None else sim.t_us + int(round(args.duration * 1e6))
-        wall0 = time.monotonic()
-        try:
-            with stop_on_sigterm(sim.stop):
-                sim.run(until_us=until, predicate=None if until is not None else (lambda s: False),
-                        speed=args.speed_factor)
-        except KeyboardInterrupt:
-            pass
-        wall = max(time.monotonic() - wall0, 1e-9)
-        print(f"mavsitl: stopped at t = {sim.t_s:.3f} s simulated, {wall:.1f} s wall "
-              f"(real-time factor {sim.t_s / wall:.2f}); {sim.physics_steps} physics steps", flush=True)
-        if args.log:
-            _write_log_atomically(args.log, sim.log)
-            print(f"mavsitl: log written to {args.log}", flush=True)
-        return 0
-    finally:
-        link.close()
-        if detach_mirror is not None:
-            detach_mirror()  # the last ticks' sensor samples reach the mirror's final flush
-        if mirror is not None:
-            mirror.close()
         sim.close()
+        raise UserError(f"ground-station link: {exc}") from None
+    except BaseException:
+        sim.close()
+        raise
+    return sim, _Builtin(args, sim, link)
+
+
+class _External:
+    """What `mavsitl run --autopilot px4` adds to the engine: the HIL link's start lines and counters."""
+
+    def __init__(self, args: argparse.Namespace, server: Any, options: HilOptions) -> None:
+        self.args, self.server, self.options = args, server, options
+
+    def run_config(self) -> dict:
+        o = self.options
+        return {"autopilot": "external (HIL)", "hil_uri": o.hil_uri, "seed": o.seed, "speed": o.speed,
+                "instance": o.instance}
+
+    def link_counters(self) -> dict:
+        return {"hil": self.server.snapshot()}
+
+    def startup_block(self, mirror: Any) -> str:
+        return _external_startup_block(self.server, self.options, mirror)
+
+    def before_run(self) -> None:
+        pass
+
+    def summary(self, wall: float) -> str:
+        return "final: " + self.server.status_line()
+
+    def close(self) -> None:
+        pass  # the backend's transport closes with the engine
+
+
+def _build_external(args: argparse.Namespace) -> tuple[Any, _External]:
+    from mavsitl.cli import UserError
+    from mavsitl.config import ConfigError
+    from mavsitl.engine.hil_server import build_server
+    from mavsitl.link.transport import TransportError, UriError
+
+    try:
+        options = hil_options_from_args(args)
+        _ = options.link_uri
+    except (UriError, ValueError) as exc:
+        raise UserError(str(exc)) from None
+    try:
+        server = build_server(options, status=print, log_rate_hz=50.0 if args.log else 0.0)
+    except ConfigError as exc:
+        raise UserError(str(exc)) from None
+    try:
+        server.open()
+    except (UriError, TransportError) as exc:
+        server.close()
+        raise UserError(str(exc)) from None
+    return server.engine, _External(args, server, options)
+
+
+def _external_startup_block(server: Any, options: HilOptions, mirror: Any) -> str:
+    tr = server.transport
+    host, port = (
+        tr.local_address
+        if options.link_uri.scheme in ("tcpin", "udpin")
+        else (options.link_uri.host, options.link_uri.port)
+    )
+    speed = (
+        "max (lockstep, as fast as the autopilot answers)" if options.speed is None else f"{options.speed:g}x"
+    )
+    af = server.vehicle.airframe
+    lines = [
+        f"mavsitl {options.airframe} ({af.n_rotors} rotors, model {server.vehicle.level}) for an external "
+        f"autopilot, instance {options.instance}, system id {options.system_id}, speed {speed}, "
+        f"seed {options.seed}"
+    ]
+    if options.link_uri.scheme == "tcpin":
+        lines.append(f"  HIL: listening on TCP {host}:{port} (MAVLink 2; HIL_SENSOR 250 Hz, HIL_GPS, "
+                     f"HIL_STATE_QUATERNION in; HIL_ACTUATOR_CONTROLS out of the autopilot)")
+    elif options.link_uri.scheme == "udpout":
+        lines.append(f"  HIL: sending to UDP {host}:{port} from {tr.local_address[0]}:{tr.local_address[1]} "
+                     "(MAVLink 2)")
+    else:
+        lines.append(f"  HIL: bound to UDP {host}:{port}; answering the sender (MAVLink 2)")
+    lines.extend(px4_start_hint(options, port))
+    lines.append("  Ctrl-C stops; counters every "
+                 + (f"{options.status_interval_s:g} s" if options.status_interval_s > 0 else "run (at exit)"))
+    lines.append("  Zenoh mirror: " + ("on (mavsitl echo --list to see it)" if mirror is not None else "off"))
+    return "\n".join(lines)
+
+
+def add_hil_arguments(parser: argparse.ArgumentParser) -> None:
+    """The HIL-only options of `mavsitl run --autopilot px4` (the common ones are the CLI's)."""
+    g = parser.add_argument_group(
+        "PX4 / external autopilot over HIL (--autopilot px4)",
+        "PX4 SITL's simulator MAVLink API over TCP or UDP, MAVLink 2, lockstep. The port in --hil is the "
+        "base: --instance N adds N (PX4 'px4 -i N' connects to TCP 4560+N). PX4 never reconnects: restart "
+        "PX4 after restarting mavsitl. For --speed X, start PX4 with PX4_SIM_SPEED_FACTOR=X.",
+    )
+    g.add_argument(
+        "--hil",
+        default=None,
+        metavar="URI",
+        help="HIL link: tcpin:HOST:PORT (default tcpin:127.0.0.1:4560: mavsitl listens, PX4 "
+        "connects), udpout:HOST:PORT (send to the port the autopilot binds, PX4's "
+        "'simulator_mavlink start -u 14560') or udpin:HOST:PORT (bind, answer the sender)",
+    )
+    g.add_argument(
+        "--lockstep-timeout",
+        type=float,
+        default=None,
+        metavar="S",
+        help="log a lockstep wait for HIL_ACTUATOR_CONTROLS longer than S wall seconds; over UDP "
+        "the peer is then presumed gone and mavsitl free-runs (default 5)",
+    )
+    g.add_argument(
+        "--truth-interval",
+        type=int,
+        default=None,
+        metavar="US",
+        help="HIL_STATE_QUATERNION interval in µs until the autopilot asks with "
+        "SET_MESSAGE_INTERVAL (default 5000, as PX4 asks; 0 = off)",
+    )
+    g.add_argument(
+        "--status-interval",
+        type=float,
+        default=None,
+        metavar="S",
+        help="print counters and the real-time factor every S wall seconds (default 10; 0 = only at exit)",
+    )
+
+
+def _arg(args: argparse.Namespace, name: str, default: Any) -> Any:
+    v = getattr(args, name, None)
+    return default if v is None else v
+
+
+def hil_options_from_args(args: argparse.Namespace) -> HilOptions:
+    speed = getattr(args, "speed_factor", None) if hasattr(args, "speed_factor") else 1.0
+    return HilOptions(
+        hil_uri=_arg(args, "hil", DEFAULT_TCP_URI),
+        instance=_arg(args, "instance", 0),
+        speed=speed,
+        seed=_arg(args, "seed", 0),
+        airframe=_arg(args, "airframe", "iris"),
+        lockstep_timeout_s=_arg(args, "lockstep_timeout", 5.0),
+        truth_interval_us=_arg(args, "truth_interval", 5000),
+        status_interval_s=_arg(args, "status_interval", 10.0),
+        duration_s=getattr(args, "duration", None),
+        home=getattr(args, "home_obj", None),
+        sensors_file=getattr(args, "sensors", None),
+        level=getattr(args, "model", None),
+    )
+
+
+def px4_start_hint(options: HilOptions, port: int) -> list[str]:
+    """The lines that tell a user how to start PX4 against this link."""
+    u = options.link_uri
+    n = options.instance
+    speed_env = f"PX4_SIM_SPEED_FACTOR={options.speed:g} " if options.speed not in (None, 1.0) else ""
+    lines = []
+    if u.scheme == "tcpin":
+        host_env = "" if u.host in ("127.0.0.1", "localhost", "0.0.0.0") else f"PX4_SIM_HOSTNAME={u.host} "
+        if port != 4560 + n:
+            lines.append(
+                f"  note: PX4 -i {n} connects to TCP {4560 + n}; this link listens on {port} "
+                f"(use --instance {port - 4560} or the default port)"
+                if port >= 4560
+                else f"  note: PX4 connects to TCP 4560+N; this link listens on {port}"
+            )
+        lines.append(
+            f"  start PX4:  {speed_env}{host_env}make px4_sitl none_iris"
+            + (
+                ""
+                if n == 0
+                else f"   (instance {n}: {speed_env}{host_env}./build/px4_sitl_default/bin/px4 -i {n})"
+            )
+        )
+    elif u.scheme == "udpout":
+        lines.append(
+            f"  start PX4 in UDP mode: it must bind UDP {port}: in PX4's shell, instead of the "
+            f"default TCP: simulator_mavlink start -u {port}"
+        )
+        if speed_env:
+            lines.append(f"  and set {speed_env.strip()} in PX4's environment")
+    else:
+        lines.append(
+            f"  the autopilot sends to UDP {u.host}:{port} first; mavsitl answers the sender "
+            f"(e.g. mavsitl autopilot --hil udpout:{u.host}:{port})"
+        )
+    if options.speed is None:
+        lines.append(
+            "  --speed max: lockstep as fast as the autopilot answers; PX4's wall-clock link "
+            "timeouts do not scale (set PX4_SIM_SPEED_FACTOR to the expected factor)"
+        )
+    return lines
+
 
 
 def _startup_block(sim: Any, link: Any, mirror: Any, args: argparse.Namespace) -> str:

@@ -20,7 +20,9 @@ from pymavlink.dialects.v20 import common as m2
 
 from mavsitl.frames import euler_from_quat
 from mavsitl.link import hil
-from mavsitl.link.hil_server import HilOptions, add_arguments, build_server, run_hil
+from mavsitl import cli
+from mavsitl.engine.hil_server import HilOptions, build_server
+from mavsitl.runner import add_hil_arguments
 from mavsitl.physics.airframe import load_airframe
 
 STANDIN = str(Path(__file__).with_name("px4_standin.py"))
@@ -331,26 +333,14 @@ def test_second_autopilot_is_refused(caplog):
         srv.stop()
 
 
-def _ns(**kw) -> argparse.Namespace:
-    p = argparse.ArgumentParser()
-    add_arguments(p)
-    ns = p.parse_args([])
-    for k, v in {
-        "airframe": "iris",
-        "speed_factor": 1.0,
-        "seed": 0,
-        "instance": 0,
-        "duration": 0.1,
-        "log": None,
-        **kw,
-    }.items():
-        setattr(ns, k, v)
-    return ns
+def run_px4(*words: str) -> int:
+    """`mavsitl run --autopilot px4 ...` as a user types it, without the mirror."""
+    return cli.main(["run", "--autopilot", "px4", "--no-zenoh", *words])
 
 
 def test_help_documents_every_option():
     p = argparse.ArgumentParser()
-    add_arguments(p)
+    add_hil_arguments(p)
     text = p.format_help()
     for action in p._actions:
         if action.option_strings and action.dest != "help":
@@ -360,7 +350,7 @@ def test_help_documents_every_option():
 
 
 def test_run_hil_wrong_uri_and_busy_port(capsys):
-    assert run_hil(_ns(hil="bogus:1")) == 2
+    assert run_px4("--hil", "bogus:1", "--duration", "0.1") == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("mavsitl run: error: link URI 'bogus:1'")
     blocker = socket.socket()
@@ -368,7 +358,7 @@ def test_run_hil_wrong_uri_and_busy_port(capsys):
     blocker.listen(1)
     try:
         port = blocker.getsockname()[1]
-        assert run_hil(_ns(hil=f"tcpin:127.0.0.1:{port}")) == 2
+        assert run_px4("--hil", f"tcpin:127.0.0.1:{port}", "--duration", "0.1") == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert err == [
             f"mavsitl run: error: cannot open tcpin:127.0.0.1:{port}: the port is already in use "
@@ -379,10 +369,10 @@ def test_run_hil_wrong_uri_and_busy_port(capsys):
 
 
 def test_run_hil_prints_start_block_and_counters(capsys):
-    assert run_hil(_ns(hil="udpout:127.0.0.1:14999", duration=0.2, speed_factor=None, instance=2)) == 0
+    assert run_px4("--hil", "udpout:127.0.0.1:14999", "--duration", "0.2", "--speed", "max", "--instance", "2") == 0
     out = capsys.readouterr().out
     assert "sending to UDP 127.0.0.1:15001" in out and "simulator_mavlink start -u 15001" in out
     assert "system id 3" in out and "final: t=0.200s" in out and "sent sensor=50" in out
-    assert run_hil(_ns(hil="tcpin:127.0.0.1:0", duration=0.0, speed_factor=5.0)) == 0
+    assert run_px4("--hil", "tcpin:127.0.0.1:0", "--duration", "0", "--speed", "5") == 0
     out = capsys.readouterr().out
     assert "listening on TCP 127.0.0.1:" in out and "PX4_SIM_SPEED_FACTOR=5 make px4_sitl none_iris" in out

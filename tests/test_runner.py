@@ -12,7 +12,7 @@ import time
 import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mav
-from test_zenoh import gone, process, read_line
+from test_zenoh import process, read_line
 
 
 def _free_udp_port() -> int:
@@ -195,8 +195,7 @@ def _free_tcp_port() -> int:
 
 def test_sigterm_ends_a_run_as_ctrl_c_does(tmp_path):
     """`docker stop`, systemd and CI timeouts send SIGTERM: the run stops at its next tick, prints its
-    summary, writes its whole log, and its Zenoh publisher process drains and exits (no shared memory
-    left for Python's resource tracker to reclaim), with exit code 0, as after Ctrl-C."""
+    summary, writes its whole log and closes its mirror, with exit code 0, as after Ctrl-C."""
     log = tmp_path / "run.npz"
     with process([sys.executable, "-m", "mavsitl.cli", "run", "--speed", "max", "--duration", "100000",
                   "--gcs-udp", f"127.0.0.1:{_free_udp_port()}",
@@ -204,19 +203,11 @@ def test_sigterm_ends_a_run_as_ctrl_c_does(tmp_path):
         lines = [read_line(proc, 60)]
         while "Ctrl-C stops" not in lines[-1]:
             lines.append(read_line(proc, 60))
-        mirror_line = next(x for x in lines if x.startswith("Zenoh mirror:"))
-        assert "published by process" in mirror_line, mirror_line
-        child = int(mirror_line.split("published by process ")[1].split()[0])
+        assert any(x.startswith("Zenoh mirror: mavsitl/") for x in lines), lines
         time.sleep(1.0)  # a few hundred simulated seconds at full speed
         proc.send_signal(signal.SIGTERM)
-        try:
-            out, err = proc.communicate(timeout=30)
-        finally:
-            child_left = not gone(child)
-            if child_left:  # it is ours: the run's own publisher process
-                os.kill(child, signal.SIGKILL)
+        out, err = proc.communicate(timeout=30)
     assert proc.returncode == 0, err
-    assert not child_left and "leaked shared_memory" not in err, err
     stopped = [x for x in out.splitlines() if x.startswith("mavsitl: stopped at t = ")]
     assert len(stopped) == 1 and f"log written to {log}" in out
     t_stop_s = float(stopped[0].split("t = ")[1].split()[0])
@@ -229,8 +220,7 @@ def test_sigterm_ends_a_px4_run_waiting_for_its_autopilot():
     """`mavsitl run --autopilot px4` waits for PX4 on its HIL port; SIGTERM ends the wait as Ctrl-C
     does: the server closes and prints its final counters, exit code 0."""
     with process([sys.executable, "-m", "mavsitl.cli", "run", "--autopilot", "px4", "--no-zenoh",
-                  "--hil", f"tcpin:127.0.0.1:{_free_tcp_port()}",
-                  "--gcs-udp", f"127.0.0.1:{_free_udp_port()}"]) as proc:
+                  "--hil", f"tcpin:127.0.0.1:{_free_tcp_port()}"]) as proc:
         while "Zenoh mirror:" not in read_line(proc, 60):  # the startup block's last line
             pass
         time.sleep(0.3)

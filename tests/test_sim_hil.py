@@ -13,7 +13,7 @@ import pytest
 from mavsitl.autopilot.autopilot import LAND_DETECT_PERIOD_US
 from mavsitl.autopilot.script import FlightScript, standard_plan
 from mavsitl.geodesy import Home
-from mavsitl.link.hil_server import HilOptions, HilServer
+from mavsitl.engine.hil_server import HilOptions, HilServer
 from mavsitl.physics.airframe import load_airframe
 from mavsitl.physics.model import Vehicle
 from mavsitl.sensors.config import SensorConfig

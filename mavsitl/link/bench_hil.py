@@ -49,7 +49,7 @@ def _stop(p: subprocess.Popen) -> None:
 
 
 def _measure(speed: float | None, sim_s: float) -> dict:
-    from mavsitl.link.hil_server import HilOptions, build_server
+    from mavsitl.engine.hil_server import HilOptions, build_server
 
     opts = HilOptions(hil_uri="udpout:127.0.0.1:14560", speed=speed, status_interval_s=0)
     probe = build_server(opts)  # only for the hover command of the airframe

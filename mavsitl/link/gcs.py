@@ -1565,7 +1565,14 @@ def attach(sim: Any, options: GcsOptions, *, battery_spec: Any = None) -> GcsLin
     from mavsitl.battery import Battery, BatteryParams, motor_power_W, spec_for_airframe
 
     af = sim.airframe
-    battery = Battery(battery_spec or spec_for_airframe(af.motor.max_voltage_V))
+    # The engine's battery, stepped by the engine for every backend; a simulator without one gets its
+    # own here, stepped by this link.
+    battery = getattr(sim, "battery", None)
+    own_battery = battery is None
+    if own_battery:
+        battery = Battery(battery_spec or spec_for_airframe(af.motor.max_voltage_V))
+    elif battery_spec is not None:
+        battery.set_spec(battery_spec)
     link = GcsLink(
         sim.autopilot,
         options,
@@ -1586,8 +1593,9 @@ def attach(sim: Any, options: GcsOptions, *, battery_spec: Any = None) -> GcsLin
 
     def hook(s: Any) -> None:
         t = s.t_us
-        battery.step((t - last[0]) * 1e-6, motor_power_W(af, s.vehicle))
-        last[0] = t
+        if own_battery:
+            battery.step((t - last[0]) * 1e-6, motor_power_W(af, s.vehicle))
+            last[0] = t
         link.service(t)
 
     sim.on_step.append(hook)
