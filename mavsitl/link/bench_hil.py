@@ -2,6 +2,8 @@
 
 - ``hil_lockstep_realtime_factor``: lockstep over UDP at ``--speed max``, iris, 1 kHz physics, the
   full sensor suite, HIL_STATE_QUATERNION at PX4's 5000 µs; simulated s per wall s once lockstep runs.
+- ``hil_cpu_ms_per_sim_s``: in the same run, mavsitl's own CPU time (this process's user + system,
+  all threads) per simulated second: what the simulator costs the machine, apart from the autopilot.
 - ``realtime_jitter_p99_ms``: at 1×, the 99th percentile of |send time − schedule| of HIL_SENSOR.
 - ``realtime_cpu_pct``: this process's CPU time over the same window, % of one core.
 - ``machine_late_sends_pct``: the share of a 250 Hz schedule's instants at which the machine had
@@ -75,6 +77,7 @@ def _measure(speed: float | None, sim_s: float) -> dict:
         return {
             "rtf": (t1 - t0) * 1e-6 / (wall1 - wall0),
             "cpu_pct": 100.0 * (cpu1 - cpu0) / (wall1 - wall0),
+            "cpu_ms_per_sim_s": 1e3 * (cpu1 - cpu0) / ((t1 - t0) * 1e-6),
             "jitter_p99_ms": server.pacer.jitter.percentile_ms(99),
             "jitter_p90_ms": server.pacer.jitter.percentile_ms(90),
             "jitter_p50_ms": server.pacer.jitter.percentile_ms(50),
@@ -96,6 +99,7 @@ def bench_hil(quick: bool = False, realtime_s: float | None = None) -> dict:
     return {
         "hil_lockstep_realtime_factor": round(lock["rtf"], 1),
         "hil_exchange_us": round(1e6 * 0.004 / lock["rtf"], 1),
+        "hil_cpu_ms_per_sim_s": round(lock["cpu_ms_per_sim_s"], 1),
         "realtime_jitter_p99_ms": round(rt["jitter_p99_ms"], 3),
         "realtime_jitter_p90_ms": round(rt["jitter_p90_ms"], 3),
         "realtime_jitter_p50_ms": round(rt["jitter_p50_ms"], 3),
