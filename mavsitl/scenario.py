@@ -168,6 +168,8 @@ class ScenarioSpec:
     mission_file: str | None = param(None, unit="1", doc="QGC .plan or WPL 110 file (relative to this file)")
     mission: MissionSpec | None = param(None, unit="1", doc="inline mission ([[mission.items]])")
     actions: tuple[ActionSpec, ...] = param((), unit="1", doc="the timeline ([[actions]])")
+    autopilot: str = param("builtin", unit="1", doc="who flies: the built-in autopilot, or an external one "
+                           "over the PX4 simulator API (px4)", check=one_of("builtin", "px4"))
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -695,6 +697,7 @@ class RunEnd(enum.Enum):
     TIME_LIMIT = "time limit reached before the end condition"
     CRASHED = "the vehicle crashed"
     DIVERGED = "the physics diverged"
+    AUTOPILOT_FAILED = "the external autopilot failed"
 
 
 @dataclasses.dataclass(slots=True)
@@ -707,6 +710,7 @@ class ActionRecord:
     fired_s: float | None = None
     accepted: bool | None = None
     reason: str = ""
+    pending: Any = None  # an external autopilot's answer still in flight (link.gcs_client.Pending)
 
     @property
     def as_expected(self) -> bool:
@@ -744,6 +748,8 @@ class RunResult:
         for a in self.actions:
             if a.fired_s is None:
                 out.append(f"action {a.index} ({a.do} {a.trigger}) never fired")
+            elif a.accepted is None:
+                out.append(f"action {a.index} ({a.do} {a.trigger}) at t = {a.fired_s:.3f} s: never answered")
             elif not a.as_expected:
                 got = "accepted" if a.accepted else f"rejected ({a.reason})"
                 out.append(f"action {a.index} ({a.do} {a.trigger}) at t = {a.fired_s:.3f} s: expected "
@@ -758,7 +764,9 @@ def _trigger_text(a: ActionSpec) -> str:
     return f"on {ev}" + (f" + {a.delay_s:g} s" if a.delay_s else "")
 
 
-def _fire(ap: Any, a: ActionSpec) -> tuple[bool, str]:
+def _fire(ap: Any, a: ActionSpec) -> Any:
+    """The action's command; its answer as (accepted, reason), or a Pending an external autopilot
+    answers later."""
     from mavsitl.autopilot.params import ParamError
 
     if a.do == "arm":
@@ -784,17 +792,17 @@ def _fire(ap: Any, a: ActionSpec) -> tuple[bool, str]:
         r = ap.change_speed(a.speed_m_s)
     else:
         try:
-            ap.params.set(a.param, a.value)
+            r = ap.params.set(a.param, a.value)
         except ParamError as exc:
             return False, str(exc)
-        return True, ""
-    return bool(r[0]), str(r[1])
+        return r if hasattr(r, "resolve") else (True, "")
+    return r if hasattr(r, "resolve") else (bool(r[0]), str(r[1]))
 
 
 class _Monitor:
     """The per-tick hook: scenario events, actions, crash and end detection."""
 
-    def __init__(self, scn: Scenario, sim: Any) -> None:
+    def __init__(self, scn: Scenario, sim: Any, ap: Any) -> None:
         from pymavlink.dialects.v20 import common as mav
 
         self.scn = scn
@@ -810,7 +818,7 @@ class _Monitor:
         self.items: dict[int, float] = {}
         self.finished_s: float | None = None
         self.crash_s: float | None = None
-        ap = sim.autopilot
+        self.ap = ap  # the built-in Autopilot, or an external one's telemetry view (_RemoteAutopilot)
         self._armed, self._landed, self._mode = ap.armed, ap.landed, ap.mode
         self._mstate = ap.mission_state
         self._reached = ap.mission_reached
@@ -836,7 +844,7 @@ class _Monitor:
             return False
         if self.end == "disarmed":
             # Disarmed in the air (terminate) is not the end: the fall and its touchdown are.
-            return not sim.autopilot.armed and sim.vehicle.on_ground
+            return not self.ap.armed and sim.vehicle.on_ground
         return True
 
     def __call__(self, sim: Any) -> None:
@@ -844,7 +852,8 @@ class _Monitor:
         # An action can cause an event at once (arm → armed): observe again after firing, so the
         # actions waiting on it are due at this tick, as `delay_s` after the event says.
         self._observe(sim, t_s)
-        while self._fire_due(sim.autopilot, t_s):
+        self._resolve(t_s)
+        while self._fire_due(self.ap, t_s):
             self._observe(sim, t_s)
         if self.crash_s is None and sim.vehicle.crashed:
             self.crash_s = t_s
@@ -858,15 +867,28 @@ class _Monitor:
         for rec, a in zip(self.actions, self.scn.spec.actions, strict=True):
             if rec.fired_s is None and rec.due_s is not None and t_s >= rec.due_s - 1e-9:
                 rec.fired_s = t_s
-                rec.accepted, rec.reason = _fire(ap, a)
+                answer = _fire(ap, a)
+                if hasattr(answer, "resolve"):
+                    rec.pending = answer
+                else:
+                    rec.accepted, rec.reason = answer
                 fired = True
         return fired
+
+    def _resolve(self, t_s: float) -> None:
+        """The answers of an external autopilot that arrived since the last block."""
+        for rec in self.actions:
+            p = rec.pending
+            if p is not None and p.accepted is not None:
+                rec.accepted, rec.reason, rec.pending = p.accepted, p.reason, None
 
     def _observe(self, sim: Any, t_s: float) -> None:
         from mavsitl.autopilot.autopilot import MissionState
         from mavsitl.autopilot.modes import FlightMode
 
-        ap = sim.autopilot
+        ap = self.ap
+        for seq, t_us in ap.pop_reached() if hasattr(ap, "pop_reached") else ():
+            self._item(seq, t_us * 1e-6)
         for ev in ap.pop_events():
             self.events.append({"t_s": ev.t_us * 1e-6, "severity": int(ev.severity), "text": ev.text})
             m = _REACHED_RE.match(ev.text)
@@ -899,15 +921,383 @@ class _Monitor:
         self._armed, self._landed, self._mode, self._mstate = ap.armed, ap.landed, ap.mode, ap.mission_state
 
 
+@dataclasses.dataclass(frozen=True, slots=True, kw_only=True)
+class ExternalAutopilot:
+    """How `mavsitl mission --autopilot px4` reaches an external autopilot (PX4 SITL, `mavsitl
+    autopilot --hil`): its HIL link, its ground-station link, and optionally the command that starts it."""
+
+    hil_uri: str = "tcpin:127.0.0.1:4560"  # base URI; + instance, as PX4's -i N
+    instance: int = 0
+    gcs_bind: tuple[str, int] | None = None  # where its telemetry comes; default 127.0.0.1:14540 + N
+    command: str | None = None  # started once the HIL port is open, ended with the run
+    connect_timeout_s: float = 60.0  # wall seconds for the autopilot to connect (HIL and telemetry)
+    lockstep_timeout_s: float = 5.0
+
+    @property
+    def gcs_address(self) -> tuple[str, int]:
+        return self.gcs_bind if self.gcs_bind is not None else ("127.0.0.1", 14540 + self.instance)
+
+
+# Checks that read the built-in autopilot's own state: an external one's estimate and setpoints are not
+# in the truth log.
+_BUILTIN_ONLY_CHECKS = ("estimator_position_rms_m", "max_tracking_error_m")
+
+
+def check_external(scn: Scenario) -> None:
+    """ConfigError if the scenario asks what only the built-in autopilot can give."""
+    bad = sorted({c.check for c in scn.checks if c.check in _BUILTIN_ONLY_CHECKS})
+    if bad:
+        raise ConfigError(f"{scn.path}: check {', '.join(bad)} needs the built-in autopilot's estimate or "
+                          "setpoints; an external autopilot's are not in the truth log")
+    if scn.spec.truth:
+        raise ConfigError(f"{scn.path}: truth = true flies the built-in autopilot on ground truth; an external "
+                          "autopilot takes HIL_STATE_QUATERNION on its own terms")
+
+
+class _RemoteAutopilot:
+    """An external autopilot as its telemetry shows it, with the command surface of the built-in
+    :class:`~mavsitl.autopilot.autopilot.Autopilot` that the scenario's actions use; its commands
+    return a :class:`~mavsitl.link.gcs_client.Pending` answered while the simulation goes on."""
+
+    def __init__(self, client: Any, scn: Scenario) -> None:
+        self.client = client
+        self.mission = list(scn.mission)
+        self._home_alt_msl_m = scn.home.alt_msl_m
+        self._events_seen = 0
+        self._reached_seen = 0
+        self.params = self  # params.set(name, value), as the built-in's ParameterStore
+
+    @property
+    def armed(self) -> bool:
+        return self.client.armed
+
+    @property
+    def landed(self) -> bool:
+        from pymavlink.dialects.v20 import common as mav
+
+        # Until EXTENDED_SYS_STATE says otherwise the vehicle is where it powered up: on the ground.
+        return self.client.landed_state in (mav.MAV_LANDED_STATE_ON_GROUND, mav.MAV_LANDED_STATE_UNDEFINED)
+
+    @property
+    def mode(self) -> Any:
+        from mavsitl.autopilot.modes import FlightMode
+        from mavsitl.link.gcs import px4_mode_name
+
+        name = px4_mode_name(self.client.custom_mode)
+        try:
+            return FlightMode.from_name(name) if name else None
+        except ValueError:
+            return None
+
+    @property
+    def mission_current(self) -> int:
+        return self.client.mission_current
+
+    @property
+    def mission_reached(self) -> int:
+        return self.client.reached[-1][0] if self.client.reached else -1
+
+    @property
+    def mission_state(self) -> Any:
+        from mavsitl.autopilot.autopilot import MissionState
+        from mavsitl.autopilot.modes import FlightMode
+
+        said = self.client.mission_state
+        if said in MissionState._value2member_map_:
+            return MissionState(said)
+        if not self.mission:
+            return MissionState.NO_MISSION
+        last = len(self.mission) - 1
+        if any(seq == last for seq, _ in self.client.reached):
+            return MissionState.COMPLETE
+        if self.armed and self.mode == FlightMode.AUTO_MISSION:
+            return MissionState.ACTIVE
+        return MissionState.NOT_STARTED
+
+    def pop_events(self) -> list:
+        new = self.client.events[self._events_seen:]
+        self._events_seen += len(new)
+        return new
+
+    def pop_reached(self) -> list:
+        new = self.client.reached[self._reached_seen:]
+        self._reached_seen += len(new)
+        return new
+
+    def prearm_check(self) -> tuple[bool, str]:
+        return self.client.prearm_ok, "" if self.client.prearm_ok else "the autopilot's pre-arm checks fail"
+
+    def _cmd(self, what: str, command: int, *params: float) -> Any:
+        return self.client.command(what, command, *params)
+
+    def arm(self, force: bool = False) -> Any:
+        from mavsitl.link.gcs_client import FORCE_MAGIC, mav
+
+        return self._cmd("arm", mav.MAV_CMD_COMPONENT_ARM_DISARM, 1, FORCE_MAGIC if force else 0)
+
+    def disarm(self, force: bool = False) -> Any:
+        from mavsitl.link.gcs_client import FORCE_MAGIC, mav
+
+        return self._cmd("disarm", mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, FORCE_MAGIC if force else 0)
+
+    def takeoff(self, alt_m: float | None = None) -> Any:
+        from mavsitl.link.gcs_client import mav
+
+        # param7 is AMSL; NaN lets the autopilot use its own takeoff altitude (MIS_TAKEOFF_ALT).
+        alt = math.nan if alt_m is None else self._home_alt_msl_m + alt_m
+        return self._cmd("takeoff", mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, alt)
+
+    def start_mission(self) -> Any:
+        from mavsitl.link.gcs_client import mav
+
+        return self._cmd("start_mission", mav.MAV_CMD_MISSION_START, 0, 0)
+
+    def set_mode(self, name: str) -> Any:
+        from mavsitl.autopilot.modes import FlightMode
+        from mavsitl.link.gcs_client import mav
+
+        try:
+            m = FlightMode.from_name(name)
+        except ValueError as exc:
+            return False, str(exc)
+        return self._cmd(f"set_mode {m.px4_name}", mav.MAV_CMD_DO_SET_MODE, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                         m.main_mode, m.sub_mode)
+
+    def land(self) -> Any:
+        from mavsitl.link.gcs_client import mav
+
+        return self._cmd("land", mav.MAV_CMD_NAV_LAND, 0, 0, 0, math.nan, math.nan, math.nan, math.nan)
+
+    def return_to_launch(self) -> Any:
+        from mavsitl.link.gcs_client import mav
+
+        return self._cmd("rtl", mav.MAV_CMD_NAV_RETURN_TO_LAUNCH)
+
+    def hold(self) -> Any:
+        return self.set_mode("AUTO.LOITER")
+
+    def change_speed(self, speed_m_s: float) -> Any:
+        from mavsitl.link.gcs_client import mav
+
+        return self._cmd("change_speed", mav.MAV_CMD_DO_CHANGE_SPEED, 1, speed_m_s, -1)
+
+    def set(self, name: str, value: float) -> Any:
+        return self.client.set_param(name, value)
+
+
+def _start_autopilot(command: str, log_path: Path) -> Any:
+    """The autopilot's process, its output in ``log_path``; its own session, so that ending it ends
+    whatever it started too (a shell script's children, PX4's)."""
+    import shlex
+    import subprocess
+
+    try:
+        argv = shlex.split(command)
+    except ValueError as exc:
+        raise ConfigError(f"--autopilot-cmd {command!r}: {exc}") from None
+    if not argv:
+        raise ConfigError("--autopilot-cmd: empty command")
+    out = open(log_path, "wb")  # noqa: SIM115 — closed by _stop_autopilot
+    try:
+        proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT,
+                                start_new_session=True)
+    except OSError as exc:
+        out.close()
+        raise ConfigError(f"--autopilot-cmd {command!r}: cannot start it: {exc.strerror or exc}") from None
+    proc._mavsitl_log = out  # type: ignore[attr-defined]
+    return proc
+
+
+def _stop_autopilot(proc: Any, timeout_s: float = 5.0) -> None:
+    """SIGTERM to the autopilot's process group (it is ours: started in its own session), then SIGKILL."""
+    import signal
+    import subprocess
+
+    try:
+        if proc.poll() is None:
+            try:
+                os.killpg(proc.pid, signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+            try:
+                proc.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                try:
+                    os.killpg(proc.pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+                proc.wait(timeout_s)
+    finally:
+        proc._mavsitl_log.close()
+
+
+def _tail(path: Path, n: int = 5) -> str:
+    try:
+        lines = path.read_text(errors="replace").strip().splitlines()
+    except OSError:
+        return ""
+    return " | ".join(lines[-n:])
+
+
+def _run_external(scn: Scenario, seed: int, pace: float | None, ext: ExternalAutopilot,
+                  stop: Any = None) -> RunResult:
+    """The scenario against an external autopilot: the engine with the HIL backend, a ground station on
+    the autopilot's MAVLink link for the mission, the parameters and the actions, every check from the
+    truth log."""
+    import tempfile
+    import threading
+
+    from mavsitl.engine.core import BLOCK_US
+    from mavsitl.engine.hil_server import HilOptions, build_server
+    from mavsitl.link.gcs import mission_item_to_wire
+    from mavsitl.link.gcs_client import GcsClient
+    from mavsitl.link.transport import TransportError, UriError
+    from mavsitl.physics.model import DivergenceError
+
+    check_external(scn)
+    try:
+        opts = HilOptions(hil_uri=ext.hil_uri, instance=ext.instance, speed=pace, seed=seed,
+                          airframe=scn.airframe.name, lockstep_timeout_s=ext.lockstep_timeout_s,
+                          status_interval_s=0, home=scn.home, level=scn.level)
+        _ = opts.link_uri
+    except (UriError, ValueError) as exc:
+        raise ConfigError(f"--hil: {exc}") from None
+    server = build_server(opts, airframe=scn.airframe, sensor_config=scn.sensors,
+                          log_rate_hz=scn.spec.log_rate_hz, keep_log=True)
+    try:
+        server.open()
+    except (UriError, TransportError) as exc:
+        server.close()
+        raise ConfigError(str(exc)) from None
+    engine = server.engine
+    try:
+        client = GcsClient(ext.gcs_address, target_system=opts.system_id)
+    except OSError as exc:
+        server.close()
+        raise ConfigError(str(exc)) from None
+    ap = _RemoteAutopilot(client, scn)
+    mon = _Monitor(scn, engine, ap)
+    stop = stop or threading.Event()
+    problem: list[str] = []
+    setup: list[Any] = []
+    phase = ["connect"]
+
+    def hook(e: Any) -> None:
+        client.service(e.t_us)
+        if phase[0] == "fly":
+            mon(e)
+        elif phase[0] == "connect" and client.connected:
+            setup.extend(client.set_param(n, v) for n, v in scn.param_overrides)
+            if scn.mission:
+                setup.append(client.upload_mission([mission_item_to_wire(it) for it in scn.mission]))
+            phase[0] = "setup"
+        if phase[0] == "setup" and all(p.accepted is not None for p in setup):
+            refused = [f"{p.what}: {p.reason}" for p in setup if not p.accepted]
+            if refused:
+                problem.append("the autopilot refused the set-up: " + "; ".join(refused))
+                e.stop()
+            else:
+                phase[0] = "fly"
+
+    engine.on_step.append(hook)
+    log_dir = tempfile.mkdtemp(prefix="mavsitl-autopilot-")
+    ap_log = Path(log_dir) / "autopilot.log"
+    proc = _start_autopilot(ext.command, ap_log) if ext.command else None
+    done = threading.Event()
+
+    def watchdog() -> None:
+        deadline = time.monotonic() + ext.connect_timeout_s
+        while not done.wait(0.1):
+            if proc is not None and proc.poll() is not None:
+                problem.append(f"the autopilot exited with code {proc.returncode}"
+                               + (f" ({_tail(ap_log)})" if _tail(ap_log) else ""))
+                stop.set()
+                return
+            if phase[0] == "connect" and time.monotonic() > deadline:
+                what = ("HIL link" if not server.transport.connected else
+                        f"telemetry on UDP {ext.gcs_address[0]}:{ext.gcs_address[1]}")
+                problem.append(f"no autopilot within {ext.connect_timeout_s:g} s (waiting for its {what})")
+                stop.set()
+                return
+
+    guard = threading.Thread(target=watchdog, name="mavsitl-autopilot-watchdog", daemon=True)
+    guard.start()
+    period_us = BLOCK_US * mon.every
+    limit_us = -(-int(round(scn.spec.duration_s * 1e6)) // period_us) * period_us
+    failure = ""
+    wall0 = time.perf_counter()
+    try:
+        try:
+            how = engine.run(until_us=limit_us, stop_event=stop, speed=pace)
+        except DivergenceError as exc:
+            how, failure = None, str(exc)
+        wall = time.perf_counter() - wall0
+        done.set()
+        guard.join(2.0)
+        if problem:
+            return _result(scn, engine, mon, RunEnd.AUTOPILOT_FAILED, problem[0], wall, seed, pace)
+        return _result(scn, engine, mon, how, failure, wall, seed, pace)
+    finally:
+        done.set()
+        if proc is not None:
+            _stop_autopilot(proc)
+        client.close()
+        server.close()
+        ap_log.unlink(missing_ok=True)
+        os.rmdir(log_dir)
+
+
+def _result(scn: Scenario, sim: Any, mon: _Monitor, how: Any, failure: str, wall: float, seed: int,
+            pace: float | None) -> RunResult:
+    """The run record of an engine run (either backend); ``how`` None: diverged; a RunEnd: that."""
+    if isinstance(how, RunEnd):
+        outcome = how
+    elif how is None:
+        outcome = RunEnd.DIVERGED
+    elif mon.crash_s is not None:
+        outcome, failure = RunEnd.CRASHED, f"at t = {mon.crash_s:.3f} s"
+    elif scn.spec.end == "duration" or mon.finished_s is not None:
+        outcome = RunEnd.COMPLETED
+    else:
+        outcome, failure = RunEnd.TIME_LIMIT, f"duration_s = {scn.spec.duration_s:g} s"
+    touchdowns = tuple({"t_s": e.t_us * 1e-6, "speed_m_s": float(e.speed_m_s), "crashed": bool(e.crashed)}
+                       for e in sim.vehicle.events)
+    return RunResult(
+        outcome=outcome,
+        failure=failure,
+        t_end_s=sim.t_s,
+        finished_s=None if outcome is not RunEnd.COMPLETED else (
+            sim.t_s if scn.spec.end == "duration" else mon.finished_s),
+        wall_s=wall,
+        seed=seed,
+        speed=pace,
+        physics_steps=sim.physics_steps,
+        log=sim.log,
+        actions=tuple(mon.actions),
+        events=tuple(mon.events),
+        milestones=dict(mon.milestones),
+        items_reached=dict(mon.items),
+        touchdowns=touchdowns,
+    )
+
+
 def run_scenario(
-    scn: Scenario, *, seed: int | None = None, speed: float | None | str = "scenario"
+    scn: Scenario, *, seed: int | None = None, speed: float | None | str = "scenario",
+    external: ExternalAutopilot | None = None, stop: Any = None,
 ) -> RunResult:
-    """Fly the scenario; ``seed`` and ``speed`` (None = as fast as possible) override the file's."""
+    """Fly the scenario; ``seed`` and ``speed`` (None = as fast as possible) override the file's;
+    ``external`` flies it against an external autopilot (also what ``autopilot = "px4"`` in the file
+    means, with the default ports). ``stop`` (a threading.Event) ends the run early, as the time
+    limit does."""
     from mavsitl.physics.model import DivergenceError
     from mavsitl.sim import BLOCK_US, Simulator
 
     seed = scn.spec.seed if seed is None else int(seed)
     pace = scn.speed if speed == "scenario" else speed
+    if external is None and scn.spec.autopilot == "px4":
+        external = ExternalAutopilot()
+    if external is not None:
+        return _run_external(scn, seed, pace, external, stop=stop)
     sim = Simulator.from_options(airframe=scn.airframe, level=scn.level, seed=seed, sensors=scn.sensors,
                                  params=scn.params, home=scn.home, truth=scn.spec.truth,
                                  log_rate_hz=scn.spec.log_rate_hz)
@@ -917,7 +1307,7 @@ def run_scenario(
             ok, reason = ap.load_mission(list(scn.mission))[:2]
             if not ok:
                 raise ConfigError(f"{scn.path}: the autopilot rejected the mission: {reason}")
-        mon = _Monitor(scn, sim)
+        mon = _Monitor(scn, sim, ap)
         sim.on_step.append(mon)
         # The limit on a logged tick, so the last row is the state at the limit.
         period_us = BLOCK_US * mon.every
@@ -925,37 +1315,10 @@ def run_scenario(
         failure = ""
         wall0 = time.perf_counter()
         try:
-            how = sim.run(until_us=limit_us, speed=pace)
+            how = sim.run(until_us=limit_us, speed=pace, stop_event=stop)
         except DivergenceError as exc:
             how, failure = None, str(exc)
-        wall = time.perf_counter() - wall0
-        if how is None:
-            outcome = RunEnd.DIVERGED
-        elif mon.crash_s is not None:
-            outcome, failure = RunEnd.CRASHED, f"at t = {mon.crash_s:.3f} s"
-        elif scn.spec.end == "duration" or mon.finished_s is not None:
-            outcome = RunEnd.COMPLETED
-        else:
-            outcome, failure = RunEnd.TIME_LIMIT, f"duration_s = {scn.spec.duration_s:g} s"
-        touchdowns = tuple({"t_s": e.t_us * 1e-6, "speed_m_s": float(e.speed_m_s), "crashed": bool(e.crashed)}
-                           for e in sim.vehicle.events)
-        return RunResult(
-            outcome=outcome,
-            failure=failure,
-            t_end_s=sim.t_s,
-            finished_s=None if outcome is not RunEnd.COMPLETED else (
-                sim.t_s if scn.spec.end == "duration" else mon.finished_s),
-            wall_s=wall,
-            seed=seed,
-            speed=pace,
-            physics_steps=sim.physics_steps,
-            log=sim.log,
-            actions=tuple(mon.actions),
-            events=tuple(mon.events),
-            milestones=dict(mon.milestones),
-            items_reached=dict(mon.items),
-            touchdowns=touchdowns,
-        )
+        return _result(scn, sim, mon, how, failure, time.perf_counter() - wall0, seed, pace)
 
 
 def evaluate_checks(scn: Scenario, run: RunResult) -> list[CheckResult]:
@@ -1165,6 +1528,26 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=None, help="override the scenario's seed")
     p.add_argument("--speed", default=None, metavar="X|max",
                    help="override the scenario's pacing: a factor of real time, or 'max' (the default)")
+    g = p.add_argument_group(
+        "an external autopilot (--autopilot px4)",
+        "mavsitl listens on the HIL port and flies the scenario as a ground station on the autopilot's "
+        "MAVLink link: the mission by the mission protocol, the actions as commands, the events from its "
+        "telemetry; every check is computed from the truth log.")
+    g.add_argument("--autopilot", choices=("builtin", "px4"), default=None,
+                   help="who flies: the built-in autopilot (default) or an external one over the PX4 "
+                        "simulator API (PX4 SITL, `mavsitl autopilot --hil`); overrides the file's autopilot")
+    g.add_argument("--autopilot-cmd", default=None, metavar="CMD",
+                   help="start the autopilot with this command once the HIL port is open, and end it with "
+                        "the run (also on failure and SIGTERM), e.g. \"px4 -i 0 ...\"")
+    g.add_argument("--hil", default=None, metavar="URI",
+                   help="the HIL link (default tcpin:127.0.0.1:4560; + --instance)")
+    g.add_argument("--instance", type=int, default=0, metavar="N",
+                   help="the autopilot's instance: HIL port + N, system id 1 + N, telemetry on 14540 + N")
+    g.add_argument("--autopilot-gcs", default=None, metavar="HOST:PORT",
+                   help="where the autopilot's telemetry arrives (default 127.0.0.1:14540 + N, where PX4 "
+                        "sends its offboard-API link from 14580 + N)")
+    g.add_argument("--autopilot-timeout", type=float, default=60.0, metavar="S",
+                   help="wall seconds to wait for the autopilot to connect (default 60)")
 
 
 def _writable_parent(opt: str, path: str) -> None:
@@ -1175,10 +1558,39 @@ def _writable_parent(opt: str, path: str) -> None:
         raise UserError(f"{opt}: directory {parent} does not exist")
 
 
+def external_from_args(args: argparse.Namespace, scn: Scenario) -> ExternalAutopilot | None:
+    """The external autopilot the options and the file ask for (None: the built-in one)."""
+    from mavsitl.cli import UserError
+
+    who = getattr(args, "autopilot", None) or scn.spec.autopilot
+    if who != "px4":
+        given = [f for f, v in (("--autopilot-cmd", args.autopilot_cmd), ("--hil", args.hil),
+                                ("--autopilot-gcs", args.autopilot_gcs)) if v is not None]
+        if given:
+            raise UserError(f"{', '.join(given)}: for an external autopilot only (--autopilot px4)")
+        return None
+    if not (args.autopilot_timeout > 0 and math.isfinite(args.autopilot_timeout)):
+        raise UserError(f"--autopilot-timeout: expected a number of seconds > 0, got {args.autopilot_timeout}")
+    if not 0 <= args.instance <= 254:
+        raise UserError(f"--instance: expected 0 to 254 (system id 1 + N), got {args.instance}")
+    gcs_bind = None
+    if args.autopilot_gcs is not None:
+        host, sep, port = args.autopilot_gcs.rpartition(":")
+        if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+            raise UserError(f"--autopilot-gcs: expected HOST:PORT, got {args.autopilot_gcs!r}")
+        gcs_bind = (host, int(port))
+    return ExternalAutopilot(hil_uri=args.hil or "tcpin:127.0.0.1:4560", instance=args.instance,
+                             gcs_bind=gcs_bind, command=args.autopilot_cmd,
+                             connect_timeout_s=args.autopilot_timeout)
+
+
 def main(args: argparse.Namespace) -> int:
-    from mavsitl.cli import UserError, parse_speed
+    from mavsitl.cli import UserError, parse_speed, stop_on_sigterm
 
     scn = load_scenario(args.file)
+    external = external_from_args(args, scn)
+    if external is not None:
+        check_external(scn)
     speed: float | None | str = "scenario" if args.speed is None else parse_speed(args.speed)
     for opt, path in (("--junit", args.junit), ("--log", args.log)):
         if path is not None:
@@ -1194,8 +1606,15 @@ def main(args: argparse.Namespace) -> int:
     pace = scn.speed if speed == "scenario" else speed
     print(f"mavsitl mission {scn.path}: '{scn.name}', airframe {scn.airframe.name} ({scn.level}), seed "
           f"{scn.spec.seed if args.seed is None else args.seed}, "
-          f"{'as fast as possible' if pace is None else f'{pace:g}x real time'}", flush=True)
-    run = run_scenario(scn, seed=args.seed, speed=speed)
+          f"{'as fast as possible' if pace is None else f'{pace:g}x real time'}"
+          + ("" if external is None else f", external autopilot on {external.hil_uri} (instance "
+             f"{external.instance}), its telemetry on UDP {external.gcs_address[0]}:{external.gcs_address[1]}"),
+          flush=True)
+    import threading
+
+    stop = threading.Event()
+    with stop_on_sigterm(stop.set):
+        run = run_scenario(scn, seed=args.seed, speed=speed, external=external, stop=stop)
     checks = evaluate_checks(scn, run)
     report = build_report(scn, run, checks)
 

@@ -53,6 +53,7 @@ class HilServer:
         status: Callable[[str], None] | None = None,
         log_rate_hz: float = 0.0,
         battery: Any = None,
+        keep_log: bool = False,
     ) -> None:
         from mavsitl.geodesy import Home
 
@@ -61,7 +62,7 @@ class HilServer:
         self.backend = HilBackend(options, n_motors=vehicle.airframe.n_rotors, home=self.home,
                                   transport=transport, status=status)
         self.engine = Engine(vehicle, sensors, self.backend, home=self.home, seed=options.seed,
-                             log_rate_hz=log_rate_hz, battery=battery, keep_log=False)
+                             log_rate_hz=log_rate_hz, battery=battery, keep_log=keep_log)
         self.on_step = on_step
         self.engine.on_step.append(self._hook)
         self._stop = threading.Event()
@@ -186,9 +187,13 @@ def build_server(
     transport: Transport | None = None,
     on_step=None,
     log_rate_hz: float = 0.0,
+    keep_log: bool = False,
+    airframe: Any = None,
+    sensor_config: Any = None,
 ) -> HilServer:
     """Airframe, vehicle, sensor suite, battery and server for ``options`` (the transport opens on
-    ``open()``)."""
+    ``open()``); ``airframe`` and ``sensor_config`` objects replace the options' names (a scenario
+    has them already)."""
     from mavsitl.battery import Battery, spec_for_airframe
     from mavsitl.geodesy import Home
     from mavsitl.physics.airframe import airframe_path, load_airframe
@@ -196,12 +201,13 @@ def build_server(
     from mavsitl.sensors.config import sensor_config_for_run
     from mavsitl.sensors.suite import SensorSuite
 
-    af = load_airframe(options.airframe)
+    af = airframe if airframe is not None else load_airframe(options.airframe)
     vehicle = Vehicle(af, level=options.level, dt_us=options.physics_dt_us)
     home = options.home if options.home is not None else Home()
     rng = np.random.default_rng(options.seed)
-    cfg = sensor_config_for_run(airframe_path(options.airframe), options.sensors_file)
+    cfg = sensor_config if sensor_config is not None else sensor_config_for_run(
+        airframe_path(options.airframe), options.sensors_file)
     sensors = SensorSuite(cfg, rng, home, af.gravity_m_s2)
     battery = Battery(spec_for_airframe(af.motor.max_voltage_V)) if af.motor is not None else None
     return HilServer(vehicle, sensors, options, home=home, transport=transport, on_step=on_step, status=status,
-                     log_rate_hz=log_rate_hz, battery=battery)
+                     log_rate_hz=log_rate_hz, battery=battery, keep_log=keep_log)
