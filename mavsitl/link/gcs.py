@@ -25,10 +25,11 @@ battery; PREARM_CHECK when armable; the RC receiver present and healthy while MA
 are fresh, as PX4; the geofence health bit so MAVProxy does not report a breach),
 ATTITUDE, ATTITUDE_QUATERNION, GLOBAL_POSITION_INT (alt AMSL, relative_alt above home),
 LOCAL_POSITION_NED, GPS_RAW_INT (the GPS receiver's last fix), VFR_HUD, EXTENDED_SYS_STATE (landed
-state), HOME_POSITION, BATTERY_STATUS (the battery model), MISSION_CURRENT (with total and
-mission_state; also on every change). Events: MISSION_ITEM_REACHED once per reach in the order
-of the reaches (an item reached again after a DO_JUMP is announced again), STATUSTEXT for every
-autopilot event and every rejected command (with its reason).
+state), HOME_POSITION, BATTERY_STATUS (the battery model; without one, none, and SYS_STATUS claims no
+battery), MISSION_CURRENT (with total and mission_state; also on every change). Events:
+MISSION_ITEM_REACHED once per reach in the order of the reaches (an item reached again after a
+DO_JUMP is announced again), STATUSTEXT for every autopilot event and every rejected command (with
+its reason).
 
 Commands (COMMAND_LONG and COMMAND_INT; every one is answered by a COMMAND_ACK to its sender within
 the same service call, target fields = the sender; NaN = "unchanged / default"; a repetition
@@ -639,7 +640,8 @@ def to_mavlink_gps_raw_int(mav, t_us: int, gps: Any):
         _clamp_int(gps.eph_m * 100, 0, 65534),
         _clamp_int(gps.epv_m * 100, 0, 65534),
         _clamp_int(gps.ground_speed_m_s * 100, 0, 65534),
-        _clamp_int(gps.course_deg * 100, 0, 35999),
+        # A course the receiver does not know (HIL_GPS cog = UINT16_MAX arrives as NaN) stays unknown.
+        _clamp_int(gps.course_deg * 100, 0, 35999) if math.isfinite(gps.course_deg) else 65535,
         int(gps.satellites_visible),
         0,
         _clamp_int(gps.eph_m * 1000, 0, 2**32 - 1),
@@ -649,7 +651,11 @@ def to_mavlink_gps_raw_int(mav, t_us: int, gps: Any):
 
 def to_mavlink_sys_status(mav, s: Snapshot, battery: Any):
     present = enabled = SENSORS_PRESENT
-    health = SENSORS_PRESENT
+    if battery is None:
+        # No battery model (an autopilot process without physics): no battery sensor is claimed, and
+        # the voltage, current and remaining fields below say "unknown".
+        present = enabled = SENSORS_PRESENT & ~mavlink.MAV_SYS_STATUS_SENSOR_BATTERY
+    health = present
     for ok, bits in (
         (s.imu_ok, mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL),
         (s.mag_ok, mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG),
@@ -1573,7 +1579,7 @@ def attach(sim: Any, options: GcsOptions, *, battery_spec: Any = None) -> GcsLin
         battery = Battery(battery_spec or spec_for_airframe(af.motor.max_voltage_V))
     elif battery_spec is not None:
         battery.set_spec(battery_spec)
-    link = GcsLink(
+    link = open_link(
         sim.autopilot,
         options,
         n_rotors=af.n_rotors,
@@ -1582,13 +1588,6 @@ def attach(sim: Any, options: GcsOptions, *, battery_spec: Any = None) -> GcsLin
         gps=lambda: sim.sensors.latest.gps,
         extra_params=(BatteryParams(battery),),
     )
-    link.open()
-    try:
-        if options.mission_file:
-            load_mission_file_into(link, options.mission_file)
-    except BaseException:
-        link.close()
-        raise
     last = [sim.t_us]
 
     def hook(s: Any) -> None:
@@ -1603,8 +1602,39 @@ def attach(sim: Any, options: GcsOptions, *, battery_spec: Any = None) -> GcsLin
     return link
 
 
-def load_mission_file_into(link: GcsLink, path: str) -> None:
-    """Load a .plan / WPL file as the vehicle's mission (and the one a download returns)."""
+def open_link(
+    vehicle: VehicleApi,
+    options: GcsOptions,
+    *,
+    n_rotors: int,
+    origin: Home,
+    battery: Any = None,
+    gps: Callable[[], Any] | None = None,
+    extra_params: Sequence[ParamRegistry] = (),
+) -> GcsLink:
+    """Open the GCS link of an autopilot: bind the sockets, apply ``options.params_file`` and load
+    ``options.mission_file`` (a ConfigError names the file). What :func:`attach` does for the
+    in-process simulator, and what ``mavsitl autopilot --hil`` does with no simulator in its process
+    (``battery=None``: SYS_STATUS claims no battery, no BATTERY_STATUS). The caller services the link
+    once per tick with the simulated time and closes it.
+    """
+    link = GcsLink(
+        vehicle, options, n_rotors=n_rotors, origin=origin, battery=battery, gps=gps,
+        extra_params=extra_params,
+    )
+    try:
+        link.open()  # a bad parameter file raises after the sockets are bound: close them too
+        if options.mission_file:
+            load_mission_file_into(link, options.mission_file)
+    except BaseException:
+        link.close()
+        raise
+    return link
+
+
+def load_mission_file_into(link: GcsLink, path: str) -> list:
+    """Load a .plan / WPL file as the vehicle's mission (and the one a download returns); returns
+    its :class:`mavsitl.mission.MissionItem` s."""
     from mavsitl.config import ConfigError
     from mavsitl.mission import MissionError, load_mission_file
 
@@ -1617,3 +1647,4 @@ def load_mission_file_into(link: GcsLink, path: str) -> None:
     if not ok:
         raise ConfigError(f"--mission {path}: {reason}")
     link.missions.set_items(wire)
+    return items
