@@ -22,6 +22,7 @@ BAT1_V_CHARGED; it is a parameter, and a pack from a data sheet replaces it.
 
 from __future__ import annotations
 
+import bisect
 import dataclasses
 import math
 
@@ -122,16 +123,16 @@ class Battery:
         self.spec = spec
         self.consumed_C = (1.0 - spec.initial_soc) * spec.capacity_C
         self.consumed_J = 0.0
+        self._xs = tuple(float(x) for x in spec.ocv_soc)
+        self._ys = tuple(float(y) for y in spec.ocv_cell_V)
         self.current_A = spec.idle_current_A
         self.voltage_V = self.open_circuit_V() - spec.internal_resistance_ohm * self.current_A
-        self._soc_np = np.asarray(spec.ocv_soc)
-        self._v_np = np.asarray(spec.ocv_cell_V)
 
     def set_spec(self, spec: BatterySpec) -> None:
         """Change capacity, cells or resistance mid-run (parameter set); the drawn charge is kept."""
         self.spec = spec
-        self._soc_np = np.asarray(spec.ocv_soc)
-        self._v_np = np.asarray(spec.ocv_cell_V)
+        self._xs = tuple(float(x) for x in spec.ocv_soc)
+        self._ys = tuple(float(y) for y in spec.ocv_cell_V)
 
     @property
     def soc(self) -> float:
@@ -169,28 +170,43 @@ class Battery:
 
     def open_circuit_V(self, soc: float | None = None) -> float:
         s = self.soc if soc is None else soc
-        sp = self.spec
-        return sp.cells * float(np.interp(s, sp.ocv_soc, sp.ocv_cell_V))
+        return self.spec.cells * self._ocv_cell_V(s)
+
+    def _ocv_cell_V(self, soc: float) -> float:
+        """np.interp(soc, ocv_soc, ocv_cell_V), the same arithmetic, without converting the tables on
+        every call (that conversion was ~10 µs, twice per 4 ms block, a third of a mission's block)."""
+        xs, ys = self._xs, self._ys
+        if soc <= xs[0]:
+            return ys[0]
+        if soc >= xs[-1]:
+            return ys[-1]
+        j = bisect.bisect_right(xs, soc) - 1
+        slope = (ys[j + 1] - ys[j]) / (xs[j + 1] - xs[j])
+        return slope * (soc - xs[j]) + ys[j]
 
     def pack_current_A(self, load_power_W: float) -> float:
         """The pack current that delivers ``load_power_W`` plus the idle current at this charge."""
-        e = self.open_circuit_V()
-        r = self.spec.internal_resistance_ohm
-        p = max(0.0, load_power_W)  # ideal ESCs do not regenerate into the pack
+        return self._current_A(self.open_circuit_V(), load_power_W)
+
+    def _current_A(self, e: float, load_power_W: float) -> float:
+        sp = self.spec
+        r = sp.internal_resistance_ohm
+        p = load_power_W if load_power_W > 0.0 else 0.0  # ideal ESCs do not regenerate into the pack
         if r <= 0.0:
             i_load = p / e
         else:
             disc = e * e - 4.0 * r * p
             # Above E²/(4R) the pack cannot deliver: clamp at its maximum-power current.
             i_load = e / (2.0 * r) if disc <= 0.0 else (e - math.sqrt(disc)) / (2.0 * r)
-        return i_load + self.spec.idle_current_A
+        return i_load + sp.idle_current_A
 
     def step(self, dt_s: float, load_power_W: float) -> None:
         """Advance by ``dt_s`` with the motors drawing ``load_power_W`` (current held over the step)."""
-        i = self.pack_current_A(load_power_W)
-        v = self.open_circuit_V() - self.spec.internal_resistance_ohm * i
+        e = self.open_circuit_V()  # once: the charge drawn changes only below
+        i = self._current_A(e, load_power_W)
+        v = e - self.spec.internal_resistance_ohm * i
         self.current_A = i
-        self.voltage_V = max(0.0, v)
+        self.voltage_V = v if v > 0.0 else 0.0
         self.consumed_C += i * dt_s
         self.consumed_J += self.voltage_V * i * dt_s
 

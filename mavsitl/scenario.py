@@ -1298,9 +1298,13 @@ def run_scenario(
         external = ExternalAutopilot()
     if external is not None:
         return _run_external(scn, seed, pace, external, stop=stop)
-    sim = Simulator.from_options(airframe=scn.airframe, level=scn.level, seed=seed, sensors=scn.sensors,
+    from mavsitl.battery import Battery, spec_for_airframe
+
+    af = scn.airframe
+    battery = Battery(spec_for_airframe(af.motor.max_voltage_V)) if af.motor is not None else None
+    sim = Simulator.from_options(airframe=af, level=scn.level, seed=seed, sensors=scn.sensors,
                                  params=scn.params, home=scn.home, truth=scn.spec.truth,
-                                 log_rate_hz=scn.spec.log_rate_hz)
+                                 log_rate_hz=scn.spec.log_rate_hz, battery=battery)
     with sim:
         ap = sim.autopilot
         if scn.mission:
