@@ -227,3 +227,16 @@ def test_heartbeat_and_set_message_interval():
     assert hb.type == m2.MAV_TYPE_HEXAROTOR and hb.autopilot == m2.MAV_AUTOPILOT_INVALID
     cmd = _wire(hil.to_mavlink_set_message_interval(115, 5000))
     assert cmd.command == 511 and cmd.param1 == 115 and cmd.param2 == 5000
+
+
+def test_codec_pack_advances_the_sequence_number_as_mavlink_send_does():
+    """Each frame carries the link's sequence number, which then advances mod 256 (pymavlink's
+    MAVLink.send; msg.pack alone would leave it at 0 for every frame)."""
+    codec = hil.HilCodec(1, 51)
+    rx = m2.MAVLink(None, 255, 0)
+    seqs = []
+    for k in range(600):
+        msg = hil.to_mavlink_heartbeat() if k % 2 else hil.to_mavlink_command_ack(511, 0)
+        (m,) = rx.parse_buffer(codec.pack(msg))
+        seqs.append(m.get_seq())
+    assert seqs == [k % 256 for k in range(600)] and codec.mav.seq == 600 % 256

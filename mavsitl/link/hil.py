@@ -571,7 +571,12 @@ class HilCodec:
         self.stream = MavlinkStream(self.mav)
 
     def pack(self, msg: Any) -> bytes:
-        return msg.pack(self.mav)
+        """``msg`` framed as pymavlink's ``MAVLink.send`` frames it: with the link's sequence number,
+        which then advances (mod 256)."""
+        mav = self.mav
+        data = msg.pack(mav)
+        mav.seq = (mav.seq + 1) % 256
+        return data
 
     def feed(self, data: bytes, *, datagram: bool = False) -> list[Any]:
         return self.stream.feed(data, datagram=datagram)
