@@ -45,13 +45,22 @@ Default ports (PX4's): TCP 4560 + instance (PX4 connects to the simulator), UDP 
 Robust framing: :class:`MavlinkStream` finds frames itself and hands each candidate to
 ``MAVLink.decode``. A candidate that fails (bad CRC, unknown id, truncated) is counted and the scan
 resumes one byte after its start marker, so garbage never swallows the genuine frame behind it.
+
+Fast paths (the lockstep loop's per-message cost): :class:`HilCodec` packs HIL_SENSOR, HIL_GPS,
+HIL_STATE_QUATERNION and HEARTBEAT straight from the samples into bytes identical to
+``codec.pack(to_mavlink_*(...))`` (``pack_hil_sensor`` ...), without pymavlink message objects.
+Field order, formats, ids and CRC_EXTRA come from pymavlink's generated classes (:class:`WireLayout`);
+whatever a fast path does not handle exactly is handed to the pymavlink path.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
-from collections.abc import Sequence
+import struct
+from collections.abc import Callable, Sequence
+from operator import itemgetter
 from typing import Any
 
 import numpy as np
@@ -438,6 +447,89 @@ def to_mavlink_command_ack(command: int, result: int) -> mavlink2.MAVLink_comman
 
 
 # ---------------------------------------------------------------------------------------------------
+# Wire layouts and the CRC, for the fast paths
+
+
+@functools.cache
+def _mcrf4xx_table() -> tuple[int, ...]:
+    table = []
+    for i in range(256):
+        c = i
+        for _ in range(8):
+            c = (c >> 1) ^ 0x8408 if c & 1 else c >> 1
+        table.append(c)
+    return tuple(table)
+
+
+def crc16_mcrf4xx(data: bytes, crc: int = 0xFFFF) -> int:
+    """CRC-16/MCRF4XX (MAVLink's "X.25" checksum) with a 256-entry table, continuing from ``crc``.
+    Only used when pymavlink's own fast CRC (the ``fastcrc`` package, a pymavlink dependency) is
+    missing: ~18 µs for a 75-byte frame against ~0.3 µs for fastcrc and ~50 µs for pymavlink's loop."""
+    table = _mcrf4xx_table()
+    for b in data:
+        crc = (crc >> 8) ^ table[(crc ^ b) & 0xFF]
+    return crc
+
+
+def mcrf4xx_function() -> Callable[..., int]:
+    """``f(data, crc=0xFFFF) -> int``: pymavlink's CRC when it has the fast one, else the table."""
+    fast = getattr(mavlink2, "mcrf4xx", None)
+    return fast if fast is not None else crc16_mcrf4xx
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class WireLayout:
+    """One message's payload as pymavlink lays it out (fields largest type first, extensions last),
+    read from its generated class: nothing here is typed by hand.
+
+    ``struct`` packs the payload's values in wire order; ``index[name]`` is where a field's value
+    sits among them (an int, or a slice for an array); ``to_wire`` reorders values given in the XML
+    order of ``fieldnames`` (arrays flattened) into wire order, or is None when the orders agree."""
+
+    msgid: int
+    crc_extra: int
+    struct: struct.Struct
+    index: dict[str, int | slice]
+    to_wire: Callable[[Sequence[Any]], tuple[Any, ...]] | None
+
+    @classmethod
+    def of(cls, msg_cls: type) -> WireLayout:
+        st = struct.Struct(msg_cls.unpacker.format)
+        index: dict[str, int | slice] = {}
+        k = 0
+        for name, n in zip(msg_cls.ordered_fieldnames, msg_cls.lengths, strict=True):
+            index[name] = slice(k, k + n) if n > 1 else k
+            k += n
+        if k != len(st.unpack(bytes(st.size))):
+            raise ValueError(f"{msg_cls.msgname}: pymavlink's lengths do not match {st.format!r}")
+        xml_to_wire: list[int] = []
+        for name in msg_cls.fieldnames:
+            ix = index[name]
+            xml_to_wire.extend(range(ix.start, ix.stop) if isinstance(ix, slice) else (ix,))
+        wire_from_xml = [0] * k
+        for xml_pos, wire_pos in enumerate(xml_to_wire):
+            wire_from_xml[wire_pos] = xml_pos
+        to_wire = None if wire_from_xml == list(range(k)) else itemgetter(*wire_from_xml)
+        return cls(int(msg_cls.id), int(msg_cls.crc_extra), st, index, to_wire)
+
+    def frame_headers(self, system_id: int, component_id: int) -> tuple[bytes, ...]:
+        """For each sequence number 0..255, the MAVLink 2 header bytes after STX and length:
+        incompat_flags 0, compat_flags 0, seq, sysid, compid, 24-bit msgid (little-endian)."""
+        m = self.msgid
+        tail = bytes((system_id, component_id, m & 0xFF, (m >> 8) & 0xFF, m >> 16))
+        return tuple(bytes((0, 0, seq)) + tail for seq in range(256))
+
+
+_LEN_BYTE = tuple(bytes((n,)) for n in range(256))
+_CRC_BYTES = struct.Struct("<H").pack
+_F64 = np.dtype(np.float64)
+# Unbound, to skip a bound method per call. float.__round__ is round() for a float (numpy's float64
+# is one); anything else (numpy's float32, say) raises TypeError, and the message takes the slow path.
+_tolist = np.ndarray.tolist
+_fround = float.__round__
+
+
+# ---------------------------------------------------------------------------------------------------
 # Framing
 
 
@@ -564,15 +656,213 @@ class MavlinkStream:
 
 
 class HilCodec:
-    """One link's MAVLink object (explicit dialect, our system/component id) and its input framer."""
+    """One link's MAVLink object (explicit dialect, our system/component id) and its input framer.
+
+    Output: ``pack(msg)`` for any message, and for the four the simulator streams, ``pack_hil_sensor``,
+    ``pack_hil_gps``, ``pack_hil_state_quaternion`` and ``pack_heartbeat``, which take what the
+    matching ``to_mavlink_*`` takes and return the very bytes ``pack(to_mavlink_*(...))`` returns
+    (same conversions, saturation and rounding, zero-truncated MAVLink 2 payload, CRC), several times
+    faster. All of them use and advance the one sequence number ``mav.seq``, as pymavlink's
+    ``MAVLink.send`` does. Inputs the fast code does not take as they are (an array that is not
+    float64 where the slow path computes in the array's type, a value out of a field's range, NaN in
+    an integer field, outgoing signing) are handed to ``pack(to_mavlink_*(...))`` itself, so the bytes
+    (or the exception) are pymavlink's; ``fast_fallbacks`` counts those. The system and component ids
+    are the ones given here (``mav.srcSystem``/``srcComponent`` are read once).
+
+    Input: ``feed``, pymavlink messages from the link's framer (:class:`MavlinkStream`).
+    """
 
     def __init__(self, system_id: int = 1, component_id: int = mavlink2.MAV_COMP_ID_AUTOPILOT1) -> None:
         self.mav = new_mavlink(system_id, component_id)
         self.stream = MavlinkStream(self.mav)
+        self.fast_fallbacks = 0
+        self._crc = mcrf4xx_function()
+        sysid, compid = self.mav.srcSystem, self.mav.srcComponent
+        self._sensor = WireLayout.of(mavlink2.MAVLink_hil_sensor_message)
+        self._gps = WireLayout.of(mavlink2.MAVLink_hil_gps_message)
+        self._truth = WireLayout.of(mavlink2.MAVLink_hil_state_quaternion_message)
+        self._hb = WireLayout.of(mavlink2.MAVLink_heartbeat_message)
+        self._hdr_sensor = self._sensor.frame_headers(sysid, compid)
+        self._hdr_gps = self._gps.frame_headers(sysid, compid)
+        self._hdr_truth = self._truth.frame_headers(sysid, compid)
+        self._hdr_hb = self._hb.frame_headers(sysid, compid)
+        self._extra_sensor = bytes((self._sensor.crc_extra,))
+        self._extra_gps = bytes((self._gps.crc_extra,))
+        self._extra_truth = bytes((self._truth.crc_extra,))
+        self._extra_hb = bytes((self._hb.crc_extra,))
+        self._hb_payloads: dict[int, bytes] = {}
+        # pymavlink's own XML order (its constructors' order) → wire order, as the layouts found it.
+        self._sensor_payload = self._payload_packer(self._sensor)
+        self._gps_payload = self._payload_packer(self._gps)
+        self._truth_payload = self._payload_packer(self._truth)
+        self._hb_payload = self._payload_packer(self._hb)
+
+    @staticmethod
+    def _payload_packer(layout: WireLayout) -> Callable[..., bytes]:
+        pack = layout.struct.pack
+        to_wire = layout.to_wire
+        if to_wire is None:
+            return pack
+        return lambda *xml_values: pack(*to_wire(xml_values))
+
+    def _frame(self, headers: tuple[bytes, ...], extra: bytes, payload: bytes) -> bytes:
+        """A MAVLink 2 frame of ``payload`` (full length, wire order) as pymavlink's ``_pack`` makes
+        it: trailing zeros cut (one byte kept), the current sequence number, CRC with CRC_EXTRA."""
+        body = payload.rstrip(b"\0") or payload[:1]
+        mav = self.mav
+        seq = mav.seq
+        mav.seq = (seq + 1) % 256
+        body = _LEN_BYTE[len(body)] + headers[seq] + body
+        return b"\xfd" + body + _CRC_BYTES(self._crc(body + extra))
+
+    def _fallback(self, msg: Any) -> bytes:
+        self.fast_fallbacks += 1
+        return self.pack(msg)
+
+    def pack_hil_sensor(
+        self,
+        time_usec: int,
+        imu: ImuSample,
+        mag: MagSample | None = None,
+        baro: BaroSample | None = None,
+        sensor_id: int = 0,
+    ) -> bytes:
+        """``pack(to_mavlink_hil_sensor(time_usec, imu, mag, baro, sensor_id))``, fast."""
+        if self.mav.signing.sign_outgoing:
+            return self._fallback(to_mavlink_hil_sensor(time_usec, imu, mag, baro, sensor_id))
+        try:
+            # tolist() gives the values float(a[i]) gives, for any numeric dtype.
+            ax, ay, az = _tolist(imu.accel_frd_m_s2)
+            gx, gy, gz = _tolist(imu.gyro_frd_rad_s)
+            fields = FIELDS_IMU
+            if mag is not None:
+                mx, my, mz = _tolist(mag.field_frd_gauss)
+                fields |= FIELDS_MAG
+            else:
+                mx = my = mz = 0.0
+            if baro is not None:
+                p_hPa = float(baro.pressure_hPa)
+                alt_m = float(baro.pressure_alt_m)
+                t_degC = float(baro.temperature_degC)
+                fields |= FIELDS_BARO
+            else:
+                p_hPa = alt_m = t_degC = 0.0
+            payload = self._sensor_payload(
+                int(time_usec), ax, ay, az, gx, gy, gz, mx, my, mz, p_hPa, 0.0, alt_m, t_degC, fields,
+                sensor_id,
+            )  # fmt: skip
+        except Exception:
+            return self._fallback(to_mavlink_hil_sensor(time_usec, imu, mag, baro, sensor_id))
+        return self._frame(self._hdr_sensor, self._extra_sensor, payload)
+
+    def pack_hil_gps(self, time_unix_usec: int, gps: GpsSample, gps_id: int = 0) -> bytes:
+        """``pack(to_mavlink_hil_gps(time_unix_usec, gps, gps_id))``, fast.
+
+        The integer fields are ``round(x)`` here and the struct's range check stands for the
+        saturation of ``_i32``/``_i16``/``_u16``: a value they would clamp (or NaN/inf) raises, and the
+        message takes the pymavlink path, which clamps."""
+        if self.mav.signing.sign_outgoing:
+            return self._fallback(to_mavlink_hil_gps(time_unix_usec, gps, gps_id))
+        try:
+            v = gps.vel_ned_m_s
+            if v.dtype is not _F64:
+                raise TypeError("not float64")  # the slow path multiplies in the array's own type
+            vn, ve, vd = _tolist(v)
+            course = gps.course_deg
+            cog = (
+                COG_UNKNOWN
+                if course is None or not math.isfinite(course)
+                else int(round(course % 360.0 * 100.0)) % 36000
+            )
+            payload = self._gps_payload(
+                int(time_unix_usec),
+                int(gps.fix_type),
+                _fround(gps.lat_deg * 1e7),
+                _fround(gps.lon_deg * 1e7),
+                _fround(gps.alt_msl_m * 1e3),
+                _fround(gps.eph_m * 100.0),
+                _fround(gps.epv_m * 100.0),
+                _fround(gps.ground_speed_m_s * 100.0),
+                _fround(vn * 100.0),
+                _fround(ve * 100.0),
+                _fround(vd * 100.0),
+                cog,
+                int(gps.satellites_visible),
+                gps_id,
+                0,
+            )
+        except Exception:
+            return self._fallback(to_mavlink_hil_gps(time_unix_usec, gps, gps_id))
+        return self._frame(self._hdr_gps, self._extra_gps, payload)
+
+    def pack_hil_state_quaternion(self, truth: TruthSample) -> bytes:
+        """``pack(to_mavlink_hil_state_quaternion(truth))``, fast (integer fields as in
+        :meth:`pack_hil_gps`: in range, or the pymavlink path)."""
+        if self.mav.signing.sign_outgoing:
+            return self._fallback(to_mavlink_hil_state_quaternion(truth))
+        try:
+            v = truth.v_ned_m_s
+            a = truth.a_ned_m_s2
+            if v.dtype is not _F64 or a.dtype is not _F64:
+                raise TypeError("not float64")
+            q0, q1, q2, q3 = _tolist(truth.q_nb_wxyz)
+            wx, wy, wz = _tolist(truth.w_frd_rad_s)
+            vx, vy, vz = _tolist(v)
+            ax, ay, az = _tolist(a)
+            airspeed_cm_s = _fround(truth.airspeed_m_s * 100.0)
+            payload = self._truth_payload(
+                int(truth.t_us),
+                q0,
+                q1,
+                q2,
+                q3,
+                wx,
+                wy,
+                wz,
+                _fround(truth.lat_deg * 1e7),
+                _fround(truth.lon_deg * 1e7),
+                _fround(truth.alt_msl_m * 1e3),
+                _fround(vx * 100.0),
+                _fround(vy * 100.0),
+                _fround(vz * 100.0),
+                airspeed_cm_s,
+                airspeed_cm_s,
+                _fround(ax * 1e3),
+                _fround(ay * 1e3),
+                _fround(az * 1e3),
+            )
+        except Exception:
+            return self._fallback(to_mavlink_hil_state_quaternion(truth))
+        return self._frame(self._hdr_truth, self._extra_truth, payload)
+
+    def pack_heartbeat(
+        self, heartbeat: int | mavlink2.MAVLink_heartbeat_message = mavlink2.MAV_TYPE_QUADROTOR
+    ) -> bytes:
+        """A HEARTBEAT: given a MAV_TYPE, ``pack(to_mavlink_heartbeat(heartbeat))`` (its payload is
+        kept per type); given a heartbeat message, ``pack(heartbeat)``."""
+        if self.mav.signing.sign_outgoing:
+            if isinstance(heartbeat, mavlink2.MAVLink_heartbeat_message):
+                return self._fallback(heartbeat)
+            return self._fallback(to_mavlink_heartbeat(heartbeat))
+        if isinstance(heartbeat, mavlink2.MAVLink_heartbeat_message):
+            try:
+                payload = self._hb_payload(*(getattr(heartbeat, name) for name in heartbeat.fieldnames))
+            except Exception:
+                return self._fallback(heartbeat)
+        else:
+            payload = self._hb_payloads.get(heartbeat)
+            if payload is None:
+                msg = to_mavlink_heartbeat(heartbeat)
+                try:
+                    payload = self._hb_payload(*(getattr(msg, name) for name in msg.fieldnames))
+                except Exception:
+                    return self._fallback(msg)
+                self._hb_payloads[heartbeat] = payload
+        return self._frame(self._hdr_hb, self._extra_hb, payload)
 
     def pack(self, msg: Any) -> bytes:
         """``msg`` framed as pymavlink's ``MAVLink.send`` frames it: with the link's sequence number,
-        which then advances (mod 256)."""
+        which then advances (mod 256). The fast ``pack_*`` methods share that number."""
         mav = self.mav
         data = msg.pack(mav)
         mav.seq = (mav.seq + 1) % 256
