@@ -190,7 +190,8 @@ def _bad(rng, real: bytes, kind: int) -> bytes:
     return bytes(b)
 
 
-def test_stream_recovers_every_genuine_frame_behind_garbage():
+@pytest.mark.parametrize("method", ["feed", "feed_fast"])
+def test_stream_recovers_every_genuine_frame_behind_garbage(method):
     rng = np.random.default_rng(7)
     good = _frames(3000)
     bad_template = _frames(1)[0]
@@ -203,21 +204,23 @@ def test_stream_recovers_every_genuine_frame_behind_garbage():
     i = 0
     while i < len(data):  # TCP: arbitrary chunking
         k = int(rng.integers(1, 400))
-        got += s.feed(bytes(data[i : i + k]))
+        got += getattr(s, method)(bytes(data[i : i + k]))
         i += k
     assert [m.time_usec for m in got] == [4000 * (i + 1) for i in range(3000)]
     c = s.counters
     assert c.frames == 3000 and c.bad_crc + c.unknown + c.truncated >= 2000 and c.garbage_bytes > 0
 
 
-def test_stream_datagrams_are_self_contained():
+@pytest.mark.parametrize("method", ["feed", "feed_fast"])
+def test_stream_datagrams_are_self_contained(method):
     rng = np.random.default_rng(8)
     good = _frames(500)
     s = hil.MavlinkStream(hil.new_mavlink(2, 2))
+    feed = getattr(s, method)
     got = []
     for i, f in enumerate(good):
-        got += s.feed(_bad(rng, good[0], i % 3), datagram=True)
-        got += s.feed(f, datagram=True)
+        got += feed(_bad(rng, good[0], i % 3), datagram=True)
+        got += feed(f, datagram=True)
     assert [m.time_usec for m in got] == [4000 * (i + 1) for i in range(500)]
     assert s.counters.errors >= 300
 

@@ -6,13 +6,17 @@ the same exception) for thousands of seeded random inputs, edge values included 
 beyond float32, beyond each integer field's range, ±0, rounding ties, all-zero payloads that
 MAVLink 2 truncates to one byte), with fast and pymavlink packs mixed on one sequence number.
 
-Tolerance: none (bytes equal).
+Decoder: the reference is pymavlink's parser (``parse_buffer`` on clean streams) and, on streams with
+garbage, corruption and arbitrary splits, the existing ``MavlinkStream.feed``: ``feed_fast`` must
+return the same values (exact: float32 widened to float, compared bit for bit) and the same counters.
+Tolerance everywhere: none (bytes equal, floats bit-equal).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import io
+import struct
 
 import numpy as np
 import pytest
@@ -355,6 +359,9 @@ def test_table_crc_is_pymavlinks_crc(monkeypatch):
     for _ in range(100):
         args = _random_sensor_args(rng, False)
         assert codec.pack_hil_sensor(*args) == ref.send(hil.to_mavlink_hil_sensor(*args))
+    frame = hil.to_mavlink_hil_actuator_controls(8000, [0.25] * 4, True).pack(m2.MAVLink(None, 1, 1))
+    (got,) = hil.HilCodec(2, 2).feed_fast(frame)
+    assert isinstance(got, hil.ActuatorControlsFrame) and got.time_usec == 8000
 
 
 def test_wire_layout_is_pymavlinks():
@@ -372,3 +379,216 @@ def test_wire_layout_is_pymavlinks():
     gps = hil.WireLayout.of(m2.MAVLink_hil_gps_message)
     assert gps.to_wire is not None and gps.index["fix_type"] == 11  # uint8 after the wider fields
     assert hil.WireLayout.of(m2.MAVLink_hil_sensor_message).to_wire is None
+
+
+# ---------------------------------------------------------------------------------------------------
+# Decoder
+
+CONTROL_SPECIAL = [0.0, -0.0, float("nan"), float("inf"), float("-inf"), 1e-45, 3.4028234e38, 1.0, -1.0]
+
+
+def _random_actuator(rng) -> m2.MAVLink_hil_actuator_controls_message:
+    k = int(rng.integers(0, 4))
+    c = np.zeros(16, dtype=np.float32)
+    n_nonzero = int(rng.integers(0, 17))
+    c[:n_nonzero] = rng.normal(0.5, 0.5, n_nonzero).astype(np.float32)
+    for j in rng.integers(0, 16, int(rng.integers(0, 3))):
+        c[j] = CONTROL_SPECIAL[int(rng.integers(len(CONTROL_SPECIAL)))]
+    if k == 0:
+        c[:] = 0.0  # an all-zero tail: truncation reaches into the controls (and mode/flags)
+    mode = 0 if k < 2 else int(rng.integers(0, 256))
+    flags = 0 if k == 0 else _u64(rng) if k == 3 else 1
+    t = 0 if k == 0 and rng.random() < 0.3 else _u64(rng)
+    return m2.MAVLink_hil_actuator_controls_message(t, [float(x) for x in c], mode, flags)
+
+
+def _other(rng):
+    if rng.random() < 0.5:
+        return m2.MAVLink_heartbeat_message(2, 12, 0, 0, 3, 3)
+    return hil.to_mavlink_set_message_interval(115, float(rng.integers(0, 10000)))
+
+
+def _random_stream(rng, n: int) -> tuple[bytes, list]:
+    """n frames from several senders, MAVLink 1 and 2, actuators and others; with what was sent."""
+    senders = [m2.MAVLink(None, srcSystem=s, srcComponent=c) for s, c in ((1, 1), (7, 200), (255, 0))]
+    for s in senders:
+        s.seq = int(rng.integers(0, 256))
+    data, sent = bytearray(), []
+    for _ in range(n):
+        mav = senders[int(rng.integers(len(senders)))]
+        msg = _random_actuator(rng) if rng.random() < 0.7 else _other(rng)
+        data += msg.pack(mav, force_mavlink1=bool(rng.random() < 0.2))
+        mav.seq = (mav.seq + 1) % 256
+        sent.append(msg)
+    return bytes(data), sent
+
+
+def _bits(values) -> bytes:
+    return struct.pack(f"<{len(values)}d", *values)
+
+
+def _assert_same(fast: list, ref: list) -> None:
+    """feed_fast's output against pymavlink messages: actuators as records, the rest as messages."""
+    assert len(fast) == len(ref)
+    for f, r in zip(fast, ref, strict=True):
+        if r.get_msgId() == hil.MSG_HIL_ACTUATOR_CONTROLS:
+            assert isinstance(f, hil.ActuatorControlsFrame)
+            assert (f.time_usec, f.mode, f.flags) == (r.time_usec, r.mode, r.flags)
+            assert type(f.controls) is tuple and len(f.controls) == 16
+            assert _bits(f.controls) == _bits(r.controls)  # bit-equal, NaN payloads included
+            assert (f.get_srcSystem(), f.get_srcComponent(), f.get_seq()) == (
+                r.get_srcSystem(),
+                r.get_srcComponent(),
+                r.get_seq(),
+            )
+        else:
+            assert not isinstance(f, hil.ActuatorControlsFrame)
+            assert f.get_type() == r.get_type() and f.to_dict() == r.to_dict()
+            assert f.get_seq() == r.get_seq() and f.get_srcSystem() == r.get_srcSystem()
+
+
+def test_feed_fast_returns_what_pymavlinks_parser_returns():
+    rng = np.random.default_rng(93)
+    data, sent = _random_stream(rng, 3000)
+    ref = m2.MAVLink(None, 255, 0).parse_buffer(data)
+    assert len(ref) == 3000
+    codec = hil.HilCodec(2, 2)
+    got = codec.feed_fast(data)
+    _assert_same(got, ref)
+    c = codec.stream.counters
+    assert (c.frames, c.errors, c.garbage_bytes) == (3000, 0, 0)
+    n_act = sum(m.get_msgId() == hil.MSG_HIL_ACTUATOR_CONTROLS for m in sent)
+    assert sum(isinstance(m, hil.ActuatorControlsFrame) for m in got) == n_act > 1500
+    truncated = [m for m in ref if m.get_msgId() == hil.MSG_HIL_ACTUATOR_CONTROLS and m._header.mlen < 81]
+    assert len(truncated) > 300  # zero-truncated MAVLink 2 payloads were among them
+    v1 = [m for m in ref if m.get_msgId() == hil.MSG_HIL_ACTUATOR_CONTROLS and m._msgbuf[0] == 0xFE]
+    assert len(v1) > 200  # and MAVLink 1 frames
+    # The record feeds the existing decoder.
+    first = next(m for m in got if isinstance(m, hil.ActuatorControlsFrame))
+    a = hil.from_mavlink_hil_actuator_controls(first)
+    assert isinstance(a, hil.ActuatorCommand) and a.time_usec == first.time_usec and a.controls.shape == (16,)
+
+
+def test_feed_fast_split_at_every_byte_offset():
+    rng = np.random.default_rng(94)
+    data, _ = _random_stream(rng, 6)
+    data += hil.to_mavlink_hil_actuator_controls(0, [0.0] * 16, False, lockstep=False).pack(
+        m2.MAVLink(None, 1, 1)
+    )  # all-zero payload: one byte on the wire
+    ref = m2.MAVLink(None, 255, 0).parse_buffer(data)
+    for k in range(len(data) + 1):
+        codec = hil.HilCodec(2, 2)
+        got = codec.feed_fast(data[:k]) + codec.feed_fast(data[k:])
+        _assert_same(got, ref)
+        assert codec.stream.counters.errors == 0, k
+    # and arbitrary chunking, down to one byte at a time
+    codec = hil.HilCodec(2, 2)
+    got = []
+    for b in range(len(data)):
+        got += codec.feed_fast(data[b : b + 1])
+    _assert_same(got, ref)
+
+
+def _corrupt_stream(rng, n: int) -> tuple[bytes, int]:
+    """Genuine frames with garbage (some holding start markers), corrupted and truncated frames."""
+    data, _ = _random_stream(rng, n)
+    frames = []
+    i = 0
+    mav = m2.MAVLink(None, 255, 0)
+    for m in mav.parse_buffer(data):
+        frames.append(bytes(m._msgbuf))
+        i += len(m._msgbuf)
+    assert i == len(data)
+    out = bytearray()
+    bad_crc_frames = 0
+    for f in frames:
+        k = int(rng.integers(0, 6))
+        if k == 0:
+            out += rng.integers(0, 256, int(rng.integers(1, 40)), dtype=np.uint8).tobytes()
+        elif k == 1:
+            out += bytes([0xFD]) + rng.integers(0, 256, int(rng.integers(0, 30)), dtype=np.uint8).tobytes()
+        elif k == 2:
+            b = bytearray(f)  # a corrupted copy: any byte after the marker, CRC included
+            b[int(rng.integers(1, len(b)))] ^= 1 << int(rng.integers(0, 8))
+            out += b
+            bad_crc_frames += 1
+        elif k == 3:
+            out += f[: int(rng.integers(1, len(f)))]  # a cut-off copy
+        out += f
+    return bytes(out), bad_crc_frames
+
+
+@pytest.mark.parametrize("datagram", [False, True], ids=["stream", "datagrams"])
+def test_feed_fast_matches_feed_on_garbage_and_corruption(datagram):
+    """Same messages and same counters (bad_crc, unknown, truncated, garbage_bytes) as feed."""
+    rng = np.random.default_rng(95 + datagram)
+    data, bad = _corrupt_stream(rng, 1500)
+    assert bad > 150
+    slow, fast = hil.HilCodec(2, 2), hil.HilCodec(2, 2)
+    got_slow, got_fast = [], []
+    i = 0
+    while i < len(data):
+        k = int(rng.integers(1, 600))
+        got_slow += slow.feed(data[i : i + k], datagram=datagram)
+        got_fast += fast.feed_fast(data[i : i + k], datagram=datagram)
+        i += k
+    _assert_same(got_fast, got_slow)
+    assert fast.stream.counters == slow.stream.counters
+    c = fast.stream.counters
+    assert c.bad_crc > 100 and c.garbage_bytes > 0 and (c.truncated > 0 or datagram)
+    if not datagram:
+        assert c.frames >= 1500  # every genuine frame (a corrupted one may still pass a CRC by chance)
+
+
+def test_feed_fast_rejects_and_counts_a_bad_crc():
+    mav = m2.MAVLink(None, 1, 1)
+    good = [hil.to_mavlink_hil_actuator_controls(4000 * (k + 1), [0.5] * 4, True).pack(mav) for k in range(3)]
+    for pos in (-1, -2, 10, 20, 4):  # CRC bytes, payload bytes, the sequence number
+        bad = bytearray(good[1])
+        bad[pos] ^= 0x10
+        codec = hil.HilCodec(2, 2)
+        got = codec.feed_fast(good[0] + bytes(bad) + good[2])
+        assert [m.time_usec for m in got] == [4000, 12000], pos
+        c = codec.stream.counters
+        assert c.bad_crc >= 1 and c.frames == 2, pos
+        v1 = hil.to_mavlink_hil_actuator_controls(5, [0.5] * 4, True).pack(mav, force_mavlink1=True)
+        v1 = bytearray(v1)
+        v1[-1] ^= 0xFF
+        assert codec.feed_fast(bytes(v1)) == [] and codec.stream.counters.bad_crc == c.bad_crc
+
+
+def test_feed_fast_leaves_signed_frames_to_pymavlink():
+    key = bytes(range(32))
+    tx = m2.MAVLink(None, 1, 1)
+    tx.signing.secret_key, tx.signing.sign_outgoing, tx.signing.timestamp = key, True, 10
+    data = hil.to_mavlink_hil_actuator_controls(4000, [0.5] * 4, True).pack(tx)
+    codec = hil.HilCodec(2, 2)
+    (m,) = codec.feed_fast(data)
+    assert isinstance(m, m2.MAVLink_hil_actuator_controls_message) and m.time_usec == 4000
+    codec.mav.signing.secret_key = key  # a link with signing: its own checks, pymavlink's path
+    (m,) = codec.feed_fast(hil.to_mavlink_hil_actuator_controls(8000, [0.5] * 4, True).pack(tx))
+    assert isinstance(m, m2.MAVLink_hil_actuator_controls_message) and m.time_usec == 8000
+
+
+@pytest.mark.parametrize("datagram", [False, True], ids=["stream", "datagrams"])
+def test_feed_fast_one_frame_per_read(datagram):
+    """Lockstep's pattern, one frame per read (feed_fast's shortcut), some corrupted: the same
+    messages and counters as feed, and the shortcut taken for the clean MAVLink 2 actuators."""
+    rng = np.random.default_rng(97 + datagram)
+    data, _ = _random_stream(rng, 2000)
+    frames = [bytes(m._msgbuf) for m in m2.MAVLink(None, 255, 0).parse_buffer(data)]
+    slow, fast = hil.HilCodec(2, 2), hil.HilCodec(2, 2)
+    got_slow, got_fast = [], []
+    corrupted = 0
+    for f in frames:
+        if rng.random() < 0.1:
+            b = bytearray(f)
+            b[int(rng.integers(1, len(b)))] ^= 1 << int(rng.integers(0, 8))
+            f = bytes(b)
+            corrupted += 1
+        got_slow += slow.feed(f, datagram=datagram)
+        got_fast += fast.feed_fast(f, datagram=datagram)
+    _assert_same(got_fast, got_slow)
+    assert fast.stream.counters == slow.stream.counters
+    assert fast.stream.counters.bad_crc >= corrupted * 0.9 > 100
+    assert sum(isinstance(m, hil.ActuatorControlsFrame) for m in got_fast) > 1000

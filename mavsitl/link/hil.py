@@ -48,7 +48,8 @@ resumes one byte after its start marker, so garbage never swallows the genuine f
 
 Fast paths (the lockstep loop's per-message cost): :class:`HilCodec` packs HIL_SENSOR, HIL_GPS,
 HIL_STATE_QUATERNION and HEARTBEAT straight from the samples into bytes identical to
-``codec.pack(to_mavlink_*(...))`` (``pack_hil_sensor`` ...), without pymavlink message objects.
+``codec.pack(to_mavlink_*(...))`` (``pack_hil_sensor`` ...), and ``feed_fast`` decodes
+HIL_ACTUATOR_CONTROLS into an :class:`ActuatorControlsFrame` without a pymavlink message object.
 Field order, formats, ids and CRC_EXTRA come from pymavlink's generated classes (:class:`WireLayout`);
 whatever a fast path does not handle exactly is handed to the pymavlink path.
 """
@@ -61,7 +62,7 @@ import math
 import struct
 from collections.abc import Callable, Sequence
 from operator import itemgetter
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
@@ -520,6 +521,40 @@ class WireLayout:
         return tuple(bytes((0, 0, seq)) + tail for seq in range(256))
 
 
+class ActuatorControlsFrame(NamedTuple):
+    """A HIL_ACTUATOR_CONTROLS as :meth:`MavlinkStream.feed_fast` returns it: the values pymavlink's
+    parser gives (``controls`` a tuple of 16 floats, each a float32 widened exactly) and the header's
+    source and sequence. Duck-types the parts of a pymavlink message the HIL code reads
+    (``get_msgId()``, ``get_type()``, ``get_srcSystem()``, ...);
+    :func:`from_mavlink_hil_actuator_controls` accepts it."""
+
+    time_usec: int
+    controls: tuple[float, ...]
+    mode: int
+    flags: int
+    srcSystem: int
+    srcComponent: int
+    seq: int
+
+    msgid = MSG_HIL_ACTUATOR_CONTROLS
+
+    def get_type(self) -> str:
+        return "HIL_ACTUATOR_CONTROLS"
+
+    def get_msgId(self) -> int:
+        return MSG_HIL_ACTUATOR_CONTROLS
+
+    def get_srcSystem(self) -> int:
+        return self.srcSystem
+
+    def get_srcComponent(self) -> int:
+        return self.srcComponent
+
+    def get_seq(self) -> int:
+        return self.seq
+
+
+_new_tuple = tuple.__new__
 _LEN_BYTE = tuple(bytes((n,)) for n in range(256))
 _CRC_BYTES = struct.Struct("<H").pack
 _F64 = np.dtype(np.float64)
@@ -553,6 +588,28 @@ class MavlinkStream:
         self.mav = mav
         self.counters = StreamCounters()
         self._buf = b""
+        # feed_fast's HIL_ACTUATOR_CONTROLS: pymavlink's layout; a truncated payload is zero-padded.
+        lay = WireLayout.of(mavlink2.MAVLink_hil_actuator_controls_message)
+        self._act_layout = lay
+        self._act_extra = bytes((lay.crc_extra,))
+        self._act_size = lay.struct.size
+        self._act_unpack = lay.struct.unpack
+        self._act_unpack_from = lay.struct.unpack_from
+        self._act_pad = tuple(bytes(lay.struct.size - n) for n in range(lay.struct.size))
+        ix = lay.index
+        ctl = ix["controls"]
+        self._act_fields = (ix["time_usec"], ctl.start, ctl.stop, ix["mode"], ix["flags"])
+        # A whole MAVLink 2 frame of it in one struct: pymavlink's header format, the payload, the CRC.
+        # Its fields: magic, len, incompat, compat, seq, sysid, compid, msgid low 16 bits, high 8 bits.
+        hdr, csum = mav.mav20_unpacker, mav.mav_csum_unpacker
+        if len(hdr.unpack(bytes(hdr.size))) != 9:
+            raise ValueError(f"unexpected MAVLink 2 header format {hdr.format!r}")
+        frame = struct.Struct(hdr.format + lay.struct.format.lstrip("<") + csum.format.lstrip("<"))
+        self._act_frame_unpack = frame.unpack
+        self._act_frame_size = frame.size
+        self._act_frame_fields = tuple(k + 9 for k in self._act_fields)
+        self._act_id_lo, self._act_id_hi = lay.msgid & 0xFFFF, lay.msgid >> 16
+        self._crc = mcrf4xx_function()
 
     def reset(self) -> None:
         self._buf = b""
@@ -560,7 +617,49 @@ class MavlinkStream:
     def feed(self, data: bytes, *, datagram: bool = False) -> list[Any]:
         """Decode every complete frame in the buffered bytes plus ``data``. With ``datagram=True``
         the datagram is self-contained: an incomplete frame at its end is counted as truncated."""
+        return self._feed(data, datagram, False)
+
+    def feed_fast(self, data: bytes, *, datagram: bool = False) -> list[Any]:
+        """:meth:`feed`, with each HIL_ACTUATOR_CONTROLS (MAVLink 1 or unsigned MAVLink 2, its payload
+        zero-truncated or not) CRC-checked and unpacked here into an :class:`ActuatorControlsFrame`
+        instead of a pymavlink message. Every other frame goes to ``MAVLink.decode`` as in ``feed``;
+        the counters and the framing (garbage, split frames, datagrams) are the same. Signed frames,
+        a link with a signing key, or pymavlink's MAVLINK_IGNORE_CRC take the pymavlink path."""
+        # Lockstep's case first: one read is exactly one unsigned MAVLink 2 HIL_ACTUATOR_CONTROLS,
+        # its payload whole (PX4's always is: mode has MAV_MODE_FLAG_CUSTOM_MODE_ENABLED): one unpack
+        # of the whole frame, header and CRC included.
+        if len(data) == self._act_frame_size and not self._buf:
+            f = self._act_frame_unpack(data)
+            if (
+                f[0] == b"\xfd"
+                and f[2] == 0
+                and f[7] == self._act_id_lo
+                and f[8] == self._act_id_hi
+                and f[1] == self._act_size
+                and self.mav.signing.secret_key is None
+                and not mavlink2.MAVLINK_IGNORE_CRC
+                and self._crc(data[1:-2] + self._act_extra) == f[-1]
+            ):
+                self.counters.frames += 1
+                i_time, i_c0, i_c1, i_mode, i_flags = self._act_frame_fields
+                fields = (f[i_time], f[i_c0:i_c1], f[i_mode], f[i_flags], f[5], f[6], f[4])
+                return [_new_tuple(ActuatorControlsFrame, fields)]
+        return self._feed(data, datagram, True)
+
+    def _feed(self, data: bytes, datagram: bool, fast: bool) -> list[Any]:
         buf = self._buf + data if self._buf else data
+        if fast and (self.mav.signing.secret_key is not None or mavlink2.MAVLINK_IGNORE_CRC):
+            fast = False
+        if fast:
+            crc = self._crc
+            act_id = self._act_layout.msgid
+            act_lo, act_mid, act_hi = act_id & 0xFF, (act_id >> 8) & 0xFF, act_id >> 16
+            act_extra = self._act_extra
+            act_pad = self._act_pad
+            act_unpack = self._act_unpack
+            act_unpack_from = self._act_unpack_from
+            act_size = self._act_size
+            i_time, i_c0, i_c1, i_mode, i_flags = self._act_fields
         out: list[Any] = []
         n = len(buf)
         i = 0
@@ -607,6 +706,35 @@ class MavlinkStream:
                 c.garbage_bytes += k - i
                 i = k
                 continue
+            if fast:
+                # hl: the header length of a HIL_ACTUATOR_CONTROLS this path decodes, else 0.
+                if b0 == _MAGIC_V2:
+                    is_act = incompat == 0 and buf[i + 7] == act_lo and buf[i + 8] == act_mid
+                    hl = 10 if is_act and buf[i + 9] == act_hi else 0
+                else:
+                    hl = 6 if buf[i + 5] == act_lo and act_mid == 0 and act_hi == 0 else 0
+                if hl:
+                    end = i + total
+                    if crc(buf[i + 1 : end - 2] + act_extra) != buf[end - 2] | buf[end - 1] << 8:
+                        c.bad_crc += 1
+                        i += 1
+                        continue
+                    plen = buf[i + 1]
+                    p0 = i + hl
+                    if plen >= act_size:
+                        t = act_unpack_from(buf, p0)
+                    else:
+                        t = act_unpack(buf[p0 : p0 + plen] + act_pad[plen])
+                    h = i + 4 if hl == 10 else i + 2  # seq, then sysid and compid
+                    c.frames += 1
+                    out.append(
+                        _new_tuple(
+                            ActuatorControlsFrame,
+                            (t[i_time], t[i_c0:i_c1], t[i_mode], t[i_flags], buf[h + 1], buf[h + 2], buf[h]),
+                        )
+                    )
+                    i = end
+                    continue
             try:
                 m = decode(bytearray(buf[i : i + total]))
             except mavlink2.MAVError:
@@ -669,7 +797,8 @@ class HilCodec:
     (or the exception) are pymavlink's; ``fast_fallbacks`` counts those. The system and component ids
     are the ones given here (``mav.srcSystem``/``srcComponent`` are read once).
 
-    Input: ``feed``, pymavlink messages from the link's framer (:class:`MavlinkStream`).
+    Input: ``feed`` (pymavlink messages) and ``feed_fast`` (HIL_ACTUATOR_CONTROLS as
+    :class:`ActuatorControlsFrame`, everything else as ``feed``), one framer and one set of counters.
     """
 
     def __init__(self, system_id: int = 1, component_id: int = mavlink2.MAV_COMP_ID_AUTOPILOT1) -> None:
@@ -870,6 +999,11 @@ class HilCodec:
 
     def feed(self, data: bytes, *, datagram: bool = False) -> list[Any]:
         return self.stream.feed(data, datagram=datagram)
+
+    def feed_fast(self, data: bytes, *, datagram: bool = False) -> list[Any]:
+        """As :meth:`feed`, but each HIL_ACTUATOR_CONTROLS is an :class:`ActuatorControlsFrame` (no
+        pymavlink object); see :meth:`MavlinkStream.feed_fast`."""
+        return self.stream.feed_fast(data, datagram=datagram)
 
     def reset(self) -> None:
         self.stream.reset()
