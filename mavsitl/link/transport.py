@@ -21,7 +21,13 @@ Behaviour:
   datagram for UDP, a chunk of the stream for TCP) or ``b""``. Accepting, refusing and losing peers
   happens inside it; ``generation`` increments each time a new peer attaches, so a user resets its
   parser and protocol state when it changes.
-- ``send(data)`` never raises for a missing or vanished peer: it returns False and counts.
+- ``send(data)`` never raises for a missing or vanished peer: it returns False and counts. It never
+  blocks either. One ``send`` is one message (whole MAVLink frames): on TCP, what the kernel does not
+  take at once is kept in a bounded backlog and goes out, in order, before anything newer, from later
+  ``send``/``recv``/``flush`` calls; a message is accepted whole (True) when the backlog is empty or
+  has room for all of it, else it is dropped whole (False, ``counters.send_dropped``), so the byte
+  stream the peer reads is exactly the accepted messages, none split, none repeated. A lost peer takes
+  the backlog with it (``counters.backlog_discarded_bytes``): a new peer starts on a frame boundary.
 - Nothing happens in ``__init__``; ``close()`` releases every socket and is idempotent. Transports
   are context managers.
 """
@@ -39,6 +45,8 @@ log = logging.getLogger("mavsitl.link")
 
 SCHEMES = ("tcpin", "tcp", "udpin", "udpout")
 _RECV_BYTES = 65536
+# ~1 s of HIL output at 250 Hz (HIL_SENSOR + HIL_STATE_QUATERNION + HIL_GPS ≈ 200 B per 4 ms block).
+DEFAULT_MAX_BACKLOG_BYTES = 65536
 
 
 class UriError(ValueError):
@@ -96,7 +104,11 @@ class TransportCounters:
     foreign_datagrams: int = 0
     send_failures: int = 0
     bytes_in: int = 0
-    bytes_out: int = 0
+    bytes_out: int = 0  # bytes the kernel took
+    send_dropped: int = 0  # TCP: whole messages refused because the backlog had no room for them
+    send_backlogged: int = 0  # TCP: accepted messages the kernel did not take at once, all or part
+    backlog_peak_bytes: int = 0  # TCP: the largest backlog so far
+    backlog_discarded_bytes: int = 0  # TCP: backlog bytes dropped with a lost peer or at close
 
 
 def _bind_error(uri: LinkUri, exc: OSError) -> TransportError:
@@ -141,6 +153,16 @@ class Transport:
     def send(self, data: bytes) -> bool:
         raise NotImplementedError
 
+    def flush(self) -> bool:
+        """Hand the kernel what it will take of the TCP backlog, without waiting; True when nothing
+        is left (datagram transports keep no backlog)."""
+        return True
+
+    @property
+    def pending_bytes(self) -> int:
+        """Accepted bytes the kernel has not taken yet (TCP's backlog)."""
+        return 0
+
     def close(self) -> None:
         raise NotImplementedError
 
@@ -170,15 +192,97 @@ class Transport:
         self.close()
 
 
-class TcpServerTransport(Transport):
+class _StreamSender(Transport):
+    """The TCP transports' non-blocking send with a bounded backlog (see the module docstring)."""
+
+    def __init__(self, uri: LinkUri, max_backlog_bytes: int = DEFAULT_MAX_BACKLOG_BYTES) -> None:
+        super().__init__(uri)
+        self.max_backlog_bytes = max_backlog_bytes
+        self._backlog = bytearray()
+
+    def _stream_socket(self) -> socket.socket | None:
+        raise NotImplementedError
+
+    def _send_failed(self, exc: OSError) -> None:
+        """The peer is gone: drop it (which discards the backlog)."""
+        raise NotImplementedError
+
+    @property
+    def pending_bytes(self) -> int:
+        return len(self._backlog)
+
+    def _discard_backlog(self) -> None:
+        if self._backlog:
+            self.counters.backlog_discarded_bytes += len(self._backlog)
+            self._backlog.clear()
+
+    def send(self, data: bytes) -> bool:
+        sock = self._stream_socket()
+        c = self.counters
+        if sock is None:
+            c.send_failures += 1
+            return False
+        backlog = self._backlog
+        if backlog:
+            if not self._flush(sock):
+                c.send_failures += 1
+                return False
+            if backlog:
+                if len(backlog) + len(data) > self.max_backlog_bytes:
+                    c.send_dropped += 1
+                    return False
+                backlog += data
+                c.send_backlogged += 1
+                if len(backlog) > c.backlog_peak_bytes:
+                    c.backlog_peak_bytes = len(backlog)
+                return True
+        try:
+            n = sock.send(data)
+        except (BlockingIOError, InterruptedError):
+            n = 0
+        except OSError as exc:
+            self._send_failed(exc)
+            c.send_failures += 1
+            return False
+        c.bytes_out += n
+        if n < len(data):
+            backlog += memoryview(data)[n:]
+            c.send_backlogged += 1
+            if len(backlog) > c.backlog_peak_bytes:
+                c.backlog_peak_bytes = len(backlog)
+        return True
+
+    def _flush(self, sock: socket.socket) -> bool:
+        """One non-blocking send of the backlog; False when that lost the peer."""
+        backlog = self._backlog
+        try:
+            n = sock.send(backlog)
+        except (BlockingIOError, InterruptedError):
+            return True
+        except OSError as exc:
+            self._send_failed(exc)
+            return False
+        del backlog[:n]
+        self.counters.bytes_out += n
+        return True
+
+    def flush(self) -> bool:
+        sock = self._stream_socket()
+        if sock is not None and self._backlog:
+            self._flush(sock)
+        return not self._backlog
+
+
+class TcpServerTransport(_StreamSender):
     """``tcpin``: one accepted peer at a time, TCP_NODELAY, SO_REUSEADDR."""
 
-    def __init__(self, uri: LinkUri) -> None:
-        super().__init__(uri)
+    def __init__(self, uri: LinkUri, max_backlog_bytes: int = DEFAULT_MAX_BACKLOG_BYTES) -> None:
+        super().__init__(uri, max_backlog_bytes)
         self._listener: socket.socket | None = None
         self._peer: socket.socket | None = None
         self._peer_addr: tuple[str, int] | None = None
         self._poll: select.poll | None = None
+        self._peer_mask = 0
 
     def open(self) -> TcpServerTransport:
         addr = _resolve(self.uri)
@@ -231,6 +335,7 @@ class TcpServerTransport(Transport):
         conn.setblocking(False)
         self._peer, self._peer_addr = conn, addr[:2]
         self._poll.register(conn.fileno(), select.POLLIN)
+        self._peer_mask = select.POLLIN
         self.generation += 1
         self.counters.connections += 1
         log.info("autopilot connected from %s:%d on %s", addr[0], addr[1], self.uri)
@@ -239,6 +344,7 @@ class TcpServerTransport(Transport):
         if self._peer is None:
             return
         assert self._poll is not None
+        self._discard_backlog()
         self._poll.unregister(self._peer.fileno())
         self._peer.close()
         log.info("autopilot %s:%d disconnected from %s (%s)", *self._peer_addr, self.uri, why)
@@ -248,17 +354,34 @@ class TcpServerTransport(Transport):
     def drop_peer(self) -> None:
         self._lose_peer("dropped")
 
+    def _stream_socket(self) -> socket.socket | None:
+        return self._peer
+
+    def _send_failed(self, exc: OSError) -> None:
+        self._lose_peer(f"send failed: {exc.strerror or exc}")
+
     def recv(self, timeout_s: float) -> bytes:
         assert self._poll is not None and self._listener is not None, "open() first"
         if self._peer is not None:
+            if self._backlog:
+                self._flush(self._peer)
             # Fast path: data is usually already there in lockstep.
-            data = self._read_peer()
-            if data is not None:
-                return data
+            if self._peer is not None:
+                data = self._read_peer()
+                if data is not None:
+                    return data
         deadline = time.monotonic() + timeout_s
         lfd = self._listener.fileno()
+        poll = self._poll
         while True:
-            events = self._poll.poll(max(0.0, (deadline - time.monotonic())) * 1000.0)
+            peer = self._peer
+            if peer is not None:
+                # Wait for room in the kernel buffer too while a backlog is waiting for it.
+                mask = select.POLLIN | select.POLLOUT if self._backlog else select.POLLIN
+                if mask != self._peer_mask:
+                    poll.modify(peer.fileno(), mask)
+                    self._peer_mask = mask
+            events = poll.poll(max(0.0, (deadline - time.monotonic())) * 1000.0)
             for fd, _ in events:
                 if fd == lfd:
                     had_peer = self._peer is not None
@@ -266,10 +389,18 @@ class TcpServerTransport(Transport):
                     if not had_peer and self._peer is not None:
                         return b""  # a new peer: let the caller start streaming at once
             peer = self._peer
-            if peer is not None and any(fd == peer.fileno() for fd, _ in events):
-                data = self._read_peer()
-                if data is not None:
-                    return data
+            if peer is not None:
+                pfd = peer.fileno()
+                ev = 0
+                for fd, e in events:
+                    if fd == pfd:
+                        ev |= e
+                if ev & select.POLLOUT and self._backlog:
+                    self._flush(peer)
+                if ev & ~select.POLLOUT and self._peer is peer:
+                    data = self._read_peer()
+                    if data is not None:
+                        return data
             if time.monotonic() >= deadline:
                 return b""
 
@@ -288,34 +419,6 @@ class TcpServerTransport(Transport):
         self.counters.bytes_in += len(data)
         return data
 
-    def send(self, data: bytes) -> bool:
-        peer = self._peer
-        if peer is None:
-            self.counters.send_failures += 1
-            return False
-        try:
-            peer.sendall(data)
-        except BlockingIOError:
-            # The peer stopped reading and the kernel buffer is full; block briefly rather than
-            # corrupt the stream with a partial frame.
-            try:
-                peer.setblocking(True)
-                peer.settimeout(1.0)
-                peer.sendall(data)
-            except OSError as exc:
-                self._lose_peer(f"send failed: {exc}")
-                self.counters.send_failures += 1
-                return False
-            finally:
-                if self._peer is peer:
-                    peer.setblocking(False)
-        except OSError as exc:
-            self._lose_peer(exc.strerror or str(exc))
-            self.counters.send_failures += 1
-            return False
-        self.counters.bytes_out += len(data)
-        return True
-
     def close(self) -> None:
         self._lose_peer("closing")
         if self._listener is not None:
@@ -325,11 +428,13 @@ class TcpServerTransport(Transport):
         self._closed = True
 
 
-class TcpClientTransport(Transport):
+class TcpClientTransport(_StreamSender):
     """``tcp``: connect, and reconnect after a loss, retrying every ``retry_s`` inside ``recv``."""
 
-    def __init__(self, uri: LinkUri, retry_s: float = 0.05) -> None:
-        super().__init__(uri)
+    def __init__(
+        self, uri: LinkUri, retry_s: float = 0.05, max_backlog_bytes: int = DEFAULT_MAX_BACKLOG_BYTES
+    ) -> None:
+        super().__init__(uri, max_backlog_bytes)
         self._sock: socket.socket | None = None
         self._addr: tuple[str, int] | None = None
         self._retry_s = retry_s
@@ -369,11 +474,18 @@ class TcpClientTransport(Transport):
 
     def _lose(self) -> None:
         if self._sock is not None:
+            self._discard_backlog()
             self._sock.close()
             self._sock = None
             self.counters.disconnects += 1
 
     def drop_peer(self) -> None:
+        self._lose()
+
+    def _stream_socket(self) -> socket.socket | None:
+        return self._sock
+
+    def _send_failed(self, exc: OSError) -> None:
         self._lose()
 
     def recv(self, timeout_s: float) -> bytes:
@@ -390,14 +502,19 @@ class TcpClientTransport(Transport):
                 if time.monotonic() >= deadline:
                     return b""
                 continue
+            if self._backlog:
+                self._flush(self._sock)
+                if self._sock is None:
+                    continue
             try:
                 data = self._sock.recv(_RECV_BYTES)
             except (BlockingIOError, InterruptedError):
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
                     return b""
-                r, _, _ = select.select([self._sock], [], [], remaining)
-                if not r:
+                s = self._sock
+                r, w, _ = select.select([s], [s] if self._backlog else [], [], remaining)
+                if not r and not w:
                     return b""
                 continue
             except OSError:
@@ -408,24 +525,6 @@ class TcpClientTransport(Transport):
                 continue
             self.counters.bytes_in += len(data)
             return data
-
-    def send(self, data: bytes) -> bool:
-        if self._sock is None:
-            self.counters.send_failures += 1
-            return False
-        try:
-            self._sock.setblocking(True)
-            self._sock.settimeout(1.0)
-            self._sock.sendall(data)
-        except OSError:
-            self._lose()
-            self.counters.send_failures += 1
-            return False
-        finally:
-            if self._sock is not None:
-                self._sock.setblocking(False)
-        self.counters.bytes_out += len(data)
-        return True
 
     def close(self) -> None:
         self._closed = True
@@ -612,14 +711,20 @@ class UdpOutTransport(_UdpBase):
         return True
 
 
-def open_transport(uri: str | LinkUri, *, peer_timeout_s: float = 5.0) -> Transport:
-    """Build and open the transport for ``uri``; raises UriError or TransportError."""
+def open_transport(
+    uri: str | LinkUri,
+    *,
+    peer_timeout_s: float = 5.0,
+    max_backlog_bytes: int = DEFAULT_MAX_BACKLOG_BYTES,
+) -> Transport:
+    """Build and open the transport for ``uri``; raises UriError or TransportError.
+    ``max_backlog_bytes`` bounds a TCP transport's backlog of accepted, unsent bytes."""
     u = parse_uri(uri) if isinstance(uri, str) else uri
     t: Transport
     if u.scheme == "tcpin":
-        t = TcpServerTransport(u)
+        t = TcpServerTransport(u, max_backlog_bytes=max_backlog_bytes)
     elif u.scheme == "tcp":
-        t = TcpClientTransport(u)
+        t = TcpClientTransport(u, max_backlog_bytes=max_backlog_bytes)
     elif u.scheme == "udpin":
         t = UdpInTransport(u, peer_timeout_s=peer_timeout_s)
     else:
