@@ -17,7 +17,26 @@ MAVLink's float32, degE7 and mm rounding).
 
 URIs (see :mod:`mavsitl.link.transport`): ``tcp:127.0.0.1:4560`` connects to ``mavsitl run --autopilot
 px4`` (its default ``tcpin:127.0.0.1:4560``), as PX4 does; ``udpout:HOST:PORT`` sends to a simulator
-listening on ``udpin``; ``udpin:HOST:PORT`` binds for a simulator on ``udpout``.
+listening on ``udpin``; ``udpin:HOST:PORT`` binds for a simulator on ``udpout``. ``--instance N`` is
+PX4's ``-i N``: the HIL port + N (the simulator's ``--instance N`` listens there), system id 1 + N on
+both links.
+
+Ground stations: the same MAVLink vehicle as ``mavsitl run`` (:mod:`mavsitl.link.gcs`, opened by
+:func:`mavsitl.link.gcs.open_link` from the same ``--gcs-udp``, ``--no-gcs``, ``--params-file`` and
+``--mission`` options): PX4's two default links (to 127.0.0.1:14550 from 18570 + N, to
+127.0.0.1:14540 + N from 14580 + N), the PX4 identity in HEARTBEAT (the HIL link keeps its own
+HEARTBEAT, MAV_AUTOPILOT_GENERIC, as before), streams, commands, missions and parameters, so MAVSDK
+and QGroundControl fly this process as they fly PX4. The link is serviced once per tick, right after
+that tick's HIL_ACTUATOR_CONTROLS (the simulator steps its physics meanwhile), with the tick's
+HIL_SENSOR time as its clock: its streams are in simulated time, a command accepted in tick t acts
+from tick t + 1, as the in-process simulator's on_step hook does. A simulator that stops sending
+HIL_SENSOR stops the link too (no ticks, no telemetry), as PX4 in lockstep stops. What differs from
+``mavsitl run``: there is no battery model in this process (no physics), so SYS_STATUS claims no
+battery and reports its voltage, current and charge as unknown, BATTERY_STATUS is not sent and there
+are no BAT1_* parameters; GPS_RAW_INT is the last HIL_GPS received (NO_FIX before the first).
+``--param NAME=VALUE`` sets a start-up value (as PX4's ``param set-default``); a ``--params-file``
+loaded over it wins. ``--mission FILE`` is loaded at start, as ``mavsitl run --mission`` loads it (a
+ground station downloads it), and it is what ``--fly`` flies.
 """
 
 from __future__ import annotations
@@ -95,19 +114,24 @@ def add_autopilot_arguments(parser: argparse.ArgumentParser) -> None:
         help="set an autopilot parameter (PX4 name), repeatable",
     )
     parser.add_argument(
+        "--instance",
+        type=int,
+        default=0,
+        metavar="N",
+        help="vehicle instance, as PX4's -i N: the --hil port + N, the ground-station ports + N, "
+        "system id 1 + N",
+    )
+    parser.add_argument(
         "--fly",
         action="store_true",
         help="scripted flight: arm when the pre-arm checks pass, take off to --takeoff-alt, "
-        "hold --hold seconds, fly --mission (default: a 50 m square, then RTL), exit "
-        "after the landing disarms",
+        "hold --hold seconds, fly the --mission loaded at start (default: a 50 m square, then RTL), "
+        "exit after the landing disarms",
     )
     parser.add_argument(
         "--takeoff-alt", type=float, default=10.0, metavar="M", help="scripted takeoff altitude"
     )
     parser.add_argument("--hold", type=float, default=30.0, metavar="S", help="scripted hold after takeoff")
-    parser.add_argument(
-        "--mission", default=None, metavar="FILE", help="mission for --fly: a QGC .plan or WPL 110 file"
-    )
     parser.add_argument(
         "--timeout",
         type=float,
@@ -128,6 +152,11 @@ def add_autopilot_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="FILE",
         help="write a JSON summary (ticks, last time, script state) at exit",
     )
+    from mavsitl.link import gcs
+
+    # The ground-station options of `mavsitl run` (--gcs-udp, --no-gcs, --params-file, --mission),
+    # with the same meaning here.
+    gcs.add_arguments(parser)
 
 
 def _parse_home(text: str | None):
@@ -155,25 +184,53 @@ def _parse_params(pairs: list[str]) -> dict[str, float]:
     return out
 
 
+class _EventTap:
+    """The autopilot as the GCS link sees it: every attribute is the autopilot's, but the events the
+    link takes (for STATUSTEXT) are also kept for ``--report``, which used to pop them itself."""
+
+    def __init__(self, autopilot, keep: bool) -> None:
+        self._ap = autopilot
+        self._keep = keep
+        self.kept: list = []
+
+    def __getattr__(self, name: str):
+        return getattr(self._ap, name)
+
+    def pop_events(self) -> list:
+        out = self._ap.pop_events()
+        if self._keep:
+            self.kept.extend(out)
+        return out
+
+
 def main_autopilot(args: argparse.Namespace) -> int:
-    """Run until the link times out, --max-time, or (with --fly) the scripted flight is done."""
+    """Run until the link times out, --max-time, SIGTERM, or (with --fly) the scripted flight is done."""
     from mavsitl.autopilot.autopilot import Autopilot
     from mavsitl.autopilot.params import ParamError, ParameterStore, default_params
     from mavsitl.autopilot.script import FlightPlan, FlightScript, square_mission
+    from mavsitl.cli import stop_on_sigterm
+    from mavsitl.config import ConfigError
     from mavsitl.geodesy import LocalFrame
-    from mavsitl.link import hil
-    from mavsitl.link.transport import TransportError, UriError, open_transport
-    from mavsitl.mission import MissionError, load_mission_file
+    from mavsitl.link import gcs, hil
+    from mavsitl.link.transport import TransportError, UriError, open_transport, parse_uri
     from mavsitl.physics.airframe import load_airframe
 
     def fail(msg: str) -> int:
         print(f"mavsitl autopilot: error: {msg}", file=sys.stderr)
         return 2
 
+    instance = int(args.instance)
+    if not 0 <= instance <= 254:
+        return fail(f"--instance: expected an integer from 0 to 254 (system id 1 + N), got {instance}")
     try:
         home = _parse_home(args.home)
         overrides = _parse_params(args.param)
-    except ValueError as exc:
+        # PX4's -i N: the simulator port + N (as `mavsitl run --instance N` listens on it).
+        uri = parse_uri(args.hil).with_port_offset(instance)
+        if not 0 <= uri.port <= 65535:
+            return fail(f"--hil port {uri.port} (base + instance {instance}): expected 0-65535")
+        gcs_opts = gcs.options_from_args(args)
+    except ValueError as exc:  # UriError is one
         return fail(str(exc))
     af = load_airframe(args.airframe)
     level = args.level or af.model
@@ -184,23 +241,25 @@ def main_autopilot(args: argparse.Namespace) -> int:
     except ParamError as exc:
         return fail(str(exc))
     ap = Autopilot(af, store.values, home, level)
+    vehicle = _EventTap(ap, keep=bool(args.report))
+    last_gps: list = [None]  # the last HIL_GPS, for GPS_RAW_INT
+    try:
+        link = gcs.open_link(vehicle, gcs_opts, n_rotors=af.n_rotors, origin=home, gps=lambda: last_gps[0])
+    except OSError as exc:
+        return fail(f"ground-station link: {exc}")
+    except ConfigError as exc:  # the parameter file or the mission file
+        return fail(str(exc))
     script = None
     if args.fly:
-        try:
-            mission = (
-                tuple(load_mission_file(args.mission))
-                if args.mission
-                else square_mission(home, alt_rel_m=args.takeoff_alt)
-            )
-        except MissionError as exc:
-            return fail(str(exc))
+        mission = tuple(ap.mission) if args.mission else square_mission(home, alt_rel_m=args.takeoff_alt)
         script = FlightScript(FlightPlan(takeoff_alt_m=args.takeoff_alt, hold_s=args.hold, mission=mission))
     try:
-        tr = open_transport(args.hil)
+        tr = open_transport(uri)
     except (UriError, TransportError) as exc:
+        link.close()
         return fail(str(exc))
     frame = LocalFrame(home)
-    codec = hil.HilCodec(1, mavlink.MAV_COMP_ID_AUTOPILOT1)
+    codec = hil.HilCodec(gcs_opts.sysid, mavlink.MAV_COMP_ID_AUTOPILOT1)
     heartbeat = mavlink.MAVLink_heartbeat_message(
         hil.mav_type_for_rotors(af.n_rotors),
         mavlink.MAV_AUTOPILOT_GENERIC,
@@ -209,15 +268,16 @@ def main_autopilot(args: argparse.Namespace) -> int:
         mavlink.MAV_STATE_STANDBY,
         3,
     )
+    print(_startup_block(args, af, level, uri, gcs_opts.sysid, link), flush=True)
     ticks = 0
     last_t = -1
-    events: list = []
     truth = None
     max_us = None if args.max_time is None else int(args.max_time * 1e6)
     pending: list = []  # [t_us, imu, mag, baro, gps]
     late_gps = None
     exit_code = 0
     reason = ""
+    stop = [False]
 
     def send_hb() -> None:
         tr.send(codec.pack(heartbeat))
@@ -228,9 +288,11 @@ def main_autopilot(args: argparse.Namespace) -> int:
         pending.clear()
         u = ap.update(t, SensorReadings(imu, mag, baro, gps), truth if args.truth else None)
         if script is not None:
+            before = script.state
             script.step(ap)
-        if ap.events and args.report:
-            events.extend(ap.pop_events())
+            if script.state == "mission" and before != "mission":
+                # The script loaded its mission into the autopilot: a ground station downloads that one.
+                link.missions.set_items([gcs.mission_item_to_wire(it) for it in script.plan.mission])
         tr.send(
             codec.pack(
                 hil.to_mavlink_hil_actuator_controls(
@@ -238,59 +300,71 @@ def main_autopilot(args: argparse.Namespace) -> int:
                 )
             )
         )
+        # After the actuators went out, so the simulator steps its physics while the link is serviced.
+        link.service(t)
+        vehicle.pop_events()  # what the link did not take (--no-gcs): kept for --report, never piled up
         ticks += 1
         last_t = t
 
     try:
-        send_hb()
-        if args.truth:
-            tr.send(codec.pack(hil.to_mavlink_set_message_interval(hil.MSG_HIL_STATE_QUATERNION, 4000)))
-        last_rx = time.monotonic()
-        next_hb = last_rx + 1.0
-        while True:
-            data = tr.recv(0.05)
-            now = time.monotonic()
-            if now >= next_hb:
-                send_hb()
-                next_hb = now + 1.0
-            if not data:
-                if now - last_rx > args.timeout:
-                    reason = f"no HIL_SENSOR for {args.timeout:g} s (last time_usec {last_t})"
-                    exit_code = 1
+        with stop_on_sigterm(lambda: stop.__setitem__(0, True)):
+            send_hb()
+            if args.truth:
+                tr.send(codec.pack(hil.to_mavlink_set_message_interval(hil.MSG_HIL_STATE_QUATERNION, 4000)))
+            last_rx = time.monotonic()
+            next_hb = last_rx + 1.0
+            while True:
+                if stop[0]:
+                    reason = "stopped by SIGTERM"
                     break
-                continue
-            for msg in codec.feed(data, datagram=tr.is_datagram):
-                mid = msg._header.msgId
-                if mid == hil.MSG_HIL_SENSOR:
-                    if pending:
-                        finish_tick()
-                    d = hil.from_mavlink_hil_sensor(msg)
-                    pending[:] = [d.time_usec, d.imu, d.mag, d.baro, late_gps]
-                    late_gps = None
-                    last_rx = now
-                elif mid == hil.MSG_HIL_GPS:
-                    g = hil.from_mavlink_hil_gps(msg, t_us=pending[0] if pending else max(last_t, 0))
-                    if pending:
-                        pending[4] = g
-                    else:
-                        # A stream transport split the block after HIL_SENSOR: the fix joins the next tick.
-                        late_gps = g
-                elif mid == hil.MSG_HIL_STATE_QUATERNION:
-                    truth = _Truth(hil.from_mavlink_hil_state_quaternion(msg), frame)
-            if pending:
-                finish_tick()
-            if script is not None and script.done:
-                reason = f"scripted flight {script.state}" + (f": {script.failure}" if script.failure else "")
-                exit_code = 0 if script.state == "done" else 1
-                break
-            if max_us is not None and last_t >= max_us:
-                reason = "--max-time reached"
-                break
+                data = tr.recv(0.05)
+                now = time.monotonic()
+                if now >= next_hb:
+                    send_hb()
+                    next_hb = now + 1.0
+                if not data:
+                    if now - last_rx > args.timeout:
+                        reason = f"no HIL_SENSOR for {args.timeout:g} s (last time_usec {last_t})"
+                        exit_code = 1
+                        break
+                    continue
+                for msg in codec.feed(data, datagram=tr.is_datagram):
+                    mid = msg._header.msgId
+                    if mid == hil.MSG_HIL_SENSOR:
+                        if pending:
+                            finish_tick()
+                        d = hil.from_mavlink_hil_sensor(msg)
+                        pending[:] = [d.time_usec, d.imu, d.mag, d.baro, late_gps]
+                        late_gps = None
+                        last_rx = now
+                    elif mid == hil.MSG_HIL_GPS:
+                        g = hil.from_mavlink_hil_gps(msg, t_us=pending[0] if pending else max(last_t, 0))
+                        last_gps[0] = g
+                        if pending:
+                            pending[4] = g
+                        else:
+                            # A stream transport split the block after HIL_SENSOR: the fix joins
+                            # the next tick.
+                            late_gps = g
+                    elif mid == hil.MSG_HIL_STATE_QUATERNION:
+                        truth = _Truth(hil.from_mavlink_hil_state_quaternion(msg), frame)
+                if pending:
+                    finish_tick()
+                if script is not None and script.done:
+                    reason = f"scripted flight {script.state}" + (
+                        f": {script.failure}" if script.failure else ""
+                    )
+                    exit_code = 0 if script.state == "done" else 1
+                    break
+                if max_us is not None and last_t >= max_us:
+                    reason = "--max-time reached"
+                    break
     except KeyboardInterrupt:
         reason = "interrupted"
         exit_code = 130
     finally:
         tr.close()
+        link.close()
     if args.report:
         import json
 
@@ -305,9 +379,26 @@ def main_autopilot(args: argparse.Namespace) -> int:
                     "armed": ap.armed,
                     "mode": ap.mode.px4_name,
                     "reached": [[s, t, d] for s, t, d in ap.reached_log],
-                    "events": [[e.t_us, e.severity, e.text] for e in events],
+                    "events": [[e.t_us, e.severity, e.text] for e in vehicle.kept],
+                    "system_id": gcs_opts.sysid,
+                    "gcs_links": link.counters(),
                 }
             )
         )
     print(f"mavsitl autopilot: {reason}; {ticks} ticks, t = {max(last_t, 0) * 1e-6:.3f} s", file=sys.stderr)
     return exit_code
+
+
+def _startup_block(args: argparse.Namespace, af, level: str, uri, sysid: int, link) -> str:
+    """Where the simulator and the ground stations connect (stdout, once, before the first tick)."""
+    lines = [
+        f"mavsitl autopilot: airframe '{af.name}' ({af.n_rotors} rotors, model {level}) on "
+        f"{'ground truth' if args.truth else 'its estimator'}, instance {args.instance}, system id {sysid}"
+        + (", scripted flight (--fly)" if args.fly else ""),
+        f"  HIL: {uri} (MAVLink 2, lockstep on HIL_SENSOR)",
+    ]
+    if link.local_addresses:
+        lines.extend("  " + x for x in link.startup_lines())
+    else:
+        lines.append("  ground-station links: none (--no-gcs)")
+    return "\n".join(lines)
