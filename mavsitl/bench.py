@@ -104,9 +104,8 @@ def hovering_simulator() -> Simulator:
 
 def bench_zenoh_on_the_simulator(quick: bool = False) -> dict:
     """zenoh_overhead_pct on the loop `mavsitl run` runs: the Simulator (physics, sensors, estimator,
-    autopilot) hovering at 10 m, with the mirror attached (state, every sensor sample in batches,
-    actuators, status, clock at their default rates) on vs off, a subscriber reading every key; in the
-    mode `mavsitl run` uses by default here (the publisher process on x86-64), then in the other."""
+    autopilot) hovering at 10 m, with the mirror attached (state, every sensor sample, actuators,
+    status, clock at their default rates) on vs off, a subscriber decoding every key."""
     from mavsitl.link.zenoh_mirror import attach_simulator, bench_zenoh
     from mavsitl.sim import BLOCK_US
 
@@ -120,14 +119,9 @@ def bench_zenoh_on_the_simulator(quick: bool = False) -> dict:
                 sim.tick()
         finally:
             if detach is not None:
-                detach(wait=False)  # bench_zenoh waits for a publisher process outside the timing
+                detach()  # hands the last samples to Zenoh: the loop's own work, timed
 
-    figures = bench_zenoh(quick=quick, run_loop=run_loop)  # the mode `mavsitl run` uses here
-    if not quick:  # and the other one, for comparison
-        other = bench_zenoh(run_loop=run_loop, process=not figures.get("zenoh_process_mode", False))
-        mode = "process" if other.get("zenoh_process_mode") else "in_process"
-        figures[f"zenoh_overhead_{mode}_pct"] = other.get("zenoh_overhead_pct")
-        figures[f"zenoh_cost_us_per_sim_s_{mode}"] = other.get("zenoh_cost_us_per_sim_s")
+    figures = bench_zenoh(quick=quick, run_loop=run_loop)
     sim.close()
     return figures
 

@@ -1,5 +1,5 @@
-"""The Zenoh mirror across processes, loopback only: rates, values, schema, info, listing, congestion,
-sockets.
+"""The Zenoh mirror across processes, loopback only: rates, values bit for bit, the documented rows
+columns, schema, info, listing, `mavsitl echo`, congestion, sockets.
 
 A publisher process (tests/zenoh_publisher.py) steps a Vehicle and calls the mirror as the simulator's
 loop does; subscribers run in this process or as `mavsitl echo` processes. Every process is started
@@ -13,6 +13,7 @@ import json
 import os
 import re
 import signal
+import struct
 import subprocess
 import sys
 import threading
@@ -158,35 +159,33 @@ def assert_loopback_only(pid: int, tree: bool = True) -> list:
 
 # One 10-s flight, observed from this process -------------------------------------------------------------
 
-@pytest.fixture(scope="module", params=[True, False], ids=["process", "in_process"])
-def flight(request, tmp_path_factory):
-    """Fly SIM_S of simulated time at 10× real time with every key published; collect all samples.
-    Once with the mirror's publisher process (the default), once in process."""
+@pytest.fixture(scope="module")
+def flight(tmp_path_factory):
+    """Fly SIM_S of simulated time at 10× real time with every key published; collect every message."""
     port = free_loopback_port()
     log = tmp_path_factory.mktemp("zenoh") / "truth.jsonl"
-    samples: list[tuple[str, dict]] = []
+    messages: list[tuple[str, bytes, str]] = []  # (key, payload, encoding) as received
     lock = threading.Lock()
-    mode = ("--process",) if request.param else ()
     with publisher("v1", port, "--sim-s", str(SIM_S), "--speed", "10", "--sensors", "--log", str(log),
-                   "--wait-sub", "20", "--linger", "30", *mode) as pub:
+                   "--wait-sub", "20", "--linger", "30") as pub:
         assert read_line(pub, 60) == "READY"
         session = open_session(connect=[f"tcp/127.0.0.1:{port}"])
         try:
             def on_sample(s):
                 with lock:
-                    samples.append((str(s.key_expr), json.loads(s.payload.to_bytes())))
+                    messages.append((str(s.key_expr), s.payload.to_bytes(), str(s.encoding)))
 
             sub = session.declare_subscriber("mavsitl/v1/**", on_sample)
             done = json.loads(read_line(pub, 60))
             assert done["done"] and done["dropped"] == 0
             deadline = time.monotonic() + 10
-            while time.monotonic() < deadline:  # until the last clock sample is in
+            while time.monotonic() < deadline:  # until the last state sample is in
                 with lock:
-                    if any(k.endswith("/state") and p["t_us"] == done["t_us"] for k, p in samples):
+                    if any(k.endswith("/state") and S.decode(k, p)[-1]["t_us"] == done["t_us"]
+                           for k, p, _e in messages):
                         break
                 time.sleep(0.05)
             census = {"publisher": assert_loopback_only(pub.pid),
-                      "publisher_parent": socket_census(pub.pid),
                       "publisher_children": descendants(pub.pid),
                       "subscriber": assert_loopback_only(os.getpid(), tree=False)}
             replies = list(session.get("mavsitl/v1/info", timeout=5.0))
@@ -196,34 +195,85 @@ def flight(request, tmp_path_factory):
             session.close()
     truth = [json.loads(line) for line in log.read_text().splitlines()]
     with lock:
-        return {"samples": list(samples), "truth": truth, "census": census, "info": info, "port": port,
-                "done": done, "process": request.param}
+        samples = [(k, x) for k, p, _e in messages for x in S.decode(k, p)]
+        return {"messages": list(messages), "samples": samples, "truth": truth, "census": census,
+                "info": info, "port": port, "done": done}
 
 
 def by_key(flight, suffix: str) -> list[dict]:
+    """Every sample of a key, decoded, in arrival order."""
     return [p for k, p in flight["samples"] if k == f"mavsitl/v1/{suffix}"]
 
 
 def sensor_samples(flight, kind: str) -> list[dict]:
-    """The samples of every batch of a sensor key, in arrival order."""
-    return [s for batch in by_key(flight, f"sensor/{kind}") for s in batch["samples"]]
+    return by_key(flight, f"sensor/{kind}")
 
 
-def test_sensor_batches_carry_every_sample_once_in_order(flight):
+def messages_of(flight, suffix: str) -> list[bytes]:
+    return [p for k, p, _e in flight["messages"] if k == f"mavsitl/v1/{suffix}"]
+
+
+def test_sensor_messages_carry_every_sample_once_in_order(flight):
     # The publisher hands in IMU every 4 ms, mag 10 ms, baro 20 ms, GPS 100 ms over SIM_S (t = 0 included).
     for kind, every_us in (("imu", 4000), ("mag", 10_000), ("baro", 20_000), ("gps", 100_000)):
         t_us = [s["t_us"] for s in sensor_samples(flight, kind)]
         assert t_us == list(range(0, int(SIM_S * 1e6) + 1, every_us)), kind
-        for batch in by_key(flight, f"sensor/{kind}"):
-            assert batch["t_us"] == batch["samples"][-1]["t_us"], "top-level t_us is the newest sample's"
-            # One batch per 100 ms grid point (batch_hz 10), holding the samples since the previous one.
-            assert batch["t_us"] - batch["samples"][0]["t_us"] < 100_000
+        # Each message holds the samples since the previous one, oldest first: fewer messages than
+        # samples for the fast sensors (at 10× real time a 50 ms burst holds 0.5 s of samples).
+        n_messages = len(messages_of(flight, f"sensor/{kind}"))
+        assert 1 <= n_messages <= len(t_us)
+    assert len(messages_of(flight, "sensor/imu")) < 2501 / 10
     imu = sensor_samples(flight, "imu")
-    assert len(by_key(flight, "sensor/imu")) == round(SIM_S * 10) + 1 and len(imu) == 2501
     g = load_airframe("iris").gravity_m_s2
     at_rest = imu[0]  # on the ground at t = 0: the specific force is -g along body z, no rotation
     np.testing.assert_allclose(at_rest["accel_frd_m_s2"], [0.0, 0.0, -g], rtol=0, atol=1e-12)
     assert at_rest["gyro_frd_rad_s"] == [0.0, 0.0, 0.0]
+
+
+def test_rows_keys_use_the_rows_encoding_and_the_others_json(flight):
+    encodings = {k.removeprefix("mavsitl/v1/"): e for k, _p, e in flight["messages"]}
+    for k in S.KEYS:
+        if not k.queryable:
+            assert encodings[k.suffix] == (S.ROWS_ENCODING if k.rows else "application/json"), k.suffix
+    for k, p, _e in flight["messages"]:
+        spec = S.spec_of_key(k)
+        assert (p[:4] == S.ROWS_MAGIC) == spec.rows, k
+
+
+def test_rows_decoded_with_the_documented_columns_equal_the_simulators_numbers(flight):
+    """The raw state and actuator messages, cut with numpy at the columns docs/zenoh.md gives (not with
+    the schema module's own decoder), hold the publisher's own numbers bit for bit: the doc describes
+    what the encoder writes."""
+    documented = S.parse_markdown((ROOT / "docs" / "zenoh.md").read_text())
+    truth = {r["t_us"]: r for r in flight["truth"]}
+    n_rotors = load_airframe("iris").n_rotors
+    checked = 0
+    for suffix, fields in (("state", ("p_ned_m", "v_ned_m_s", "a_ned_m_s2", "q_nb_wxyz", "w_frd_rad_s",
+                                      "omega_rad_s", "current_A", "power_W", "lat_deg", "lon_deg",
+                                      "alt_msl_m")),
+                           ("actuators", ("u_channels",))):
+        cells = {f: c for f, _t, _u, c in documented[suffix].fields}
+        for payload in messages_of(flight, suffix):
+            magic, rows, cols, n = struct.unpack_from("<4sIII", payload)
+            assert (magic, n) == (b"MVR1", n_rotors)
+            assert len(payload) == 16 + 8 * rows * cols
+            table = np.frombuffer(payload, dtype="<f8", offset=16).reshape(rows, cols)
+            a, b = S.parse_column_cell(cells["t_us"], n)
+            for row in table:
+                t_us = int(row[a])
+                assert row[a] == t_us
+                want = truth[t_us]
+                for name in fields:
+                    a2, b2 = S.parse_column_cell(cells[name], n)
+                    got = row[a2:b2].tolist()
+                    expect = want[name] if isinstance(want[name], list) else [want[name]]
+                    if name in ("lat_deg", "lon_deg", "alt_msl_m"):
+                        # The mirror's numpy WGS-84 formulas against the scalar ones of mavsitl.geodesy.
+                        np.testing.assert_allclose(got, expect, rtol=1e-14, atol=1e-9, err_msg=name)
+                    else:
+                        assert got == expect, (suffix, t_us, name, got, expect)
+                checked += 1
+    assert checked == 2 * 501
 
 
 def test_state_arrives_at_its_rate_on_simulated_time(flight):
@@ -245,9 +295,13 @@ def test_state_values_equal_the_simulators_own_log(flight):
     for row in truth:
         s = states[row["t_us"]]
         for name in ("p_ned_m", "v_ned_m_s", "a_ned_m_s2", "q_nb_wxyz", "w_frd_rad_s", "omega_rad_s",
-                     "current_A", "power_W", "on_ground", "crashed", "lat_deg", "lon_deg", "alt_msl_m"):
+                     "current_A", "power_W", "on_ground", "crashed"):
             assert s[name] == row[name], f"t_us={row['t_us']} {name}: {s[name]} != {row[name]}"
-        # Euler angles: the mirror's float formulas vs mavsitl.frames on numpy (a second implementation).
+        # Geodetic position and Euler angles: the mirror's numpy formulas against mavsitl.geodesy's and
+        # mavsitl.frames' (a second implementation each).
+        np.testing.assert_allclose([s["lat_deg"], s["lon_deg"]], [row["lat_deg"], row["lon_deg"]],
+                                   rtol=0, atol=1e-12)
+        assert abs(s["alt_msl_m"] - row["alt_msl_m"]) < 1e-8
         np.testing.assert_allclose(s["rpy_rad"], row["rpy_rad"], rtol=0, atol=1e-12)
         # Voltages: the mirror reads the model's input; the log derives it from u and the channel map.
         np.testing.assert_allclose(s["voltage_V"], row["voltage_V"], rtol=1e-15, atol=1e-12)
@@ -261,33 +315,25 @@ def test_payloads_match_the_documented_schema(flight):
     documented = S.parse_markdown((ROOT / "docs" / "zenoh.md").read_text())
     n = load_airframe("iris").n_rotors
     received: dict[str, list[dict]] = {}
-    for key, payload in flight["samples"]:
-        received.setdefault(key.removeprefix("mavsitl/v1/"), []).append(payload)
+    for key, sample in flight["samples"]:
+        received.setdefault(key.removeprefix("mavsitl/v1/"), []).append(sample)
     received["info"] = flight["info"]
     assert set(received) == set(documented), "documented keys and published keys differ"
-    for suffix, fields in documented.items():
-        top, sample_fields = S.split_batch_fields(fields)
-        names = [f for f, _t, _u in top]
-        sample_names = [f for f, _t, _u in sample_fields]
-        assert bool(sample_fields) == suffix.startswith("sensor/"), suffix
-        for payload in received[suffix]:
-            assert list(payload) == names, f"{suffix}: payload fields {list(payload)} != documented {names}"
-            for name, type_, _unit in top:
-                assert S.value_matches(type_, payload[name], n), \
-                    f"{suffix}.{name}={payload[name]!r} is not {type_}"
-            for sample in payload.get(S.SAMPLES, []) if sample_fields else []:
-                assert list(sample) == sample_names, f"{suffix}: sample fields {list(sample)}"
-                for name, type_, _unit in sample_fields:
-                    assert S.value_matches(type_, sample[name], n), \
-                        f"{suffix}.samples[].{name}={sample[name]!r} is not {type_}"
-    # Per-key message counts over SIM_S at the documented default rates: sensor batches on the 10 Hz
-    # grid (GPS only where a fix arrived), and inside them every sample at the script's own rates.
-    expected = {"state": 501, "actuators": 501, "status": 101, "clock": 11, "sensor/imu": 101,
-                "sensor/mag": 101, "sensor/baro": 101, "sensor/gps": 101}
+    for suffix, doc in documented.items():
+        names = [f for f, _t, _u, _c in doc.fields]
+        assert doc.payload == S.key_spec(S.spec_of_key(f"mavsitl/v1/{suffix}").name).payload
+        for sample in received[suffix]:
+            assert list(sample) == names, f"{suffix}: fields {list(sample)} != documented {names}"
+            for name, type_, _unit, _col in doc.fields:
+                assert S.value_matches(type_, sample[name], n), \
+                    f"{suffix}.{name}={sample[name]!r} is not {type_}"
+    # Per-key sample counts over SIM_S at the documented default rates, and the sensors at the script's.
+    expected = {"state": 501, "actuators": 501, "status": 101, "clock": 11, "sensor/imu": 2501,
+                "sensor/mag": 1001, "sensor/baro": 501, "sensor/gps": 101}
     assert {k: len(v) for k, v in received.items() if k != "info"} == expected
-    in_batches = {k: sum(len(b["samples"]) for b in received[f"sensor/{k}"])
-                  for k in ("imu", "mag", "baro", "gps")}
-    assert in_batches == {"imu": 2501, "mag": 1001, "baro": 501, "gps": 101}
+    # status and clock: one JSON message per sample; the rows keys: a few messages of many rows each.
+    assert len(messages_of(flight, "status")) == 101 and len(messages_of(flight, "clock")) == 11
+    assert len(messages_of(flight, "state")) < 501 / 5
 
 
 def test_info_answers_the_airframe_parameters(flight):
@@ -299,6 +345,8 @@ def test_info_answers_the_airframe_parameters(flight):
     assert info["airframe_params"]["mass_kg"] == af.mass_kg
     assert info["run"]["speed"] == 10.0
     assert info["keys"]["mavsitl/v1/state"] == 50.0 and info["keys"]["mavsitl/v1/sensor/imu"] == 0.0
+    assert info["encoding"]["mavsitl/v1/state"] == S.ROWS_ENCODING
+    assert info["encoding"]["mavsitl/v1/status"] == info["encoding"]["mavsitl/v1/info"] == "application/json"
     assert info["t_us"] == flight["done"]["t_us"]
 
 
@@ -307,13 +355,46 @@ def test_socket_census_is_loopback_only_without_udp(flight):
     listening = [c for c in pub if c[3] == "0A"]
     assert [c[1] for c in listening] == [f"127.0.0.1:{flight['port']}"], pub
     assert any(c[3] == "01" for c in pub), "the publisher had no established connection: census is vacuous"
-    if flight["process"]:
-        # Process mode: the simulator's own process holds no socket, its publisher child all.
-        assert flight["census"]["publisher_children"], "no publisher process under the simulator"
-        assert flight["census"]["publisher_parent"] == [], flight["census"]["publisher_parent"]
-    else:
-        assert sorted(flight["census"]["publisher_parent"]) == sorted(pub)
+    assert flight["census"]["publisher_children"] == [], "the mirror starts no process"
     assert all(c[0] in ("tcp", "tcp6") for c in flight["census"]["subscriber"])
+
+
+def test_echo_prints_every_sample_decoded_with_its_named_fields():
+    """`mavsitl echo --json` prints one JSON line per sample of the rows messages, named as documented;
+    the table prints one row per sample with the same values (6 significant digits)."""
+    port = free_loopback_port()
+    echo = [sys.executable, "-m", "mavsitl.link.zenoh_echo", "--zenoh-connect", f"tcp/127.0.0.1:{port}"]
+    with publisher("ec", port, "--sim-s", "2", "--speed", "2", "--sensors", "--wait-sub", "30",
+                   "--linger", "20") as pub:
+        assert read_line(pub, 60) == "READY"
+        with process([*echo, "mavsitl/ec/**", "--json", "--duration", "12"]) as js, \
+                process([*echo, "mavsitl/ec/sensor/imu", "--count", "40", "--timeout", "30"]) as table:
+            assert json.loads(read_line(pub, 60))["done"]
+            js_out, js_err = js.communicate(timeout=60)
+            table_out, table_err = table.communicate(timeout=60)
+    assert js.returncode == 0, js_err
+    assert table.returncode == 0, table_err
+    lines = [json.loads(x) for x in js_out.splitlines()]
+    per_key: dict[str, list[dict]] = {}
+    for line in lines:
+        assert list(line) == ["key", "payload"]
+        per_key.setdefault(line["key"].removeprefix("mavsitl/ec/"), []).append(line["payload"])
+    for suffix in ("state", "actuators", "sensor/imu", "sensor/mag", "sensor/baro", "sensor/gps", "status",
+                   "clock"):
+        names = [f.name for f in S.spec_of_key(f"mavsitl/ec/{suffix}").fields]
+        assert per_key[suffix] and all(list(p) == names for p in per_key[suffix]), suffix
+    assert [p["t_us"] for p in per_key["state"]] == list(range(0, 2_000_001, 20_000))
+    imu = {p["t_us"]: p for p in per_key["sensor/imu"]}
+    assert sorted(imu) == list(range(0, 2_000_001, 4000))
+    rows = table_out.splitlines()
+    assert rows[0].split() == ["key", "t", "[s]", "fields"] and len(rows) == 41
+    for row in rows[1:]:
+        m = re.fullmatch(r"mavsitl/ec/sensor/imu +(\S+)  accel_frd_m_s2=(\[.*\])  "
+                         r"gyro_frd_rad_s=(\[.*\])", row)
+        assert m, row
+        want = imu[round(float(m.group(1)) * 1e6)]
+        for text, name in ((m.group(2), "accel_frd_m_s2"), (m.group(3), "gyro_frd_rad_s")):
+            np.testing.assert_allclose(json.loads(text), want[name], rtol=1e-5, atol=1e-9, err_msg=name)
 
 
 def test_two_simulators_on_one_router_are_both_listed():
@@ -345,13 +426,11 @@ def test_two_simulators_on_one_router_are_both_listed():
 
 
 @pytest.mark.realtime
-@pytest.mark.parametrize("mode", [(), ("--process",)], ids=["in-process", "publisher-process"])
-def test_a_subscriber_that_stops_reading_leaves_the_real_time_factor_unchanged(mode):
-    """SIGSTOP a `mavsitl echo` reading every key at 10 kHz of IMU; the paced loop's RTF stays put, in
-    either mirror mode (the publisher process is what `mavsitl run` uses on x86-64)."""
+def test_a_subscriber_that_stops_reading_leaves_the_real_time_factor_unchanged():
+    """SIGSTOP a `mavsitl echo` reading every key at 1 kHz of IMU; the paced loop's RTF stays put."""
     port = free_loopback_port()
     with publisher("v2", port, "--sim-s", "110", "--speed", "10", "--sensors", "--imu-hz", "1000",
-                   "--wait-sub", "20", "--rtf-window", "0.5", *mode) as pub:
+                   "--wait-sub", "20", "--rtf-window", "0.5") as pub:
         assert read_line(pub, 60) == "READY"
         with process([sys.executable, "-m", "mavsitl.link.zenoh_echo", "--json",
                       "--zenoh-connect", f"tcp/127.0.0.1:{port}"]) as echo:

@@ -1,12 +1,12 @@
 """The Zenoh mirror of a real `mavsitl run` (built-in autopilot, sensors, GCS off) in another process.
 
-The subscriber here receives the state key at its configured rate, and the values equal the run's own
-log of the same steps (`--log`, recorded at 50 Hz on the same 20 ms grid).
+The subscriber here decodes the state key's rows: its samples come at the configured rate, and the
+values equal the run's own log of the same steps (`--log`, recorded at 50 Hz on the same 20 ms grid)
+bit for bit.
 """
 
 from __future__ import annotations
 
-import json
 import os
 import signal
 import subprocess
@@ -17,6 +17,7 @@ import time
 import numpy as np
 import pytest
 
+from mavsitl.link import zenoh_schema as S
 from mavsitl.link.zenoh_mirror import free_loopback_port, session_config
 
 zenoh = pytest.importorskip("zenoh")
@@ -33,7 +34,7 @@ def test_state_key_rate_and_values_match_the_run_log(tmp_path):
 
     def on_sample(s):
         with lock:
-            samples.append(json.loads(s.payload.to_bytes()))
+            samples.extend(S.decode(str(s.key_expr), s.payload.to_bytes()))
 
     sub = session.declare_subscriber("mavsitl/e2e/state", on_sample)
     proc = subprocess.Popen(
@@ -70,9 +71,7 @@ def test_state_key_rate_and_values_match_the_run_log(tmp_path):
             continue
         matched += 1
         p = got[t]
-        np.testing.assert_allclose(p["p_ned_m"], data["p_ned_m"][i], rtol=0, atol=1e-12)
-        np.testing.assert_allclose(p["v_ned_m_s"], data["v_ned_m_s"][i], rtol=0, atol=1e-12)
-        np.testing.assert_allclose(p["q_nb_wxyz"], data["q_nb_wxyz"][i], rtol=0, atol=1e-12)
-        np.testing.assert_allclose(p["omega_rad_s"], data["omega_rad_s"][i], rtol=0, atol=1e-9)
+        for name in ("p_ned_m", "v_ned_m_s", "q_nb_wxyz", "omega_rad_s"):  # the same float64s
+            assert p[name] == data[name][i].tolist(), (t, name)
     assert matched >= 0.95 * len(window)
     assert max(-got[t]["p_ned_m"][2] for t in window) > 5.0  # it flew

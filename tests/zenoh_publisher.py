@@ -77,7 +77,6 @@ def main() -> int:
     ap.add_argument("--wait-sub", type=float, default=0.0, help="wait up to S s for a state subscriber")
     ap.add_argument("--linger", type=float, default=0.0)
     ap.add_argument("--rtf-window", type=float, default=0.0)
-    ap.add_argument("--process", action="store_true", help="the mirror's publisher-process mode (process=True)")
     a = ap.parse_args()
 
     af = load_airframe(a.airframe)
@@ -85,8 +84,7 @@ def main() -> int:
     frame = LocalFrame(home)
     v = Vehicle(af, level="full")
     run = {"speed": a.speed, "sim_s": a.sim_s, "seed": 0, "autopilot": "test-script"}
-    opts = ZenohOptions(vehicle=a.vehicle, listen=tuple(a.listen), connect=tuple(a.connect),
-                        process=a.process)
+    opts = ZenohOptions(vehicle=a.vehicle, listen=tuple(a.listen), connect=tuple(a.connect))
     mirror = ZenohMirror.open(opts, make_info(af, run), home=home)
     if mirror is None:
         print("FAILED", flush=True)

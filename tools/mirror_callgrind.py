@@ -3,8 +3,8 @@
 `mavsitl bench`'s zenoh_overhead_pct is wall time, and on a noisy 2-core VM two runs of the same code
 differ by ±1.5 points, which hides most changes to the mirror. This tool runs the loop under
 valgrind's callgrind instead: two twin simulators (same airframe, seed and flight) run the same
-simulated seconds, one with the mirror attached (publisher process mode, as `mavsitl run` uses on
-x86-64), one without, alternating in one process with the garbage collector frozen; callgrind counts
+simulated seconds, one with the mirror attached, one without, alternating in one process with the
+garbage collector frozen; callgrind counts
 each phase's instructions (and, with ``--cache-sim``, its L1 and last-level misses). The difference
 per simulated second is the mirror's cost on the loop; the same run twice gives the same figures
 within ~1 %.
@@ -18,9 +18,9 @@ library (``CALLGRIND_ZERO_STATS`` / ``CALLGRIND_DUMP_STATS_AT`` around each phas
 temporary directory. Under valgrind the loop runs ~50× slower, so the mirror's wall-clock burst timer
 would release at every batch; the tool shows it emulated wall time instead (simulated time divided by
 ``--rtf``, the real-time factor of a run at full speed, 60 by default), so releases come as often as in
-a real run. Each phase attaches and detaches the mirror, as each run of the bench does: with 2 s
-phases that is ~0.18 M instructions per simulated second of the figure (~0.36 M per attach and detach).
-Only the loop's process is measured: the publisher process is spawned outside valgrind.
+a real run. Each phase attaches and detaches the mirror, as each run of the bench does. Zenoh's own
+threads run in the same process and are counted too (callgrind counts every thread); a subscriber is
+not started, so Zenoh drops every message at once and what is counted is the loop's share.
 """
 
 from __future__ import annotations
@@ -53,7 +53,8 @@ def _build_helper(workdir: str) -> str:
     out = subprocess.run([cc, "-O2", "-shared", "-fPIC", "-o", lib, src], capture_output=True, text=True,
                          timeout=60)
     if out.returncode != 0:
-        raise SystemExit(f"mirror_callgrind: cannot build the helper (valgrind headers missing?):\n{out.stderr}")
+        raise SystemExit("mirror_callgrind: cannot build the helper (valgrind headers missing?):\n"
+                         f"{out.stderr}")
     return lib
 
 
@@ -63,7 +64,6 @@ def _measure(helper: str, phases: int, seconds: float, rtf: float) -> None:
     import time
 
     import mavsitl.link.zenoh_mirror as M
-    import mavsitl.link.zenoh_process as P
     from mavsitl.bench import hovering_simulator
     from mavsitl.sim import BLOCK_US
 
@@ -79,11 +79,10 @@ def _measure(helper: str, phases: int, seconds: float, rtf: float) -> None:
         def perf_counter(self) -> float:
             return sim_on.t_us * 1e-6 / rtf
 
-    P.time = EmulatedWall()  # this process only, for its burst timer
+    M.time = EmulatedWall()  # the mirror's burst timer only
     port = M.free_loopback_port()
-    mirror = M.ZenohMirror.open(M.ZenohOptions(vehicle="callgrind", listen=(f"tcp/127.0.0.1:{port}",),
-                                               process=True),
-                                {"airframe": "pelican", "airframe_params": {}, "run": {}})
+    mirror = M.ZenohMirror.open(M.ZenohOptions(vehicle="callgrind", listen=(f"tcp/127.0.0.1:{port}",)),
+                                {"airframe": "pelican", "airframe_params": {}, "run": {}}, home=sim_on.home)
     if mirror is None:
         raise SystemExit("mirror_callgrind: the mirror did not open")
     ticks = int(seconds * 1e6) // BLOCK_US
@@ -94,7 +93,7 @@ def _measure(helper: str, phases: int, seconds: float, rtf: float) -> None:
         for _ in range(ticks):
             sim.tick()
         if detach is not None:
-            detach(wait=False)
+            detach()
 
     try:
         run(False)
@@ -109,8 +108,6 @@ def _measure(helper: str, phases: int, seconds: float, rtf: float) -> None:
             for on in (False, True):
                 run(on)
                 vg.vg_dump(f"{'on' if on else 'off'}-{i}".encode())
-                if on:
-                    mirror.flush()  # the child's catch-up, outside the phases
                 vg.vg_zero()
     finally:
         mirror.close()
@@ -128,7 +125,8 @@ def _summarize(prefix: str, seconds: float) -> str:
         if not m:
             continue
         events = re.search(r"^events: (.*)$", text, re.M).group(1).split()
-        phases[m.group(1)].append([int(x) for x in re.search(r"^summary: (.*)$", text, re.M).group(1).split()])
+        summary = re.search(r"^summary: (.*)$", text, re.M).group(1)
+        phases[m.group(1)].append([int(x) for x in summary.split()])
     if not phases["off"] or len(phases["off"]) != len(phases["on"]):
         raise SystemExit(f"mirror_callgrind: no complete phase pairs in {prefix}.*")
     n = len(phases["off"])
@@ -136,9 +134,10 @@ def _summarize(prefix: str, seconds: float) -> str:
     for j, event in enumerate(events):
         off = sum(p[j] for p in phases["off"]) / n
         on = sum(p[j] for p in phases["on"]) / n
-        per_pair = ", ".join(f"{(b[j] - a[j]) / seconds / 1e3:.0f}k" for a, b in zip(phases["off"], phases["on"]))
-        lines.append(f"  {event:5s} {(on - off) / seconds / 1e3:8.0f}k/s  ({100 * (on - off) / off:5.2f} % of the "
-                     f"loop's {off / seconds / 1e6:.1f} M/s; per pair {per_pair})")
+        per_pair = ", ".join(f"{(b[j] - a[j]) / seconds / 1e3:.0f}k"
+                             for a, b in zip(phases["off"], phases["on"], strict=True))
+        lines.append(f"  {event:5s} {(on - off) / seconds / 1e3:8.0f}k/s  ({100 * (on - off) / off:5.2f} % "
+                     f"of the loop's {off / seconds / 1e6:.1f} M/s; per pair {per_pair})")
     return "\n".join(lines)
 
 
@@ -146,7 +145,8 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--phases", type=int, default=3, help="off/on phase pairs (default 3)")
     ap.add_argument("--seconds", type=float, default=2.0, help="simulated seconds per phase (default 2)")
-    ap.add_argument("--rtf", type=float, default=60.0, help="real-time factor the burst timer sees (default 60)")
+    ap.add_argument("--rtf", type=float, default=60.0,
+                    help="real-time factor the burst timer sees (default 60)")
     ap.add_argument("--cache-sim", action="store_true", help="also count simulated cache misses (2× slower)")
     ap.add_argument("--measure", metavar="HELPER", help=argparse.SUPPRESS)  # the run under valgrind
     args = ap.parse_args()
@@ -160,8 +160,9 @@ def main() -> int:
     with tempfile.TemporaryDirectory(prefix="mirror-callgrind-") as tmp:
         helper = _build_helper(tmp)
         prefix = os.path.join(tmp, "cg")
-        cmd = ["valgrind", "--tool=callgrind", "--instr-atstart=no", f"--cache-sim={'yes' if args.cache_sim else 'no'}",
-               f"--callgrind-out-file={prefix}", sys.executable, os.path.abspath(__file__), "--measure", helper,
+        cmd = ["valgrind", "--tool=callgrind", "--instr-atstart=no",
+               f"--cache-sim={'yes' if args.cache_sim else 'no'}", f"--callgrind-out-file={prefix}",
+               sys.executable, os.path.abspath(__file__), "--measure", helper,
                "--phases", str(args.phases), "--seconds", str(args.seconds), "--rtf", str(args.rtf)]
         out = subprocess.run(cmd, capture_output=True, text=True, timeout=3600)
         if out.returncode != 0:

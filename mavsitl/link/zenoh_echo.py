@@ -1,9 +1,12 @@
 """`mavsitl echo [KEY]`: print the Zenoh mirror, as a table for humans or JSON lines for scripts.
 
 ``mavsitl echo`` subscribes to ``mavsitl/**`` (or KEY, any Zenoh key expression) and prints one row per
-sample: key, simulated time and the payload's fields; a sensor batch prints one row per sample it holds.
-``--json`` prints ``{"key": ..., "payload": {...}}`` per message instead (a batch as published), and
-``--count`` counts messages. ``--list`` asks ``mavsitl/*/info`` and prints the vehicles that answer.
+sample: key, simulated time and the sample's named fields. The rows keys (state, actuators, sensors)
+are decoded from their float64 rows with the schema's columns (mavsitl.link.zenoh_schema), so a
+message of several samples prints several rows. ``--json`` prints ``{"key": ..., "payload": {...}}``
+per sample instead, the payload as JSON with the documented field names (lists, integers, booleans,
+null); ``--count`` counts samples. ``--list`` asks ``mavsitl/*/info`` and prints the vehicles that
+answer.
 
 By default it joins as a Zenoh client of ``tcp/127.0.0.1:<7447+instance>`` (the simulator's default
 listener), multicast scouting and gossip off; ``--zenoh-connect`` points it at a router instead (as a
@@ -31,7 +34,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("key", nargs="?", default="mavsitl/**", metavar="KEY",
                         help="key expression to subscribe to (default mavsitl/**)")
     parser.add_argument("--json", action="store_true", help="print JSON lines instead of a table")
-    parser.add_argument("--count", type=int, default=None, metavar="N", help="stop after N samples")
+    parser.add_argument("--count", type=int, default=None, metavar="N",
+                        help="stop after N samples (a rows message holds one or more)")
     parser.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
     parser.add_argument("--list", action="store_true",
                         help="list the vehicles on the network (query mavsitl/*/info)")
@@ -99,15 +103,36 @@ def _fmt(value: Any) -> str:
     return json.dumps(value) if isinstance(value, str) else str(value)
 
 
-def _json_line(key: str, raw: bytes) -> str:
-    """``{"key": ..., "payload": ...}``: a JSON payload is copied as is (parsed only to check it)."""
+def _samples(key: str, raw: bytes) -> list[Any]:
+    """The samples of one message, as JSON-able values: decoded rows or the JSON object; anything else
+    as ``{"raw": text}`` (a key of another program under the same prefix)."""
+    try:
+        return S.decode(key, raw)
+    except ValueError:
+        return [{"raw": raw.decode("utf-8", "replace")}]
+
+
+def _json_line(key: str, sample: Any, dumps: Any = None) -> str:
+    return (dumps or _stdlib_dumps)({"key": key, "payload": sample}) + "\n"
+
+
+def _stdlib_dumps(obj: Any) -> str:
+    return json.dumps(obj, separators=(",", ":"))
+
+
+def _fast_dumps() -> Any:
+    """orjson when installed: ~4x less CPU per line, which a subscriber on the simulator's machine
+    takes from the simulator."""
     try:
         import orjson
+    except ImportError:
+        return _stdlib_dumps
+    return lambda obj: orjson.dumps(obj).decode()
 
-        orjson.loads(raw)
-        return f'{{"key": {json.dumps(key)}, "payload": {raw.decode()}}}\n'
-    except (ImportError, ValueError, UnicodeDecodeError):
-        return json.dumps({"key": key, "payload": _decode(raw)}) + "\n"
+
+def _rows(payload: Any) -> list[dict]:
+    """The rows a table shows for one sample: the sample itself, or a non-object value wrapped."""
+    return [payload] if isinstance(payload, dict) else [{"value": payload}]
 
 
 def _decode(payload: bytes) -> Any:
@@ -115,17 +140,6 @@ def _decode(payload: bytes) -> Any:
         return json.loads(payload)
     except (UnicodeDecodeError, json.JSONDecodeError):
         return {"raw": payload.decode("utf-8", "replace")}
-
-
-def _rows(payload: Any) -> list[dict]:
-    """The rows a table shows for one message: each sample of a batch, or the payload itself."""
-    if not isinstance(payload, dict):
-        return [{"value": payload}]
-    samples = payload.get(S.SAMPLES)
-    if list(payload) == ["t_us", S.SAMPLES] and isinstance(samples, list) and samples \
-            and all(isinstance(x, dict) for x in samples):
-        return samples
-    return [payload]
 
 
 def _list(args: argparse.Namespace, zenoh: Any, session: Any, out: Any) -> int:
@@ -160,7 +174,8 @@ def main(args: argparse.Namespace, out: Any = None) -> int:
         return 130
     except Exception as exc:  # noqa: BLE001 — report, do not trace back, on a bad endpoint or config
         if M.unreachable(exc):
-            print(f"mavsitl echo: nothing answered at {', '.join(_endpoints(args)) or 'the configured endpoints'} "
+            where = ", ".join(_endpoints(args)) or "the configured endpoints"
+            print(f"mavsitl echo: nothing answered at {where} "
                   f"within {_connect_wait_s(args):g} s (is the simulator running? --timeout waits longer)",
                   file=sys.stderr)
         else:
@@ -174,6 +189,7 @@ def main(args: argparse.Namespace, out: Any = None) -> int:
         sub = session.declare_subscriber(args.key, zenoh.handlers.FifoChannel(4096))
         deadline = time.monotonic() + args.duration if args.duration is not None else None
         n = 0
+        dumps = _fast_dumps()
         if not args.json:
             print(f"{'key':<32} {'t [s]':>12}  fields", file=out, flush=True)
         flushed = time.monotonic()
@@ -189,11 +205,14 @@ def main(args: argparse.Namespace, out: Any = None) -> int:
                 time.sleep(0.002)
                 continue
             key, raw = str(sample.key_expr), sample.payload.to_bytes()
-            n += 1
-            if args.json:
-                out.write(_json_line(key, raw))
-            else:
-                for row in _rows(_decode(raw)):
+            for payload in _samples(key, raw):
+                if args.count is not None and n >= args.count:
+                    break
+                n += 1
+                if args.json:
+                    out.write(_json_line(key, payload, dumps))
+                    continue
+                for row in _rows(payload):
                     t = row.get("t_us")
                     ts = f"{t * 1e-6:12.6f}" if isinstance(t, int) else f"{'':>12}"
                     fields = "  ".join(f"{k}={_fmt(v)}" for k, v in row.items() if k != "t_us")

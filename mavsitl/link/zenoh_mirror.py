@@ -1,59 +1,54 @@
 """The Zenoh mirror: every vehicle's truth, sensor samples, actuator commands, status and clock on Zenoh.
 
 Wire contract
-    Keys ``mavsitl/<vehicle>/{state, actuators, status, clock}`` carry one JSON object per sample
-    (encoding ``application/json``), ``t_us`` (simulated time, integer µs) first. The sensor keys
-    ``mavsitl/<vehicle>/sensor/{imu, mag, baro, gps}`` carry *batches*: ``{"t_us": <newest sample>,
-    "samples": [<sample>, ...]}``, every sample the autopilot received since the previous batch, oldest
-    first, each with its own ``t_us``. The queryable ``mavsitl/<vehicle>/info`` answers the airframe,
-    its parameters and the run's configuration. Fields, units, types and default rates:
-    :mod:`mavsitl.link.zenoh_schema` (rendered in docs/zenoh.md). ``<vehicle>`` defaults to the
-    instance number.
+    The high-rate keys ``mavsitl/<vehicle>/{state, actuators, sensor/imu, sensor/mag, sensor/baro,
+    sensor/gps}`` carry *rows* (encoding ``application/octet-stream;mavsitl-rows-1``): a 16-byte header,
+    then one row of little-endian float64 numbers per sample, every sample since the previous message
+    of the key, oldest first, ``t_us`` (simulated time, µs) in column 0. ``mavsitl/<vehicle>/{status,
+    clock}`` carry one JSON object per sample, ``t_us`` first; the queryable ``mavsitl/<vehicle>/info``
+    answers the airframe, its parameters and the run's configuration. Fields, columns, units, types and
+    default rates: :mod:`mavsitl.link.zenoh_schema` (rendered in docs/zenoh.md). ``<vehicle>`` defaults
+    to the instance number. The sensor samples are exactly the ones the autopilot received.
 
 Rates
-    Rate limits run on *simulated* time, on a fixed grid: at 50 Hz the state is published at the first
+    Rate limits run on *simulated* time, on a fixed grid: at 50 Hz the state is sampled at the first
     step with ``t_us >= k·20000``, so a run faster or slower than real time keeps its per-sim-second
-    rate. Rate 0 takes every sample handed in (the sensors' default: they sample at their own rates).
-    Sensor batches go out on the same kind of grid (``batch_hz``, default 10 Hz), in the same burst as
-    the state: per message Zenoh costs its I/O threads and every subscriber far more than the encoding
-    costs the loop (bench_zenoh), so 40 sensor batches replace ~410 sensor messages per simulated
-    second (at 50 Hz batches the mirror cost the loop 2–4 points more), and no sample is lost or altered.
+    rate. Rate 0 takes every sample (the sensors' default: they sample at their own rates).
+
+What it costs the loop
+    The mirror runs as a simulator timer (:func:`attach_simulator`) on the grid of its rates (20 ms of
+    simulated time by default) or from the HIL server's per-block :meth:`ZenohMirror.on_step`. At a due
+    step it copies raw numbers only: the arrays behind the vehicle's truth properties (one ``tobytes()``
+    each, :class:`_TruthReader`), the commands, and the status and clock dicts when due; the sensor
+    samples stay in the simulator's kept readings. In bursts, at most every ``burst_interval_s`` of wall
+    time or every MAX_RECORDS due steps, each rows key becomes one message built with numpy from all its
+    rows at once, and status and clock one JSON message per sample. Per message Zenoh costs the loop
+    far more than the encoding (its I/O thread and every subscriber wake up), so a run at full speed
+    puts a few dozen messages per simulated second instead of one per sample; at real time a message
+    holds the few samples of the last ``burst_interval_s``. No thread, no process, no shared memory:
+    the same on every platform.
 
 Session defaults (``ZenohOptions``)
-    A peer that listens on ``tcp/127.0.0.1:<7447 + instance>`` only, with multicast scouting and gossip
-    off: nothing leaves the machine and nothing is discovered unless the user says so. Runs that span
-    machines point ``--zenoh-connect`` at a Zenoh router (``tcp/<router>:7447``) or pass a full Zenoh
-    configuration with ``--zenoh-config`` (TLS, access control); scaling is a configuration change.
+    A peer that listens on ``tcp/127.0.0.1:<7447 + instance>`` only, with multicast scouting, gossip
+    and Zenoh's shared-memory transport off: nothing leaves the machine, nothing is discovered unless
+    the user says so, nothing is left in /dev/shm. Runs that span machines point ``--zenoh-connect`` at
+    a Zenoh router or pass a full Zenoh configuration with ``--zenoh-config`` (TLS, access control).
 
 Never blocking
-    Publishers use ``CongestionControl.DROP`` and the transmit queue's ``wait_before_drop`` is set to 0:
-    a congested or stopped subscriber makes Zenoh drop samples instead of stalling ``put``. When nothing is
-    due, a per-step call costs one sim-time comparison; a sensor sample costs one list append (samples
-    are immutable, so the loop hands over the object and encoding waits for the batch). Messages are
-    captured on the loop (copies of the truth) and encoded and put in bursts, at most every
-    ``burst_interval_s`` of wall time or MAX_BURST messages. A Zenoh failure at start prints one warning
-    and the simulation goes on without a mirror (``ZenohMirror.open`` returns None). Serialization uses
-    orjson when it is installed (≈4× cheaper than the standard library for arrays of floats); both write
-    the shortest repr that round-trips a float64 exactly.
-
-Two modes (``ZenohOptions.process``)
-    ``process=False`` (the library default; ``--zenoh-in-process``) runs everything on the loop's
-    thread (this module's :class:`ZenohMirror`). ``process=True`` (x86-64 only; what ``mavsitl run``
-    uses there unless told otherwise, see :func:`options_from_args`) returns a
-    :class:`mavsitl.link.zenoh_process.ProcessMirror`: the loop copies raw numbers into shared-memory
-    rings and a child process owns the session, encodes the same JSON and puts it; it costs the loop
-    about a third less (docs/zenoh.md), at the price of a process and ~9 MB of shared memory, and its
-    lock-free rings rely on x86-64 store ordering. Both take the same calls and publish the same bytes.
+    Publishers use ``CongestionControl.DROP`` and the transmit queue's ``wait_before_drop`` is 0: a
+    congested or stopped subscriber makes Zenoh drop samples instead of stalling ``put``. A Zenoh failure
+    at start prints one warning and the simulation goes on without a mirror (``ZenohMirror.open``
+    returns None).
 """
 
 from __future__ import annotations
 
 import argparse
-import collections
-import platform
 import dataclasses
+import json
 import math
 import operator
+import os
 import socket
 import statistics
 import subprocess
@@ -68,24 +63,21 @@ from mavsitl.config import ConfigError
 from mavsitl.link import zenoh_schema as S
 
 BASE_PORT = 7447
-# Captured messages that force a release even inside burst_interval_s: a burst must fit Zenoh's
-# transmit queue (DROP, no wait) or its tail is dropped; 64 messages ≈ 12 grid points ≈ 30 KB.
-MAX_BURST = 64
+# Due steps captured before a release even inside burst_interval_s: 50 is 1 s of simulated time on the
+# default 20 ms grid, so a rows message stays far below Zenoh's 64 KB batch (a quad's state row is 304
+# bytes, an IMU row 56) and a release fits the transmit queue, which drops rather than waits.
+MAX_RECORDS = 50
 RECONNECT_FIRST_S = 0.1  # first retry of an endpoint that is not up yet, doubling up to
 RECONNECT_MAX_S = 1.0    # this (zenoh.open here, Zenoh's own connect retry in session_config)
 RECONNECT_RETRY_JSON5 = (f"{{period_init_ms: {int(RECONNECT_FIRST_S * 1000)}, "
                          f"period_max_ms: {int(RECONNECT_MAX_S * 1000)}, period_increase_factor: 2}}")
-SENSOR_KINDS = ("imu", "mag", "baro", "gps")  # SensorReadings' fields, in last[] order
-GeodeticFn = Callable[[Sequence[float]], tuple[float, float, float]]
+SENSOR_KINDS = ("imu", "mag", "baro", "gps")  # SensorReadings' fields
+_GRID_KEYS = ("state", "actuators", "status", "clock")  # the keys sampled on the timer's grid
+NEVER_US = 2**62
 
 
 def default_rates_hz() -> Mapping[str, float]:
     return types.MappingProxyType({k.name: k.rate_hz for k in S.KEYS if not k.queryable})
-
-
-def process_mode_supported() -> bool:
-    """Whether the publisher process can run here: its lock-free rings rely on x86-64 store ordering."""
-    return platform.machine().lower() in ("x86_64", "amd64")
 
 
 def default_listen(instance: int) -> tuple[str, ...]:
@@ -110,36 +102,14 @@ class ZenohOptions:
     connect: tuple[str, ...] = ()
     config_file: str | None = None
     rates_hz: Mapping[str, float] = dataclasses.field(default_factory=default_rates_hz)
-    encoding: str = "json"
-    # Sensor batches per simulated second; 0: a batch at every step that has new samples (lowest latency).
-    batch_hz: float = 10.0
-    # Wall-clock seconds between two releases of captured messages to Zenoh. At real time or slower
-    # every message goes out at its step; a loop that outruns real time publishes in bursts (each
-    # wake-up of Zenoh's I/O and of every subscriber costs the loop ~30 µs, whatever the burst holds;
-    # in the publisher process a release costs the loop ~40 µs plus ~3 µs per batch: 50 ms measured
-    # ~1 point of zenoh_overhead_pct below 10 ms there, and the same in process).
+    # Wall-clock seconds between two releases of captured samples to Zenoh: at real time a message
+    # holds the samples of this long (state 2-3 rows); a run at full speed releases every MAX_RECORDS
+    # due steps instead. Each release costs the loop the wake-ups of Zenoh's I/O and of every
+    # subscriber whatever it holds, so releases every few ms would cost a run at full speed points of
+    # its speed.
     burst_interval_s: float = 0.05
-    # Hand payloads to a background thread instead of calling Zenoh from the loop. Measured worse on a
-    # busy loop: the thread needs the GIL back after every put, gets it once per switch interval (5 ms),
-    # falls behind and drops; kept for loops that must never enter native code.
-    publish_thread: bool = False
-    queue_size: int = 4096
-    # Encode and publish in a child process fed through shared-memory rings (mavsitl.link.zenoh_process):
-    # the loop only copies raw numbers. False: everything on the loop's own thread. `mavsitl run` picks
-    # True where process_mode_supported(); the library keeps False, so a caller opts in explicitly.
-    process: bool = False
-    # Process mode: how long the child may take to open its session and report; its poll period; the
-    # rows of each key's ring (a stalled child loses the oldest rows, counted in zenoh_dropped).
-    start_timeout_s: float = 30.0
-    poll_interval_s: float = 0.004
-    ring_rows: int = 4096
 
     def __post_init__(self) -> None:
-        if self.process and not process_mode_supported():
-            raise ValueError(
-                f"--zenoh-process: the publisher process's lock-free rings need x86-64 store ordering; "
-                f"this machine is {platform.machine()}: use the default in-process mirror"
-            )
         if self.instance < 0:
             raise ValueError(f"instance: expected >= 0, got {self.instance}")
         S.check_vehicle_name(self.vehicle_name)
@@ -158,22 +128,8 @@ class ZenohOptions:
                                  "expected a rate >= 0 Hz (0 = every sample)")
             rates[name] = float(hz)
         object.__setattr__(self, "rates_hz", types.MappingProxyType(rates))
-        if self.encoding != "json":
-            raise ValueError(f"zenoh encoding {self.encoding!r}: only 'json' is supported")
-        hz = self.batch_hz
-        if not (isinstance(hz, int | float) and math.isfinite(hz) and hz >= 0):
-            raise ValueError(f"zenoh sensor batch rate (--zenoh-batch-hz) {self.batch_hz!r}: "
-                             "expected a rate >= 0 Hz (0 = a batch at every step)")
         if not (isinstance(self.burst_interval_s, int | float) and 0 <= self.burst_interval_s <= 1):
             raise ValueError(f"burst_interval_s: expected 0..1 s, got {self.burst_interval_s!r}")
-        if self.queue_size < 1:
-            raise ValueError(f"queue_size: expected >= 1, got {self.queue_size}")
-        if not (isinstance(self.start_timeout_s, int | float) and self.start_timeout_s > 0):
-            raise ValueError(f"start_timeout_s: expected > 0 s, got {self.start_timeout_s!r}")
-        if not (isinstance(self.poll_interval_s, int | float) and 0 < self.poll_interval_s <= 1):
-            raise ValueError(f"poll_interval_s: expected 0..1 s, got {self.poll_interval_s!r}")
-        if not (isinstance(self.ring_rows, int) and self.ring_rows >= 2):
-            raise ValueError(f"ring_rows: expected an integer >= 2, got {self.ring_rows!r}")
 
     @property
     def vehicle_name(self) -> str:
@@ -198,13 +154,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="publication rate on simulated time, 0 = every sample; "
                         f"KEY in {', '.join(S.rate_names())} "
                         "(repeatable; defaults: state 50, actuators 50, status 10, clock 1, sensors 0)")
-    g.add_argument("--zenoh-batch-hz", type=float, default=None, metavar="HZ",
-                   help="sensor batches per simulated second (default 10; 0 = a batch at every step)")
-    g.add_argument("--zenoh-process", dest="zenoh_process", action="store_true", default=None,
-                   help="encode and publish in a child process fed through shared memory (the default "
-                        "on x86-64; costs the loop about a third less)")
-    g.add_argument("--zenoh-in-process", dest="zenoh_process", action="store_false",
-                   help="encode and publish on the loop's own thread (the default elsewhere)")
 
 
 def add_session_arguments(g: Any) -> None:
@@ -234,11 +183,8 @@ def options_from_args(args: argparse.Namespace, instance: int | None = None) -> 
     """ZenohOptions from parsed arguments; bad values raise ConfigError naming the option."""
     inst = instance if instance is not None else getattr(args, "instance", 0) or 0
     config_file = getattr(args, "zenoh_config", None)
-    if config_file is not None:
-        import os
-
-        if not os.path.isfile(config_file):
-            raise ConfigError(f"--zenoh-config {config_file}: file not found")
+    if config_file is not None and not os.path.isfile(config_file):
+        raise ConfigError(f"--zenoh-config {config_file}: file not found")
     try:
         return ZenohOptions(
             enabled=not getattr(args, "no_zenoh", False),
@@ -248,23 +194,15 @@ def options_from_args(args: argparse.Namespace, instance: int | None = None) -> 
             connect=tuple(args.zenoh_connect),
             config_file=config_file,
             rates_hz=_parse_rates(getattr(args, "zenoh_rate", [])),
-            process=(process_mode_supported() if getattr(args, "zenoh_process", None) is None
-                     else bool(args.zenoh_process)),
-            **({} if getattr(args, "zenoh_batch_hz", None) is None else {"batch_hz": args.zenoh_batch_hz}),
         )
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
 
 
 def session_config(zenoh: Any, *, listen: tuple[str, ...] | None, connect: Sequence[str],
-                   config_file: str | None, mode: str = "peer", tx_batches: int = 4,
-                   wait_before_drop_us: int = 0) -> Any:
-    """A zenoh.Config: the file's (if any), endpoints overridden, multicast/gossip off unless it says.
-
-    ``tx_batches`` and ``wait_before_drop_us`` size the transmit queue of a DROP publisher: the loop's
-    own session never waits; the publisher process, which is not the loop, can."""
-    import json
-
+                   config_file: str | None, mode: str = "peer") -> Any:
+    """A zenoh.Config: the file's (if any), endpoints overridden, multicast/gossip off unless it says,
+    Zenoh's shared-memory transport off."""
     cfg = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
     if not config_file:
         cfg.insert_json5("mode", json.dumps(mode))
@@ -280,12 +218,16 @@ def session_config(zenoh: Any, *, listen: tuple[str, ...] | None, connect: Seque
         # restarted under it) every 1 s doubling to 4 s: a run of a few seconds ends unseen. Retry every
         # 0.1 s doubling to 1 s, so a restarted peer is found within a second.
         cfg.insert_json5("connect/retry", RECONNECT_RETRY_JSON5)
+    # Zenoh (1.0 to at least 1.10) enables its shared-memory transport by default: every session then
+    # creates /dev/shm/<id>.zenoh and never removes it, also not on a clean close. The mirror's messages
+    # are small and go over loopback TCP as fast; a configuration file cannot turn it back on, since a
+    # file that does not mention it reads the same as one that enables it.
+    cfg.insert_json5("transport/shared_memory/enabled", "false")
     # DROP publishers otherwise wait up to 1 ms for queue space before dropping; the loop never waits.
-    cfg.insert_json5("transport/link/tx/queue/congestion_control/drop/wait_before_drop",
-                     str(int(wait_before_drop_us)))
-    # Room for a burst (MAX_BURST messages, ≲ 64 KB) while the previous batch is still being written
-    # (Zenoh's default is 2 batches); allocated lazily, so an idle link costs nothing.
-    cfg.insert_json5("transport/link/tx/queue/size/data", str(int(tx_batches)))
+    cfg.insert_json5("transport/link/tx/queue/congestion_control/drop/wait_before_drop", "0")
+    # Room for a release (a few rows messages, ≲ 64 KB) while the previous batch is still being
+    # written (Zenoh's default is 2 batches); allocated lazily, so an idle link costs nothing.
+    cfg.insert_json5("transport/link/tx/queue/size/data", "4")
     return cfg
 
 
@@ -317,16 +259,15 @@ def open_session(zenoh: Any, cfg: Any, *, wait_s: float | None, endpoints: Seque
         delay_s = min(delay_s * 2, RECONNECT_MAX_S)
 
 
-def _encoder() -> Callable[[Any], bytes]:
+def _json_encoder() -> Callable[[Any], bytes]:
+    """The low-rate keys' JSON: orjson when installed (≈4× cheaper), else the standard library; both
+    write the shortest repr that round-trips a float64."""
     try:
         import orjson
     except ModuleNotFoundError:
-        import json
-
         enc = json.JSONEncoder(separators=(",", ":"), default=_to_builtin, check_circular=False)
         return lambda obj: enc.encode(obj).encode()
-    opt = orjson.OPT_SERIALIZE_NUMPY
-    dumps = orjson.dumps
+    dumps, opt = orjson.dumps, orjson.OPT_SERIALIZE_NUMPY
     return lambda obj: dumps(obj, default=_to_builtin, option=opt)
 
 
@@ -334,8 +275,6 @@ def _to_builtin(obj: Any) -> Any:
     tolist = getattr(obj, "tolist", None)  # numpy arrays and scalars (also non-contiguous views)
     if tolist is not None:
         return tolist()
-    if dataclasses.is_dataclass(obj):
-        return {f.name: getattr(obj, f.name) for f in dataclasses.fields(obj)}
     raise TypeError(f"cannot serialize {type(obj).__name__} for the Zenoh mirror")
 
 
@@ -343,224 +282,134 @@ def _warn(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 
 
-class _DirectSink:
-    """Calls the publisher from the loop: with DROP congestion control a put never waits (~1 µs)."""
-
-    def __init__(self) -> None:
-        self.published = 0
-        self.dropped = 0
-
-    def put(self, pub: Any, payload: bytes) -> None:
-        try:
-            pub.put(payload)
-        except Exception:  # noqa: BLE001 — a closed session or transport error must not stop the loop
-            self.dropped += 1
-            return
-        self.published += 1
-
-    def close(self, timeout_s: float) -> None:
-        pass
-
-
-class _ThreadSink:
-    """A bounded queue drained by a thread; when full the oldest payload is dropped and counted."""
-
-    def __init__(self, size: int, period_s: float = 0.002) -> None:
-        self._q: collections.deque = collections.deque(maxlen=size)
-        self._size = size
-        self._period_s = period_s
-        self._stop = threading.Event()
-        self.published = 0
-        self.dropped = 0
-        self._thread = threading.Thread(target=self._run, name="zenoh-mirror", daemon=True)
-        self._thread.start()
-
-    def put(self, pub: Any, payload: bytes) -> None:
-        if len(self._q) == self._size:
-            self.dropped += 1
-        self._q.append((pub, payload))
-
-    def _drain(self) -> None:
-        q = self._q
-        while True:
-            try:
-                pub, payload = q.popleft()
-            except IndexError:
-                return
-            try:
-                pub.put(payload)
-                self.published += 1
-            except Exception:  # noqa: BLE001
-                self.dropped += 1
-
-    def _run(self) -> None:
-        while not self._stop.wait(self._period_s):
-            self._drain()
-        self._drain()
-
-    def close(self, timeout_s: float) -> None:
-        self._stop.set()
-        self._thread.join(timeout_s)
-
-
-# The Vehicle properties the state carries that are views into the model's flat state arrays.
+# The Vehicle properties of the state that are views of the model's arrays (the rest are called).
 _TRUTH_VIEWS = ("p_ned_m", "v_ned_m_s", "a_ned_m_s2", "q_nb_wxyz", "w_frd_rad_s", "omega_rad_s", "current_A")
+_TRUTH_SCALARS = operator.attrgetter("power_W", "on_ground", "crashed")
+
+
+def _plain(a: Any) -> bool:
+    import numpy as np
+
+    return isinstance(a, np.ndarray) and a.dtype == np.float64 and a.ndim == 1 and a.flags.c_contiguous
 
 
 class _TruthReader:
-    """A vehicle's truth as Python lists with one ``tolist()`` per underlying array.
+    """A vehicle's truth copied on the loop with one ``tobytes()`` per array behind its properties.
 
-    Nine property calls and nine numpy views cost ~6 µs per state sample on the loop (numpy's per-call
-    overhead with cold caches); one ``tolist()`` per flat array and list slices cost ~1 µs. The layout
-    is read from the properties' own views (owner array, offset, the vehicle attribute holding the
-    owner) when the reader is built, so it follows the model; a property that is not a plain view of a
-    float64 array is called instead, and an owner array that was replaced makes :meth:`read` return
-    None (the caller builds a new reader).
+    Calling the truth properties and copying each view costs ~10 µs per state on the loop (numpy's
+    per-call overhead on cold caches); copying the arrays they view (a Vehicle's ``x`` and ``aux``)
+    costs ~1 µs, and the release cuts the fields out of all rows at once. Which attribute and offset
+    each property views is read from the property's own view when the reader is built, so the mirror
+    follows the model without the model knowing of it; a property that is not such a view is called
+    and copied at every capture instead, and an attribute that was replaced makes :meth:`capture`
+    return None (the caller builds a new reader).
     """
 
     def __init__(self, vehicle: Any) -> None:
         import numpy as np
 
         self.vehicle = vehicle
-        self.bases: list[Any] = []
-        self.owners: list[str] = []  # per owner array, the vehicle attribute that holds it
-        self.slices: list[tuple[str, int, int, int]] = []
-        self.calls: list[str] = []
+        self.n = n = int(vehicle.n)
+        owners = {id(val): k for k, val in vars(vehicle).items() if _plain(val)}
+        self.attrs: list[str] = []   # vehicle attributes copied whole, in capture order
+        self.arrays: list[Any] = []  # what they held when the reader was built
+        self.calls: list[str] = []   # properties called and copied at every capture
+        self.where: dict[str, int] = {}  # field → its first float in a captured blob
+        views: list[tuple[str, int, int]] = []
         for name in _TRUTH_VIEWS:
             a = getattr(vehicle, name)
-            base = a.base if isinstance(a, np.ndarray) else None
-            ok = (base is not None and isinstance(base, np.ndarray) and a.dtype == np.float64
-                  and base.dtype == np.float64 and a.ndim == 1 and base.ndim == 1
-                  and a.flags.c_contiguous and base.flags.c_contiguous)
-            if ok:
-                offset = a.ctypes.data - base.ctypes.data
-                start, stop = offset // 8, offset // 8 + a.size
-                ok = offset % 8 == 0 and 0 <= start and stop <= base.size and \
-                    base.tolist()[start:stop] == a.tolist()
-            if not ok:
+            attr = owners.get(id(a.base)) if isinstance(a, np.ndarray) and a.base is not None else None
+            offset = a.ctypes.data - a.base.ctypes.data if attr is not None and _plain(a) else -1
+            if offset < 0 or offset % 8:
                 self.calls.append(name)
                 continue
-            for i, b in enumerate(self.bases):  # noqa: B007 — i is the index of the owner found
-                if b is base:
-                    break
-            else:
-                attr = next((k for k, val in vars(vehicle).items() if val is base), None)
-                if attr is None:  # not held by the vehicle itself: cannot tell when it is replaced
-                    self.calls.append(name)
-                    continue
-                i = len(self.bases)
-                self.bases.append(base)
-                self.owners.append(attr)
-            self.slices.append((name, i, start, stop))
-        # The vehicle's other arrays that are views of an owner (Vehicle's x, aux and inp of its one
-        # state buffer): a model that replaces one of them no longer writes the owner.
-        self.views = [(k, val) for k, val in vars(vehicle).items()
-                      if isinstance(val, np.ndarray) and any(val.base is b for b in self.bases)]
+            if attr not in self.attrs:
+                self.attrs.append(attr)
+                self.arrays.append(a.base)
+            views.append((name, self.attrs.index(attr), offset // 8))
         # MavFull's voltages are its input clamped to [0, v_max] (Vehicle.voltage_V, np.clip: ~4 µs);
-        # the same clamp on floats, checked against the property here and in the tests.
+        # the release applies the same clamp to the copied input (checked against the property here
+        # and in the tests). Other levels have none: null.
         self.vmax: float | None = None
-        n = getattr(vehicle, "n", 0)
-        full = getattr(vehicle, "level", None) == "full"
-        if full and isinstance(getattr(vehicle, "inp", None), np.ndarray):
+        self.has_voltage = getattr(vehicle, "voltage_V", None) is not None
+        inp = getattr(vehicle, "inp", None)
+        if self.has_voltage:
             vmax = float(vehicle.airframe.motor.max_voltage_V)
-            volt = getattr(vehicle, "voltage_V", None)
-            clamp = [min(max(u, 0.0), vmax) for u in vehicle.inp.tolist()[:n]]
-            if volt is not None and clamp == volt.tolist():
+            if _plain(inp) and id(inp) in owners and np.array_equal(
+                    np.clip(inp[:n], 0.0, vmax), vehicle.voltage_V):
                 self.vmax = vmax
-        self.n = n
-        self._build = truth_builder(self.slices, n, self.vmax)
+                self.attrs.append(owners[id(inp)])
+                self.arrays.append(inp)
+                views.append(("voltage_V", len(self.attrs) - 1, 0))
+            else:
+                self.calls.append("voltage_V")
+        starts = [0]
+        for a in self.arrays:
+            starts.append(starts[-1] + a.size)
+        for name, block, first in views:
+            self.where[name] = starts[block] + first
+        at = starts[-1]
+        for name in self.calls:
+            self.where[name] = at
+            at += n if name in ("omega_rad_s", "current_A", "voltage_V") else len(getattr(vehicle, name))
+        self.width = at  # floats per captured blob
+        get = operator.attrgetter(*self.attrs) if self.attrs else (lambda v: ())
+        self._get = get if len(self.attrs) != 1 else (lambda v: (get(v),))
 
-    def read(self) -> dict[str, Any] | None:
-        raw = self.raw()
-        return None if raw is None else self.build(raw)
-
-    def raw(self) -> tuple | None:
-        """The truth now as copies of the owner arrays (one ``tolist()`` each) and the values of the
-        other properties: cheap on the loop; :meth:`build` makes the fields from it later."""
+    def capture(self) -> tuple[bytes, tuple] | None:
+        """The truth now: the copied arrays as one blob, and power, on-ground and crashed; None if an
+        array the reader copies was replaced."""
         v = self.vehicle
-        lists = []
-        for attr, view in self.views:
-            if getattr(v, attr) is not view:
-                return None
-        for base, attr in zip(self.bases, self.owners, strict=True):
-            if getattr(v, attr) is not base:
-                return None
-            lists.append(base.tolist())
-        called = {name: _copy(getattr(v, name)) for name in self.calls} if self.calls else None
-        if self.vmax is not None:
-            return lists, v.inp.tolist(), called, None
-        volt = getattr(v, "voltage_V", None)
-        if volt is None and getattr(v, "level", None) == "full":
-            volt = v.inp[: v.n]  # MavFull's input is the armature voltage
-        return lists, None, called, _copy(volt)
+        got = self._get(v)
+        if not all(map(operator.is_, got, self.arrays)):
+            return None
+        blob = b"".join(map(_tobytes, got))
+        if self.calls:
+            import numpy as np
 
-    def build(self, raw: tuple) -> dict[str, Any]:
-        lists, inp, called, volt = raw
-        out = self._build(lists, inp)
-        if called:
-            out.update(called)
-        if self.vmax is None:
-            out["voltage_V"] = volt
-        return out
+            blob += b"".join(np.asarray(getattr(v, name), dtype=np.float64).tobytes() for name in self.calls)
+        return blob, _TRUTH_SCALARS(v)
 
 
-def truth_builder(slices: Sequence[tuple[str, int, int, int]], n: int,
-                  vmax: float | None) -> Callable[[list, list | None], dict[str, Any]]:
-    """``(owner lists, input list) -> {field: list}`` for a :class:`_TruthReader`'s layout (also used by
-    the publisher process on its ring rows, so both modes build the same lists)."""
-    # One generated dict display: a comprehension over the slices costs ~2 µs with cold caches.
-    items = [f"{name!r}: L[{int(i)}][{int(a)}:{int(b)}]" for name, i, a, b in slices]
-    if vmax is not None:
-        vm = repr(float(vmax))
-        items.append("'voltage_V': [" + ", ".join(
-            f"(0.0 if u[{k}] < 0.0 else {vm} if u[{k}] > {vm} else u[{k}])" for k in range(int(n))) + "]")
-    for name, *_ in slices:
-        if not name.isidentifier():
-            raise ValueError(f"truth field {name!r} is not an identifier")
-    return eval(f"lambda L, u: {{{', '.join(items)}}}", {})  # noqa: S307 — identifiers and ints, checked
+def _tobytes(a: Any) -> bytes:
+    return a.tobytes()
 
 
-def state_fields(t_us: int, truth: Mapping[str, Any], lat: float | None, lon: float | None,
-                 alt: float | None) -> dict[str, Any]:
-    """The state payload (schema order) from captured truth lists; Euler angles computed here."""
-    p = truth["p_ned_m"]
-    q = truth["q_nb_wxyz"]
-    w, x, y, z = q
-    # Same ZYX formulas as mavsitl.frames.euler_from_quat, on floats (numpy scalars cost ~10× more).
-    rpy = [
-        math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y)),
-        math.asin(min(1.0, max(-1.0, 2.0 * (w * y - z * x)))),
-        math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z)),
-    ]
-    return {
-        "t_us": t_us,
-        "p_ned_m": p,
-        "lat_deg": lat, "lon_deg": lon, "alt_msl_m": alt,
-        "v_ned_m_s": truth["v_ned_m_s"],
-        "a_ned_m_s2": truth["a_ned_m_s2"],
-        "q_nb_wxyz": q,
-        "rpy_rad": rpy,
-        "w_frd_rad_s": truth["w_frd_rad_s"],
-        "omega_rad_s": truth["omega_rad_s"],
-        "voltage_V": truth["voltage_V"],
-        "current_A": truth["current_A"],
-        "power_W": truth["power_W"],
-        "on_ground": truth["on_ground"],
-        "crashed": truth["crashed"],
-    }
+class _Geodetic:
+    """WGS-84 latitude, longitude, altitude of many NED points at once: the formulas of
+    :class:`mavsitl.geodesy.LocalFrame` on numpy columns (per row they cost ~3 µs, for a whole
+    release's rows ~30 µs)."""
 
+    def __init__(self, home: Any) -> None:
+        from mavsitl import geodesy as G
 
-def geodetic_of(home: Any) -> GeodeticFn:
-    from mavsitl.geodesy import LocalFrame
+        self.g = G
+        self.origin = G.geodetic_to_ecef(home.lat_deg, home.lon_deg, home.alt_msl_m)
+        lat, lon = math.radians(home.lat_deg), math.radians(home.lon_deg)
+        sp, cp, sl, cl = math.sin(lat), math.cos(lat), math.sin(lon), math.cos(lon)
+        self.r = ((-sp * cl, -sp * sl, cp), (-sl, cl, 0.0), (-cp * cl, -cp * sl, -sp))  # N, E, D in ECEF
 
-    frame = LocalFrame(home)
-    return lambda p: frame.to_geodetic(p[0], p[1], p[2])
+    def __call__(self, n: Any, e: Any, d: Any) -> tuple[Any, Any, Any]:
+        import numpy as np
 
-
-def _copy(value: Any) -> Any:
-    """A value that later steps cannot change (numpy arrays and views become lists)."""
-    tolist = getattr(value, "tolist", None)
-    return tolist() if tolist is not None else value
+        g, (r00, r01, r02), (r10, r11, _), (r20, r21, r22) = self.g, *self.r
+        x = self.origin[0] + r00 * n + r10 * e + r20 * d
+        y = self.origin[1] + r01 * n + r11 * e + r21 * d
+        z = self.origin[2] + r02 * n + r22 * d
+        a, b, e2, ep2, f = g.WGS84_A_M, g.WGS84_B_M, g.WGS84_E2, g.WGS84_EP2, g.WGS84_F
+        p = np.hypot(x, y)
+        beta = np.arctan2(z, (1.0 - f) * p)
+        for _ in range(6):  # Bowring's iteration, as geodesy.ecef_to_geodetic: converged after 2 or 3
+            sb, cb = np.sin(beta), np.cos(beta)
+            lat = np.arctan2(z + ep2 * b * sb * sb * sb, p - e2 * a * cb * cb * cb)
+            beta_new = np.arctan2((1.0 - f) * np.sin(lat), np.cos(lat))
+            done = bool(np.all(np.abs(beta_new - beta) < 1e-15))
+            beta = beta_new
+            if done:
+                break
+        sl, cl = np.sin(lat), np.cos(lat)
+        nn = a / np.sqrt(1.0 - e2 * sl * sl)
+        return np.degrees(lat), np.degrees(np.arctan2(y, x)), p * cl + (z + e2 * nn * sl) * sl - nn
 
 
 def make_info(airframe: Any, run: Mapping[str, Any] | None = None) -> dict[str, Any]:
@@ -575,27 +424,20 @@ def make_info(airframe: Any, run: Mapping[str, Any] | None = None) -> dict[str, 
 
 
 def full_info(options: ZenohOptions, info: Mapping[str, Any]) -> dict[str, Any]:
-    """The info answer without its ``t_us`` (the caller's part plus keys, rates, encoding, version)."""
+    """The info answer without its ``t_us`` (the caller's part plus keys, rates, encodings, version)."""
     from mavsitl import __version__
 
     vehicle = options.vehicle_name
-    keys = {S.key_expr(vehicle, k.suffix): options.rates_hz[k.name] for k in S.KEYS if not k.queryable}
+    published = [k for k in S.KEYS if not k.queryable]
     return {
         "vehicle": vehicle,
         "airframe": info["airframe"],
         "airframe_params": info["airframe_params"],
         "run": info["run"],
-        "keys": keys,
-        "encoding": options.encoding,
+        "keys": {S.key_expr(vehicle, k.suffix): options.rates_hz[k.name] for k in published},
+        "encoding": {S.key_expr(vehicle, k.suffix): k.encoding for k in S.KEYS},
         "mavsitl_version": __version__,
     }
-
-
-def options_to_kwargs(options: ZenohOptions) -> dict[str, Any]:
-    """Plain keyword arguments that rebuild ``options`` (it holds a mappingproxy, which cannot be pickled)."""
-    out = {f.name: getattr(options, f.name) for f in dataclasses.fields(options)}
-    out["rates_hz"] = dict(options.rates_hz)
-    return out
 
 
 def free_loopback_port() -> int:
@@ -605,177 +447,73 @@ def free_loopback_port() -> int:
         return s.getsockname()[1]
 
 
-class _RateGrid:
-    """Rate limits on the simulated-time grid and the loop's one call per step (shared by both modes)."""
-
-    options: ZenohOptions
-
-    def _init_rates(self, options: ZenohOptions) -> None:
-        self._period_us: dict[str, int] = {}
-        self._next_us: dict[str, int] = {}
-        for k in S.KEYS:
-            if k.queryable:
-                continue
-            hz = options.rates_hz[k.name]
-            self._period_us[k.name] = round(1e6 / hz) if hz > 0 else 0
-            self._next_us[k.name] = -1
-        self._state_period_us = self._period_us["state"]
-        self._state_next_us = -1
-        self._next_any_us = -1
-        self._batch_period_us = round(1e6 / options.batch_hz) if options.batch_hz > 0 else 0
-        self._batch_next_us = -1
-        # The grid every rate's grid lies on (capture_tick's calls); 0: every step.
-        periods = [self._period_us[k] for k in ("state", "actuators", "status", "clock")]
-        periods.append(self._batch_period_us)
-        self._grid_us = 0 if 0 in periods else math.gcd(*periods)
-        # The newest sample of each sensor already handed to a batch (a slower IMU's repeats are skipped).
-        self._last_samples: list[Any] = [None, None, None, None]
-        self._kept: list | None = None  # the attached simulator's kept readings (simulator_timer)
-
-    def _maybe_release(self) -> None:
-        pass
-
-    # Rate limiting ---------------------------------------------------------------------------------
-
-    def due(self, name: str, t_us: int) -> bool:
-        """Whether a sample of ``name`` at ``t_us`` would be published (lets a loop skip building it)."""
-        return t_us >= self._next_us[name]
-
-    def _take(self, name: str, t_us: int) -> bool:
-        if t_us < self._next_us[name]:
-            return False
-        p = self._period_us[name]
-        if p:
-            self._next_us[name] = (t_us // p + 1) * p
-        return True
-
-    # Sensor samples (both modes keep them in ``_pending`` until their batch closes) ------------------
-
-    def _new_samples(self, readings: Sequence[Any]) -> dict[str, list]:
-        """Per sensor, the samples of ``readings`` not handed over before, each once, in order, within
-        the sensor's rate limit (applied here, once per sample)."""
-        out = new_samples(readings, self._last_samples)
-        for kind, samples in out.items():
-            if samples and self.options.rates_hz[kind] > 0:
-                out[kind] = [x for x in samples if self._take(kind, x.t_us)]
-        return out
-
-    _pending: dict[str, list]
-
-    def publish_sensor(self, kind: str, sample: Any) -> bool:
-        """Queue a sensor sample (an immutable dataclass with ``t_us`` first and SI fields) as the
-        autopilot received it, for the next batch of ``kind``; False when its rate limit skips it.
-
-        The sample object itself is kept until its batch is encoded (in process) or copied into the
-        ring (publisher process), so it must not change afterwards (the sensors' samples are frozen
-        dataclasses; pass copies of arrays that are reused).
-        """
-        if not self._take(kind, sample.t_us):
-            return False
-        self._pending[kind].append(sample)
-        return True
-
-    # Publications (called by the loop) -------------------------------------------------------------
-
-    def on_step(self, t_us: int, vehicle: Any, u_channels: Any = None,
-                status: Callable[[], Mapping[str, Any]] | None = None,
-                clock: Callable[[], Mapping[str, Any]] | None = None) -> None:
-        """The loop's one call per step: state, sensor batches, actuators, status and clock, each when due.
-
-        ``status``/``clock`` are callables returning the payload dicts, called only when due, so a step
-        where nothing is due costs one comparison (~60 ns). Call it after handing in the step's sensor
-        samples (:meth:`publish_sensor`), so a batch due now carries them.
-        """
-        if t_us < self._next_any_us:
-            return
-        self.maybe_publish_state(t_us, vehicle)
-        if t_us >= self._batch_next_us:
-            self._batch(t_us)
-        nxt = self._next_us
-        nearest = min(self._state_next_us, self._batch_next_us)
-        if u_channels is not None:
-            self.publish_actuators(t_us, u_channels)
-            nearest = min(nearest, nxt["actuators"])
-        if status is not None:
-            if t_us >= nxt["status"]:
-                self.publish_status(t_us, status())
-            nearest = min(nearest, nxt["status"])
-        if clock is not None:
-            if t_us >= nxt["clock"]:
-                self.publish_clock(t_us, clock())
-            nearest = min(nearest, nxt["clock"])
-        self._next_any_us = nearest
-        self._maybe_release()  # the sensor batches
-
-
-
-class ZenohMirror(_RateGrid):
+class ZenohMirror:
     """One vehicle's publications on one Zenoh session. Build it with :meth:`open`."""
 
     def __init__(self, *, session: Any, zenoh: Any, options: ZenohOptions, info: Mapping[str, Any],
-                 geodetic: GeodeticFn | None, log: Callable[[str], None]) -> None:
+                 home: Any, log: Callable[[str], None]) -> None:
+        import numpy as np
+
+        self._np = np
         self.options = options
         self.vehicle = options.vehicle_name
         self._session = session
         self._log = log
-        self._encode = _encoder()
-        self._geodetic = geodetic
-        self._sink = _ThreadSink(options.queue_size) if options.publish_thread else _DirectSink()
+        self._json = _json_encoder()
+        self._geodetic = _Geodetic(home) if home is not None else None
         self._warned: set[str] = set()
-        self._sample_fields: dict[type, tuple[str, ...]] = {}
         self._closed = False
+        self.published = 0
+        self.dropped = 0
         self.last_t_us = 0
-        enc = zenoh.Encoding.APPLICATION_JSON
-        self._enc = enc
         self._pubs: dict[str, Any] = {}
         for k in S.KEYS:
-            if k.queryable:
-                continue
-            self._pubs[k.name] = session.declare_publisher(
-                S.key_expr(self.vehicle, k.suffix), encoding=enc,
-                congestion_control=zenoh.CongestionControl.DROP)
-        self._init_rates(options)
-        self._state_pub = self._pubs["state"]
-        # Sensor samples waiting for their batch; the lists are never replaced, so a loop may keep
-        # their bound ``append`` (see attach_simulator).
-        self._pending: dict[str, list] = {k.name: [] for k in S.KEYS if k.batched}
-        self._batches = tuple((self._pending[name], self._pubs[name], name) for name in self._pending)
-        self._row_of: dict[type, Callable[[Any], dict]] = {}
+            if not k.queryable:
+                self._pubs[k.name] = session.declare_publisher(
+                    S.key_expr(self.vehicle, k.suffix), encoding=zenoh.Encoding(k.encoding),
+                    congestion_control=zenoh.CongestionControl.DROP)
+        # Rates on the simulated-time grid: each grid key's period and next due time (µs; period 0:
+        # every call), and the sensors' per-sample limits.
+        period = {k: round(1e6 / hz) if hz > 0 else 0 for k, hz in options.rates_hz.items()}
+        self._period_us = period
+        self._next_us = dict.fromkeys(period, -1)
+        grid = [period[k] for k in _GRID_KEYS]
+        self._grid_us = 0 if 0 in grid else math.gcd(*grid)  # the timer's grid: every due step lies on it
+        self._next_due_us = -1
+        # Captured since the last release (raw copies, turned into messages there).
         self._truth: _TruthReader | None = None
-        # Messages captured on the sim-time grid, encoded and handed to Zenoh at the next release.
-        self._out: list[tuple[Any, Callable[[Any], bytes], Any]] = []
-        self._out_messages = 0  # messages in _out: a tick record (pub None) expands to several
+        self._states: list[tuple] = []     # (t_us, blob, (power_W, on_ground, crashed))
+        self._commands: list[tuple] = []   # (t_us, commands as float64 bytes)
+        self._statuses: list[tuple] = []   # (t_us, dict)
+        self._clocks: list[tuple] = []     # (t_us, dict)
+        self._pending: dict[str, list] = {k: [] for k in SENSOR_KINDS}  # sensor samples, in order
+        self._kept: list | None = None     # an attached simulator's kept readings (drained at releases)
+        self._last_samples: list[Any] = [None] * len(SENSOR_KINDS)  # newest sample of each, handed over
+        self._sample_columns: dict[tuple[str, type], list] = {}
+        self._records = 0
         self._burst_s = options.burst_interval_s
         self._released_at = -math.inf
         self._info_key = S.key_expr(self.vehicle, "info")
-        self._info = self._full_info(info)
+        self._info = full_info(options, info)
+        self._info_encoding = zenoh.Encoding(S.JSON_ENCODING)
         self._queryable = session.declare_queryable(self._info_key, self._answer_info)
 
     # Construction ----------------------------------------------------------------------------------
 
     @classmethod
     def open(cls, options: ZenohOptions, info: Mapping[str, Any], *, log: Callable[[str], None] = _warn,
-             geodetic: GeodeticFn | None = None, home: Any = None) -> ZenohMirror | None:
+             home: Any = None) -> ZenohMirror | None:
         """Open the session and declare everything; None (after one warning line) if Zenoh fails.
 
         ``info`` holds at least ``airframe``, ``airframe_params`` and ``run`` (see :func:`make_info`).
-        Geodetic state comes from ``geodetic(p_ned_m) -> (lat_deg, lon_deg, alt_msl_m)`` or, given a
-        ``mavsitl.geodesy.Home``, from its local tangent plane; without either those fields are null.
+        ``home`` (a :class:`mavsitl.geodesy.Home`) gives the state's geodetic position; without it those
+        fields are null.
         """
         if not options.enabled:
             return None
         missing = {"airframe", "airframe_params", "run"} - set(info)
         if missing:
             raise ValueError(f"Zenoh info: missing {', '.join(sorted(missing))} (build it with make_info())")
-        if options.process:
-            from mavsitl.link.zenoh_process import ProcessMirror
-
-            in_process = dataclasses.replace(options, process=False)
-            return ProcessMirror.open(options, info, log=log, geodetic=geodetic, home=home,
-                                      fallback=lambda: cls.open(in_process, info, log=log,
-                                                                geodetic=geodetic, home=home))
-        if geodetic is None and home is not None:
-            geodetic = geodetic_of(home)
         where = ", ".join(options.listen_endpoints or ("the config file's endpoints",))
         try:
             import zenoh
@@ -788,272 +526,231 @@ class ZenohMirror(_RateGrid):
                 f"{first_line(exc)}); pass --zenoh-listen ENDPOINT, --zenoh-connect ENDPOINT or --no-zenoh")
             return None
         try:
-            return cls(session=session, zenoh=zenoh, options=options, info=info, geodetic=geodetic, log=log)
+            return cls(session=session, zenoh=zenoh, options=options, info=info, home=home, log=log)
         except Exception as exc:  # noqa: BLE001
             close_session(session, 2.0)
             log(f"warning: Zenoh mirror off (declaring mavsitl/{options.vehicle_name}/... failed: "
                 f"{first_line(exc)})")
             return None
 
-    def _full_info(self, info: Mapping[str, Any]) -> dict[str, Any]:
-        return full_info(self.options, info)
+    def describe(self) -> str:
+        """One line for a run's start-up block."""
+        where = ", ".join(self.options.listen_endpoints or ("the config file's endpoints",))
+        return f"mavsitl/{self.vehicle}/... on {where} (mavsitl echo --list to see it)"
 
     def _answer_info(self, query: Any) -> None:
         # Runs on a Zenoh thread; the answer carries the latest simulated time the loop handed in.
-        payload = self._encode({"t_us": self.last_t_us, **self._info})
+        payload = self._json({"t_us": self.last_t_us, **self._info})
         try:
-            query.reply(self._info_key, payload, encoding=self._enc)
+            query.reply(self._info_key, payload, encoding=self._info_encoding)
         except Exception as exc:  # noqa: BLE001
             self._warn_once("info", f"warning: Zenoh info reply failed: {first_line(exc)}")
 
-    # Capture (on the loop, on the sim-time grid) -----------------------------------------------------
+    # Capture (on the loop) -------------------------------------------------------------------------
 
-    def maybe_publish_state(self, t_us: int, vehicle: Any) -> bool:
-        """Capture the vehicle's truth if the state rate says so; ~0.1 µs when nothing is due."""
-        if t_us < self._state_next_us:
+    def _take(self, name: str, t_us: int) -> bool:
+        """Whether a sample of ``name`` at ``t_us`` is due on its grid (and consume the slot)."""
+        if t_us < self._next_us[name]:
             return False
-        p = self._state_period_us
-        if p:
-            self._state_next_us = (t_us // p + 1) * p
+        p = self._period_us[name]
+        self._next_us[name] = (t_us // p + 1) * p if p else t_us + 1
+        return True
+
+    def publish_sensor(self, kind: str, sample: Any) -> bool:
+        """Queue a sensor sample as the autopilot received it (an object with ``t_us`` and the schema's
+        fields, e.g. the sensor suite's frozen dataclasses) for the next ``kind`` message; False when its
+        rate limit skips it. The object is kept until the release, so it must not change afterwards."""
+        if not self._take(kind, sample.t_us):
+            return False
+        self._pending[kind].append(sample)
+        return True
+
+    def on_step(self, t_us: int, vehicle: Any, u_channels: Any = None,
+                status: Callable[[], Mapping[str, Any]] | None = None,
+                clock: Callable[[], Mapping[str, Any]] | None = None) -> None:
+        """The loop's call per step: state, commands, status and clock, each when due; a step where
+        nothing is due costs one comparison. ``status``/``clock`` return the payload dicts and are
+        called only when due. Hand in the step's sensor samples (:meth:`publish_sensor`) first."""
+        if t_us >= self._next_due_us:
+            self.capture(t_us, vehicle, u_channels, status, clock)
+
+    def capture(self, t_us: int, vehicle: Any, u_channels: Any = None,
+                status: Callable[[], Mapping[str, Any]] | None = None,
+                clock: Callable[[], Mapping[str, Any]] | None = None) -> int:
+        """Copy what is due at ``t_us`` (raw numbers; status and clock read their live objects now);
+        the next due time on the grid. Releases when a burst is due."""
+        if self._closed:
+            if self._kept:
+                self._kept.clear()  # a mirror closed before its detach keeps no readings
+            self._next_due_us = NEVER_US
+            return t_us + (self._grid_us or 1)
         self.last_t_us = t_us
-        self._out.append((self._state_pub, self._state_bytes, (t_us, self._capture_raw(vehicle))))
-        self._maybe_release()
-        return True
-
-    def _capture_raw(self, vehicle: Any) -> tuple:
-        """The vehicle's truth now as copies (the model's arrays change every step), unprocessed: the
-        fields are built at the release, where a burst's samples run through warm code one after the
-        other (cold, on the loop, building them cost ~3× more; see docs/zenoh.md)."""
-        reader = self._truth
-        raw = reader.raw() if reader is not None and reader.vehicle is vehicle else None
-        if raw is None:
-            reader = self._truth = _TruthReader(vehicle)
-            raw = reader.raw()
-        return reader, raw, vehicle.power_W, vehicle.on_ground, vehicle.crashed
-
-    @staticmethod
-    def _truth_of(captured: tuple) -> dict[str, Any]:
-        reader, raw, power_W, on_ground, crashed = captured
-        truth = reader.build(raw)
-        truth["power_W"] = power_W
-        truth["on_ground"] = on_ground
-        truth["crashed"] = crashed
-        return truth
-
-    def _capture(self, vehicle: Any) -> dict[str, Any]:
-        """The vehicle's truth now, as Python values."""
-        return self._truth_of(self._capture_raw(vehicle))
-
-    def state_payload(self, t_us: int, vehicle: Any) -> dict[str, Any]:
-        """The state sample of a :class:`mavsitl.physics.model.Vehicle` (the schema's ``state`` fields)."""
-        return self._state_dict(t_us, self._capture(vehicle))
-
-    def _state_dict(self, t_us: int, truth: Mapping[str, Any]) -> dict[str, Any]:
-        lat = lon = alt = None
-        if self._geodetic is not None:
-            try:
-                lat, lon, alt = self._geodetic(truth["p_ned_m"])
-            except Exception as exc:  # noqa: BLE001
-                self._warn_once("geodetic",
-                                f"warning: Zenoh mirror: geodetic position off ({first_line(exc)})")
-                self._geodetic = None
-        return state_fields(t_us, truth, lat, lon, alt)
-
-    def _state_bytes(self, arg: tuple[int, tuple]) -> bytes:
-        t_us, captured = arg
-        return self._encode(self._state_dict(t_us, self._truth_of(captured)))
-
-    def _batch(self, t_us: int) -> None:
-        """Close every non-empty sensor batch (on the batch grid); they go out at the next release."""
-        self.last_t_us = max(self.last_t_us, t_us)
-        p = self._batch_period_us
-        if p:
-            self._batch_next_us = (t_us // p + 1) * p
-        for pending, pub, kind in self._batches:
-            if pending:
-                self._out.append((pub, self._batch_bytes, (kind, pending[:])))
-                pending.clear()
-
-    def _batch_bytes(self, arg: tuple[str, list]) -> bytes:
-        kind, samples = arg
-        rows = self._row_of
-        try:
-            out = [rows[type(sample)](sample) for sample in samples]
-        except KeyError:  # a sample class seen for the first time
-            for sample in samples:
-                if type(sample) not in rows:
-                    self._row_function(kind, type(sample))
-            out = [rows[type(sample)](sample) for sample in samples]
-        return self._encode({"t_us": samples[-1].t_us, "samples": out})
-
-    def _row_function(self, kind: str, cls: type) -> Callable[[Any], dict]:
-        """A compiled ``sample -> {field: value}`` for one sample class (checked against the schema).
-
-        A generated dict display costs ~0.15 µs per sample, a third of a loop over the fields or of
-        orjson's own dataclass path (measured on the Simulator loop, see docs/zenoh.md).
-        """
-        names = tuple(f.name for f in dataclasses.fields(cls))
-        if not names or not all(n.isidentifier() for n in names):
-            raise TypeError(f"{kind} sample {cls.__name__} has no serializable fields")
-        self._check_fields(kind, names, S.key_spec(kind).sample_fields)
-        body = ", ".join(f"{n!r}: s.{n}" for n in names)
-        row = eval(f"lambda s: {{{body}}}", {})  # noqa: S307 — identifiers of a dataclass, checked above
-        self._row_of[cls] = row
-        return row
-
-    def publish_actuators(self, t_us: int, u_channels: Any) -> bool:
-        if not self._take("actuators", t_us):
-            return False
-        u = u_channels.tolist() if hasattr(u_channels, "tolist") else list(u_channels)
-        self._out.append((self._pubs["actuators"], self._encode, {"t_us": t_us, "u_channels": u}))
-        self._maybe_release()
-        return True
-
-    def publish_status(self, t_us: int, status: Mapping[str, Any]) -> bool:
-        """armed, mode, mission_item, battery_voltage_V, battery_current_A, battery_remaining_pct."""
-        if not self._take("status", t_us):
-            return False
-        if "status" not in self._warned:
-            self._check_fields("status", ("t_us", *status))
-        self._out.append((self._pubs["status"], self._encode, {"t_us": t_us, **status}))
-        self._maybe_release()
-        return True
-
-    def publish_clock(self, t_us: int, clock: Mapping[str, Any]) -> bool:
-        """wall_time_s, real_time_factor, steps, links; the mirror adds its own counters."""
-        if not self._take("clock", t_us):
-            return False
-        self.last_t_us = t_us
-        counters = {"zenoh_published": self._sink.published, "zenoh_dropped": self._sink.dropped}
-        if "clock" not in self._warned:
-            self._check_fields("clock", ("t_us", *clock, *counters))
-        self._out.append((self._pubs["clock"], self._encode, {"t_us": t_us, **clock, **counters}))
-        self._maybe_release()
-        return True
-
-    # The simulator's timer (attach_simulator) ------------------------------------------------------
-
-    def capture_tick(self, t_us: int, vehicle: Any, u_channels: Any, kept: list,
-                     status: Callable[[], Mapping[str, Any]] | None = None,
-                     clock: Callable[[], Mapping[str, Any]] | None = None) -> int:
-        """What :meth:`on_step` publishes, captured as one record of raw copies; the next due time.
-
-        Called on the common grid of every rate (the state's 20 ms by default; every step when a rate
-        is 0). ``kept`` holds the readings of the ticks since the previous call
-        (``Simulator.keep_readings``); it is emptied when a sensor batch is due. The status and clock
-        callables run here, when due, since they read live objects; the state and commands are copied
-        raw at every call and the release decides from ``t_us`` which of them the rates publish.
-        Everything else (Euler angles, geodetic position, sample dicts, field checks, JSON) waits for
-        the release, where a burst's records run through warm code: on the loop, between two 4 ms
-        ticks of physics and autopilot, every cache is cold and each call of the per-message path cost
-        ~4 µs (measured, docs/zenoh.md).
-        """
-        readings = st = ck = None
-        self._kept = kept
-        if t_us >= self._batch_next_us:
-            p = self._batch_period_us
-            if p:
-                self._batch_next_us = (t_us // p + 1) * p
-            if kept:
-                readings = kept[:]
-                kept.clear()
+        if self._take("state", t_us):
+            reader = self._truth
+            captured = reader.capture() if reader is not None and reader.vehicle is vehicle else None
+            if captured is None:
+                if self._states:
+                    self._release()  # the rows so far were copied with the old layout
+                reader = self._truth = _TruthReader(vehicle)
+                captured = reader.capture()
+            self._states.append((t_us, *captured))
+        if u_channels is not None and self._take("actuators", t_us):
+            self._commands.append((t_us, self._np.asarray(u_channels, dtype=self._np.float64).tobytes()))
         if status is not None and self._take("status", t_us):
-            st = status()
+            self._statuses.append((t_us, status()))
         if clock is not None and self._take("clock", t_us):
-            ck = clock()
-        self.last_t_us = t_us
-        self._out.append((None, None, (t_us, self._capture_raw(vehicle), u_channels.tolist(), readings, st, ck)))
-        # Messages beyond the record's one: actuators (with the state), 4 sensor batches, status, clock.
-        self._out_messages += 1 + (4 if readings is not None else 0) + (st is not None) + (ck is not None)
+            self._clocks.append((t_us, clock()))
         g = self._grid_us
-        self._next_any_us = nearest = (t_us // g + 1) * g if g else t_us + 1
-        self._maybe_release()
-        return nearest
+        self._next_due_us = nxt = (t_us // g + 1) * g if g else t_us + 1
+        self._records += 1
+        if self._records >= MAX_RECORDS or time.perf_counter() - self._released_at >= self._burst_s:
+            self._release()
+        return nxt
 
     def simulator_timer(self, vehicle: Any, u_channels: Any, kept: list,
                         status: Callable[[], Mapping[str, Any]] | None = None,
                         clock: Callable[[], Mapping[str, Any]] | None = None) -> Callable[[Any], int]:
-        """attach_simulator's timer: :meth:`capture_tick` at ``vehicle.t_us``."""
-        self._kept = kept  # a flush before the first call closes these readings' batches too
-        capture = self.capture_tick
+        """attach_simulator's timer: :meth:`capture` at ``vehicle.t_us``; ``kept`` holds the readings of
+        the ticks since the last release (``Simulator.keep_readings``), drained at each release."""
+        self._kept = kept
+        capture = self.capture
 
         def due(_sim: Any) -> int:
-            return capture(vehicle.t_us, vehicle, u_channels, kept, status, clock)
+            return capture(vehicle.t_us, vehicle, u_channels, status, clock)
 
         return due
 
-    def _expanded(self, out: list) -> Any:
-        """The messages of ``out``, tick records expanded (in the order on_step would capture them)."""
-        pubs, encode = self._pubs, self._encode
-        for item in out:
-            if item[0] is not None:
-                yield item
-                continue
-            t_us, state, act, readings, st, ck = item[2]
-            if self._take("state", t_us):
-                yield self._state_pub, self._state_bytes, (t_us, state)
-            if readings is not None:
-                for kind, samples in self._new_samples(readings).items():
-                    if samples:
-                        yield pubs[kind], self._batch_bytes, (kind, samples)
-            if self._take("actuators", t_us):
-                yield pubs["actuators"], encode, {"t_us": t_us, "u_channels": act}
-            if st is not None:
-                if "status" not in self._warned:
-                    self._check_fields("status", ("t_us", *st))
-                yield pubs["status"], encode, {"t_us": t_us, **st}
-            if ck is not None:
-                # The counters as of this release (the messages before it in the burst not yet put).
-                counters = {"zenoh_published": self._sink.published, "zenoh_dropped": self._sink.dropped}
-                if "clock" not in self._warned:
-                    self._check_fields("clock", ("t_us", *ck, *counters))
-                yield pubs["clock"], encode, {"t_us": t_us, **ck, **counters}
+    # Release: the messages, in bursts ----------------------------------------------------------------
 
-    # Release (encoding and the Zenoh puts, in bursts) ------------------------------------------------
-
-    def _maybe_release(self) -> None:
-        out = self._out
-        if out and (len(out) + self._out_messages >= MAX_BURST
-                    or time.perf_counter() - self._released_at >= self._burst_s):
-            self._release()
-
-    def flush(self, *, wait: bool = True) -> int:
-        """Close the sensor batches and hand every captured message to Zenoh now; how many went out.
-
-        The readings kept since the last capture_tick (an attached simulator's) go into the final
-        batches, after the records, so a sample repeated across the boundary is still recognised.
-        ``wait`` is for the publisher process's flush; here the encoding and the puts are the loop's
-        own work, done before returning either way."""
-        n = self._release()
-        kept = self._kept
-        if kept:
-            for kind, samples in self._new_samples(kept).items():
-                self._pending[kind].extend(samples)
-            kept.clear()
-        self._batch(self.last_t_us)
-        return n + self._release()
+    def flush(self) -> int:
+        """Hand everything captured (and the kept readings' samples) to Zenoh now; how many messages."""
+        return self._release()
 
     def _release(self) -> int:
-        out, self._out = self._out, []
-        self._out_messages = 0
+        self._records = 0
         self._released_at = time.perf_counter()
-        put = self._sink.put
+        kept = self._kept
+        if kept:
+            rates = self.options.rates_hz
+            for kind, samples in zip(SENSOR_KINDS, new_samples(kept, self._last_samples), strict=True):
+                if rates[kind] > 0:
+                    samples = [x for x in samples if self._take(kind, x.t_us)]
+                self._pending[kind].extend(samples)
+            kept.clear()
         n = 0
-        for pub, encode, arg in self._expanded(out):
-            try:
-                payload = encode(arg)
-            except Exception as exc:  # noqa: BLE001 — a sample the mirror cannot encode must not stop the loop
-                self._sink.dropped += 1
-                self._warn_once(f"encode:{pub.key_expr}",
-                                f"warning: Zenoh mirror: cannot encode a {pub.key_expr} message "
-                                f"({first_line(exc)}); dropped")
-                continue
-            put(pub, payload)
-            n += 1
+        if self._states:
+            states, self._states = self._states, []
+            n += self._put("state", self._encode(self._state_rows, states, "state"))
+        for kind, samples in self._pending.items():
+            if samples:
+                self._pending[kind] = []
+                n += self._put(kind, self._encode(self._sample_rows, (kind, samples), kind))
+        if self._commands:
+            commands, self._commands = self._commands, []
+            n += self._put("actuators", self._encode(self._command_rows, commands, "actuators"))
+        statuses, self._statuses = self._statuses, []
+        for t_us, st in statuses:
+            if "status" not in self._warned:
+                self._check_fields("status", ("t_us", *st))
+            n += self._put("status", self._encode(self._json, {"t_us": t_us, **st}, "status"))
+        clocks, self._clocks = self._clocks, []
+        for t_us, ck in clocks:
+            # The counters as of this message (the messages before it in this release are counted).
+            counters = {"zenoh_published": self.published, "zenoh_dropped": self.dropped}
+            if "clock" not in self._warned:
+                self._check_fields("clock", ("t_us", *ck, *counters))
+            n += self._put("clock", self._encode(self._json, {"t_us": t_us, **ck, **counters}, "clock"))
         return n
 
-    def _check_fields(self, name: str, got: Sequence[str], fields: Sequence[S.Field] | None = None) -> None:
-        want = [f.name for f in (S.key_spec(name).fields if fields is None else fields)]
+    def _encode(self, fn: Callable[[Any], bytes], arg: Any, name: str) -> bytes | None:
+        try:
+            return fn(arg)
+        except Exception as exc:  # noqa: BLE001 — a sample the mirror cannot encode must not stop the loop
+            self.dropped += 1
+            self._warn_once(f"encode:{name}", f"warning: Zenoh mirror: cannot encode a {name} message "
+                                              f"({first_line(exc)}); dropped")
+            return None
+
+    def _put(self, name: str, payload: bytes | None) -> int:
+        if payload is None:
+            return 0
+        try:
+            self._pubs[name].put(payload)
+        except Exception:  # noqa: BLE001 — a closed session or transport error must not stop the loop
+            self.dropped += 1
+            return 0
+        self.published += 1
+        return 1
+
+    def _state_rows(self, states: list[tuple]) -> bytes:
+        """The state rows of the captured truth: fields cut from the copied arrays, Euler angles, the
+        geodetic position and the voltages' clamp computed on whole columns."""
+        np, reader = self._np, self._truth
+        t_us, blobs, scalars = zip(*states, strict=True)
+        raw = np.frombuffer(b"".join(blobs), dtype=np.float64).reshape(len(states), reader.width)
+        n = reader.n
+        spec = S.key_spec("state")
+        out = np.empty((len(states), S.row_width(spec, n)))
+        col = {f.name: (a, w) for f, a, w in S.row_columns(spec, n)}
+        out[:, 0] = t_us
+        for name, at in reader.where.items():
+            a, w = col[name]
+            out[:, a:a + w] = raw[:, at:at + w]
+        a, w = col["voltage_V"]
+        if reader.vmax is not None:
+            np.clip(out[:, a:a + w], 0.0, reader.vmax, out=out[:, a:a + w])
+        elif not reader.has_voltage:
+            out[:, a:a + w] = np.nan
+        qw, qx, qy, qz = (out[:, col["q_nb_wxyz"][0] + i] for i in range(4))
+        a = col["rpy_rad"][0]
+        # The ZYX formulas of mavsitl.frames.euler_from_quat, on columns.
+        out[:, a] = np.arctan2(2.0 * (qw * qx + qy * qz), 1.0 - 2.0 * (qx * qx + qy * qy))
+        out[:, a + 1] = np.arcsin(np.clip(2.0 * (qw * qy - qz * qx), -1.0, 1.0))
+        out[:, a + 2] = np.arctan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+        a = col["lat_deg"][0]  # lat, lon, alt are neighbours
+        if self._geodetic is None:
+            out[:, a:a + 3] = np.nan
+        else:
+            p = col["p_ned_m"][0]
+            out[:, a], out[:, a + 1], out[:, a + 2] = self._geodetic(out[:, p], out[:, p + 1], out[:, p + 2])
+        a = col["power_W"][0]  # power, on_ground, crashed are neighbours
+        out[:, a:a + 3] = scalars
+        return S.encode_rows(out, n)
+
+    def _command_rows(self, commands: list[tuple]) -> bytes:
+        np = self._np
+        t_us, blobs = zip(*commands, strict=True)
+        u = np.frombuffer(b"".join(blobs), dtype=np.float64).reshape(len(commands), -1)
+        return S.encode_rows(np.column_stack((np.array(t_us, dtype=np.float64), u)), u.shape[1])
+
+    def _sample_rows(self, arg: tuple[str, list]) -> bytes:
+        """One sensor's rows: each documented field of every sample, one column (or three) at a time."""
+        np = self._np
+        kind, samples = arg
+        columns = self._columns(kind, samples[0])
+        out = np.empty((len(samples), columns[-1][1] + columns[-1][2]))
+        for get, a, w in columns:
+            values = list(map(get, samples))
+            # One C-level pass per field: numpy's conversion of a list of small arrays costs 3× more.
+            if w == 1:
+                out[:, a] = values
+            else:
+                out[:, a:a + w] = np.concatenate(values).reshape(-1, w)
+        return S.encode_rows(out, 0)
+
+    def _columns(self, kind: str, sample: Any) -> list[tuple[Callable[[Any], Any], int, int]]:
+        """(getter, first column, width) per documented field of ``kind``; a sample class's fields are
+        checked against the schema the first time it is seen."""
+        cols = self._sample_columns.get((kind, type(sample)))
+        if cols is None:
+            if dataclasses.is_dataclass(sample):
+                self._check_fields(kind, [f.name for f in dataclasses.fields(sample)])
+            cols = self._sample_columns[kind, type(sample)] = [
+                (operator.attrgetter(f.name), a, w) for f, a, w in S.row_columns(S.key_spec(kind), 0)]
+        return cols
+
+    def _check_fields(self, name: str, got: Sequence[str]) -> None:
+        want = [f.name for f in S.key_spec(name).fields]
         if list(got) != want and set(got) != set(want):
             missing = sorted(set(want) - set(got))
             extra = sorted(set(got) - set(want))
@@ -1067,14 +764,6 @@ class ZenohMirror(_RateGrid):
 
     # Housekeeping ----------------------------------------------------------------------------------
 
-    @property
-    def published(self) -> int:
-        return self._sink.published
-
-    @property
-    def dropped(self) -> int:
-        return self._sink.dropped
-
     def wait_for_subscribers(self, timeout_s: float, name: str = "state") -> bool:
         """Block (outside the loop) until a subscriber matches ``name``'s key, or the timeout."""
         deadline = time.monotonic() + timeout_s
@@ -1086,12 +775,11 @@ class ZenohMirror(_RateGrid):
         return False
 
     def close(self, timeout_s: float = 2.0) -> None:
-        """Flush queued samples and close the session, giving up after ``timeout_s``."""
+        """Flush everything captured and close the session, giving up after ``timeout_s``."""
         if self._closed:
             return
-        self._closed = True
         self.flush()
-        self._sink.close(timeout_s)
+        self._closed = True
         close_session(self._session, timeout_s)
 
     def __enter__(self) -> ZenohMirror:
@@ -1101,11 +789,11 @@ class ZenohMirror(_RateGrid):
         self.close()
 
 
-def new_samples(readings: Sequence[Any], last: list) -> dict[str, list]:
-    """Per sensor, the samples of ``readings`` (SensorReadings of consecutive ticks) that differ from
-    the previous one, in order; ``last`` holds the newest sample of each sensor seen so far (imu, mag,
-    baro, gps) and is updated. A slower IMU's sample repeated across ticks is the same object."""
-    out: dict[str, list] = {}
+def new_samples(readings: Sequence[Any], last: list) -> list[list]:
+    """Per sensor (SENSOR_KINDS order), the samples of ``readings`` (SensorReadings of consecutive
+    ticks) that differ from the previous one, in order; ``last`` holds the newest sample of each sensor
+    seen so far and is updated. A slower IMU's sample repeated across ticks is the same object."""
+    out = []
     for k, kind in enumerate(SENSOR_KINDS):
         prev, got = last[k], []
         for x in map(operator.attrgetter(kind), readings):  # one pass per sensor: C-level reads
@@ -1113,56 +801,46 @@ def new_samples(readings: Sequence[Any], last: list) -> dict[str, list]:
                 prev = x
                 got.append(x)
         last[k] = prev
-        out[kind] = got
+        out.append(got)
     return out
 
 
 def attach_simulator(mirror: ZenohMirror, sim: Any, *, battery: Any = None,
-                     links: Callable[[], Mapping[str, Any]] | None = None) -> Callable[[], None]:
-    """Feed ``mirror`` from ``sim`` (a :class:`mavsitl.sim.Simulator`); returns the function that detaches it.
+                     links: Callable[[], Mapping[str, Any]] | None = None,
+                     status: Callable[[], dict] | None = None) -> Callable[[], None]:
+    """Feed ``mirror`` from ``sim``; returns the function that detaches it.
 
-    The mirror runs as a simulator timer, only at the steps where something is due on its simulated
-    time grid (50 Hz by default), never between: the simulator keeps every tick's readings
-    (``Simulator.keep_readings``) and the timer hands over the sensor samples the autopilot got since
-    its last call (each sample once, also when a slower IMU repeats its previous one), then the state
-    of ``sim.vehicle``, the commands ``sim.u``, the autopilot's status (armed, mode, mission item;
-    ``battery``, a :class:`mavsitl.battery.Battery`, adds its voltage, current and remaining charge)
-    and the clock (``links()`` returns its per-link counters). A tick with nothing due costs the loop
-    one list append and one time comparison (~60 ns) instead of a Python call (~0.2 µs cold).
+    ``sim`` provides ``vehicle``, ``u`` (the commands, updated in place every tick), ``add_timer``,
+    ``keep_readings`` and ``release_readings`` (a :class:`mavsitl.sim.Simulator` does). The mirror runs
+    as a simulator timer, only at the steps where something is due on its simulated-time grid (50 Hz
+    by default): the simulator keeps every tick's readings and each release hands over the sensor
+    samples the autopilot got since the last one (each once, also when a slower IMU repeats its
+    previous one). ``status()`` returns the status fields (armed, mode, mission_item and the battery
+    fields); by default they come from ``sim.autopilot`` and ``battery`` (a
+    :class:`mavsitl.battery.Battery`). ``links()`` returns the clock's per-link counters.
 
-    Call the returned function before closing the mirror: it removes the timer, hands the samples of
-    the ticks since the last call to the final batches and flushes (the mirror's own ``flush`` and
-    ``close`` take those samples too); ``detach(wait=False)`` does not wait for a publisher process
-    to publish them (see ``flush``).
+    Call the returned function before closing the mirror: it removes the timer and hands the samples
+    of the ticks since the last release to Zenoh (the mirror's own ``flush`` and ``close`` take them
+    too).
     """
     vehicle = sim.vehicle
-    ap = sim.autopilot
-    u = sim.u  # updated in place every tick; encoded at once when due
-    # The publisher process takes every sensor's numbers from the suite's tapes (one buffer copy per
-    # burst) when they are exactly what the autopilot gets and no sensor key is rate-limited; else the
-    # readings of every tick are kept and their samples read at the batches.
-    use_tapes = getattr(mirror, "use_tapes", None)
-    tapes = None
-    if use_tapes is not None and not any(mirror.options.rates_hz[k] for k in SENSOR_KINDS):
-        from mavsitl.sim import BLOCK_US
+    u = sim.u
+    if status is None:
+        ap = sim.autopilot
 
-        tapes = sim.sensors.start_tape(1e6 / BLOCK_US)
-    if tapes is not None:
-        use_tapes(tapes)
-    kept = sim.keep_readings() if tapes is None else None
+        def status() -> dict:
+            # The autopilot's own fields, not its Status snapshot (~20 µs: estimate, pre-arm checks, ...).
+            return {
+                "armed": bool(ap.armed),
+                "mode": str(ap.mode.px4_name),
+                "mission_item": int(ap.mission_current) if len(ap.mission) else None,
+                "battery_voltage_V": None if battery is None else float(battery.voltage_V),
+                "battery_current_A": None if battery is None else float(battery.current_A),
+                "battery_remaining_pct": None if battery is None else float(battery.remaining) * 100.0,
+            }
+
     wall0 = time.monotonic()
     clock_prev = [wall0, vehicle.t_us]
-
-    def status() -> dict:
-        # The autopilot's own fields, not its Status snapshot (~20 µs: estimate, pre-arm checks, ...).
-        return {
-            "armed": bool(ap.armed),
-            "mode": str(ap.mode.px4_name),
-            "mission_item": int(ap.mission_current) if len(ap.mission) else None,
-            "battery_voltage_V": None if battery is None else float(battery.voltage_V),
-            "battery_current_A": None if battery is None else float(battery.current_A),
-            "battery_remaining_pct": None if battery is None else float(battery.remaining) * 100.0,
-        }
 
     def clock() -> dict:
         now, t_us = time.monotonic(), vehicle.t_us
@@ -1172,16 +850,15 @@ def attach_simulator(mirror: ZenohMirror, sim: Any, *, battery: Any = None,
         return {"wall_time_s": now - wall0, "real_time_factor": rtf, "steps": t_us // vehicle.dt_us,
                 "links": dict(links()) if links is not None else {}}
 
+    kept = sim.keep_readings()
     remove = sim.add_timer(mirror.simulator_timer(vehicle, u, kept, status, clock))
 
-    def detach(wait: bool = True) -> None:
+    def detach() -> None:
         remove()
-        mirror.flush(wait=wait)  # with the samples of the ticks since the last call
-        if tapes is not None:
-            use_tapes(None)
-            sim.sensors.stop_tape()
-        else:
-            sim.release_readings()
+        mirror.flush()  # with the samples of the ticks since the last release
+        if mirror._kept is kept:
+            mirror._kept = None
+        sim.release_readings()
 
     return detach
 
@@ -1208,7 +885,6 @@ def _iris_loop() -> Callable[[ZenohMirror | None, int], None]:
     af = load_airframe("iris")
     v = Vehicle(af, level="full")
     u = np.full(4, af.hover_command() * 1.02)
-    u_list = u.tolist()
     v.set_motor_commands(u)
     t0 = time.perf_counter()
 
@@ -1230,35 +906,29 @@ def _iris_loop() -> Callable[[ZenohMirror | None, int], None]:
 
         for _ in range(steps):
             step(1)
-            on_step(v.t_us, v, u_list, status, clock)
+            on_step(v.t_us, v, u, status, clock)
     return run
 
 
 def bench_zenoh(quick: bool = False, *, run_loop: Callable[[ZenohMirror | None, int], None] | None = None,
                 steps: int | None = None, repeats: int | None = None, subscriber: bool = True,
-                options: ZenohOptions | None = None, process: bool | None = None) -> dict:
+                options: ZenohOptions | None = None) -> dict:
     """zenoh_overhead_pct: a loop's throughput with the mirror on at default rates vs off.
 
-    ``run_loop(mirror_or_None, steps)`` runs ``steps`` loop steps calling the mirror as the simulator
-    does (default: an iris at 1 kHz publishing state, actuators, status and clock, no sensors). Off and
-    on runs alternate, short (0.1–0.2 s), and the figure compares the fastest of each: this kind of
-    shared VM stalls the process for 20–100 ms about once a second, which a short run mostly misses
-    and a long one never does (best of 7 runs of 0.6 s gave 11–23 % for the same code; best of 31
-    runs of 0.15 s repeats within about ±1.5 points). Each run ends with the mirror's batches closed
-    and handed over (timed: in process that is the encoding and the puts, the loop's own work), then,
-    untimed, a wait until a publisher process has published them and a 20 ms pause, so the Zenoh I/O
-    and the subscriber's work for one run's last burst do not fall into the next run. The publisher
-    process works on its own core while the loop runs on: its wait is no loop time
-    (``zenoh_publisher_wait_ms``, the median per run), and ``zenoh_dropped`` (rows or messages lost
-    during the runs) shows that it kept up.
-    With ``subscriber`` a `mavsitl echo --json` process reads every key, so Zenoh really transmits.
+    ``run_loop(mirror_or_None, steps)`` runs ``steps`` 1 ms loop steps calling the mirror as the
+    simulator does (default: an iris at 1 kHz publishing state, actuators, status and clock, no
+    sensors). Off and on runs alternate, short (0.1–0.2 s), and the figure compares the fastest of
+    each: this kind of shared VM stalls the process for 20–100 ms about once a second, which a short
+    run mostly misses and a long one never does. Each on-run ends with everything captured handed to
+    Zenoh (timed: the encoding and the puts are the loop's own work), then an untimed 20 ms pause, so
+    the Zenoh I/O and the subscriber's work for one run's last release do not fall into the next run.
+    With ``subscriber`` a `mavsitl echo --json` process decodes every key, so Zenoh really transmits.
     """
     steps = steps or (4_000 if quick else 10_000)
     repeats = repeats or (9 if quick else 31)
     loop = run_loop or _iris_loop()
     port = free_loopback_port()
-    opts = options or ZenohOptions(vehicle="bench", listen=(f"tcp/127.0.0.1:{port}",),
-                                   process=process_mode_supported() if process is None else process)
+    opts = options or ZenohOptions(vehicle="bench", listen=(f"tcp/127.0.0.1:{port}",))
     info = {"airframe": "bench", "airframe_params": {}, "run": {"bench": True}}
     messages: list[str] = []
     mirror = ZenohMirror.open(opts, info, log=messages.append)
@@ -1275,7 +945,7 @@ def bench_zenoh(quick: bool = False, *, run_loop: Callable[[ZenohMirror | None, 
         loop(None, steps // 10)
         loop(mirror, steps // 10)  # warm-up: compile caches, first-publish checks
         mirror.flush()
-        off, on, waits = [], [], []
+        off, on = [], []
         published0, dropped0 = mirror.published, mirror.dropped
         for i in range(repeats):
             # Alternate which runs first, so a pair's second run's warmer caches favour neither.
@@ -1283,12 +953,8 @@ def bench_zenoh(quick: bool = False, *, run_loop: Callable[[ZenohMirror | None, 
                 t0 = time.perf_counter()
                 loop(mirror if with_mirror else None, steps)
                 if with_mirror:
-                    mirror.flush(wait=False)
-                t1 = time.perf_counter()
-                (on if with_mirror else off).append(t1 - t0)
-                if with_mirror:
                     mirror.flush()
-                    waits.append(time.perf_counter() - t1)
+                (on if with_mirror else off).append(time.perf_counter() - t0)
                 time.sleep(0.02)
         per_run = (mirror.published - published0) / repeats
         dropped = mirror.dropped - dropped0
@@ -1302,12 +968,11 @@ def bench_zenoh(quick: bool = False, *, run_loop: Callable[[ZenohMirror | None, 
         "zenoh_overhead_pct": round((1.0 - t_off / t_on) * 100.0, 2),
         "zenoh_loop_step_us_off": round(t_off / steps * 1e6, 3),
         "zenoh_loop_step_us_on": round(t_on / steps * 1e6, 3),
-        "zenoh_cost_per_publish_us": round((t_on - t_off) / max(per_run, 1) * 1e6, 2),
         "zenoh_publishes_per_sim_s": round(per_run / (steps * 1e-3), 1),
         # What the mirror costs per simulated second, to set against any loop's own cost per second.
         "zenoh_cost_us_per_sim_s": round((t_on - t_off) / (steps * 1e-3) * 1e6, 1),
-        "zenoh_publisher_wait_ms": round(statistics.median(waits) * 1e3, 2),
+        "zenoh_off_runs_median_ms": round(statistics.median(off) * 1e3, 2),
+        "zenoh_on_runs_median_ms": round(statistics.median(on) * 1e3, 2),
         "zenoh_dropped": dropped,
         "zenoh_subscriber": sub is not None,
-        "zenoh_process_mode": opts.process,
     }
