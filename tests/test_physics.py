@@ -444,38 +444,3 @@ def test_motor_commands_match_a_plain_reference_mapping(name, level):
             np.testing.assert_array_equal(v.inp[: af.n_rotors], rotor * af.max_rotor_speed_rad_s)
         else:
             np.testing.assert_array_equal(v.inp[:4], af.actuation_matrix @ (rotor * af.max_rotor_speed_rad_s) ** 2)
-
-
-@pytest.mark.parametrize("name", ["pelican", "hexa_x", "octa_x"])
-@pytest.mark.parametrize("level", ["full", "simple", "base"])
-def test_truth_layout_rebuilds_every_property(name, level):
-    """truth_layout() against the properties themselves, bit for bit, on a flight that spins the rotors,
-    lands hard and crashes (so the flags take both values): copying x, aux and inp and reading the
-    layout gives what the mirror would read from the properties."""
-    af = load_airframe(name)
-    v = Vehicle(af, level=level)
-    rng = np.random.default_rng(3)
-    v.reset(p_ned_m=(0.0, 0.0, -3.0), v_ned_m_s=(1.0, 0.0, 4.0))
-    seen = set()
-    for k in range(400):
-        if level == "base":
-            v.set_wrench(rng.uniform(0, 20), *rng.uniform(-0.1, 0.1, 3))
-        else:
-            v.set_motor_commands(rng.uniform(0.0, 1.1, af.n_rotors))
-        v.step(5)
-        arrays = {"x": v.x.copy(), "aux": v.aux.copy(), "inp": v.inp.copy()}
-        layout = v.truth_layout()
-        for prop, (attr, a, b) in layout.items():
-            got = arrays[attr][a:b]
-            want = getattr(v, prop)
-            if prop in ("on_ground", "crashed"):
-                assert (got[0] > 0.5) == want, prop
-                seen.add((prop, want))
-            elif prop == "power_W":
-                assert got[0] == want
-            elif prop == "voltage_V":
-                np.testing.assert_array_equal(np.clip(got, 0.0, af.motor.max_voltage_V), want)
-            else:
-                np.testing.assert_array_equal(got, want, err_msg=prop)
-        assert ("voltage_V" in layout) == (level == "full") == (v.voltage_V is not None)
-    assert seen == {("on_ground", False), ("on_ground", True), ("crashed", False), ("crashed", True)}

@@ -80,13 +80,9 @@ class Vehicle:
         self.n = airframe.n_rotors
         self.dt_us = int(dt_us)
         self.P, self.A5 = pack_params(airframe, self.level, wind_ned_m_s=wind_ned_m_s)
-        # x, aux and inp are neighbours in one buffer, in that order: the Zenoh mirror's state row
-        # copies them with one slice copy instead of three.
-        nx, naux = K.NX_BASE + self.n, K.NAUX_BASE + self.n
-        self._flat_state = np.zeros(nx + naux + max(self.n, 5))
-        self.x = self._flat_state[:nx]
-        self.aux = self._flat_state[nx:nx + naux]
-        self.inp = self._flat_state[nx + naux:]
+        self.x = np.zeros(K.NX_BASE + self.n)
+        self.inp = np.zeros(max(self.n, 5))
+        self.aux = np.zeros(K.NAUX_BASE + self.n)
         self._status = np.zeros(1, dtype=np.int64)
         self._work = np.zeros((6, self.x.shape[0]))
         self._chan = airframe.channel_map
@@ -173,24 +169,6 @@ class Vehicle:
     @property
     def t_s(self) -> float:
         return self.t_us * 1e-6
-
-    def truth_layout(self) -> dict[str, tuple[str, int, int]]:
-        """Where each truth property lives in the flat float64 arrays ``x``, ``aux`` and ``inp``: name →
-        (attribute, start, stop). A mirror copies the arrays whole on the loop (one buffer copy) and
-        rebuilds the quantities elsewhere. ``on_ground`` and ``crashed`` are flags (value > 0.5),
-        ``power_W`` one value; ``voltage_V`` (MavFull only) is ``inp`` clamped to
-        [0, airframe.motor.max_voltage_V], as the kernel applies it."""
-        n = self.n
-        out = {
-            "p_ned_m": ("x", 0, 3), "v_ned_m_s": ("x", 3, 6), "q_nb_wxyz": ("x", 6, 10),
-            "w_frd_rad_s": ("x", 10, 13), "omega_rad_s": ("x", 13, 13 + n),
-            "on_ground": ("x", 13 + n, 14 + n), "crashed": ("x", 14 + n, 15 + n),
-            "a_ned_m_s2": ("aux", 0, 3), "wdot_frd_rad_s2": ("aux", 3, 6),
-            "current_A": ("aux", 7, 7 + n), "power_W": ("aux", 7 + n, 8 + n),
-        }
-        if self.level == "full":
-            out["voltage_V"] = ("inp", 0, n)
-        return out
 
     # Inputs ----------------------------------------------------------------------------------------
 

@@ -28,7 +28,6 @@ so a stream depends only on the seed and the schedule.
 from __future__ import annotations
 
 import math
-import struct
 
 import numpy as np
 
@@ -39,54 +38,6 @@ from mavsitl.sensors.config import BaroConfig, GpsConfig, ImuConfig, MagConfig
 from mavsitl.sensors.magfield import MagneticField, MagneticFieldModel
 from mavsitl.sensors.noise import ErrorStream, gauss_markov, quantize, white_sigma
 from mavsitl.sensors.samples import BaroSample, GpsSample, ImuSample, MagSample
-
-
-class SampleRows:
-    """A model's samples as rows of float64 numbers, ``t_us`` then the sample's fields flattened in
-    order (``TAPE_FIELDS`` in :mod:`mavsitl.sensors.suite`), each written once into a chunk that is
-    never written again: the sample's arrays are views of its row, and a consumer of many samples
-    (the sensor tape, :meth:`SensorSuite.start_tape`) reads their rows in bulk instead of the loop
-    copying each sample's numbers again. Writing a row and slicing the IMU's two views costs what the
-    two ``np.array`` of its lists cost (~0.5 µs).
-
-    A sample kept for long keeps its chunk alive (the IMU's holds 1024 samples, 57 KB): whoever keeps a
-    few samples of many should copy their arrays.
-
-    ``flat`` is the current chunk, ``at`` the offset of the next row in it; ``prev`` the chunk before
-    (its newest samples may still be in a delay line); ``kept``, while a tape is on, the full chunks
-    since the tape started, oldest first (the tape drops those it has read)."""
-
-    __slots__ = ("width", "chunk_rows", "pack_into", "flat", "at", "end", "prev", "kept")
-
-    def __init__(self, width: int, chunk_rows: int = 1024) -> None:
-        if chunk_rows < 1:
-            raise ValueError(f"chunk_rows must be >= 1, got {chunk_rows}")
-        self.width = width
-        self.chunk_rows = chunk_rows
-        self.pack_into = struct.Struct(f"{width}d").pack_into
-        self.end = chunk_rows * width
-        self.flat = np.empty(self.end)
-        self.at = 0
-        self.prev: np.ndarray | None = None
-        self.kept: list[np.ndarray] | None = None
-
-    def put(self, *values: float) -> int:
-        """Write one sample's row (``width`` numbers); its offset in ``flat``, read after the call."""
-        at = self.at
-        if at == self.end:
-            at = self.new_chunk()
-        self.at = at + self.width
-        self.pack_into(self.flat, at * 8, *values)
-        return at
-
-    def new_chunk(self) -> int:
-        """Start a new chunk (the current one is full); the offset of its first row (0)."""
-        if self.kept is not None:
-            self.kept.append(self.flat)
-        self.prev = self.flat
-        self.flat = np.empty(self.end)
-        self.at = 0
-        return 0
 
 
 def _mount_transpose(rpy_deg) -> tuple[float, ...] | None:
@@ -158,7 +109,6 @@ class Imu:
         self._gyro_fin = _Finish(g.scale_factor_error, g.quantization_rad_s, g.saturation_rad_s)
         self._r = None if not any(cfg.mount_position_frd_m) else tuple(float(v) for v in cfg.mount_position_frd_m)
         self._mt = _mount_transpose(cfg.mount_rpy_deg)
-        self.rows = SampleRows(7)
 
     @property
     def accel_errors(self) -> ErrorStream:
@@ -186,15 +136,7 @@ class Imu:
             p, q, r = m[0] * p + m[1] * q + m[2] * r, m[3] * p + m[4] * q + m[5] * r, m[6] * p + m[7] * q + m[8] * r
         acc = self._acc_fin.apply(fx, fy, fz, self._acc_err.row(k))
         gyro = self._gyro_fin.apply(p, q, r, self._gyro_err.row(k))
-        # SampleRows.put inlined: a method call here costs +2 500 instructions a sample (+6 %), 250 a second.
-        rows = self.rows
-        at = rows.at
-        if at == rows.end:
-            at = rows.new_chunk()
-        rows.at = at + 7
-        flat = rows.flat
-        rows.pack_into(flat, at * 8, t_us, *acc, *gyro)
-        return ImuSample(t_us, flat[at + 1:at + 4], flat[at + 4:at + 7])
+        return ImuSample(t_us, np.array(acc), np.array(gyro))
 
 
 class Magnetometer:
@@ -214,7 +156,6 @@ class Magnetometer:
                                  offset=cfg.hard_iron_offset_gauss)
         self._fin = _Finish(cfg.scale_factor_error, cfg.quantization_gauss, cfg.saturation_gauss)
         self._mt = _mount_transpose(cfg.mount_rpy_deg)
-        self.rows = SampleRows(4)
 
     @property
     def field_ned_gauss(self) -> tuple[float, float, float]:
@@ -236,15 +177,7 @@ class Magnetometer:
         if m is not None:
             bx, by, bz = m[0] * bx + m[1] * by + m[2] * bz, m[3] * bx + m[4] * by + m[5] * bz, \
                 m[6] * bx + m[7] * by + m[8] * bz
-        field = self._fin.apply(bx, by, bz, self._err.row(k))
-        rows = self.rows  # SampleRows.put inlined, as in Imu.measure (100 a second)
-        at = rows.at
-        if at == rows.end:
-            at = rows.new_chunk()
-        rows.at = at + 4
-        flat = rows.flat
-        rows.pack_into(flat, at * 8, t_us, *field)
-        return MagSample(t_us, flat[at + 1:at + 4])
+        return MagSample(t_us, np.array(self._fin.apply(bx, by, bz, self._err.row(k))))
 
 
 class Barometer:
@@ -260,7 +193,6 @@ class Barometer:
                                 offset=[cfg.offset_Pa, 0.0])
         self._dT = cfg.temperature_offset_K
         self._lsb = cfg.quantization_Pa
-        self.rows = SampleRows(4)
 
     @property
     def errors(self) -> ErrorStream:
@@ -272,9 +204,7 @@ class Barometer:
         ep, et = self._err.row(k)
         p_Pa = quantize(atmosphere.isa_pressure_Pa(alt, self._dT) + ep, self._lsb)
         t_K = atmosphere.isa_temperature_K(alt, self._dT) + et
-        p_hPa, t_degC, alt_p = p_Pa * 0.01, t_K - 273.15, atmosphere.pressure_altitude_m(p_Pa)
-        self.rows.put(t_us, p_hPa, t_degC, alt_p)
-        return BaroSample(t_us, p_hPa, t_degC, alt_p)
+        return BaroSample(t_us, p_Pa * 0.01, t_K - 273.15, atmosphere.pressure_altitude_m(p_Pa))
 
 
 class Gps:
@@ -295,7 +225,6 @@ class Gps:
                                                           cfg.vertical_velocity_noise_sigma_m_s])
         self.eph_m = math.sqrt(2.0 * (cfg.horizontal_drift_sigma_m ** 2 + cfg.horizontal_noise_sigma_m ** 2))
         self.epv_m = math.hypot(cfg.vertical_drift_sigma_m, cfg.vertical_noise_sigma_m)
-        self.rows = SampleRows(13)
 
     @property
     def position_errors(self) -> ErrorStream:
@@ -316,13 +245,8 @@ class Gps:
         if course >= 360.0:  # a tiny negative angle rounds up to 360.0
             course = 0.0
         cfg = self.cfg
-        speed = math.hypot(vn, ve)
-        rows = self.rows
-        at = rows.put(t_us, lat, lon, alt, vn, ve, vd, speed, course, self.eph_m, self.epv_m, cfg.fix_type,
-                      cfg.satellites_visible)
-        flat = rows.flat
-        return GpsSample(t_us, lat, lon, alt, flat[at + 4:at + 7], speed, course,
+        return GpsSample(t_us, lat, lon, alt, np.array((vn, ve, vd)), math.hypot(vn, ve), course,
                          self.eph_m, self.epv_m, cfg.fix_type, cfg.satellites_visible)
 
 
-__all__ = ["Imu", "Magnetometer", "Barometer", "Gps", "SampleRows"]
+__all__ = ["Imu", "Magnetometer", "Barometer", "Gps"]

@@ -27,7 +27,7 @@ from mavsitl.geodesy import Home, LocalFrame
 from mavsitl.sensors.config import SensorConfig
 from mavsitl.sensors.magfield import MagneticField
 from mavsitl.sensors.models import Barometer, Gps, Imu, Magnetometer
-from mavsitl.sensors.samples import NOTHING, BaroSample, GpsSample, ImuSample, MagSample, SensorReadings
+from mavsitl.sensors.samples import NOTHING, SensorReadings
 
 NEVER_US = 2**62
 G_M_S2 = 9.80665
@@ -82,88 +82,6 @@ class _Channel:
         return out
 
 
-# Each sensor's tape row: its sample's fields in order, (name, kind, width); kind 'i' an integer, 'f' a
-# float, 'F' a float array of that width (flattened). The row is t_us then the values.
-TAPE_FIELDS: dict[str, tuple[tuple[str, str, int], ...]] = {
-    "imu": (("t_us", "i", 1), ("accel_frd_m_s2", "F", 3), ("gyro_frd_rad_s", "F", 3)),
-    "mag": (("t_us", "i", 1), ("field_frd_gauss", "F", 3)),
-    "baro": (("t_us", "i", 1), ("pressure_hPa", "f", 1), ("temperature_degC", "f", 1),
-             ("pressure_alt_m", "f", 1)),
-    "gps": (("t_us", "i", 1), ("lat_deg", "f", 1), ("lon_deg", "f", 1), ("alt_msl_m", "f", 1),
-            ("vel_ned_m_s", "F", 3), ("ground_speed_m_s", "f", 1), ("course_deg", "f", 1),
-            ("eph_m", "f", 1), ("epv_m", "f", 1), ("fix_type", "i", 1), ("satellites_visible", "i", 1)),
-}
-SAMPLE_CLASSES = {"imu": ImuSample, "mag": MagSample, "baro": BaroSample, "gps": GpsSample}
-
-
-class _RowsSoFar:
-    """A stopped tape's end: the chunk and offset its model's rows had reached."""
-
-    __slots__ = ("width", "flat", "at")
-
-    def __init__(self, width: int, flat: np.ndarray, at: int) -> None:
-        self.width, self.flat, self.at = width, flat, at
-
-
-class SensorTape:
-    """One sensor's samples since the tape started, as the float64 rows its model wrote them
-    (:class:`~mavsitl.sensors.models.SampleRows`, laid out as ``TAPE_FIELDS``); the consumer takes the
-    released ones in order. Nothing is copied until it takes them."""
-
-    def __init__(self, kind: str, channel: _Channel, store, kept: list, start: int) -> None:
-        self.kind = kind
-        self.fields = TAPE_FIELDS[kind]
-        self.sample_class = SAMPLE_CLASSES[kind]
-        self.width = store.width
-        self.taken = 0  # rows handed to the consumer
-        self._channel = channel
-        self._store = store
-        self._kept = kept  # the store's full chunks since the start, oldest first; the first is read from _pos
-        self._pos = start  # offset of the next row to take, in _kept[0] if any, else in the store's chunk
-        self._final: int | None = None  # released() when stopped
-
-    def stop(self) -> None:
-        """Take no rows written from now on (SensorSuite.stop_tape): those released so far stay."""
-        self._final = self.released()
-        store = self._store
-        self._store = _RowsSoFar(store.width, store.flat, store.at)
-
-    def _unread(self) -> int:
-        """Floats written and not taken yet."""
-        kept, store = self._kept, self._store
-        if not kept:
-            return store.at - self._pos
-        return sum(map(len, kept)) - self._pos + store.at
-
-    def released(self) -> int:
-        """How many rows so far are samples the suite has released (taken, not in its delay line)."""
-        if self._final is not None:
-            return self._final
-        return self.taken + self._unread() // self.width - len(self._channel.pending)
-
-    def take(self, upto: int) -> np.ndarray:
-        """The rows from the last one taken up to row ``upto`` (a count from the start), flat (a view
-        when they lie in one chunk)."""
-        need = (upto - self.taken) * self.width
-        if need < 0 or need > self._unread():
-            raise ValueError(f"{self.kind} tape: cannot take up to row {upto} (taken {self.taken}, "
-                             f"written {self.taken + self._unread() // self.width})")
-        kept, parts = self._kept, []
-        while need:
-            flat = kept[0] if kept else self._store.flat
-            n = min(need, (len(flat) if kept else self._store.at) - self._pos)
-            parts.append(flat[self._pos:self._pos + n])
-            self._pos += n
-            need -= n
-            if kept and self._pos == len(flat):
-                del kept[0]
-                self._pos = 0
-        self.taken = upto
-        if len(parts) == 1:
-            return parts[0]
-        return np.concatenate(parts) if parts else np.empty(0)
-
-
 class SensorSuite:
     """IMU, magnetometer, barometer and GPS of one vehicle; see the module docstring for the protocol."""
 
@@ -187,50 +105,6 @@ class SensorSuite:
         ]
         self._slots = [(i, c) for i, c in enumerate(self._channels) if c is not None]
         self._next_event = min((c.next_event_us for _, c in self._slots), default=NEVER_US)
-        self._updated = False  # see start_tape
-        self._tapes: list[SensorTape] = []
-
-    def start_tape(self, max_rate_hz: float) -> dict[str, SensorTape] | None:
-        """A :class:`SensorTape` per enabled sensor: the rows its model writes for every sample anyway,
-        from the samples still in its delay line on: a consumer that wants the numbers of many samples
-        copies them in bulk, and the loop does nothing more per sample (the Zenoh mirror's publisher
-        process). One tape per suite at a time: starting again replaces the last ones.
-
-        With every sensor at most at ``max_rate_hz`` (the caller's block rate, e.g. 250 Hz), each
-        released sample is the newest of its block, so the released rows are exactly the samples the
-        autopilot gets; a faster sensor has samples the block skips, and then there is no tape (None).
-        Nor before the first update: the first block also takes the samples at its start (t = 0); nor
-        when a delay line holds more samples than a chunk of rows.
-        """
-        if not self._updated or any(c.num * max_rate_hz < c.den * 1_000_000 for _, c in self._slots):
-            return None
-        starts = {}
-        for i, c in self._slots:
-            # The samples in the delay line were taken last: their rows end the model's rows.
-            store, back = c.model.rows, len(c.pending) * c.model.rows.width
-            if back <= store.at:
-                starts[i] = ([], store.at - back)
-            elif store.prev is not None and back - store.at <= len(store.prev):
-                starts[i] = ([store.prev], len(store.prev) - (back - store.at))
-            else:
-                return None
-        self.stop_tape()
-        tapes = {}
-        for i, c in self._slots:
-            kind = ("imu", "mag", "baro", "gps")[i]  # the _channels order
-            kept, start = starts[i]
-            c.model.rows.kept = kept
-            tapes[kind] = SensorTape(kind, c, c.model.rows, kept, start)
-        self._tapes = list(tapes.values())
-        return tapes
-
-    def stop_tape(self) -> None:
-        """The tapes take no more rows; the models keep no chunks for them."""
-        for tape in self._tapes:
-            tape.stop()
-        self._tapes = []
-        for _, c in self._slots:
-            c.model.rows.kept = None
 
     # The WMM reference at home, for links and tests that check HIL values against it.
     @property
@@ -250,7 +124,6 @@ class SensorSuite:
         t = truth.t_us
         if t < self._next_event:
             return NOTHING
-        self._updated = True
         got = [None, None, None, None]
         nxt = NEVER_US
         for i, c in self._slots:
