@@ -26,7 +26,6 @@ import math
 from collections.abc import Sequence
 
 import numpy as np
-from scipy.signal import lfilter
 
 DEFAULT_BLOCK = 1024
 
@@ -108,6 +107,10 @@ class ErrorStream:
         z = self._rng.standard_normal((self.block, 2 * n))
         err = z[:, :n] * self._white
         if self._bias_on:
+            # Imported here, not with the module: scipy.signal takes 0.5-5 s to import on this VM, which
+            # every command that only parses options (mavsitl echo, --help) paid.
+            from scipy.signal import lfilter
+
             b, zf = lfilter([1.0], [1.0, -self._phi], z[:, n:] * self._q, axis=0,
                             zi=(self._phi * self._bias)[None, :])
             self._bias = b[-1].copy()
