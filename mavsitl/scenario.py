@@ -245,14 +245,12 @@ def tilt_rad(q_nb_wxyz: np.ndarray) -> np.ndarray:
 
 
 def _check_landed_near_home(scn, run, spec):
-    from pymavlink.dialects.v20 import common as mav
-
     lg = run.log
     if lg.n == 0:
         return None, False, "empty log"
     d = float(math.hypot(lg.p_ned_m[-1, 0], lg.p_ned_m[-1, 1]))
-    landed = int(lg.landed_state[-1]) == mav.MAV_LANDED_STATE_ON_GROUND
-    if not landed:
+    # The truth, for every autopilot: at rest on the ground in the last row.
+    if not bool(lg.on_ground[-1]):
         return d, False, "not landed at the end"
     return d, d <= spec.limit, ""
 

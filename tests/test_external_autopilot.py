@@ -38,6 +38,9 @@ airframe = "iris"
 duration_s = 90
 end = "disarmed"
 
+[params]
+RTL_RETURN_ALT = 5.0  # set on the autopilot with PARAM_SET before the flight (PX4's default is 60 m)
+
 [[mission.items]]
 command = "takeoff"
 alt_m = 5
@@ -96,7 +99,7 @@ def test_a_scenario_against_an_external_autopilot_passes_and_fails_on_its_checks
     alt = next(c for c in report["checks"] if c["check"] == "max_altitude_m")["measured"]
     assert 4.5 <= alt <= 7.0, alt  # the takeoff altitude, 5 m, as the truth log has it
     log = np.load(tmp_path / "ext_pass.npz")
-    assert -log["p_ned_m"][:, 2].max() == pytest.approx(alt, abs=1e-9)  # the check reads the same log
+    assert (-log["p_ned_m"][:, 2]).max() == pytest.approx(alt, abs=1e-9)  # the check reads the same log
     assert log["armed"].any() and not log["armed"][-1]
     assert 'failures="0"' in junit
     # The same flight with a limit it cannot meet: the check fails, the run does not, exit code 1.
@@ -166,7 +169,7 @@ def test_mavsitl_run_px4_writes_a_complete_log(tmp_path):
     t = d["t_s"]
     assert len(t) == 2000 and np.allclose(np.diff(t), 0.02) and t[-1] == pytest.approx(40.0)
     assert d["armed"].any(), "the autopilot never armed"
-    assert -d["p_ned_m"][:, 2].max() > 2.0  # it took off
+    assert (-d["p_ned_m"][:, 2]).max() > 2.0  # it took off
     assert (d["u"][d["armed"]] > 0).all()  # the motor commands of an armed vehicle, as PX4 sent them
     assert np.isnan(d["est_p_ned_m"]).all()  # an external autopilot's estimate is not in the truth log
     meta = json.loads(str(d["metadata_json"]))

@@ -103,6 +103,7 @@ class SimLog:
     custom_mode: np.ndarray = _arr("1", "PX4 custom_mode of the flight mode (0: unknown)")
     landed_state: np.ndarray = _arr("1", "MAV_LANDED_STATE_* (0: undefined)")
     battery_V: np.ndarray = _arr("V", "battery terminal voltage (NaN: no battery model)")
+    on_ground: np.ndarray = _arr("1", "truth: the vehicle rests on the ground plane")
 
     @property
     def n(self) -> int:
@@ -153,7 +154,8 @@ def log_schema(n_rotors: int) -> Any:
     from mavsitl.engine.recorder import LogSchema
 
     return LogSchema.from_fields(SimLog, log_widths(n_rotors),
-                                 {"armed": np.bool_, "custom_mode": np.int64, "landed_state": np.int64})
+                                 {"armed": np.bool_, "custom_mode": np.int64, "landed_state": np.int64,
+                                  "on_ground": np.bool_})
 
 
 def log_row(engine: Engine) -> tuple:
@@ -163,7 +165,7 @@ def log_row(engine: Engine) -> tuple:
     bat = engine.battery
     return (v.t_us * 1e-6, v.p_ned_m, v.v_ned_m_s, v.q_nb_wxyz, v.w_frd_rad_s, v.omega_rad_s, est_p, est_v,
             est_q, sp_p, sp_v, engine.u, thrust, b.armed, custom_mode, landed_state,
-            math.nan if bat is None else bat.voltage_V)
+            math.nan if bat is None else bat.voltage_V, v.on_ground)
 
 
 def log_metadata(engine: Engine, **extra: Any) -> dict:
