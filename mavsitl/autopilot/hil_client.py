@@ -245,8 +245,8 @@ def main_autopilot(args: argparse.Namespace) -> int:
     last_gps: list = [None]  # the last HIL_GPS, for GPS_RAW_INT
     try:
         link = gcs.open_link(vehicle, gcs_opts, n_rotors=af.n_rotors, origin=home, gps=lambda: last_gps[0])
-    except OSError as exc:
-        return fail(f"ground-station link: {exc}")
+    except OSError as exc:  # its text names the link and the port; the errno number adds nothing
+        return fail(f"ground-station link: {exc.strerror or exc}")
     except ConfigError as exc:  # the parameter file or the mission file
         return fail(str(exc))
     script = None
