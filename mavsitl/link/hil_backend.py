@@ -379,8 +379,8 @@ class HilBackend:
         if not data:
             return
         c = self.counters
-        for msg in self.codec.feed(data, datagram=tr.is_datagram):
-            mid = msg._header.msgId
+        for msg in self.codec.feed_fast(data, datagram=tr.is_datagram):
+            mid = msg.get_msgId()
             if mid == hil.MSG_HIL_ACTUATOR_CONTROLS:
                 self._pending.append(msg)
                 c.actuators_received += 1
@@ -422,23 +422,25 @@ class HilBackend:
 
     def _messages(self, engine: Any, t: int, imu: Any, mag: Any, baro: Any, gps: Any) -> bytes:
         c = self.counters
-        pack = self.codec.pack
-        out = pack(hil.to_mavlink_hil_sensor(t, imu, mag, baro))
+        codec = self.codec
+        # The codec's own encoders: pymavlink's bytes (tests/test_hil_codec_fast.py) without its
+        # message objects, most of the per-block cost of the exchange.
+        out = codec.pack_hil_sensor(t, imu, mag, baro)
         if mag is not None:
             c.mag_flagged += 1
         if baro is not None:
             c.baro_flagged += 1
         if gps is not None:
-            out += pack(hil.to_mavlink_hil_gps(self._utc_epoch_us + gps.t_us, gps))
+            out += codec.pack_hil_gps(self._utc_epoch_us + gps.t_us, gps)
             c.gps_sent += 1
         if self._truth_interval_us and t >= self._next_truth_us:
-            out += pack(hil.to_mavlink_hil_state_quaternion(self._truth(engine.vehicle)))
+            out += codec.pack_hil_state_quaternion(self._truth(engine.vehicle))
             c.truth_sent += 1
             self._next_truth_us += self._truth_interval_us
             if self._next_truth_us <= t:
                 self._next_truth_us = t + self._truth_interval_us
         if t >= self._next_heartbeat_us:
-            out += pack(self._heartbeat)
+            out += codec.pack_heartbeat(self._heartbeat)
             c.heartbeats_sent += 1
             self._next_heartbeat_us = t + self.options.heartbeat_interval_us
         return out
