@@ -10,9 +10,9 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
 from mavsitl.autopilot.autopilot import FlightMode, OffboardSetpoint
-from mavsitl.autopilot.bench import fly_standard_mission
+from mavsitl.bench.mission import fly_standard_mission
+from mavsitl.engine.simulator import Simulator
 from mavsitl.mission import MissionError, MissionItem
-from mavsitl.sim import Simulator
 
 PRESETS = ["pelican", "iris", "hexa_x", "octa_x"]
 SEED = 7

@@ -7,7 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from mavsitl.battery import (
+from mavsitl.physics.airframe import load_airframe
+from mavsitl.physics.battery import (
     LIPO_OCV_CELL_V,
     Battery,
     BatteryParams,
@@ -16,7 +17,6 @@ from mavsitl.battery import (
     motor_power_W,
     spec_for_airframe,
 )
-from mavsitl.physics.airframe import load_airframe
 from mavsitl.physics.model import Vehicle
 
 

@@ -9,10 +9,10 @@ import pytest
 
 from mavsitl.autopilot import estimator as E
 from mavsitl.autopilot.params import default_params
+from mavsitl.engine.simulator import Simulator
 from mavsitl.frames import dcm_from_quat, quat_from_euler
 from mavsitl.geodesy import Home
 from mavsitl.physics.airframe import load_airframe
-from mavsitl.sim import Simulator
 
 
 def _inject(q, dtheta):

@@ -16,10 +16,10 @@ from pymavlink.dialects.v20 import common as m2
 from test_gcs_helpers import GroundStation, of_type, texts
 
 from mavsitl.autopilot.autopilot import expo_deadzone
+from mavsitl.engine.simulator import Simulator
 from mavsitl.frames import euler_from_quat
 from mavsitl.geodesy import LocalFrame
 from mavsitl.link import gcs
-from mavsitl.sim import Simulator
 
 NAN = math.nan
 TAKEOFF_ALT_M = 10.0

@@ -18,8 +18,8 @@ import pytest
 from pymavlink.dialects.v20 import common as m2
 from test_gcs_helpers import GroundStation, SimThread, texts
 
+from mavsitl.engine.simulator import Simulator
 from mavsitl.link import gcs
-from mavsitl.sim import Simulator
 
 NAN = math.nan
 # Typical: one 4 ms tick plus scheduling. Worst case: this machine is a VM whose vCPUs stall now and

@@ -18,11 +18,11 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as m2
 
+from mavsitl import cli
+from mavsitl.cli.run import add_hil_arguments
+from mavsitl.engine.hil_server import HilOptions, build_server
 from mavsitl.frames import euler_from_quat
 from mavsitl.link import hil
-from mavsitl import cli
-from mavsitl.engine.hil_server import HilOptions, build_server
-from mavsitl.runner import add_hil_arguments
 from mavsitl.physics.airframe import load_airframe
 
 STANDIN = str(Path(__file__).with_name("px4_standin.py"))

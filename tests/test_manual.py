@@ -14,7 +14,7 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from mavsitl.autopilot.autopilot import FlightMode, expo_deadzone
-from mavsitl.sim import Simulator
+from mavsitl.engine.simulator import Simulator
 
 STICK_PERIOD_TICKS = 10  # 25 Hz at the 250 Hz tick
 

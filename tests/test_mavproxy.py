@@ -23,9 +23,9 @@ import pytest
 from pymavlink import mavutil
 from test_gcs_helpers import SimThread, free_udp_port
 
+from mavsitl.cli.run import demo_mission_items
+from mavsitl.engine.simulator import Simulator
 from mavsitl.link import gcs
-from mavsitl.runner import demo_mission_items
-from mavsitl.sim import Simulator
 
 SPEED = 5.0
 MODULES = "log,signing,wp,rally,fence,param,relay,tuneopt,arm,mode,calibration,rc,auxopt,misc,cmdlong,battery"

@@ -24,10 +24,10 @@ import numpy as np
 import pytest
 from test_gcs_helpers import SimThread, free_udp_port
 
+from mavsitl.engine.simulator import Simulator
 from mavsitl.frames import euler_from_quat
 from mavsitl.geodesy import LocalFrame
 from mavsitl.link import gcs
-from mavsitl.sim import Simulator
 
 SPEED = 5.0  # simulated s per wall s; 20 Hz offboard streams stay ≥ 2 Hz simulated up to 10
 TAKEOFF_ALT_M = 8.0

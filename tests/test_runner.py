@@ -92,8 +92,8 @@ def test_the_run_compiles_every_flight_kernel_before_its_clock_starts():
     script = """
 import importlib, json
 from numba.core.registry import CPUDispatcher
-from mavsitl import runner
-from mavsitl.sim import Simulator
+from mavsitl.cli import run as runner
+from mavsitl.engine.simulator import Simulator
 MODS = ["mavsitl.physics.kernel", "mavsitl.autopilot.estimator", "mavsitl.autopilot.control",
         "mavsitl.autopilot.allocation"]
 def compiled():

@@ -159,7 +159,7 @@ def test_square_junit_and_files(square):
     assert sorted(x.name for x in (out / "rep").iterdir()) == ["square.png", "square.report.json"]
     import dataclasses
 
-    from mavsitl.sim import SimLog
+    from mavsitl.engine.simulator import SimLog
 
     assert set(square["log"]) == {f.name for f in dataclasses.fields(SimLog)}
     png = (out / "rep" / "square.png").read_bytes()

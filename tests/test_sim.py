@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from mavsitl.sim import BLOCK_US, RunOutcome, SimLog, Simulator
+from mavsitl.engine.simulator import BLOCK_US, RunOutcome, SimLog, Simulator
 
 
 def test_tick_delivers_what_a_hil_block_carries():

@@ -12,13 +12,13 @@ import pytest
 
 from mavsitl.autopilot.autopilot import LAND_DETECT_PERIOD_US
 from mavsitl.autopilot.script import FlightScript, standard_plan
-from mavsitl.geodesy import Home
 from mavsitl.engine.hil_server import HilOptions, HilServer
+from mavsitl.engine.simulator import Simulator
+from mavsitl.geodesy import Home
 from mavsitl.physics.airframe import load_airframe
 from mavsitl.physics.model import Vehicle
 from mavsitl.sensors.config import SensorConfig
 from mavsitl.sensors.suite import SensorSuite
-from mavsitl.sim import Simulator
 
 SEED = 3
 HOLD_S = 5.0

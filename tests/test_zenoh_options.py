@@ -321,7 +321,7 @@ def test_attached_simulator_publishes_every_sample_the_autopilot_got_once_and_un
     zenoh = pytest.importorskip("zenoh")
     import time
 
-    from mavsitl.sim import Simulator
+    from mavsitl.engine.simulator import Simulator
 
     port = M.free_loopback_port()
     sim = Simulator.from_options(airframe="pelican", seed=3, log_rate_hz=0,
@@ -414,7 +414,7 @@ def test_attached_simulator_publishes_every_sample_the_autopilot_got_once_and_un
 
 def test_attach_takes_a_status_callable_instead_of_the_autopilot():
     """An external autopilot has no sim.autopilot: attach_simulator's ``status`` replaces it."""
-    from mavsitl.sim import Simulator
+    from mavsitl.engine.simulator import Simulator
 
     sim = Simulator.from_options(airframe="iris", seed=1, log_rate_hz=0)
     m = M.ZenohMirror.open(M.ZenohOptions(vehicle="ext", listen=(f"tcp/127.0.0.1:{M.free_loopback_port()}",)),
@@ -441,7 +441,7 @@ def test_attach_takes_a_status_callable_instead_of_the_autopilot():
 def test_a_mirror_closed_while_attached_lets_the_simulator_fly_on():
     """close() before the detach (an error path of a caller): the timer keeps being called or not,
     nothing more is published or kept, and the detach afterwards is harmless."""
-    from mavsitl.sim import Simulator
+    from mavsitl.engine.simulator import Simulator
 
     sim = Simulator.from_options(airframe="iris", seed=2, log_rate_hz=0)
     port = M.free_loopback_port()

@@ -65,7 +65,7 @@ def _measure(helper: str, phases: int, seconds: float, rtf: float) -> None:
 
     import mavsitl.link.zenoh_mirror as M
     from mavsitl.bench import hovering_simulator
-    from mavsitl.sim import BLOCK_US
+    from mavsitl.engine.simulator import BLOCK_US
 
     vg = ctypes.CDLL(helper)
     # Twins (the bench's loop): the workload drifts with the flight by ~2 % from phase to phase, so
@@ -116,28 +116,36 @@ def _measure(helper: str, phases: int, seconds: float, rtf: float) -> None:
 
 
 def _summarize(prefix: str, seconds: float) -> str:
-    phases: dict[str, list[list[int]]] = {"off": [], "on": []}
+    # phase → dump number → thread → summary counts; thread 1 is the loop's (Python's main thread), the
+    # others are Zenoh's, which work on the other core while the loop goes on.
+    dumps: dict[str, dict[str, dict[int, list[int]]]] = {"off": {}, "on": {}}
     events: list[str] = []
     for path in sorted(glob.glob(prefix + ".*")):
         with open(path) as fh:
             text = fh.read()
-        m = re.search(r"Client Request: (on|off)-\d+", text)
+        m = re.search(r"Client Request: (on|off)-(\d+)", text)
         if not m:
             continue
         events = re.search(r"^events: (.*)$", text, re.M).group(1).split()
         summary = re.search(r"^summary: (.*)$", text, re.M).group(1)
-        phases[m.group(1)].append([int(x) for x in summary.split()])
-    if not phases["off"] or len(phases["off"]) != len(phases["on"]):
+        thread = re.search(r"^thread: (\d+)", text, re.M)
+        dumps[m.group(1)].setdefault(m.group(2), {})[int(thread.group(1)) if thread else 1] = \
+            [int(x) for x in summary.split()]
+    if not dumps["off"] or len(dumps["off"]) != len(dumps["on"]):
         raise SystemExit(f"mirror_callgrind: no complete phase pairs in {prefix}.*")
-    n = len(phases["off"])
+    n = len(dumps["off"])
     lines = [f"{n} phase pairs of {seconds:g} simulated s; the mirror's cost per simulated second:"]
-    for j, event in enumerate(events):
-        off = sum(p[j] for p in phases["off"]) / n
-        on = sum(p[j] for p in phases["on"]) / n
-        per_pair = ", ".join(f"{(b[j] - a[j]) / seconds / 1e3:.0f}k"
-                             for a, b in zip(phases["off"], phases["on"], strict=True))
-        lines.append(f"  {event:5s} {(on - off) / seconds / 1e3:8.0f}k/s  ({100 * (on - off) / off:5.2f} % "
-                     f"of the loop's {off / seconds / 1e6:.1f} M/s; per pair {per_pair})")
+    for who, pick in (("loop thread", lambda t: t == 1), ("Zenoh's threads", lambda t: t != 1)):
+        phases = {ph: [[sum(c[j] for t, c in threads.items() if pick(t)) for j in range(len(events))]
+                       for _, threads in sorted(d.items())] for ph, d in dumps.items()}
+        for j, event in enumerate(events):
+            off = sum(p[j] for p in phases["off"]) / n
+            on = sum(p[j] for p in phases["on"]) / n
+            per_pair = ", ".join(f"{(b[j] - a[j]) / seconds / 1e3:.0f}k"
+                                 for a, b in zip(phases["off"], phases["on"], strict=True))
+            share = f"{100 * (on - off) / off:5.2f} % of their {off / seconds / 1e6:.1f} M/s" if off else "-"
+            lines.append(f"  {who:15s} {event:5s} {(on - off) / seconds / 1e3:8.0f}k/s  ({share}; "
+                         f"per pair {per_pair})")
     return "\n".join(lines)
 
 
@@ -160,7 +168,7 @@ def main() -> int:
     with tempfile.TemporaryDirectory(prefix="mirror-callgrind-") as tmp:
         helper = _build_helper(tmp)
         prefix = os.path.join(tmp, "cg")
-        cmd = ["valgrind", "--tool=callgrind", "--instr-atstart=no",
+        cmd = ["valgrind", "--tool=callgrind", "--instr-atstart=no", "--separate-threads=yes",
                f"--cache-sim={'yes' if args.cache_sim else 'no'}", f"--callgrind-out-file={prefix}",
                sys.executable, os.path.abspath(__file__), "--measure", helper,
                "--phases", str(args.phases), "--seconds", str(args.seconds), "--rtf", str(args.rtf)]

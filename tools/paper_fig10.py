@@ -2,7 +2,7 @@
 
     python tools/paper_fig10.py --out fig10.png [--text fig10.txt]
 
-Same as ``mavsitl fig10``; see :mod:`mavsitl.autopilot.fig10` for the experiment and the metrics.
+Same as ``mavsitl fig10``; see :mod:`mavsitl.cli.fig10` for the experiment and the metrics.
 """
 
 from __future__ import annotations

@@ -179,7 +179,7 @@ class Status:
     thrust: float  # commanded collective, fraction of the rotors' maximum (OffboardSetpoint.thrust's scale)
     cruise_speed_m_s: float
     # Placeholders (NaN, NaN, -1): the autopilot has no battery. The battery model is
-    # mavsitl.battery.Battery, which the GCS link (gcs.attach) feeds and reads directly for SYS_STATUS
+    # mavsitl.physics.battery.Battery, which the GCS link (gcs.attach) feeds and reads directly for SYS_STATUS
     # and BATTERY_STATUS; these fields stay for callers that unpack Status whole.
     battery_voltage_V: float
     battery_current_A: float

@@ -13,7 +13,7 @@ One block is the PX4 simulator API's lockstep step, 4000 µs (one HIL_SENSOR):
 
 1. the backend says whether a block may run now (an external autopilot may not be connected yet);
 2. physics advances 4000 µs with ``u`` held, in 1 ms steps up to each sensor event, and the sensor
-   suite samples at each event (:func:`mavsitl.block.advance_block`);
+   suite samples at each event (:func:`mavsitl.engine.block.advance_block`);
 3. the pacer waits for the block end's wall-clock instant (real time, a factor; nothing at max);
 4. the backend gets the samples new in the block (IMU at t; mag, baro, GPS when new) — what
    HIL_SENSOR(time_usec = t) and HIL_GPS carry — and returns the commands that answer them: the
@@ -39,7 +39,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from mavsitl.block import advance_block
+from mavsitl.engine.block import advance_block
 from mavsitl.sensors.samples import SensorReadings
 from mavsitl.sensors.suite import NEVER_US
 
@@ -355,7 +355,7 @@ class Engine:
         v.set_motor_commands(self.u)
         bat = self.battery
         if bat is not None:
-            from mavsitl.battery import motor_power_W
+            from mavsitl.physics.battery import motor_power_W
 
             t = v.t_us
             bat.step((t - self._battery_last_us) * 1e-6, motor_power_W(self.airframe, v))

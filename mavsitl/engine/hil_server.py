@@ -198,9 +198,9 @@ def build_server(
     """Airframe, vehicle, sensor suite, battery and server for ``options`` (the transport opens on
     ``open()``); ``airframe`` and ``sensor_config`` objects replace the options' names (a scenario
     has them already)."""
-    from mavsitl.battery import Battery, spec_for_airframe
     from mavsitl.geodesy import Home
     from mavsitl.physics.airframe import airframe_path, load_airframe
+    from mavsitl.physics.battery import Battery, spec_for_airframe
     from mavsitl.physics.model import Vehicle
     from mavsitl.sensors.config import sensor_config_for_run
     from mavsitl.sensors.suite import SensorSuite

@@ -1562,13 +1562,13 @@ class GcsLink:
 
 
 def attach(sim: Any, options: GcsOptions, *, battery_spec: Any = None) -> GcsLink:
-    """Open the GCS link of a :class:`mavsitl.sim.Simulator` and service it from an ``on_step`` hook.
+    """Open the GCS link of a :class:`mavsitl.engine.simulator.Simulator` and service it from an ``on_step`` hook.
 
     Adds the battery model (fed by the motors' electrical power every tick; its BAT1_* parameters
     are served with the autopilot's), the GPS receiver's last fix for GPS_RAW_INT, and the mission
     file of ``options.mission_file``. The caller closes the returned link.
     """
-    from mavsitl.battery import Battery, BatteryParams, motor_power_W, spec_for_airframe
+    from mavsitl.physics.battery import Battery, BatteryParams, motor_power_W, spec_for_airframe
 
     af = sim.airframe
     # The engine's battery, stepped by the engine for every backend; a simulator without one gets its

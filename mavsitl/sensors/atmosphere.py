@@ -8,8 +8,6 @@ A pressure altimeter (:func:`pressure_altitude_m`) always assumes the standard d
 
 from __future__ import annotations
 
-import math
-
 P0_PA = 101325.0            # sea-level standard pressure
 T0_K = 288.15               # sea-level standard temperature
 LAPSE_K_M = 0.0065          # troposphere lapse rate

@@ -124,7 +124,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     args.home_obj = parse_home(args.home)
     if args.airframe is None:
         args.airframe = "iris" if args.autopilot == "px4" else "pelican"
-    from mavsitl import runner
+    from mavsitl.cli import run as runner
 
     return runner.run(args)
 
@@ -149,7 +149,7 @@ def _build_parser() -> tuple[argparse.ArgumentParser, dict[str, Callable[[argpar
                        description="Measure mavsitl's performance figures on this machine and print them.")
     p.add_argument("--json", action="store_true", help="print JSON")
     p.add_argument("--only", action="append", metavar="GROUP",
-                   help="measure only this group (physics, sensors, hil, mission, zenoh); repeatable")
+                   help="measure only this group (physics, sensors, hil, mission, zenoh, soak); repeatable")
     p.add_argument("--quick", action="store_true", help="shorter measurements (noisier figures)")
     handlers["bench"] = _cmd_bench
 
@@ -180,7 +180,7 @@ def _optional_module(modname: str):
 
 def _add_optional_arguments(p: argparse.ArgumentParser) -> None:
     """Options contributed by the link, autopilot and mirror modules (each imported only for its parser)."""
-    for modname in ("mavsitl.runner", "mavsitl.link.zenoh_mirror"):
+    for modname in ("mavsitl.cli.run", "mavsitl.link.zenoh_mirror"):
         mod = _optional_module(modname)
         if mod is not None:
             mod.add_arguments(p)
@@ -188,12 +188,12 @@ def _add_optional_arguments(p: argparse.ArgumentParser) -> None:
 
 def _add_optional_subcommands(sub, handlers) -> None:
     specs = (
-        ("autopilot", "mavsitl.autopilot.hil_client", "add_autopilot_arguments", "main_autopilot",
+        ("autopilot", "mavsitl.cli.autopilot", "add_autopilot_arguments", "main_autopilot",
          "run the built-in autopilot as a separate process over the HIL link (as PX4 does)"),
         ("echo", "mavsitl.link.zenoh_echo", "add_arguments", "main", "print the Zenoh mirror"),
-        ("mission", "mavsitl.scenario", "add_arguments", "main",
+        ("mission", "mavsitl.cli.mission", "add_arguments", "main",
          "fly a scripted mission headless, faster than real time, with assertions and an exit code"),
-        ("fig10", "mavsitl.autopilot.fig10", "add_arguments", "main",
+        ("fig10", "mavsitl.cli.fig10", "add_arguments", "main",
          "repeat the paper's Fig. 10 experiment and write a PNG"),
     )
     for name, modname, add_fn, main_fn, help_text in specs:

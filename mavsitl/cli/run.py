@@ -243,12 +243,12 @@ class _Builtin:
 
 
 def _build_builtin(args: argparse.Namespace) -> tuple[Any, _Builtin]:
-    from mavsitl.battery import Battery, spec_for_airframe
     from mavsitl.cli import UserError
+    from mavsitl.engine.simulator import Simulator
     from mavsitl.link import gcs
     from mavsitl.physics.airframe import airframe_path, load_airframe
+    from mavsitl.physics.battery import Battery, spec_for_airframe
     from mavsitl.sensors.config import sensor_config_for_run
-    from mavsitl.sim import Simulator
 
     airframe = load_airframe(args.airframe)
     sensors = sensor_config_for_run(airframe_path(args.airframe), args.sensors)

@@ -22,7 +22,7 @@ def fly_standard_mission(
 ):
     """(sim, script) after the standard flight; raises RuntimeError if the script failed."""
     from mavsitl.autopilot.script import FlightScript, standard_plan
-    from mavsitl.sim import Simulator
+    from mavsitl.engine.simulator import Simulator
 
     sim = Simulator.from_options(
         airframe=airframe, seed=seed, truth=truth, log_rate_hz=log_rate_hz, params={"RTL_RETURN_ALT": 15.0}

@@ -11,7 +11,7 @@
   (``mavsitl.clock.measure_stalls``): the floor under the jitter figure, whatever the pacer does.
 
 The echo autopilot is ``tests/px4_standin.py --mode echo`` when the source tree is present, else an
-equivalent built-in copy of its loop (``_echo_main``) run with ``python -m mavsitl.link.bench_hil``.
+equivalent built-in copy of its loop (``_echo_main``) run with ``python -m mavsitl.bench.hil``.
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ def _start_echo(hover_u: float, spin: bool) -> tuple[subprocess.Popen, int]:
     cmd = [
         sys.executable,
         "-m",
-        "mavsitl.link.bench_hil",
+        "mavsitl.bench.hil",
         "--echo",
         str(hover_u),
         "spin" if spin else "block",

@@ -16,14 +16,15 @@ from importlib import import_module
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from mavsitl.sim import Simulator
+    from mavsitl.engine.simulator import Simulator
 
 GROUPS: dict[str, tuple[str, str]] = {
     "physics": ("mavsitl.bench", "bench_physics"),
-    "sensors": ("mavsitl.sensors.bench", "bench_sensors"),
-    "hil": ("mavsitl.link.bench_hil", "bench_hil"),
-    "mission": ("mavsitl.autopilot.bench", "bench_mission"),
+    "sensors": ("mavsitl.bench.sensors", "bench_sensors"),
+    "hil": ("mavsitl.bench.hil", "bench_hil"),
+    "mission": ("mavsitl.bench.mission", "bench_mission"),
     "zenoh": ("mavsitl.bench", "bench_zenoh_on_the_simulator"),
+    "soak": ("mavsitl.bench.soak", "bench_soak"),
 }
 
 
@@ -91,7 +92,7 @@ def measure_startup() -> float:
 def hovering_simulator() -> Simulator:
     """The zenoh group's loop: a pelican (seed 0, no log) past its pre-arm checks, 15 s after a
     take-off to 10 m (also tools/mirror_callgrind.py's twins)."""
-    from mavsitl.sim import Simulator
+    from mavsitl.engine.simulator import Simulator
 
     sim = Simulator.from_options(airframe="pelican", seed=0, log_rate_hz=0)
     ap = sim.autopilot
@@ -106,8 +107,8 @@ def bench_zenoh_on_the_simulator(quick: bool = False) -> dict:
     """zenoh_overhead_pct on the loop `mavsitl run` runs: the Simulator (physics, sensors, estimator,
     autopilot) hovering at 10 m, with the mirror attached (state, every sensor sample, actuators,
     status, clock at their default rates) on vs off, a subscriber decoding every key."""
+    from mavsitl.engine.simulator import BLOCK_US
     from mavsitl.link.zenoh_mirror import attach_simulator, bench_zenoh
-    from mavsitl.sim import BLOCK_US
 
     sim = hovering_simulator()
 
