@@ -166,7 +166,8 @@ def measure_stalls(duration_s: float, *, period_s: float = 0.004, threshold_s: f
         prev = now
     wall = prev - t0
     # Schedule instants k·period_s with a < k·period_s < b − threshold_s, per gap (a, b).
-    late = sum(max(0, math.ceil((b - threshold_s) / period_s) - math.floor(a / period_s) - 1) for a, b in gaps)
+    late = sum(max(0, math.ceil((b - threshold_s) / period_s) - math.floor(a / period_s) - 1)
+               for a, b in gaps)
     return {
         "stalls_per_s": len(gaps) / wall,
         "stalled_ms_per_s": sum(b - a for a, b in gaps) * 1e3 / wall,

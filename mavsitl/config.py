@@ -147,7 +147,8 @@ def _convert(value: Any, tp: Any, where: str, file: str) -> Any:
             raise ConfigError(
                 f"{file}: field '{where}': expected a list of {len(args)} values, got {len(value)}"
             )
-        return tuple(_convert(v, a, f"{where}[{i}]", file) for i, (v, a) in enumerate(zip(value, args)))
+        return tuple(_convert(v, a, f"{where}[{i}]", file)
+                     for i, (v, a) in enumerate(zip(value, args, strict=True)))
     if dataclasses.is_dataclass(tp):
         if not isinstance(value, Mapping):
             raise fail

@@ -39,7 +39,8 @@ class Home:
         if not (math.isfinite(self.lat_deg) and -90.0 < self.lat_deg < 90.0):
             raise ValueError(f"field 'lat_deg': expected a latitude in (-90, 90) deg, got {self.lat_deg!r}")
         if not (math.isfinite(self.lon_deg) and -180.0 <= self.lon_deg <= 180.0):
-            raise ValueError(f"field 'lon_deg': expected a longitude in [-180, 180] deg, got {self.lon_deg!r}")
+            raise ValueError(
+                f"field 'lon_deg': expected a longitude in [-180, 180] deg, got {self.lon_deg!r}")
         if not math.isfinite(self.alt_msl_m):
             raise ValueError(f"field 'alt_msl_m': expected a finite altitude in m, got {self.alt_msl_m!r}")
 
@@ -97,7 +98,8 @@ class LocalFrame:
         x, y, z = geodetic_to_ecef(lat_deg, lon_deg, alt_msl_m)
         dx, dy, dz = x - self._x0, y - self._y0, z - self._z0
         (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = self._r
-        return (r00 * dx + r01 * dy + r02 * dz, r10 * dx + r11 * dy + r12 * dz, r20 * dx + r21 * dy + r22 * dz)
+        return (r00 * dx + r01 * dy + r02 * dz, r10 * dx + r11 * dy + r12 * dz,
+                r20 * dx + r21 * dy + r22 * dz)
 
 
 def ned_to_geodetic(p_ned_m, home: Home = Home()) -> tuple[float, float, float]:  # noqa: B008 (frozen)

@@ -6,8 +6,8 @@ checks; see ``docs/scenarios.md`` for every field. The run:
 1. :func:`load_scenario` validates the whole file before anything flies (airframe, sensors, PX4
    parameters, the mission through :func:`mavsitl.mission.validate_mission`, the actions and the
    checks); a bad file raises :class:`~mavsitl.config.ConfigError` naming the file and the field.
-2. :func:`run_scenario` builds a :class:`~mavsitl.engine.simulator.Simulator`, uploads the mission (as a ground
-   station would, before arming) and ticks it. After every 4 ms tick a hook drains the autopilot's
+2. :func:`run_scenario` builds a :class:`~mavsitl.engine.simulator.Simulator`, uploads the mission (as a
+   ground station would, before arming) and ticks it. After every 4 ms tick a hook drains the autopilot's
    events, detects the scenario events (``armed``, ``takeoff_complete``, ...), fires the actions that
    are due through the autopilot's command surface, and watches for a crash and the end condition.
    The run stops at the first logged tick after the end condition, a crash or a divergence, or at
@@ -945,8 +945,8 @@ def check_external(scn: Scenario) -> None:
         raise ConfigError(f"{scn.path}: check {', '.join(bad)} needs the built-in autopilot's estimate or "
                           "setpoints; an external autopilot's are not in the truth log")
     if scn.spec.truth:
-        raise ConfigError(f"{scn.path}: truth = true flies the built-in autopilot on ground truth; an external "
-                          "autopilot takes HIL_STATE_QUATERNION on its own terms")
+        raise ConfigError(f"{scn.path}: truth = true flies the built-in autopilot on ground truth; "
+                          "an external autopilot takes HIL_STATE_QUATERNION on its own terms")
 
 
 class _RemoteAutopilot:
@@ -1055,8 +1055,8 @@ class _RemoteAutopilot:
             m = FlightMode.from_name(name)
         except ValueError as exc:
             return False, str(exc)
-        return self._cmd(f"set_mode {m.px4_name}", mav.MAV_CMD_DO_SET_MODE, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
-                         m.main_mode, m.sub_mode)
+        return self._cmd(f"set_mode {m.px4_name}", mav.MAV_CMD_DO_SET_MODE,
+                         mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, m.main_mode, m.sub_mode)
 
     def land(self) -> Any:
         from mavsitl.link.gcs_client import mav

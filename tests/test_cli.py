@@ -34,10 +34,11 @@ def test_airframes_json_matches_the_models():
         # hover Ω from Σb·Ω² = m·g, hover u from the stationary motor voltage, T/W from Ω_max.
         om0 = (af.mass_kg * af.gravity_m_s2 / af.actuation_matrix[0].sum()) ** 0.5
         assert row["hover_rotor_speed_rad_s"] == pytest.approx(om0, abs=1e-4)
-        assert row["hover_command"] == pytest.approx(float(af.stationary_voltage(om0)) / af.motor.max_voltage_V,
-                                                     abs=1e-4)
+        assert row["hover_command"] == pytest.approx(
+            float(af.stationary_voltage(om0)) / af.motor.max_voltage_V, abs=1e-4)
         assert row["thrust_to_weight"] == pytest.approx(
-            af.actuation_matrix[0].sum() * af.max_rotor_speed_rad_s**2 / (af.mass_kg * af.gravity_m_s2), abs=1e-3)
+            af.actuation_matrix[0].sum() * af.max_rotor_speed_rad_s**2 / (af.mass_kg * af.gravity_m_s2),
+            abs=1e-3)
     assert rows["pelican"]["hover_rotor_speed_rad_s"] == pytest.approx(569.3572, abs=1e-3)
 
 

@@ -26,21 +26,27 @@ def _write(tmp_path: Path, text: str) -> Path:
 CASES = [
     # (description, edit of the pelican file, field named, expectation named)
     ("missing field", lambda s: re.sub(r"^mass_kg = .*$", "", s, flags=re.M), "mass_kg", "missing"),
-    ("wrong type", lambda s: s.replace("mass_kg = 1.32", 'mass_kg = "heavy"'), "mass_kg", "expected a number"),
+    ("wrong type", lambda s: s.replace("mass_kg = 1.32", 'mass_kg = "heavy"'),
+     "mass_kg", "expected a number"),
     ("non-positive mass", lambda s: s.replace("mass_kg = 1.32", "mass_kg = -1.0"), "mass_kg", "> 0"),
-    ("singular J", lambda s: s.replace("[0.0, 0.0, 0.0239]", "[0.0, 0.0, 0.0]"), "inertia_kg_m2", "positive-definite"),
+    ("singular J", lambda s: s.replace("[0.0, 0.0, 0.0239]", "[0.0, 0.0, 0.0]"),
+     "inertia_kg_m2", "positive-definite"),
     ("rank-deficient A", lambda s: s.replace("[0.0, 0.211, 0.0]", "[0.0, -0.211, 0.0]").replace(
-        'position_frd_m = [-0.211, 0.0, 0.0]', 'position_frd_m = [0.211, 0.0, 0.0]'), "actuation_matrix", "rank"),
-    ("unknown key", lambda s: s.replace("mass_kg = 1.32", "mass_kg = 1.32\nmas_kg = 1.3"), "mas_kg", "unknown key"),
-    ("unknown nested key", lambda s: s.replace("max_voltage_V = 11.1", "max_voltage_V = 11.1\nvmax = 3"), "motor.vmax",
-     "unknown key"),
-    ("bad spin", lambda s: s.replace('spin = "cw"', 'spin = "clockwise"', 1), "rotors[1].spin", "'ccw', 'cw'"),
+        'position_frd_m = [-0.211, 0.0, 0.0]', 'position_frd_m = [0.211, 0.0, 0.0]'),
+     "actuation_matrix", "rank"),
+    ("unknown key", lambda s: s.replace("mass_kg = 1.32", "mass_kg = 1.32\nmas_kg = 1.3"),
+     "mas_kg", "unknown key"),
+    ("unknown nested key", lambda s: s.replace("max_voltage_V = 11.1", "max_voltage_V = 11.1\nvmax = 3"),
+     "motor.vmax", "unknown key"),
+    ("bad spin", lambda s: s.replace('spin = "cw"', 'spin = "clockwise"', 1),
+     "rotors[1].spin", "'ccw', 'cw'"),
     ("negative resistance", lambda s: s.replace("resistance_ohm = 0.1107", "resistance_ohm = -0.1"),
      "motor.resistance_ohm", "> 0"),
-    ("bad channel map", lambda s: s.replace("channel_to_rotor = [2, 0, 1, 3]", "channel_to_rotor = [0, 0, 1, 3]"),
+    ("bad channel map",
+     lambda s: s.replace("channel_to_rotor = [2, 0, 1, 3]", "channel_to_rotor = [0, 0, 1, 3]"),
      "channel_to_rotor", "permutation"),
-    ("wrong vector length", lambda s: s.replace("[0.0, -0.211, 0.0]", "[0.0, -0.211]"), "rotors[0].position_frd_m",
-     "3 values"),
+    ("wrong vector length", lambda s: s.replace("[0.0, -0.211, 0.0]", "[0.0, -0.211]"),
+     "rotors[0].position_frd_m", "3 values"),
 ]
 
 

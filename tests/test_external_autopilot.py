@@ -76,7 +76,8 @@ limit = {alt_limit}
 """
 
 
-def fly_scenario(tmp_path: Path, name: str, alt_limit: float) -> tuple[subprocess.CompletedProcess, dict, str]:
+def fly_scenario(tmp_path: Path, name: str,
+                 alt_limit: float) -> tuple[subprocess.CompletedProcess, dict, str]:
     scn = tmp_path / f"{name}.toml"
     scn.write_text(textwrap.dedent(SCENARIO.format(name=name, alt_limit=alt_limit)))
     hil, gcs = free_port(), free_port(socket.SOCK_DGRAM)
@@ -127,7 +128,8 @@ def test_an_autopilot_that_exits_fails_the_run_with_its_exit_code_and_output(tmp
     scn.write_text(textwrap.dedent(SCENARIO.format(name="dies", alt_limit=7.0)))
     out = mavsitl("mission", str(scn), "--autopilot", "px4", "--hil", f"tcpin:127.0.0.1:{free_port()}",
                   "--autopilot-gcs", f"127.0.0.1:{free_port(socket.SOCK_DGRAM)}",
-                  "--autopilot-cmd", f"{sys.executable} -c 'print(\"no simulator here\"); raise SystemExit(3)'",
+                  "--autopilot-cmd",
+                  f"{sys.executable} -c 'print(\"no simulator here\"); raise SystemExit(3)'",
                   timeout_s=60)
     assert out.returncode == 1, out.stdout + out.stderr
     assert "the autopilot exited with code 3 (no simulator here)" in out.stdout
@@ -156,8 +158,8 @@ def test_mavsitl_run_px4_writes_a_complete_log(tmp_path):
                             "--hil", f"tcpin:127.0.0.1:{hil}", "--duration", "40", "--log", str(log)],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
     try:
-        ap = mavsitl("autopilot", "--hil", f"tcp:127.0.0.1:{hil}", "--fly", "--hold", "1", "--no-gcs",
-                     "--max-time", "40", timeout_s=240)
+        mavsitl("autopilot", "--hil", f"tcp:127.0.0.1:{hil}", "--fly", "--hold", "1", "--no-gcs",
+                "--max-time", "40", timeout_s=240)
         out, err = run.communicate(timeout=120)
     finally:
         if run.poll() is None:

@@ -369,7 +369,8 @@ def test_run_hil_wrong_uri_and_busy_port(capsys):
 
 
 def test_run_hil_prints_start_block_and_counters(capsys):
-    assert run_px4("--hil", "udpout:127.0.0.1:14999", "--duration", "0.2", "--speed", "max", "--instance", "2") == 0
+    assert run_px4("--hil", "udpout:127.0.0.1:14999", "--duration", "0.2", "--speed", "max",
+                   "--instance", "2") == 0
     out = capsys.readouterr().out
     assert "sending to UDP 127.0.0.1:15001" in out and "simulator_mavlink start -u 15001" in out
     assert "system id 3" in out and "final: t=0.200s" in out and "sent sensor=50" in out

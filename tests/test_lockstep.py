@@ -72,7 +72,8 @@ def serve(*, speed: float | None, answers: int, lockstep: bool, wall_s: float):
     """Run the engine against the autopilot for about ``wall_s``; (applied, server, autopilot) where
     applied holds (t_us, u[0]) after every block."""
     applied: list[tuple[int, float]] = []
-    srv = build_server(HilOptions(hil_uri="tcpin:127.0.0.1:0", speed=speed, airframe="iris", status_interval_s=0),
+    srv = build_server(HilOptions(hil_uri="tcpin:127.0.0.1:0", speed=speed, airframe="iris",
+                                  status_interval_s=0),
                        on_step=lambda v, block, u: applied.append((block.t_us, float(u[0]))))
     srv.start()
     ap = Autopilot(srv.transport.local_address[1], answers=answers, lockstep=lockstep)

@@ -1,4 +1,5 @@
-"""Physics: MavBase / MavSimple / MavFull against analytic solutions, the paper and a second implementation."""
+"""Physics: MavBase / MavSimple / MavFull against analytic solutions, the paper and a second
+implementation."""
 
 from __future__ import annotations
 
@@ -51,7 +52,8 @@ def test_pelican_full_hover_voltage_holds_omega0():
     af = load_airframe("pelican")
     m = af.motor
     om0 = af.hover_rotor_speed_rad_s
-    v_hover = m.back_emf_constant_V_s_rad * om0 + m.resistance_ohm * af.drag_coeff_N_m_s2 * om0**2 / m.torque_constant_N_m_A
+    v_hover = (m.back_emf_constant_V_s_rad * om0
+               + m.resistance_ohm * af.drag_coeff_N_m_s2 * om0**2 / m.torque_constant_N_m_A)
     assert v_hover == pytest.approx(6.27, abs=0.01)
     veh = Vehicle(af, level="full")
     airborne(veh, omega=om0)
@@ -116,8 +118,8 @@ def test_rotor_inertia_from_propeller_eq35():
 
 def test_pelican_actuation_matrix_equals_table3():
     af = load_airframe("pelican")
-    b, d, l = af.thrust_coeff_N_s2, af.drag_coeff_N_m_s2, 0.211
-    A_paper = np.array([[b, b, b, b], [l * b, 0, -l * b, 0], [0, -l * b, 0, l * b], [-d, d, -d, d]])
+    b, d, arm = af.thrust_coeff_N_s2, af.drag_coeff_N_m_s2, 0.211
+    A_paper = np.array([[b, b, b, b], [arm * b, 0, -arm * b, 0], [0, -arm * b, 0, arm * b], [-d, d, -d, d]])
     # z-up (x fwd, y left, z up) → FRD flips y and z: thrust stays positive-up, τy and τz change sign.
     A_frd = np.diag([1.0, 1.0, -1.0, -1.0]) @ A_paper
     np.testing.assert_allclose(af.actuation_matrix, A_frd, rtol=0, atol=1e-12 * b)
@@ -157,7 +159,8 @@ def test_free_fall_is_half_g_t_squared():
 
 
 def _torque_free_body():
-    af = dataclasses.replace(load_airframe("pelican"), inertia_kg_m2=((1e-2, 0, 0), (0, 2e-2, 0), (0, 0, 3e-2)))
+    af = dataclasses.replace(load_airframe("pelican"),
+                             inertia_kg_m2=((1e-2, 0, 0), (0, 2e-2, 0), (0, 0, 3e-2)))
     v = Vehicle(af, level="base")
     return af, v
 
@@ -244,7 +247,7 @@ def test_loop_through_90_and_180_degrees_pitch():
     _, v = _torque_free_body()
     airborne(v, z_m=-1e4, w_frd_rad_s=(0.0, np.pi, 0.0))
     v.set_wrench(0.0, 0.0, 0.0, 0.0)
-    for k in range(1, 11):
+    for _ in range(1, 11):
         v.step(100)
         t = v.t_s
         q_expected = np.array([np.cos(np.pi * t / 2), 0.0, np.sin(np.pi * t / 2), 0.0])
@@ -443,4 +446,5 @@ def test_motor_commands_match_a_plain_reference_mapping(name, level):
         elif level == "simple":
             np.testing.assert_array_equal(v.inp[: af.n_rotors], rotor * af.max_rotor_speed_rad_s)
         else:
-            np.testing.assert_array_equal(v.inp[:4], af.actuation_matrix @ (rotor * af.max_rotor_speed_rad_s) ** 2)
+            np.testing.assert_array_equal(v.inp[:4],
+                                          af.actuation_matrix @ (rotor * af.max_rotor_speed_rad_s) ** 2)

@@ -136,9 +136,11 @@ def test_the_zenoh_clock_carries_each_gcs_links_counters():
     gs.bind(("127.0.0.1", 0))
     gs.settimeout(0.05)
     zport = free_loopback_port()
-    session = zenoh.open(session_config(zenoh, listen=(), connect=(f"tcp/127.0.0.1:{zport}",), config_file=None))
+    session = zenoh.open(session_config(zenoh, listen=(), connect=(f"tcp/127.0.0.1:{zport}",),
+                                        config_file=None))
     clocks: list[dict] = []
-    sub = session.declare_subscriber("mavsitl/lk/clock", lambda s: clocks.append(json.loads(s.payload.to_bytes())))
+    sub = session.declare_subscriber("mavsitl/lk/clock",
+                                     lambda s: clocks.append(json.loads(s.payload.to_bytes())))
     proc = subprocess.Popen(
         [sys.executable, "-m", "mavsitl.cli", "run", "--speed", "2", "--duration", "6", "--vehicle", "lk",
          "--zenoh-listen", f"tcp/127.0.0.1:{zport}", "--gcs-udp", f"127.0.0.1:{gs.getsockname()[1]}"],
@@ -155,7 +157,8 @@ def test_the_zenoh_clock_carries_each_gcs_links_counters():
             except TimeoutError:
                 pass
             if vehicle is not None and time.monotonic() >= next_hb:
-                gs.sendto(me.heartbeat_encode(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, 0).pack(me), vehicle)
+                gs.sendto(me.heartbeat_encode(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, 0).pack(me),
+                          vehicle)
                 heartbeats += 1
                 next_hb = time.monotonic() + 0.25
         out, err = proc.communicate(timeout=30)

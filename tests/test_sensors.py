@@ -213,7 +213,8 @@ def test_mag_at_home_matches_the_wmm_reference_values():
     strength = np.linalg.norm(b)
     assert strength == pytest.approx(WMM_STRENGTH_G, abs=1e-6)
     assert math.degrees(math.atan2(b[1], b[0])) == pytest.approx(WMM_DECLINATION_DEG, abs=1e-6)
-    assert math.degrees(math.atan2(b[2], math.hypot(b[0], b[1]))) == pytest.approx(WMM_INCLINATION_DEG, abs=1e-6)
+    assert math.degrees(math.atan2(b[2], math.hypot(b[0], b[1]))) == pytest.approx(WMM_INCLINATION_DEG,
+                                                                                   abs=1e-6)
     np.testing.assert_allclose(suite.mag_reference_ned_gauss, b, atol=1e-12)
     assert suite.mag_reference.strength_gauss == pytest.approx(WMM_STRENGTH_G, abs=1e-12)
 
@@ -221,7 +222,8 @@ def test_mag_at_home_matches_the_wmm_reference_values():
 def test_mag_yaw_rotation_rotates_the_horizontal_field_the_other_way():
     suite = suite_for(quiet())
     b0 = first(suite, Truth(t_us=0), "mag").field_frd_gauss
-    b90 = first(suite, Truth(t_us=10_000, q_nb_wxyz=quat_from_euler(0, 0, math.pi / 2)), "mag").field_frd_gauss
+    b90 = first(suite, Truth(t_us=10_000, q_nb_wxyz=quat_from_euler(0, 0, math.pi / 2)),
+                "mag").field_frd_gauss
     ang = math.degrees(math.atan2(b90[1], b90[0]) - math.atan2(b0[1], b0[0]))
     assert ang == pytest.approx(-90.0, abs=1e-9)
     assert b90[2] == pytest.approx(b0[2], abs=1e-15)
@@ -362,7 +364,8 @@ def test_gps_delay_shifts_the_stream_by_exactly_200_ms():
 
 
 def test_gps_time_to_first_fix():
-    out = _run_every_ms(suite_for(cfg_with(gps=dict(time_to_first_fix_s=2.5, delay_s=0.0))), Truth(), 4_000_000)
+    out = _run_every_ms(suite_for(cfg_with(gps=dict(time_to_first_fix_s=2.5, delay_s=0.0))), Truth(),
+                        4_000_000)
     assert [s.t_us for _, s in out["gps"]][:3] == [2_500_000, 2_600_000, 2_700_000]
 
 
@@ -385,7 +388,8 @@ def test_gps_on_the_ground_passes_ekf2_checks_for_60_s(seed):
         deriv = np.array([dn - dn0, de - de0, prev.alt_msl_m - s.alt_msl_m]) / dt
         deriv = np.clip(deriv, -10 * np.array([h_lim, h_lim, v_lim]), 10 * np.array([h_lim, h_lim, v_lim]))
         pos_filt = deriv * coef + pos_filt * (1 - coef)
-        vel = np.clip(s.vel_ned_m_s, -10 * np.array([h_lim, h_lim, v_lim]), 10 * np.array([h_lim, h_lim, v_lim]))
+        vel = np.clip(s.vel_ned_m_s, -10 * np.array([h_lim, h_lim, v_lim]),
+                      10 * np.array([h_lim, h_lim, v_lim]))
         vel_filt = vel * coef + vel_filt * (1 - coef)
         worst = np.maximum(worst, [np.hypot(*pos_filt[:2]), abs(pos_filt[2]), np.hypot(*vel_filt[:2]),
                                    abs(vel_filt[2])])

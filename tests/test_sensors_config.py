@@ -40,7 +40,8 @@ def test_every_field_has_a_unit_and_a_doc():
 
 def test_load_from_file_with_sensors_table_and_overrides(tmp_path):
     p = tmp_path / "run.toml"
-    p.write_text("[sensors.gps]\ndelay_s = 0.2\nrate_hz = 5.0\n[sensors.imu.gyro]\nbias_correlation_time_s = inf\n")
+    p.write_text("[sensors.gps]\ndelay_s = 0.2\nrate_hz = 5.0\n"
+                 "[sensors.imu.gyro]\nbias_correlation_time_s = inf\n")
     c = load_sensor_config(p, {"gps": {"rate_hz": 20.0}, "baro": {"temperature_offset_K": -5.0}})
     assert (c.gps.delay_s, c.gps.rate_hz, c.baro.temperature_offset_K) == (0.2, 20.0, -5.0)
     assert math.isinf(c.imu.gyro.bias_correlation_time_s)

@@ -22,7 +22,9 @@ def _hovering_vehicle() -> Vehicle:
 
 
 def run_sensors(veh: Vehicle, suite: SensorSuite, until_us: int) -> int:
-    """The simulator's stepping protocol: physics up to the next sensor event, then update. Returns #samples."""
+    """The simulator's stepping protocol: physics up to the next sensor event, then update.
+
+    Returns #samples."""
     dt = veh.dt_us
     n = 0
     while veh.t_us < until_us:

@@ -49,7 +49,8 @@ def _cmd_airframes(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(rows, indent=2))
         return 0
-    hdr = f"{'name':<10} {'rotors':>6} {'mass kg':>8} {'hover Ω rad/s':>14} {'hover u':>8} {'T/W':>6}  description"
+    hdr = (f"{'name':<10} {'rotors':>6} {'mass kg':>8} {'hover Ω rad/s':>14} {'hover u':>8} {'T/W':>6}"
+           "  description")
     print(hdr)
     print("-" * len(hdr))
     for r in rows:
@@ -82,11 +83,11 @@ def _add_common_run_arguments(p: argparse.ArgumentParser) -> None:
                    help="stop after S simulated seconds (default: run until Ctrl-C)")
     p.add_argument("--log", default=None, metavar="FILE", help="write a log of the run to FILE")
     p.add_argument("--home", default=None, metavar="LAT,LON,ALT",
-                   help="home (where the vehicle starts): latitude and longitude in degrees, altitude AMSL in m "
-                        "(default PX4's 47.397742,8.545594,488)")
+                   help="home (where the vehicle starts): latitude and longitude in degrees, "
+                        "altitude AMSL in m (default PX4's 47.397742,8.545594,488)")
     p.add_argument("--sensors", default=None, metavar="FILE",
-                   help="sensor configuration TOML (tables imu, mag, baro, gps, at top level or under [sensors]); "
-                        "applied over the airframe file's own [sensors] table")
+                   help="sensor configuration TOML (tables imu, mag, baro, gps, at top level or under "
+                        "[sensors]); applied over the airframe file's own [sensors] table")
 
 
 def parse_speed(text: str) -> float | None:
@@ -141,7 +142,8 @@ def _build_parser() -> tuple[argparse.ArgumentParser, dict[str, Callable[[argpar
     p = sub.add_parser("airframes", help="list the airframe presets (or check airframe files)",
                        description="List the airframe presets with rotor count, mass, hover rotor speed, "
                                    "hover command u and thrust-to-weight; or load and check the given files.")
-    p.add_argument("files", nargs="*", metavar="NAME|FILE", help="presets or TOML files to show (default: all presets)")
+    p.add_argument("files", nargs="*", metavar="NAME|FILE",
+                   help="presets or TOML files to show (default: all presets)")
     p.add_argument("--json", action="store_true", help="print JSON")
     handlers["airframes"] = _cmd_airframes
 

@@ -80,7 +80,8 @@ def external_from_args(args: argparse.Namespace, scn: Scenario) -> ExternalAutop
             raise UserError(f"{', '.join(given)}: for an external autopilot only (--autopilot px4)")
         return None
     if not (args.autopilot_timeout > 0 and math.isfinite(args.autopilot_timeout)):
-        raise UserError(f"--autopilot-timeout: expected a number of seconds > 0, got {args.autopilot_timeout}")
+        raise UserError(
+            f"--autopilot-timeout: expected a number of seconds > 0, got {args.autopilot_timeout}")
     if not 0 <= args.instance <= 254:
         raise UserError(f"--instance: expected 0 to 254 (system id 1 + N), got {args.instance}")
     gcs_bind = None
@@ -116,7 +117,8 @@ def main(args: argparse.Namespace) -> int:
           f"{scn.spec.seed if args.seed is None else args.seed}, "
           f"{'as fast as possible' if pace is None else f'{pace:g}x real time'}"
           + ("" if external is None else f", external autopilot on {external.hil_uri} (instance "
-             f"{external.instance}), its telemetry on UDP {external.gcs_address[0]}:{external.gcs_address[1]}"),
+             f"{external.instance}), its telemetry on UDP "
+             f"{external.gcs_address[0]}:{external.gcs_address[1]}"),
           flush=True)
     import threading
 

@@ -189,7 +189,8 @@ def _attach_mirror(args: argparse.Namespace, engine: Any, handle: Any) -> tuple[
         raise UserError(str(exc)) from None
     if not zopts.enabled:
         return None, None
-    mirror = zenoh_mirror.ZenohMirror.open(zopts, zenoh_mirror.make_info(engine.airframe, handle.run_config()),
+    mirror = zenoh_mirror.ZenohMirror.open(zopts,
+                                           zenoh_mirror.make_info(engine.airframe, handle.run_config()),
                                            home=engine.home)
     if mirror is None:
         return None, None

@@ -389,7 +389,8 @@ class Engine:
         TimeoutError when reached without the predicate).
         """
         if until_us is None and predicate is None and max_us is None and stop_event is None:
-            raise ValueError("run() needs until_us, a predicate, max_us or stop_event (it would never return)")
+            raise ValueError(
+                "run() needs until_us, a predicate, max_us or stop_event (it would never return)")
         from mavsitl.clock import Pacer
 
         self.pacer = Pacer(speed) if speed is not None else None

@@ -72,7 +72,8 @@ class HilServer:
     def _hook(self, engine: Engine) -> None:
         if self.on_step is not None:
             r, b = engine.readings, self.backend
-            self.on_step(engine.vehicle, HilBlock(engine.t_us, r.imu, r.mag, r.baro, r.gps, b.u.copy(), b.armed),
+            self.on_step(engine.vehicle,
+                         HilBlock(engine.t_us, r.imu, r.mag, r.baro, r.gps, b.u.copy(), b.armed),
                          b.u)
 
     # What the engine and the backend hold ----------------------------------------------------------------
@@ -213,5 +214,5 @@ def build_server(
         airframe_path(options.airframe), options.sensors_file)
     sensors = SensorSuite(cfg, rng, home, af.gravity_m_s2)
     battery = Battery(spec_for_airframe(af.motor.max_voltage_V)) if af.motor is not None else None
-    return HilServer(vehicle, sensors, options, home=home, transport=transport, on_step=on_step, status=status,
-                     log_rate_hz=log_rate_hz, battery=battery, keep_log=keep_log)
+    return HilServer(vehicle, sensors, options, home=home, transport=transport, on_step=on_step,
+                     status=status, log_rate_hz=log_rate_hz, battery=battery, keep_log=keep_log)

@@ -1562,7 +1562,8 @@ class GcsLink:
 
 
 def attach(sim: Any, options: GcsOptions, *, battery_spec: Any = None) -> GcsLink:
-    """Open the GCS link of a :class:`mavsitl.engine.simulator.Simulator` and service it from an ``on_step`` hook.
+    """Open the GCS link of a :class:`mavsitl.engine.simulator.Simulator` and service it from an
+    ``on_step`` hook.
 
     Adds the battery model (fed by the motors' electrical power every tick; its BAT1_* parameters
     are served with the autopilot's), the GPS receiver's last fix for GPS_RAW_INT, and the mission

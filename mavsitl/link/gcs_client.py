@@ -187,7 +187,8 @@ class GcsClient:
                 if p.tries >= MAX_TRIES:
                     p.resolve(False, f"mission upload: no answer after {MAX_TRIES} tries", t_us)
                 else:
-                    self._send(self.mav.mission_count_encode(ts, tc, len(items), mav.MAV_MISSION_TYPE_MISSION))
+                    self._send(self.mav.mission_count_encode(ts, tc, len(items),
+                                                             mav.MAV_MISSION_TYPE_MISSION))
                     self._upload_sent_us, p.tries = t_us, p.tries + 1
 
     def _on_message(self, msg: Any, t_us: int) -> None:

@@ -1,4 +1,5 @@
-"""Any autopilot over the PX4 simulator MAVLink API (PX4 SITL, `mavsitl autopilot --hil`) as an engine backend.
+"""Any autopilot over the PX4 simulator MAVLink API (PX4 SITL, `mavsitl autopilot --hil`) as an engine
+backend.
 
 System state:  the link (transport, codec, peer generation), lockstep on or off, the HIL_SENSOR times
                sent and not yet answered, the motor commands ``u`` and the armed flag last received,
@@ -72,7 +73,8 @@ class HilOptions:
     def __post_init__(self) -> None:
         parse_uri(self.hil_uri)
         if not 0 <= self.instance <= 254:
-            raise ValueError(f"instance: expected an integer from 0 to 254 (system id 1 + N), got {self.instance}")
+            raise ValueError(
+                f"instance: expected an integer from 0 to 254 (system id 1 + N), got {self.instance}")
         if self.speed is not None and not self.speed > 0:
             raise ValueError(f"speed: expected a number > 0 or None (max), got {self.speed}")
         if not self.lockstep_timeout_s > 0:
@@ -175,7 +177,8 @@ class HilBackend:
     @property
     def transport(self) -> Transport:
         if self._transport is None:
-            self._transport = open_transport(self.options.link_uri, peer_timeout_s=self.options.lockstep_timeout_s)
+            self._transport = open_transport(self.options.link_uri,
+                                             peer_timeout_s=self.options.lockstep_timeout_s)
         return self._transport
 
     def open(self) -> HilBackend:
@@ -359,7 +362,8 @@ class HilBackend:
                     "lockstep: no HIL_ACTUATOR_CONTROLS for %.1f s; awaiting the answer to HIL_SENSOR "
                     "time_usec=%d (t = %.3f s) from %s", now - t0, t, t * 1e-6, tr.describe())
                 if tr.is_datagram:
-                    log.warning("lockstep: UDP peer presumed gone; free-running until the next actuator message")
+                    log.warning("lockstep: UDP peer presumed gone; "
+                                "free-running until the next actuator message")
                     tr.drop_peer()
                     self._on_peer_lost()
                     if tr.connected:

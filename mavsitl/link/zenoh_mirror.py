@@ -811,10 +811,10 @@ def attach_simulator(mirror: ZenohMirror, sim: Any, *, battery: Any = None,
     """Feed ``mirror`` from ``sim``; returns the function that detaches it.
 
     ``sim`` provides ``vehicle``, ``u`` (the commands, updated in place every tick), ``add_timer``,
-    ``keep_readings`` and ``release_readings`` (a :class:`mavsitl.engine.simulator.Simulator` does). The mirror runs
-    as a simulator timer, only at the steps where something is due on its simulated-time grid (50 Hz
-    by default): the simulator keeps every tick's readings and each release hands over the sensor
-    samples the autopilot got since the last one (each once, also when a slower IMU repeats its
+    ``keep_readings`` and ``release_readings`` (a :class:`mavsitl.engine.simulator.Simulator` does).
+    The mirror runs as a simulator timer, only at the steps where something is due on its simulated-time
+    grid (50 Hz by default): the simulator keeps every tick's readings and each release hands over the
+    sensor samples the autopilot got since the last one (each once, also when a slower IMU repeats its
     previous one). ``status()`` returns the status fields (armed, mode, mission_item and the battery
     fields); by default they come from ``sim.autopilot`` and ``battery`` (a
     :class:`mavsitl.physics.battery.Battery`). ``links()`` returns the clock's per-link counters.

@@ -44,7 +44,9 @@ class RotorSpec:
 class MotorSpec:
     resistance_ohm: float = param(unit="ohm", doc="armature resistance R", check=config.positive())
     torque_constant_N_m_A: float = param(unit="N*m/A", doc="motor constant K_m", check=config.positive())
-    back_emf_constant_V_s_rad: float = param(unit="V*s/rad", doc="electrical constant K_e", check=config.positive())
+    back_emf_constant_V_s_rad: float = param(
+        unit="V*s/rad", doc="electrical constant K_e", check=config.positive()
+    )
     max_voltage_V: float = param(unit="V", doc="maximum armature voltage v_max", check=config.positive())
     lag_time_constant_s: float = param(
         0.0, unit="s", doc="MavSimple only: first-order lag of Ω towards u·Ω_max (0 = none)",
@@ -74,8 +76,12 @@ class Airframe:
     name: str = param(unit="1", doc="preset name")
     mass_kg: float = param(unit="kg", doc="total mass m_o", check=config.positive())
     inertia_kg_m2: Mat3 = param(unit="kg*m^2", doc="inertia tensor J about the centre of mass, FRD")
-    thrust_coeff_N_s2: float = param(unit="N*s^2/rad^2", doc="rotor thrust constant b", check=config.positive())
-    drag_coeff_N_m_s2: float = param(unit="N*m*s^2/rad^2", doc="rotor drag constant d", check=config.positive())
+    thrust_coeff_N_s2: float = param(
+        unit="N*s^2/rad^2", doc="rotor thrust constant b", check=config.positive()
+    )
+    drag_coeff_N_m_s2: float = param(
+        unit="N*m*s^2/rad^2", doc="rotor drag constant d", check=config.positive()
+    )
     motor: MotorSpec = param(unit="1", doc="DC motor parameters (eq. 31)")
     rotors: tuple[RotorSpec, ...] = param((), unit="1", doc="rotor geometry and spin, in rotor order")
     description: str = param("", unit="1", doc="one line for `mavsitl airframes`")
@@ -88,7 +94,8 @@ class Airframe:
         check=config.positive(),
     )
     propeller_mass_kg: float | None = param(
-        None, unit="kg", doc="propeller mass m_p, for I_zzm = m_p l_p^2 / 12 (eq. 35)", check=config.positive()
+        None, unit="kg", doc="propeller mass m_p, for I_zzm = m_p l_p^2 / 12 (eq. 35)",
+        check=config.positive(),
     )
     propeller_length_m: float | None = param(
         None, unit="m", doc="propeller length l_p (tip to tip), for eq. (35)", check=config.positive()
@@ -116,7 +123,9 @@ class Airframe:
                 f"field 'inertia_kg_m2': expected a positive-definite (non-singular) matrix, "
                 f"eigenvalues {eig.tolist()}"
             )
-        if self.rotor_inertia_kg_m2 is None and (self.propeller_mass_kg is None or self.propeller_length_m is None):
+        if self.rotor_inertia_kg_m2 is None and (
+            self.propeller_mass_kg is None or self.propeller_length_m is None
+        ):
             raise ValueError(
                 "field 'rotor_inertia_kg_m2': missing (give it, or both propeller_mass_kg and "
                 "propeller_length_m for eq. 35)"
@@ -124,7 +133,8 @@ class Airframe:
         if self.actuation_matrix_frd is None:
             if len(self.rotors) < 4:
                 raise ValueError(
-                    f"field 'rotors': expected at least 4 rotors (or actuation_matrix_frd), got {len(self.rotors)}"
+                    f"field 'rotors': expected at least 4 rotors (or actuation_matrix_frd), "
+                    f"got {len(self.rotors)}"
                 )
         else:
             rows = self.actuation_matrix_frd
@@ -146,7 +156,8 @@ class Airframe:
         if self.channel_to_rotor is not None:
             if sorted(self.channel_to_rotor) != list(range(n)):
                 raise ValueError(
-                    f"field 'channel_to_rotor': expected a permutation of 0..{n - 1}, got {list(self.channel_to_rotor)}"
+                    f"field 'channel_to_rotor': expected a permutation of 0..{n - 1}, "
+                    f"got {list(self.channel_to_rotor)}"
                 )
 
     # Derived quantities ----------------------------------------------------------------------------
@@ -204,7 +215,8 @@ class Airframe:
         """v = K_e·Ω + R·d·Ω²/K_m: the voltage that holds Ω in steady state."""
         m = self.motor
         om = np.asarray(omega_rad_s, dtype=float)
-        return m.back_emf_constant_V_s_rad * om + m.resistance_ohm * self.drag_coeff_N_m_s2 * om**2 / m.torque_constant_N_m_A
+        return (m.back_emf_constant_V_s_rad * om
+                + m.resistance_ohm * self.drag_coeff_N_m_s2 * om**2 / m.torque_constant_N_m_A)
 
     @property
     def weight_N(self) -> float:
@@ -263,7 +275,8 @@ def load_airframe(name_or_path: str | Path) -> Airframe:
             return _load_file(p, display=f"{s}.toml")
     p = Path(s)
     if p.suffix != ".toml" and not p.exists():
-        raise ConfigError(f"unknown airframe '{s}': not a preset ({', '.join(preset_names())}) and no such file")
+        raise ConfigError(
+            f"unknown airframe '{s}': not a preset ({', '.join(preset_names())}) and no such file")
     return _load_file(p, display=str(p))
 
 

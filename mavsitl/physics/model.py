@@ -215,7 +215,8 @@ class Vehicle:
         dt = self.dt_us * 1e-6
         remaining = nsteps
         while remaining > 0:
-            taken = K.rk4_steps(self.x, self.inp, dt, remaining, self.P, self.A5, self.aux, self._work, self._status)
+            taken = K.rk4_steps(self.x, self.inp, dt, remaining, self.P, self.A5, self.aux, self._work,
+                                self._status)
             self.t_us += taken * self.dt_us
             remaining -= taken
             status = int(self._status[0])
@@ -227,11 +228,12 @@ class Vehicle:
 
     def _divergence_message(self) -> str:
         names = _STATE_NAMES + [f"omega[{i}]" for i in range(self.n)]
-        bad = [n for n, v in zip(names, self.x) if not math.isfinite(v)]
+        # x has one more slot than names (x[13 + n], on_ground): zip stops at the last rotor speed
+        bad = [n for n, v in zip(names, self.x, strict=False) if not math.isfinite(v)]
         if not bad:
             vmax, wmax = self.P[K.P_MAX_SPEED], self.P[K.P_MAX_RATE]
-            bad = [n for n, v in zip(names[3:6], self.x[3:6]) if abs(v) > vmax]
-            bad += [n for n, v in zip(names[10:13], self.x[10:13]) if abs(v) > wmax]
+            bad = [n for n, v in zip(names[3:6], self.x[3:6], strict=True) if abs(v) > vmax]
+            bad += [n for n, v in zip(names[10:13], self.x[10:13], strict=True) if abs(v) > wmax]
         return (f"physics diverged at t = {self.t_us * 1e-6:.6f} s: state {', '.join(bad) or 'quaternion'} "
                 f"is non-finite or out of bounds (|v| ≤ {self.P[K.P_MAX_SPEED]:g} m/s, "
                 f"|ω| ≤ {self.P[K.P_MAX_RATE]:g} rad/s); input {self.inp.tolist()}")
@@ -240,7 +242,8 @@ class Vehicle:
 class VehicleBatch:
     """N vehicles of one airframe stepped together by the same kernel as :class:`Vehicle`."""
 
-    def __init__(self, airframe: Airframe, n_vehicles: int, *, level: str | None = None, dt_us: int = 1000) -> None:
+    def __init__(self, airframe: Airframe, n_vehicles: int, *, level: str | None = None,
+                 dt_us: int = 1000) -> None:
         self.airframe = airframe
         self.level = level or airframe.model
         self.n = airframe.n_rotors
@@ -257,6 +260,7 @@ class VehicleBatch:
 
     def step(self) -> np.ndarray:
         """One step for every vehicle; returns the per-vehicle STATUS_* codes."""
-        K.rk4_step_batch(self.X, self.INP, self.dt_us * 1e-6, self.P, self.A5, self.AUX, self._work, self.STATUS)
+        K.rk4_step_batch(self.X, self.INP, self.dt_us * 1e-6, self.P, self.A5, self.AUX, self._work,
+                         self.STATUS)
         self.t_us += self.dt_us
         return self.STATUS

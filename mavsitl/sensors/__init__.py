@@ -19,5 +19,6 @@ from mavsitl.sensors.suite import SensorSuite
 
 __all__ = [
     "AccelConfig", "BaroConfig", "GpsConfig", "GyroConfig", "ImuConfig", "MagConfig", "SensorConfig",
-    "load_sensor_config", "BaroSample", "GpsSample", "ImuSample", "MagSample", "SensorReadings", "SensorSuite",
+    "load_sensor_config", "BaroSample", "GpsSample", "ImuSample", "MagSample", "SensorReadings",
+    "SensorSuite",
 ]

@@ -58,15 +58,18 @@ class AccelConfig:
     bias_random_walk_m_s3_per_sqrt_Hz: float = param(6e-3, unit="m/s^3/sqrt(Hz)",
                                                       doc="density driving the bias process",
                                                       check=config.non_negative())
-    bias_correlation_time_s: float = param(300.0, unit="s", doc="bias Gauss-Markov time constant (inf = random walk)",
+    bias_correlation_time_s: float = param(300.0, unit="s",
+                                           doc="bias Gauss-Markov time constant (inf = random walk)",
                                            check=_positive_or_inf())
     turn_on_bias_sigma_m_s2: float = param(0.0, unit="m/s^2", doc="σ of the bias drawn once at start",
                                            check=config.non_negative())
-    offset_m_s2: Vec3 = param((0.0, 0.0, 0.0), unit="m/s^2", doc="fixed offset per axis", check=config.all_finite())
+    offset_m_s2: Vec3 = param((0.0, 0.0, 0.0), unit="m/s^2", doc="fixed offset per axis",
+                              check=config.all_finite())
     scale_factor_error: Vec3 = param((0.0, 0.0, 0.0), unit="1", doc="reading = (1 + s)·truth per axis",
                                      check=config.all_finite())
     quantization_m_s2: float = param(0.0, unit="m/s^2", doc="LSB (0 = none)", check=config.non_negative())
-    saturation_m_s2: float = param(16.0 * G_M_S2, unit="m/s^2", doc="full-scale range ±", check=config.positive())
+    saturation_m_s2: float = param(16.0 * G_M_S2, unit="m/s^2", doc="full-scale range ±",
+                                   check=config.positive())
 
 
 @dataclasses.dataclass(frozen=True, slots=True, kw_only=True)
@@ -76,11 +79,13 @@ class GyroConfig:
     bias_random_walk_rad_s2_per_sqrt_Hz: float = param(3.8785e-5, unit="rad/s^2/sqrt(Hz)",
                                                         doc="density driving the bias process",
                                                         check=config.non_negative())
-    bias_correlation_time_s: float = param(1000.0, unit="s", doc="bias Gauss-Markov time constant (inf = random walk)",
+    bias_correlation_time_s: float = param(1000.0, unit="s",
+                                           doc="bias Gauss-Markov time constant (inf = random walk)",
                                            check=_positive_or_inf())
     turn_on_bias_sigma_rad_s: float = param(0.0, unit="rad/s", doc="σ of the bias drawn once at start",
                                             check=config.non_negative())
-    offset_rad_s: Vec3 = param((0.0, 0.0, 0.0), unit="rad/s", doc="fixed offset per axis", check=config.all_finite())
+    offset_rad_s: Vec3 = param((0.0, 0.0, 0.0), unit="rad/s", doc="fixed offset per axis",
+                               check=config.all_finite())
     scale_factor_error: Vec3 = param((0.0, 0.0, 0.0), unit="1", doc="reading = (1 + s)·truth per axis",
                                      check=config.all_finite())
     quantization_rad_s: float = param(0.0, unit="rad/s", doc="LSB (0 = none)", check=config.non_negative())
@@ -92,8 +97,10 @@ class GyroConfig:
 class ImuConfig:
     enabled: bool = param(True, unit="1", doc="produce IMU samples")
     rate_hz: float = param(250.0, unit="Hz", doc="sample rate (PX4 IMU_INTEG_RATE)", check=_rate())
-    delay_s: float = param(0.0, unit="s", doc="latency from sampling to availability", check=config.non_negative())
-    mount_position_frd_m: Vec3 = param((0.0, 0.0, 0.0), unit="m", doc="IMU position from the centre of mass, FRD",
+    delay_s: float = param(0.0, unit="s", doc="latency from sampling to availability",
+                           check=config.non_negative())
+    mount_position_frd_m: Vec3 = param((0.0, 0.0, 0.0), unit="m",
+                                       doc="IMU position from the centre of mass, FRD",
                                        check=config.all_finite())
     mount_rpy_deg: Vec3 = param((0.0, 0.0, 0.0), unit="deg",
                                 doc="ZYX Euler angles (roll, pitch, yaw) of the sensor axes in the body FRD",
@@ -106,29 +113,35 @@ class ImuConfig:
 class MagConfig:
     enabled: bool = param(True, unit="1", doc="produce magnetometer samples")
     rate_hz: float = param(100.0, unit="Hz", doc="sample rate", check=_rate())
-    delay_s: float = param(0.0, unit="s", doc="latency from sampling to availability", check=config.non_negative())
+    delay_s: float = param(0.0, unit="s", doc="latency from sampling to availability",
+                           check=config.non_negative())
     noise_density_gauss_per_sqrt_Hz: float = param(4e-4, unit="G/sqrt(Hz)", doc="white noise density",
                                                    check=config.non_negative())
     bias_random_walk_gauss_per_s_per_sqrt_Hz: float = param(6.4e-6, unit="G/s/sqrt(Hz)",
                                                              doc="density driving the bias process",
                                                              check=config.non_negative())
-    bias_correlation_time_s: float = param(600.0, unit="s", doc="bias Gauss-Markov time constant (inf = random walk)",
+    bias_correlation_time_s: float = param(600.0, unit="s",
+                                           doc="bias Gauss-Markov time constant (inf = random walk)",
                                            check=_positive_or_inf())
     turn_on_bias_sigma_gauss: float = param(0.0, unit="G", doc="σ of the bias drawn once at start",
                                             check=config.non_negative())
-    hard_iron_offset_gauss: Vec3 = param((0.0, 0.0, 0.0), unit="G", doc="fixed offset per axis (sensor frame)",
+    hard_iron_offset_gauss: Vec3 = param((0.0, 0.0, 0.0), unit="G",
+                                         doc="fixed offset per axis (sensor frame)",
                                          check=config.all_finite())
     scale_factor_error: Vec3 = param((0.0, 0.0, 0.0), unit="1", doc="reading = (1 + s)·truth per axis",
                                      check=config.all_finite())
     quantization_gauss: float = param(0.0, unit="G", doc="LSB (0 = none)", check=config.non_negative())
     saturation_gauss: float = param(8.0, unit="G", doc="full-scale range ±", check=config.positive())
     mount_rpy_deg: Vec3 = param((0.0, 0.0, 0.0), unit="deg",
-                                doc="ZYX Euler angles of the sensor axes in the body FRD", check=config.all_finite())
+                                doc="ZYX Euler angles of the sensor axes in the body FRD",
+                                check=config.all_finite())
     wmm_decimal_year: float = param(DEFAULT_WMM_DECIMAL_YEAR, unit="year",
-                                    doc="date of the World Magnetic Model evaluation (fixed for reproducibility)",
+                                    doc="date of the World Magnetic Model evaluation "
+                                        "(fixed for reproducibility)",
                                     check=config.in_range(2010.0, 2030.0))
     field_update_distance_m: float = param(1000.0, unit="m",
-                                           doc="re-evaluate the WMM when the vehicle moved this far (0 = every sample)",
+                                           doc="re-evaluate the WMM when the vehicle moved this far "
+                                               "(0 = every sample)",
                                            check=config.non_negative())
 
 
@@ -136,8 +149,10 @@ class MagConfig:
 class BaroConfig:
     enabled: bool = param(True, unit="1", doc="produce barometer samples")
     rate_hz: float = param(50.0, unit="Hz", doc="sample rate", check=_rate())
-    delay_s: float = param(0.0, unit="s", doc="latency from sampling to availability", check=config.non_negative())
-    pressure_noise_sigma_Pa: float = param(1.0, unit="Pa", doc="per-sample white noise σ", check=config.non_negative())
+    delay_s: float = param(0.0, unit="s", doc="latency from sampling to availability",
+                           check=config.non_negative())
+    pressure_noise_sigma_Pa: float = param(1.0, unit="Pa", doc="per-sample white noise σ",
+                                           check=config.non_negative())
     bias_sigma_Pa: float = param(5.0, unit="Pa", doc="stationary σ of the drifting (Gauss-Markov) bias",
                                  check=config.non_negative())
     bias_correlation_time_s: float = param(300.0, unit="s", doc="time constant of the drifting bias",
@@ -154,7 +169,8 @@ class BaroConfig:
 class GpsConfig:
     enabled: bool = param(True, unit="1", doc="produce GPS samples")
     rate_hz: float = param(10.0, unit="Hz", doc="fix rate", check=_rate())
-    delay_s: float = param(0.01, unit="s", doc="latency from the fix to availability (PX4 SITL: EKF2_GPS_DELAY 10 ms)",
+    delay_s: float = param(0.01, unit="s",
+                           doc="latency from the fix to availability (PX4 SITL: EKF2_GPS_DELAY 10 ms)",
                            check=config.non_negative())
     time_to_first_fix_s: float = param(0.0, unit="s", doc="no fixes before this simulation time",
                                        check=config.non_negative())
@@ -168,11 +184,14 @@ class GpsConfig:
                                             check=config.non_negative())
     vertical_noise_sigma_m: float = param(0.1, unit="m", doc="per-fix white position noise σ, D",
                                           check=config.non_negative())
-    horizontal_velocity_noise_sigma_m_s: float = param(0.03, unit="m/s", doc="per-fix white velocity noise σ, N and E",
+    horizontal_velocity_noise_sigma_m_s: float = param(0.03, unit="m/s",
+                                                       doc="per-fix white velocity noise σ, N and E",
                                                        check=config.non_negative())
-    vertical_velocity_noise_sigma_m_s: float = param(0.05, unit="m/s", doc="per-fix white velocity noise σ, D",
+    vertical_velocity_noise_sigma_m_s: float = param(0.05, unit="m/s",
+                                                     doc="per-fix white velocity noise σ, D",
                                                      check=config.non_negative())
-    satellites_visible: int = param(10, unit="1", doc="reported satellite count", check=config.in_range(0, 255))
+    satellites_visible: int = param(10, unit="1", doc="reported satellite count",
+                                    check=config.in_range(0, 255))
     fix_type: int = param(3, unit="1", doc="reported GPS_FIX_TYPE (3 = 3D)", check=config.in_range(0, 8))
 
 
@@ -191,7 +210,8 @@ def _merge(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
     return out
 
 
-def load_sensor_config(path: str | Path | None = None, overrides: Mapping[str, Any] | None = None) -> SensorConfig:
+def load_sensor_config(path: str | Path | None = None,
+                       overrides: Mapping[str, Any] | None = None) -> SensorConfig:
     """Defaults, then the file's tables (top level or ``[sensors]``), then ``overrides`` (nested dict)."""
     table: dict[str, Any] = {}
     file = "<overrides>"

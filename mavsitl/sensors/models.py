@@ -103,11 +103,12 @@ class Imu:
                                      offset=a.offset_m_s2)
         self._gyro_err = _bias_stream(gyro_rng, self.dt_s, density=g.noise_density_rad_s_per_sqrt_Hz,
                                       rw_density=g.bias_random_walk_rad_s2_per_sqrt_Hz,
-                                      tau_s=g.bias_correlation_time_s, turn_on_sigma=g.turn_on_bias_sigma_rad_s,
-                                      offset=g.offset_rad_s)
+                                      tau_s=g.bias_correlation_time_s,
+                                      turn_on_sigma=g.turn_on_bias_sigma_rad_s, offset=g.offset_rad_s)
         self._acc_fin = _Finish(a.scale_factor_error, a.quantization_m_s2, a.saturation_m_s2)
         self._gyro_fin = _Finish(g.scale_factor_error, g.quantization_rad_s, g.saturation_rad_s)
-        self._r = None if not any(cfg.mount_position_frd_m) else tuple(float(v) for v in cfg.mount_position_frd_m)
+        self._r = (None if not any(cfg.mount_position_frd_m)
+                   else tuple(float(v) for v in cfg.mount_position_frd_m))
         self._mt = _mount_transpose(cfg.mount_rpy_deg)
 
     @property
@@ -133,7 +134,8 @@ class Imu:
         if m is not None:
             fx, fy, fz = m[0] * fx + m[1] * fy + m[2] * fz, m[3] * fx + m[4] * fy + m[5] * fz, \
                 m[6] * fx + m[7] * fy + m[8] * fz
-            p, q, r = m[0] * p + m[1] * q + m[2] * r, m[3] * p + m[4] * q + m[5] * r, m[6] * p + m[7] * q + m[8] * r
+            p, q, r = m[0] * p + m[1] * q + m[2] * r, m[3] * p + m[4] * q + m[5] * r, \
+                m[6] * p + m[7] * q + m[8] * r
         acc = self._acc_fin.apply(fx, fy, fz, self._acc_err.row(k))
         gyro = self._gyro_fin.apply(p, q, r, self._gyro_err.row(k))
         return ImuSample(t_us, np.array(acc), np.array(gyro))
@@ -152,7 +154,8 @@ class Magnetometer:
         self._d2 = cfg.field_update_distance_m ** 2
         self._err = _bias_stream(rng, self.dt_s, density=cfg.noise_density_gauss_per_sqrt_Hz,
                                  rw_density=cfg.bias_random_walk_gauss_per_s_per_sqrt_Hz,
-                                 tau_s=cfg.bias_correlation_time_s, turn_on_sigma=cfg.turn_on_bias_sigma_gauss,
+                                 tau_s=cfg.bias_correlation_time_s,
+                                 turn_on_sigma=cfg.turn_on_bias_sigma_gauss,
                                  offset=cfg.hard_iron_offset_gauss)
         self._fin = _Finish(cfg.scale_factor_error, cfg.quantization_gauss, cfg.saturation_gauss)
         self._mt = _mount_transpose(cfg.mount_rpy_deg)
@@ -213,7 +216,8 @@ class Gps:
         self.dt_s = 1.0 / cfg.rate_hz
         self._frame = frame
         pos_rng, vel_rng = rng.spawn(2)
-        sig_drift = np.array([cfg.horizontal_drift_sigma_m, cfg.horizontal_drift_sigma_m, cfg.vertical_drift_sigma_m])
+        sig_drift = np.array([cfg.horizontal_drift_sigma_m, cfg.horizontal_drift_sigma_m,
+                              cfg.vertical_drift_sigma_m])
         sig_white = [cfg.horizontal_noise_sigma_m, cfg.horizontal_noise_sigma_m, cfg.vertical_noise_sigma_m]
         phi, _ = gauss_markov(self.dt_s, cfg.drift_correlation_time_s, sigma_ss=1.0)
         # The receiver has been tracking before the run starts: the drift starts from its stationary law.
