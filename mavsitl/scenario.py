@@ -32,7 +32,6 @@ import enum
 import math
 import os
 import re
-import secrets
 import time
 import types
 import xml.etree.ElementTree as ET
@@ -44,6 +43,7 @@ import numpy as np
 
 from mavsitl import config
 from mavsitl.config import ConfigError, in_range, non_negative, one_of, param, positive
+from mavsitl.files import write_atomically
 
 _LOG_RATES_HZ = (250.0, 125.0, 50.0, 25.0, 10.0, 5.0, 2.0, 1.0)  # divisors of the 250 Hz tick
 _END_CONDITIONS = ("disarmed", "landed", "mission_complete", "duration")
@@ -1449,21 +1449,6 @@ def junit_xml(scn: Scenario, run: RunResult, checks: Sequence[CheckResult]) -> b
     out.text = "\n".join(f"{e['t_s']:9.3f} s  {e['text']}" for e in run.events)
     ET.indent(root)
     return ET.tostring(root, encoding="utf-8", xml_declaration=True)
-
-
-def write_atomically(path: str | Path, write: Callable[[Any], None]) -> None:
-    """The whole file or nothing: ``write(fh)`` into a temporary file beside the target, then rename."""
-    target = Path(path)
-    # os.open with 0o666 rather than mkstemp (0o600), so the result gets the user's umask like any file.
-    tmp = target.parent / f".{target.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp"
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            write(fh)
-        os.replace(tmp, target)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def write_log(path: str | Path, log: Any) -> None:

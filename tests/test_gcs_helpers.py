@@ -239,3 +239,13 @@ class SimThread:
         if self._thread.is_alive():
             raise RuntimeError("the simulator thread did not stop within 10 s")
         self.check()
+
+
+def test_one_px4_mode_table_for_the_autopilot_and_the_link():
+    """The link's PX4 custom modes are the autopilot's: every FlightMode encodes and decodes through the
+    one table (PX4's main/sub modes of the custom-mode union)."""
+    from mavsitl.autopilot.modes import FlightMode, px4_custom_mode, px4_mode_name
+
+    for m in FlightMode:
+        assert px4_custom_mode(m.px4_name) == m.custom_mode
+        assert px4_mode_name(m.custom_mode) == m.px4_name

@@ -86,6 +86,7 @@ def _over_hil(airframe: str, truth: bool, tmp_path):
         "20",
         "--report",
         str(report),
+        "--no-gcs",  # the default ground-station ports are not this test's to take
     ] + (["--truth"] if truth else [])
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     thread = threading.Thread(target=server.run, args=(stop,), kwargs={"duration_s": 300.0}, daemon=True)

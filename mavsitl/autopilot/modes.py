@@ -81,3 +81,36 @@ _ALIASES = {
     "ALTITUDE": "ALTCTL",
     "READY": "AUTO_READY",
 }
+
+
+# PX4 flight modes: name → (main mode, sub mode) of the custom-mode union.
+PX4_MODES: dict[str, tuple[int, int]] = {
+    "MANUAL": (1, 0),
+    "ALTCTL": (2, 0),
+    "POSCTL": (3, 0),
+    "AUTO.READY": (4, 1),
+    "AUTO.TAKEOFF": (4, 2),
+    "AUTO.LOITER": (4, 3),
+    "AUTO.MISSION": (4, 4),
+    "AUTO.RTL": (4, 5),
+    "AUTO.LAND": (4, 6),
+    "AUTO.FOLLOW_TARGET": (4, 8),
+    "AUTO.PRECLAND": (4, 9),
+    "ACRO": (5, 0),
+    "OFFBOARD": (6, 0),
+    "STABILIZED": (7, 0),
+}
+_MODE_BY_MAIN_SUB = {v: k for k, v in PX4_MODES.items()}
+
+
+def px4_custom_mode(name: str) -> int:
+    main, sub = PX4_MODES[name]
+    return (sub << 24) | (main << 16)
+
+
+def px4_mode_name(custom_mode: int) -> str | None:
+    """The PX4 mode of a custom_mode (None if it is not one); main modes 1-3, 5-7 ignore the sub mode."""
+    main, sub = (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
+    if main != 4:
+        sub = 0
+    return _MODE_BY_MAIN_SUB.get((main, sub))

@@ -49,6 +49,7 @@ from pathlib import Path
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
+from mavsitl.cli import UserError, parse_home
 from mavsitl.sensors.samples import SensorReadings
 
 DEFAULT_URI = "tcp:127.0.0.1:4560"
@@ -159,18 +160,6 @@ def add_autopilot_arguments(parser: argparse.ArgumentParser) -> None:
     gcs.add_arguments(parser)
 
 
-def _parse_home(text: str | None):
-    from mavsitl.geodesy import Home
-
-    if text is None:
-        return Home()
-    try:
-        lat, lon, alt = (float(v) for v in text.split(","))
-    except ValueError:
-        raise ValueError(f"--home: expected LAT,LON,ALT in degrees and metres, got {text!r}") from None
-    return Home(lat, lon, alt)
-
-
 def _parse_params(pairs: list[str]) -> dict[str, float]:
     out = {}
     for p in pairs:
@@ -223,14 +212,14 @@ def main_autopilot(args: argparse.Namespace) -> int:
     if not 0 <= instance <= 254:
         return fail(f"--instance: expected an integer from 0 to 254 (system id 1 + N), got {instance}")
     try:
-        home = _parse_home(args.home)
+        home = parse_home(args.home)
         overrides = _parse_params(args.param)
         # PX4's -i N: the simulator port + N (as `mavsitl run --instance N` listens on it).
         uri = parse_uri(args.hil).with_port_offset(instance)
         if not 0 <= uri.port <= 65535:
             return fail(f"--hil port {uri.port} (base + instance {instance}): expected 0-65535")
         gcs_opts = gcs.options_from_args(args)
-    except ValueError as exc:  # UriError is one
+    except (ValueError, UserError) as exc:  # UriError is a ValueError
         return fail(str(exc))
     af = load_airframe(args.airframe)
     level = args.level or af.model

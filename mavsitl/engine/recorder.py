@@ -24,14 +24,15 @@ import abc
 import dataclasses
 import json
 import os
-import secrets
 import struct
 import zipfile
-from collections.abc import Callable, Iterable, Iterator, Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from pathlib import Path
 from typing import IO, Any, ClassVar
 
 import numpy as np
+
+from mavsitl.files import write_atomically
 
 __all__ = [
     "Column",
@@ -233,20 +234,6 @@ def check_log_path(path: str | os.PathLike[str], suffix: str) -> Path:
     if not os.access(parent, os.W_OK | os.X_OK):
         raise ValueError(f"log file {str(path)!r}: directory {str(parent)!r} is not writable")
     return p
-
-
-def write_atomically(path: Path, write: Callable[[IO[bytes]], None]) -> None:
-    """The whole file or nothing: ``write(fh)`` into a temporary file beside ``path``, then rename."""
-    # os.open with 0o666 rather than mkstemp (0o600), so the file gets the user's umask like any other.
-    tmp = path.parent / f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp"
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            write(fh)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
 
 
 def _json_default(obj: Any) -> Any:

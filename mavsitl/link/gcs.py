@@ -73,8 +73,10 @@ from typing import Any, Protocol
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
+from mavsitl.autopilot.modes import PX4_MODES, px4_custom_mode, px4_mode_name  # noqa: F401 (re-exported)
 from mavsitl.frames import euler_from_quat, wrap_pi
 from mavsitl.geodesy import Home, LocalFrame
+from mavsitl.link.hil import mav_type_for_rotors  # noqa: F401 (re-exported)
 from mavsitl.link.mission_server import MissionServer, WireItem
 from mavsitl.link.params import ParamRegistry, ParamServer
 
@@ -98,45 +100,6 @@ RETRY_WINDOW_S = 3.0
 PEER_TIMEOUT_S = 10.0
 MAX_DATAGRAMS_PER_SERVICE = 200
 MIN_INTERVAL_US = 2000
-
-# PX4 flight modes: name → (main mode, sub mode) of the custom-mode union.
-PX4_MODES: dict[str, tuple[int, int]] = {
-    "MANUAL": (1, 0),
-    "ALTCTL": (2, 0),
-    "POSCTL": (3, 0),
-    "AUTO.READY": (4, 1),
-    "AUTO.TAKEOFF": (4, 2),
-    "AUTO.LOITER": (4, 3),
-    "AUTO.MISSION": (4, 4),
-    "AUTO.RTL": (4, 5),
-    "AUTO.LAND": (4, 6),
-    "AUTO.FOLLOW_TARGET": (4, 8),
-    "AUTO.PRECLAND": (4, 9),
-    "ACRO": (5, 0),
-    "OFFBOARD": (6, 0),
-    "STABILIZED": (7, 0),
-}
-_MODE_BY_MAIN_SUB = {v: k for k, v in PX4_MODES.items()}
-
-
-def px4_custom_mode(name: str) -> int:
-    main, sub = PX4_MODES[name]
-    return (sub << 24) | (main << 16)
-
-
-def px4_mode_name(custom_mode: int) -> str | None:
-    """The PX4 mode of a custom_mode (None if it is not one); main modes 1-3, 5-7 ignore the sub mode."""
-    main, sub = (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
-    if main != 4:
-        sub = 0
-    return _MODE_BY_MAIN_SUB.get((main, sub))
-
-
-def mav_type_for_rotors(n_rotors: int) -> int:
-    return {4: mavlink.MAV_TYPE_QUADROTOR, 6: mavlink.MAV_TYPE_HEXAROTOR, 8: mavlink.MAV_TYPE_OCTOROTOR}.get(
-        n_rotors, mavlink.MAV_TYPE_GENERIC
-    )
-
 
 # Default telemetry rates per link (Hz). MISSION_CURRENT is also sent on every change.
 DEFAULT_RATES_HZ: dict[str, dict[int, float]] = {

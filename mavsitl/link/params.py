@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import logging
 import math
-import os
 import struct
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -40,6 +39,7 @@ from typing import Protocol
 from pymavlink.dialects.v20 import common as mavlink
 
 from mavsitl.config import ConfigError
+from mavsitl.files import write_atomically
 
 log = logging.getLogger("mavsitl.gcs")
 
@@ -297,9 +297,8 @@ class ParamServer:
             _, ptype = encode_value(v)
             txt = str(v) if isinstance(v, int) else repr(float(v))
             lines.append(f"{self.sysid}\t{self.compid}\t{e.name}\t{txt}\t{ptype}")
-        tmp = self.file.with_name(self.file.name + ".tmp")
-        tmp.write_text("\n".join(lines) + "\n")
-        os.replace(tmp, self.file)
+        text = ("\n".join(lines) + "\n").encode()
+        write_atomically(self.file, lambda fh: fh.write(text))
 
 
 def _type_name(ptype: int) -> str:

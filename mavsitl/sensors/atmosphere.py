@@ -8,10 +8,11 @@ A pressure altimeter (:func:`pressure_altitude_m`) always assumes the standard d
 
 from __future__ import annotations
 
+from mavsitl.physics.airframe import G_M_S2 as G0_M_S2  # the ISA's g0 is standard gravity
+
 P0_PA = 101325.0            # sea-level standard pressure
 T0_K = 288.15               # sea-level standard temperature
 LAPSE_K_M = 0.0065          # troposphere lapse rate
-G0_M_S2 = 9.80665           # standard gravity used by the ISA
 M_AIR_KG_MOL = 0.0289644    # molar mass of dry air
 R_J_MOL_K = 8.3144598       # universal gas constant
 EXPONENT = G0_M_S2 * M_AIR_KG_MOL / (R_J_MOL_K * LAPSE_K_M)  # ≈ 5.25588

@@ -37,10 +37,10 @@ from typing import Any
 
 from mavsitl import config
 from mavsitl.config import Check, ConfigError, param
+from mavsitl.physics.airframe import G_M_S2
 from mavsitl.sensors.magfield import DEFAULT_WMM_DECIMAL_YEAR
 
 Vec3 = tuple[float, float, float]
-G_M_S2 = 9.80665
 
 
 def _positive_or_inf() -> Check:

@@ -24,13 +24,13 @@ from fractions import Fraction
 import numpy as np
 
 from mavsitl.geodesy import Home, LocalFrame
+from mavsitl.physics.airframe import G_M_S2
 from mavsitl.sensors.config import SensorConfig
 from mavsitl.sensors.magfield import MagneticField
 from mavsitl.sensors.models import Barometer, Gps, Imu, Magnetometer
 from mavsitl.sensors.samples import NOTHING, SensorReadings
 
 NEVER_US = 2**62
-G_M_S2 = 9.80665
 
 
 class _Channel:
