@@ -693,6 +693,7 @@ class RunEnd(enum.Enum):
     CRASHED = "the vehicle crashed"
     DIVERGED = "the physics diverged"
     AUTOPILOT_FAILED = "the external autopilot failed"
+    STOPPED = "stopped before its end (SIGTERM or Ctrl-C)"
 
 
 @dataclasses.dataclass(slots=True)
@@ -1195,33 +1196,51 @@ def _run_external(scn: Scenario, seed: int, pace: float | None, ext: ExternalAut
                 phase[0] = "fly"
 
     engine.on_step.append(hook)
-    log_dir = tempfile.mkdtemp(prefix="mavsitl-autopilot-")
-    ap_log = Path(log_dir) / "autopilot.log"
-    proc = _start_autopilot(ext.command, ap_log) if ext.command else None
     done = threading.Event()
+    log_dir = ap_log = proc = None
+    counters = server.backend.counters
 
     def watchdog() -> None:
         deadline = time.monotonic() + ext.connect_timeout_s
+        progress, since = None, time.monotonic()
         while not done.wait(0.1):
             if proc is not None and proc.poll() is not None:
                 problem.append(f"the autopilot exited with code {proc.returncode}"
                                + (f" ({_tail(ap_log)})" if _tail(ap_log) else ""))
                 stop.set()
                 return
-            if phase[0] == "connect" and time.monotonic() > deadline:
-                what = ("HIL link" if not server.transport.connected else
-                        f"telemetry on UDP {ext.gcs_address[0]}:{ext.gcs_address[1]}")
-                problem.append(f"no autopilot within {ext.connect_timeout_s:g} s (waiting for its {what})")
+            now = time.monotonic()
+            if phase[0] == "connect":
+                if now > deadline:
+                    what = ("HIL link" if not server.transport.connected else
+                            f"telemetry on UDP {ext.gcs_address[0]}:{ext.gcs_address[1]}")
+                    problem.append(f"no autopilot within {ext.connect_timeout_s:g} s "
+                                   f"(waiting for its {what})")
+                    stop.set()
+                    return
+                continue
+            # Connected: blocks must keep being answered (a lost link or a hung autopilot would hold
+            # the run, and the CI job, for ever).
+            mark = (counters.answered, counters.free_run_blocks, server.transport.connected)
+            if mark != progress:
+                progress, since = mark, now
+            elif now - since > ext.connect_timeout_s:
+                problem.append(f"the autopilot stopped answering at t = {engine.t_s:.3f} s (no block "
+                               f"answered for {ext.connect_timeout_s:g} s; HIL link "
+                               f"{'up' if server.transport.connected else 'lost'})")
                 stop.set()
                 return
 
     guard = threading.Thread(target=watchdog, name="mavsitl-autopilot-watchdog", daemon=True)
-    guard.start()
     period_us = BLOCK_US * mon.every
     limit_us = -(-int(round(scn.spec.duration_s * 1e6)) // period_us) * period_us
     failure = ""
-    wall0 = time.perf_counter()
     try:
+        log_dir = tempfile.mkdtemp(prefix="mavsitl-autopilot-")
+        ap_log = Path(log_dir) / "autopilot.log"
+        proc = _start_autopilot(ext.command, ap_log) if ext.command is not None else None
+        guard.start()
+        wall0 = time.perf_counter()
         try:
             how = engine.run(until_us=limit_us, stop_event=stop, speed=pace)
         except DivergenceError as exc:
@@ -1238,15 +1257,21 @@ def _run_external(scn: Scenario, seed: int, pace: float | None, ext: ExternalAut
             _stop_autopilot(proc)
         client.close()
         server.close()
-        ap_log.unlink(missing_ok=True)
-        os.rmdir(log_dir)
+        if ap_log is not None:
+            ap_log.unlink(missing_ok=True)
+        if log_dir is not None:
+            os.rmdir(log_dir)
 
 
 def _result(scn: Scenario, sim: Any, mon: _Monitor, how: Any, failure: str, wall: float, seed: int,
             pace: float | None) -> RunResult:
     """The run record of an engine run (either backend); ``how`` None: diverged; a RunEnd: that."""
+    from mavsitl.engine.core import RunOutcome
+
     if isinstance(how, RunEnd):
         outcome = how
+    elif how is RunOutcome.STOPPED and mon.crash_s is None and mon.finished_s is None:
+        outcome, failure = RunEnd.STOPPED, f"at t = {sim.t_s:.3f} s"
     elif how is None:
         outcome = RunEnd.DIVERGED
     elif mon.crash_s is not None:

@@ -40,6 +40,7 @@ end = "disarmed"
 
 [params]
 RTL_RETURN_ALT = 5.0  # set on the autopilot with PARAM_SET before the flight (PX4's default is 60 m)
+NAV_RCL_ACT = 2       # an INT32 parameter: PX4's bytewise encoding, both ways
 
 [[mission.items]]
 command = "takeoff"

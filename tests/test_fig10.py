@@ -7,7 +7,7 @@ import argparse
 import numpy as np
 import pytest
 
-from mavsitl.autopilot import fig10
+from mavsitl.cli import fig10
 
 
 @pytest.fixture(scope="module")

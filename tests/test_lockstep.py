@@ -93,7 +93,8 @@ def test_a_double_answering_autopilot_has_its_newest_command_applied_within_one_
     applied, srv, ap = serve(speed=None, answers=2, lockstep=True, wall_s=3.0)
     c = srv.counters
     assert srv.lockstep and c.lockstep_blocks > 500, c
-    locked = applied[-c.lockstep_blocks:]
+    # The last block's wait was ended by the stop, not by its answer: it has none to compare.
+    locked = applied[-c.lockstep_blocks:-1]
     # After every lockstep block the command applied answers that very block's HIL_SENSOR (the first
     # answer, or the second when it came in the same read): no block of latency, ever.
     lag = [abs(u - control_for(t)) for t, u in locked]
@@ -106,7 +107,7 @@ def test_a_double_answering_autopilot_has_its_newest_command_applied_within_one_
 def test_a_single_answering_autopilot_is_exactly_one_answer_per_block():
     applied, srv, ap = serve(speed=None, answers=1, lockstep=True, wall_s=2.0)
     c = srv.counters
-    locked = applied[-c.lockstep_blocks:]
+    locked = applied[-c.lockstep_blocks:-1]  # the last block's wait was ended by the stop
     assert c.lockstep_blocks > 300
     assert all(u == pytest.approx(control_for(t), abs=1e-6) for t, u in locked)
     # Only the answers to the HIL_SENSORs still in flight when the lockstep started come late.

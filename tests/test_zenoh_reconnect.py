@@ -124,7 +124,7 @@ def test_an_echo_started_after_the_run_needs_no_wait():
 def test_an_echo_sees_a_restarted_run():
     """The first run ends; a second one on the same port starts under the same echo, which sees it."""
     port = free_loopback_port()
-    with started(run_cmd(port, "first", 8.0)) as first:
+    with started(run_cmd(port, "first", 30.0)) as first:
         first.wait_for(lambda: any(line.startswith("Zenoh mirror:") for line in first.out), 90,
                        "the first run's start")
         with started(echo_cmd(port, "mavsitl/*/state", "--timeout", "120")) as echo:

@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from mavsitl.autopilot import fig10
+from mavsitl.cli import fig10
 
 if __name__ == "__main__":
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])

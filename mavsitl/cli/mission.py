@@ -55,12 +55,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "the run (also on failure and SIGTERM), e.g. \"px4 -i 0 ...\"")
     g.add_argument("--hil", default=None, metavar="URI",
                    help="the HIL link (default tcpin:127.0.0.1:4560; + --instance)")
-    g.add_argument("--instance", type=int, default=0, metavar="N",
+    g.add_argument("--instance", type=int, default=None, metavar="N",
                    help="the autopilot's instance: HIL port + N, system id 1 + N, telemetry on 14540 + N")
     g.add_argument("--autopilot-gcs", default=None, metavar="HOST:PORT",
                    help="where the autopilot's telemetry arrives (default 127.0.0.1:14540 + N, where PX4 "
                         "sends its offboard-API link from 14580 + N)")
-    g.add_argument("--autopilot-timeout", type=float, default=60.0, metavar="S",
+    g.add_argument("--autopilot-timeout", type=float, default=None, metavar="S",
                    help="wall seconds to wait for the autopilot to connect (default 60)")
 
 
@@ -75,24 +75,27 @@ def external_from_args(args: argparse.Namespace, scn: Scenario) -> ExternalAutop
     who = getattr(args, "autopilot", None) or scn.spec.autopilot
     if who != "px4":
         given = [f for f, v in (("--autopilot-cmd", args.autopilot_cmd), ("--hil", args.hil),
-                                ("--autopilot-gcs", args.autopilot_gcs)) if v is not None]
+                                ("--autopilot-gcs", args.autopilot_gcs), ("--instance", args.instance),
+                                ("--autopilot-timeout", args.autopilot_timeout)) if v is not None]
         if given:
             raise UserError(f"{', '.join(given)}: for an external autopilot only (--autopilot px4)")
         return None
-    if not (args.autopilot_timeout > 0 and math.isfinite(args.autopilot_timeout)):
-        raise UserError(
-            f"--autopilot-timeout: expected a number of seconds > 0, got {args.autopilot_timeout}")
-    if not 0 <= args.instance <= 254:
-        raise UserError(f"--instance: expected 0 to 254 (system id 1 + N), got {args.instance}")
+    if args.autopilot_cmd is not None and not args.autopilot_cmd.strip():
+        raise UserError("--autopilot-cmd: empty command")
+    instance = 0 if args.instance is None else args.instance
+    timeout_s = 60.0 if args.autopilot_timeout is None else args.autopilot_timeout
+    if not (timeout_s > 0 and math.isfinite(timeout_s)):
+        raise UserError(f"--autopilot-timeout: expected a number of seconds > 0, got {timeout_s}")
+    if not 0 <= instance <= 254:
+        raise UserError(f"--instance: expected 0 to 254 (system id 1 + N), got {instance}")
     gcs_bind = None
     if args.autopilot_gcs is not None:
         host, sep, port = args.autopilot_gcs.rpartition(":")
         if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
             raise UserError(f"--autopilot-gcs: expected HOST:PORT, got {args.autopilot_gcs!r}")
         gcs_bind = (host, int(port))
-    return ExternalAutopilot(hil_uri=args.hil or "tcpin:127.0.0.1:4560", instance=args.instance,
-                             gcs_bind=gcs_bind, command=args.autopilot_cmd,
-                             connect_timeout_s=args.autopilot_timeout)
+    return ExternalAutopilot(hil_uri=args.hil or "tcpin:127.0.0.1:4560", instance=instance,
+                             gcs_bind=gcs_bind, command=args.autopilot_cmd, connect_timeout_s=timeout_s)
 
 
 def main(args: argparse.Namespace) -> int:

@@ -26,6 +26,8 @@ from typing import Any
 
 from pymavlink.dialects.v20 import common as mav
 
+from mavsitl.link.params import decode_value, encode_value
+
 RETRY_US = 1_000_000
 MAX_TRIES = 5
 GCS_SYSID, GCS_COMPID = 255, 190  # a ground station's ids, as QGroundControl's
@@ -111,10 +113,12 @@ class GcsClient:
         self._commands.append(_Command(p, command, (list(params) + [0.0] * 7)[:7]))
         return p
 
-    def set_param(self, name: str, value: float) -> Pending:
-        """PARAM_SET as a float; done when the autopilot echoes the value in PARAM_VALUE."""
+    def set_param(self, name: str, value: float | int) -> Pending:
+        """PARAM_SET, an int as INT32 in PX4's bytewise encoding (the float field carries the int's
+        bits), else REAL32; done when the autopilot echoes the value in a PARAM_VALUE that comes after
+        the first PARAM_SET went out."""
         p = Pending(f"set_param {name}")
-        self._params[name] = (p, float(value))
+        self._params[name] = (p, value)
         return p
 
     def upload_mission(self, items: Sequence[Any]) -> Pending:
@@ -177,7 +181,8 @@ class GcsClient:
                 if p.tries >= MAX_TRIES:
                     p.resolve(False, f"no PARAM_VALUE for {name} after {MAX_TRIES} tries", t_us)
                     continue
-                self._send(self.mav.param_set_encode(ts, tc, name.encode(), value, mav.MAV_PARAM_TYPE_REAL32))
+                wire, ptype = encode_value(value)
+                self._send(self.mav.param_set_encode(ts, tc, name.encode(), wire, ptype))
                 p.sent_us, p.tries = t_us, p.tries + 1
         if self._upload is not None:
             p, items = self._upload
@@ -232,10 +237,11 @@ class GcsClient:
         elif kind == "PARAM_VALUE":
             name = msg.param_id.rstrip("\x00") if isinstance(msg.param_id, str) else msg.param_id
             entry = self._params.get(name)
-            if entry is not None:
+            if entry is not None and entry[0].sent_us >= 0:
                 p, value = entry
-                same = math.isclose(float(msg.param_value), value, rel_tol=1e-6, abs_tol=1e-6)
-                p.resolve(same, "" if same else f"the autopilot kept {name} = {msg.param_value:g}", t_us)
+                got = decode_value(msg.param_value, msg.param_type)
+                same = math.isclose(float(got), float(value), rel_tol=1e-6, abs_tol=1e-6)
+                p.resolve(same, "" if same else f"the autopilot kept {name} = {got:g}", t_us)
         elif kind in ("MISSION_REQUEST_INT", "MISSION_REQUEST") and self._upload is not None:
             p, items = self._upload
             if msg.seq < len(items):

@@ -21,8 +21,11 @@ Clock, as PX4's simulator interface means it:
   by any message.
 - Actuator messages without the flag → free-run at the pace, applying the newest message each block.
 - A lockstep wait longer than ``lockstep_timeout_s`` is logged with the HIL_SENSOR time it waits to
-  be answered. Over TCP the wait goes on (a paused PX4 resumes; a dead one closes the socket). Over
-  UDP, where a dead peer is silent, the link falls back to free-running so a restarted one can boot.
+  be answered. If answers kept coming in that time, none stamped with the awaited time, the autopilot is
+  taken to run on its own clock (any message answers from then on). Over TCP the next HIL_SENSOR then
+  goes out anyway (one lost answer would otherwise hold both sides for ever; a paused PX4 sees one
+  block per timeout and resumes; a dead one closes the socket). Over UDP, where a dead peer is silent,
+  the link falls back to free-running so a restarted one can boot.
 - Peer lost (TCP) → the engine holds the vehicle as it was, motors off, until a new connection starts
   a new free-run. PX4 itself never reconnects: restart PX4 after restarting mavsitl.
 """
@@ -108,6 +111,7 @@ class HilCounters:
     actuators_received: int = 0
     actuator_time_mismatch: int = 0  # lockstep answers on the autopilot's own clock, not ours
     stale_answers: int = 0  # answers to an older HIL_SENSOR than the one awaited (applied, not counted as it)
+    answered: int = 0  # lockstep blocks whose own answer came
     heartbeats_received: int = 0
     commands_received: int = 0
     bad_commands: int = 0
@@ -156,6 +160,7 @@ class HilBackend:
         self._pending: collections.deque = collections.deque()  # actuator messages not yet applied
         self._unanswered: collections.deque = collections.deque(maxlen=MAX_UNANSWERED)
         self._recent_answers: collections.deque = collections.deque(maxlen=8)  # for repeated answers
+        self._own_clock = False  # the autopilot stamps its own times: any message answers
         self._generation = -1
         self._truth_interval_us = options.truth_interval_us
         self._next_truth_us = 0
@@ -253,6 +258,7 @@ class HilBackend:
         self._pending.clear()
         self._unanswered.clear()
         self._recent_answers.clear()
+        self._own_clock = False
         self.lockstep = False
         self.free_pacer.reanchor(t_us)
         self._next_heartbeat_us = t_us
@@ -319,6 +325,8 @@ class HilBackend:
         'foreign' (not on our clock: the autopilot stamps its own time, and any message answers)."""
         if t_msg == t:
             return "answer"
+        if self._own_clock:
+            return "foreign"
         un = self._unanswered
         if un and un[0] <= t_msg < t and (t_msg - un[0]) % BLOCK_US == 0:
             return "stale"
@@ -346,6 +354,7 @@ class HilBackend:
         t0 = time.monotonic()
         timeout = self.options.lockstep_timeout_s
         next_report = t0 + timeout
+        stale_before = self.counters.stale_answers
         while True:
             data = tr.recv(WAIT_SLICE_S)
             if data:
@@ -358,9 +367,22 @@ class HilBackend:
             now = time.monotonic()
             if now >= next_report:
                 self.counters.lockstep_timeouts += 1
+                if self.counters.stale_answers > stale_before:
+                    # Answers keep coming, none stamped with the awaited time (a clock that lags ours by
+                    # whole blocks): the autopilot is on its own clock; from now on any message answers.
+                    self._own_clock = True
+                    log.warning("lockstep: %d answers in %.1f s, none stamped time_usec=%d: the autopilot "
+                                "runs on its own clock; any HIL_ACTUATOR_CONTROLS answers from now on",
+                                self.counters.stale_answers - stale_before, now - t0, t)
+                    return
                 log.warning(
                     "lockstep: no HIL_ACTUATOR_CONTROLS for %.1f s; awaiting the answer to HIL_SENSOR "
                     "time_usec=%d (t = %.3f s) from %s", now - t0, t, t * 1e-6, tr.describe())
+                if not tr.is_datagram:
+                    # One lost answer would hold both sides for ever (the autopilot waits for the next
+                    # HIL_SENSOR): send it. A paused autopilot then sees one block per timeout.
+                    log.warning("lockstep: sending the next HIL_SENSOR without the answer")
+                    return
                 if tr.is_datagram:
                     log.warning("lockstep: UDP peer presumed gone; "
                                 "free-running until the next actuator message")
@@ -371,13 +393,13 @@ class HilBackend:
                         self.codec.reset()
                         self.free_pacer.reanchor(t)
                     return
-                next_report = now + timeout
 
     def _answered(self, t: int) -> None:
         un = self._unanswered
         while un and un[0] <= t:
             un.popleft()
         self._recent_answers.append(t)
+        self.counters.answered += 1
 
     def _process(self, data: bytes, tr: Transport) -> None:
         if not data:
