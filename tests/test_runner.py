@@ -215,7 +215,8 @@ def test_sigterm_ends_a_run_as_ctrl_c_does(tmp_path):
     assert len(stopped) == 1 and f"log written to {log}" in out
     t_stop_s = float(stopped[0].split("t = ")[1].split()[0])
     t_log_s = np.load(log)["t_s"]
-    assert t_stop_s > 10.0  # it ran at full speed until the signal
+    # It ran, faster than real time, until the signal (how fast is the bench's figure, not this test's).
+    assert t_stop_s > 1.0
     assert t_log_s[-1] <= t_stop_s and t_stop_s - t_log_s[-1] < 0.2  # the log reaches the stop
 
 
