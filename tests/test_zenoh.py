@@ -429,7 +429,11 @@ def test_two_simulators_on_one_router_are_both_listed():
 def test_a_subscriber_that_stops_reading_leaves_the_real_time_factor_unchanged():
     """SIGSTOP a `mavsitl echo` reading every key at 1 kHz of IMU; the paced loop's RTF stays put."""
     port = free_loopback_port()
-    with publisher("v2", port, "--sim-s", "110", "--speed", "10", "--sensors", "--imu-hz", "1000",
+    # The target is well below what the loop can do on a slow VM (10-12x with the echo decoding every
+    # message, on the 2-core CI machine): a VM that loses half its CPU for a few seconds, as this one
+    # does, then still catches up, so the windows measure the stopped subscriber, not the machine.
+    speed = 5.0
+    with publisher("v2", port, "--sim-s", f"{11 * speed:g}", "--speed", f"{speed:g}", "--sensors", "--imu-hz", "1000",
                    "--wait-sub", "20", "--rtf-window", "0.5") as pub:
         assert read_line(pub, 60) == "READY"
         with process([sys.executable, "-m", "mavsitl.link.zenoh_echo", "--json",
@@ -456,7 +460,7 @@ def test_a_subscriber_that_stops_reading_leaves_the_real_time_factor_unchanged()
     before = [w["rtf"] for w in windows if 0.5 < w["wall_s"] < stopped_at]
     after = [w["rtf"] for w in windows if w["wall_s"] > stopped_at + 1.0]
     ref = float(np.mean(before))  # a stall caught up makes one window slow and the next fast
-    assert abs(ref - 10.0) < 0.5, f"the paced loop did not reach its target before the stall: {before}"
+    assert abs(ref / speed - 1.0) < 0.05, f"the paced loop did not reach its target before the stall: {before}"
     assert len(after) >= 8
     assert abs(np.mean(after) / ref - 1.0) <= 0.05, f"RTF before {ref:.3f}, after {after}"
     # No mirror call blocked on the stalled subscriber. A blocking publisher would stall every call once

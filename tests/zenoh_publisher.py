@@ -168,6 +168,10 @@ def main() -> int:
         c0 = time.perf_counter()
         mirror.on_step(t, v, u_list, status, clock)
         worst_call_s = max(worst_call_s, timed(c0))
+        if i == 1:
+            # The first step's one-time costs (loading the compiled kernels, the first sensor samples and
+            # mirror calls) are not a deficit for the pacer to catch up.
+            wall0 = win_t0 = time.perf_counter()
         if a.speed > 0:
             ahead_s = v.t_us * 1e-6 / a.speed - (time.perf_counter() - wall0)
             if ahead_s > 0.002:
