@@ -17,7 +17,6 @@ from __future__ import annotations
 import contextlib
 import json
 import math
-import os
 import select
 import signal
 import socket
@@ -28,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from procs import end
 from pymavlink.dialects.v20 import common as m2
 from test_gcs_helpers import GroundStation, texts
 
@@ -64,10 +64,7 @@ def started(args: list[str], out: Path):
     try:
         yield p
     finally:
-        if p.poll() is None:  # once reaped, the PID may be another process's
-            with contextlib.suppress(ProcessLookupError):
-                os.kill(p.pid, signal.SIGKILL)
-        p.wait(10)
+        end(p)
         fh.close()
 
 

@@ -11,8 +11,8 @@ import time
 
 import numpy as np
 import pytest
+from procs import process, read_line
 from pymavlink.dialects.v20 import common as mav
-from test_zenoh import process, read_line
 
 
 def _free_udp_port() -> int:

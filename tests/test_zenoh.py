@@ -14,7 +14,6 @@ import os
 import re
 import signal
 import struct
-import subprocess
 import sys
 import threading
 import time
@@ -22,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from procs import process, read_line
 
 from mavsitl import config
 from mavsitl.link import zenoh_schema as S
@@ -36,44 +36,6 @@ SIM_S = 10.0
 
 
 # Processes and sockets --------------------------------------------------------------------------------
-
-@contextlib.contextmanager
-def process(args: list[str], **kw):
-    p = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, **kw)
-    try:
-        yield p
-    finally:
-        if p.poll() is None:  # once reaped, its PID may be another process's
-            with contextlib.suppress(ProcessLookupError):
-                os.kill(p.pid, signal.SIGCONT)
-                os.kill(p.pid, signal.SIGKILL)
-        p.wait(10)
-        for stream in (p.stdout, p.stderr):
-            if stream:
-                stream.close()
-
-
-def gone(pid: int) -> bool:
-    """No such process, or only its zombie entry (it has exited; its reaper has not run yet)."""
-    try:
-        with open(f"/proc/{pid}/stat") as fh:
-            return fh.read().rsplit(")", 1)[1].split()[0] == "Z"
-    except OSError:
-        return True
-
-
-def read_line(p: subprocess.Popen, timeout_s: float) -> str:
-    """One stdout line of p, or fail after timeout_s (readline alone could wait forever)."""
-    box: list[str] = []
-    t = threading.Thread(target=lambda: box.append(p.stdout.readline()), daemon=True)
-    t.start()
-    t.join(timeout_s)
-    if not box:
-        raise AssertionError(f"no output from pid {p.pid} within {timeout_s} s")
-    if not box[0]:
-        raise AssertionError(f"pid {p.pid} exited ({p.poll()}): {p.stderr.read()}")
-    return box[0].strip()
-
 
 def publisher(vehicle: str, port: int, *extra: str):
     return process([sys.executable, str(PUBLISHER), "--vehicle", vehicle, "--listen", f"tcp/127.0.0.1:{port}",
@@ -433,8 +395,8 @@ def test_a_subscriber_that_stops_reading_leaves_the_real_time_factor_unchanged()
     # message, on the 2-core CI machine): a VM that loses half its CPU for a few seconds, as this one
     # does, then still catches up, so the windows measure the stopped subscriber, not the machine.
     speed = 5.0
-    with publisher("v2", port, "--sim-s", f"{11 * speed:g}", "--speed", f"{speed:g}", "--sensors", "--imu-hz", "1000",
-                   "--wait-sub", "20", "--rtf-window", "0.5") as pub:
+    with publisher("v2", port, "--sim-s", f"{11 * speed:g}", "--speed", f"{speed:g}", "--sensors",
+                   "--imu-hz", "1000", "--wait-sub", "20", "--rtf-window", "0.5") as pub:
         assert read_line(pub, 60) == "READY"
         with process([sys.executable, "-m", "mavsitl.link.zenoh_echo", "--json",
                       "--zenoh-connect", f"tcp/127.0.0.1:{port}"]) as echo:
@@ -460,7 +422,7 @@ def test_a_subscriber_that_stops_reading_leaves_the_real_time_factor_unchanged()
     before = [w["rtf"] for w in windows if 0.5 < w["wall_s"] < stopped_at]
     after = [w["rtf"] for w in windows if w["wall_s"] > stopped_at + 1.0]
     ref = float(np.mean(before))  # a stall caught up makes one window slow and the next fast
-    assert abs(ref / speed - 1.0) < 0.05, f"the paced loop did not reach its target before the stall: {before}"
+    assert abs(ref / speed - 1.0) < 0.05, f"the paced loop missed its target before the stall: {before}"
     assert len(after) >= 8
     assert abs(np.mean(after) / ref - 1.0) <= 0.05, f"RTF before {ref:.3f}, after {after}"
     # No mirror call blocked on the stalled subscriber. A blocking publisher would stall every call once

@@ -10,22 +10,17 @@ from __future__ import annotations
 
 import contextlib
 import json
-import os
-import signal
 import subprocess
 import sys
 import threading
 import time
-from pathlib import Path
 
 import pytest
+from procs import ROOT, end
 
 from mavsitl.link.zenoh_mirror import free_loopback_port
 
 pytest.importorskip("zenoh")
-
-ROOT = Path(__file__).resolve().parents[1]
-
 
 class Proc:
     """A child process whose stdout and stderr lines are collected by threads, so no read blocks."""
@@ -58,10 +53,7 @@ class Proc:
                              f"stderr {self.err[-5:]}")
 
     def kill(self) -> None:
-        if self.p.poll() is None:  # once reaped, its PID may be another process's
-            with contextlib.suppress(ProcessLookupError):
-                os.kill(self.p.pid, signal.SIGKILL)
-        self.p.wait(10)
+        end(self.p)
 
 
 @contextlib.contextmanager

@@ -16,7 +16,7 @@ import sys
 import time
 
 import pytest
-from test_zenoh import process, read_line
+from procs import process, read_line
 
 from mavsitl.link.zenoh_mirror import free_loopback_port
 
