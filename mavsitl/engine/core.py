@@ -7,7 +7,8 @@ System input:  the backend's motor commands, once per block; the run limits of :
 System output: the log (:class:`SimLog`, or rows streamed to a file), the ``on_step`` hooks after
                every block, the :meth:`Engine.add_timer` callbacks on their own simulated-time grid,
                the kept readings (:meth:`Engine.keep_readings`).
-Parameters:    the vehicle, the sensor suite, the backend, home, the log rate, the battery spec.
+Parameters:    the vehicle, the sensor suite, the backend, home, the log rate, the battery spec, the
+               wind (:class:`mavsitl.physics.wind.Wind`, acting through the vehicle's airspeed).
 
 One block is the PX4 simulator API's lockstep step, 4000 µs (one HIL_SENSOR):
 
@@ -104,6 +105,7 @@ class SimLog:
     landed_state: np.ndarray = _arr("1", "MAV_LANDED_STATE_* (0: undefined)")
     battery_V: np.ndarray = _arr("V", "battery terminal voltage (NaN: no battery model)")
     on_ground: np.ndarray = _arr("1", "truth: the vehicle rests on the ground plane")
+    wind_ned_m_s: np.ndarray = _arr("m/s", "the air's velocity at the vehicle, NED (mean, gusts, turbulence)")
 
     @property
     def n(self) -> int:
@@ -145,7 +147,7 @@ def log_widths(n_rotors: int) -> dict[str, int]:
     """Columns per SimLog field (0: one value per row)."""
     vec = {"p_ned_m": 3, "v_ned_m_s": 3, "q_nb_wxyz": 4, "w_frd_rad_s": 3, "est_p_ned_m": 3,
            "est_v_ned_m_s": 3, "est_q_nb_wxyz": 4, "sp_p_ned_m": 3, "sp_v_ned_m_s": 3,
-           "omega_rad_s": n_rotors, "u": n_rotors}
+           "omega_rad_s": n_rotors, "u": n_rotors, "wind_ned_m_s": 3}
     return {f.name: vec.get(f.name, 0) for f in dataclasses.fields(SimLog)}
 
 
@@ -165,7 +167,7 @@ def log_row(engine: Engine) -> tuple:
     bat = engine.battery
     return (v.t_us * 1e-6, v.p_ned_m, v.v_ned_m_s, v.q_nb_wxyz, v.w_frd_rad_s, v.omega_rad_s, est_p, est_v,
             est_q, sp_p, sp_v, engine.u, thrust, b.armed, custom_mode, landed_state,
-            math.nan if bat is None else bat.voltage_V, v.on_ground)
+            math.nan if bat is None else bat.voltage_V, v.on_ground, v.wind_ned_m_s)
 
 
 def log_metadata(engine: Engine, **extra: Any) -> dict:
@@ -193,6 +195,7 @@ class Engine:
         log_rate_hz: float = 50.0,
         battery: Any = None,
         keep_log: bool = True,
+        wind: Any = None,
     ) -> None:
         if BLOCK_US % vehicle.dt_us:
             raise ValueError(f"physics_dt_us: expected a divisor of {BLOCK_US} µs, got {vehicle.dt_us}")
@@ -206,6 +209,7 @@ class Engine:
         self.home = home
         self.seed = int(seed)
         self.battery = battery
+        self.wind = None if wind is None or wind.cfg.calm else wind  # a mavsitl.physics.wind.Wind
         self.on_step: list[Callable[[Engine], None]] = []
         self._timers: list[list] = []  # [due_us, callback], see add_timer
         self._timer_due_us = NEVER_US
@@ -338,6 +342,10 @@ class Engine:
         if not backend.ready(self):
             return False
         v = self.vehicle
+        wind = self.wind
+        if wind is not None:
+            # Held over the block: the turbulence's filters are discretized for BLOCK_US.
+            v.set_wind(wind.step(v.t_us, v.p_ned_m, v.v_ned_m_s))
         imu, mag, baro, gps = advance_block(v, self.sensors, BLOCK_US)
         if imu is None:
             imu = self._last_imu  # a slower IMU: repeat its last sample, as a real driver would

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from mavsitl.engine.core import Engine
+from mavsitl.engine.core import BLOCK_US, Engine
 from mavsitl.link.hil_backend import HilBackend, HilCounters, HilOptions
 from mavsitl.link.transport import Transport
 
@@ -53,6 +53,7 @@ class HilServer:
         status: Callable[[str], None] | None = None,
         log_rate_hz: float = 0.0,
         battery: Any = None,
+        wind: Any = None,
         keep_log: bool = False,
     ) -> None:
         from mavsitl.geodesy import Home
@@ -62,7 +63,7 @@ class HilServer:
         self.backend = HilBackend(options, n_motors=vehicle.airframe.n_rotors, home=self.home,
                                   transport=transport, status=status)
         self.engine = Engine(vehicle, sensors, self.backend, home=self.home, seed=options.seed,
-                             log_rate_hz=log_rate_hz, battery=battery, keep_log=keep_log)
+                             log_rate_hz=log_rate_hz, battery=battery, keep_log=keep_log, wind=wind)
         self.on_step = on_step
         self.engine.on_step.append(self._hook)
         self._stop = threading.Event()
@@ -195,14 +196,16 @@ def build_server(
     keep_log: bool = False,
     airframe: Any = None,
     sensor_config: Any = None,
+    wind_config: Any = None,
 ) -> HilServer:
     """Airframe, vehicle, sensor suite, battery and server for ``options`` (the transport opens on
     ``open()``); ``airframe`` and ``sensor_config`` objects replace the options' names (a scenario
-    has them already)."""
+    has them already); ``wind_config`` (a :class:`mavsitl.physics.wind.WindConfig`) sets the air."""
     from mavsitl.geodesy import Home
     from mavsitl.physics.airframe import airframe_path, load_airframe
     from mavsitl.physics.battery import Battery, spec_for_airframe
     from mavsitl.physics.model import Vehicle
+    from mavsitl.physics.wind import make_wind
     from mavsitl.sensors.config import sensor_config_for_run
     from mavsitl.sensors.suite import SensorSuite
 
@@ -214,5 +217,6 @@ def build_server(
         airframe_path(options.airframe), options.sensors_file)
     sensors = SensorSuite(cfg, rng, home, af.gravity_m_s2)
     battery = Battery(spec_for_airframe(af.motor.max_voltage_V)) if af.motor is not None else None
+    wind = make_wind(wind_config, rng, BLOCK_US * 1e-6)  # after the suite's children: as in-process
     return HilServer(vehicle, sensors, options, home=home, transport=transport, on_step=on_step,
-                     status=status, log_rate_hz=log_rate_hz, battery=battery, keep_log=keep_log)
+                     status=status, log_rate_hz=log_rate_hz, battery=battery, keep_log=keep_log, wind=wind)

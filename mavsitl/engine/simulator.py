@@ -26,6 +26,7 @@ from mavsitl.engine.core import BLOCK_US, Engine, RunOutcome, SimLog
 from mavsitl.geodesy import Home
 from mavsitl.physics.airframe import Airframe, load_airframe
 from mavsitl.physics.model import Vehicle
+from mavsitl.physics.wind import WindConfig, build_wind, make_wind
 from mavsitl.sensors.config import SensorConfig, load_sensor_config
 from mavsitl.sensors.suite import SensorSuite
 
@@ -49,6 +50,7 @@ class Simulator(Engine):
         log_rate_hz: float = 50.0,
         start_at_home: bool = True,
         battery: Any = None,
+        wind: WindConfig | None = None,
     ) -> None:
         if BLOCK_US % physics_dt_us:
             raise ValueError(f"physics_dt_us: expected a divisor of {BLOCK_US} µs, got {physics_dt_us}")
@@ -63,7 +65,8 @@ class Simulator(Engine):
         autopilot = Autopilot(airframe, params, home, level, start_at_home=start_at_home)
         self.truth = bool(truth)
         super().__init__(vehicle, sensors, BuiltinBackend(autopilot, truth=truth), home=home, seed=seed,
-                         log_rate_hz=log_rate_hz, battery=battery)
+                         log_rate_hz=log_rate_hz, battery=battery,
+                         wind=make_wind(wind, rng, BLOCK_US * 1e-6))
 
     @property
     def autopilot(self) -> Autopilot:
@@ -84,6 +87,7 @@ class Simulator(Engine):
         physics_dt_us: int = 1000,
         start_at_home: bool = True,
         battery: Any = None,
+        wind: WindConfig | Mapping[str, Any] | None = None,
     ) -> Simulator:
         """Build from names and plain values: an airframe preset or file, a sensor TOML file or nested
         override dict, autopilot parameters by PX4 name (applied over the airframe's defaults)."""
@@ -114,4 +118,5 @@ class Simulator(Engine):
             physics_dt_us=physics_dt_us,
             start_at_home=start_at_home,
             battery=battery,
+            wind=build_wind(wind) if isinstance(wind, Mapping) else wind,
         )

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import Any
 
 import numpy as np
 
@@ -117,6 +118,18 @@ class Vehicle:
     @property
     def p_ned_m(self) -> np.ndarray:
         return self.x[0:3]
+
+    @property
+    def wind_ned_m_s(self) -> np.ndarray:
+        """The air's velocity (NED, m/s) the drag acts against; a view, set with :meth:`set_wind`."""
+        return self.P[K.P_WIND:K.P_WIND + 3]
+
+    def set_wind(self, wind_ned_m_s: Any) -> None:
+        w = self.P[K.P_WIND:K.P_WIND + 3]
+        w[:] = wind_ned_m_s
+        if not np.all(np.isfinite(w)):
+            w[:] = 0.0
+            raise ValueError(f"set_wind: expected finite numbers, got {wind_ned_m_s!r}")
 
     @property
     def v_ned_m_s(self) -> np.ndarray:

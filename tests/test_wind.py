@@ -1,0 +1,165 @@
+"""The wind model against its definitions: the Dryden PSDs of MIL-F-8785C, the 1 − cos gust, the profiles."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy import signal
+
+from mavsitl import config
+from mavsitl.physics import wind as W
+
+
+def _series(cfg: W.WindConfig, height_m: float, airspeed_m_s: float, dt_s: float, n: int, seed: int = 1):
+    w = W.Wind(cfg, np.random.default_rng(seed), dt_s)
+    return np.array([w.turbulence_step(height_m, airspeed_m_s) for _ in range(n)])
+
+
+@pytest.mark.parametrize("level", ["moderate"])  # the levels differ only in σ, tested below
+def test_dryden_psd_matches_the_spec_transfer_functions(level):
+    """Welch estimates of u, v, w against MIL-F-8785C's Φ(ω), within 10 % in every log-spaced band
+    from 1/50 to 1/4 of the Nyquist frequency (below: too few segments; above: aliasing of the ω⁻² tail)."""
+    h, v, dt = 50.0, 8.0, 0.02
+    n = 2**18
+    cfg = W.WindConfig(turbulence=level)
+    y = _series(cfg, h, v, dt, n)
+    l_uv, l_w, s_uv, s_w = W.dryden_scales(h, W.W20_BY_LEVEL_M_S[level])
+    fs = 1.0 / dt
+    for k, (comp, sigma, scale) in enumerate((("u", s_uv, l_uv), ("v", s_uv, l_uv), ("w", s_w, l_w))):
+        f, p_f = signal.welch(y[:, k], fs=fs, nperseg=8192)
+        # Welch's one-sided PSD per Hz → per rad/s: Φ(ω) = P(f) / 2π.
+        omega, p_omega = 2 * math.pi * f, p_f / (2 * math.pi)
+        edges = np.geomspace(fs / 2 / 50, fs / 2 / 4, 9)
+        for lo, hi in zip(edges[:-1], edges[1:], strict=True):
+            sel = (f >= lo) & (f < hi)
+            want = float(np.mean(W.dryden_psd(omega[sel], sigma, scale, v, comp)))
+            got = float(np.mean(p_omega[sel]))
+            assert abs(got / want - 1.0) < 0.10, f"{comp}: {lo:.3f}-{hi:.3f} Hz {got:.4g} vs {want:.4g}"
+
+
+def test_dryden_variances_are_the_spec_intensities():
+    """The exact discretization keeps each component's variance at σ² (here within 5 %: ~200
+    correlation times of u)."""
+    h, v, dt = 30.0, 10.0, 0.05
+    y = _series(W.WindConfig(turbulence="moderate"), h, v, dt, 2**17, seed=3)
+    _l_uv, _l_w, s_uv, s_w = W.dryden_scales(h, W.W20_BY_LEVEL_M_S["moderate"])
+    assert np.std(y, axis=0) == pytest.approx([s_uv, s_uv, s_w], rel=0.05)
+
+
+def test_dryden_scales_at_20_ft_are_the_spec_values():
+    # At h = 20 ft: L_w = 20 ft, L_u = 20 / (0.177 + 0.01646)^1.2 ft, σ_u/σ_w = 1/(0.19346)^0.4.
+    l_uv, l_w, s_uv, s_w = W.dryden_scales(W.W20_HEIGHT_M, 30 * W.KT_M_S)
+    assert l_w == pytest.approx(20 * 0.3048, rel=1e-12)
+    assert l_uv == pytest.approx(20 / 0.19346**1.2 * 0.3048, rel=1e-12)
+    assert s_w == pytest.approx(0.1 * 30 * 1852 / 3600, rel=1e-12)
+    assert s_uv / s_w == pytest.approx(1 / 0.19346**0.4, rel=1e-12)
+
+
+def test_the_one_minus_cosine_gust_is_exact():
+    g = W.GustSpec(start_s=2.0, duration_s=3.0, peak_m_s=6.0, from_deg=90.0, peak_down_m_s=-1.0)
+    w = W.Wind(W.WindConfig(gusts=(g,)), np.random.default_rng(0), 0.004)
+    for t in np.linspace(0.0, 6.0, 601):
+        n, e, d = w.gust_ned_m_s(round(t * 1e6))
+        tau = t - 2.0
+        f = 0.5 * (1 - math.cos(2 * math.pi * tau / 3.0)) if 0 <= tau <= 3.0 else 0.0
+        # From the east: the air moves west (−E).
+        assert (n, e, d) == pytest.approx((0.0, -6.0 * f, -1.0 * f), abs=1e-12)
+    assert w.gust_ned_m_s(3_500_000)[1] == pytest.approx(-6.0, abs=1e-12)
+
+
+@pytest.mark.parametrize("from_deg, want",
+                         [(0.0, (-1, 0)), (90.0, (0, -1)), (180.0, (1, 0)), (270.0, (0, 1))])
+def test_the_mean_wind_blows_from_from_deg(from_deg, want):
+    w = W.Wind(W.WindConfig(speed_m_s=5.0, from_deg=from_deg, down_m_s=0.5), np.random.default_rng(0), 0.004)
+    assert w.mean_ned_m_s(10.0) == pytest.approx((5 * want[0], 5 * want[1], 0.5), abs=1e-12)
+
+
+def test_profiles_follow_their_laws():
+    power = W.WindConfig(speed_m_s=8.0, profile="power", power_exponent=0.2, reference_height_m=10.0)
+    log = W.WindConfig(speed_m_s=8.0, profile="log", roughness_length_m=0.1, reference_height_m=10.0)
+    for h in (0.5, 2.0, 10.0, 40.0):
+        assert W.profile_factor(power, h) == pytest.approx((h / 10.0) ** 0.2, rel=1e-12)
+        assert W.profile_factor(log, h) == pytest.approx(math.log(h / 0.1) / math.log(100.0), rel=1e-12)
+    assert W.profile_factor(power, 0.0) == 0.0
+    assert W.profile_factor(log, 0.05) == 0.0
+    assert W.profile_factor(W.WindConfig(speed_m_s=8.0), 123.0) == 1.0
+
+
+def test_turbulence_from_the_wind_uses_the_mean_wind_at_20_ft():
+    cfg = W.WindConfig(speed_m_s=10.0, profile="power", turbulence="wind")
+    w = W.Wind(cfg, np.random.default_rng(0), 0.004)
+    assert w._w20 == pytest.approx(10.0 * (W.W20_HEIGHT_M / 10.0) ** (1 / 7), rel=1e-12)
+
+
+def test_a_seed_gives_the_same_wind_and_another_seed_another():
+    cfg = W.WindConfig(speed_m_s=3.0, turbulence="light")
+    p, v = np.array([0.0, 0.0, -20.0]), np.zeros(3)
+
+    def run(seed):
+        w = W.Wind(cfg, np.random.default_rng(seed), 0.004)
+        return np.array([w.step(k * 4000, p, v).copy() for k in range(500)])
+
+    assert np.array_equal(run(7), run(7))
+    assert not np.allclose(run(7), run(8))
+
+
+def test_bad_wind_tables_are_refused_naming_the_field():
+    with pytest.raises(config.ConfigError, match=r"wind\.turbulence.*one of"):
+        W.build_wind({"turbulence": "hurricane"}, file="s.toml")
+    with pytest.raises(config.ConfigError, match=r"wind\.gusts\[0\]\.duration_s"):
+        W.build_wind({"gusts": [{"start_s": 1.0, "duration_s": 0.0, "peak_m_s": 3.0}]}, file="s.toml")
+    with pytest.raises(config.ConfigError, match=r"wind\.speed_m_s"):
+        W.build_wind({"speed_m_s": float("nan")}, file="s.toml")
+    with pytest.raises(config.ConfigError, match="reference_height_m"):
+        W.build_wind({"profile": "log", "reference_height_m": 0.01}, file="s.toml")
+
+
+def _hover_in(wind: dict, drag_lin: float, seconds: float, airframe: str = "iris"):
+    import dataclasses
+
+    from mavsitl.engine.simulator import Simulator
+    from mavsitl.physics.airframe import BodyDrag, load_airframe
+
+    af = load_airframe(airframe)
+    af = dataclasses.replace(af, drag=BodyDrag(linear_N_per_m_s=(drag_lin,) * 3))
+    sim = Simulator.from_options(airframe=af, seed=0, wind=wind, log_rate_hz=50.0)
+    ap = sim.autopilot
+    sim.run(predicate=lambda s: ap.status.prearm_ok, max_us=60_000_000)
+    ap.takeoff(10.0)
+    ap.arm()
+    sim.run_for(seconds)
+    return sim, af
+
+
+def test_the_hover_tilt_in_a_steady_wind_is_atan_drag_over_weight():
+    """Isotropic linear drag c: holding position in a wind w, thrust balances weight and c·w, so the
+    body's z axis leans atan(c·w / (m g)) into the wind (the truth, averaged over the last 10 s)."""
+    c, w = 0.35, 6.0
+    sim, af = _hover_in({"speed_m_s": w, "from_deg": 270.0}, c, 40.0)
+    log = sim.log
+    last = log.t_s > log.t_s[-1] - 10.0
+    q = log.q_nb_wxyz[last]
+    # R_nb[2, 2] = 1 − 2(x² + y²): the cosine of the angle between the body z axis and the vertical.
+    tilt = np.arccos(1.0 - 2.0 * (q[:, 1] ** 2 + q[:, 2] ** 2))
+    want = math.atan(c * w / (af.mass_kg * af.gravity_m_s2))
+    assert float(np.mean(tilt)) == pytest.approx(want, rel=0.01)
+    # Leaning into a wind from the west: the thrust's horizontal part points west (roll left, −).
+    roll = np.arctan2(2 * (q[:, 0] * q[:, 1] + q[:, 2] * q[:, 3]), 1 - 2 * (q[:, 1] ** 2 + q[:, 2] ** 2))
+    assert float(np.mean(roll)) < 0.0
+    assert np.all(np.abs(log.wind_ned_m_s[last] - [0.0, w, 0.0]) < 1e-12)
+    # It held its position while doing so.
+    assert np.max(np.abs(log.p_ned_m[last, :2])) < 0.5
+    sim.close()
+
+
+def test_calm_air_changes_nothing():
+    """No wind table and a calm one fly bit for bit the same flight (the wind's generator is spawned
+    only when there is wind, after the sensors' children)."""
+    a, _ = _hover_in({}, 0.35, 5.0)
+    b, _ = _hover_in({"speed_m_s": 0.0}, 0.35, 5.0)
+    assert np.array_equal(a.log.p_ned_m, b.log.p_ned_m)
+    assert np.all(a.log.wind_ned_m_s == 0.0)
+    a.close()
+    b.close()
