@@ -76,7 +76,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from mavsitl.autopilot.modes import PX4_MODES, px4_custom_mode, px4_mode_name  # noqa: F401 (re-exported)
 from mavsitl.frames import euler_from_quat, wrap_pi
 from mavsitl.geodesy import Home, LocalFrame
-from mavsitl.link.hil import mav_type_for_rotors  # noqa: F401 (re-exported)
+from mavsitl.link.hil import BadInputLog, mav_type_for_rotors  # noqa: F401 (re-exported)
 from mavsitl.link.mission_server import MissionServer, WireItem
 from mavsitl.link.params import ParamRegistry, ParamServer
 
@@ -100,6 +100,13 @@ RETRY_WINDOW_S = 3.0
 PEER_TIMEOUT_S = 10.0
 MAX_DATAGRAMS_PER_SERVICE = 200
 MIN_INTERVAL_US = 2000
+# What the wire can carry back (PX4 converts without these checks: 2^31 µs became a negative interval).
+MSG_ID_MAX = 0xFFFFFF  # MAVLink 2's 24-bit message ids, SET_MESSAGE_INTERVAL's param1 range
+MESSAGE_INTERVAL_ID_MAX = 0xFFFF  # MESSAGE_INTERVAL.message_id is a uint16
+INTERVAL_US_MAX = 2**31 - 1  # MESSAGE_INTERVAL.interval_us is an int32
+# Command altitudes beyond this (m from home) are refused: no multicopter gets there, and a float32
+# altitude of 1e38 would turn the controllers' squared errors into inf.
+ALT_LIMIT_M = 100_000.0
 
 # Default telemetry rates per link (Hz). MISSION_CURRENT is also sent on every change.
 DEFAULT_RATES_HZ: dict[str, dict[int, float]] = {
@@ -372,6 +379,18 @@ def mission_item_to_wire(it) -> WireItem:
     )
 
 
+def check_wire_item(w: WireItem) -> None:
+    """An uploaded item's own rules (:func:`mavsitl.mission.validate_item`), checked as it arrives;
+    MissionRejected with the MAV_MISSION_RESULT naming the field at fault."""
+    from mavsitl.link.mission_server import MissionRejected
+    from mavsitl.mission import MissionError, validate_item
+
+    try:
+        validate_item(wire_to_mission_item(w))
+    except MissionError as exc:
+        raise MissionRejected(exc.problem, exc.result) from None
+
+
 def load_mission_into(vehicle: VehicleApi, items: Sequence[WireItem]) -> None:
     """Hand uploaded items to the autopilot; MissionRejected (result + reason) if it cannot fly them.
 
@@ -508,6 +527,15 @@ def _clamp_int(v: float, lo: int, hi: int) -> int:
     if not math.isfinite(v):
         return lo
     return int(min(hi, max(lo, round(v))))
+
+
+def int_param(v: float, lo: int, hi: int) -> int | None:
+    """A command parameter that stands for an integer in [lo, hi], rounded to the nearest as PX4 does
+    (``roundf``); None for NaN, ±inf or a value outside the range (PX4 would convert those undefined)."""
+    if not math.isfinite(v):
+        return None
+    r = round(v)
+    return r if lo <= r <= hi else None
 
 
 def heading_cdeg(q_nb_wxyz: np.ndarray) -> int:
@@ -837,6 +865,7 @@ class GcsLink:
             set_current=vehicle.set_mission_current,
             current=lambda: self._snap.mission_current if self._snap else -1,
             statustext=self.statustext,
+            check_item=check_wire_item,
             sysid=self.sysid,
             compid=COMPID,
         )
@@ -852,6 +881,7 @@ class GcsLink:
         self._statustext_id = 0
         self._cur_link: _Link | None = None
         self._warned: set[str] = set()
+        self.bad_input = BadInputLog(log)
         self.hook: Callable | None = None  # the on_step hook of attach()
         self._after_ack: list = []
 
@@ -944,6 +974,15 @@ class GcsLink:
             except mavlink.MAVError:
                 ln.bad += 1
                 continue
+            except Exception as exc:  # pymavlink's decoder on input it did not expect: drop the datagram
+                ln.bad += 1
+                self.bad_input.note(
+                    f"parse: {type(exc).__name__}",
+                    f"GCS link '{ln.ep.name}': undecodable datagram from {addr[0]}:{addr[1]} dropped: "
+                    f"{type(exc).__name__}: {exc}",
+                    exc_info=exc,
+                )
+                continue
             for msg in msgs:
                 if msg.get_type() == "BAD_DATA":
                     ln.bad += 1
@@ -955,8 +994,13 @@ class GcsLink:
                 self.received += 1
                 try:
                     self._dispatch(msg, ln, addr, wall)
-                except Exception:  # a malformed request must never stop the vehicle
-                    log.exception("error handling %s from %s", msg.get_type(), addr)
+                except Exception as exc:  # a malformed request must never stop the vehicle
+                    self.bad_input.note(
+                        f"{msg.get_type()}: {type(exc).__name__}",
+                        f"GCS link '{ln.ep.name}': error handling {msg.get_type()} from {addr[0]}:{addr[1]}: "
+                        f"{type(exc).__name__}: {exc}",
+                        exc_info=exc,
+                    )
 
     def _dispatch(self, msg, ln: _Link, addr, wall: float) -> None:
         t = msg.get_type()
@@ -1180,6 +1224,12 @@ class GcsLink:
         if len(self._cmd_cache) > 64:
             self._cmd_cache = {k: v for k, v in self._cmd_cache.items() if wall - v[1] < RETRY_WINDOW_S}
 
+    def _invalid(self, what: str, reason: str) -> tuple[int, str]:
+        """DENIED (MAVLink: "invalid parameters") for a parameter no client means, with one
+        rate-limited log line per command and kind: a peer repeating it cannot fill stderr."""
+        self.bad_input.note(f"{what}: {reason.split(' ', 1)[0]}", f"GCS: {what} refused: {reason}")
+        return mavlink.MAV_RESULT_DENIED, reason
+
     @staticmethod
     def _res(r: Result) -> tuple[int, str]:
         ok, reason = r
@@ -1203,15 +1253,19 @@ class GcsLink:
         if not math.isfinite(z):
             return None, ""
         if frame is None or frame in FRAMES_AMSL:
-            return z - self._home_alt_msl_m(), ""
-        if frame in FRAMES_RELATIVE:
-            return z, ""
-        return None, f"frame {frame} is not supported (use 0/5 AMSL or 3/6 relative)"
+            rel = z - self._home_alt_msl_m()
+        elif frame in FRAMES_RELATIVE:
+            rel = z
+        else:
+            return None, f"frame {frame} is not supported (use 0/5 AMSL or 3/6 relative)"
+        if abs(rel) > ALT_LIMIT_M:
+            return None, f"altitude {z:g} m is {rel:g} m from home, beyond ±{ALT_LIMIT_M:g} m"
+        return rel, ""
 
     def _cmd_takeoff(self, msg, is_int, p, reply):
         alt, err = self._alt_above_home(p[6], msg.frame if is_int else None)
         if err:
-            return mavlink.MAV_RESULT_DENIED, err
+            return self._invalid("NAV_TAKEOFF", err)
         if alt is not None and not alt > 0.0:
             return mavlink.MAV_RESULT_DENIED, (
                 f"takeoff altitude {p[6]:.1f} m is not above home ({self._home_alt_msl_m():.1f} m AMSL)"
@@ -1230,10 +1284,10 @@ class GcsLink:
             return mavlink.MAV_RESULT_DENIED, "DO_SET_MODE needs param1 (base mode) and param2 (main mode)"
         if not int(base) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
             return mavlink.MAV_RESULT_DENIED, "DO_SET_MODE: base mode without CUSTOM_MODE_ENABLED"
-        sub_i = int(sub) if math.isfinite(sub) else 0
-        main_i = int(main)
-        if not (0 <= main_i <= 255 and 0 <= sub_i <= 255):
-            return mavlink.MAV_RESULT_DENIED, f"unknown PX4 mode main={main} sub={sub}"
+        if not (0 <= main < 256 and (not math.isfinite(sub) or 0 <= sub < 256)):
+            return self._invalid("DO_SET_MODE", f"main={main} sub={sub} is not a PX4 mode")
+        # Truncated as PX4's Commander casts them to uint8_t (within range, so nothing wraps).
+        main_i, sub_i = int(main), int(sub) if math.isfinite(sub) else 0
         name = px4_mode_name((sub_i << 24) | (main_i << 16))
         if name is None:
             return mavlink.MAV_RESULT_DENIED, f"unknown PX4 mode main={main_i} sub={sub_i}"
@@ -1269,33 +1323,37 @@ class GcsLink:
     def _cmd_reposition(self, msg, is_int, p, reply):
         lat, lon = self._latlon(msg, is_int, p)
         if math.isfinite(lat) and not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
-            return mavlink.MAV_RESULT_DENIED, f"position {lat}, {lon} is not a latitude/longitude"
+            return self._invalid("DO_REPOSITION", f"position {lat}, {lon} is not a latitude/longitude")
         alt_rel, err = self._alt_above_home(p[6], msg.frame if is_int else None)
         if err:
-            return mavlink.MAV_RESULT_DENIED, err
+            return self._invalid("DO_REPOSITION", err)
         alt_msl = math.nan if alt_rel is None else alt_rel + self._home_alt_msl_m()
         if math.isfinite(p[0]) and p[0] > 0:
             ok, reason = self.vehicle.change_speed(p[0])
             if not ok:
                 return mavlink.MAV_RESULT_DENIED, reason
         # param4: yaw in rad as PX4 reads it (MAVSDK sends rad); NaN keeps the heading.
-        yaw = float(p[3]) if math.isfinite(p[3]) else math.nan
+        yaw = wrap_pi(float(p[3])) if math.isfinite(p[3]) else math.nan
         return self._res(self.vehicle.reposition(lat, lon, alt_msl, yaw))
 
     def _cmd_mission_start(self, msg, is_int, p, reply):
         first = p[0]
         if math.isfinite(first) and first > 0:
-            ok, reason = self.vehicle.set_mission_current(int(first))
+            seq = int_param(first, 0, 0xFFFF)  # a mission seq is a uint16 on the wire
+            if seq is None:
+                return self._invalid("MISSION_START", f"param1 {first!r} is not a mission item index")
+            ok, reason = self.vehicle.set_mission_current(seq)
             if not ok:
                 return mavlink.MAV_RESULT_DENIED, reason
             self._mission_dirty = True
         return self._res(self.vehicle.start_mission())
 
     def _cmd_set_mission_current(self, msg, is_int, p, reply):
-        if not math.isfinite(p[0]) or p[0] < 0:
-            return mavlink.MAV_RESULT_DENIED, f"param1 must be a mission item index, got {p[0]}"
+        seq = int_param(p[0], 0, 0xFFFF)  # a mission seq is a uint16 on the wire
+        if seq is None:
+            return self._invalid("DO_SET_MISSION_CURRENT", f"param1 {p[0]!r} is not a mission item index")
         self._mission_dirty = True
-        return self._res(self.vehicle.set_mission_current(int(p[0])))
+        return self._res(self.vehicle.set_mission_current(seq))
 
     def _cmd_change_speed(self, msg, is_int, p, reply):
         kind, speed = p[0], p[1]
@@ -1308,47 +1366,68 @@ class GcsLink:
         return self._res(self.vehicle.change_speed(speed))
 
     def _cmd_message_interval(self, msg, is_int, p, reply):
-        mid, interval = p[0], p[1]
-        if not (math.isfinite(mid) and math.isfinite(interval)):
-            return mavlink.MAV_RESULT_DENIED, "SET_MESSAGE_INTERVAL needs param1 (message id) and param2 (µs)"
-        mid_i = int(mid)
-        if mid_i not in self.STREAMABLE:
-            return mavlink.MAV_RESULT_DENIED, f"message {mid_i} cannot be streamed"
-        if interval < -1:
-            return mavlink.MAV_RESULT_DENIED, f"interval {interval} µs (expected > 0, 0 = default, -1 = off)"
+        # PX4 (MavlinkReceiver::set_message_interval) rounds param1 and answers FAILED for an id it
+        # does not stream; NaN, inf and ids beyond 24 bits it converts undefined. Here each of those is
+        # an invalid parameter (DENIED), as is an interval MESSAGE_INTERVAL could not report back.
+        mid = int_param(p[0], 0, MSG_ID_MAX)
+        if mid is None:
+            return self._invalid(
+                "SET_MESSAGE_INTERVAL", f"param1 {p[0]!r} is not a message id (an integer 0..{MSG_ID_MAX})"
+            )
+        interval = p[1]
+        if not (math.isfinite(interval) and -1 <= interval <= INTERVAL_US_MAX):
+            return self._invalid(
+                "SET_MESSAGE_INTERVAL",
+                f"param2 {interval!r} is not an interval (-1 = off, 0 = default, up to {INTERVAL_US_MAX} µs)",
+            )
+        if mid not in self.STREAMABLE:
+            return mavlink.MAV_RESULT_DENIED, f"message {mid} cannot be streamed"
         for ln in self._requesting_links(reply):
             if interval == 0:
-                ln.intervals_us[mid_i] = ln.default_intervals_us.get(mid_i, 0)
+                ln.intervals_us[mid] = ln.default_intervals_us.get(mid, 0)
             elif interval < 0:
-                ln.intervals_us[mid_i] = 0
+                ln.intervals_us[mid] = 0
             else:
-                ln.intervals_us[mid_i] = max(MIN_INTERVAL_US, int(interval))
-            ln.next_us.pop(mid_i, None)
+                ln.intervals_us[mid] = max(MIN_INTERVAL_US, int(interval))
+            ln.next_us.pop(mid, None)
         return mavlink.MAV_RESULT_ACCEPTED, ""
 
     def _requesting_links(self, reply) -> list[_Link]:
         # The rate applies to the link the request came in on (as PX4's per-instance streams).
         return [self._cur_link] if self._cur_link is not None else list(self._links)
 
-    def _cmd_get_message_interval(self, msg, is_int, p, reply):
-        if not math.isfinite(p[0]):
-            return mavlink.MAV_RESULT_DENIED, "param1 must be a message id"
-        mid = int(p[0])
-        for ln in self._requesting_links(reply)[:1]:
-            iv = ln.intervals_us.get(mid, 0) if mid in self.STREAMABLE else 0
-            self._after_ack.append(
-                self._mav.message_interval_encode(
-                    mid, iv if iv > 0 else (-1 if mid in self.STREAMABLE else 0)
-                )
+    def _cmd_get_message_interval(self, msg, is_int, p, reply, what: str = "GET_MESSAGE_INTERVAL param1"):
+        # PX4 (MavlinkReceiver::get_message_interval) answers any id, 0 for one it does not stream; an id
+        # MESSAGE_INTERVAL's uint16 cannot carry (or NaN) gets no answer but DENIED here.
+        mid = int_param(p[0], 0, MESSAGE_INTERVAL_ID_MAX)
+        if mid is None:
+            return self._invalid(
+                what.split()[0],
+                f"{what.split()[1]} {p[0]!r} is not a message id MESSAGE_INTERVAL can carry "
+                f"(an integer 0..{MESSAGE_INTERVAL_ID_MAX})",
             )
+        for ln in self._requesting_links(reply)[:1]:
+            if mid in self.STREAMABLE:
+                iv = ln.intervals_us.get(mid, 0)
+                iv = min(iv, INTERVAL_US_MAX) if iv > 0 else -1  # -1: the stream is off
+            else:
+                iv = 0  # MESSAGE_INTERVAL: 0 = not available
+            self._after_ack.append(self._mav.message_interval_encode(mid, iv))
         return mavlink.MAV_RESULT_ACCEPTED, ""
 
     def _cmd_request_message(self, msg, is_int, p, reply):
-        if not math.isfinite(p[0]):
-            return mavlink.MAV_RESULT_DENIED, "param1 must be a message id"
-        mid = int(p[0])
+        # PX4 (MavlinkReceiver::handle_request_message_command) answers DENIED for a message it has no
+        # stream for; QGC's optional requests (AVAILABLE_MODES, COMPONENT_METADATA) end sooner on
+        # UNSUPPORTED, kept here for a valid id; a param1 that is no message id at all is DENIED.
+        mid = int_param(p[0], 0, MSG_ID_MAX)
+        if mid is None:
+            return self._invalid(
+                "REQUEST_MESSAGE", f"param1 {p[0]!r} is not a message id (an integer 0..{MSG_ID_MAX})"
+            )
         if mid == mavlink.MAVLINK_MSG_ID_MESSAGE_INTERVAL:
-            return self._cmd_get_message_interval(msg, is_int, (p[1],) + p[1:], reply)
+            return self._cmd_get_message_interval(
+                msg, is_int, p[1:], reply, what="REQUEST_MESSAGE(MESSAGE_INTERVAL) param2"
+            )
         if mid not in self.REQUESTABLE:
             return mavlink.MAV_RESULT_UNSUPPORTED, ""
         out = self._message(mid)

@@ -58,8 +58,10 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import logging
 import math
 import struct
+import time
 from collections.abc import Callable, Sequence
 from operator import itemgetter
 from typing import Any, NamedTuple
@@ -403,6 +405,52 @@ def sanitize_motor_controls(
             u = 1.0
         out[i] = u
     return out
+
+
+# ---------------------------------------------------------------------------------------------------
+# Hostile input: one log line per kind, not one per datagram
+
+
+class BadInputLog:
+    """Reports refused or unhandleable input from a peer: the first of each kind at once, then at most
+    one line per kind every ``interval_s`` wall seconds, with the count of those not shown.
+
+    A peer that repeats a bad request (or a fuzzer) must not be able to fill stderr, nor hide the
+    simulator's own messages; one line per kind still says what was wrong. ``kind`` is a short key
+    (e.g. ``"GET_MESSAGE_INTERVAL: message id"``), ``text`` the line. With ``exc_info`` the traceback
+    goes to the DEBUG level only.
+    """
+
+    MAX_KINDS = 1024  # kinds come from a peer too: the table is bounded
+
+    def __init__(
+        self, logger: logging.Logger, interval_s: float = 10.0, clock: Callable[[], float] = time.monotonic
+    ) -> None:
+        self.logger = logger
+        self.interval_s = interval_s
+        self._clock = clock
+        self._last: dict[str, float] = {}
+        self._suppressed: dict[str, int] = {}
+        self.total = 0  # every note, shown or not
+
+    def note(self, kind: str, text: str, *, exc_info: Any = None) -> bool:
+        """Log ``text`` unless a line of this kind was logged within ``interval_s``; True if logged."""
+        self.total += 1
+        now = self._clock()
+        last = self._last.get(kind)
+        if last is not None and now - last < self.interval_s:
+            self._suppressed[kind] = self._suppressed.get(kind, 0) + 1
+            return False
+        if last is None and len(self._last) >= self.MAX_KINDS:
+            self._last.clear()
+            self._suppressed.clear()
+        n = self._suppressed.pop(kind, 0)
+        self._last[kind] = now
+        more = f" ({n} more like it in the last {self.interval_s:g} s not shown)" if n else ""
+        self.logger.warning("%s%s", text, more)
+        if exc_info is not None:
+            self.logger.debug("traceback of: %s", text, exc_info=exc_info)
+        return True
 
 
 # ---------------------------------------------------------------------------------------------------
