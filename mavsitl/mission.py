@@ -216,6 +216,160 @@ def _finite(v) -> bool:
     return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
 
 
+def _nan_or_finite(v) -> bool:
+    """NaN ("not set", as MAVSDK sends unused params) or a finite number; ±inf is neither."""
+    return isinstance(v, int | float) and not isinstance(v, bool) and not math.isinf(v)
+
+
+# Bounds of what an item may carry, beyond which it is refused on upload with the field named.
+INT32_MAX = 2**31 - 1  # MISSION_ITEM_INT x / y: what a stored item must fit to be downloaded again
+ALT_LIMIT_M = 100_000.0  # |z| of a positioned item: above any multicopter's ceiling, far inside float32
+# DO_CHANGE_SPEED climb (2) / descent (3): the autopilot sets MPC_Z_VEL_MAX_UP / _DN, whose lower bound
+# (PX4's) is 0.5 m/s; a slower speed would be refused in flight, so it is refused on upload.
+MIN_VERTICAL_SPEED_M_S = 0.5
+
+_R = mavlink  # MAV_MISSION_RESULT names, shorter
+_PARAM_RESULT = (
+    _R.MAV_MISSION_INVALID_PARAM1,
+    _R.MAV_MISSION_INVALID_PARAM2,
+    _R.MAV_MISSION_INVALID_PARAM3,
+    _R.MAV_MISSION_INVALID_PARAM4,
+)
+
+
+def validate_item(it: MissionItem, index: int | None = None) -> MissionItem:
+    """One item's own rules (everything but its seq and the targets of DO_JUMP, which need the whole
+    mission): a known command, a frame it may use, and every field it uses finite and in range.
+    Raises MissionError with the MAV_MISSION_RESULT that names the field, as PX4's
+    ``MavlinkMissionManager::parse_mavlink_mission_item`` answers each item as it arrives
+    (UNSUPPORTED_FRAME, UNSUPPORTED, INVALID_PARAM1..4, INVALID_PARAM5_X, _PARAM6_Y, _PARAM7).
+    Fields a command does not use may hold anything the wire can carry back (NaN included)."""
+    i = it.seq if index is None else index
+    if not isinstance(it, MissionItem):
+        raise MissionError(i, f"expected a MissionItem, got {type(it).__name__}")
+    cmd = it.command
+    name = command_name(cmd)
+    if cmd not in SUPPORTED_COMMANDS:
+        raise MissionError(
+            i,
+            f"unsupported command {name} ({cmd}); mavsitl flies "
+            + ", ".join(sorted(command_name(c) for c in SUPPORTED_COMMANDS)),
+            _R.MAV_MISSION_UNSUPPORTED,
+        )
+    positioned = cmd in NAV_COMMANDS and cmd not in _NO_POSITION
+    if positioned:
+        if it.frame not in GLOBAL_FRAMES:
+            raise MissionError(
+                i,
+                f"{name} in unsupported frame {frame_name(it.frame)} ({it.frame}); "
+                "expected GLOBAL (0), GLOBAL_RELATIVE_ALT (3), GLOBAL_INT (5) or "
+                "GLOBAL_RELATIVE_ALT_INT (6)",
+                _R.MAV_MISSION_UNSUPPORTED_FRAME,
+            )
+    elif it.frame not in GLOBAL_FRAMES and it.frame != mavlink.MAV_FRAME_MISSION:
+        raise MissionError(
+            i,
+            f"{name} in unsupported frame {frame_name(it.frame)} ({it.frame})",
+            _R.MAV_MISSION_UNSUPPORTED_FRAME,
+        )
+    for k, v in enumerate((it.param1, it.param2, it.param3, it.param4)):
+        if not isinstance(v, int | float) or isinstance(v, bool):
+            raise MissionError(i, f"{name}: param{k + 1} is {v!r}, not a number", _PARAM_RESULT[k])
+    if it.frame in GLOBAL_FRAMES:
+        coords = (
+            ("x (latitude degE7)", it.x, 90e7, _R.MAV_MISSION_INVALID_PARAM5_X),
+            ("y (longitude degE7)", it.y, 180e7, _R.MAV_MISSION_INVALID_PARAM6_Y),
+        )
+        for label, v, lim, res in coords:
+            if not _finite(v):
+                raise MissionError(i, f"{name}: {label} is {v!r}, not a finite number", res)
+            if abs(v) > lim:
+                raise MissionError(i, f"{name}: {label} = {v} is out of range ±{lim:.0f}", res)
+    else:
+        # params 5 and 6 of a DO_ or RTL item: unused, but stored as MISSION_ITEM_INT's int32 x / y.
+        for label, v, res in (
+            ("x (param5)", it.x, _R.MAV_MISSION_INVALID_PARAM5_X),
+            ("y (param6)", it.y, _R.MAV_MISSION_INVALID_PARAM6_Y),
+        ):
+            if not _nan_or_finite(v) or (math.isfinite(v) and abs(round(v)) > INT32_MAX):
+                raise MissionError(i, f"{name}: {label} = {v!r} does not fit MISSION_ITEM_INT's int32", res)
+    if not isinstance(it.z, int | float) or isinstance(it.z, bool):
+        raise MissionError(i, f"{name}: z is {it.z!r}, not a number", _R.MAV_MISSION_INVALID_PARAM7)
+    if positioned and cmd != mavlink.MAV_CMD_NAV_LAND:
+        if not _finite(it.z):
+            raise MissionError(
+                i, f"{name}: altitude z is {it.z!r}, not a finite number", _R.MAV_MISSION_INVALID_PARAM7
+            )
+        if abs(it.z) > ALT_LIMIT_M:
+            raise MissionError(
+                i,
+                f"{name}: altitude z = {it.z:g} m is beyond ±{ALT_LIMIT_M:g} m",
+                _R.MAV_MISSION_INVALID_PARAM7,
+            )
+    if cmd == mavlink.MAV_CMD_NAV_WAYPOINT:
+        if not (_nan_or_finite(it.param1) and not it.param1 < 0):
+            raise MissionError(
+                i,
+                f"NAV_WAYPOINT: hold time param1 = {it.param1} s must be >= 0 (NaN: none)",
+                _R.MAV_MISSION_INVALID_PARAM1,
+            )
+        if not (_nan_or_finite(it.param2) and not it.param2 < 0):
+            raise MissionError(
+                i,
+                f"NAV_WAYPOINT: acceptance radius param2 = {it.param2} m must be >= 0 (0/NaN: NAV_ACC_RAD)",
+                _R.MAV_MISSION_INVALID_PARAM2,
+            )
+        if not _nan_or_finite(it.param4):
+            raise MissionError(
+                i,
+                f"NAV_WAYPOINT: yaw param4 = {it.param4} deg is not a heading (NaN: along the track)",
+                _R.MAV_MISSION_INVALID_PARAM4,
+            )
+    elif cmd == mavlink.MAV_CMD_NAV_LOITER_TIME and not (_finite(it.param1) and it.param1 >= 0):
+        raise MissionError(
+            i,
+            f"NAV_LOITER_TIME: time param1 = {it.param1!r} s must be a finite number >= 0",
+            _R.MAV_MISSION_INVALID_PARAM1,
+        )
+    elif cmd == mavlink.MAV_CMD_DO_JUMP:
+        # Bounded to 16 bits: PX4 stores both in 16-bit fields (a larger target wraps to another item there).
+        what = (
+            ("target param1", 0, "is not an item number"),
+            ("repeat count param2", -1, "must be an integer"),
+        )
+        for k, (label, lo, problem) in enumerate(what):
+            v = (it.param1, it.param2)[k]
+            if not _finite(v) or v != int(v) or v < lo or v > 0xFFFF:
+                raise MissionError(i, f"DO_JUMP: {label} = {v!r} {problem} ({lo}..65535)", _PARAM_RESULT[k])
+    elif cmd == mavlink.MAV_CMD_DO_CHANGE_SPEED:
+        kind, speed = it.param1, it.param2
+        # The autopilot reads the type as int(param1): NaN must not reach it.
+        if not (_finite(kind) and int(kind) in (0, 1, 2, 3)):
+            raise MissionError(
+                i, f"DO_CHANGE_SPEED: speed type param1 = {kind!r} is not 0..3", _R.MAV_MISSION_INVALID_PARAM1
+            )
+        if not _finite(speed):
+            raise MissionError(
+                i,
+                f"DO_CHANGE_SPEED: speed param2 = {speed!r} is not a finite number",
+                _R.MAV_MISSION_INVALID_PARAM2,
+            )
+        if speed != -1 and not speed > 0:
+            raise MissionError(
+                i,
+                f"DO_CHANGE_SPEED: speed param2 = {speed} must be > 0 (or -1: unchanged)",
+                _R.MAV_MISSION_INVALID_PARAM2,
+            )
+        if speed != -1 and int(kind) in (2, 3) and speed < MIN_VERTICAL_SPEED_M_S:
+            raise MissionError(
+                i,
+                f"DO_CHANGE_SPEED: {'climb' if int(kind) == 2 else 'descent'} speed param2 = {speed} m/s is "
+                f"below {MIN_VERTICAL_SPEED_M_S} m/s",
+                _R.MAV_MISSION_INVALID_PARAM2,
+            )
+    return it
+
+
 def validate_mission(items: Sequence[MissionItem]) -> list[MissionItem]:
     """The items, checked; raises MissionError naming the first item that cannot be flown."""
     items = list(items)
@@ -229,118 +383,19 @@ def validate_mission(items: Sequence[MissionItem]) -> list[MissionItem]:
                 f"seq is {it.seq}, expected {i} (items must be numbered 0..{n - 1})",
                 mavlink.MAV_MISSION_INVALID_SEQUENCE,
             )
-        cmd = it.command
-        if cmd not in SUPPORTED_COMMANDS:
-            raise MissionError(
-                i,
-                f"unsupported command {command_name(cmd)} ({cmd}); mavsitl flies "
-                + ", ".join(sorted(command_name(c) for c in SUPPORTED_COMMANDS)),
-                mavlink.MAV_MISSION_UNSUPPORTED,
-            )
-        if cmd in DO_COMMANDS:
-            if it.frame not in GLOBAL_FRAMES and it.frame != mavlink.MAV_FRAME_MISSION:
+        validate_item(it, i)
+        if it.command == mavlink.MAV_CMD_DO_JUMP:
+            target = int(it.param1)
+            # A target outside the mission, or the jump itself: the mission as a whole is wrong (PX4).
+            if not 0 <= target < n:
                 raise MissionError(
                     i,
-                    f"{command_name(cmd)} in unsupported frame {frame_name(it.frame)} ({it.frame})",
-                    mavlink.MAV_MISSION_UNSUPPORTED_FRAME,
+                    f"DO_JUMP: target item {target} does not exist (mission has items 0..{n - 1})",
+                    mavlink.MAV_MISSION_INVALID,
                 )
-            _check_do(i, it, n)
-            continue
-        if cmd in _NO_POSITION:
-            if it.frame not in GLOBAL_FRAMES and it.frame != mavlink.MAV_FRAME_MISSION:
-                raise MissionError(
-                    i,
-                    f"{command_name(cmd)} in unsupported frame {frame_name(it.frame)} ({it.frame})",
-                    mavlink.MAV_MISSION_UNSUPPORTED_FRAME,
-                )
-            continue
-        if it.frame not in GLOBAL_FRAMES:
-            raise MissionError(
-                i,
-                f"{command_name(cmd)} in unsupported frame {frame_name(it.frame)} ({it.frame}); "
-                "expected GLOBAL (0), GLOBAL_RELATIVE_ALT (3), GLOBAL_INT (5) or "
-                "GLOBAL_RELATIVE_ALT_INT (6)",
-                mavlink.MAV_MISSION_UNSUPPORTED_FRAME,
-            )
-        for name, v, lim, res in (
-            ("x (latitude degE7)", it.x, 90e7, mavlink.MAV_MISSION_INVALID_PARAM5_X),
-            ("y (longitude degE7)", it.y, 180e7, mavlink.MAV_MISSION_INVALID_PARAM6_Y),
-        ):
-            if not _finite(v):
-                raise MissionError(i, f"{command_name(cmd)}: {name} is {v!r}, not a finite number", res)
-            if abs(v) > lim:
-                raise MissionError(i, f"{command_name(cmd)}: {name} = {v} is out of range ±{lim:.0f}", res)
-        if cmd != mavlink.MAV_CMD_NAV_LAND and not _finite(it.z):
-            raise MissionError(
-                i,
-                f"{command_name(cmd)}: altitude z is {it.z!r}, not a finite number",
-                mavlink.MAV_MISSION_INVALID_PARAM7,
-            )
-        if cmd == mavlink.MAV_CMD_NAV_WAYPOINT:
-            if _finite(it.param1) and it.param1 < 0:
-                raise MissionError(
-                    i,
-                    f"NAV_WAYPOINT: hold time param1 = {it.param1} s is negative",
-                    mavlink.MAV_MISSION_INVALID_PARAM1,
-                )
-            if _finite(it.param2) and it.param2 < 0:
-                raise MissionError(
-                    i,
-                    f"NAV_WAYPOINT: acceptance radius param2 = {it.param2} m is negative",
-                    mavlink.MAV_MISSION_INVALID_PARAM2,
-                )
-        if cmd == mavlink.MAV_CMD_NAV_LOITER_TIME and not (_finite(it.param1) and it.param1 >= 0):
-            raise MissionError(
-                i,
-                f"NAV_LOITER_TIME: time param1 = {it.param1!r} s must be a finite number >= 0",
-                mavlink.MAV_MISSION_INVALID_PARAM1,
-            )
+            if target == i:
+                raise MissionError(i, "DO_JUMP: jumps to itself", mavlink.MAV_MISSION_INVALID)
     return items
-
-
-def _check_do(i: int, it: MissionItem, n: int) -> None:
-    if it.command == mavlink.MAV_CMD_DO_JUMP:
-        target = it.param1
-        if not _finite(target) or target != int(target):
-            raise MissionError(
-                i,
-                f"DO_JUMP: target param1 = {target!r} is not an item number",
-                mavlink.MAV_MISSION_INVALID_PARAM1,
-            )
-        # A target outside the mission, or the jump itself: the mission as a whole is wrong (PX4).
-        if not 0 <= int(target) < n:
-            raise MissionError(
-                i,
-                f"DO_JUMP: target item {int(target)} does not exist (mission has items 0..{n - 1})",
-                mavlink.MAV_MISSION_INVALID,
-            )
-        if int(target) == i:
-            raise MissionError(i, "DO_JUMP: jumps to itself", mavlink.MAV_MISSION_INVALID)
-        if not _finite(it.param2) or it.param2 != int(it.param2) or it.param2 < -1:
-            raise MissionError(
-                i,
-                f"DO_JUMP: repeat count param2 = {it.param2!r} must be an integer >= -1",
-                mavlink.MAV_MISSION_INVALID_PARAM2,
-            )
-    elif it.command == mavlink.MAV_CMD_DO_CHANGE_SPEED:
-        if not _finite(it.param2):
-            raise MissionError(
-                i,
-                f"DO_CHANGE_SPEED: speed param2 = {it.param2!r} is not a finite number",
-                mavlink.MAV_MISSION_INVALID_PARAM2,
-            )
-        if it.param2 != -1 and it.param2 <= 0:
-            raise MissionError(
-                i,
-                f"DO_CHANGE_SPEED: speed param2 = {it.param2} must be > 0 (or -1: unchanged)",
-                mavlink.MAV_MISSION_INVALID_PARAM2,
-            )
-        if _finite(it.param1) and int(it.param1) not in (0, 1, 2, 3):
-            raise MissionError(
-                i,
-                f"DO_CHANGE_SPEED: speed type param1 = {it.param1} is not 0..3",
-                mavlink.MAV_MISSION_INVALID_PARAM1,
-            )
 
 
 # Files ---------------------------------------------------------------------------------------------

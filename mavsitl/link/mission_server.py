@@ -9,8 +9,12 @@ Upload::
                                       times, then the upload is abandoned (ACK OPERATION_CANCELLED)
     GCS → MISSION_ITEM_INT(0)         an item with seq below the expected one is a duplicate: ignored
     ...                               (re-requesting on duplicates exhausts MAVSDK's retry budget); seq
-                                      above it → ACK INVALID_SEQUENCE, upload abandoned; unknown frame →
-                                      ACK UNSUPPORTED_FRAME
+                                      above it → ACK INVALID_SEQUENCE, upload abandoned. Each item is
+                                      checked as it arrives, as PX4 parses each one: an unknown frame →
+                                      ACK UNSUPPORTED_FRAME, another mission_type → ACK ERROR, an x / y
+                                      MISSION_ITEM_INT's int32 cannot carry → INVALID_PARAM5_X / 6_Y, and
+                                      the owner's item rules (``check_item``: command, frame, every field
+                                      finite and in range) → their result; the upload ends there
     veh → MISSION_ACK(result)         after the last item: the autopilot's verdict on the whole mission
                                       (ACCEPTED, or the MissionError's result with a STATUSTEXT naming
                                       the item and the problem). A re-sent last item gets the same ACK.
@@ -43,6 +47,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import struct
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -74,6 +79,25 @@ _INT_FRAMES = {
     mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT,
     mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT,
 }
+_LOCAL_FRAMES = {
+    mavlink.MAV_FRAME_LOCAL_NED,
+    mavlink.MAV_FRAME_LOCAL_ENU,
+    mavlink.MAV_FRAME_LOCAL_OFFSET_NED,
+    mavlink.MAV_FRAME_BODY_NED,
+    mavlink.MAV_FRAME_BODY_OFFSET_NED,
+    mavlink.MAV_FRAME_LOCAL_FRD,
+    mavlink.MAV_FRAME_LOCAL_FLU,
+}
+_INT32 = (-(2**31), 2**31 - 1)
+
+
+def xy_scale(frame: int) -> float:
+    """MISSION_ITEM's float x / y → MISSION_ITEM_INT's int32: degrees ·1e7 in global frames, metres
+    ·1e4 in local ones, and params 5 / 6 as they are otherwise (MAV_FRAME_MISSION), as PX4's
+    ``format_mavlink_mission_item`` rounds ``params[4]`` unscaled."""
+    if frame in _INT_FRAMES:
+        return 1e7
+    return 1e4 if frame in _LOCAL_FRAMES else 1.0
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -97,9 +121,10 @@ class WireItem:
     @classmethod
     def from_msg(cls, msg) -> WireItem:
         if msg.get_type() == "MISSION_ITEM":
-            # The float form: global frames carry degrees, local frames metres (scaled like PX4 by 1e4).
-            scale = 1e7 if msg.frame in _INT_FRAMES else 1e4
-            x, y = _to_int(msg.x, scale), _to_int(msg.y, scale)
+            # The float form, stored as the INT form (which every download must be able to carry).
+            scale = xy_scale(msg.frame)
+            x = _to_int(msg.x, scale, msg.frame, "x (param5)", mavlink.MAV_MISSION_INVALID_PARAM5_X)
+            y = _to_int(msg.y, scale, msg.frame, "y (param6)", mavlink.MAV_MISSION_INVALID_PARAM6_Y)
         else:
             x, y = msg.x, msg.y
         return cls(
@@ -129,8 +154,15 @@ class WireItem:
         return True
 
 
-def _to_int(v: float, scale: float) -> int:
-    return int(round(v * scale)) if math.isfinite(v) else 0
+def _to_int(v: float, scale: float, frame: int, label: str, result: int) -> int:
+    """A float x / y as the int32 of MISSION_ITEM_INT; MissionRejected naming it if it cannot be one.
+    NaN (an unused param 5 / 6) is 0 outside the global frames, where it is a missing coordinate."""
+    if math.isnan(v) and frame not in _INT_FRAMES:
+        return 0
+    r = round(v * scale) if math.isfinite(v) else None
+    if r is None or not _INT32[0] <= r <= _INT32[1]:
+        raise MissionRejected(f"{label} = {v:g} does not fit MISSION_ITEM_INT's int32", result)
+    return int(r)
 
 
 class MissionRejected(Exception):
@@ -145,6 +177,8 @@ class MissionRejected(Exception):
 # autopilot's current item.
 LoadFn = Callable[[Sequence[WireItem]], None]
 SetCurrentFn = Callable[[int], tuple[bool, str]]
+# One item's own rules, checked as it arrives (raise MissionRejected), as PX4 parses each item.
+CheckItemFn = Callable[[WireItem], None]
 
 
 @dataclasses.dataclass(slots=True)
@@ -171,11 +205,13 @@ class MissionServer:
         set_current: SetCurrentFn,
         current: Callable[[], int],
         statustext: Callable[[int, str], None],
+        check_item: CheckItemFn | None = None,
         sysid: int = 1,
         compid: int = 1,
     ) -> None:
         self._mav = mav
         self._load = load
+        self._check_item = check_item
         self._set_current = set_current
         self._current = current
         self._statustext = statustext
@@ -264,21 +300,41 @@ class MissionServer:
                 f"Mission upload failed: item {msg.seq} received, expected {expected}",
             )
             return
-        if msg.frame not in SUPPORTED_FRAMES:
-            self._up = None
-            self._ack(reply, msg, mavlink.MAV_MISSION_UNSUPPORTED_FRAME)
-            self._statustext(
-                mavlink.MAV_SEVERITY_WARNING,
-                f"Mission upload failed: item {msg.seq}: unsupported frame {msg.frame}",
+        if getattr(msg, "mission_type", 0) != up.mission_type:
+            # PX4 answers an item of another mission type with MAV_MISSION_ERROR and ends the upload.
+            self._refuse_item(
+                reply,
+                msg,
+                mavlink.MAV_MISSION_ERROR,
+                f"mission type {msg.mission_type}, the upload is of type {up.mission_type}",
             )
             return
-        up.items.append(WireItem.from_msg(msg))
+        if msg.frame not in SUPPORTED_FRAMES:
+            self._refuse_item(
+                reply, msg, mavlink.MAV_MISSION_UNSUPPORTED_FRAME, f"unsupported frame {msg.frame}"
+            )
+            return
+        try:
+            item = WireItem.from_msg(msg)
+            if self._check_item is not None:
+                self._check_item(item)
+        except MissionRejected as exc:
+            self._refuse_item(reply, msg, exc.result, str(exc))
+            return
+        up.items.append(item)
         up.last_s, up.retries = now_s, 0
         if len(up.items) < up.count:
             self._request(up)
             return
         self._up = None
         self._finish(reply, msg, partner, up.items)
+
+    def _refuse_item(self, reply, msg, result: int, reason: str) -> None:
+        """End the upload at this item with ``result``, as PX4 answers the item it cannot parse; the
+        stored mission stays as it was."""
+        self._up = None
+        self._ack(reply, msg, result)
+        self._statustext(mavlink.MAV_SEVERITY_WARNING, f"Mission rejected: mission item {msg.seq}: {reason}")
 
     def _finish(self, reply, msg, partner, items: list[WireItem]) -> None:
         try:
@@ -312,14 +368,34 @@ class MissionServer:
             return
         it = items[msg.seq]
         current = 1 if it.seq == self._current() else 0
-        head = (msg.get_srcSystem(), msg.get_srcComponent(), it.seq, it.frame, it.command, current,
-                it.autocontinue, it.param1, it.param2, it.param3, it.param4)
+        head = (
+            msg.get_srcSystem(),
+            msg.get_srcComponent(),
+            it.seq,
+            it.frame,
+            it.command,
+            current,
+            it.autocontinue,
+            it.param1,
+            it.param2,
+            it.param3,
+            it.param4,
+        )
         if msg.get_type() == "MISSION_REQUEST_INT":
-            reply(self._mav.mission_item_int_encode(*head, it.x, it.y, it.z, it.mission_type))
+            out = self._mav.mission_item_int_encode(*head, it.x, it.y, it.z, it.mission_type)
         else:
             # Legacy MISSION_ITEM carries x, y as float degrees (or local metres): undo the int scaling.
-            scale = 1e-7 if it.frame in _INT_FRAMES else 1e-4
-            reply(self._mav.mission_item_encode(*head, it.x * scale, it.y * scale, it.z, it.mission_type))
+            scale = xy_scale(it.frame)
+            out = self._mav.mission_item_encode(*head, it.x / scale, it.y / scale, it.z, it.mission_type)
+        try:
+            out.pack(self._mav)  # what the reply will do: an item that cannot travel is refused here
+        except struct.error:
+            self._ack(reply, msg, mavlink.MAV_MISSION_ERROR, mtype)
+            self._statustext(
+                mavlink.MAV_SEVERITY_ERROR, f"Mission item {msg.seq} cannot be sent: out of range"
+            )
+            return
+        reply(out)
 
     # Clear, set current ------------------------------------------------------------------------------
     def _on_clear(self, msg, reply, partner, now_s) -> None:
