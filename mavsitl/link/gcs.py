@@ -97,6 +97,7 @@ CAPABILITIES = (
     | mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
 )
 RETRY_WINDOW_S = 3.0
+REFUSAL_TEXT_S = 2.0  # wall s: one STATUSTEXT per distinct refusal within this
 PEER_TIMEOUT_S = 10.0
 MAX_DATAGRAMS_PER_SERVICE = 200
 MIN_INTERVAL_US = 2000
@@ -882,6 +883,7 @@ class GcsLink:
         self._cur_link: _Link | None = None
         self._warned: set[str] = set()
         self.bad_input = BadInputLog(log)
+        self._refusal_texts: dict[str, float] = {}
         self.hook: Callable | None = None  # the on_step hook of attach()
         self._after_ack: list = []
 
@@ -1212,7 +1214,15 @@ class GcsLink:
         for severity, text in events:
             self.statustext(severity, text)
         if result != mavlink.MAV_RESULT_ACCEPTED and reason and not any(reason in t for _, t in events):
-            self.statustext(mavlink.MAV_SEVERITY_WARNING, f"{_command_name(cmd)} rejected: {reason}")
+            text = f"{_command_name(cmd)} rejected: {reason}"
+            # The same refusal again within REFUSAL_TEXT_S gets its ACK only: a flood of one bad command
+            # would otherwise send several STATUSTEXT chunks per datagram to every client.
+            last = self._refusal_texts.get(text)
+            if last is None or wall - last >= REFUSAL_TEXT_S:
+                if len(self._refusal_texts) > 256:
+                    self._refusal_texts.clear()
+                self._refusal_texts[text] = wall
+                self.statustext(mavlink.MAV_SEVERITY_WARNING, text)
 
     def _state_key(self) -> tuple[bool, int]:
         """What a state-changing command changes; a 'retry' after it moved on is a new command."""
@@ -1479,6 +1489,8 @@ class GcsLink:
         a[[bool(m & (1 << i)) for i in range(6, 9)]] = np.nan
         yaw = math.nan if m & mavlink.POSITION_TARGET_TYPEMASK_YAW_IGNORE else float(msg.yaw)
         yaw_rate = math.nan if m & mavlink.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE else float(msg.yaw_rate)
+        if self._infinite_setpoint("SET_POSITION_TARGET_LOCAL_NED", p, v, a, yaw, yaw_rate):
+            return
         s = self._snap
         assert s is not None
         f = msg.coordinate_frame
@@ -1510,9 +1522,15 @@ class GcsLink:
         elif f in FRAMES_RELATIVE:
             alt_msl = msg.alt + self._home_alt_msl_m()
         else:
-            self.statustext(
-                mavlink.MAV_SEVERITY_WARNING, f"SET_POSITION_TARGET_GLOBAL_INT: frame {f} not supported"
-            )
+            self._warn_once(f"SET_POSITION_TARGET_GLOBAL_INT: frame {f} not supported")
+            return
+        if m & 0b111 != 0b111 and not (
+            abs(msg.lat_int) <= 900_000_000 and abs(msg.lon_int) <= 1_800_000_000 and math.isfinite(alt_msl)
+        ):
+            # Projected, a latitude beyond the pole or an infinite altitude is no place (NaN, or inf).
+            self._warn_once("SET_POSITION_TARGET_GLOBAL_INT: the position is no latitude/longitude/altitude")
+            self.bad_input.note("SET_POSITION_TARGET_GLOBAL_INT: position", "GCS: an offboard position that "
+                                f"is no place ignored: {msg.lat_int}, {msg.lon_int}, {alt_msl} m")
             return
         n, e, d = self.frame.to_ned(msg.lat_int * 1e-7, msg.lon_int * 1e-7, alt_msl)
         p = np.array([n, e, d])
@@ -1523,6 +1541,8 @@ class GcsLink:
         a[[bool(m & (1 << i)) for i in range(6, 9)]] = np.nan
         yaw = math.nan if m & mavlink.POSITION_TARGET_TYPEMASK_YAW_IGNORE else float(msg.yaw)
         yaw_rate = math.nan if m & mavlink.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE else float(msg.yaw_rate)
+        if self._infinite_setpoint("SET_POSITION_TARGET_GLOBAL_INT", p, v, a, yaw, yaw_rate):
+            return
         self._offboard(p, v, a, yaw, yaw_rate)
 
     def _attitude_target(self, msg) -> None:
@@ -1577,6 +1597,15 @@ class GcsLink:
                 yaw_rate_rad_s=yaw_rate,
             )
         )
+
+    def _infinite_setpoint(self, what: str, *values) -> bool:
+        """True (and said once) if a used setpoint field is ±inf: NaN means "not controlled", but an
+        infinite target has no meaning, and rotated into NED it would become NaN."""
+        if not any(np.isinf(np.asarray(v, dtype=float)).any() for v in values):
+            return False
+        self._warn_once(f"{what}: a setpoint is infinite, ignored")
+        self.bad_input.note(f"{what}: inf", f"GCS: {what} with an infinite setpoint ignored")
+        return True
 
     def _warn_once(self, text: str) -> None:
         if text not in self._warned:

@@ -117,6 +117,7 @@ class HilCounters:
     bad_commands: int = 0
     other_messages: int = 0
     lockstep_timeouts: int = 0
+    bad_input: int = 0  # input that failed to decode or to be handled (dropped, logged once per kind)
     free_run_blocks: int = 0
     lockstep_blocks: int = 0
 
@@ -176,6 +177,7 @@ class HilBackend:
         self._last_status_sim_us = 0
         self._t_us = 0
         self._engine: Any = None
+        self.bad_input = hil.BadInputLog(log)
 
     # Lifecycle ----------------------------------------------------------------------------------------
 
@@ -405,7 +407,16 @@ class HilBackend:
         if not data:
             return
         c = self.counters
-        for msg in self.codec.feed_fast(data, datagram=tr.is_datagram):
+        try:
+            msgs = self.codec.feed_fast(data, datagram=tr.is_datagram)
+        except Exception as exc:  # pymavlink's decoder on input it did not expect: drop these bytes
+            self.codec.reset()
+            c.bad_input += 1
+            self.bad_input.note(f"parse: {type(exc).__name__}",
+                                f"HIL link: undecodable input dropped: {type(exc).__name__}: {exc}",
+                                exc_info=exc)
+            return
+        for msg in msgs:
             mid = msg.get_msgId()
             if mid == hil.MSG_HIL_ACTUATOR_CONTROLS:
                 self._pending.append(msg)
@@ -414,7 +425,13 @@ class HilBackend:
                 c.heartbeats_received += 1
             elif mid == hil.MSG_COMMAND_LONG:
                 c.commands_received += 1
-                self._command(msg, tr)
+                try:
+                    self._command(msg, tr)
+                except Exception as exc:  # nothing an autopilot sends may stop the simulator
+                    c.bad_input += 1
+                    self.bad_input.note(f"COMMAND_LONG: {type(exc).__name__}",
+                                        f"HIL link: error handling COMMAND_LONG {msg.command}: "
+                                        f"{type(exc).__name__}: {exc}", exc_info=exc)
             else:
                 c.other_messages += 1
 
@@ -425,6 +442,8 @@ class HilBackend:
         if msg.command == m2.MAV_CMD_SET_MESSAGE_INTERVAL and not (math.isfinite(p1) and math.isfinite(p2)):
             self.counters.bad_commands += 1
             result = m2.MAV_RESULT_DENIED  # an interval that is not a number cannot be honoured
+            self.bad_input.note("SET_MESSAGE_INTERVAL: not a number",
+                                f"HIL link: SET_MESSAGE_INTERVAL({p1}, {p2}) refused: not a number")
         elif msg.command == m2.MAV_CMD_SET_MESSAGE_INTERVAL and p1 == hil.MSG_HIL_STATE_QUATERNION:
             if p2 < 0:
                 self._truth_interval_us = 0
