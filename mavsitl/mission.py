@@ -291,7 +291,7 @@ def validate_item(it: MissionItem, index: int | None = None) -> MissionItem:
             ("x (param5)", it.x, _R.MAV_MISSION_INVALID_PARAM5_X),
             ("y (param6)", it.y, _R.MAV_MISSION_INVALID_PARAM6_Y),
         ):
-            if not _nan_or_finite(v) or (math.isfinite(v) and abs(round(v)) > INT32_MAX):
+            if not _nan_or_finite(v) or (math.isfinite(v) and not -INT32_MAX - 1 <= round(v) <= INT32_MAX):
                 raise MissionError(i, f"{name}: {label} = {v!r} does not fit MISSION_ITEM_INT's int32", res)
     if not isinstance(it.z, int | float) or isinstance(it.z, bool):
         raise MissionError(i, f"{name}: z is {it.z!r}, not a number", _R.MAV_MISSION_INVALID_PARAM7)
