@@ -243,6 +243,59 @@ def test_ccw_rotors_yaw_the_nose_right(preset):
     assert frames.euler_from_quat(v.q_nb_wxyz)[2] > 0
 
 
+def test_rotor_spin_up_turns_the_body_by_its_momentum_change():
+    """MavFull, quad_x level in the air, the CCW pair at hover + 0.5 V and the CW pair at − 0.5 V for
+    0.9 s: roll and pitch torques cancel, so ω = (0, 0, r) and −ω × h, −ω × Jω vanish, and the yaw
+    momentum balance is exact: J_zz r(t) = Σ spin_i (d ∫Ω_i² dt + I_zzm ΔΩ_i). The second term is
+    the reaction to the rotors' spin-up (the paper's eq. 27 omits it)."""
+    af = load_airframe("quad_x")
+    v = Vehicle(af, level="full", dt_us=250)
+    om0 = af.hover_rotor_speed_rad_s
+    airborne(v, z_m=-1000.0, omega=om0)
+    spin = np.array([1.0 if r.spin == "ccw" else -1.0 for r in af.rotors])
+    v.set_voltages(af.stationary_voltage(np.full(4, om0)) + 0.5 * spin)
+    omegas = [v.omega_rad_s.copy()]
+    for _ in range(3600):
+        v.step(1)
+        omegas.append(v.omega_rad_s.copy())
+    om = np.array(omegas)
+    dt = v.dt_us * 1e-6
+    # Simpson's rule on the 250 µs samples: the rotor speeds are smooth (errors ~1e-12 here).
+    from scipy.integrate import simpson
+
+    int_om2 = simpson(om**2, dx=dt, axis=0)
+    d, izzm, jzz = af.drag_coeff_N_m_s2, af.rotor_inertia, af.inertia_kg_m2[2][2]
+    steady = float(spin @ (d * int_om2))
+    reaction = float(spin @ (izzm * (om[-1] - om[0])))
+    assert v.w_frd_rad_s[2] * jzz == pytest.approx(steady + reaction, rel=1e-6)
+    assert abs(v.w_frd_rad_s[0]) < 1e-9 and abs(v.w_frd_rad_s[1]) < 1e-9
+    assert abs(reaction) > 0.2 * abs(steady)  # the spin-up term matters here
+
+
+def test_a_lagged_rotor_speed_command_is_clamped_to_omega_max():
+    af = dataclasses.replace(load_airframe("pelican"), motor=dataclasses.replace(
+        load_airframe("pelican").motor, lag_time_constant_s=0.02))
+    v = Vehicle(af, level="simple")
+    airborne(v, z_m=-1000.0)
+    v.set_rotor_speeds(np.full(af.n_rotors, 2000.0))
+    v.step(400)  # 20 time constants
+    np.testing.assert_allclose(v.omega_rad_s, af.max_rotor_speed_rad_s, rtol=1e-8)
+
+
+def test_mavbase_motor_commands_carry_the_rotor_momentum():
+    """At MavBase, motor commands give the wrench and h_z = −I_zzm Σ spin_i Ω_i, so a rolling vehicle
+    feels −ω × h as at the other levels."""
+    af = load_airframe("quad_x")
+    v = Vehicle(af, level="base")
+    u = np.array([0.6, 0.5, 0.55, 0.45])
+    v.set_motor_commands(u)
+    omega = np.zeros(4)
+    omega[af.channel_map] = u * af.max_rotor_speed_rad_s
+    spin = np.array([1.0 if r.spin == "ccw" else -1.0 for r in af.rotors])
+    assert v.inp[4] == pytest.approx(-af.rotor_inertia * float(spin @ omega), rel=1e-12)
+    assert abs(v.inp[4]) > 1e-5
+
+
 def test_loop_through_90_and_180_degrees_pitch():
     _, v = _torque_free_body()
     airborne(v, z_m=-1e4, w_frd_rad_s=(0.0, np.pi, 0.0))

@@ -136,19 +136,6 @@ def derivatives(x, inp, P, A5, xdot, aux):
     xdot[8] = 0.5 * (q0 * wy - q1 * wz + q3 * wx)
     xdot[9] = 0.5 * (q0 * wz + q1 * wy - q2 * wx)
 
-    # Rotational dynamics, eq. (27): J ω̇ = τ − ω × (J ω) − ω × h.
-    j = P_J
-    ji = P_JINV
-    Lx = P[j] * wx + P[j + 1] * wy + P[j + 2] * wz
-    Ly = P[j + 3] * wx + P[j + 4] * wy + P[j + 5] * wz
-    Lz = P[j + 6] * wx + P[j + 7] * wy + P[j + 8] * wz + hz
-    mx = tx - (wy * Lz - wz * Ly)
-    my = ty - (wz * Lx - wx * Lz)
-    mz = tz - (wx * Ly - wy * Lx)
-    xdot[10] = P[ji] * mx + P[ji + 1] * my + P[ji + 2] * mz
-    xdot[11] = P[ji + 3] * mx + P[ji + 4] * my + P[ji + 5] * mz
-    xdot[12] = P[ji + 6] * mx + P[ji + 7] * my + P[ji + 8] * mz
-
     # Rotor speeds.
     power = 0.0
     if level == LEVEL_FULL:
@@ -172,13 +159,37 @@ def derivatives(x, inp, P, A5, xdot, aux):
             power += v * cur
     elif level == LEVEL_SIMPLE and P[P_LAG_TAU] > 0.0:
         tau = P[P_LAG_TAU]
+        om_max = P[P_OMEGA_MAX]
         for i in range(n):
-            xdot[13 + i] = (inp[i] - x[13 + i]) / tau
+            # The lag runs towards the command clamped to the rotor's range (eq. 34), as without lag.
+            cmd = inp[i]
+            cmd = 0.0 if cmd < 0.0 else (om_max if cmd > om_max else cmd)
+            xdot[13 + i] = (cmd - x[13 + i]) / tau
             aux[7 + i] = 0.0
     else:
         for i in range(n):
             xdot[13 + i] = 0.0
             aux[7 + i] = 0.0
+    # Rotational dynamics, eq. (27) with the rotors' momentum change: J ω̇ = τ − ω × (J ω) − ω × h − ḣ.
+    # ḣ_z = −I_zzm Σ spin_i Ω̇_i: the motor torque that spins a rotor up turns the body the other way
+    # (the paper's eq. 27 drops it; the steady part d Ω² is in the actuation matrix's yaw row).
+    j = P_J
+    ji = P_JINV
+    Lx = P[j] * wx + P[j + 1] * wy + P[j + 2] * wz
+    Ly = P[j + 3] * wx + P[j + 4] * wy + P[j + 5] * wz
+    Lz = P[j + 6] * wx + P[j + 7] * wy + P[j + 8] * wz + hz
+    mx = tx - (wy * Lz - wz * Ly)
+    my = ty - (wz * Lx - wx * Lz)
+    mz = tz - (wx * Ly - wy * Lx)
+    if level != LEVEL_BASE:
+        spin_accel = 0.0
+        for i in range(n):
+            spin_accel += A5[4, i] * xdot[13 + i]
+        mz += P[P_IZZM] * spin_accel
+    xdot[10] = P[ji] * mx + P[ji + 1] * my + P[ji + 2] * mz
+    xdot[11] = P[ji + 3] * mx + P[ji + 4] * my + P[ji + 5] * mz
+    xdot[12] = P[ji + 6] * mx + P[ji + 7] * my + P[ji + 8] * mz
+
     aux[7 + n] = power
     xdot[13 + n] = 0.0
     xdot[14 + n] = 0.0

@@ -202,7 +202,11 @@ class Vehicle:
         elif self.level == "simple":
             np.multiply(rotor_u, self._omega_max, out=self._inp_rotors)
         else:
-            self.set_wrench(*(self.airframe.actuation_matrix @ (rotor_u * self._omega_max) ** 2))
+            omega = rotor_u * self._omega_max
+            # The rotors' momentum along body z (physical sign, see kernel): its gyroscopic torque
+            # −ω × h acts at MavBase too when the wrench comes from motor commands.
+            h_z = -self.airframe.rotor_inertia * float(self.airframe.spin_signs @ omega)
+            self.set_wrench(*(self.airframe.actuation_matrix @ omega**2), h_rotor_z_N_m_s=h_z)
 
     def set_voltages(self, voltage_V: np.ndarray) -> None:
         self._require("full")
