@@ -210,6 +210,7 @@ class Engine:
         self.seed = int(seed)
         self.battery = battery
         self.wind = None if wind is None or wind.cfg.calm else wind  # a mavsitl.physics.wind.Wind
+        self.faults: Any = None  # mavsitl.engine.faults.Faults, made by the first inject_fault
         self.on_step: list[Callable[[Engine], None]] = []
         self._timers: list[list] = []  # [due_us, callback], see add_timer
         self._timer_due_us = NEVER_US
@@ -272,6 +273,16 @@ class Engine:
         writer = open_log_writer(path, log_schema(self.airframe.n_rotors), log_metadata(self, **metadata))
         self.record_to(writer)
         return writer
+
+    def inject_fault(self, spec: Any) -> None:
+        """Add a :class:`mavsitl.engine.faults.FaultSpec` (active on its own start and duration). Its
+        noise comes from a generator of its own, seeded by the run's seed, so the sensors' streams
+        are the same with or without faults until a fault acts."""
+        if self.faults is None:
+            from mavsitl.engine.faults import FAULT_STREAM, Faults
+
+            self.faults = Faults(self, np.random.default_rng([self.seed, FAULT_STREAM]))
+        self.faults.inject(spec)
 
     def add_timer(self, callback: Callable[[Engine], int], first_us: int = 0) -> Callable[[], None]:
         """Call ``callback(engine)`` after the first block that ends at ``t_us >= first_us`` (a timer
@@ -346,11 +357,17 @@ class Engine:
         if wind is not None:
             # Held over the block: the turbulence's filters are discretized for BLOCK_US.
             v.set_wind(wind.step(v.t_us, v.p_ned_m, v.v_ned_m_s))
+        faults = self.faults
+        if faults is not None:
+            faults.update(v.t_us)
         imu, mag, baro, gps = advance_block(v, self.sensors, BLOCK_US)
         if imu is None:
             imu = self._last_imu  # a slower IMU: repeat its last sample, as a real driver would
         self._last_imu = imu
-        readings = self.readings = SensorReadings(imu, mag, baro, gps)
+        readings = SensorReadings(imu, mag, baro, gps)
+        if faults is not None:
+            readings = faults.readings(readings, v.t_us)
+        self.readings = readings
         kept = self._kept_readings
         if kept is not None:
             kept.append(readings)
@@ -360,7 +377,7 @@ class Engine:
         u = backend.exchange(self, readings)
         if u is not None:
             self.u[:] = u
-        v.set_motor_commands(self.u)
+        v.set_motor_commands(self.u if faults is None else faults.motors(self.u))
         bat = self.battery
         if bat is not None:
             from mavsitl.physics.battery import motor_power_W

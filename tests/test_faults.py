@@ -1,0 +1,220 @@
+"""Injected faults change exactly what they name: twin flights of one seed, one with the fault."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from mavsitl import config
+from mavsitl.engine.faults import FaultSpec, build_fault
+from mavsitl.engine.simulator import Simulator
+from mavsitl.sensors.atmosphere import pressure_altitude_m
+
+SENSORS = ("imu", "mag", "baro", "gps")
+
+
+def _hovering(seed: int = 3) -> Simulator:
+    sim = Simulator.from_options(airframe="iris", seed=seed, log_rate_hz=0)
+    ap = sim.autopilot
+    sim.run(predicate=lambda s: ap.status.prearm_ok, max_us=60_000_000)
+    ap.takeoff(10.0)
+    ap.arm()
+    sim.run_for(8.0)
+    return sim
+
+
+def _fields(sample) -> dict:
+    if sample is None:
+        return {}
+    return {k: np.asarray(getattr(sample, k), dtype=float).copy() for k in sample.__slots__}
+
+
+def _twins(spec_at, blocks: int = 50):
+    """Readings of each block of a faulted flight and its healthy twin, from the fault's start on."""
+    a, b = _hovering(), _hovering()
+    t0 = a.t_s + 0.1
+    spec = spec_at(t0)
+    b.inject_fault(spec)
+    got_a, got_b = [], []
+    a.on_step.append(lambda s: got_a.append(s.readings))
+    b.on_step.append(lambda s: got_b.append(s.readings))
+    a.run_for(0.1)
+    b.run_for(0.1)
+    assert all(_same(x, y) for x, y in zip(got_a, got_b, strict=True)), "differs before its start"
+    got_a.clear()
+    got_b.clear()
+    # One block only: after it the autopilot reacts and the flights part.
+    a.run(until_us=a.t_us + 4000 * blocks)
+    b.run(until_us=b.t_us + 4000 * blocks)
+    return a, b, got_a, got_b, spec
+
+
+def _same(x, y) -> bool:
+    return all(_eq(getattr(x, n), getattr(y, n)) for n in SENSORS)
+
+
+def _eq(p, q) -> bool:
+    if p is None or q is None:
+        return p is q
+    fp, fq = _fields(p), _fields(q)
+    return fp.keys() == fq.keys() and all(np.array_equal(fp[k], fq[k]) for k in fp)
+
+
+def _only(named: str, a_readings, b_readings) -> None:
+    """At the fault's first block, only the named sensor's reading differs."""
+    ra, rb = a_readings[0], b_readings[0]
+    for n in SENSORS:
+        if n != named:
+            assert _eq(getattr(ra, n), getattr(rb, n)), f"{n} changed too"
+
+
+def test_a_gps_bias_moves_the_fix_by_the_vector_and_nothing_else():
+    jump = (50.0, -20.0, 5.0)
+    a, b, ra, rb, _ = _twins(lambda t: FaultSpec(unit="gps", kind="bias", start_s=t, vector=jump), blocks=30)
+    from mavsitl.geodesy import LocalFrame
+
+    frame = LocalFrame(a.home)
+    pairs = [(x.gps, y.gps) for x, y in zip(ra, rb, strict=True) if x.gps is not None]
+    assert pairs
+    first = next(i for i, r in enumerate(ra) if r.gps is not None)
+    _only("gps", ra[first:], rb[first:])
+    for x, y in pairs[:1]:
+        d = np.subtract(frame.to_ned(y.lat_deg, y.lon_deg, y.alt_msl_m), frame.to_ned(x.lat_deg, x.lon_deg,
+                                                                                        x.alt_msl_m))
+        assert d == pytest.approx([50.0, -20.0, 5.0], abs=1e-6)
+        assert np.array_equal(x.vel_ned_m_s, y.vel_ned_m_s) and x.eph_m == y.eph_m
+
+
+def test_a_baro_bias_adds_its_metres_to_the_pressure_altitude():
+    a, b, ra, rb, _ = _twins(lambda t: FaultSpec(unit="baro", kind="bias", start_s=t, value=20.0), blocks=20)
+    first = next(i for i, r in enumerate(ra) if r.baro is not None)
+    _only("baro", ra[first:], rb[first:])
+    x, y = ra[first].baro, rb[first].baro
+    assert y.pressure_alt_m - x.pressure_alt_m == pytest.approx(20.0, abs=1e-6)
+    assert pressure_altitude_m(y.pressure_hPa * 100.0) == pytest.approx(y.pressure_alt_m, abs=1e-9)
+
+
+@pytest.mark.parametrize("unit", ["mag", "baro", "gps"])
+def test_a_dropout_delivers_nothing_of_that_sensor(unit):
+    a, b, ra, rb, _ = _twins(lambda t: FaultSpec(unit=unit, kind="dropout", start_s=t), blocks=40)
+    assert any(getattr(r, unit) is not None for r in ra)
+    assert all(getattr(r, unit) is None for r in rb)
+    _only(unit, ra, rb)
+
+
+def test_a_stuck_magnetometer_repeats_its_last_healthy_field():
+    a, b, ra, rb, _ = _twins(lambda t: FaultSpec(unit="mag", kind="stuck", start_s=t), blocks=40)
+    got = [r.mag.field_frd_gauss for r in rb if r.mag is not None]
+    assert len(got) >= 5 and all(np.array_equal(g, got[0]) for g in got)
+    assert not all(np.array_equal(r.mag.field_frd_gauss, got[0]) for r in ra if r.mag is not None)
+
+
+def test_gyro_noise_scales_the_per_sample_sigma_by_k():
+    """k = 5: the faulted twin's gyro minus the healthy one's (the same samples underneath) is
+    √(k² − 1)·σ_gyro times the faults' own generator's normals, so the total σ is k·σ_gyro; the
+    accelerometer is untouched."""
+    k = 5.0
+    a, b, ra, rb, _ = _twins(lambda t: FaultSpec(unit="gyro", kind="noise", start_s=t, value=k), blocks=1)
+    sim = Simulator.from_options(airframe="iris")
+    g = sim.sensor_config.imu
+    sigma = g.gyro.noise_density_rad_s_per_sqrt_Hz * math.sqrt(g.rate_hz)
+    d = rb[0].imu.gyro_frd_rad_s - ra[0].imu.gyro_frd_rad_s
+    assert np.array_equal(rb[0].imu.accel_frd_m_s2, ra[0].imu.accel_frd_m_s2)
+    assert np.all(np.abs(d) > 0)
+    from mavsitl.engine.faults import FAULT_STREAM
+
+    rng = np.random.default_rng([3, FAULT_STREAM])
+    extra = math.sqrt(k * k - 1) * sigma * rng.standard_normal(3)
+    assert d == pytest.approx(extra, rel=1e-9)
+
+
+def test_a_motor_off_gets_no_power_and_spins_down():
+    sim = _hovering()
+    sim.inject_fault(FaultSpec(unit="motor", kind="off", start_s=sim.t_s, instance=1))
+    rotor = int(sim.airframe.channel_map[0])
+    om0 = float(sim.vehicle.omega_rad_s[rotor])
+    sim.run_for(0.5)
+    om = sim.vehicle.omega_rad_s
+    assert om[rotor] < 0.05 * om0
+    assert sim.vehicle.inp[rotor] == 0.0  # MavFull: no armature voltage
+    # The other motors get exactly what the autopilot commands (it fights the loss: not our business).
+    chan = sim.airframe.channel_map
+    vmax = sim.airframe.motor.max_voltage_V
+    for ch in range(1, sim.airframe.n_rotors):
+        assert sim.vehicle.inp[chan[ch]] == pytest.approx(min(max(sim.u[ch], 0.0), 1.0) * vmax, rel=1e-12)
+    sim.close()
+
+
+def test_motor_efficiency_scales_that_rotors_thrust_and_torque_only():
+    sim = _hovering()
+    healthy = sim.vehicle.A5.copy()
+    sim.inject_fault(FaultSpec(unit="motor", kind="efficiency", start_s=sim.t_s, instance=2, value=0.6))
+    sim.run_for(0.01)
+    rotor = int(sim.airframe.channel_map[1])
+    want = healthy.copy()
+    want[0:4, rotor] *= 0.6
+    assert np.array_equal(sim.vehicle.A5, want)
+    sim.run_for(0.5)
+    sim.inject_fault(FaultSpec(unit="motor", kind="prop_lost", start_s=sim.t_s, instance=2))
+    sim.run_for(0.01)
+    assert np.all(sim.vehicle.A5[0:4, rotor] == 0.0) and np.array_equal(sim.vehicle.A5[4], healthy[4])
+    sim.close()
+
+
+def test_a_fault_with_a_duration_ends():
+    sim = _hovering()
+    healthy = sim.vehicle.A5.copy()
+    sim.inject_fault(FaultSpec(unit="motor", kind="efficiency", start_s=sim.t_s, duration_s=0.2, instance=1,
+                               value=0.5))
+    sim.run_for(0.1)
+    assert not np.array_equal(sim.vehicle.A5, healthy)
+    sim.run_for(0.2)
+    assert np.array_equal(sim.vehicle.A5, healthy)
+    sim.close()
+
+
+def test_gps_jamming_grows_eph_and_loses_the_fix():
+    a, b, ra, rb, spec = _twins(lambda t: FaultSpec(unit="gps", kind="jamming", start_s=t, value=2.0),
+                                blocks=4000)  # 16 s: 10 satellites lose 8
+    fixes = [(r.gps.t_us, r.gps) for r in rb if r.gps is not None]
+    healthy = {r.gps.t_us: r.gps for r in ra if r.gps is not None}
+    for t_us, g in fixes:
+        since = max(0.0, t_us * 1e-6 - spec.start_s)
+        h = healthy.get(t_us)
+        if h is None:
+            continue
+        assert g.eph_m == pytest.approx(h.eph_m + 2.0 * since, abs=1e-9)
+        assert g.satellites_visible == max(0, h.satellites_visible - int(since // 2.0))
+        assert (g.fix_type == 0) == (g.satellites_visible < 4)
+    assert fixes[-1][1].fix_type == 0
+
+
+def test_a_failed_cell_drops_the_pack_voltage_by_its_share():
+    from mavsitl.physics.battery import Battery, spec_for_airframe
+
+    sim = Simulator.from_options(airframe="iris", seed=3, log_rate_hz=0,
+                                 battery=Battery(spec_for_airframe(11.1)))
+    sim.run_for(1.0)
+    v_ocv = sim.battery.open_circuit_V()
+    sim.inject_fault(FaultSpec(unit="battery", kind="cell", start_s=sim.t_s, value=1))
+    sim.run_for(0.01)
+    assert sim.battery.open_circuit_V() == pytest.approx(v_ocv * 2 / 3, rel=1e-3)
+    sim.close()
+
+
+def test_bad_fault_tables_are_refused_naming_the_field():
+    with pytest.raises(config.ConfigError, match=r"'kind': a motor fault is one of off, efficiency"):
+        build_fault({"unit": "motor", "kind": "stuck"}, file="s.toml")
+    with pytest.raises(config.ConfigError, match=r"fault\.unit"):
+        build_fault({"unit": "rudder", "kind": "off"}, file="s.toml")
+    with pytest.raises(config.ConfigError, match="efficiency is in"):
+        build_fault({"unit": "motor", "kind": "efficiency", "value": 1.5}, file="s.toml")
+    with pytest.raises(config.ConfigError, match="needs a value"):
+        build_fault({"unit": "gps", "kind": "delay"}, file="s.toml")
+    sim = Simulator.from_options(airframe="iris")
+    with pytest.raises(ValueError, match="4 motors, got motor 6"):
+        sim.inject_fault(FaultSpec(unit="motor", kind="off", instance=6))
+    with pytest.raises(ValueError, match="battery model"):
+        sim.inject_fault(FaultSpec(unit="battery", kind="cell", value=1))
