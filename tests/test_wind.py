@@ -163,3 +163,17 @@ def test_calm_air_changes_nothing():
     assert np.all(a.log.wind_ned_m_s == 0.0)
     a.close()
     b.close()
+
+
+@pytest.mark.parametrize("a_u, a_v, a_w, dt", [(0.1, 0.1, 0.8, 0.02), (5.0, 5.0, 30.0, 0.004),
+                                              (3e-3, 3e-3, 1e-2, 0.02)])
+def test_the_closed_form_discretization_equals_van_loans(a_u, a_v, a_w, dt):
+    """The wind's closed-form transition and noise factor against the matrix-exponential form (a
+    second implementation), including slow filters where the elementary integrals would cancel."""
+    v = 4.0
+    A, B, _C = W._shaping_filters(1.0, 1.0, v / a_u, v / a_w, v)
+    A[1:3, 1:3] = [[0.0, 1.0], [-a_v**2, -2 * a_v]]
+    phi, chol = W.discretize(A, B, math.pi, dt)
+    phi_c, chol_c = W.discretize_closed_form(a_u, a_v, a_w, math.pi, dt)
+    np.testing.assert_allclose(phi_c, phi, rtol=1e-10, atol=1e-14)
+    np.testing.assert_allclose(chol_c @ chol_c.T, chol @ chol.T, rtol=1e-8, atol=1e-300)

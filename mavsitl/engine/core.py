@@ -355,7 +355,7 @@ class Engine:
         v = self.vehicle
         wind = self.wind
         if wind is not None:
-            # Held over the block: the turbulence's filters are discretized for BLOCK_US.
+            # Held over the block (the air moves on its own grid, see physics.wind).
             v.set_wind(wind.step(v.t_us, v.p_ned_m, v.v_ned_m_s))
         faults = self.faults
         if faults is not None:

@@ -19,7 +19,9 @@ only through the airspeed (the kernel's drag uses v − wind), never as a force 
   so that |H(jω)|² is the spec's one-sided PSD Φ(ω). u lies along the mean wind, v 90° to its right,
   w down. The filters are discretized exactly for the update interval (the state transition and the
   process noise by Van Loan's method), so the sampled process has exactly the continuous one's
-  covariance; they are recomputed when V or h moves to another 5 % bucket.
+  covariance; they are recomputed when V or h moves to another 5 % bucket. The turbulence is updated
+  every ``TURBULENCE_DT_S`` (50 Hz, more than 10× the highest corner frequency V/L of the forms at
+  the 10 ft floor and 15 m/s) and held in between: it costs the loop a fifth of a per-block update.
 - **Discrete gusts** of the 1 − cos shape (CS-25.341): u(t) = (U/2)(1 − cos(2π (t − t0) / T)) for
   t0 ≤ t ≤ t0 + T, zero outside, horizontal from ``from_deg`` plus an optional vertical part.
 """
@@ -44,6 +46,7 @@ MAX_HEIGHT_M = 1000.0 * FT_M   # ... to 1000 ft
 # Dryden's shaping filters have time constants L/V: a hovering vehicle in calm air (V → 0) would
 # freeze the field. 1 m/s keeps L/V at most ~L seconds, the eddies a still vehicle sees drift past.
 MIN_AIRSPEED_M_S = 1.0
+TURBULENCE_DT_S = 0.02
 _BUCKET = math.log(1.05)
 _MAX_CACHED = 512
 
@@ -96,10 +99,11 @@ def build_wind(table: dict, *, file: str = "<config>", prefix: str = "wind") -> 
 
 def make_wind(cfg: WindConfig | None, rng: np.random.Generator, dt_s: float) -> Wind | None:
     """The run's Wind (None in calm air), its generator a child spawned from the run's ``rng`` (so the
-    streams drawn from ``rng`` before it stay the same with or without wind)."""
+    streams drawn from ``rng`` before it stay the same with or without wind); ``dt_s`` is the caller's
+    step, and the turbulence runs at TURBULENCE_DT_S unless that step is longer."""
     if cfg is None or cfg.calm:
         return None
-    return Wind(cfg, rng.spawn(1)[0], dt_s)
+    return Wind(cfg, rng.spawn(1)[0], max(dt_s, TURBULENCE_DT_S))
 
 
 def profile_factor(cfg: WindConfig, height_m: float) -> float:
@@ -165,12 +169,47 @@ def discretize(A: np.ndarray, B: np.ndarray, intensity: float, dt_s: float) -> t
     return phi, np.linalg.cholesky(q + 1e-300 * np.eye(n))
 
 
+def _moments(b: float, d: float) -> tuple[float, float, float]:
+    """∫₀^d τⁿ e^{−bτ} dτ for n = 0, 1, 2, through the regularized incomplete gamma function (stable
+    also when b·d is tiny, where the elementary forms cancel)."""
+    from scipy.special import gammainc
+
+    x = b * d
+    return (gammainc(1, x) / b, gammainc(2, x) / b**2, 2.0 * gammainc(3, x) / b**3)
+
+
+def discretize_closed_form(a_u: float, a_v: float, a_w: float, intensity: float,
+                           dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`discretize` of the block-diagonal Dryden filters (poles −a_u; −a_v, −a_w double) in
+    closed form: e^{At} = e^{−at} [[1 + at, t], [−a²t, 1 − at]] for a double pole, and the process
+    noise q ∫ g gᵀ with g(τ) = e^{−aτ} (τ, 1 − aτ) — ~100× cheaper than the matrix exponential."""
+    phi, chol = np.zeros((5, 5)), np.zeros((5, 5))
+    q, d = intensity, dt_s
+    e = math.exp(-a_u * d)
+    phi[0, 0] = e
+    chol[0, 0] = math.sqrt(q * -math.expm1(-2.0 * a_u * d) / (2.0 * a_u))
+    for at, a in ((1, a_v), (3, a_w)):
+        e = math.exp(-a * d)
+        phi[at, at], phi[at, at + 1] = e * (1.0 + a * d), e * d
+        phi[at + 1, at], phi[at + 1, at + 1] = -e * a * a * d, e * (1.0 - a * d)
+        i0, i1, i2 = _moments(2.0 * a, d)
+        q11, q12, q22 = q * i2, q * (i1 - a * i2), q * (i0 - 2.0 * a * i1 + a * a * i2)
+        l11 = math.sqrt(q11)
+        l21 = q12 / l11
+        chol[at, at], chol[at + 1, at], chol[at + 1, at + 1] = l11, l21, math.sqrt(max(q22 - l21 * l21, 0.0))
+    return phi, chol
+
+
 class Wind:
     """The wind at the vehicle, advanced once per ``dt_s`` by :meth:`step` (the engine's block)."""
 
-    def __init__(self, cfg: WindConfig, rng: np.random.Generator, dt_s: float) -> None:
+    def __init__(self, cfg: WindConfig, rng: np.random.Generator, dt_s: float = TURBULENCE_DT_S) -> None:
         self.cfg = cfg
+        # The turbulence's update interval: step() may be called more often (the engine's block) and
+        # holds it in between.
         self.dt_s = float(dt_s)
+        self._dt_us = round(self.dt_s * 1e6)
+        self._next_turbulence_us = -1
         self._rng = rng
         th = math.radians(cfg.from_deg)
         # Where the air goes: opposite to where it comes from.
@@ -186,6 +225,7 @@ class Wind:
             self._w20 = W20_BY_LEVEL_M_S[level]
         self._x = np.zeros(5)
         self._cache: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._bucket = (math.inf, -math.inf, math.inf, -math.inf, None)  # h and V bounds of the last
         self._noise = np.empty((0, 5))
         self._k = 0
         self.turbulence_ned_m_s = np.zeros(3)
@@ -213,16 +253,21 @@ class Wind:
     def _filters(self, height_m: float, airspeed_m_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         h = min(max(height_m, MIN_HEIGHT_M), MAX_HEIGHT_M)
         v = max(airspeed_m_s, MIN_AIRSPEED_M_S)
+        h_lo, h_hi, v_lo, v_hi, last = self._bucket
+        if h_lo <= h < h_hi and v_lo <= v < v_hi:
+            return last
         key = (round(math.log(h) / _BUCKET), round(math.log(v) / _BUCKET))
         got = self._cache.get(key)
         if got is None:
             h_b, v_b = math.exp(key[0] * _BUCKET), math.exp(key[1] * _BUCKET)
             l_uv, l_w, s_uv, s_w = dryden_scales(h_b, self._w20)
-            A, B, C = _shaping_filters(s_uv, s_w, l_uv, l_w, v_b)
-            phi, chol = discretize(A, B, math.pi, self.dt_s)
+            _A, _B, C = _shaping_filters(s_uv, s_w, l_uv, l_w, v_b)
+            phi, chol = discretize_closed_form(v_b / l_uv, v_b / l_uv, v_b / l_w, math.pi, self.dt_s)
             if len(self._cache) >= _MAX_CACHED:
                 self._cache.clear()
             got = self._cache[key] = (phi, chol, C)
+        self._bucket = (math.exp((key[0] - 0.5) * _BUCKET), math.exp((key[0] + 0.5) * _BUCKET),
+                        math.exp((key[1] - 0.5) * _BUCKET), math.exp((key[1] + 0.5) * _BUCKET), got)
         return got
 
     def turbulence_step(self, height_m: float, airspeed_m_s: float) -> np.ndarray:
@@ -244,12 +289,14 @@ class Wind:
         out = self.wind_ned_m_s
         out[0], out[1], out[2] = mn + gn, me + ge, md + gd
         if self._w20 > 0.0:
-            airspeed = math.sqrt((v_ned_m_s[0] - mn) ** 2 + (v_ned_m_s[1] - me) ** 2
-                                 + (v_ned_m_s[2] - md) ** 2)
-            u, v, w = self.turbulence_step(height_m, airspeed)
-            to_n, to_e = self._to_n, self._to_e
-            # u along the mean wind, v 90° to its right (east of a northward wind), w down.
             t = self.turbulence_ned_m_s
-            t[0], t[1], t[2] = u * to_n - v * to_e, u * to_e + v * to_n, w
+            if t_us >= self._next_turbulence_us:
+                self._next_turbulence_us = t_us + self._dt_us
+                airspeed = math.sqrt((v_ned_m_s[0] - mn) ** 2 + (v_ned_m_s[1] - me) ** 2
+                                     + (v_ned_m_s[2] - md) ** 2)
+                u, v, w = self.turbulence_step(height_m, airspeed)
+                to_n, to_e = self._to_n, self._to_e
+                # u along the mean wind, v 90° to its right (east of a northward wind), w down.
+                t[0], t[1], t[2] = u * to_n - v * to_e, u * to_e + v * to_n, w
             out += t
         return out
