@@ -125,28 +125,34 @@ class AutopilotParams:
         hi=3,
     )
     # Position and velocity gains (acceleration units: independent of mass) -------------------------
-    MPC_XY_P: float = _p(0.95, unit="1/s", doc="horizontal position error to velocity", lo=0.0, hi=5.0)
-    MPC_Z_P: float = _p(1.0, unit="1/s", doc="vertical position error to velocity", lo=0.0, hi=5.0)
-    MPC_XY_VEL_P_ACC: float = _p(1.8, unit="(m/s^2)/(m/s)", doc="horizontal velocity P", lo=0.0, hi=15.0)
+    MPC_XY_P: float = _p(0.95, unit="1/s", doc="horizontal position error to velocity", lo=0.0, hi=2.0)
+    MPC_Z_P: float = _p(1.0, unit="1/s", doc="vertical position error to velocity", lo=0.0, hi=1.5)
+    MPC_XY_VEL_P_ACC: float = _p(1.8, unit="(m/s^2)/(m/s)", doc="horizontal velocity P", lo=1.2, hi=5.0)
     MPC_XY_VEL_I_ACC: float = _p(0.4, unit="(m/s^2)/m", doc="horizontal velocity I", lo=0.0, hi=60.0)
-    MPC_XY_VEL_D_ACC: float = _p(0.2, unit="(m/s^2)/(m/s^2)", doc="horizontal velocity D", lo=0.0, hi=2.0)
-    MPC_Z_VEL_P_ACC: float = _p(4.0, unit="(m/s^2)/(m/s)", doc="vertical velocity P", lo=0.0, hi=15.0)
-    MPC_Z_VEL_I_ACC: float = _p(2.0, unit="(m/s^2)/m", doc="vertical velocity I", lo=0.0, hi=15.0)
+    MPC_XY_VEL_D_ACC: float = _p(0.2, unit="(m/s^2)/(m/s^2)", doc="horizontal velocity D", lo=0.1, hi=2.0)
+    MPC_Z_VEL_P_ACC: float = _p(4.0, unit="(m/s^2)/(m/s)", doc="vertical velocity P", lo=2.0, hi=15.0)
+    MPC_Z_VEL_I_ACC: float = _p(2.0, unit="(m/s^2)/m", doc="vertical velocity I", lo=0.2, hi=3.0)
     MPC_Z_VEL_D_ACC: float = _p(0.0, unit="(m/s^2)/(m/s^2)", doc="vertical velocity D", lo=0.0, hi=2.0)
     # Attitude and rate gains (defaults derived from the airframe, see default_params) --------------
-    MC_ROLL_P: float = _p(6.5, unit="1/s", doc="roll angle error to roll rate", lo=0.0, hi=20.0)
-    MC_PITCH_P: float = _p(6.5, unit="1/s", doc="pitch angle error to pitch rate", lo=0.0, hi=20.0)
-    MC_YAW_P: float = _p(2.8, unit="1/s", doc="yaw angle error to yaw rate", lo=0.0, hi=10.0)
+    # The attitude gains have PX4's units and PX4's upper limits; below 3 1/s roll and pitch lag the
+    # position loop into a limit cycle (±38° on the Pelican at 1 1/s). The rate gains are mavsitl's own
+    # (angular acceleration per rate error, PX4's are normalized torque): their ranges keep every preset
+    # stable with the other gains at their defaults — above 35 1/s the motor lag (τ ≈ 40 ms on the
+    # Pelican) leaves under 30° of phase margin; below 10 1/s the default I gain makes the PI loop
+    # oscillate (ki/kp² > 0.1: ±70° of roll on the Pelican at 2.5 1/s).
+    MC_ROLL_P: float = _p(6.5, unit="1/s", doc="roll angle error to roll rate", lo=3.0, hi=12.0)
+    MC_PITCH_P: float = _p(6.5, unit="1/s", doc="pitch angle error to pitch rate", lo=3.0, hi=12.0)
+    MC_YAW_P: float = _p(2.8, unit="1/s", doc="yaw angle error to yaw rate", lo=0.5, hi=5.0)
     MC_ROLLRATE_P: float = _p(
-        25.0, unit="1/s", doc="roll rate error to angular acceleration (torque = J·…)", lo=0.0, hi=500.0
+        25.0, unit="1/s", doc="roll rate error to angular acceleration (torque = J·…)", lo=10.0, hi=35.0
     )
     MC_PITCHRATE_P: float = _p(
-        25.0, unit="1/s", doc="pitch rate error to angular acceleration", lo=0.0, hi=500.0
+        25.0, unit="1/s", doc="pitch rate error to angular acceleration", lo=10.0, hi=35.0
     )
-    MC_YAWRATE_P: float = _p(10.0, unit="1/s", doc="yaw rate error to angular acceleration", lo=0.0, hi=500.0)
-    MC_ROLLRATE_I: float = _p(10.0, unit="1/s^2", doc="roll rate integral gain", lo=0.0, hi=1000.0)
-    MC_PITCHRATE_I: float = _p(10.0, unit="1/s^2", doc="pitch rate integral gain", lo=0.0, hi=1000.0)
-    MC_YAWRATE_I: float = _p(5.0, unit="1/s^2", doc="yaw rate integral gain", lo=0.0, hi=1000.0)
+    MC_YAWRATE_P: float = _p(10.0, unit="1/s", doc="yaw rate error to angular acceleration", lo=2.0, hi=35.0)
+    MC_ROLLRATE_I: float = _p(10.0, unit="1/s^2", doc="roll rate integral gain", lo=0.0, hi=30.0)
+    MC_PITCHRATE_I: float = _p(10.0, unit="1/s^2", doc="pitch rate integral gain", lo=0.0, hi=30.0)
+    MC_YAWRATE_I: float = _p(5.0, unit="1/s^2", doc="yaw rate integral gain", lo=0.0, hi=5.0)
     MC_ROLLRATE_MAX: float = _p(220.0, unit="deg/s", doc="maximum roll rate", lo=0.0, hi=1800.0)
     MC_PITCHRATE_MAX: float = _p(220.0, unit="deg/s", doc="maximum pitch rate", lo=0.0, hi=1800.0)
     MC_YAWRATE_MAX: float = _p(200.0, unit="deg/s", doc="maximum yaw rate", lo=0.0, hi=1800.0)
@@ -159,6 +165,14 @@ class AutopilotParams:
     )
     COM_OF_LOSS_T: float = _p(
         1.0, unit="s", doc="offboard setpoint timeout: leave Offboard for Hold", lo=0.0, hi=60.0
+    )
+    COM_POS_FS_EPH: float = _p(
+        5.0, unit="m", doc="horizontal position accuracy beyond which the position is invalid (failsafe)",
+        lo=0.0, hi=400.0,
+    )
+    COM_VEL_FS_EVH: float = _p(
+        1.0, unit="m/s", doc="horizontal velocity accuracy beyond which the position is invalid (failsafe)",
+        lo=0.0, hi=400.0,
     )
     COM_ARM_WO_GPS: int = _p(
         1, unit="1", doc="allow arming without GPS in modes that do not need it (0/1)", lo=0, hi=1
@@ -204,6 +218,22 @@ class AutopilotParams:
     )
     EKF2_BARO_DRFT_T: float = _p(
         300.0, unit="s", doc="mavsitl: correlation time of the baro drift", lo=1.0, hi=3600.0
+    )
+    EKF2_GPS_P_GATE: float = _p(
+        5.0, unit="SD", doc="GPS position innovation gate (beyond it the sample is rejected)", lo=1.0,
+        hi=100.0,
+    )
+    EKF2_GPS_V_GATE: float = _p(
+        5.0, unit="SD", doc="GPS velocity innovation gate (beyond it the sample is rejected)", lo=1.0,
+        hi=100.0,
+    )
+    EKF2_BARO_GATE: float = _p(
+        5.0, unit="SD", doc="barometric height innovation gate (beyond it the sample is rejected)", lo=1.0,
+        hi=100.0,
+    )
+    EKF2_NOAID_TOUT: int = _p(
+        5_000_000, unit="us", doc="dead reckoning this long (no GPS fused) makes the position invalid",
+        lo=500_000, hi=10_000_000,
     )
     EKF2_GPS_DELAY: float = _p(
         10.0, unit="ms", doc="GPS measurement delay (PX4 SITL sets 10 ms)", lo=0.0, hi=300.0
