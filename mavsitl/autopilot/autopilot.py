@@ -45,7 +45,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from mavsitl import mission as missionlib
 from mavsitl.autopilot import control as C
 from mavsitl.autopilot.control import Controller
-from mavsitl.autopilot.estimator import Ekf, Estimate
+from mavsitl.autopilot.estimator import EKF_HEALTHY, Ekf, Estimate
 from mavsitl.autopilot.modes import FlightMode
 from mavsitl.autopilot.params import AutopilotParams, ParameterStore, default_params
 from mavsitl.geodesy import Home, LocalFrame
@@ -185,6 +185,12 @@ class Status:
     battery_current_A: float
     battery_remaining_pct: int
     manual_input: bool  # MANUAL_CONTROL sticks received within COM_RC_LOSS_T
+    # The estimator's health as PX4 reports it in ESTIMATOR_STATUS: MAVLink ESTIMATOR_STATUS_FLAGS, the
+    # innovation test ratios (> 1: rejected) and the 1σ accuracies (eph, epv m; evh, evv m/s).
+    estimator_flags: int = 0
+    estimator_test_ratios: tuple[tuple[str, float], ...] = ()
+    estimator_accuracy: tuple[float, float, float, float] = (math.nan, math.nan, math.nan, math.nan)
+    local_position_valid: bool = True
 
 
 # Trajectories ----------------------------------------------------------------------------------------
@@ -393,6 +399,11 @@ class Autopilot:
         self._gps_eph = math.inf
         self._gps_epv = math.inf
         self._truth_mode = False
+        # Estimator resets seen (PX4's reset counters) and the local-position failsafe.
+        self._xy_resets = 0
+        self._z_resets = 0
+        self._lpos_failsafe = False
+        self._land_xy_stale = False
 
     @staticmethod
     def _mag_field_ned(home: Home) -> tuple[float, float, float]:
@@ -432,6 +443,7 @@ class Autopilot:
             self.estimate.copy_from_truth(truth, self.t_us)
         else:
             self.ekf.update(self.t_us, readings)
+            self._estimator_resets()
         est = self.estimate
         self._commander()
         ctrl = self._navigate(dt)
@@ -451,6 +463,60 @@ class Autopilot:
         )
         self._detect_landing()
         return self.u
+
+    def _estimator_resets(self) -> None:
+        """Say what the estimator reset, and move what was derived from the old estimate, as PX4's
+        flight tasks do on a reset counter change: a trajectory under way starts again from the new
+        estimate towards its target (absolute targets stay), a stick lock moves with the step."""
+        ekf = self.ekf
+        for severity, text in ekf.pop_events():
+            self._event(severity, text)
+        if ekf.reset_count_xy != self._xy_resets:
+            self._xy_resets = ekf.reset_count_xy
+            d = ekf.reset_delta_xy_m
+            self._man_lock[:2] += d
+            if self._phase in (_Phase.GOTO, _Phase.TAKEOFF) and self._segment is not None:
+                self._restart_segment()
+        if ekf.reset_count_z != self._z_resets:
+            self._z_resets = ekf.reset_count_z
+            self._man_lock[2] += ekf.reset_delta_z_m
+            if self._phase in (_Phase.GOTO, _Phase.TAKEOFF) and self._segment is not None:
+                self._restart_segment()
+
+    def _restart_segment(self) -> None:
+        seg = self._segment
+        target = seg.b.copy()
+        if self._phase == _Phase.TAKEOFF:
+            p = self.params.values
+            start = self.estimate.p_ned_m.copy()
+            target[:2] = start[:2]
+            self._segment = _Segment(
+                start,
+                target,
+                v_xy=self.cruise_speed_m_s,
+                v_up=p.MPC_TKO_SPEED,
+                v_dn=p.MPC_Z_VEL_MAX_DN,
+                acc_xy=p.MPC_ACC_HOR,
+                acc_z=p.MPC_ACC_UP_MAX * 0.5,
+            )
+        else:
+            self._start_goto(target, self._goto_yaw, keep_yaw=True)
+
+    def local_position_ok(self) -> tuple[bool, str]:
+        """PX4 commander's local position validity: the estimator's xy_valid and its accuracy within
+        COM_POS_FS_EPH / COM_VEL_FS_EVH (with the reason when not)."""
+        if self._truth_mode:
+            return True, ""
+        xy, _ = self.ekf.local_position_valid()
+        if not xy:
+            return False, "no horizontal aiding for EKF2_NOAID_TOUT"
+        p = self.params.values
+        eph, _, evh, _ = self.ekf.accuracy()
+        if eph > p.COM_POS_FS_EPH:
+            return False, f"horizontal position accuracy {eph:.1f} m > COM_POS_FS_EPH"
+        if evh > p.COM_VEL_FS_EVH:
+            return False, f"horizontal velocity accuracy {evh:.1f} m/s > COM_VEL_FS_EVH"
+        return True, ""
 
     def _apply_params(self) -> None:
         self._pver = self.params.version
@@ -595,6 +661,29 @@ class Autopilot:
         if self._sticks is not None and not self._rc_lost and not self._sticks_fresh():
             self._rc_lost = True
             self._rc_loss_failsafe()
+        self._local_position_failsafe()
+
+    def _local_position_failsafe(self) -> None:
+        """PX4's failsafe on the loss of a valid local position in a mode that needs it: descend (Land,
+        level, no position control while the position is invalid), and say so. Once valid again it
+        lands where it is: a land point taken from the diverged estimate means nothing."""
+        if not self.armed or self.landed or self._truth_mode or not self.ekf.pos_valid:
+            self._lpos_failsafe = False
+            return
+        ok, why = self.local_position_ok()
+        if ok:
+            if self._lpos_failsafe:
+                self._lpos_failsafe = False
+                self._event(SEV_NOTICE, "Local position regained")
+            return
+        if self._lpos_failsafe or self.mode not in _POSITION_MODES:
+            return
+        self._lpos_failsafe = True
+        self._event(SEV_CRITICAL, f"Failsafe activated: no valid local position ({why}), descending")
+        if self.mode != FlightMode.AUTO_LAND:
+            self._enter_mode(FlightMode.AUTO_LAND)
+        elif self._phase != _Phase.LAND:
+            self._start_land(self.estimate.p_ned_m[:2])
 
     def _detect_landing(self) -> None:
         est = self.estimate
@@ -1383,6 +1472,7 @@ class Autopilot:
             self._phase = _Phase.IDLE
             return
         self._land_xy = np.array(xy, dtype=float)
+        self._land_xy_stale = False
         self._goto_yaw = self._yaw_now() if not math.isfinite(self._goto_yaw) else self._goto_yaw
         self._phase = _Phase.LAND
         self.landed_state = mavlink.MAV_LANDED_STATE_LANDING
@@ -1431,6 +1521,16 @@ class Autopilot:
             vz = p.MPC_LAND_SPEED + f * (p.MPC_Z_VEL_MAX_DN - p.MPC_LAND_SPEED)
         else:
             vz = p.MPC_LAND_SPEED
+        if self._lpos_failsafe:
+            # Descend: level, vertical control only (the horizontal estimate is not to be flown).
+            self._land_xy_stale = True
+            S[C.S_ACC : C.S_ACC + 2] = 0.0
+            S[C.S_VEL + 2] = vz
+            S[C.S_YAW] = self._goto_yaw
+            return C.CTRL_POS
+        if self._land_xy_stale:
+            self._land_xy_stale = False
+            self._land_xy = self.estimate.p_ned_m[:2].copy()
         S[C.S_POS] = self._land_xy[0]
         S[C.S_POS + 1] = self._land_xy[1]
         S[C.S_VEL : C.S_VEL + 3] = (0.0, 0.0, vz)
@@ -1536,4 +1636,8 @@ class Autopilot:
             battery_current_A=math.nan,
             battery_remaining_pct=-1,
             manual_input=self._sticks_fresh(),
+            estimator_flags=EKF_HEALTHY if self._truth_mode else self.ekf.status_flags(),
+            estimator_test_ratios=tuple((k, float(v)) for k, v in self.ekf.innovation_ratios.items()),
+            estimator_accuracy=tuple(float(v) for v in self.ekf.accuracy()),
+            local_position_valid=self.local_position_ok()[0],
         )

@@ -26,6 +26,18 @@ handled the same way. Set ``start_at_home=False`` to initialise the position fro
 
 Delayed measurements (GPS delay) are compared with the state at their sample time (a short history
 of p and v); the correction is applied to the current state.
+
+Why resets: every measurement beyond its gate (EKF2_GPS_P_GATE, EKF2_GPS_V_GATE, EKF2_BARO_GATE, in
+standard deviations) is skipped, so a filter that went wrong (an impact the IMU did not see, an
+oscillation, a sensor that jumped) would reject every measurement that could correct it, forever. As
+PX4's EKF2 does, a bounded time of rejected innovations resets the state to the measurement and says so
+(:attr:`Ekf.events`): GPS velocity and horizontal position after both were rejected for
+``RESET_TIMEOUT_MAX_US`` (or the position alone for twice that); the height after the barometer was
+rejected for ``HGT_FUSION_TIMEOUT_MAX_US``, or after ``BAD_ACC_RESET_DELAY_US`` when the vertical
+position and velocity innovations both say the inertial solution runs away. Horizontal aiding lost for
+EKF2_NOAID_TOUT makes the local position invalid (:meth:`Ekf.local_position_valid`), and while dead
+reckoning the reported accuracy includes the rejected innovations (:meth:`Ekf.accuracy`), so the
+commander's failsafe sees the divergence within ``NO_AID_TIMEOUT_MAX_US``.
 """
 
 from __future__ import annotations
@@ -45,6 +57,34 @@ E_P, E_V, E_TH, E_BG, E_BA, E_BGPS, E_BBARO = 0, 3, 6, 9, 12, 15, 18
 # Noise/parameter vector Q.
 Q_GYR, Q_ACC, Q_GYR_B, Q_ACC_B, Q_GPS_DRIFT, Q_GPS_TAU, Q_BARO_DRIFT, Q_BARO_TAU, Q_G = range(9)
 NQ = 9
+
+# PX4's timeouts, from PX4-ECL EKF/common.h (struct parameters) and EKF/control.cpp, in µs as there.
+RESET_TIMEOUT_MAX_US = 7_000_000  # common.h reset_timeout_max: dead reckoning before a reset to GPS
+NO_AID_TIMEOUT_MAX_US = 1_000_000  # common.h no_aid_timeout_max: a source not fused this long no longer aids
+HGT_FUSION_TIMEOUT_MAX_US = 5_000_000  # control.cpp controlHeightSensorTimeouts: isTimedOut(hgt fuse, 5e6)
+BAD_ACC_RESET_DELAY_US = 500_000  # common.h bad_acc_reset_delay_us: vertical innovations failing together
+VERT_INNOV_TEST_LIM = 3.0  # common.h vert_innov_test_lim: σ of the combined vertical innovation test
+BADACC_PROBATION_US = 10_000_000  # common.h BADACC_PROBATION: the bad-accel flag persists this long
+RECENT_US = 1_000_000  # control.cpp checkVerticalAccelerationHealth: innovations older than 1 s are stale
+TILT_RESET_SIGMA_RAD = math.radians(20.0)  # mavsitl: the tilt 1σ after a GPS velocity reset
+MAG_GATE_SIGMA = 5.0  # heading innovations beyond this are skipped (PX4 EKF2_MAG_GATE is 3; kept at 5 here)
+
+# MAVLink ESTIMATOR_STATUS_FLAGS, the bits PX4 reports in ESTIMATOR_STATUS.flags.
+EKF_ATTITUDE = 1
+EKF_VELOCITY_HORIZ = 2
+EKF_VELOCITY_VERT = 4
+EKF_POS_HORIZ_REL = 8
+EKF_POS_HORIZ_ABS = 16
+EKF_POS_VERT_ABS = 32
+EKF_CONST_POS_MODE = 128
+EKF_PRED_POS_HORIZ_REL = 256
+EKF_PRED_POS_HORIZ_ABS = 512
+EKF_GPS_GLITCH = 1024
+EKF_ACCEL_ERROR = 2048
+EKF_HEALTHY = (
+    EKF_ATTITUDE | EKF_VELOCITY_HORIZ | EKF_VELOCITY_VERT | EKF_POS_HORIZ_REL | EKF_POS_HORIZ_ABS
+    | EKF_POS_VERT_ABS | EKF_PRED_POS_HORIZ_REL | EKF_PRED_POS_HORIZ_ABS
+)
 
 
 @njit(cache=True)
@@ -205,6 +245,16 @@ def fuse(X, P, idx, h, innov, var, gate_sigma):
     return ratio
 
 
+_SEV_WARNING = 4  # MAV_SEVERITY_WARNING: PX4's ECL_WARN
+
+
+def _uncorrelate(P: np.ndarray, i: int, var: float) -> None:
+    """PX4's uncorrelateCovarianceSetVariance: state i forgets its correlations and gets var."""
+    P[i, :] = 0.0
+    P[:, i] = 0.0
+    P[i, i] = var
+
+
 class Estimate:
     """What the controllers read: NED position, velocity, acceleration, attitude and body rates."""
 
@@ -288,6 +338,30 @@ class Ekf:
         self.last_baro_us = -1
         self.last_mag_us = -1
         self.innovation_ratios = {"gps_pos": 0.0, "gps_vel": 0.0, "baro": 0.0, "heading": 0.0}
+        self.events: list[tuple[int, str]] = []  # (MAV_SEVERITY_*, text) of the resets, for STATUSTEXT
+        # The tick (µs) of the last accepted fusion per aiding source; set at alignment.
+        self._now_us = 0
+        self.t_hor_pos_fuse_us = -(10**12)
+        self.t_hor_vel_fuse_us = -(10**12)
+        self.t_baro_fuse_us = -(10**12)
+        self.t_gps_hgt_fuse_us = -(10**12)
+        self.t_good_vert_acc_us = -(10**12)
+        self.t_bad_vert_acc_us = -(10**12)
+        # Signed vertical innovations in σ, estimate − measurement, down positive (PX4's sign), and when.
+        self._vert_pos_sigma = 0.0
+        self._vert_vel_sigma = 0.0
+        self._t_vert_pos_us = -(10**12)
+        self._t_vert_vel_us = -(10**12)
+        self._last_gps_vel_ned_m_s = np.zeros(3)
+        self._t_gps_vel_us = -(10**12)
+        self.gps_pos_innov_ned_m = np.zeros(3)  # measurement − prediction, the last GPS sample
+        self.gps_vel_innov_ned_m_s = np.zeros(3)
+        # Resets, as PX4's estimator reports them (counters and the last step), so that the navigator
+        # can move what it derived from the old estimate instead of flying the step.
+        self.reset_count_xy = 0
+        self.reset_delta_xy_m = np.zeros(2)
+        self.reset_count_z = 0
+        self.reset_delta_z_m = 0.0
 
     def set_params(self, p: AutopilotParams) -> None:
         Q = self.Q
@@ -338,6 +412,9 @@ class Ekf:
             if self.start_at_home:
                 P[E_BBARO, E_BBARO] = 0.05**2
         self.aligned = True
+        # Aiding starts now: the timeouts count from the end of the alignment.
+        self.t_hor_pos_fuse_us = self.t_hor_vel_fuse_us = t_us
+        self.t_baro_fuse_us = self.t_gps_hgt_fuse_us = self.t_good_vert_acc_us = t_us
 
     def _heading_from_mag(self, m_frd: np.ndarray, roll: float, pitch: float) -> float:
         cr, sr = math.cos(roll), math.sin(roll)
@@ -368,6 +445,7 @@ class Ekf:
                 self._align(t_us)
             return self.est
         est = self.est
+        self._now_us = t_us
         if imu is not None:
             last = self._t_last_imu_us if self._t_last_imu_us is not None else t_us - 4000
             dt = max(t_us - last, 1) * 1e-6
@@ -429,14 +507,84 @@ class Ekf:
         if not math.isfinite(self.baro_ref_m):
             self.baro_ref_m = baro.pressure_alt_m + self.X[X_P + 2]
         h_meas = baro.pressure_alt_m - self.baro_ref_m
-        pv = self._past_pv(t_sample_us)
+        pv = self._past_pv(t_sample_us).copy()
         innov = h_meas - (-pv[2] + self.X[X_BBARO])
         self._idx2[0], self._idx2[1] = E_P + 2, E_BBARO
         self._h2[0], self._h2[1] = -1.0, 1.0
-        self.innovation_ratios["baro"] = fuse(
-            self.X, self.P, self._idx2, self._h2, innov, self.params.EKF2_BARO_NOISE**2, 5.0
-        )
+        gate = self.params.EKF2_BARO_GATE
+        ratio = fuse(self.X, self.P, self._idx2, self._h2, innov, self.params.EKF2_BARO_NOISE**2, gate)
+        self.innovation_ratios["baro"] = ratio
+        now = self._now_us
+        if ratio <= 1.0:
+            self.t_baro_fuse_us = now
+        # innov = h_meas − h_est = z_est − z_meas: already PX4's (estimate − measurement, down) sign.
+        self._vert_pos_sigma = math.copysign(gate * math.sqrt(ratio), innov)
+        self._t_vert_pos_us = now
+        self._check_vertical_accel()
+        self._height_timeouts(innov, h_meas, pv)
         self.last_baro_us = t_sample_us
+
+    def _check_vertical_accel(self) -> None:
+        """PX4's checkVerticalAccelerationHealth: the inertial solution runs away vertically when the
+        barometric height and the GPS vertical velocity (independent sensors) both disagree with it.
+
+        PX4 asks one innovation beyond VERT_INNOV_TEST_LIM and the other of the same sign, falling only
+        (clipping makes the IMU read low). Here both must be beyond it, with the same sign, in either
+        direction: one beyond and the other merely of the same sign blames the IMU for a barometer step
+        half of the time (the GPS velocity noise picks the sign), and an impact that the IMU did not
+        see leaves the estimate climbing as often as falling."""
+        now = self._now_us
+        recent = now - self._t_vert_pos_us <= RECENT_US and now - self._t_vert_vel_us <= RECENT_US
+        a, b = self._vert_pos_sigma, self._vert_vel_sigma
+        lim = VERT_INNOV_TEST_LIM
+        bad = recent and abs(a) > lim and abs(b) > lim and (a > 0.0) == (b > 0.0)
+        if bad:
+            self.t_bad_vert_acc_us = now
+        else:
+            self.t_good_vert_acc_us = now
+
+    @property
+    def bad_acc_vertical(self) -> bool:
+        """PX4's fault flag: bad vertical accelerometer data within the last BADACC_PROBATION."""
+        return self._now_us - self.t_bad_vert_acc_us <= BADACC_PROBATION_US
+
+    def _height_timeouts(self, innov: float, h_meas: float, pv: np.ndarray) -> None:
+        """PX4's controlHeightSensorTimeouts for a barometer-height filter that fuses GPS height too."""
+        now = self._now_us
+        hgt_timeout = now - self.t_baro_fuse_us > HGT_FUSION_TIMEOUT_MAX_US
+        bad_accel = now - self.t_good_vert_acc_us > BAD_ACC_RESET_DELAY_US
+        if not (hgt_timeout or bad_accel):
+            return
+        prm = self.params
+        P = self.P
+        gps_hgt_fusing = now - self.t_gps_hgt_fuse_us <= NO_AID_TIMEOUT_MAX_US
+        if hgt_timeout and not bad_accel and gps_hgt_fusing:
+            # The GPS height still agrees with the estimate: the barometer is what jumped. PX4 declares
+            # it faulty and keeps its offset to the estimate as a backup; here the reference moves by the
+            # innovation and the barometer is fused again from there.
+            self.baro_ref_m += innov
+            _uncorrelate(P, E_BBARO, prm.EKF2_BARO_DRIFT**2)
+            text = f"baro hgt timeout - reset baro offset to gps hgt ({innov:+.1f} m)"
+            self.events.append((_SEV_WARNING, text))
+        else:
+            # PX4's resetHeight: the height to the barometer, the vertical velocity to the GPS when fresh.
+            dz = -(h_meas - self.X[X_BBARO]) - pv[2]
+            self.X[X_P + 2] += dz
+            self._hist_pv[:, 2] += dz
+            _uncorrelate(P, E_P + 2, prm.EKF2_BARO_NOISE**2)
+            if now - self._t_gps_vel_us <= RECENT_US:
+                dvz = self._last_gps_vel_ned_m_s[2] - pv[5]
+                self.X[X_V + 2] += dvz
+                self._hist_pv[:, 5] += dvz
+                _uncorrelate(P, E_V + 2, (1.5 * prm.EKF2_GPS_V_NOISE) ** 2)
+            self.reset_count_z += 1
+            self.reset_delta_z_m = float(dz)
+            why = "baro hgt timeout" if hgt_timeout else "bad vertical accel"
+            self.events.append((_SEV_WARNING, f"{why} - reset to baro ({-dz:+.1f} m)"))
+            # A reset is the end of the inertial runaway: the health test starts again.
+            self._vert_pos_sigma = self._vert_vel_sigma = 0.0
+        self.t_baro_fuse_us = now
+        self.t_good_vert_acc_us = now
 
     def _fuse_heading(self, mag, t_sample_us: int) -> None:
         """Three-axis magnetometer against the WMM field at home: m = R_nbᵀ·B_ned.
@@ -465,7 +613,7 @@ class Ekf:
         for k in range(3):
             self._h3[:] = H[k]
             innov = float(m[k] - pred[k])
-            worst = max(worst, fuse(self.X, self.P, idx, self._h3, innov, var, 5.0))
+            worst = max(worst, fuse(self.X, self.P, idx, self._h3, innov, var, MAG_GATE_SIGMA))
             if k < 2:
                 # The state moved: re-linearize for the next axis (sequential update).
                 dcm(self.X[X_Q : X_Q + 4], R)
@@ -482,25 +630,162 @@ class Ekf:
             # First fix: take the position, leave the drift at zero.
             self.X[X_P : X_P + 3] = p_meas
         self.pos_valid = True
-        pv = self._past_pv(t_sample_us)
+        pv = self._past_pv(t_sample_us).copy()
         prm = self.params
+        now = self._now_us
         var_p = (prm.EKF2_GPS_P_NOISE**2, prm.EKF2_GPS_P_NOISE**2, (1.5 * prm.EKF2_GPS_P_NOISE) ** 2)
-        worst = 0.0
+        gate_p = prm.EKF2_GPS_P_GATE
+        worst = worst_h = 0.0
         for k in range(3):
             innov = p_meas[k] - (pv[k] + self.X[X_BGPS + k])
+            self.gps_pos_innov_ned_m[k] = innov
             self._idx2[0], self._idx2[1] = E_P + k, E_BGPS + k
             self._h2[0], self._h2[1] = 1.0, 1.0
-            worst = max(worst, fuse(self.X, self.P, self._idx2, self._h2, innov, var_p[k], 5.0))
+            r = fuse(self.X, self.P, self._idx2, self._h2, innov, var_p[k], gate_p)
+            worst = max(worst, r)
+            if k < 2:
+                worst_h = max(worst_h, r)
+            elif r <= 1.0:
+                self.t_gps_hgt_fuse_us = now
+        if worst_h <= 1.0:
+            self.t_hor_pos_fuse_us = now
         self.innovation_ratios["gps_pos"] = worst
-        worst = 0.0
+        worst = worst_h = 0.0
         var_v = (prm.EKF2_GPS_V_NOISE**2, prm.EKF2_GPS_V_NOISE**2, (1.5 * prm.EKF2_GPS_V_NOISE) ** 2)
+        gate_v = prm.EKF2_GPS_V_GATE
         for k in range(3):
             innov = gps.vel_ned_m_s[k] - pv[3 + k]
-            worst = max(worst, fuse(self.X, self.P, self._idx1[E_V + k], self._h1, innov, var_v[k], 5.0))
+            self.gps_vel_innov_ned_m_s[k] = innov
+            r = fuse(self.X, self.P, self._idx1[E_V + k], self._h1, innov, var_v[k], gate_v)
+            worst = max(worst, r)
+            if k < 2:
+                worst_h = max(worst_h, r)
+            else:
+                # innov = measurement − estimate: PX4's sign (estimate − measurement) is the opposite.
+                self._vert_vel_sigma = -math.copysign(gate_v * math.sqrt(r), innov)
+                self._t_vert_vel_us = now
+        if worst_h <= 1.0:
+            self.t_hor_vel_fuse_us = now
         self.innovation_ratios["gps_vel"] = worst
+        self._last_gps_vel_ned_m_s[:] = gps.vel_ned_m_s
+        self._t_gps_vel_us = now
+        self._check_vertical_accel()
+        self._gps_timeouts(p_meas, gps.vel_ned_m_s, pv)
         self.last_gps_us = t_sample_us
 
+    def _gps_timeouts(self, p_meas: np.ndarray, v_meas: np.ndarray, pv: np.ndarray) -> None:
+        """PX4's GPS fusion timeout (control.cpp controlGpsFusion): horizontal position and velocity
+        both rejected for RESET_TIMEOUT_MAX_US, or the position alone for twice that, reset the
+        velocity and the horizontal position to the GPS."""
+        now = self._now_us
+        pos_out = now - self.t_hor_pos_fuse_us
+        vel_out = now - self.t_hor_vel_fuse_us
+        if not (
+            (pos_out > RESET_TIMEOUT_MAX_US and vel_out > RESET_TIMEOUT_MAX_US)
+            or pos_out > 2 * RESET_TIMEOUT_MAX_US
+        ):
+            return
+        prm = self.params
+        X, P = self.X, self.P
+        # The sample is of the past state: move the present one (and the history) by the same step.
+        dp = p_meas[:2] - pv[:2]
+        dv = np.asarray(v_meas, dtype=float) - pv[3:6]
+        X[X_P : X_P + 2] += dp
+        X[X_V : X_V + 3] += dv
+        X[X_BGPS : X_BGPS + 2] = 0.0
+        self._hist_pv[:, 0:2] += dp
+        self._hist_pv[:, 3:6] += dv
+        for k in range(2):
+            _uncorrelate(P, E_P + k, prm.EKF2_GPS_P_NOISE**2)
+            _uncorrelate(P, E_BGPS + k, prm.EKF2_GPS_DRIFT**2)
+            _uncorrelate(P, E_V + k, prm.EKF2_GPS_V_NOISE**2)
+        _uncorrelate(P, E_V + 2, (1.5 * prm.EKF2_GPS_V_NOISE) ** 2)
+        # The inertial solution ran away: the tilt and accelerometer bias that integrated it are as
+        # doubtful as after power-up (an impact can leave the tilt tens of degrees off, which the
+        # GPS velocity can only correct if the filter admits it).
+        for k in range(2):
+            _uncorrelate(P, E_TH + k, TILT_RESET_SIGMA_RAD**2)
+        for k in range(3):
+            _uncorrelate(P, E_BA + k, prm.EKF2_ABIAS_INIT**2)
+        self.reset_count_xy += 1
+        self.reset_delta_xy_m[:] = dp
+        self.t_hor_pos_fuse_us = self.t_hor_vel_fuse_us = now
+        self.gps_pos_innov_ned_m[:] = 0.0
+        self.gps_vel_innov_ned_m_s[:] = 0.0
+        self.events.append(
+            (_SEV_WARNING, f"GPS fusion timeout - reset to GPS ({math.hypot(dp[0], dp[1]):.1f} m)")
+        )
+
     # Health ------------------------------------------------------------------------------------------
+
+    def pop_events(self) -> list[tuple[int, str]]:
+        out, self.events = self.events, []
+        return out
+
+    def dead_reckoning_us(self) -> int:
+        """How long no horizontal aiding (GPS position or velocity) has been fused, beyond PX4's
+        no_aid_timeout_max (0 while aided)."""
+        last = max(self.t_hor_pos_fuse_us, self.t_hor_vel_fuse_us)
+        return max(0, self._now_us - last - NO_AID_TIMEOUT_MAX_US)
+
+    def local_position_valid(self) -> tuple[bool, bool]:
+        """(horizontal, vertical) as PX4's local position xy_valid / z_valid: horizontal aiding lost
+        for EKF2_NOAID_TOUT (ekf_helper.cpp _deadreckon_time_exceeded) makes the position invalid."""
+        if not self.aligned:
+            return False, False
+        xy = self.pos_valid and self._now_us - max(self.t_hor_pos_fuse_us, self.t_hor_vel_fuse_us) <= (
+            self.params.EKF2_NOAID_TOUT
+        )
+        z = self._now_us - max(self.t_baro_fuse_us, self.t_gps_hgt_fuse_us) <= HGT_FUSION_TIMEOUT_MAX_US
+        return bool(xy), bool(z)
+
+    def accuracy(self) -> tuple[float, float, float, float]:
+        """(eph m, epv m, evh m/s, evv m/s), PX4's get_ekf_lpos_accuracy / get_ekf_vel_accuracy: the
+        1σ of the state, and past EKF2_NOAID_TOUT of dead reckoning at least the GPS position
+        innovation — a filter that rejects every measurement is not as good as its covariance says."""
+        d = np.diag(self.P)
+        eph = math.sqrt(d[E_P] + d[E_P + 1])
+        evh = math.sqrt(d[E_V] + d[E_V + 1])
+        if not self.local_position_valid()[0] and self.pos_valid:
+            innov = math.hypot(self.gps_pos_innov_ned_m[0], self.gps_pos_innov_ned_m[1])
+            eph, evh = max(eph, innov), max(evh, innov)
+        return eph, math.sqrt(d[E_P + 2]), evh, math.sqrt(d[E_V + 2])
+
+    def rejecting(self) -> str:
+        """What has been rejected for longer than PX4's no_aid_timeout_max ('' if nothing): an
+        estimate that its sensors contradict."""
+        if not self.aligned:
+            return ""
+        now = self._now_us
+        out = []
+        if self.pos_valid and now - self.last_gps_us <= NO_AID_TIMEOUT_MAX_US:
+            sources = (("GPS position", self.t_hor_pos_fuse_us), ("GPS velocity", self.t_hor_vel_fuse_us))
+            for name, t in sources:
+                if now - t > NO_AID_TIMEOUT_MAX_US:
+                    out.append(f"{name} innovations rejected for {(now - t) * 1e-6:.1f} s")
+        baro_fresh = now - self.last_baro_us <= NO_AID_TIMEOUT_MAX_US
+        if baro_fresh and now - self.t_baro_fuse_us > NO_AID_TIMEOUT_MAX_US:
+            out.append(f"baro innovations rejected for {(now - self.t_baro_fuse_us) * 1e-6:.1f} s")
+        return ", ".join(out)
+
+    def status_flags(self) -> int:
+        """MAVLink ESTIMATOR_STATUS_FLAGS, as PX4 fills ESTIMATOR_STATUS.flags."""
+        if not self.aligned:
+            return 0
+        xy, z = self.local_position_valid()
+        flags = EKF_ATTITUDE
+        if xy:
+            flags |= EKF_VELOCITY_HORIZ | EKF_POS_HORIZ_REL | EKF_POS_HORIZ_ABS
+            flags |= EKF_PRED_POS_HORIZ_REL | EKF_PRED_POS_HORIZ_ABS
+        elif not self.pos_valid:
+            flags |= EKF_CONST_POS_MODE
+        if z:
+            flags |= EKF_VELOCITY_VERT | EKF_POS_VERT_ABS
+        if self.pos_valid and self._now_us - self.t_hor_pos_fuse_us > NO_AID_TIMEOUT_MAX_US:
+            flags |= EKF_GPS_GLITCH
+        if self.bad_acc_vertical:
+            flags |= EKF_ACCEL_ERROR
+        return flags
 
     def attitude_sigma_rad(self) -> np.ndarray:
         return np.sqrt(np.diag(self.P)[E_TH : E_TH + 3])
@@ -524,4 +809,7 @@ class Ekf:
         ps = self.position_sigma_m()
         if max(ps) > 1.0:
             return False, f"position not converged (sigma {max(ps):.2f} m > 1 m)"
+        why = self.rejecting()
+        if why:
+            return False, f"estimate diverged: {why}"
         return True, ""
