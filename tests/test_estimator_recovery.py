@@ -1,0 +1,256 @@
+"""The estimate recovers: PX4 EKF2's resets after a bounded time of rejected innovations (issue 15, 2).
+
+Each flight is in process at --speed max (no sockets, no processes). Faults are injected between the
+sensors and the autopilot by wrapping the autopilot's update: the sensors themselves stay untouched.
+
+Times are PX4's (mavsitl.autopilot.estimator): a GPS position rejected alone is reset after
+2 × RESET_TIMEOUT_MAX_US = 14 s, the barometer after HGT_FUSION_TIMEOUT_MAX_US = 5 s, a vertical
+inertial runaway after BAD_ACC_RESET_DELAY_US = 0.5 s, GPS position and velocity together after 7 s.
+A timeout is checked at each sample of its sensor, so it fires within one sample period (GPS 0.2 s,
+baro 0.02 s at the defaults) after the time, counted from the last accepted sample before the fault.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from mavsitl.autopilot.autopilot import FlightMode
+from mavsitl.autopilot.estimator import (
+    BAD_ACC_RESET_DELAY_US,
+    EKF_GPS_GLITCH,
+    EKF_POS_HORIZ_ABS,
+    HGT_FUSION_TIMEOUT_MAX_US,
+    RESET_TIMEOUT_MAX_US,
+)
+from mavsitl.autopilot.params import ParamError
+from mavsitl.engine.simulator import Simulator
+
+GPS_PERIOD_US = 200_000  # the GPS sample period (5 Hz default): a GPS timeout fires within one
+BARO_PERIOD_US = 100_000  # generous bound on the baro sample period
+# The estimate's error in a steady hover is a few decimetres (EKF2_GPS_P_NOISE 0.5 m white, 0.3 m drift):
+# 2 m is four times the GPS noise.
+EST_TOL_M = 2.0
+
+
+class Faults:
+    """Shift the GPS position or the barometric altitude the autopilot receives (sensors unchanged)."""
+
+    def __init__(self, sim: Simulator) -> None:
+        self.gps_north_m = 0.0
+        self.baro_up_m = 0.0
+        ap = sim.autopilot
+        self._update = ap.update
+        # Degrees of latitude per metre on a sphere: within 1 % of WGS-84, 0.5 m in 50 m.
+        self._dlat_per_m = math.degrees(1.0 / 6_371_000.0)
+        ap.update = self._faulty_update
+
+    def _faulty_update(self, t_us, readings, truth=None):
+        gps, baro = readings.gps, readings.baro
+        if gps is not None and self.gps_north_m:
+            gps = dataclasses.replace(gps, lat_deg=gps.lat_deg + self.gps_north_m * self._dlat_per_m)
+        if baro is not None and self.baro_up_m:
+            baro = dataclasses.replace(baro, pressure_alt_m=baro.pressure_alt_m + self.baro_up_m)
+        if gps is not readings.gps or baro is not readings.baro:
+            readings = dataclasses.replace(readings, gps=gps, baro=baro)
+        return self._update(t_us, readings, truth)
+
+
+def _hover(alt_m: float = 10.0, airframe: str = "pelican", params=None) -> Simulator:
+    sim = Simulator.from_options(airframe=airframe, seed=11, log_rate_hz=0,
+                                 params={"MIS_TAKEOFF_ALT": alt_m, "MPC_TKO_SPEED": 3.0, **(params or {})})
+    ap = sim.autopilot
+    sim.run(until_us=3_000_000)
+    assert ap.arm().accepted and ap.takeoff().accepted
+    sim.run(predicate=lambda s: ap.mode is FlightMode.AUTO_LOITER, max_us=30_000_000)
+    sim.run_for(3.0)
+    return sim
+
+
+def _event_times(ap, prefix: str) -> list[int]:
+    return [e.t_us for e in ap.events if e.text.startswith(prefix)]
+
+
+def _est_error_m(sim) -> float:
+    return float(np.linalg.norm(sim.autopilot.estimate.p_ned_m - sim.vehicle.p_ned_m))
+
+
+def _land_and_disarm(sim, max_s: float = 40.0) -> None:
+    ap = sim.autopilot
+    assert ap.land().accepted
+    sim.run(predicate=lambda s: not ap.armed, max_us=sim.t_us + int(max_s * 1e6))
+    assert "Disarmed by landing" in [e.text for e in ap.events]
+    assert sim.vehicle.on_ground
+
+
+def test_gps_jump_of_50_m_is_rejected_then_reset_after_14_s_and_back():
+    sim = _hover()
+    ap = sim.autopilot
+    faults = Faults(sim)
+    hold_ned = sim.vehicle.p_ned_m.copy()
+    t_jump = sim.t_us
+    faults.gps_north_m = 50.0
+    # The jump alone is rejected: the estimate keeps to the truth on the GPS velocity, and no failsafe
+    # (the velocity still aids, so the position stays valid).
+    worst = 0.0
+
+    def watch(s):
+        nonlocal worst
+        if s.t_us < t_jump + 2 * RESET_TIMEOUT_MAX_US - GPS_PERIOD_US:
+            worst = max(worst, _est_error_m(s))
+
+    sim.on_step.append(watch)
+    sim.run_for(2 * RESET_TIMEOUT_MAX_US * 1e-6 - 1.0)
+    assert worst <= EST_TOL_M
+    assert ap.status.estimator_flags & EKF_GPS_GLITCH
+    assert ap.status.estimator_flags & EKF_POS_HORIZ_ABS
+    assert not _event_times(ap, "Failsafe")
+    sim.run_for(1.5)
+    resets = _event_times(ap, "GPS fusion timeout - reset to GPS")
+    assert len(resets) == 1
+    assert 0 <= resets[0] - (t_jump + 2 * RESET_TIMEOUT_MAX_US) <= GPS_PERIOD_US
+    # Reset to the measurement: the estimate is where the GPS says, 50 m north of the truth.
+    err = ap.estimate.p_ned_m[:2] - sim.vehicle.p_ned_m[:2]
+    assert err[0] == pytest.approx(50.0, abs=EST_TOL_M) and abs(err[1]) <= EST_TOL_M
+    assert not ap.status.estimator_flags & EKF_GPS_GLITCH
+    # The glitch ends: the GPS is right again, rejected as a jump of 50 m, reset 14 s later.
+    sim.run_for(3.0)
+    t_back = sim.t_us
+    faults.gps_north_m = 0.0
+    sim.run_for(2 * RESET_TIMEOUT_MAX_US * 1e-6 + 1.0)
+    resets = _event_times(ap, "GPS fusion timeout - reset to GPS")
+    assert len(resets) == 2
+    assert 0 <= resets[1] - (t_back + 2 * RESET_TIMEOUT_MAX_US) <= GPS_PERIOD_US
+    assert _est_error_m(sim) <= EST_TOL_M
+    # It holds where it was before the glitch, and lands there.
+    sim.run_for(10.0)
+    assert np.hypot(*(sim.vehicle.p_ned_m[:2] - hold_ned[:2])) <= EST_TOL_M
+    _land_and_disarm(sim)
+    assert np.hypot(*(sim.vehicle.p_ned_m[:2] - hold_ned[:2])) <= EST_TOL_M
+
+
+def test_baro_step_of_20_m_reset_after_5_s_and_flight_unaffected():
+    sim = _hover()
+    ap = sim.autopilot
+    faults = Faults(sim)
+    hold_ned = sim.vehicle.p_ned_m.copy()
+    t_step = sim.t_us
+    faults.baro_up_m = 20.0
+    worst = 0.0
+
+    def watch(s):
+        nonlocal worst
+        worst = max(worst, abs(s.autopilot.estimate.p_ned_m[2] - s.vehicle.p_ned_m[2]))
+
+    sim.on_step.append(watch)
+    sim.run_for(HGT_FUSION_TIMEOUT_MAX_US * 1e-6 + 1.0)
+    resets = _event_times(ap, "baro hgt timeout - reset baro offset to gps hgt")
+    assert len(resets) == 1
+    assert 0 <= resets[0] - (t_step + HGT_FUSION_TIMEOUT_MAX_US) <= BARO_PERIOD_US
+    assert not _event_times(ap, "bad vertical accel")
+    # The GPS height kept the estimate, and once re-referenced the barometer is fused again.
+    sim.run_for(2.0)
+    assert worst <= 1.0  # GPS vertical noise 1.5 × 0.5 m, and the baro noise 0.3 m
+    assert ap.ekf.innovation_ratios["baro"] <= 1.0
+    assert "baro" not in ap.ekf.rejecting()
+    assert abs(sim.vehicle.p_ned_m[2] - hold_ned[2]) <= 1.0
+    _land_and_disarm(sim)
+    assert np.hypot(*(sim.vehicle.p_ned_m[:2] - hold_ned[:2])) <= EST_TOL_M
+
+
+@pytest.mark.parametrize("name", ["MC_ROLLRATE_P", "MC_PITCHRATE_P"])
+def test_rate_gain_out_of_its_stable_range_is_refused(name):
+    sim = Simulator.from_options(airframe="pelican", seed=1, log_rate_hz=0)
+    store = sim.autopilot.params
+    before = store.get(name)
+    for bad in (2.5, 0.0, 36.0, 500.0):
+        with pytest.raises(ParamError, match="out of range"):
+            store.set(name, bad)
+        assert store.get(name) == before
+
+
+@pytest.mark.parametrize("airframe", ["pelican", "iris"])
+@pytest.mark.parametrize("gain", [10.0, 35.0])  # the ends of MC_ROLLRATE_P's range
+def test_rate_gain_at_the_ends_of_its_range_flies_and_lands(airframe, gain):
+    sim = _hover(airframe=airframe)
+    ap = sim.autopilot
+    hold_ned = sim.vehicle.p_ned_m.copy()
+    # The issue's 2.5 1/s is refused (the value kept), as PX4 refuses a PARAM_SET out of range.
+    with pytest.raises(ParamError):
+        ap.params.set("MC_ROLLRATE_P", 2.5)
+    ap.params.set("MC_ROLLRATE_P", gain)
+    ap.params.set("MC_PITCHRATE_P", gain)
+    w = []
+    sim.on_step.append(lambda s: w.append(s.vehicle.w_frd_rad_s[:2].copy()))
+    sim.run_for(6.0)
+    # A limit cycle (2.5 1/s: ±70° of roll) has rate amplitudes of rad/s; a hover 0.01–0.05 rad/s rms.
+    assert np.sqrt(np.mean(np.square(w))) <= 0.1
+    assert _est_error_m(sim) <= EST_TOL_M
+    _land_and_disarm(sim)
+    assert np.hypot(*(sim.vehicle.p_ned_m[:2] - hold_ned[:2])) <= EST_TOL_M
+    assert _est_error_m(sim) <= EST_TOL_M
+
+
+def test_tumble_at_60_m_estimate_reset_failsafe_lands_and_disarms():
+    """The issue's flight: body rates at the limit for 2.5 s at 60 m, and the vehicle hits the ground
+    (here forced: zero thrust until the impact, then AUTO.LAND). The ground contact stops it without
+    an acceleration the IMU could see, so the estimate keeps the fall's velocity and every measurement
+    is rejected: PX4's bad-vertical-accel reset (0.5 s), the failsafe on the invalid local position
+    (EKF2_NOAID_TOUT 5 s), the GPS reset (7 s), and it lands and disarms."""
+    sim = _hover(alt_m=60.0, params={"MPC_TKO_SPEED": 5.0})
+    ap = sim.autopilot
+    sim.run(predicate=lambda s: -s.vehicle.p_ned_m[2] > 59.5, max_us=sim.t_us + 30_000_000)
+    limits = ("MC_ROLLRATE_MAX", "MC_PITCHRATE_MAX", "MC_YAWRATE_MAX")
+    w_max = [math.radians(ap.params.get(n)) for n in limits]
+    t_end = sim.t_us + 2_500_000
+
+    def stream(s):
+        if s.ticks % 5 == 0 and not s.vehicle.crashed:
+            ap.set_offboard_rates(w_max if s.t_us < t_end else (0.0, 0.0, 0.0), 0.0)
+
+    sim.on_step.append(stream)
+    sim.run_for(0.05)
+    assert ap.set_mode("OFFBOARD").accepted
+    sim.run(predicate=lambda s: s.vehicle.crashed, max_us=sim.t_us + 15_000_000)
+    t_impact = sim.t_us
+    assert ap.set_mode("AUTO.LAND").accepted
+    # The last GPS sample accepted before the first horizontal reset: PX4's timeouts count from it.
+    last_aided_us = [0]
+
+    def watch(s):
+        ekf = ap.ekf
+        if ekf.reset_count_xy == 0:
+            last_aided_us[0] = max(ekf.t_hor_pos_fuse_us, ekf.t_hor_vel_fuse_us)
+
+    sim.on_step.append(watch)
+    sim.run(predicate=lambda s: not ap.armed, max_us=t_impact + 40_000_000)
+    # Bounded: every reset comes PX4's timeout after the divergence, not never.
+    vert = _event_times(ap, "bad vertical accel - reset to baro")
+    assert vert and 0 <= vert[0] - t_impact <= BAD_ACC_RESET_DELAY_US + GPS_PERIOD_US + BARO_PERIOD_US
+    gps = _event_times(ap, "GPS fusion timeout - reset to GPS")
+    assert last_aided_us[0] >= t_impact - GPS_PERIOD_US
+    assert gps and 0 <= gps[0] - last_aided_us[0] - RESET_TIMEOUT_MAX_US <= GPS_PERIOD_US
+    fs = _event_times(ap, "Failsafe activated: no valid local position")
+    assert fs and 0 <= fs[0] - last_aided_us[0] - ap.params.get("EKF2_NOAID_TOUT") <= GPS_PERIOD_US
+    assert "Disarmed by landing" in [e.text for e in ap.events]
+    assert sim.vehicle.on_ground
+    assert _est_error_m(sim) <= EST_TOL_M
+    # Once disarmed on a good estimate the pre-arm checks pass again.
+    sim.run_for(2.0)
+    assert ap.prearm_check() == (True, "")
+
+
+def test_a_diverged_estimate_fails_the_prearm_checks():
+    sim = Simulator.from_options(airframe="pelican", seed=3, log_rate_hz=0)
+    ap = sim.autopilot
+    sim.run(until_us=4_000_000)
+    assert ap.prearm_check() == (True, "")
+    faults = Faults(sim)
+    faults.gps_north_m = 50.0
+    sim.run_for(1.5)
+    ok, why = ap.prearm_check()
+    assert not ok and "estimate diverged: GPS position innovations rejected" in why
+    assert not ap.arm().accepted
