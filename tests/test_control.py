@@ -232,8 +232,11 @@ def test_setpoint_thrust_is_a_fraction_of_the_maximum_clamped_for_headroom(ctrl)
         assert ctl.thrust == pytest.approx(want, rel=1e-12)
 
 
-def _rate_loop_reference(kp, ki, tau_s, r, seconds, dt=0.004, sub=40):
-    """The rate loop as designed, linear: ω̇ = a, a lags a_cmd by the rotor τ, a_cmd = kp·e + ∫ki·e."""
+def _rate_loop_reference(kp, ki, tau_s, r, seconds, dt=0.004, sub=40, lead_s=0.0):
+    """The rate loop as designed, linear: ω̇ = a, a lags a_cmd by the rotor τ, a_cmd = kp·e + ∫ki·e.
+
+    ``lead_s``: yaw's zero. The yaw torque is the rotors' drag torque d Ω² plus the reaction to their
+    spin-up I_zzm Ω̇, so a(s)/a_cmd(s) = (1 + T_z s)/(1 + τ s) with T_z = I_zzm / (2 d Ω_0)."""
     w = a = integ = 0.0
     out = []
     h = dt / sub
@@ -242,8 +245,9 @@ def _rate_loop_reference(kp, ki, tau_s, r, seconds, dt=0.004, sub=40):
         a_cmd = kp * e + integ
         integ += ki * e * dt
         for _ in range(sub):
-            a = a + (a_cmd - a) * h / tau_s if tau_s > 0 else a_cmd
-            w += a * h
+            da = (a_cmd - a) / tau_s if tau_s > 0 else 0.0
+            a = a + da * h if tau_s > 0 else a_cmd
+            w += (a + lead_s * da) * h
         out.append(w)
     return np.array(out)
 
@@ -275,7 +279,9 @@ def test_body_rate_setpoint_is_tracked_with_the_attitude_loop_open(name, axis, r
         (p.MC_PITCHRATE_P, p.MC_PITCHRATE_I),
         (p.MC_YAWRATE_P, p.MC_YAWRATE_I),
     ][axis]
-    ref = _rate_loop_reference(kp, ki, motor_time_constant_s(af, af.model), rate, 2.0)
+    tau = motor_time_constant_s(af, af.model)
+    lead = af.rotor_inertia / (2.0 * af.drag_coeff_N_m_s2 * af.hover_rotor_speed_rad_s) if axis == 2 else 0.0
+    ref = _rate_loop_reference(kp, ki, tau, rate, 2.0, lead_s=lead if tau > 0 else 0.0)
     np.testing.assert_allclose(w[:, axis], ref, atol=0.003)
     assert np.abs(np.delete(w, axis, axis=1)).max() <= 0.002
     assert abs(w[-1, axis] - rate) <= 0.1 * abs(rate)  # and on its way to the setpoint (the I tail)
