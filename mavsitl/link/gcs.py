@@ -43,6 +43,13 @@ another system or component gets FAILED, as PX4 does; an unknown command gets UN
 (GLOBAL_RELATIVE_ALT, above home). SET_MODE (#11, QGroundControl) changes the mode with no ACK (QGC
 watches the HEARTBEAT).
 
+Hostile input: a parameter no client means (NaN or ±inf where a number is needed, a message id beyond
+MAVLink's 24 bits or, for MESSAGE_INTERVAL, its uint16, an interval beyond its int32 µs, an altitude
+beyond ±:data:`ALT_LIMIT_M` from home, a mission seq beyond uint16) is refused DENIED before anything
+is sent; each datagram is parsed on its own; a refusal's STATUSTEXT is sent once per
+:data:`REFUSAL_TEXT_S`; what is refused, or makes a handler fail, is logged one line per kind every
+10 s (:class:`mavsitl.link.hil.BadInputLog`), never a traceback per datagram.
+
 Missions: :mod:`mavsitl.link.mission_server`. Parameters: :mod:`mavsitl.link.params`.
 
 Offboard: SET_POSITION_TARGET_LOCAL_NED (frames LOCAL_NED, LOCAL_OFFSET_NED, BODY_NED,
@@ -76,7 +83,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from mavsitl.autopilot.modes import PX4_MODES, px4_custom_mode, px4_mode_name  # noqa: F401 (re-exported)
 from mavsitl.frames import euler_from_quat, wrap_pi
 from mavsitl.geodesy import Home, LocalFrame
-from mavsitl.link.hil import BadInputLog, mav_type_for_rotors  # noqa: F401 (re-exported)
+from mavsitl.link.hil import BadInputLog, MavlinkStream, mav_type_for_rotors  # noqa: F401 (re-exported)
 from mavsitl.link.mission_server import MissionServer, WireItem
 from mavsitl.link.params import ParamRegistry, ParamServer
 
@@ -758,6 +765,7 @@ class _Link:
         self.mav.robust_parsing = True
         self.rx = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=COMPID)
         self.rx.robust_parsing = True
+        self.stream = MavlinkStream(self.rx)  # the HIL link's framer: garbage-tolerant, per datagram
         self.remote = (ep.remote_host, ep.remote_port)
         self.peers: dict[tuple[str, int], float] = {}
         self.intervals_us: dict[int, int] = {
@@ -768,7 +776,7 @@ class _Link:
         self.sent = 0
         self.send_errors = 0
         self.received = 0  # MAVLink messages from a peer (not our own looped back)
-        self.bad = 0  # datagrams or frames that did not parse
+        self.bad = 0  # frames that did not decode, or datagrams of garbage
 
     @property
     def default_intervals_us(self) -> dict[int, int]:
@@ -971,11 +979,12 @@ class GcsLink:
                 return
             except OSError:
                 return  # ICMP errors of earlier sends (ECONNREFUSED) surface here on some systems
+            c = ln.stream.counters
+            errors, garbage = c.errors, c.garbage_bytes
             try:
-                msgs = ln.rx.parse_buffer(data) or []
-            except mavlink.MAVError:
-                ln.bad += 1
-                continue
+                # Each datagram on its own: a stray start byte at the end of one (or a peer's partial
+                # frame) must not swallow the next datagram, another peer's perhaps, as its tail.
+                msgs = ln.stream.feed(data, datagram=True)
             except Exception as exc:  # pymavlink's decoder on input it did not expect: drop the datagram
                 ln.bad += 1
                 self.bad_input.note(
@@ -985,10 +994,8 @@ class GcsLink:
                     exc_info=exc,
                 )
                 continue
+            ln.bad += max(c.errors - errors, int(c.garbage_bytes > garbage))
             for msg in msgs:
-                if msg.get_type() == "BAD_DATA":
-                    ln.bad += 1
-                    continue
                 if msg.get_srcSystem() == self.sysid and msg.get_srcComponent() == COMPID:
                     continue  # our own traffic looped back, or a second vehicle with our id
                 ln.peers[addr] = wall
