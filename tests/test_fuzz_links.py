@@ -43,7 +43,14 @@ SEED = 20261218
 
 f32 = st.floats(width=32, allow_nan=True, allow_infinity=True)
 HANDLED = sorted(gcs.GcsLink._commands)
-PROPS = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+# Derandomized (the same examples every run, as CI needs) and no example database in the checkout.
+PROPS = settings(
+    max_examples=150,
+    deadline=None,
+    derandomize=True,
+    database=None,
+    suppress_health_check=[HealthCheck.too_slow],
+)
 
 
 def same(a, b) -> bool:
