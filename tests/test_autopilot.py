@@ -353,3 +353,21 @@ def test_offboard_body_rates_are_flown_with_the_given_thrust():
         False,
         "Offboard body-rate setpoint denied: thrust 1.5 outside [0, 1]",
     )
+
+
+def test_a_bad_change_speed_item_in_a_mission_set_in_code_is_skipped_with_a_warning():
+    """The link refuses such an item on upload (test_mission_validation); one that reaches the mission
+    by another path (code) must not stop the flight: it is reached, skipped and said."""
+    sim = _sim(truth=True, params={"MIS_TAKEOFF_ALT": 5.0})
+    ap = sim.autopilot
+    assert ap.load_mission([MissionItem.takeoff(0, 5.0), MissionItem.change_speed(1, 2.0, 2),
+                            MissionItem.land(2)]).accepted
+    ap.mission[1] = MissionItem(1, mavlink.MAV_FRAME_MISSION, mavlink.MAV_CMD_DO_CHANGE_SPEED, 2.0, 0.1)
+    up_before = ap.params.values.MPC_Z_VEL_MAX_UP
+    sim.run(until_us=1_500_000)
+    assert ap.arm().accepted and ap.start_mission().accepted
+    sim.run(predicate=lambda s: not ap.armed, max_us=120_000_000)
+    assert ap.params.values.MPC_Z_VEL_MAX_UP == up_before
+    warned = [e for e in ap.pop_events() if "Mission item 1: speed not changed" in e.text]
+    assert len(warned) == 1 and warned[0].severity == mavlink.MAV_SEVERITY_WARNING
+    assert ap.landed  # the flight went on to its landing

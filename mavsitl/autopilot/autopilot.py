@@ -1240,12 +1240,19 @@ class Autopilot:
                 return
             it = self.mission[self.mission_current]
             if it.command == mavlink.MAV_CMD_DO_CHANGE_SPEED:
-                if it.param2 > 0 and int(it.param1) in (0, 1):
-                    self.change_speed(it.param2)
-                elif it.param2 > 0 and int(it.param1) == 2:
-                    self.params.set("MPC_Z_VEL_MAX_UP", min(it.param2, 8.0))
-                elif it.param2 > 0 and int(it.param1) == 3:
-                    self.params.set("MPC_Z_VEL_MAX_DN", min(it.param2, 4.0))
+                # The link validates uploads; a mission set in code may still hold anything, and a bad
+                # item is skipped with a warning rather than stopping the flight.
+                kind = it.param1 if math.isfinite(it.param1) else -1.0
+                speed = it.param2 if math.isfinite(it.param2) else -1.0
+                try:
+                    if speed > 0 and int(kind) in (0, 1):
+                        self.change_speed(speed)
+                    elif speed > 0 and int(kind) == 2:
+                        self.params.set("MPC_Z_VEL_MAX_UP", min(speed, 8.0))
+                    elif speed > 0 and int(kind) == 3:
+                        self.params.set("MPC_Z_VEL_MAX_DN", min(speed, 4.0))
+                except ValueError as exc:
+                    self._event(SEV_WARNING, f"Mission item {it.seq}: speed not changed ({exc})"[:50])
                 self._reached(it.seq)
                 self.mission_current += 1
                 continue
