@@ -50,6 +50,27 @@ is sent; each datagram is parsed on its own; a refusal's STATUSTEXT is sent once
 :data:`REFUSAL_TEXT_S`; what is refused, or makes a handler fail, is logged one line per kind every
 10 s (:class:`mavsitl.link.hil.BadInputLog`), never a traceback per datagram.
 
+Security (issue #15 item 8), as PX4 and ArduPilot offer it:
+
+- MAVLink 2 signing (``GcsOptions.signing_key``; ``--signing-key FILE`` or ``--signing-passphrase``,
+  the key SHA-256(passphrase) as MAVProxy's ``signing setup``/``signing key`` derive it): every
+  outgoing message is signed (link id = the link's index); an incoming one is accepted only with a
+  good signature and a timestamp newer than the last of its (link id, system, component), shared by
+  all links as ArduPilot shares its streams, so a frame replayed on another link is refused too.
+  Unsigned ones are refused except RADIO_STATUS (the spec's "accepting unsigned packets": radios
+  insert it and cannot sign; ArduPilot's list is the same), and those do not make their sender a
+  telemetry peer. A signed SETUP_SIGNING (to us) installs its key on every link, as ArduPilot; all
+  zeros with timestamp 0 turns signing off, as the spec says. An unsigned SETUP_SIGNING is refused
+  even on a link without a key: PX4 takes one only over USB, which SITL does not have, and ArduPilot
+  taking one on any link lets whoever reaches the port first lock everyone else out.
+  The vehicle's timestamp follows the wall clock (10 µs since 2015-01-01) so a client's new-stream
+  check (at most 60 s behind) passes after any run time.
+- Source addresses (``GcsOptions.allow``; ``--gcs-allow ADDR[/PREFIX]``, repeatable): datagrams from
+  anywhere else are dropped before parsing. Default: loopback (127.0.0.0/8, ::1) and the remote hosts
+  the endpoints name (a ``--gcs-udp 10.1.2.3:14550`` station is one the user chose).
+
+Each refusal is counted per link (:meth:`GcsLink.counters`) and logged one line per kind every 10 s.
+
 Missions: :mod:`mavsitl.link.mission_server`. Parameters: :mod:`mavsitl.link.params`.
 
 Offboard: SET_POSITION_TARGET_LOCAL_NED (frames LOCAL_NED, LOCAL_OFFSET_NED, BODY_NED,
@@ -69,8 +90,11 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import errno
+import hashlib
+import ipaddress
 import logging
 import math
+import os
 import socket
 import struct
 import time
@@ -115,6 +139,16 @@ INTERVAL_US_MAX = 2**31 - 1  # MESSAGE_INTERVAL.interval_us is an int32
 # Command altitudes beyond this (m from home) are refused: no multicopter gets there, and a float32
 # altitude of 1e38 would turn the controllers' squared errors into inf.
 ALT_LIMIT_M = 100_000.0
+
+# MAVLink 2 signing timestamps count 10 µs units from 2015-01-01 00:00 UTC (the spec; pymavlink, MAVProxy).
+SIGNING_EPOCH_S = 1420070400
+# pymavlink's check_signature: a new stream may start at most this far (10 µs units: 60 s) behind us.
+SIGNING_NEW_STREAM_SLACK = 6000 * 1000
+# The only message a signing link takes unsigned: the spec's "accepting unsigned packets" example,
+# RADIO_STATUS, which SiK radios insert and cannot sign (ArduPilot's unsigned_messages list is the same).
+UNSIGNED_ALLOWED = frozenset({mavlink.MAVLINK_MSG_ID_RADIO_STATUS})
+# Loopback only: a SITL with no options must not take commands from the network it happens to be on.
+LOOPBACK_NETWORKS = ("127.0.0.0/8", "::1/128")
 
 # Default telemetry rates per link (Hz). MISSION_CURRENT is also sent on every change.
 DEFAULT_RATES_HZ: dict[str, dict[int, float]] = {
@@ -445,6 +479,11 @@ class GcsOptions:
     sysid: int = 1
     params_file: str | None = None
     mission_file: str | None = None
+    # MAVLink 2 signing's 32-byte secret (None: no signing); repr=False keeps it out of logs and reports.
+    signing_key: bytes | None = dataclasses.field(default=None, repr=False)
+    # Source addresses or networks ("127.0.0.1", "10.0.0.0/8") datagrams are taken from; None: the
+    # default of the module docstring.
+    allow: tuple[str, ...] | None = None
 
     @staticmethod
     def px4_defaults(instance: int = 0) -> tuple[Endpoint, ...]:
@@ -485,6 +524,75 @@ def parse_endpoint(text: str, index: int = 0) -> Endpoint:
     )
 
 
+def signing_key_from_passphrase(passphrase: str) -> bytes:
+    """The 32-byte key of a passphrase, as MAVProxy derives it (MAVProxy/modules/mavproxy_signing.py,
+    ``SigningModule.passphrase_to_key``: SHA-256 of the ASCII passphrase), so ``signing setup PASS``
+    or ``signing key PASS`` there and ``--signing-passphrase PASS`` here agree."""
+    if not passphrase:
+        raise ValueError("--signing-passphrase: the passphrase is empty")
+    try:
+        raw = passphrase.encode("ascii")
+    except UnicodeEncodeError:
+        # MAVProxy encodes it as ASCII and fails on anything else: no key it could ever match.
+        raise ValueError("--signing-passphrase: use ASCII characters only (as MAVProxy requires)") from None
+    return hashlib.sha256(raw).digest()
+
+
+def read_signing_key(path: str) -> bytes:
+    """A key file: the 32 key bytes themselves, or them as 64 hex digits (one line); ValueError naming
+    the file and the expected form otherwise. MAVProxy keeps passphrases, not keys
+    (~/.mavproxy/signing.keys): give those with ``--signing-passphrase``."""
+    form = ("expected the 32 key bytes or 64 hex digits, e.g. from "
+            "python3 -c 'import secrets; print(secrets.token_hex(32))'")
+    try:
+        with open(path, "rb") as f:
+            data = f.read(4097)
+            mode = os.fstat(f.fileno()).st_mode
+    except OSError as exc:
+        raise ValueError(f"--signing-key {path}: cannot read it ({exc.strerror or exc})") from None
+    if len(data) == 32:
+        key = data
+    else:
+        try:
+            key = bytes.fromhex(data.decode("ascii").strip())
+        except (UnicodeDecodeError, ValueError):
+            raise ValueError(f"--signing-key {path}: {form}") from None
+        if len(key) != 32:
+            raise ValueError(f"--signing-key {path}: {len(key)} bytes of hex; {form}")
+    if not any(key):
+        raise ValueError(f"--signing-key {path}: an all-zero key means 'no signing' in MAVLink")
+    if mode & 0o077:
+        log.warning("--signing-key %s is readable by other users (chmod 600 it)", path)
+    return key
+
+
+def parse_allow(specs: Iterable[str]) -> tuple[ipaddress.IPv4Network | ipaddress.IPv6Network, ...]:
+    """``"127.0.0.1"``, ``"10.0.0.0/8"``, ``"::1"`` → networks; ValueError naming the bad entry."""
+    out = []
+    for spec in specs:
+        try:
+            out.append(ipaddress.ip_network(spec.strip(), strict=False))
+        except ValueError:
+            raise ValueError(
+                f"--gcs-allow {spec!r}: expected an IP address or network, e.g. 127.0.0.1 or 10.0.0.0/8"
+            ) from None
+    return tuple(out)
+
+
+def default_allow(endpoints: Iterable[Endpoint]) -> tuple[str, ...]:
+    """Loopback, and the endpoints' remote hosts that are addresses (a name is resolved by nobody here:
+    ``--gcs-allow`` it)."""
+    out = list(LOOPBACK_NETWORKS)
+    for ep in endpoints:
+        try:
+            ipaddress.ip_address(ep.remote_host)
+        except ValueError:
+            continue
+        if ep.remote_host not in out:
+            out.append(ep.remote_host)
+    return tuple(out)
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     g = parser.add_argument_group("ground stations (MAVLink vehicle links)")
     g.add_argument(
@@ -509,6 +617,29 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="FILE",
         help="a QGroundControl .plan or QGC WPL file, loaded as the mission at start",
     )
+    key = g.add_mutually_exclusive_group()
+    key.add_argument(
+        "--signing-key",
+        default=None,
+        metavar="FILE",
+        help="require MAVLink 2 signing on the ground-station links with the key in FILE (32 bytes, "
+        "or 64 hex digits); unsigned messages other than RADIO_STATUS are refused",
+    )
+    key.add_argument(
+        "--signing-passphrase",
+        default=None,
+        metavar="TEXT",
+        help="as --signing-key with the key SHA-256(TEXT), as MAVProxy's 'signing setup TEXT' "
+        "(visible in the process list: prefer --signing-key on shared machines)",
+    )
+    g.add_argument(
+        "--gcs-allow",
+        action="append",
+        default=None,
+        metavar="ADDR[/PREFIX]",
+        help="take datagrams from this address or network only (repeatable); default: loopback and "
+        "the hosts of --gcs-udp",
+    )
 
 
 def options_from_args(args: argparse.Namespace) -> GcsOptions:
@@ -518,12 +649,23 @@ def options_from_args(args: argparse.Namespace) -> GcsOptions:
         endpoints = tuple(parse_endpoint(s, i) for i, s in enumerate(specs))
     else:
         endpoints = GcsOptions.px4_defaults(instance)
+    key_file = getattr(args, "signing_key", None)
+    passphrase = getattr(args, "signing_passphrase", None)
+    if key_file is not None and passphrase is not None:
+        raise ValueError("--signing-key and --signing-passphrase: give one of them")
+    key = (read_signing_key(key_file) if key_file is not None
+           else signing_key_from_passphrase(passphrase) if passphrase is not None else None)
+    allow = getattr(args, "gcs_allow", None)
+    if allow:
+        parse_allow(allow)  # refused here, with the option's name, rather than once the link opens
     return GcsOptions(
         enabled=not getattr(args, "no_gcs", False),
         endpoints=endpoints,
         sysid=1 + instance,
         params_file=getattr(args, "params_file", None),
         mission_file=getattr(args, "mission", None),
+        signing_key=key,
+        allow=tuple(allow) if allow else None,
     )
 
 
@@ -755,16 +897,92 @@ def to_mavlink_autopilot_version(mav, sysid: int):
 # The link.
 
 
+def signing_timestamp(now_s: float | None = None) -> int:
+    """The wall clock as a MAVLink 2 signing timestamp (10 µs since 2015-01-01 UTC)."""
+    now = time.time() if now_s is None else now_s
+    return int((max(now, SIGNING_EPOCH_S) - SIGNING_EPOCH_S) * 1e5)
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class _Refused:
+    """A frame the signing checks refused: ``why`` is "unsigned", "signature" or "replay"."""
+
+    why: str
+    msgid: int
+    src_system: int
+    src_component: int
+
+    @property
+    def name(self) -> str:
+        cls = mavlink.mavlink_map.get(self.msgid)
+        return cls.msgname if cls is not None else f"message {self.msgid}"
+
+
+def _allow_unsigned(mav: mavlink.MAVLink, msgid: int) -> bool:
+    return msgid in UNSIGNED_ALLOWED
+
+
+class _SigningMAVLink(mavlink.MAVLink):
+    """pymavlink's decoder and its signing checks, with two changes.
+
+    A refused frame comes back as a :class:`_Refused` instead of a MAVError, so the stream skips it
+    whole and counts it as a refusal, not as garbage to rescan byte by byte. And a frame that fails
+    its check leaves its stream's timestamp as it was: pymavlink records the timestamp before it
+    compares the signature, so one forged frame with a timestamp near 2^48 would have made every
+    later genuine frame of that stream look like a replay (the C library checks the signature first).
+    """
+
+    _why = "unsigned"
+
+    def check_signature(self, msgbuf: bytearray, srcSystem: int, srcComponent: int) -> bool:
+        streams = self.signing.stream_timestamps
+        key = (msgbuf[-13], srcSystem, srcComponent)
+        prev = streams.get(key)
+        if super().check_signature(msgbuf, srcSystem, srcComponent):
+            return True
+        ts = int.from_bytes(msgbuf[-12:-6], "little")
+        if prev is None:
+            streams.pop(key, None)
+            stale = ts + SIGNING_NEW_STREAM_SLACK < self.signing.timestamp
+        else:
+            streams[key] = prev
+            stale = ts <= prev
+        self._why = "replay" if stale else "signature"
+        return False
+
+    def decode(self, msgbuf: bytearray):
+        rejected = self.signing.reject_count
+        self._why = "unsigned"
+        try:
+            return super().decode(msgbuf)
+        except mavlink.MAVError:
+            if self.signing.reject_count == rejected:
+                raise  # not a signing refusal: a bad frame, for the stream to count
+            if msgbuf[0] == mavlink.PROTOCOL_MARKER_V2:
+                msgid, sysid, compid = msgbuf[7] | msgbuf[8] << 8 | msgbuf[9] << 16, msgbuf[5], msgbuf[6]
+            else:
+                msgid, sysid, compid = msgbuf[5], msgbuf[3], msgbuf[4]
+            return _Refused(self._why, msgid, sysid, compid)
+
+
 class _Link:
     """One UDP socket: its default remote, the peers heard from, its own streams and sequence numbers."""
 
-    def __init__(self, ep: Endpoint, sysid: int) -> None:
+    def __init__(self, ep: Endpoint, sysid: int, link_id: int = 0, streams: dict | None = None) -> None:
         self.ep = ep
         self.sock: socket.socket | None = None
         self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=COMPID)
         self.mav.robust_parsing = True
-        self.rx = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=COMPID)
+        self.rx = _SigningMAVLink(None, srcSystem=sysid, srcComponent=COMPID)
         self.rx.robust_parsing = True
+        # One signing state for both directions: pymavlink's receive check raises the timestamp the
+        # sender goes on from, as the spec wants.
+        self.signing = self.rx.signing
+        self.mav.signing = self.signing
+        self.signing.link_id = link_id & 0xFF
+        self.signing.allow_unsigned_callback = _allow_unsigned
+        if streams is not None:
+            self.signing.stream_timestamps = streams
         self.stream = MavlinkStream(self.rx)  # the HIL link's framer: garbage-tolerant, per datagram
         self.remote = (ep.remote_host, ep.remote_port)
         self.peers: dict[tuple[str, int], float] = {}
@@ -777,6 +995,14 @@ class _Link:
         self.send_errors = 0
         self.received = 0  # MAVLink messages from a peer (not our own looped back)
         self.bad = 0  # frames that did not decode, or datagrams of garbage
+        self.refused = {"source": 0, "unsigned": 0, "signature": 0, "replay": 0}
+
+    def set_key(self, key: bytes | None, initial_timestamp: int = 0) -> None:
+        """Sign with ``key`` and require it (None: neither); the timestamp never goes back."""
+        sg = self.signing
+        sg.secret_key = key
+        sg.sign_outgoing = key is not None
+        sg.timestamp = max(sg.timestamp, initial_timestamp, signing_timestamp())
 
     @property
     def default_intervals_us(self) -> dict[int, int]:
@@ -859,7 +1085,21 @@ class GcsLink:
         self.battery = battery
         self._gps = gps
         self._wall = wall_clock
-        self._links = [_Link(ep, self.sysid) for ep in options.endpoints] if options.enabled else []
+        # Streams shared by all links (as ArduPilot's signing_streams): a frame heard on one link is
+        # a replay on another.
+        streams: dict = {}
+        self._links = (
+            [_Link(ep, self.sysid, i, streams) for i, ep in enumerate(options.endpoints)]
+            if options.enabled else []
+        )
+        if options.signing_key is not None:
+            if len(options.signing_key) != 32 or not any(options.signing_key):
+                raise ValueError("GcsOptions.signing_key: expected 32 bytes, not all zero")
+            for ln in self._links:
+                ln.set_key(bytes(options.signing_key))
+        self._allow = parse_allow(
+            options.allow if options.allow is not None else default_allow(options.endpoints)
+        )
         self._mav = mavlink.MAVLink(None, srcSystem=self.sysid, srcComponent=COMPID)  # encoder only
         self.params = ParamServer(
             [vehicle.params, *extra_params],
@@ -923,13 +1163,23 @@ class GcsLink:
 
     def counters(self) -> dict[str, dict[str, int]]:
         """Per link: datagrams sent, failed sends, messages received, unparsable input, peers heard
-        from (the Zenoh clock key's ``links``)."""
+        from (the Zenoh clock key's ``links``), and what was refused: datagrams from a source not
+        allowed, messages unsigned, with a bad signature, replayed."""
         return {ln.ep.name: {"sent": ln.sent, "send_errors": ln.send_errors, "received": ln.received,
-                             "bad": ln.bad, "peers": len(ln.peers)} for ln in self._links}
+                             "bad": ln.bad, "peers": len(ln.peers),
+                             **{f"refused_{k}": v for k, v in ln.refused.items()}} for ln in self._links}
+
+    @property
+    def signing(self) -> bool:
+        """True while the links sign and require signatures."""
+        return any(ln.signing.secret_key is not None for ln in self._links)
 
     def startup_lines(self) -> list[str]:
         """The start-up block: where each client connects."""
         lines = [f"MAVLink vehicle: system {self.sysid}, component 1, PX4 identity, MAVLink 2"]
+        if self.signing:
+            lines.append("  MAVLink 2 signing required (MAVProxy: signing key PASSPHRASE)")
+        lines.append("  accepting datagrams from " + ", ".join(str(n) for n in self._allow))
         for ln in self._links:
             host, port = ln.local_address if ln.sock is not None else (ln.ep.local_host, ln.ep.local_port)
             rh, rp = ln.remote
@@ -958,6 +1208,13 @@ class GcsLink:
         self._t_us = now_us
         wall = self._wall()
         self._snap = snapshot_of(self.vehicle.status)
+        if self.signing:
+            # One increment per message sent would fall behind the clients' clocks within minutes
+            # and their new-stream check (≤ 60 s behind) would refuse us after a client restart.
+            ts = signing_timestamp()
+            for ln in self._links:
+                if ln.signing.timestamp < ts:
+                    ln.signing.timestamp = ts
         for ln in self._links:
             self._drain(ln, wall)
         self.missions.service(wall)
@@ -979,6 +1236,14 @@ class GcsLink:
                 return
             except OSError:
                 return  # ICMP errors of earlier sends (ECONNREFUSED) surface here on some systems
+            if not self._allowed(addr[0]):
+                ln.refused["source"] += 1
+                self.bad_input.note(
+                    f"source {addr[0]}",
+                    f"GCS link '{ln.ep.name}': datagram from {addr[0]}:{addr[1]} dropped: not an allowed "
+                    "source (--gcs-allow)",
+                )
+                continue
             c = ln.stream.counters
             errors, garbage = c.errors, c.garbage_bytes
             try:
@@ -996,9 +1261,14 @@ class GcsLink:
                 continue
             ln.bad += max(c.errors - errors, int(c.garbage_bytes > garbage))
             for msg in msgs:
+                if isinstance(msg, _Refused):
+                    self._refused(ln, addr, msg)
+                    continue
                 if msg.get_srcSystem() == self.sysid and msg.get_srcComponent() == COMPID:
                     continue  # our own traffic looped back, or a second vehicle with our id
-                ln.peers[addr] = wall
+                # An unsigned RADIO_STATUS passes the signing check but proves nothing of its sender.
+                if ln.signing.secret_key is None or msg.get_signed():
+                    ln.peers[addr] = wall
                 ln.received += 1
                 self.received += 1
                 try:
@@ -1011,6 +1281,57 @@ class GcsLink:
                         exc_info=exc,
                     )
 
+    def _allowed(self, host: str) -> bool:
+        try:
+            ip = ipaddress.ip_address(host.split("%", 1)[0])
+        except ValueError:
+            return False
+        return any(ip in net for net in self._allow if net.version == ip.version)
+
+    _REFUSAL_TEXT = {
+        "unsigned": "unsigned {name} refused (this link requires MAVLink 2 signing)",
+        "signature": "{name} with a bad signature refused (wrong key?)",
+        "replay": "{name} refused: its signing timestamp is not newer than the last (a replay?)",
+    }
+
+    def _refused(self, ln: _Link, addr, r: _Refused) -> None:
+        ln.refused[r.why] += 1
+        self.bad_input.note(
+            f"signing: {r.why}",
+            f"GCS link '{ln.ep.name}': " + self._REFUSAL_TEXT[r.why].format(name=r.name)
+            + f" from system {r.src_system} component {r.src_component} at {addr[0]}:{addr[1]}",
+        )
+
+    def _setup_signing(self, msg, ln: _Link, addr) -> None:
+        """SETUP_SIGNING from an authenticated peer: its key on every link (ArduPilot's
+        ``handle_setup_signing``); all zeros with timestamp 0 turns signing off (the message's
+        definition). Anything else is refused, with a log line."""
+        if not self._for_us(msg):
+            return
+        who = f"system {msg.get_srcSystem()} at {addr[0]}:{addr[1]}"
+        if ln.signing.secret_key is None or not msg.get_signed():
+            self.bad_input.note(
+                "SETUP_SIGNING: unsigned",
+                f"GCS link '{ln.ep.name}': unsigned SETUP_SIGNING from {who} refused: a key is set with "
+                "--signing-key or --signing-passphrase, then changed by a signed SETUP_SIGNING",
+            )
+            return
+        key = bytes(msg.secret_key)
+        ts = int(msg.initial_timestamp)
+        if len(key) != 32 or (not any(key) and ts != 0):
+            self.bad_input.note(
+                "SETUP_SIGNING: key",
+                f"GCS link '{ln.ep.name}': SETUP_SIGNING from {who} refused: an all-zero key "
+                "(only all zeros with timestamp 0 means 'signing off')",
+            )
+            return
+        for other in self._links:
+            other.set_key(key if any(key) else None, ts)
+        log.warning(
+            "MAVLink 2 signing %s by SETUP_SIGNING from %s on link '%s'",
+            "key changed" if any(key) else "turned off", who, ln.ep.name,
+        )
+
     def _dispatch(self, msg, ln: _Link, addr, wall: float) -> None:
         t = msg.get_type()
         self._cur_link = ln
@@ -1022,6 +1343,8 @@ class GcsLink:
             self._command(msg, reply, wall)
         elif t == "SET_MODE":
             self._set_mode_message(msg)
+        elif t == "SETUP_SIGNING":
+            self._setup_signing(msg, ln, addr)
         elif self.params.handle(msg, reply, self.broadcast, self.statustext, (id(ln), addr)):
             pass
         elif self.missions.handle(
