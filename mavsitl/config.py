@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
+import stat
 import tomllib
 import types
 import typing
@@ -197,16 +199,69 @@ def build(cls: type, table: Mapping[str, Any], *, file: str = "<config>", prefix
         raise ConfigError(f"{file}: {exc}") from None
 
 
-def load_toml(path: str | Path) -> dict[str, Any]:
-    """Read a TOML file, turning syntax errors and missing files into ConfigError."""
+# The seed range every command accepts: numpy takes any integer >= 0, but a run's seed is also written
+# into its log, its report and the Zenoh info as a 64-bit integer.
+SEED_MAX = 2**63 - 1
+
+
+# Pacing factors the clock can hold (``--speed``, a scenario's ``speed``): below this a 4 ms block waits
+# for hours (and a sleep overflows the platform's time_t long before 1e-300); above it 'max' is meant.
+SPEED_MIN, SPEED_MAX = 1e-3, 1e6
+
+
+def check_seed(value: Any, where: str) -> int:
+    """``value`` as a seed, or ConfigError naming ``where`` (an option or a file's field)."""
+    if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= SEED_MAX:
+        raise ConfigError(f"{where}: expected an integer from 0 to 2**63 - 1, got {value!r}")
+    return value
+
+
+def file_problem(path: str | Path) -> str | None:
+    """Why ``path`` cannot be read as an input file (missing, a directory, a device or a pipe, not
+    readable), or None. Checked up front so that a user's mistake is one line naming the file, not an
+    OSError from deep inside a loader (or a read that never ends, from /dev/zero or a FIFO)."""
+    if str(path) == "":
+        return "expected a file name, got ''"
     p = Path(path)
     try:
-        with p.open("rb") as fh:
-            return tomllib.load(fh)
+        st = p.stat()
     except FileNotFoundError:
-        raise ConfigError(f"{p}: file not found") from None
+        return "file not found"
+    except OSError as exc:
+        return f"cannot read it: {exc.strerror or exc}"
+    if stat.S_ISDIR(st.st_mode):
+        return "is a directory, expected a file"
+    if not stat.S_ISREG(st.st_mode):
+        return "is not a regular file"
+    if not os.access(p, os.R_OK):
+        return "cannot read it: permission denied"
+    return None
+
+
+def read_text(path: str | Path) -> str:
+    """A UTF-8 text file's content; ConfigError naming the file if it cannot be read or decoded."""
+    p = Path(path)
+    problem = file_problem(path)
+    if problem is not None:
+        raise ConfigError(problem if str(path) == "" else f"{p}: {problem}")
+    try:
+        data = p.read_bytes()
+    except OSError as exc:
+        raise ConfigError(f"{p}: cannot read it: {exc.strerror or exc}") from None
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{p}: not a UTF-8 text file (byte 0x{data[exc.start]:02x} at offset "
+                          f"{exc.start})") from None
+
+
+def load_toml(path: str | Path) -> dict[str, Any]:
+    """Read a TOML file, turning syntax errors and unreadable, missing or binary files into ConfigError."""
+    text = read_text(path)
+    try:
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{p}: invalid TOML: {exc}") from None
+        raise ConfigError(f"{Path(path)}: invalid TOML: {exc}") from None
 
 
 def to_dict(obj: Any) -> Any:

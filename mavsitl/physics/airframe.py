@@ -273,10 +273,15 @@ def load_airframe(name_or_path: str | Path) -> Airframe:
         ref = resources.files("mavsitl.airframes") / f"{s}.toml"
         with resources.as_file(ref) as p:
             return _load_file(p, display=f"{s}.toml")
+    if not s:
+        raise ConfigError(f"airframe '': expected a preset ({', '.join(preset_names())}) or a TOML file")
     p = Path(s)
-    if p.suffix != ".toml" and not p.exists():
+    problem = config.file_problem(p)
+    if problem is not None and p.suffix != ".toml":
+        # Neither a preset nor a file: the name was most likely meant as a preset.
         raise ConfigError(
-            f"unknown airframe '{s}': not a preset ({', '.join(preset_names())}) and no such file")
+            f"unknown airframe '{s}': not a preset ({', '.join(preset_names())}) and "
+            f"{'no such file' if problem == 'file not found' else f'not an airframe file ({problem})'}")
     return _load_file(p, display=str(p))
 
 
