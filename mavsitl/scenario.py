@@ -84,7 +84,9 @@ _REACHED_RE = re.compile(r"^Mission item (\d+) reached$")
 class HomeSpec:
     lat_deg: float = param(47.397742, unit="deg", doc="home latitude (WGS-84)", check=in_range(-89.9, 89.9))
     lon_deg: float = param(8.545594, unit="deg", doc="home longitude (WGS-84)", check=in_range(-180.0, 180.0))
-    alt_msl_m: float = param(488.0, unit="m", doc="home altitude above mean sea level", check=config.finite())
+    # The barometer's ISA troposphere: a home outside it fails at the first baro sample.
+    alt_msl_m: float = param(488.0, unit="m", doc="home altitude above mean sea level",
+                             check=in_range(-1000.0, 11000.0))
 
 
 @dataclasses.dataclass(frozen=True, slots=True, kw_only=True)
@@ -155,7 +157,7 @@ class ScenarioSpec:
     airframe: str = param("pelican", unit="1", doc="airframe preset or TOML file (relative to this file)")
     model: str | None = param(None, unit="1", doc="model level (default: the airframe's)",
                               check=one_of("base", "simple", "full"))
-    seed: int = param(0, unit="1", doc="seed of every random draw")
+    seed: int = param(0, unit="1", doc="seed of every random draw", check=in_range(0, config.SEED_MAX))
     truth: bool = param(False, unit="1", doc="fly on ground truth instead of the estimator")
     home: HomeSpec = param(HomeSpec(), unit="1", doc="home: origin of NED, where the vehicle powers up")
     duration_s: float = param(unit="s", doc="time limit of the run (simulated)", check=positive())
@@ -459,6 +461,10 @@ def load_scenario(path: str | Path) -> Scenario:
         airframe = load_airframe(af_name if af_name in preset_names() else _rel(base, af_name))
     except ConfigError as exc:
         raise _err(file, "airframe", str(exc)) from None
+    if airframe.thrust_to_weight <= 1.0:
+        # A scenario on such an airframe can only time out on the ground; refuse it as the bad input it is.
+        raise _err(file, "airframe", f"'{af_name}': thrust-to-weight ratio {airframe.thrust_to_weight:.3f} "
+                                     "<= 1: its rotors cannot lift its weight")
     level = spec.model or airframe.model
 
     if raw_sensors is None:
@@ -503,9 +509,10 @@ def _scenario_speed(value: float | str, file: str) -> float | None:
     if isinstance(value, str):
         if value.strip().lower() == "max":
             return None
-    elif value > 0 and math.isfinite(value):
+    elif config.SPEED_MIN <= value <= config.SPEED_MAX:
         return float(value)
-    raise _err(file, "speed", f"expected a positive number or 'max', got {value!r}")
+    raise _err(file, "speed", f"expected a positive number or 'max' (a factor from {config.SPEED_MIN:g} to "
+                              f"{config.SPEED_MAX:g}), got {value!r}")
 
 
 def _load_mission(spec: ScenarioSpec, file: str, base: Path, home: Any) -> list:
@@ -514,10 +521,18 @@ def _load_mission(spec: ScenarioSpec, file: str, base: Path, home: Any) -> list:
     if spec.mission_file is not None and spec.mission is not None:
         raise _err(file, "mission", "give either mission_file or [[mission.items]], not both")
     if spec.mission_file is not None:
+        path = _rel(base, spec.mission_file)
         try:
-            return load_mission_file(_rel(base, spec.mission_file))
+            config.read_text(path)  # a directory, a binary file: one line here, not the loader's OSError
+            return load_mission_file(path)
+        except ConfigError as exc:
+            raise _err(file, "mission_file", str(exc)) from None
         except MissionError as exc:
             raise _err(file, "mission_file", exc.problem if exc.index is None else str(exc)) from None
+        except (ValueError, TypeError, KeyError, AttributeError, IndexError) as exc:
+            # A .plan whose fields have the wrong types: the loader trusts them.
+            raise _err(file, "mission_file", f"{path}: not a mission file mavsitl can read "
+                                             f"({type(exc).__name__}: {exc})") from None
     if spec.mission is None:
         return []
     items = [_item(i, it, file, home) for i, it in enumerate(spec.mission.items)]
