@@ -37,8 +37,9 @@ Session defaults (``ZenohOptions``)
 Never blocking
     Publishers use ``CongestionControl.DROP`` and the transmit queue's ``wait_before_drop`` is 0: a
     congested or stopped subscriber makes Zenoh drop samples instead of stalling ``put``. A Zenoh failure
-    at start prints one warning and the simulation goes on without a mirror (``ZenohMirror.open``
-    returns None).
+    at start (a busy port, a bad endpoint or configuration) is an error of ``mavsitl run`` naming the
+    option; with ``--zenoh-optional`` it prints one warning and the simulation goes on without a mirror
+    (``ZenohMirror.open`` returns None).
 """
 
 from __future__ import annotations
@@ -48,7 +49,6 @@ import dataclasses
 import json
 import math
 import operator
-import os
 import socket
 import statistics
 import subprocess
@@ -150,6 +150,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--vehicle", default=None, metavar="NAME",
                    help="vehicle name in the keys mavsitl/NAME/... (default: the instance number)")
     add_session_arguments(g)
+    g.add_argument("--zenoh-optional", action="store_true",
+                   help="if the mirror cannot start (a busy port, a bad --zenoh-listen or --zenoh-config), "
+                        "warn and run without it (default: an error, exit code 2)")
     g.add_argument("--zenoh-rate", action="append", default=[], metavar="KEY=HZ",
                    help="publication rate on simulated time, 0 = every sample; "
                         f"KEY in {', '.join(S.rate_names())} "
@@ -183,8 +186,13 @@ def options_from_args(args: argparse.Namespace, instance: int | None = None) -> 
     """ZenohOptions from parsed arguments; bad values raise ConfigError naming the option."""
     inst = instance if instance is not None else getattr(args, "instance", 0) or 0
     config_file = getattr(args, "zenoh_config", None)
-    if config_file is not None and not os.path.isfile(config_file):
-        raise ConfigError(f"--zenoh-config {config_file}: file not found")
+    if config_file is not None:
+        from mavsitl.config import file_problem
+
+        problem = file_problem(config_file)
+        if problem is not None:
+            raise ConfigError(f"--zenoh-config {config_file}: {problem}" if config_file
+                              else f"--zenoh-config: {problem}")
     try:
         return ZenohOptions(
             enabled=not getattr(args, "no_zenoh", False),
@@ -502,8 +510,10 @@ class ZenohMirror:
 
     @classmethod
     def open(cls, options: ZenohOptions, info: Mapping[str, Any], *, log: Callable[[str], None] = _warn,
-             home: Any = None) -> ZenohMirror | None:
-        """Open the session and declare everything; None (after one warning line) if Zenoh fails.
+             home: Any = None, required: bool = False) -> ZenohMirror | None:
+        """Open the session and declare everything. If Zenoh fails: with ``required``, a ConfigError
+        naming the option at fault (``mavsitl run`` without ``--zenoh-optional``); otherwise one
+        warning line and None, and the caller runs without a mirror.
 
         ``info`` holds at least ``airframe``, ``airframe_params`` and ``run`` (see :func:`make_info`).
         ``home`` (a :class:`mavsitl.geodesy.Home`) gives the state's geodetic position; without it those
@@ -515,22 +525,33 @@ class ZenohMirror:
         if missing:
             raise ValueError(f"Zenoh info: missing {', '.join(sorted(missing))} (build it with make_info())")
         where = ", ".join(options.listen_endpoints or ("the config file's endpoints",))
+
+        def failed(what: str, exc: BaseException) -> None:
+            if required:
+                raise ConfigError(f"Zenoh mirror: {what}: {_zenoh_reason(exc)} (--zenoh-optional runs "
+                                  "without the mirror, --no-zenoh turns it off)") from None
+            log(f"warning: Zenoh mirror off ({what}: {_zenoh_reason(exc)}); pass --zenoh-listen ENDPOINT, "
+                "--zenoh-connect ENDPOINT or --no-zenoh")
+
         try:
             import zenoh
 
             cfg = session_config(zenoh, listen=options.listen_endpoints, connect=options.connect,
                                  config_file=options.config_file)
+        except Exception as exc:  # noqa: BLE001 — a configuration Zenoh refuses is the user's to fix
+            failed(f"--zenoh-config {options.config_file}: not a Zenoh configuration Zenoh accepts"
+                   if options.config_file else "cannot build the Zenoh configuration", exc)
+            return None
+        try:
             session = zenoh.open(cfg)
-        except Exception as exc:  # noqa: BLE001 — any Zenoh failure at start is one warning, not an exit
-            log(f"warning: Zenoh mirror off (could not open a session listening on {where}: "
-                f"{first_line(exc)}); pass --zenoh-listen ENDPOINT, --zenoh-connect ENDPOINT or --no-zenoh")
+        except Exception as exc:  # noqa: BLE001 — a busy port, an endpoint Zenoh cannot parse or reach
+            failed(f"could not open a session listening on {where} ({_blame(options)})", exc)
             return None
         try:
             return cls(session=session, zenoh=zenoh, options=options, info=info, home=home, log=log)
         except Exception as exc:  # noqa: BLE001
             close_session(session, 2.0)
-            log(f"warning: Zenoh mirror off (declaring mavsitl/{options.vehicle_name}/... failed: "
-                f"{first_line(exc)})")
+            failed(f"declaring mavsitl/{options.vehicle_name}/... failed", exc)
             return None
 
     def describe(self) -> str:
@@ -861,6 +882,30 @@ def attach_simulator(mirror: ZenohMirror, sim: Any, *, battery: Any = None,
         sim.release_readings()
 
     return detach
+
+
+def _blame(options: ZenohOptions) -> str:
+    """The option that chose the endpoints a session failed to open on."""
+    if options.listen is not None:
+        return "--zenoh-listen"
+    if options.config_file:
+        return f"--zenoh-config {options.config_file}"
+    return f"the default port {BASE_PORT} + --instance {options.instance}; --zenoh-listen picks another"
+
+
+def _zenoh_reason(exc: BaseException) -> str:
+    """Zenoh's error in one line, without the Rust source location it appends ('... at /root/.cargo/
+    .../lib.rs:62.'), which tells a user nothing."""
+    import re
+
+    text = re.sub(r"\s+at \S+?\.rs:\d+\.?", "", str(exc).strip())
+    lines = text.splitlines()
+    where = re.match(r"\s*-->\s*(\d+):(\d+)", lines[0]) if lines else None
+    if where:
+        # A JSON5 syntax error: a caret drawing over several lines; its position and its last line say it.
+        said = next((ln.split("=", 1)[1].strip() for ln in reversed(lines) if ln.strip().startswith("=")), "")
+        return f"{type(exc).__name__}: line {where[1]}, column {where[2]}: {said or 'syntax error'}"
+    return f"{type(exc).__name__}: {lines[0] if lines else ''}"
 
 
 def first_line(exc: BaseException) -> str:
