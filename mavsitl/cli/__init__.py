@@ -11,6 +11,7 @@ import argparse
 import contextlib
 import gc
 import json
+import math
 import signal
 import sys
 import threading
@@ -23,6 +24,80 @@ EXIT_USAGE = 2
 
 class UserError(Exception):
     """An error the user can fix; printed as one line, exit code 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse, with its errors (a wrong type, an unknown option, a missing argument) as the one line
+    every other user error is, instead of a usage block of a dozen lines above it."""
+
+    def error(self, message: str):  # type: ignore[override]
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+# A system id is one byte and 0 is the broadcast id: instance N flies as system 1 + N.
+INSTANCE_MAX = 254
+
+
+def check_instance(value: int, opt: str = "--instance") -> int:
+    if not 0 <= value <= INSTANCE_MAX:
+        raise UserError(f"{opt}: expected an integer from 0 to {INSTANCE_MAX} (system id 1 + N), got {value}")
+    return value
+
+
+def check_seed(value: int, opt: str = "--seed") -> int:
+    from mavsitl.config import check_seed as check  # the scenario files' seed has the same range
+
+    return check(value, opt)
+
+
+def check_seconds(value: float | None, opt: str, *, zero: bool = False) -> float | None:
+    """A finite number of seconds, > 0 (or >= 0 with ``zero``); None passes (the option's default)."""
+    if value is None:
+        return None
+    if not math.isfinite(value) or value < 0 or (value == 0 and not zero):
+        raise UserError(f"{opt}: expected a finite number of seconds {'>=' if zero else '>'} 0, "
+                        f"got {value:g}")
+    return value
+
+
+def check_number(value: float | None, opt: str, what: str, ok: Callable[[float], bool]) -> float | None:
+    """``value`` if ``ok(value)`` (and finite), else a UserError naming ``opt`` and ``what`` it expects."""
+    if value is None:
+        return None
+    if not (math.isfinite(value) and ok(value)):
+        raise UserError(f"{opt}: expected {what}, got {value:g}")
+    return value
+
+
+def check_input_file(path: str | None, opt: str) -> None:
+    """A file the run reads: refused now, naming the option, if it cannot be read."""
+    if path is None:
+        return
+    from mavsitl.config import file_problem
+
+    problem = file_problem(path)
+    if problem is not None:
+        raise UserError(f"{opt}: {path}: {problem}" if path else f"{opt}: {problem}")
+
+
+def check_output_file(path: str | None, opt: str) -> None:
+    """A file the run writes (at the end, or on every change): refused before the first tick, naming
+    the option, if it could not be written, instead of losing it after the run."""
+    if path is None:
+        return
+    import os
+    from pathlib import Path
+
+    if not path:
+        raise UserError(f"{opt}: expected a file name, got ''")
+    p = Path(path).expanduser()
+    if p.is_dir():
+        raise UserError(f"{opt}: {path} is a directory, expected a file name")
+    parent = p.resolve().parent
+    if not parent.is_dir():
+        raise UserError(f"{opt}: directory {parent} does not exist")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise UserError(f"{opt}: directory {parent} is not writable")
 
 
 @contextlib.contextmanager
@@ -39,6 +114,75 @@ def stop_on_sigterm(stop: Callable[[], None]) -> Iterator[None]:
         yield
     finally:
         signal.signal(signal.SIGTERM, previous)
+
+
+def check_text_file(path: str | None, opt: str) -> None:
+    """An input file that must be UTF-8 text (TOML, a .plan, a .params): one line naming the option."""
+    if path is None:
+        return
+    check_input_file(path, opt)
+    from mavsitl.config import ConfigError, read_text
+
+    try:
+        read_text(path)
+    except ConfigError as exc:
+        raise UserError(f"{opt}: {exc}") from None
+
+
+def check_gcs_options(args: argparse.Namespace) -> None:
+    """What the ground-station link uses only once it is up: its files (``--params-file``,
+    ``--mission``), refused if they cannot be read or a mission file is not one, and the hosts of
+    ``--gcs-udp``, refused if they do not resolve (the link would send every message to nowhere)."""
+    import socket
+    from pathlib import Path
+
+    from mavsitl.link.gcs import parse_endpoint
+
+    for i, spec in enumerate(getattr(args, "gcs_udp", None) or ()):
+        try:
+            host = parse_endpoint(spec, i).remote_host
+        except ValueError as exc:
+            raise UserError(str(exc)) from None
+        try:
+            socket.getaddrinfo(host, None, socket.AF_INET, socket.SOCK_DGRAM)
+        except (OSError, UnicodeError) as exc:
+            raise UserError(f"--gcs-udp: {spec}: cannot resolve host {host!r} "
+                            f"({getattr(exc, 'strerror', None) or exc})") from None
+    params = getattr(args, "params_file", None)
+    if params is not None:
+        # Loaded at start if it exists, written on every change: both must work.
+        if params and Path(params).exists():
+            check_text_file(params, "--params-file")
+        check_output_file(params, "--params-file")
+    mission = getattr(args, "mission", None)
+    if mission is not None:
+        check_text_file(mission, "--mission")
+        from mavsitl.mission import MissionError, load_mission_file
+
+        try:
+            load_mission_file(mission)
+        except MissionError:
+            pass  # the link's loader reports it, naming the item
+        except (ValueError, TypeError, KeyError, AttributeError, IndexError) as exc:
+            # A .plan whose fields have the wrong types: the loader trusts them.
+            raise UserError(f"--mission: {mission}: not a mission file mavsitl can read "
+                            f"({type(exc).__name__}: {exc})") from None
+
+
+def thrust_to_weight_problem(airframe) -> str | None:
+    """Why the airframe cannot fly (its rotors at Ω_max lift no more than its weight), or None."""
+    ratio = airframe.thrust_to_weight
+    if ratio > 1.0:
+        return None
+    return (f"airframe '{airframe.name}': thrust-to-weight ratio {ratio:.3f} <= 1: "
+            "its rotors cannot lift its weight, it will not take off")
+
+
+def warn_thrust_to_weight(airframe, given: str, prog: str) -> None:
+    """A run (interactive: someone may want to watch it fail) warns; a scenario refuses."""
+    problem = thrust_to_weight_problem(airframe)
+    if problem is not None:
+        print(f"{prog}: warning: {problem} (--airframe {given})", file=sys.stderr, flush=True)
 
 
 def _cmd_airframes(args: argparse.Namespace) -> int:
@@ -62,6 +206,9 @@ def _cmd_airframes(args: argparse.Namespace) -> int:
 def _cmd_bench(args: argparse.Namespace) -> int:
     from mavsitl import bench
 
+    unknown = sorted(set(args.only or ()) - set(bench.GROUPS))
+    if unknown:
+        raise UserError(f"--only {unknown[0]}: unknown group (expected one of {', '.join(bench.GROUPS)})")
     figures = bench.run(only=args.only, quick=args.quick)
     if args.json:
         print(json.dumps(figures, indent=2))
@@ -94,12 +241,16 @@ def parse_speed(text: str) -> float | None:
     """'max' → None (as fast as possible); a positive number → that factor of real time."""
     if text.strip().lower() == "max":
         return None
+    from mavsitl.config import SPEED_MAX, SPEED_MIN
+
     try:
         value = float(text)
     except ValueError:
-        raise UserError(f"--speed: expected a positive number or 'max', got {text!r}") from None
-    if not value > 0 or value == float("inf"):
-        raise UserError(f"--speed: expected a positive number or 'max', got {text!r}")
+        raise UserError(f"--speed: expected a positive number or 'max' (a factor from {SPEED_MIN:g} to "
+                        f"{SPEED_MAX:g}), got {text!r}") from None
+    if not SPEED_MIN <= value <= SPEED_MAX:
+        raise UserError(f"--speed: expected a positive number or 'max' (a factor from {SPEED_MIN:g} to "
+                        f"{SPEED_MAX:g}), got {text!r}")
     return value
 
 
@@ -115,12 +266,24 @@ def parse_home(text: str | None):
     except ValueError:
         raise UserError(f"--home: expected LAT,LON,ALT in degrees, degrees and m, got {text!r}") from None
     try:
-        return Home(lat_deg=lat, lon_deg=lon, alt_msl_m=alt)
+        home = Home(lat_deg=lat, lon_deg=lon, alt_msl_m=alt)
     except ValueError as exc:
         raise UserError(f"--home: {exc}") from None
+    from mavsitl.sensors.atmosphere import TROPOPAUSE_M
+
+    # The barometer's atmosphere ends there; a home outside it fails at the first baro sample.
+    if not -1000.0 <= alt <= TROPOPAUSE_M:
+        raise UserError(f"--home: altitude {alt:g} m: expected -1000 to {TROPOPAUSE_M:g} m AMSL "
+                        "(the barometer's ISA troposphere)")
+    return home
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
+    # Every option a run reads is checked here, before any simulator exists: a bad one is one line in
+    # well under a second, not an error (or a traceback, or a lost log) after the warm-up or the run.
+    check_seconds(args.duration, "--duration", zero=True)
+    check_seed(args.seed)
+    check_instance(args.instance)
     args.speed_factor = parse_speed(args.speed)
     args.home_obj = parse_home(args.home)
     if args.airframe is None:
@@ -131,7 +294,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
 
 def _build_parser() -> tuple[argparse.ArgumentParser, dict[str, Callable[[argparse.Namespace], int]]]:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="mavsitl",
         description="MAVLink software-in-the-loop simulator for multicopters.",
     )
@@ -209,7 +372,13 @@ def _add_optional_subcommands(sub, handlers) -> None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser, handlers = _build_parser()
-    args = parser.parse_args(argv)
+    args, extra = parser.parse_known_args(argv)
+    if extra:
+        # argparse would blame the top-level parser; the options belong to the subcommand.
+        prog = f"mavsitl {args.command}" if args.command else "mavsitl"
+        print(f"{prog}: error: unrecognized arguments: {' '.join(extra)} (see {prog} --help)",
+              file=sys.stderr)
+        return EXIT_USAGE
     if not args.command:
         parser.print_help()
         return EXIT_USAGE

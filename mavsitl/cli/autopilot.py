@@ -49,7 +49,16 @@ from pathlib import Path
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from mavsitl.cli import UserError, parse_home
+from mavsitl.cli import (
+    UserError,
+    check_gcs_options,
+    check_instance,
+    check_number,
+    check_output_file,
+    check_seconds,
+    check_seed,
+    parse_home,
+)
 from mavsitl.sensors.samples import SensorReadings
 
 DEFAULT_URI = "tcp:127.0.0.1:4560"
@@ -209,9 +218,16 @@ def main_autopilot(args: argparse.Namespace) -> int:
         return 2
 
     instance = int(args.instance)
-    if not 0 <= instance <= 254:
-        return fail(f"--instance: expected an integer from 0 to 254 (system id 1 + N), got {instance}")
     try:
+        # Every option before anything opens: a bad one is one line, never a traceback mid-flight.
+        check_instance(instance)
+        check_seed(args.seed)
+        check_seconds(args.timeout, "--timeout")
+        check_seconds(args.max_time, "--max-time")
+        check_seconds(args.hold, "--hold", zero=True)
+        check_number(args.takeoff_alt, "--takeoff-alt", "an altitude > 0 m", lambda v: v > 0)
+        check_output_file(args.report, "--report")
+        check_gcs_options(args)
         home = parse_home(args.home)
         overrides = _parse_params(args.param)
         # PX4's -i N: the simulator port + N (as `mavsitl run --instance N` listens on it).
@@ -219,9 +235,12 @@ def main_autopilot(args: argparse.Namespace) -> int:
         if not 0 <= uri.port <= 65535:
             return fail(f"--hil port {uri.port} (base + instance {instance}): expected 0-65535")
         gcs_opts = gcs.options_from_args(args)
-    except (ValueError, UserError) as exc:  # UriError is a ValueError
+    except (ValueError, UserError) as exc:  # UriError and ConfigError are ValueErrors
         return fail(str(exc))
-    af = load_airframe(args.airframe)
+    try:
+        af = load_airframe(args.airframe)
+    except ConfigError as exc:
+        return fail(str(exc))
     level = args.level or af.model
     store = ParameterStore(default_params(af, level))
     try:

@@ -57,7 +57,12 @@ def _step_metrics(t, x, t_step, t_end, start, target) -> tuple[float, float]:
     tt, xx = t[m] - t_step, x[m]
     amp = target - start
     outside = np.abs(xx - target) > 0.02 * abs(amp)
-    settling = float(tt[np.nonzero(outside)[0][-1] + 1]) if outside.any() else 0.0
+    if outside.any():
+        last = np.nonzero(outside)[0][-1]
+        # Still outside the band at the window's end (an airframe that cannot follow): never settled.
+        settling = float(tt[last + 1]) if last + 1 < len(tt) else math.inf
+    else:
+        settling = 0.0
     overshoot = max(0.0, float(np.max((xx - start) / amp) - 1.0)) * 100.0
     return settling, overshoot
 
@@ -133,6 +138,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
+    from mavsitl.cli import UserError, check_output_file, thrust_to_weight_problem
+    from mavsitl.physics.airframe import load_airframe
+
+    check_output_file(args.out, "--out")
+    check_output_file(args.text, "--text")
+    problem = thrust_to_weight_problem(load_airframe(args.airframe))
+    if problem is not None:
+        # The experiment starts in hover: an airframe that cannot hover has nothing to show.
+        raise UserError(f"--airframe: {args.airframe}: {problem}")
     res = run_fig10(args.airframe)
     text = res.summary()
     print(text)

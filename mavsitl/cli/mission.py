@@ -13,7 +13,14 @@ import math
 import sys
 from pathlib import Path
 
-from mavsitl.cli import UserError, parse_speed, stop_on_sigterm
+from mavsitl.cli import (
+    UserError,
+    check_instance,
+    check_output_file,
+    check_seed,
+    parse_speed,
+    stop_on_sigterm,
+)
 from mavsitl.scenario import (
     ExternalAutopilot,
     Scenario,
@@ -64,12 +71,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="wall seconds to wait for the autopilot to connect (default 60)")
 
 
-def _writable_parent(opt: str, path: str) -> None:
-    parent = Path(path).expanduser().resolve().parent
-    if not parent.is_dir():
-        raise UserError(f"{opt}: directory {parent} does not exist")
-
-
 def external_from_args(args: argparse.Namespace, scn: Scenario) -> ExternalAutopilot | None:
     """The external autopilot the options and the file ask for (None: the built-in one)."""
     who = getattr(args, "autopilot", None) or scn.spec.autopilot
@@ -86,8 +87,7 @@ def external_from_args(args: argparse.Namespace, scn: Scenario) -> ExternalAutop
     timeout_s = 60.0 if args.autopilot_timeout is None else args.autopilot_timeout
     if not (timeout_s > 0 and math.isfinite(timeout_s)):
         raise UserError(f"--autopilot-timeout: expected a number of seconds > 0, got {timeout_s}")
-    if not 0 <= instance <= 254:
-        raise UserError(f"--instance: expected 0 to 254 (system id 1 + N), got {instance}")
+    check_instance(instance)
     gcs_bind = None
     if args.autopilot_gcs is not None:
         host, sep, port = args.autopilot_gcs.rpartition(":")
@@ -99,21 +99,37 @@ def external_from_args(args: argparse.Namespace, scn: Scenario) -> ExternalAutop
 
 
 def main(args: argparse.Namespace) -> int:
+    # The options first (no file read yet), then the file, then what the results are written to: all
+    # before the flight, so that a bad one is one line now, not a run whose results are lost.
+    if args.seed is not None:
+        check_seed(args.seed)
+    speed: float | None | str = "scenario" if args.speed is None else parse_speed(args.speed)
+    if args.file == "":
+        raise UserError("FILE: expected a scenario file, got ''")
     scn = load_scenario(args.file)
     external = external_from_args(args, scn)
     if external is not None:
         check_external(scn)
-    speed: float | None | str = "scenario" if args.speed is None else parse_speed(args.speed)
-    for opt, path in (("--junit", args.junit), ("--log", args.log)):
-        if path is not None:
-            _writable_parent(opt, path)
+    check_output_file(args.junit, "--junit")
+    if args.log is not None:
+        from mavsitl.engine.recorder import check_log_path
+
+        check_output_file(args.log, "--log")
+        try:
+            check_log_path(args.log, ".npz")
+        except ValueError as exc:
+            raise UserError(f"--log: {exc}") from None
     report_dir = None
     if args.report_dir is not None:
+        if not args.report_dir:
+            raise UserError("--report-dir: expected a directory name, got ''")
         report_dir = Path(args.report_dir).expanduser()
+        if report_dir.exists() and not report_dir.is_dir():
+            raise UserError(f"--report-dir: {args.report_dir} is a file, expected a directory")
         try:
             report_dir.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
-            raise UserError(f"--report-dir: {exc}") from None
+            raise UserError(f"--report-dir: {args.report_dir}: {exc.strerror or exc}") from None
 
     pace = scn.speed if speed == "scenario" else speed
     print(f"mavsitl mission {scn.path}: '{scn.name}', airframe {scn.airframe.name} ({scn.level}), seed "

@@ -123,13 +123,46 @@ def check_log_path(path: str | None) -> None:
     """Refuse a log the run could not write, before the first block (not after an hour of flight)."""
     if path is None:
         return
-    from mavsitl.cli import UserError
+    from mavsitl.cli import UserError, check_output_file
     from mavsitl.engine.recorder import check_log_path as check
 
+    check_output_file(path, "--log")
     try:
         check(path, ".npz")
     except ValueError as exc:
         raise UserError(f"--log: {exc}") from None
+
+
+# MAVLink's SET_MESSAGE_INTERVAL carries the interval as an int32 of µs.
+TRUTH_INTERVAL_MAX_US = 2**31 - 1
+
+
+def check_options(args: argparse.Namespace) -> None:
+    """The options the common checks of the CLI do not cover, before anything is built: files the run
+    reads or writes, the HIL numbers, the mirror's options, the airframe (and whether it can fly)."""
+    from mavsitl.cli import (
+        UserError,
+        check_gcs_options,
+        check_number,
+        check_seconds,
+        check_text_file,
+        warn_thrust_to_weight,
+    )
+    from mavsitl.config import ConfigError
+    from mavsitl.link import zenoh_mirror
+    from mavsitl.physics.airframe import load_airframe
+
+    check_seconds(args.lockstep_timeout, "--lockstep-timeout")
+    check_seconds(args.status_interval, "--status-interval", zero=True)
+    check_number(args.truth_interval, "--truth-interval",
+                 f"0 (off) to {TRUTH_INTERVAL_MAX_US} µs", lambda v: 0 <= v <= TRUTH_INTERVAL_MAX_US)
+    check_text_file(args.sensors, "--sensors")
+    check_gcs_options(args)
+    try:
+        zenoh_mirror.options_from_args(args, args.instance)
+    except (ConfigError, ValueError) as exc:
+        raise UserError(str(exc)) from None
+    warn_thrust_to_weight(load_airframe(args.airframe), args.airframe, "mavsitl run")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -138,6 +171,7 @@ def run(args: argparse.Namespace) -> int:
 
     refuse_inapplicable(args)
     check_log_path(args.log)
+    check_options(args)
     if args.autopilot == "px4":
         engine, handle = _build_external(args)
     else:
@@ -147,7 +181,11 @@ def run(args: argparse.Namespace) -> int:
     try:
         if args.log:
             log_writer = engine.open_log(args.log)
-        mirror, detach_mirror = _attach_mirror(args, engine, handle)
+        # Opened only now, next to the engine's first tick: a subscriber that connected to a session
+        # opened before the build would see the attach instant's sample, off the mirror's time grid.
+        mirror = _open_mirror(args, engine)
+        if mirror is not None:
+            detach_mirror = _attach_mirror(mirror, engine, handle)
         print(handle.startup_block(mirror), flush=True)
         gc.freeze()  # the run's long-lived objects, out of the collector's scans (see cli.main)
         handle.before_run()
@@ -177,7 +215,17 @@ def run(args: argparse.Namespace) -> int:
             print(f"mavsitl: log written to {args.log} ({log_writer.n} rows)", flush=True)
 
 
-def _attach_mirror(args: argparse.Namespace, engine: Any, handle: Any) -> tuple[Any, Any]:
+def _run_config(args: argparse.Namespace, airframe: Any) -> dict:
+    """The run's settings in the mirror's info (mavsitl/<vehicle>/info)."""
+    if args.autopilot == "px4":
+        return {"autopilot": "external (HIL)", "hil_uri": _arg(args, "hil", DEFAULT_TCP_URI),
+                "seed": args.seed, "speed": args.speed_factor, "instance": args.instance}
+    return {"autopilot": "builtin", "seed": args.seed, "speed": args.speed,
+            "model": args.model or airframe.model, "instance": args.instance, "truth": args.truth}
+
+
+def _open_mirror(args: argparse.Namespace, engine: Any) -> Any:
+    """The Zenoh mirror, or None (--no-zenoh; or --zenoh-optional and Zenoh failed)."""
     from mavsitl.config import ConfigError
     from mavsitl.link import zenoh_mirror
 
@@ -188,12 +236,18 @@ def _attach_mirror(args: argparse.Namespace, engine: Any, handle: Any) -> tuple[
 
         raise UserError(str(exc)) from None
     if not zopts.enabled:
-        return None, None
-    mirror = zenoh_mirror.ZenohMirror.open(zopts,
-                                           zenoh_mirror.make_info(engine.airframe, handle.run_config()),
-                                           home=engine.home)
-    if mirror is None:
-        return None, None
+        return None
+    # A mirror the user asked for (a port, a configuration) and cannot have is an error, as a busy HIL
+    # or ground-station port is; --zenoh-optional makes it the warning it used to be.
+    info = zenoh_mirror.make_info(engine.airframe, _run_config(args, engine.airframe))
+    return zenoh_mirror.ZenohMirror.open(zopts, info, home=engine.home,
+                                         required=not getattr(args, "zenoh_optional", False))
+
+
+def _attach_mirror(mirror: Any, engine: Any, handle: Any) -> Any:
+    """Feed the mirror from the engine; returns the function that detaches it."""
+    from mavsitl.link import zenoh_mirror
+
     backend = engine.backend
     battery = engine.battery
 
@@ -207,9 +261,8 @@ def _attach_mirror(args: argparse.Namespace, engine: Any, handle: Any) -> tuple[
             "battery_remaining_pct": None if battery is None else float(battery.remaining) * 100.0,
         }
 
-    detach = zenoh_mirror.attach_simulator(mirror, engine, battery=battery, links=handle.link_counters,
-                                           status=status)
-    return mirror, detach
+    return zenoh_mirror.attach_simulator(mirror, engine, battery=battery, links=handle.link_counters,
+                                         status=status)
 
 
 class _Builtin:
@@ -218,11 +271,6 @@ class _Builtin:
 
     def __init__(self, args: argparse.Namespace, sim: Any, link: Any) -> None:
         self.args, self.sim, self.link = args, sim, link
-
-    def run_config(self) -> dict:
-        a = self.args
-        return {"autopilot": "builtin", "seed": a.seed, "speed": a.speed, "model": self.sim.level,
-                "instance": a.instance, "truth": a.truth}
 
     def link_counters(self) -> dict:
         return self.link.counters() if hasattr(self.link, "counters") else {}
@@ -279,11 +327,6 @@ class _External:
 
     def __init__(self, args: argparse.Namespace, server: Any, options: HilOptions) -> None:
         self.args, self.server, self.options = args, server, options
-
-    def run_config(self) -> dict:
-        o = self.options
-        return {"autopilot": "external (HIL)", "hil_uri": o.hil_uri, "seed": o.seed, "speed": o.speed,
-                "instance": o.instance}
 
     def link_counters(self) -> dict:
         return {"hil": self.server.snapshot()}
