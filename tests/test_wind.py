@@ -20,9 +20,11 @@ def _series(cfg: W.WindConfig, height_m: float, airspeed_m_s: float, dt_s: float
 @pytest.mark.parametrize("level", ["moderate"])  # the levels differ only in σ, tested below
 def test_dryden_psd_matches_the_spec_transfer_functions(level):
     """Welch estimates of u, v, w against MIL-F-8785C's Φ(ω), within 10 % in every log-spaced band
-    from 1/50 to 1/4 of the Nyquist frequency (below: too few segments; above: aliasing of the ω⁻² tail)."""
-    h, v, dt = 50.0, 8.0, 0.02
-    n = 2**18
+    from 0.025 Hz to 1/4 of the Nyquist frequency (above: aliasing of the ω⁻² tail). At 5 m and
+    10 m/s the corners V/(2πL) (0.044 Hz for u and v, 0.32 Hz for w) lie inside the band, so the
+    shape is tested, not only the tail's σ²/L."""
+    h, v, dt = 5.0, 10.0, 0.02
+    n = 2**20  # 5.8 h: 255 Welch segments, so the lowest band's estimate is within ~4 % (1σ)
     cfg = W.WindConfig(turbulence=level)
     y = _series(cfg, h, v, dt, n)
     l_uv, l_w, s_uv, s_w = W.dryden_scales(h, W.W20_BY_LEVEL_M_S[level])
@@ -31,7 +33,7 @@ def test_dryden_psd_matches_the_spec_transfer_functions(level):
         f, p_f = signal.welch(y[:, k], fs=fs, nperseg=8192)
         # Welch's one-sided PSD per Hz → per rad/s: Φ(ω) = P(f) / 2π.
         omega, p_omega = 2 * math.pi * f, p_f / (2 * math.pi)
-        edges = np.geomspace(fs / 2 / 50, fs / 2 / 4, 9)
+        edges = np.geomspace(0.025, fs / 2 / 4, 11)
         for lo, hi in zip(edges[:-1], edges[1:], strict=True):
             sel = (f >= lo) & (f < hi)
             want = float(np.mean(W.dryden_psd(omega[sel], sigma, scale, v, comp)))
@@ -177,3 +179,48 @@ def test_the_closed_form_discretization_equals_van_loans(a_u, a_v, a_w, dt):
     phi_c, chol_c = W.discretize_closed_form(a_u, a_v, a_w, math.pi, dt)
     np.testing.assert_allclose(phi_c, phi, rtol=1e-10, atol=1e-14)
     np.testing.assert_allclose(chol_c @ chol_c.T, chol @ chol.T, rtol=1e-8, atol=1e-300)
+
+
+def test_dryden_scales_at_10_100_1000_ft_are_the_spec_values():
+    # MIL-F-8785C low altitude, by hand: L_u = h / (0.177 + 0.000823 h)^1.2 ft, σ_u/σ_w = (…)^-0.4.
+    for h_ft, l_u_ft, ratio in ((10.0, 10.0 / 0.18523**1.2, 0.18523**-0.4),
+                                (100.0, 100.0 / 0.2593**1.2, 0.2593**-0.4),
+                                (1000.0, 1000.0 / 1.0**1.2, 1.0)):
+        l_uv, l_w, s_uv, s_w = W.dryden_scales(h_ft * 0.3048, 10.0)
+        assert l_uv / 0.3048 == pytest.approx(l_u_ft, rel=1e-12)
+        assert l_w / 0.3048 == pytest.approx(h_ft, rel=1e-12)
+        assert s_uv / s_w == pytest.approx(ratio, rel=1e-12) and s_w == pytest.approx(1.0, rel=1e-12)
+    # Clamped outside 10–1000 ft.
+    assert W.dryden_scales(1.0, 10.0) == W.dryden_scales(10 * 0.3048, 10.0)
+    assert W.dryden_scales(900.0, 10.0) == W.dryden_scales(1000 * 0.3048, 10.0)
+
+
+def test_the_turbulence_stays_at_its_sigma_when_airspeed_and_height_change():
+    """An ensemble over seeds: 10 s at 1 m/s and 3 m, then a step to 10 m/s and 30 m. Right after
+    the step (the filters' time constants L/V are seconds to minutes) each component's spread is the
+    new σ, within 10 % (400 members: the estimator's own 1σ is 3.5 %)."""
+    cfg = W.WindConfig(turbulence="moderate")
+    ends = []
+    for seed in range(400):
+        w = W.Wind(cfg, np.random.default_rng(seed), 0.02)
+        for _ in range(500):
+            w.turbulence_step(3.0, 1.0)
+        ends.append(w.turbulence_step(30.0, 10.0))
+    _l_uv, _l_w, s_uv, s_w = W.dryden_scales(30.0, W.W20_BY_LEVEL_M_S["moderate"])
+    # The filters were discretized at the 5 % bucket's centre: compare with its σ (within 2.5 %).
+    assert np.std(np.array(ends), axis=0) == pytest.approx([s_uv, s_uv, s_w], rel=0.10)
+
+
+def test_the_first_turbulence_sample_is_already_at_its_sigma():
+    cfg = W.WindConfig(turbulence="severe")
+    first = np.array([W.Wind(cfg, np.random.default_rng(s), 0.02).turbulence_step(30.0, 5.0)
+                      for s in range(400)])
+    _l_uv, _l_w, s_uv, s_w = W.dryden_scales(30.0, W.W20_BY_LEVEL_M_S["severe"])
+    assert np.std(first, axis=0) == pytest.approx([s_uv, s_uv, s_w], rel=0.10)
+
+
+def test_turbulence_without_a_mean_wind_drifts_at_the_levels_wind():
+    w = W.Wind(W.WindConfig(turbulence="light"), np.random.default_rng(0), 0.02)
+    assert w._min_airspeed_m_s == pytest.approx(15 * W.KT_M_S)
+    w = W.Wind(W.WindConfig(turbulence="light", speed_m_s=3.0), np.random.default_rng(0), 0.02)
+    assert w._min_airspeed_m_s == W.MIN_AIRSPEED_M_S

@@ -224,7 +224,11 @@ class Wind:
         else:
             self._w20 = W20_BY_LEVEL_M_S[level]
         self._x = np.zeros(5)
-        self._cache: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        # Without a mean wind the eddies of a turbulence level still drift past a hovering vehicle
+        # with the wind that level stands for (W20); at 1 m/s they would be a quasi-static offset.
+        self._min_airspeed_m_s = max(MIN_AIRSPEED_M_S, self._w20 if cfg.speed_m_s == 0.0 else 0.0)
+        self._current: tuple | None = None  # the filter the state is in (see turbulence_step)
+        self._cache: dict[tuple[int, int], tuple] = {}
         self._bucket = (math.inf, -math.inf, math.inf, -math.inf, None)  # h and V bounds of the last
         self._noise = np.empty((0, 5))
         self._k = 0
@@ -250,7 +254,7 @@ class Wind:
                 d += f * peak_d
         return n, e, d
 
-    def _filters(self, height_m: float, airspeed_m_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _filters(self, height_m: float, airspeed_m_s: float) -> tuple:
         h = min(max(height_m, MIN_HEIGHT_M), MAX_HEIGHT_M)
         v = max(airspeed_m_s, MIN_AIRSPEED_M_S)
         h_lo, h_hi, v_lo, v_hi, last = self._bucket
@@ -263,16 +267,32 @@ class Wind:
             l_uv, l_w, s_uv, s_w = dryden_scales(h_b, self._w20)
             _A, _B, C = _shaping_filters(s_uv, s_w, l_uv, l_w, v_b)
             phi, chol = discretize_closed_form(v_b / l_uv, v_b / l_uv, v_b / l_w, math.pi, self.dt_s)
+
             if len(self._cache) >= _MAX_CACHED:
                 self._cache.clear()
-            got = self._cache[key] = (phi, chol, C)
+            a_uv, a_w = v_b / l_uv, v_b / l_w
+            # The stationary standard deviations of the filter states (Lyapunov, intensity π):
+            # π/(2a) for u; diag(π/(4a³), π/(4a)) for the double-pole v and w (no cross term).
+            sd = np.sqrt(math.pi * np.array([0.5 / a_uv, 0.25 / a_uv**3, 0.25 / a_uv,
+                                             0.25 / a_w**3, 0.25 / a_w]))
+            got = self._cache[key] = (phi, chol, C, sd)
         self._bucket = (math.exp((key[0] - 0.5) * _BUCKET), math.exp((key[0] + 0.5) * _BUCKET),
                         math.exp((key[1] - 0.5) * _BUCKET), math.exp((key[1] + 0.5) * _BUCKET), got)
         return got
 
     def turbulence_step(self, height_m: float, airspeed_m_s: float) -> np.ndarray:
         """Advance the Dryden filters by dt_s; the (u, v, w) turbulence in the mean-wind axes."""
-        phi, chol, C = self._filters(height_m, airspeed_m_s)
+        got = self._filters(height_m, airspeed_m_s)
+        phi, chol, C, sd = got
+        if got is not self._current:
+            # The states' stationary spread depends on V/L: carried over unscaled, a slow filter's
+            # state would give a fast one several σ (and the reverse). Rescaled, the process stays
+            # stationary, its σ the spec's, whatever the vehicle does; the first one starts there too.
+            if self._current is None:
+                self._x = sd * self._rng.standard_normal(5)
+            else:
+                self._x *= sd / self._current[3]
+            self._current = got
         if self._k >= len(self._noise):
             # In blocks: one generator call per 1024 steps instead of one per step.
             self._noise = self._rng.standard_normal((1024, 5))
@@ -294,7 +314,7 @@ class Wind:
                 self._next_turbulence_us = t_us + self._dt_us
                 airspeed = math.sqrt((v_ned_m_s[0] - mn) ** 2 + (v_ned_m_s[1] - me) ** 2
                                      + (v_ned_m_s[2] - md) ** 2)
-                u, v, w = self.turbulence_step(height_m, airspeed)
+                u, v, w = self.turbulence_step(height_m, max(airspeed, self._min_airspeed_m_s))
                 to_n, to_e = self._to_n, self._to_e
                 # u along the mean wind, v 90° to its right (east of a northward wind), w down.
                 t[0], t[1], t[2] = u * to_n - v * to_e, u * to_e + v * to_n, w
