@@ -125,29 +125,28 @@ def test_gyro_noise_scales_the_per_sample_sigma_by_k():
     assert np.all(np.abs(d) > 0)
     from mavsitl.engine.faults import FAULT_STREAM
 
-    rng = np.random.default_rng([3, FAULT_STREAM])
+    rng = np.random.default_rng([3, FAULT_STREAM]).spawn(1)[0]  # the first fault's own stream
     extra = math.sqrt(k * k - 1) * sigma * rng.standard_normal(3)
     assert d == pytest.approx(extra, rel=1e-9)
 
 
-def test_a_motor_off_gets_no_power_and_spins_down():
+def test_a_motor_off_draws_no_current_and_coasts_down_on_its_drag():
+    """Open circuit: I_zzm Ω̇ = −d Ω², so Ω(t) = Ω0 / (1 + d Ω0 t / I_zzm) exactly (no braking)."""
     sim = _hovering()
     sim.inject_fault(FaultSpec(unit="motor", kind="off", start_s=sim.t_s, instance=1))
+    sim.run_for(0.004)  # the block that applies it
     rotor = int(sim.airframe.channel_map[0])
-    om0 = float(sim.vehicle.omega_rad_s[rotor])
+    om0, t0 = float(sim.vehicle.omega_rad_s[rotor]), sim.t_s
     sim.run_for(0.5)
-    om = sim.vehicle.omega_rad_s
-    assert om[rotor] < 0.05 * om0
-    assert sim.vehicle.inp[rotor] == 0.0  # MavFull: no armature voltage
-    # The other motors get exactly what the autopilot commands (it fights the loss: not our business).
-    chan = sim.airframe.channel_map
-    vmax = sim.airframe.motor.max_voltage_V
-    for ch in range(1, sim.airframe.n_rotors):
-        assert sim.vehicle.inp[chan[ch]] == pytest.approx(min(max(sim.u[ch], 0.0), 1.0) * vmax, rel=1e-12)
+    af = sim.airframe
+    want = om0 / (1.0 + af.drag_coeff_N_m_s2 * om0 * (sim.t_s - t0) / af.rotor_inertia)
+    assert sim.vehicle.omega_rad_s[rotor] == pytest.approx(want, rel=1e-6)
+    assert sim.vehicle.current_A[rotor] == 0.0
+    assert np.all(sim.vehicle.current_A[np.arange(af.n_rotors) != rotor] > 0.0)
     sim.close()
 
 
-def test_motor_efficiency_scales_that_rotors_thrust_and_torque_only():
+def test_motor_efficiency_scales_that_rotors_thrust_torque_and_load_only():
     sim = _hovering()
     healthy = sim.vehicle.A5.copy()
     sim.inject_fault(FaultSpec(unit="motor", kind="efficiency", start_s=sim.t_s, instance=2, value=0.6))
@@ -155,12 +154,27 @@ def test_motor_efficiency_scales_that_rotors_thrust_and_torque_only():
     rotor = int(sim.airframe.channel_map[1])
     want = healthy.copy()
     want[0:4, rotor] *= 0.6
+    want[5, rotor] = 0.6
     assert np.array_equal(sim.vehicle.A5, want)
-    sim.run_for(0.5)
-    sim.inject_fault(FaultSpec(unit="motor", kind="prop_lost", start_s=sim.t_s, instance=2))
-    sim.run_for(0.01)
-    assert np.all(sim.vehicle.A5[0:4, rotor] == 0.0) and np.array_equal(sim.vehicle.A5[4], healthy[4])
     sim.close()
+
+
+def test_a_lost_propeller_lets_its_motor_run_up_to_its_no_load_speed():
+    """No propeller, no load: at a constant voltage v the motor settles at Ω = v / K_e with no current
+    (eq. 31 with d = 0), and the rotor gives no thrust."""
+    from mavsitl.physics.airframe import load_airframe
+    from mavsitl.physics.model import Vehicle
+
+    af = load_airframe("iris")
+    v = Vehicle(af, level="full")
+    v.reset(p_ned_m=(0, 0, -500.0), omega_rad_s=af.hover_rotor_speed_rad_s)
+    v.A5[0:4, 0] = 0.0
+    v.A5[5, 0] = 0.0
+    volts = np.full(4, 0.7 * af.motor.max_voltage_V)
+    v.set_voltages(volts)
+    v.step(3000)
+    assert v.omega_rad_s[0] == pytest.approx(volts[0] / af.motor.back_emf_constant_V_s_rad, rel=1e-4)
+    assert abs(v.current_A[0]) < 1e-2 * abs(v.current_A[1])
 
 
 def test_a_fault_with_a_duration_ends():
@@ -187,8 +201,8 @@ def test_gps_jamming_grows_eph_and_loses_the_fix():
             continue
         assert g.eph_m == pytest.approx(h.eph_m + 2.0 * since, abs=1e-9)
         assert g.satellites_visible == max(0, h.satellites_visible - int(since // 2.0))
-        assert (g.fix_type == 0) == (g.satellites_visible < 4)
-    assert fixes[-1][1].fix_type == 0
+        assert (g.fix_type == 1) == (g.satellites_visible < 4)
+    assert fixes[-1][1].fix_type == 1  # GPS_FIX_TYPE_NO_FIX
 
 
 def test_a_failed_cell_drops_the_pack_voltage_by_its_share():
@@ -218,3 +232,40 @@ def test_bad_fault_tables_are_refused_naming_the_field():
         sim.inject_fault(FaultSpec(unit="motor", kind="off", instance=6))
     with pytest.raises(ValueError, match="battery model"):
         sim.inject_fault(FaultSpec(unit="battery", kind="cell", value=1))
+
+
+def test_a_stuck_sensor_from_the_start_holds_its_first_sample():
+    sim = Simulator.from_options(airframe="iris", seed=3, log_rate_hz=0)
+    sim.inject_fault(FaultSpec(unit="gyro", kind="stuck"))
+    got = []
+    sim.on_step.append(lambda s: got.append(s.readings.imu.gyro_frd_rad_s.copy()))
+    sim.run_for(0.5)
+    assert len(got) == 125 and all(np.array_equal(g, got[0]) for g in got)
+
+
+def test_a_baro_delay_delivers_every_sample_in_order_late_by_its_value_then_goes_live():
+    a, b, ra, rb, spec = _twins(lambda t: FaultSpec(unit="baro", kind="delay", start_s=t, duration_s=1.0,
+                                                    value=0.1), blocks=400)
+    t0_us = round(spec.start_s * 1e6)
+    healthy = [(i, r.baro.t_us) for i, r in enumerate(ra) if r.baro is not None]
+    late = [(i, r.baro.t_us) for i, r in enumerate(rb) if r.baro is not None]
+    # While delayed (the twins' flights part after the first block: compare stamps with the block).
+    during = [(i, t) for i, t in late if (i + 1) * 4000 + t0_us < t0_us + 1_000_000]
+    stamps = [t for _, t in during]
+    assert stamps == sorted(stamps) and len(set(stamps)) == len(stamps)
+    for i, t in during[1:]:
+        block_end_us = t0_us + (i + 1) * 4000
+        assert 100_000 <= block_end_us - t < 100_000 + 4000  # 0.1 s late, to the block
+    assert len(during) >= 0.9 * 50 * 0.9  # 50 Hz for ~0.9 s: none lost
+    # After the end: live again (stamps within one block of the delivery).
+    after = [(i, t) for i, t in late if t0_us + (i + 1) * 4000 > t0_us + 1_100_000]
+    assert after and all(t0_us + (i + 1) * 4000 - t < 4000 + 1 for i, t in after)
+    del healthy
+
+
+def test_a_battery_fault_of_every_cell_is_refused():
+    from mavsitl.physics.battery import Battery, spec_for_airframe
+
+    sim = Simulator.from_options(airframe="iris", battery=Battery(spec_for_airframe(11.1)))
+    with pytest.raises(ValueError, match="3 cells; 3 cannot fail"):
+        sim.inject_fault(FaultSpec(unit="battery", kind="cell", value=3))

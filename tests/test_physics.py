@@ -499,5 +499,7 @@ def test_motor_commands_match_a_plain_reference_mapping(name, level):
         elif level == "simple":
             np.testing.assert_array_equal(v.inp[: af.n_rotors], rotor * af.max_rotor_speed_rad_s)
         else:
-            np.testing.assert_array_equal(v.inp[:4],
-                                          af.actuation_matrix @ (rotor * af.max_rotor_speed_rad_s) ** 2)
+            # The vehicle forms it with its own (C-ordered) copy of A, the reference with the airframe's
+            # (Fortran-ordered): BLAS sums in another order, so the last bit may differ.
+            want = af.actuation_matrix @ (rotor * af.max_rotor_speed_rad_s) ** 2
+            np.testing.assert_allclose(v.inp[:4], want, rtol=1e-14, atol=1e-14 * np.abs(want).max())

@@ -377,7 +377,7 @@ class Engine:
         u = backend.exchange(self, readings)
         if u is not None:
             self.u[:] = u
-        v.set_motor_commands(self.u if faults is None else faults.motors(self.u))
+        v.set_motor_commands(self.u)
         bat = self.battery
         if bat is not None:
             from mavsitl.physics.battery import motor_power_W

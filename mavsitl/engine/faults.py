@@ -20,7 +20,7 @@ gyro, mag  (``vector`` added, in the sensor's unit and axes), ``noise`` (white n
            the compass makes), ``dropout`` (mag only: no samples).
 baro       ``dropout``, ``stuck``, ``bias`` (``value`` m added to the pressure altitude, the pressure
            moved consistently by the ISA), ``noise``, ``delay`` (``value`` s).
-gps        ``dropout``, ``stuck``, ``no_fix`` (fix type 0, no satellites), ``bias`` (``vector`` m
+gps        ``dropout``, ``stuck``, ``no_fix`` (fix type 1 NO_FIX, no satellites), ``bias`` (``vector`` m
            N, E, D added to the position: a jump), ``jamming`` (eph and epv grow by ``value`` m per s
            and one satellite is lost every 2 s; below 4 the fix is lost), ``delay``.
 battery    ``cell`` (``value`` cells of the pack fail short: its voltage drops by their share).
@@ -122,7 +122,7 @@ class Faults:
         self._last: dict[str, Any] = {}   # the newest healthy sample of each sensor (for 'stuck')
         self._held: dict[str, Any] = {}   # the sample a stuck sensor repeats
         self._delayed: dict[str, collections.deque] = {}
-        self.motor_scale = np.ones(engine.airframe.n_rotors)  # per rotor: 0 off, else 1
+        self._rngs: dict[int, np.random.Generator] = {}
 
     def inject(self, spec: FaultSpec) -> None:
         if spec.unit == "battery" and self.engine.battery is None:
@@ -130,7 +130,12 @@ class Faults:
         if spec.unit == "motor" and spec.instance > self.engine.airframe.n_rotors:
             raise ValueError(f"field 'instance': the airframe has {self.engine.airframe.n_rotors} motors, "
                              f"got motor {spec.instance}")
+        if spec.unit == "battery" and spec.value >= self._cells:
+            raise ValueError(f"field 'value': the pack has {self._cells} cells; "
+                             f"{int(spec.value)} cannot fail")
         self.specs.append(spec)
+        # Each fault its own stream: adding one does not change another's noise.
+        self._rngs[id(spec)] = self._rng.spawn(1)[0]
 
     # Per block -------------------------------------------------------------------------------------
 
@@ -141,6 +146,9 @@ class Faults:
         for s in active:
             if s not in self.active and s.kind == "stuck":
                 self._held[s.unit] = self._last.get("imu" if s.unit in ("accel", "gyro") else s.unit)
+        for s in self.active:
+            if s not in active and s.kind == "delay":
+                self._delayed.pop(s.unit, None)  # back to live samples; the held-back ones are lost
         self.active = active
         self._apply_rotors()
         self._apply_battery()
@@ -152,17 +160,19 @@ class Faults:
 
     def _apply_rotors(self) -> None:
         a5 = self._a5.copy()
-        scale = np.ones(len(self.motor_scale))
         for s in self.active:
             if s.unit != "motor":
                 continue
             for r in self._motors_of(s):
                 if s.kind == "off":
-                    scale[r] = 0.0
+                    a5[6, r] = 0.0  # open circuit: no current, the rotor coasts down on its drag
                 else:
-                    a5[0:4, r] *= 0.0 if s.kind == "prop_lost" else s.value
+                    # The propeller's thrust, its torque and the aerodynamic load on the motor scale
+                    # together (a lost one: none; the motor then runs up towards its no-load speed).
+                    e = 0.0 if s.kind == "prop_lost" else s.value
+                    a5[0:4, r] *= e
+                    a5[5, r] *= e
         self.engine.vehicle.A5[:] = a5
-        self.motor_scale = scale
 
     def _apply_battery(self) -> None:
         bat = self.engine.battery
@@ -172,16 +182,6 @@ class Faults:
         cells = max(1, self._cells - failed)
         if bat.spec.cells != cells:
             bat.set_spec(dataclasses.replace(bat.spec, cells=cells))
-
-    def motors(self, u_channels: np.ndarray) -> np.ndarray:
-        """The commands the motors get: 0 for a motor that is off."""
-        if not np.any(self.motor_scale != 1.0):
-            return u_channels
-        chan = self.engine.airframe.channel_map
-        out = np.array(u_channels, dtype=float)
-        n = min(len(out), len(chan))
-        out[:n] *= self.motor_scale[chan[:n]]
-        return out
 
     def readings(self, readings: Any, t_us: int) -> Any:
         """The readings the autopilot gets, each sensor's faults applied."""
@@ -196,6 +196,14 @@ class Faults:
         by_unit: dict[str, list[FaultSpec]] = {}
         for s in self.active:
             by_unit.setdefault(s.unit, []).append(s)
+        # A sensor stuck from before its first sample holds its first one.
+        for unit in ("accel", "gyro", "mag", "baro", "gps"):
+            stuck = unit in by_unit and any(s.kind == "stuck" for s in by_unit[unit])
+            if stuck and self._held.get(unit) is None:
+                self._held[unit] = self._last.get("imu" if unit in ("accel", "gyro") else unit)
+        # Stuck first, then the additive faults, whatever order they were injected in.
+        for faults in by_unit.values():
+            faults.sort(key=lambda f: f.kind != "stuck")
         if imu is not None and ("accel" in by_unit or "gyro" in by_unit):
             imu = self._imu(imu, by_unit)
         if "mag" in by_unit:
@@ -218,7 +226,7 @@ class Faults:
                 out = out + s.vector
             elif s.kind == "noise":
                 sigma = self._sigma.get(unit, 0.0) * math.sqrt(s.value**2 - 1.0)
-                out = out + sigma * self._rng.standard_normal(3)
+                out = out + sigma * self._rngs[id(s)].standard_normal(3)
             elif s.kind == "interference":
                 out = out + np.asarray(s.vector) * float(np.sum(self.engine.vehicle.current_A))
         return out
@@ -253,7 +261,7 @@ class Faults:
                 p_pa = isa_pressure_Pa(pressure_altitude_m(p_pa) + s.value)
             elif s.kind == "noise":
                 extra_pa = self._sigma.get("baro", 0.0) * math.sqrt(s.value**2 - 1.0)
-                p_pa += extra_pa * float(self._rng.standard_normal())
+                p_pa += extra_pa * float(self._rngs[id(s)].standard_normal())
         return dataclasses.replace(baro, pressure_hPa=p_pa / 100.0, temperature_degC=temp,
                                    pressure_alt_m=pressure_altitude_m(p_pa))
 
@@ -266,13 +274,15 @@ class Faults:
                 h = self._held["gps"]
                 out = dataclasses.replace(h, t_us=out.t_us)
             elif s.kind == "no_fix":
-                out = dataclasses.replace(out, fix_type=0, satellites_visible=0)
+                # GPS_FIX_TYPE_NO_FIX (1): a receiver that is there but has no solution (0 means
+                # no GPS at all); PX4 treats both as no position.
+                out = dataclasses.replace(out, fix_type=1, satellites_visible=0)
             elif s.kind == "bias":
                 out = self._gps_moved(out, s.vector)
             elif s.kind == "jamming":
                 since_s = max(0.0, out.t_us * 1e-6 - s.start_s)  # on the fix's own clock
                 sats = max(0, out.satellites_visible - int(since_s // JAMMING_SATELLITE_LOSS_S))
-                fix = out.fix_type if sats >= MIN_FIX_SATELLITES else 0
+                fix = out.fix_type if sats >= MIN_FIX_SATELLITES else 1
                 out = dataclasses.replace(out, eph_m=out.eph_m + s.value * since_s,
                                           epv_m=out.epv_m + s.value * since_s,
                                           satellites_visible=sats, fix_type=fix)
@@ -288,14 +298,12 @@ class Faults:
 
     def _delay(self, name: str, sample: Any, faults: list[FaultSpec], t_us: int) -> Any:
         delay = next((s.value for s in faults if s.kind == "delay"), None)
-        q = self._delayed.setdefault(name, collections.deque())
-        if delay is None and not q:
-            return sample
-        if sample is not None:
-            q.append(sample)
         if delay is None:
-            return q.popleft() if q else None
+            return sample
+        q = self._delayed.setdefault(name, collections.deque())
+        if sample is not None:
+            q.append((t_us + round(delay * 1e6), sample))  # on top of the sensor's own latency
         out = None
-        while q and q[0].t_us + round(delay * 1e6) <= t_us:
-            out = q.popleft()  # the newest that is due (older due ones were superseded)
+        while q and q[0][0] <= t_us:
+            out = q.popleft()[1]  # the newest that is due (at most one per block, as live)
         return out

@@ -16,9 +16,11 @@ System output ``aux`` (float64, length ``NAUX_BASE + n``):
     aux[0:3] a_ned_m_s2 (dv/dt at the end of the step), aux[3:6] wdot_frd_rad_s2,
     aux[6] impact_speed_m_s (downward speed of a new touchdown, else 0),
     aux[7:7+n] motor current_A, aux[7+n] electrical power_W
-System parameters ``P`` (flat float64, indices ``P_*`` below) and ``A5`` (5×n): rows 0–3 the
+System parameters ``P`` (flat float64, indices ``P_*`` below) and ``A5`` (7×n): rows 0–3 the
 actuation matrix A in FRD (eq. 24, T positive up, torques about F, R, D), row 4 the spin sign of
-each rotor, +1 for CCW seen from above (its reaction torque yaws the nose right, +z FRD).
+each rotor, +1 for CCW seen from above (its reaction torque yaws the nose right, +z FRD), row 5 the
+scale of its propeller's aerodynamic load d·Ω² (1; less for a damaged propeller, 0 without one),
+row 6 whether its motor is powered (1; 0: open circuit, no current, the rotor coasts).
 
 The paper (z-up body frame) writes the rotor momentum as h = (0, 0, I_zzm·W_g) with W_g = sign(A_z)·Ω
 (eqs. 27, 30). With its own yaw row, a rotor with A_z = −d spins CCW seen from above and so has
@@ -153,8 +155,8 @@ def derivatives(x, inp, P, A5, xdot, aux):
             elif v > vmax:
                 v = vmax
             om = x[13 + i]
-            cur = (v - Ke * om) / Rm
-            xdot[13 + i] = (Km * cur - d * om * om) / izzm
+            cur = (v - Ke * om) / Rm if A5[6, i] > 0.5 else 0.0
+            xdot[13 + i] = (Km * cur - d * A5[5, i] * om * om) / izzm
             aux[7 + i] = cur
             power += v * cur
     elif level == LEVEL_SIMPLE and P[P_LAG_TAU] > 0.0:
@@ -162,7 +164,7 @@ def derivatives(x, inp, P, A5, xdot, aux):
         om_max = P[P_OMEGA_MAX]
         for i in range(n):
             # The lag runs towards the command clamped to the rotor's range (eq. 34), as without lag.
-            cmd = inp[i]
+            cmd = inp[i] if A5[6, i] > 0.5 else 0.0
             cmd = 0.0 if cmd < 0.0 else (om_max if cmd > om_max else cmd)
             xdot[13 + i] = (cmd - x[13 + i]) / tau
             aux[7 + i] = 0.0
@@ -252,7 +254,7 @@ def rk4_step(x, inp, dt, P, A5, aux, W):
         # No lag: the rotor speed is the command (clamped to the rotor's range, eq. 34).
         om_max = P[P_OMEGA_MAX]
         for i in range(n):
-            om = inp[i]
+            om = inp[i] if A5[6, i] > 0.5 else 0.0
             x[13 + i] = 0.0 if om < 0.0 else (om_max if om > om_max else om)
     x0 = W[0]
     k1 = W[1]

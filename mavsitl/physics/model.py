@@ -62,7 +62,8 @@ def pack_params(af: Airframe, level: str, *, max_speed_m_s: float = 500.0, max_r
     P[K.P_MAX_SPEED] = max_speed_m_s
     P[K.P_MAX_RATE] = max_rate_rad_s
     P[K.P_WIND:K.P_WIND + 3] = wind_ned_m_s
-    A5 = np.vstack([af.actuation_matrix, af.spin_signs[None, :]])
+    n = af.n_rotors
+    A5 = np.vstack([af.actuation_matrix, af.spin_signs[None, :], np.ones((1, n)), np.ones((1, n))])
     return P, np.ascontiguousarray(A5)
 
 
@@ -202,11 +203,12 @@ class Vehicle:
         elif self.level == "simple":
             np.multiply(rotor_u, self._omega_max, out=self._inp_rotors)
         else:
-            omega = rotor_u * self._omega_max
+            # The vehicle's own rotor rows (a fault may have changed them), an unpowered motor still.
+            omega = rotor_u * self._omega_max * self.A5[6]
             # The rotors' momentum along body z (physical sign, see kernel): its gyroscopic torque
             # −ω × h acts at MavBase too when the wrench comes from motor commands.
-            h_z = -self.airframe.rotor_inertia * float(self.airframe.spin_signs @ omega)
-            self.set_wrench(*(self.airframe.actuation_matrix @ omega**2), h_rotor_z_N_m_s=h_z)
+            h_z = -self.airframe.rotor_inertia * float(self.A5[4] @ omega)
+            self.set_wrench(*(self.A5[0:4] @ omega**2), h_rotor_z_N_m_s=h_z)
 
     def set_voltages(self, voltage_V: np.ndarray) -> None:
         self._require("full")
