@@ -12,6 +12,21 @@ def preset(request):
     return load_airframe(request.param)
 
 
+@pytest.fixture
+def rig():
+    """A vehicle ground-station link to a fake vehicle, with a pymavlink ground station on loopback."""
+    from test_gcs_helpers import FakeVehicle, GroundStation, make_link
+
+    gs = GroundStation()
+    veh = FakeVehicle()
+    link = make_link(veh, gs)
+    try:
+        yield veh, link, gs
+    finally:
+        link.close()
+        gs.close()
+
+
 def pytest_terminal_summary(terminalreporter, exitstatus, config):
     """The versions this run tested, also under -q (a fresh install takes the newest: README "Tested
     with"), so that a CI log says what it ran with."""

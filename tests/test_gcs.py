@@ -19,18 +19,6 @@ HOME = Home()
 NAN = math.nan
 
 
-@pytest.fixture
-def rig():
-    gs = GroundStation()
-    veh = FakeVehicle()
-    link = make_link(veh, gs)
-    try:
-        yield veh, link, gs
-    finally:
-        link.close()
-        gs.close()
-
-
 def cmd_long(gs, command, *p, target=(1, 1)):
     p = list(p) + [0.0] * (7 - len(p))
     return gs.mav.command_long_encode(target[0], target[1], command, 0, *p)

@@ -15,7 +15,7 @@ import math
 
 import pytest
 from pymavlink.dialects.v20 import common as m2
-from test_gcs_helpers import FakeVehicle, GroundStation, exchange, make_link, of_type
+from test_gcs_helpers import exchange, of_type
 
 from mavsitl.link import gcs
 from mavsitl.link.hil import BadInputLog
@@ -23,18 +23,6 @@ from mavsitl.link.hil import BadInputLog
 NAN, INF = math.nan, math.inf
 F32_MAX = 3.4e38
 ATT = m2.MAVLINK_MSG_ID_ATTITUDE  # streamed by default at 10 Hz on the "gcs" link: 100000 µs
-
-
-@pytest.fixture
-def rig():
-    gs = GroundStation()
-    veh = FakeVehicle()
-    link = make_link(veh, gs)
-    try:
-        yield veh, link, gs
-    finally:
-        link.close()
-        gs.close()
 
 
 def cmd_long(gs, command, *p):

@@ -24,18 +24,6 @@ class Clock:
         return self.t
 
 
-@pytest.fixture
-def rig():
-    gs = GroundStation()
-    veh = FakeVehicle()
-    link = make_link(veh, gs)
-    try:
-        yield veh, link, gs
-    finally:
-        link.close()
-        gs.close()
-
-
 def items(gs, n=4, frame=m2.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, command=m2.MAV_CMD_NAV_WAYPOINT):
     return [
         gs.mav.mission_item_int_encode(

@@ -15,7 +15,7 @@ import math
 import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as m2
-from test_gcs_helpers import FakeVehicle, GroundStation, exchange, make_link, of_type, texts
+from test_gcs_helpers import exchange, of_type, texts
 
 from mavsitl.link.gcs import mission_item_to_wire
 from mavsitl.mission import MissionError, MissionItem, load_wpl, validate_mission
@@ -24,18 +24,6 @@ NAN, INF = math.nan, math.inf
 F32_MAX = 3.4e38
 LAT0, LON0 = 47.397742, 8.545594
 R = m2
-
-
-@pytest.fixture
-def rig():
-    gs = GroundStation()
-    veh = FakeVehicle()
-    link = make_link(veh, gs)
-    try:
-        yield veh, link, gs
-    finally:
-        link.close()
-        gs.close()
 
 
 def takeoff(gs, seq=0):
