@@ -43,7 +43,9 @@ import numpy as np
 
 from mavsitl import config
 from mavsitl.config import ConfigError, in_range, non_negative, one_of, param, positive
+from mavsitl.engine.faults import FaultSpec
 from mavsitl.files import write_atomically
+from mavsitl.physics.wind import WindConfig
 
 _LOG_RATES_HZ = (250.0, 125.0, 50.0, 25.0, 10.0, 5.0, 2.0, 1.0)  # divisors of the 250 Hz tick
 _END_CONDITIONS = ("disarmed", "landed", "mission_complete", "duration")
@@ -169,6 +171,10 @@ class ScenarioSpec:
     actions: tuple[ActionSpec, ...] = param((), unit="1", doc="the timeline ([[actions]])")
     autopilot: str = param("builtin", unit="1", doc="who flies: the built-in autopilot, or an external one "
                            "over the PX4 simulator API (px4)", check=one_of("builtin", "px4"))
+    wind: WindConfig = param(WindConfig(), unit="1", doc="the air: mean wind, profile, turbulence, gusts "
+                             "([wind], docs/environment.md)")
+    faults: tuple[FaultSpec, ...] = param((), unit="1",
+                                          doc="injected faults ([[faults]], docs/environment.md)")
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -1174,7 +1180,12 @@ def _run_external(scn: Scenario, seed: int, pace: float | None, ext: ExternalAut
     except (UriError, ValueError) as exc:
         raise ConfigError(f"--hil: {exc}") from None
     server = build_server(opts, airframe=scn.airframe, sensor_config=scn.sensors,
-                          log_rate_hz=scn.spec.log_rate_hz, keep_log=True)
+                          log_rate_hz=scn.spec.log_rate_hz, keep_log=True, wind_config=scn.spec.wind)
+    try:
+        _inject_faults(scn, server.engine)
+    except ConfigError:
+        server.close()
+        raise
     try:
         server.open()
     except (UriError, TransportError) as exc:
@@ -1316,6 +1327,14 @@ def _result(scn: Scenario, sim: Any, mon: _Monitor, how: Any, failure: str, wall
     )
 
 
+def _inject_faults(scn: Scenario, engine: Any) -> None:
+    for k, spec in enumerate(scn.spec.faults):
+        try:
+            engine.inject_fault(spec)
+        except ValueError as exc:
+            raise ConfigError(f"{scn.path}: faults[{k}]: {exc}") from None
+
+
 def run_scenario(
     scn: Scenario, *, seed: int | None = None, speed: float | None | str = "scenario",
     external: ExternalAutopilot | None = None, stop: Any = None,
@@ -1339,8 +1358,9 @@ def run_scenario(
     battery = Battery(spec_for_airframe(af.motor.max_voltage_V)) if af.motor is not None else None
     sim = Simulator.from_options(airframe=af, level=scn.level, seed=seed, sensors=scn.sensors,
                                  params=scn.params, home=scn.home, truth=scn.spec.truth,
-                                 log_rate_hz=scn.spec.log_rate_hz, battery=battery)
+                                 log_rate_hz=scn.spec.log_rate_hz, battery=battery, wind=scn.spec.wind)
     with sim:
+        _inject_faults(scn, sim)
         ap = sim.autopilot
         if scn.mission:
             ok, reason = ap.load_mission(list(scn.mission))[:2]

@@ -28,10 +28,48 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--truth", action="store_true", help="fly on ground truth instead of the estimator")
     g.add_argument("--demo", action="store_true",
                    help="arm at start and fly a demo mission (take off to 10 m, a 20 m square, return, land)")
+    w = p.add_argument_group("the world (every autopilot; docs/environment.md)")
+    w.add_argument("--wind-speed", type=float, default=0.0, metavar="M/S",
+                   help="mean wind at 10 m (acts through the airframe's drag)")
+    w.add_argument("--wind-from", type=float, default=0.0, metavar="DEG",
+                   help="direction the wind blows from, clockwise from north (METAR)")
+    w.add_argument("--turbulence", choices=("none", "light", "moderate", "severe", "wind"), default="none",
+                   help="Dryden turbulence (MIL-F-8785C): a level, or 'wind' for the mean wind's")
+    w.add_argument("--fault", action="append", default=[], metavar="UNIT:KIND[:k=v,...]",
+                   help="inject a fault, e.g. motor:off:instance=1,start_s=20 or gps:no_fix:start_s=30 "
+                        "(repeatable)")
     from mavsitl.link import gcs
 
     gcs.add_arguments(p)
     add_hil_arguments(p)
+
+
+def world_from_args(args: argparse.Namespace) -> tuple[Any, list]:
+    """(WindConfig, [FaultSpec]) of the command line; UserError naming the option otherwise."""
+    from mavsitl.cli import UserError
+    from mavsitl.config import ConfigError
+    from mavsitl.engine.faults import parse_fault
+    from mavsitl.physics.wind import build_wind
+
+    try:
+        wind = build_wind({"speed_m_s": args.wind_speed, "from_deg": args.wind_from,
+                           "turbulence": args.turbulence}, file="the command line")
+        faults = [parse_fault(text) for text in args.fault]
+    except ConfigError as exc:
+        msg = str(exc).replace("field 'wind.speed_m_s'", "--wind-speed").replace(
+            "field 'wind.from_deg'", "--wind-from")
+        raise UserError(msg) from None
+    return wind, faults
+
+
+def _inject(engine: Any, faults: list) -> None:
+    from mavsitl.cli import UserError
+
+    for spec in faults:
+        try:
+            engine.inject_fault(spec)
+        except ValueError as exc:
+            raise UserError(f"--fault {spec.unit}:{spec.kind}: {exc}") from None
 
 
 def demo_mission_items(home: Any, side_m: float = 20.0, alt_m: float = 10.0) -> list:
@@ -162,6 +200,7 @@ def check_options(args: argparse.Namespace) -> None:
         zenoh_mirror.options_from_args(args, args.instance)
     except (ConfigError, ValueError) as exc:
         raise UserError(str(exc)) from None
+    world_from_args(args)
     warn_thrust_to_weight(load_airframe(args.airframe), args.airframe, "mavsitl run")
 
 
@@ -309,7 +348,13 @@ def _build_builtin(args: argparse.Namespace) -> tuple[Any, _Builtin]:
         raise UserError(str(exc)) from None
     _compile_ahead(Simulator, options)
     battery = Battery(spec_for_airframe(airframe.motor.max_voltage_V)) if airframe.motor is not None else None
-    sim = Simulator.from_options(**options, log_rate_hz=50.0 if args.log else 0.0, battery=battery)
+    wind, faults = world_from_args(args)
+    sim = Simulator.from_options(**options, log_rate_hz=50.0 if args.log else 0.0, battery=battery, wind=wind)
+    try:
+        _inject(sim, faults)
+    except BaseException:
+        sim.close()
+        raise
     sim.tick()
     try:
         link = gcs.attach(sim, gcs_opts)
@@ -355,10 +400,16 @@ def _build_external(args: argparse.Namespace) -> tuple[Any, _External]:
         _ = options.link_uri
     except (UriError, ValueError) as exc:
         raise UserError(str(exc)) from None
+    wind, faults = world_from_args(args)
     try:
-        server = build_server(options, status=print, log_rate_hz=50.0 if args.log else 0.0)
+        server = build_server(options, status=print, log_rate_hz=50.0 if args.log else 0.0, wind_config=wind)
     except ConfigError as exc:
         raise UserError(str(exc)) from None
+    try:
+        _inject(server.engine, faults)
+    except BaseException:
+        server.close()
+        raise
     try:
         server.open()
     except (UriError, TransportError) as exc:

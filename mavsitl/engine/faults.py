@@ -96,6 +96,29 @@ def build_fault(table: dict, *, file: str = "<config>", prefix: str = "fault") -
     return config.build(FaultSpec, table, file=file, prefix=prefix)
 
 
+def parse_fault(text: str, *, where: str = "--fault") -> FaultSpec:
+    """``UNIT:KIND[:key=value,...]`` (e.g. ``motor:off:instance=1,start_s=20``, ``gps:bias:vector=50/0/0``)
+    → a FaultSpec; ConfigError naming ``where`` and the field when it is not one."""
+    parts = text.split(":", 2)
+    if len(parts) < 2 or not parts[0] or not parts[1]:
+        raise config.ConfigError(f"{where}: expected UNIT:KIND[:key=value,...], got {text!r}")
+    table: dict = {"unit": parts[0], "kind": parts[1]}
+    for item in (parts[2].split(",") if len(parts) == 3 and parts[2] else []):
+        key, eq, value = item.partition("=")
+        if not eq or not key:
+            raise config.ConfigError(f"{where}: expected key=value, got {item!r} in {text!r}")
+        try:
+            if key == "vector":
+                table[key] = [float(v) for v in value.split("/")]
+            elif key == "instance":
+                table[key] = int(value)
+            else:
+                table[key] = float(value)
+        except ValueError:
+            raise config.ConfigError(f"{where}: field '{key}': not a number: {value!r}") from None
+    return build_fault(table, file=where, prefix="")
+
+
 def _noise_sigmas(sensor_config: Any) -> dict[str, float]:
     """Per-sample white-noise σ of each sensor as configured (density × √rate)."""
     c = sensor_config
