@@ -237,6 +237,9 @@ _PARAM_RESULT = (
 )
 
 
+FLOAT32_MAX = 3.4028234663852886e38
+
+
 def validate_item(it: MissionItem, index: int | None = None) -> MissionItem:
     """One item's own rules (everything but its seq and the targets of DO_JUMP, which need the whole
     mission): a known command, a frame it may use, and every field it uses finite and in range.
@@ -275,6 +278,9 @@ def validate_item(it: MissionItem, index: int | None = None) -> MissionItem:
     for k, v in enumerate((it.param1, it.param2, it.param3, it.param4)):
         if not isinstance(v, int | float) or isinstance(v, bool):
             raise MissionError(i, f"{name}: param{k + 1} is {v!r}, not a number", _PARAM_RESULT[k])
+        if math.isfinite(v) and abs(v) > FLOAT32_MAX:
+            # The wire's params are float32: such an item could be stored but never sent back.
+            raise MissionError(i, f"{name}: param{k + 1} = {v!r} does not fit a float32", _PARAM_RESULT[k])
     if it.frame in GLOBAL_FRAMES:
         coords = (
             ("x (latitude degE7)", it.x, 90e7, _R.MAV_MISSION_INVALID_PARAM5_X),
@@ -295,6 +301,8 @@ def validate_item(it: MissionItem, index: int | None = None) -> MissionItem:
                 raise MissionError(i, f"{name}: {label} = {v!r} does not fit MISSION_ITEM_INT's int32", res)
     if not isinstance(it.z, int | float) or isinstance(it.z, bool):
         raise MissionError(i, f"{name}: z is {it.z!r}, not a number", _R.MAV_MISSION_INVALID_PARAM7)
+    if math.isfinite(it.z) and abs(it.z) > FLOAT32_MAX:
+        raise MissionError(i, f"{name}: z = {it.z!r} does not fit a float32", _R.MAV_MISSION_INVALID_PARAM7)
     if positioned and cmd != mavlink.MAV_CMD_NAV_LAND:
         if not _finite(it.z):
             raise MissionError(

@@ -506,7 +506,7 @@ def test_start_up_errors_name_the_option_and_exit_2(case, tmp_path):
             "busy_port": (["--gcs-udp", f"127.0.0.1:14550:{port}"],
                           f"ground-station link: GCS link 'gcs': local UDP port 127.0.0.1:{port} is in use"),
             "no_mission_file": (["--mission", str(tmp_path / "none.plan")], "none.plan: file not found"),
-            "bad_instance": (["--instance", "255"], "--instance: expected an integer from 0 to 254"),
+            "bad_instance": (["--instance", "255"], "--instance: expected an integer from 0 to 253"),
             "bad_gcs_udp": (["--gcs-udp", "127.0.0.1"], "--gcs-udp '127.0.0.1': expected HOST:PORT"),
         }[case]
         out = subprocess.run([*MAVSITL, "autopilot", "--hil", f"tcp:127.0.0.1:{free_tcp_port()}", *extra],

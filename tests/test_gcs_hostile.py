@@ -227,3 +227,66 @@ def test_bad_input_log_counts_what_it_did_not_show():
         "bad b",
     ]
     assert bl.total == 26
+
+
+def test_a_full_bad_input_table_takes_no_new_kinds_and_keeps_its_limits():
+    """Kinds can come from a peer: past MAX_KINDS the new ones share one rate-limited kind, and the
+    old kinds keep their limits (clearing the table would lift them all at once)."""
+    logger = logging.getLogger("mavsitl.test.badinput.full")
+    records: list[str] = []
+
+    class Keep(logging.Handler):
+        def emit(self, record):
+            records.append(record.getMessage())
+
+    h = Keep()
+    logger.addHandler(h)
+    logger.propagate = False
+    try:
+        bl = BadInputLog(logger, interval_s=10.0, clock=lambda: 0.0)
+        for k in range(BadInputLog.MAX_KINDS + 500):
+            bl.note(f"kind {k}", f"bad {k}")
+        bl.note("kind 0", "bad 0 again")
+    finally:
+        logger.removeHandler(h)
+    assert len(records) == BadInputLog.MAX_KINDS + 1  # each old kind once, the 500 new ones once
+    assert "bad 0 again" not in records
+
+
+class _SentFrames:
+    """A transport stand-in that keeps what the backend sends (decoded by pymavlink)."""
+
+    def __init__(self):
+        self.mav = m2.MAVLink(None, srcSystem=1, srcComponent=1)
+        self.acks = []
+
+    def send(self, data: bytes) -> bool:
+        for m in self.mav.parse_buffer(data) or ():
+            if m.get_type() == "COMMAND_ACK":
+                self.acks.append(m.result)
+        return True
+
+
+@pytest.mark.parametrize("p1, p2, result, interval_us", [
+    (115, NAN, m2.MAV_RESULT_DENIED, None),
+    (115, INF, m2.MAV_RESULT_DENIED, None),
+    (115, -INF, m2.MAV_RESULT_DENIED, None),
+    (NAN, 5000, m2.MAV_RESULT_DENIED, None),
+    (115, F32_MAX, m2.MAV_RESULT_ACCEPTED, 3_600_000_000),  # capped at an hour
+    (115, 0.5, m2.MAV_RESULT_ACCEPTED, 1),                 # as often as possible, not off
+    (115.2, 5000, m2.MAV_RESULT_ACCEPTED, 5000),           # param1 rounded, as PX4 does
+    (115, -1, m2.MAV_RESULT_ACCEPTED, 0),                  # off
+])
+def test_a_hil_set_message_interval_never_stops_the_simulator(p1, p2, result, interval_us):
+    """Issue #15 item 1: SET_MESSAGE_INTERVAL over HIL with NaN or infinite params exited the
+    simulator with a ValueError; it is refused (DENIED), and hostile finite values are bounded."""
+    from mavsitl.geodesy import Home
+    from mavsitl.link.hil_backend import HilBackend, HilOptions
+
+    be = HilBackend(HilOptions(hil_uri="udpout:127.0.0.1:9"), n_motors=4, home=Home())
+    before = be._truth_interval_us
+    tr = _SentFrames()
+    msg = m2.MAVLink_command_long_message(1, 51, m2.MAV_CMD_SET_MESSAGE_INTERVAL, 0, p1, p2, 0, 0, 0, 0, 0)
+    be._command(msg, tr)
+    assert tr.acks == [result]
+    assert be._truth_interval_us == (before if interval_us is None else interval_us)

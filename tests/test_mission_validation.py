@@ -14,11 +14,13 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as m2
 from test_gcs_helpers import exchange, of_type, texts
 
 from mavsitl.link.gcs import mission_item_to_wire
-from mavsitl.mission import MissionError, MissionItem, load_wpl, validate_mission
+from mavsitl.mission import MissionError, MissionItem, load_wpl, validate_item, validate_mission
 
 NAN, INF = math.nan, math.inf
 F32_MAX = 3.4e38
@@ -312,3 +314,27 @@ def test_every_validated_item_packs_as_mission_item_int():
     with pytest.raises(MissionError) as exc:
         validate_mission(too_big)
     assert exc.value.result == R.MAV_MISSION_INVALID_PARAM5_X
+
+
+@settings(max_examples=400, derandomize=True, database=None, deadline=None)
+@given(cmd=st.sampled_from([R.MAV_CMD_NAV_WAYPOINT, R.MAV_CMD_NAV_LAND, R.MAV_CMD_NAV_TAKEOFF,
+                            R.MAV_CMD_DO_CHANGE_SPEED, R.MAV_CMD_NAV_RETURN_TO_LAUNCH,
+                            R.MAV_CMD_NAV_LOITER_TIME]),
+       frame=st.sampled_from([R.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, R.MAV_FRAME_MISSION, R.MAV_FRAME_GLOBAL]),
+       params=st.lists(st.floats(allow_nan=True, allow_infinity=True, width=64), min_size=7, max_size=7))
+def test_whatever_validate_item_accepts_both_mission_items_can_carry(cmd, frame, params):
+    """Property: an item validate_item accepts packs as MISSION_ITEM_INT and as MISSION_ITEM
+    (pymavlink's packer is the check), for any float64 fields, float32 overflow included."""
+    mav = m2.MAVLink(None, srcSystem=1, srcComponent=1)
+    p1, p2, p3, p4, x, y, z = params
+    try:
+        it = validate_item(MissionItem(0, frame, cmd, p1, p2, p3, p4, x, y, z))
+    except MissionError:
+        return
+    w = mission_item_to_wire(it)
+    m = mav.mission_item_int_encode(1, 1, 0, w.frame, w.command, 0, 1, w.param1, w.param2, w.param3,
+                                    w.param4, w.x, w.y, w.z)
+    assert len(m.pack(mav)) > 0
+    f = mav.mission_item_encode(1, 1, 0, w.frame, w.command, 0, 1, w.param1, w.param2, w.param3,
+                                w.param4, float(w.x), float(w.y), w.z)
+    assert len(f.pack(mav)) > 0

@@ -34,8 +34,9 @@ class _Parser(argparse.ArgumentParser):
         self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
-# A system id is one byte and 0 is the broadcast id: instance N flies as system 1 + N.
-INSTANCE_MAX = 254
+# A system id is one byte and 0 is the broadcast id: instance N flies as system 1 + N. 255 is the
+# default id of QGroundControl and MAVProxy, which ignore a vehicle with their own id.
+INSTANCE_MAX = 253
 
 
 def check_instance(value: int, opt: str = "--instance") -> int:

@@ -580,16 +580,20 @@ def parse_allow(specs: Iterable[str]) -> tuple[ipaddress.IPv4Network | ipaddress
 
 
 def default_allow(endpoints: Iterable[Endpoint]) -> tuple[str, ...]:
-    """Loopback, and the endpoints' remote hosts that are addresses (a name is resolved by nobody here:
-    ``--gcs-allow`` it)."""
+    """Loopback, and the addresses of the endpoints' remote hosts (a name resolved as the link will
+    send to it: a station named by ``--gcs-udp`` is allowed to answer)."""
     out = list(LOOPBACK_NETWORKS)
     for ep in endpoints:
         try:
-            ipaddress.ip_address(ep.remote_host)
+            addrs = [str(ipaddress.ip_address(ep.remote_host))]
         except ValueError:
-            continue
-        if ep.remote_host not in out:
-            out.append(ep.remote_host)
+            try:
+                addrs = sorted({info[4][0] for info in socket.getaddrinfo(ep.remote_host, None)})
+            except (OSError, UnicodeError):
+                continue  # the CLI refuses an unresolvable name before this
+        for a in addrs:
+            if a not in out:
+                out.append(a)
     return tuple(out)
 
 
@@ -1239,7 +1243,7 @@ class GcsLink:
             if not self._allowed(addr[0]):
                 ln.refused["source"] += 1
                 self.bad_input.note(
-                    f"source {addr[0]}",
+                    "source",  # one kind: rotating source addresses must not each get a line
                     f"GCS link '{ln.ep.name}': datagram from {addr[0]}:{addr[1]} dropped: not an allowed "
                     "source (--gcs-allow)",
                 )
@@ -1314,6 +1318,15 @@ class GcsLink:
                 "SETUP_SIGNING: unsigned",
                 f"GCS link '{ln.ep.name}': unsigned SETUP_SIGNING from {who} refused: a key is set with "
                 "--signing-key or --signing-passphrase, then changed by a signed SETUP_SIGNING",
+            )
+            return
+        if not ipaddress.ip_address(addr[0]).is_loopback:
+            # The message carries the new key in clear: the spec and PX4 take it only over a secure
+            # channel (USB); over a network anyone listening would learn it.
+            self.bad_input.note(
+                "SETUP_SIGNING: remote",
+                f"GCS link '{ln.ep.name}': SETUP_SIGNING from {who} refused: a new key is taken only "
+                "from this machine (it travels unencrypted)",
             )
             return
         key = bytes(msg.secret_key)

@@ -438,12 +438,14 @@ class BadInputLog:
         self.total += 1
         now = self._clock()
         last = self._last.get(kind)
+        if last is None and len(self._last) >= self.MAX_KINDS:
+            # A full table takes no new kinds (clearing it would lift every limit at once): they share
+            # one, rate-limited like any other.
+            kind = "(other kinds)"
+            last = self._last.get(kind)
         if last is not None and now - last < self.interval_s:
             self._suppressed[kind] = self._suppressed.get(kind, 0) + 1
             return False
-        if last is None and len(self._last) >= self.MAX_KINDS:
-            self._last.clear()
-            self._suppressed.clear()
         n = self._suppressed.pop(kind, 0)
         self._last[kind] = now
         more = f" ({n} more like it in the last {self.interval_s:g} s not shown)" if n else ""

@@ -75,9 +75,9 @@ class HilOptions:
 
     def __post_init__(self) -> None:
         parse_uri(self.hil_uri)
-        if not 0 <= self.instance <= 254:
+        if not 0 <= self.instance <= 253:  # system id 255 is the ground stations' own
             raise ValueError(
-                f"instance: expected an integer from 0 to 254 (system id 1 + N), got {self.instance}")
+                f"instance: expected an integer from 0 to 253 (system id 1 + N), got {self.instance}")
         if self.speed is not None and not self.speed > 0:
             raise ValueError(f"speed: expected a number > 0 or None (max), got {self.speed}")
         if not self.lockstep_timeout_s > 0:
@@ -444,13 +444,15 @@ class HilBackend:
             result = m2.MAV_RESULT_DENIED  # an interval that is not a number cannot be honoured
             self.bad_input.note("SET_MESSAGE_INTERVAL: not a number",
                                 f"HIL link: SET_MESSAGE_INTERVAL({p1}, {p2}) refused: not a number")
-        elif msg.command == m2.MAV_CMD_SET_MESSAGE_INTERVAL and p1 == hil.MSG_HIL_STATE_QUATERNION:
+        elif msg.command == m2.MAV_CMD_SET_MESSAGE_INTERVAL and round(p1) == hil.MSG_HIL_STATE_QUATERNION:
+            # param1 rounded as PX4's receiver does; an interval below 1 µs is 1 µs (as often as
+            # possible), not 0 ("off" would need -1).
             if p2 < 0:
                 self._truth_interval_us = 0
             elif p2 == 0:
                 self._truth_interval_us = self.options.truth_interval_us
             else:
-                self._truth_interval_us = int(min(p2, 3.6e9))
+                self._truth_interval_us = max(1, int(min(p2, 3.6e9)))
             self._next_truth_us = self._t_us
             log.info("HIL_STATE_QUATERNION interval set to %d µs", self._truth_interval_us)
             result = m2.MAV_RESULT_ACCEPTED

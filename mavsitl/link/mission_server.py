@@ -389,7 +389,7 @@ class MissionServer:
             out = self._mav.mission_item_encode(*head, it.x / scale, it.y / scale, it.z, it.mission_type)
         try:
             out.pack(self._mav)  # what the reply will do: an item that cannot travel is refused here
-        except struct.error:
+        except (struct.error, OverflowError):
             self._ack(reply, msg, mavlink.MAV_MISSION_ERROR, mtype)
             self._statustext(
                 mavlink.MAV_SEVERITY_ERROR, f"Mission item {msg.seq} cannot be sent: out of range"
