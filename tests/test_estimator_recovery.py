@@ -26,8 +26,16 @@ from mavsitl.autopilot.estimator import (
     HGT_FUSION_TIMEOUT_MAX_US,
     RESET_TIMEOUT_MAX_US,
 )
-from mavsitl.autopilot.params import ParamError
+from mavsitl.autopilot.params import (
+    DERIVED_P_BAND,
+    AutopilotParams,
+    ParamError,
+    ParameterStore,
+    default_params,
+)
 from mavsitl.engine.simulator import Simulator
+from mavsitl.link.params import ParamServer
+from mavsitl.physics.airframe import load_airframe, preset_names
 
 GPS_PERIOD_US = 200_000  # the GPS sample period (5 Hz default): a GPS timeout fires within one
 BARO_PERIOD_US = 100_000  # generous bound on the baro sample period
@@ -173,10 +181,11 @@ def test_rate_gain_out_of_its_stable_range_is_refused(name):
 
 
 @pytest.mark.parametrize("airframe", ["pelican", "iris"])
-@pytest.mark.parametrize("gain", [10.0, 35.0])  # the ends of MC_ROLLRATE_P's range
-def test_rate_gain_at_the_ends_of_its_range_flies_and_lands(airframe, gain):
+@pytest.mark.parametrize("end", [0, 1])  # the ends of MC_ROLLRATE_P's range (0.4 and 1.4 × the default)
+def test_rate_gain_at_the_ends_of_its_range_flies_and_lands(airframe, end):
     sim = _hover(airframe=airframe)
     ap = sim.autopilot
+    gain = ap.params.range_of("MC_ROLLRATE_P")[end]
     hold_ned = sim.vehicle.p_ned_m.copy()
     # The issue's 2.5 1/s is refused (the value kept), as PX4 refuses a PARAM_SET out of range.
     with pytest.raises(ParamError):
@@ -254,3 +263,131 @@ def test_a_diverged_estimate_fails_the_prearm_checks():
     ok, why = ap.prearm_check()
     assert not ok and "estimate diverged: GPS position innovations rejected" in why
     assert not ap.arm().accepted
+
+
+# The review's tumble (issue 15, item 2, second review): body rates at MC_*RATE_MAX for 2.5 s with a
+# fixed thrust, then the offboard signal is lost (Hold), and the vehicle hits the ground. Before the
+# fixes: five GPS resets of 141-367 m and four failsafe activations in 40 s at thrust 0.35, disarmed
+# 46 s after the impact, because the reset moved position and velocity only (the tilt stayed tens of
+# degrees off, see estimator.TILT_FROM_ACCEL_SIGMA_RAD) and the failsafe had no hysteresis.
+MAX_GPS_RESETS = 2
+MAX_FAILSAFES = 1
+# Impact to disarm: the bad-accel height resets (0.5 s each), the GPS reset (7 s after the last
+# accepted sample), the land detector (0.3 s) and COM_DISARM_LAND (2 s): about 10 s; measured 9.6-10.7 s
+# (seed 11, thrust 0, 0.35, 0.6, hover), one GPS reset and one failsafe each.
+DISARM_AFTER_IMPACT_S = 14.0
+
+
+@pytest.mark.parametrize("thrust", [0.0, 0.35, 0.6, "hover"])
+def test_tumble_into_the_ground_resets_at_most_twice_and_disarms(thrust):
+    sim = _hover(alt_m=60.0, params={"MPC_TKO_SPEED": 5.0})
+    ap = sim.autopilot
+    if thrust == "hover":
+        thrust = ap.controller.hover_thrust_N / ap.controller.max_thrust_N
+    limits = ("MC_ROLLRATE_MAX", "MC_PITCHRATE_MAX", "MC_YAWRATE_MAX")
+    w_max = [math.radians(ap.params.get(n)) for n in limits]
+    t_end = sim.t_us + 2_500_000
+
+    def stream(s):
+        if s.ticks % 5 == 0 and s.t_us < t_end:
+            ap.set_offboard_rates(w_max, thrust)
+
+    sim.on_step.append(stream)
+    sim.run_for(0.05)
+    assert ap.set_mode("OFFBOARD").accepted
+    sim.run(predicate=lambda s: s.vehicle.crashed or s.vehicle.on_ground, max_us=sim.t_us + 30_000_000)
+    t_impact = sim.t_us
+    sim.run(predicate=lambda s: not ap.armed, max_us=t_impact + 60_000_000)
+    gps = _event_times(ap, "GPS fusion timeout - reset to GPS")
+    fs = _event_times(ap, "Failsafe activated")
+    disarm = _event_times(ap, "Disarmed by landing")
+    assert len(gps) <= MAX_GPS_RESETS, [e.text for e in ap.events]
+    assert len(fs) <= MAX_FAILSAFES, [e.text for e in ap.events]
+    assert disarm and (disarm[0] - t_impact) * 1e-6 <= DISARM_AFTER_IMPACT_S
+    assert sim.vehicle.on_ground
+    assert _est_error_m(sim) <= EST_TOL_M
+
+
+def test_the_failsafe_has_px4s_hysteresis_and_probation():
+    """PX4's check_posvel_validity: invalid beyond COM_VEL_FS_EVH only 2.5 × the limit once valid,
+    valid again below the limit after a probation grown COM_POS_FS_GAIN-fold while invalid."""
+    from mavsitl.autopilot import autopilot as A
+
+    sim = _hover(alt_m=40.0, params={"MPC_TKO_SPEED": 5.0})  # the failsafe's descent outlasts 21 s
+    ap = sim.autopilot
+    assert ap.local_position_ok() == (True, "")
+    evh = ap.params.get("COM_VEL_FS_EVH")
+    acc = [0.0]
+    real = ap.ekf.accuracy
+    ap.ekf.accuracy = lambda: (*real()[:2], acc[0], real()[3])
+    acc[0] = 2.0 * evh  # beyond the limit, within 2.5 × it: still valid
+    sim.run_for(1.0)
+    assert ap.local_position_ok()[0] and not _event_times(ap, "Failsafe")
+    acc[0] = 2.6 * evh
+    sim.run_for(2.0)  # 2 s invalid: the probation grows to 1 + 10 × 2 = 21 s
+    assert not ap.local_position_ok()[0] and len(_event_times(ap, "Failsafe")) == 1
+    acc[0] = 0.5 * evh
+    t_good = sim.t_us
+    sim.run(predicate=lambda s: ap.local_position_ok()[0], max_us=t_good + 40_000_000)
+    expected_s = A.POSVEL_PROBATION_MIN_US * 1e-6 + ap.params.get("COM_POS_FS_GAIN") * 2.0
+    # 0.1 s: a few ticks of growth either side of the changes (4 ms × COM_POS_FS_GAIN each)
+    assert not ap.landed
+    assert (sim.t_us - t_good) * 1e-6 == pytest.approx(expected_s, abs=0.1)
+
+
+def _slow_motor_pelican():
+    af = load_airframe("pelican")
+    return dataclasses.replace(af, rotor_inertia_kg_m2=2.0 * af.rotor_inertia_kg_m2)
+
+
+@pytest.mark.parametrize("airframe", [*preset_names(), "slow-motor pelican"])
+@pytest.mark.parametrize("level", ["ideal", "simple", "full"])
+def test_every_airframe_accepts_its_own_derived_defaults(airframe, level):
+    af = _slow_motor_pelican() if airframe == "slow-motor pelican" else load_airframe(airframe)
+    defaults = default_params(af, level)
+    store = ParameterStore(defaults)
+    for f in dataclasses.fields(AutopilotParams):
+        v = getattr(defaults, f.name)
+        assert store.set(f.name, v) == v
+        lo, hi = store.range_of(f.name)
+        assert lo <= v <= hi
+    # The derived gains' ranges are the band around the default (4 decimals of rounding).
+    d = defaults.MC_ROLLRATE_P
+    lo, hi = store.range_of("MC_ROLLRATE_P")
+    assert lo == pytest.approx(DERIVED_P_BAND[0] * d, abs=1e-4)
+    assert hi == pytest.approx(DERIVED_P_BAND[1] * d, abs=1e-4)
+
+
+def test_slow_motor_defaults_are_the_reviewers_numbers():
+    d = default_params(_slow_motor_pelican(), "full")
+    # The review's values (2 × rotor inertia: τ doubles, k_rate = 0.55/τ halves), to 0.01.
+    assert d.MC_ROLLRATE_P == pytest.approx(6.94, abs=0.01)
+    assert d.MC_ROLL_P == pytest.approx(2.17, abs=0.01)
+    assert d.MC_YAWRATE_P == pytest.approx(1.25, abs=0.01)
+
+
+def test_an_out_of_range_params_file_is_clamped_with_one_warning_each(tmp_path, caplog):
+    af = load_airframe("pelican")
+    defaults = default_params(af, af.model)
+    store = ParameterStore(defaults)
+    path = tmp_path / "old.params"
+    rows = {"MC_ROLL_P": 2.0, "MPC_XY_P": 3.0, "MC_YAWRATE_I": 8.0, "MPC_Z_VEL_I_ACC": 5.0}
+    text = "".join(f"1\t1\t{n}\t{v}\t9\n" for n, v in rows.items())
+    path.write_text("# written before the ranges\n" + text)
+    from pymavlink.dialects.v20 import common as m2
+
+    server = ParamServer([store], mav=m2.MAVLink(None), file=path)
+    with caplog.at_level("WARNING", logger="mavsitl.gcs"):
+        assert server.load() == 4
+    lines = [r.getMessage() for r in caplog.records]
+    # MC_ROLL_P = 2 is inside the Pelican's derived band (0.4-1.4 × 4.34 1/s): loaded as it is.
+    assert store.get("MC_ROLL_P") == 2.0
+    del rows["MC_ROLL_P"]
+    assert len(lines) == 3
+    for name, v in rows.items():
+        lo, hi = store.range_of(name)
+        want = min(max(v, lo), hi)
+        assert want != v
+        assert store.get(name) == pytest.approx(want, abs=1e-9)
+        (line,) = [t for t in lines if f" {name} = " in t]
+        assert "old.params" in line and f"[{lo:g}, {hi:g}]" in line

@@ -58,6 +58,22 @@ SEV_WARNING = mavlink.MAV_SEVERITY_WARNING
 SEV_CRITICAL = mavlink.MAV_SEVERITY_CRITICAL
 
 LAND_DETECT_PERIOD_US = 100_000
+# PX4 commander's local position validity (check_posvel_validity, estimatorChecks.cpp checkPosVelValidity):
+# hysteresis in level and time. Once valid, the position stays valid until its accuracy is worse than
+# POSVEL_RELAX_FACTOR × COM_POS_FS_EPH (COM_VEL_FS_EVH); once invalid it is valid again only when better
+# than the limit itself for a probation period. The probation starts at POSVEL_PROBATION_MIN, grows
+# COM_POS_FS_GAIN times as fast as time passes while invalid and shrinks as time passes while valid,
+# within [POSVEL_PROBATION_MIN, COM_POS_FS_PROB], and is the minimum again while landed (PX4's commander
+# before v1.14; v1.14 keeps the 2.5 and a fixed 1 s).
+POSVEL_RELAX_FACTOR = 2.5
+POSVEL_PROBATION_MIN_US = 1_000_000
+# mavsitl: after a reset of a runaway inertial solution (a GPS reset while the GPS velocity was rejected
+# too, or a bad-vertical-accel height reset), a vehicle that does not move while its thrust is not its
+# weight is held by the ground: the land detector takes it as ground contact in any mode for this long
+# after the reset, so that the vehicle lands and disarms (COM_DISARM_LAND) instead of fighting the
+# ground on a doubtful estimate.
+INERTIAL_RESET_GROUND_WINDOW_US = 10_000_000
+GROUND_THRUST_MISMATCH = 0.3  # |thrust − weight| beyond this fraction of the weight, not moving
 FORCE_MAGIC = 21196  # MAV_CMD_COMPONENT_ARM_DISARM param2 that forces arming/disarming (PX4)
 
 _MANUAL_MODES = frozenset({FlightMode.POSCTL, FlightMode.ALTCTL})
@@ -326,7 +342,8 @@ class Autopilot:
         self.level = level or airframe.model
         self.origin = home or Home()
         self.frame = LocalFrame(self.origin)
-        self.params = ParameterStore(params or default_params(airframe, self.level))
+        defaults = default_params(airframe, self.level)
+        self.params = ParameterStore(params or defaults, defaults=defaults)
         self._pver = self.params.version
         self.controller = Controller(airframe, self.params.values, self.level)
         self.ekf = Ekf(
@@ -339,6 +356,7 @@ class Autopilot:
         self.estimate: Estimate = self.ekf.est
         self.t_us = 0
         self._last_tick_us: int | None = None
+        self._dt = 0.004
         self.armed = False
         self.mode = FlightMode.AUTO_LOITER
         self.landed = True
@@ -404,6 +422,14 @@ class Autopilot:
         self._z_resets = 0
         self._lpos_failsafe = False
         self._land_xy_stale = False
+        self._inertial_resets = 0
+        self._bad_acc_resets = 0
+        self._inertial_reset_us: int | None = None
+        # PX4 commander's local position validity with its hysteresis (see POSVEL_RELAX_FACTOR).
+        self._lpos_valid = False
+        self._lpos_why = "no estimate yet"
+        self._lpos_last_fail_us = -(10**12)
+        self._lpos_probation_us = POSVEL_PROBATION_MIN_US
 
     @staticmethod
     def _mag_field_ned(home: Home) -> tuple[float, float, float]:
@@ -435,6 +461,7 @@ class Autopilot:
         if dt <= 0.0:
             dt = 0.004
         self._last_tick_us = self.t_us
+        self._dt = dt
         if self.params.version != self._pver:
             self._apply_params()
         self._bookkeep(readings)
@@ -477,6 +504,16 @@ class Autopilot:
             self._man_lock[:2] += d
             if self._phase in (_Phase.GOTO, _Phase.TAKEOFF) and self._segment is not None:
                 self._restart_segment()
+        if ekf.reset_count_inertial != self._inertial_resets:
+            self._inertial_resets = ekf.reset_count_inertial
+            self._inertial_reset_us = self.t_us
+            # The integrators wound up against the runaway estimate (tens of degrees of attitude
+            # error, a vertical velocity of metres per second): flown on the reset estimate they
+            # flipped the review's Pelican off the ground within 0.3 s. They start again from zero.
+            self.controller.reset()
+        if ekf.reset_count_bad_acc != self._bad_acc_resets:
+            self._bad_acc_resets = ekf.reset_count_bad_acc
+            self._inertial_reset_us = self.t_us
         if ekf.reset_count_z != self._z_resets:
             self._z_resets = ekf.reset_count_z
             self._man_lock[2] += ekf.reset_delta_z_m
@@ -503,20 +540,54 @@ class Autopilot:
             self._start_goto(target, self._goto_yaw, keep_yaw=True)
 
     def local_position_ok(self) -> tuple[bool, str]:
-        """PX4 commander's local position validity: the estimator's xy_valid and its accuracy within
-        COM_POS_FS_EPH / COM_VEL_FS_EVH (with the reason when not)."""
+        """PX4 commander's local position validity (with the reason when not), as last evaluated."""
         if self._truth_mode:
             return True, ""
-        xy, _ = self.ekf.local_position_valid()
-        if not xy:
-            return False, "no horizontal aiding for EKF2_NOAID_TOUT"
+        return self._lpos_valid, self._lpos_why
+
+    def _update_local_position_validity(self, dt: float) -> None:
+        """PX4's check_posvel_validity for the local position: the estimator's xy_valid and its
+        accuracy within COM_POS_FS_EPH / COM_VEL_FS_EVH, with hysteresis in level and time."""
+        if self._truth_mode:
+            return
         p = self.params.values
+        now = self.t_us
+        was_valid = self._lpos_valid
+        k = POSVEL_RELAX_FACTOR if was_valid else 1.0
+        relaxed = f"{POSVEL_RELAX_FACTOR:g} × " if was_valid else ""
+        xy, _ = self.ekf.local_position_valid()
         eph, _, evh, _ = self.ekf.accuracy()
-        if eph > p.COM_POS_FS_EPH:
-            return False, f"horizontal position accuracy {eph:.1f} m > COM_POS_FS_EPH"
-        if evh > p.COM_VEL_FS_EVH:
-            return False, f"horizontal velocity accuracy {evh:.1f} m/s > COM_VEL_FS_EVH"
-        return True, ""
+        why = ""
+        if not xy:
+            why = "no horizontal aiding for EKF2_NOAID_TOUT"
+        elif not eph < k * p.COM_POS_FS_EPH:
+            why = f"horizontal position accuracy {eph:.1f} m > {relaxed}COM_POS_FS_EPH"
+        elif not evh < k * p.COM_VEL_FS_EVH:
+            why = f"horizontal velocity accuracy {evh:.1f} m/s > {relaxed}COM_VEL_FS_EVH"
+        if why:
+            self._lpos_valid = False
+            self._lpos_last_fail_us = now
+            self._lpos_why = why
+        elif not was_valid:
+            # On the ground no probation: the pre-arm checks guard the takeoff (mavsitl arms as soon as
+            # the filter has aligned, within PX4's POSVEL_PROBATION_MIN of it).
+            on_ground = self.landed or not self.armed
+            if on_ground or now - self._lpos_last_fail_us > self._lpos_probation_us:
+                self._lpos_valid = True
+                self._lpos_why = ""
+            else:
+                self._lpos_why = f"in probation for {self._lpos_probation_us * 1e-6:.1f} s (COM_POS_FS_PROB)"
+        # The probation for the next recovery (PX4's commander before v1.14).
+        if self.landed or not self.armed:
+            prob = POSVEL_PROBATION_MIN_US
+        elif self._lpos_valid:
+            prob = self._lpos_probation_us - dt * 1e6
+        elif why:
+            # Failing data lengthen it; data that pass, waiting out the probation, leave it.
+            prob = self._lpos_probation_us + dt * 1e6 * p.COM_POS_FS_GAIN
+        else:
+            prob = self._lpos_probation_us
+        self._lpos_probation_us = int(min(max(prob, POSVEL_PROBATION_MIN_US), p.COM_POS_FS_PROB * 1e6))
 
     def _apply_params(self) -> None:
         self._pver = self.params.version
@@ -661,6 +732,7 @@ class Autopilot:
         if self._sticks is not None and not self._rc_lost and not self._sticks_fresh():
             self._rc_lost = True
             self._rc_loss_failsafe()
+        self._update_local_position_validity(self._dt)
         self._local_position_failsafe()
 
     def _local_position_failsafe(self) -> None:
@@ -684,6 +756,15 @@ class Autopilot:
             self._enter_mode(FlightMode.AUTO_LAND)
         elif self._phase != _Phase.LAND:
             self._start_land(self.estimate.p_ned_m[:2])
+
+    def _held_by_ground_after_inertial_reset(self) -> bool:
+        """Shortly after a GPS reset of the inertial solution, a thrust that is not the weight moves a
+        vehicle in the air: if it does not move (the caller's test), the ground holds it."""
+        t0 = self._inertial_reset_us
+        if t0 is None or self.t_us - t0 > INERTIAL_RESET_GROUND_WINDOW_US:
+            return False
+        w = self.controller.hover_thrust_N
+        return abs(self.controller.thrust_N - w) > GROUND_THRUST_MISMATCH * w
 
     def _detect_landing(self) -> None:
         est = self.estimate
@@ -720,6 +801,7 @@ class Autopilot:
             self._phase == _Phase.LAND
             or (self._phase == _Phase.MANUAL and self._man_v_ref[2] > 0.1)  # throttle below centre
             or (self.mode == FlightMode.OFFBOARD and self.controller.thrust_N < 0.8 * self.airframe.weight_N)
+            or self._held_by_ground_after_inertial_reset()
         )
         still = abs(est.v_ned_m_s[2]) < 0.25 and math.hypot(est.v_ned_m_s[0], est.v_ned_m_s[1]) < 0.5
         if descending and still:

@@ -67,6 +67,17 @@ VERT_INNOV_TEST_LIM = 3.0  # common.h vert_innov_test_lim: σ of the combined ve
 BADACC_PROBATION_US = 10_000_000  # common.h BADACC_PROBATION: the bad-accel flag persists this long
 RECENT_US = 1_000_000  # control.cpp checkVerticalAccelerationHealth: innovations older than 1 s are stale
 TILT_RESET_SIGMA_RAD = math.radians(20.0)  # mavsitl: the tilt 1σ after a GPS velocity reset
+# mavsitl: the tilt from the accelerometer at a GPS velocity reset (as PX4's alignment levels the filter
+# from the accelerometer at rest). Unaccelerated is: the specific force low-passed over ACC_LP_TAU_S
+# within ACC_STILL_TOL_M_S2 of g, the rates within GYRO_STILL_TOL_RAD_S, the GPS speed within
+# GPS_STILL_TOL_M_S. An impact levels the airframe without a rate the gyros could see (the feet settle
+# flat), so the tilt integrated through it can be tens of degrees off, and with it the horizontal
+# specific force of g·sin(tilt) that drove the estimate hundreds of metres away within seconds.
+ACC_LP_TAU_S = 0.5
+ACC_STILL_TOL_M_S2 = 0.5
+GYRO_STILL_TOL_RAD_S = 0.1
+GPS_STILL_TOL_M_S = 1.0
+TILT_FROM_ACCEL_SIGMA_RAD = math.radians(3.0)  # the tilt 1σ after the reset from the accelerometer
 MAG_GATE_SIGMA = 5.0  # heading innovations beyond this are skipped (PX4 EKF2_MAG_GATE is 3; kept at 5 here)
 
 # MAVLink ESTIMATOR_STATUS_FLAGS, the bits PX4 reports in ESTIMATOR_STATUS.flags.
@@ -362,6 +373,13 @@ class Ekf:
         self.reset_delta_xy_m = np.zeros(2)
         self.reset_count_z = 0
         self.reset_delta_z_m = 0.0
+        # GPS resets made while the GPS velocity was rejected too (the inertial solution ran away): the
+        # tilt and accelerometer bias were reset with them. The commander's land detector looks at it.
+        self.reset_count_inertial = 0
+        self.reset_count_bad_acc = 0  # height resets on a vertical inertial runaway (bad vertical accel)
+        self.tilt_reset_from_accel = False
+        self._acc_lp = np.zeros(3)
+        self._gyro_lp = np.zeros(3)
 
     def set_params(self, p: AutopilotParams) -> None:
         Q = self.Q
@@ -450,6 +468,9 @@ class Ekf:
             last = self._t_last_imu_us if self._t_last_imu_us is not None else t_us - 4000
             dt = max(t_us - last, 1) * 1e-6
             self._t_last_imu_us = t_us
+            a = min(1.0, dt / ACC_LP_TAU_S)
+            self._acc_lp += a * (imu.accel_frd_m_s2 - self._acc_lp)
+            self._gyro_lp += a * (imu.gyro_frd_rad_s - self._gyro_lp)
             predict(
                 self.X,
                 self.P,
@@ -580,6 +601,8 @@ class Ekf:
             self.reset_count_z += 1
             self.reset_delta_z_m = float(dz)
             why = "baro hgt timeout" if hgt_timeout else "bad vertical accel"
+            if bad_accel:
+                self.reset_count_bad_acc += 1
             self.events.append((_SEV_WARNING, f"{why} - reset to baro ({-dz:+.1f} m)"))
             # A reset is the end of the inertial runaway: the health test starts again.
             self._vert_pos_sigma = self._vert_vel_sigma = 0.0
@@ -702,9 +725,27 @@ class Ekf:
         _uncorrelate(P, E_V + 2, (1.5 * prm.EKF2_GPS_V_NOISE) ** 2)
         # The inertial solution ran away: the tilt and accelerometer bias that integrated it are as
         # doubtful as after power-up (an impact can leave the tilt tens of degrees off, which the
-        # GPS velocity can only correct if the filter admits it).
+        # GPS velocity can only correct if the filter admits it). With the GPS velocity rejected too,
+        # a reset of position and velocity alone runs away again within seconds (the review's tumble:
+        # five resets of 141-367 m in 40 s): the tilt is reset from the accelerometer when the
+        # vehicle is unaccelerated, and the accelerometer bias to zero, as at the alignment.
+        inertial = vel_out > RESET_TIMEOUT_MAX_US
+        self.tilt_reset_from_accel = False
+        if inertial:
+            self.reset_count_inertial += 1
+            X[X_BA : X_BA + 3] = 0.0
+            if self._unaccelerated(v_meas):
+                from mavsitl.frames import euler_from_quat, quat_from_euler
+
+                f = self._acc_lp
+                roll = math.atan2(-f[1], -f[2])
+                pitch = math.atan2(f[0], math.hypot(f[1], f[2]))
+                yaw = float(euler_from_quat(X[X_Q : X_Q + 4])[2])
+                X[X_Q : X_Q + 4] = quat_from_euler(roll, pitch, yaw)
+                self.tilt_reset_from_accel = True
+        tilt_var = TILT_FROM_ACCEL_SIGMA_RAD**2 if self.tilt_reset_from_accel else TILT_RESET_SIGMA_RAD**2
         for k in range(2):
-            _uncorrelate(P, E_TH + k, TILT_RESET_SIGMA_RAD**2)
+            _uncorrelate(P, E_TH + k, tilt_var)
         for k in range(3):
             _uncorrelate(P, E_BA + k, prm.EKF2_ABIAS_INIT**2)
         self.reset_count_xy += 1
@@ -714,6 +755,16 @@ class Ekf:
         self.gps_vel_innov_ned_m_s[:] = 0.0
         self.events.append(
             (_SEV_WARNING, f"GPS fusion timeout - reset to GPS ({math.hypot(dp[0], dp[1]):.1f} m)")
+        )
+
+    def _unaccelerated(self, v_gps: np.ndarray) -> bool:
+        """The vehicle is neither accelerating nor turning (at rest or in a steady hover), so the
+        low-passed specific force is gravity alone and gives the tilt."""
+        g = self.gravity_m_s2
+        return bool(
+            abs(float(np.linalg.norm(self._acc_lp)) - g) <= ACC_STILL_TOL_M_S2
+            and float(np.linalg.norm(self._gyro_lp)) <= GYRO_STILL_TOL_RAD_S
+            and float(np.linalg.norm(v_gps)) <= GPS_STILL_TOL_M_S
         )
 
     # Health ------------------------------------------------------------------------------------------

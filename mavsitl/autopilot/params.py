@@ -134,25 +134,24 @@ class AutopilotParams:
     MPC_Z_VEL_I_ACC: float = _p(2.0, unit="(m/s^2)/m", doc="vertical velocity I", lo=0.2, hi=3.0)
     MPC_Z_VEL_D_ACC: float = _p(0.0, unit="(m/s^2)/(m/s^2)", doc="vertical velocity D", lo=0.0, hi=2.0)
     # Attitude and rate gains (defaults derived from the airframe, see default_params) --------------
-    # The attitude gains have PX4's units and PX4's upper limits; below 3 1/s roll and pitch lag the
-    # position loop into a limit cycle (±38° on the Pelican at 1 1/s). The rate gains are mavsitl's own
-    # (angular acceleration per rate error, PX4's are normalized torque): their ranges keep every preset
-    # stable with the other gains at their defaults — above 35 1/s the motor lag (τ ≈ 40 ms on the
-    # Pelican) leaves under 30° of phase margin; below 10 1/s the default I gain makes the PI loop
-    # oscillate (ki/kp² > 0.1: ±70° of roll on the Pelican at 2.5 1/s).
-    MC_ROLL_P: float = _p(6.5, unit="1/s", doc="roll angle error to roll rate", lo=3.0, hi=12.0)
-    MC_PITCH_P: float = _p(6.5, unit="1/s", doc="pitch angle error to pitch rate", lo=3.0, hi=12.0)
-    MC_YAW_P: float = _p(2.8, unit="1/s", doc="yaw angle error to yaw rate", lo=0.5, hi=5.0)
+    # The attitude gains have PX4's units and PX4's published ranges (MC_ROLL_P, MC_PITCH_P 0-12, MC_YAW_P
+    # 0-5); the rate gains are mavsitl's own (angular acceleration per rate error, PX4's are normalized
+    # torque). Both have airframe-derived defaults (default_params, from the motor lag τ), so the ranges
+    # a store enforces are derived from the same τ (derived_ranges): the ranges here are only the
+    # outer bounds.
+    MC_ROLL_P: float = _p(6.5, unit="1/s", doc="roll angle error to roll rate", lo=0.0, hi=12.0)
+    MC_PITCH_P: float = _p(6.5, unit="1/s", doc="pitch angle error to pitch rate", lo=0.0, hi=12.0)
+    MC_YAW_P: float = _p(2.8, unit="1/s", doc="yaw angle error to yaw rate", lo=0.0, hi=5.0)
     MC_ROLLRATE_P: float = _p(
-        25.0, unit="1/s", doc="roll rate error to angular acceleration (torque = J·…)", lo=10.0, hi=35.0
+        25.0, unit="1/s", doc="roll rate error to angular acceleration (torque = J·…)", lo=0.0, hi=500.0
     )
     MC_PITCHRATE_P: float = _p(
-        25.0, unit="1/s", doc="pitch rate error to angular acceleration", lo=10.0, hi=35.0
+        25.0, unit="1/s", doc="pitch rate error to angular acceleration", lo=0.0, hi=500.0
     )
-    MC_YAWRATE_P: float = _p(10.0, unit="1/s", doc="yaw rate error to angular acceleration", lo=2.0, hi=35.0)
-    MC_ROLLRATE_I: float = _p(10.0, unit="1/s^2", doc="roll rate integral gain", lo=0.0, hi=30.0)
-    MC_PITCHRATE_I: float = _p(10.0, unit="1/s^2", doc="pitch rate integral gain", lo=0.0, hi=30.0)
-    MC_YAWRATE_I: float = _p(5.0, unit="1/s^2", doc="yaw rate integral gain", lo=0.0, hi=5.0)
+    MC_YAWRATE_P: float = _p(10.0, unit="1/s", doc="yaw rate error to angular acceleration", lo=0.0, hi=500.0)
+    MC_ROLLRATE_I: float = _p(10.0, unit="1/s^2", doc="roll rate integral gain", lo=0.0, hi=1000.0)
+    MC_PITCHRATE_I: float = _p(10.0, unit="1/s^2", doc="pitch rate integral gain", lo=0.0, hi=1000.0)
+    MC_YAWRATE_I: float = _p(5.0, unit="1/s^2", doc="yaw rate integral gain", lo=0.0, hi=1000.0)
     MC_ROLLRATE_MAX: float = _p(220.0, unit="deg/s", doc="maximum roll rate", lo=0.0, hi=1800.0)
     MC_PITCHRATE_MAX: float = _p(220.0, unit="deg/s", doc="maximum pitch rate", lo=0.0, hi=1800.0)
     MC_YAWRATE_MAX: float = _p(200.0, unit="deg/s", doc="maximum yaw rate", lo=0.0, hi=1800.0)
@@ -173,6 +172,12 @@ class AutopilotParams:
     COM_VEL_FS_EVH: float = _p(
         1.0, unit="m/s", doc="horizontal velocity accuracy beyond which the position is invalid (failsafe)",
         lo=0.0, hi=400.0,
+    )
+    COM_POS_FS_PROB: int = _p(
+        30, unit="s", doc="maximum probation before a lost local position is valid again", lo=1, hi=100
+    )
+    COM_POS_FS_GAIN: int = _p(
+        10, unit="1", doc="growth of the position probation per second of invalid position", lo=1, hi=100
     )
     COM_ARM_WO_GPS: int = _p(
         1, unit="1", doc="allow arming without GPS in modes that do not need it (0/1)", lo=0, hi=1
@@ -331,13 +336,55 @@ def default_params(airframe: Airframe, level: str | None = None) -> AutopilotPar
     )
 
 
-class ParameterStore:
-    """The current parameter values; get/set by PX4 name with type and range checks."""
+# The gains whose defaults default_params derives from the airframe, and the range kept around the
+# default, as fractions of it. Measured on the Pelican (τ ≈ 22 ms, k_rate = 25 1/s): the rate loop is
+# stable with the other gains at their defaults from 10 to 35 1/s, i.e. 0.4-1.4 × the default. Since
+# every loop's bandwidth scales with k_rate = 0.55/τ, so do its limits: above 1.4 × the motor lag leaves
+# under 30° of phase margin, below 0.4 × the default I gain (the same ki/kp² shape) makes the PI loop
+# oscillate (2.5 1/s on the Pelican: ±70° of roll). The attitude gains keep the same band (below 0.4 ×
+# the position loop drives them into a limit cycle: ±38° on the Pelican at 1 1/s), inside PX4's
+# published ranges. The I gains may be 0 (PX4 allows it: P only) up to 2.4 × the default (30 1/s² at
+# 12.5 on the Pelican, measured with the commit that introduced the ranges).
+DERIVED_P_BAND = (0.4, 1.4)
+DERIVED_I_BAND = (0.0, 2.4)
+_DERIVED_P = ("MC_ROLL_P", "MC_PITCH_P", "MC_YAW_P", "MC_ROLLRATE_P", "MC_PITCHRATE_P", "MC_YAWRATE_P")
+_DERIVED_I = ("MC_ROLLRATE_I", "MC_PITCHRATE_I", "MC_YAWRATE_I")
 
-    def __init__(self, params: AutopilotParams) -> None:
+
+def derived_ranges(defaults: AutopilotParams) -> dict[str, tuple[float, float]]:
+    """The ranges of the airframe-derived gains around their defaults (DERIVED_P_BAND, DERIVED_I_BAND),
+    within the outer bounds of AutopilotParams' metadata (PX4's published ranges for PX4's gains).
+    Rounded outwards to 4 decimals, so that the default is always inside."""
+    out = {}
+    for names, (a, b) in ((_DERIVED_P, DERIVED_P_BAND), (_DERIVED_I, DERIVED_I_BAND)):
+        for name in names:
+            f = _meta(name)
+            d = float(getattr(defaults, name))
+            lo = max(f.metadata["min"], math.floor(a * d * 1e4) / 1e4)
+            hi = min(f.metadata["max"], math.ceil(b * d * 1e4) / 1e4)
+            out[name] = (min(lo, d), max(hi, d))
+    return out
+
+
+class ParameterStore:
+    """The current parameter values; get/set by PX4 name with type and range checks.
+
+    The airframe-derived gains' ranges come from ``defaults`` (default_params of the airframe; the
+    initial values when not given), see derived_ranges."""
+
+    def __init__(self, params: AutopilotParams, defaults: AutopilotParams | None = None) -> None:
         self._values = params
         self._names = [f.name for f in dataclasses.fields(AutopilotParams)]
+        self._ranges = derived_ranges(defaults if defaults is not None else params)
         self.version = 0  # incremented on every change, so users can cache derived values
+
+    def range_of(self, name: str) -> tuple[float, float]:
+        """The (min, max) this store accepts for the parameter."""
+        r = self._ranges.get(name)
+        if r is not None:
+            return r
+        f = _meta(name)
+        return f.metadata["min"], f.metadata["max"]
 
     @property
     def values(self) -> AutopilotParams:
@@ -366,11 +413,9 @@ class ParameterStore:
             v: float | int = int(value)
         else:
             v = float(value)
-        if not math.isfinite(v) or not (f.metadata["min"] <= v <= f.metadata["max"]):
-            raise ParamError(
-                f"parameter {name}: {v!r} is out of range [{f.metadata['min']}, {f.metadata['max']}] "
-                f"{f.metadata['unit']}"
-            )
+        lo, hi = self.range_of(name)
+        if not math.isfinite(v) or not (lo <= v <= hi):
+            raise ParamError(f"parameter {name}: {v!r} is out of range [{lo:g}, {hi:g}] {f.metadata['unit']}")
         self._values = dataclasses.replace(self._values, **{name: v})
         self.version += 1
         return v

@@ -279,8 +279,22 @@ class ParamServer:
                 raise ConfigError(
                     f"{where}: {name}: expected {_type_name(want)} value, got {value_txt!r}"
                 ) from None
+            registry = self._entries[self._index[name]].registry
+            range_of = getattr(registry, "range_of", None)
+            if range_of is not None and math.isfinite(value):
+                # Out of range (a file from an older version, another airframe's tuning): clamped into
+                # the range, as QGC shows such a value, with one warning, rather than refusing to start.
+                lo, hi = range_of(name)
+                if not lo <= value <= hi:
+                    clamped = min(max(value, lo), hi)
+                    clamped = int(clamped) if want == TYPE_INT32 else float(clamped)
+                    log.warning(
+                        "%s: %s = %s is out of range [%g, %g]: clamped to %s",
+                        *(where, name, value_txt, lo, hi, clamped),
+                    )
+                    value = clamped
             try:
-                self._entries[self._index[name]].registry.set(name, value)
+                registry.set(name, value)
             except (ValueError, TypeError) as exc:
                 raise ConfigError(f"{where}: {exc}") from None
             n += 1
