@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import logging
 import math
+import re
 import struct
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -46,6 +47,9 @@ log = logging.getLogger("mavsitl.gcs")
 TYPE_REAL32 = mavlink.MAV_PARAM_TYPE_REAL32
 TYPE_INT32 = mavlink.MAV_PARAM_TYPE_INT32
 
+
+# PX4's controller gains (MC_ROLLRATE_P, MPC_XY_VEL_P_ACC, ...): tuning a file may carry from elsewhere.
+_GAIN = re.compile(r"^(MC|MPC)_\w*_(P|I|D|FF)(_ACC)?$")
 
 class ParamRegistry(Protocol):
     """What the autopilot's (and the battery's) parameter store offers: typed get/set by PX4 name."""
@@ -281,9 +285,10 @@ class ParamServer:
                 ) from None
             registry = self._entries[self._index[name]].registry
             range_of = getattr(registry, "range_of", None)
-            if range_of is not None and math.isfinite(value):
-                # Out of range (a file from an older version, another airframe's tuning): clamped into
-                # the range, as QGC shows such a value, with one warning, rather than refusing to start.
+            if range_of is not None and math.isfinite(value) and _GAIN.match(name):
+                # A controller gain out of range (a file from an older version, another airframe's
+                # tuning; the ranges follow the airframe): clamped into the range with one warning
+                # rather than refusing to start. Any other value out of range is a wrong file, refused.
                 lo, hi = range_of(name)
                 if not lo <= value <= hi:
                     clamped = min(max(value, lo), hi)
