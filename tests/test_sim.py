@@ -106,7 +106,7 @@ def test_bad_options_are_named():
 
     with pytest.raises(ParamError, match="unknown parameter 'MPC_FOO'"):
         Simulator.from_options(params={"MPC_FOO": 1.0})
-    with pytest.raises(ParamError, match=r"MPC_XY_CRUISE: 99.0 is out of range \[0.5, 20.0\] m/s"):
+    with pytest.raises(ParamError, match=r"MPC_XY_CRUISE: 99.0 is out of range \[0.5, 20\] m/s"):
         Simulator.from_options(params={"MPC_XY_CRUISE": 99.0})
     with pytest.raises(ConfigError, match="gps.rate_hz"):
         Simulator.from_options(sensors={"gps": {"rate_hz": -1.0}})
