@@ -10,6 +10,7 @@ follow MAVLink's MAV_RESULT meanings (DENIED: "invalid parameters") and PX4's ha
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 
@@ -199,9 +200,10 @@ def test_a_repeated_bad_request_logs_one_line_per_kind_and_no_traceback(rig, cap
     assert link.bad_input.total == 150
 
 
-def test_bad_input_log_counts_what_it_did_not_show():
-    clock = [0.0]
-    logger = logging.getLogger("mavsitl.test.badinput")
+@contextlib.contextmanager
+def _kept_lines(name: str):
+    """The messages logged to logger ``name`` while inside (not propagated to the root's handlers)."""
+    logger = logging.getLogger(name)
     records: list[str] = []
 
     class Keep(logging.Handler):
@@ -212,13 +214,19 @@ def test_bad_input_log_counts_what_it_did_not_show():
     logger.addHandler(h)
     logger.propagate = False
     try:
+        yield logger, records
+    finally:
+        logger.removeHandler(h)
+
+
+def test_bad_input_log_counts_what_it_did_not_show():
+    clock = [0.0]
+    with _kept_lines("mavsitl.test.badinput") as (logger, records):
         bl = BadInputLog(logger, interval_s=10.0, clock=lambda: clock[0])
         for t in range(0, 25):  # one note a second for 25 s
             clock[0] = float(t)
             bl.note("a", "bad a")
         bl.note("b", "bad b")
-    finally:
-        logger.removeHandler(h)
     # Shown at t = 0, 10, 20 s; the 9 notes between two shown ones are counted in the next line.
     assert records == [
         "bad a",
@@ -232,23 +240,11 @@ def test_bad_input_log_counts_what_it_did_not_show():
 def test_a_full_bad_input_table_takes_no_new_kinds_and_keeps_its_limits():
     """Kinds can come from a peer: past MAX_KINDS the new ones share one rate-limited kind, and the
     old kinds keep their limits (clearing the table would lift them all at once)."""
-    logger = logging.getLogger("mavsitl.test.badinput.full")
-    records: list[str] = []
-
-    class Keep(logging.Handler):
-        def emit(self, record):
-            records.append(record.getMessage())
-
-    h = Keep()
-    logger.addHandler(h)
-    logger.propagate = False
-    try:
+    with _kept_lines("mavsitl.test.badinput.full") as (logger, records):
         bl = BadInputLog(logger, interval_s=10.0, clock=lambda: 0.0)
         for k in range(BadInputLog.MAX_KINDS + 500):
             bl.note(f"kind {k}", f"bad {k}")
         bl.note("kind 0", "bad 0 again")
-    finally:
-        logger.removeHandler(h)
     assert len(records) == BadInputLog.MAX_KINDS + 1  # each old kind once, the 500 new ones once
     assert "bad 0 again" not in records
 

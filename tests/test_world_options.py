@@ -9,34 +9,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from test_scenario import SHORT
 
 from mavsitl import cli
 from mavsitl.engine.recorder import load_log
 
-SHORT = """
-duration_s = 30.0
-seed = 3
-{extra}
-
-[[actions]]
-on = "prearm_ok"
-do = "arm"
-
-[[actions]]
-on = "armed"
-do = "takeoff"
-alt_m = 3.0
-
-[[actions]]
-on = "takeoff_complete"
-delay_s = 1.0
-do = "land"
-"""
-
 
 def _scenario(tmp_path: Path, extra: str) -> Path:
     p = tmp_path / "scn.toml"
-    p.write_text(textwrap.dedent(SHORT.format(extra=textwrap.dedent(extra))))
+    # The scenario tests' short flight, then the tables under test.
+    p.write_text(textwrap.dedent(SHORT) + textwrap.dedent(extra))
     return p
 
 
