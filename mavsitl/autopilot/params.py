@@ -182,6 +182,9 @@ class AutopilotParams:
     COM_ARM_WO_GPS: int = _p(
         1, unit="1", doc="allow arming without GPS in modes that do not need it (0/1)", lo=0, hi=1
     )
+    SYS_FAILURE_EN: int = _p(
+        0, unit="1", doc="accept MAV_CMD_INJECT_FAILURE from a ground station (0/1), as PX4", lo=0, hi=1
+    )
     # Estimator noise (PX4 EKF2 names, 1-sigma) -----------------------------------------------------
     EKF2_GYR_NOISE: float = _p(
         1.0e-2, unit="rad/s", doc="gyro noise for covariance prediction (PX4: 0.015)", lo=1e-4, hi=1.0
