@@ -14,6 +14,9 @@ this order of priority: first the yaw part is scaled down (yaw is given up first
 roll/pitch alone do not fit, the collective is shifted (the smallest thrust change that fits the
 roll/pitch spread); only if the spread itself is wider than the rotors' range is roll/pitch scaled.
 
+A failed motor (:meth:`Allocator.set_failed_rotors`, PX4's CA_FAILURE_MODE 1) is taken out of A and the
+rest is allocated as above through the pseudo-inverse of what is left; it gets u = 0.
+
 Motor model: MavFull drives voltages, so u = v/v_max with v the stationary voltage of eq. (31) for
 the wanted Ω (``airframe.stationary_voltage``) as a feed-forward; MavSimple and MavBase take
 u = Ω/Ω_max (the vehicle maps u back the same way).
@@ -196,13 +199,41 @@ class Allocator:
         self.last_code = 0
         # Demand − delivered (T_N, τ_frd_N_m) of the last call: > 0 the axis is saturated upwards.
         self.unallocated = np.zeros(4)
+        self.failed_rotors: tuple[int, ...] = ()
+        self._set_active(np.arange(self.n))
+
+    def _set_active(self, active: np.ndarray) -> None:
+        self._active = np.ascontiguousarray(active, dtype=np.int64)
+        A_act = np.ascontiguousarray(self._A[:, self._active])
+        self._A_act = A_act
+        self._pinv_act = np.ascontiguousarray(np.linalg.pinv(A_act))
+        self._om2_act = np.zeros(len(self._active))
+
+    def set_failed_rotors(self, rotors) -> None:
+        """Allocate without these rotors (indices in rotor order), PX4's CA_FAILURE_MODE 1: the
+        effectiveness matrix loses their columns and is inverted again, and their commands are 0 (a dead
+        motor's ESC gets nothing). An empty set restores the healthy allocation."""
+        failed = tuple(sorted({int(r) for r in rotors}))
+        if any(not 0 <= r < self.n for r in failed):
+            raise ValueError(f"set_failed_rotors: rotor indices are 0..{self.n - 1}, got {failed}")
+        if len(failed) >= self.n:
+            raise ValueError("set_failed_rotors: at least one rotor must remain")
+        self.failed_rotors = failed
+        self._om2[:] = 0.0
+        self._set_active(np.array([r for r in range(self.n) if r not in failed], dtype=np.int64))
 
     def wrench_to_commands(self, wrench: np.ndarray, u_out: np.ndarray | None = None) -> np.ndarray:
         """u per output channel for wrench = (T_N, τx, τy, τz) (FRD, N and N·m)."""
         u = np.zeros(self.n) if u_out is None else u_out
         w = np.asarray(wrench, dtype=float)
-        self.last_code = allocate(w, self.pinv, self.om2_min, self.om2_max, self._om2)
-        unallocated_wrench(w, self._A, self._om2, self.last_code, self.full_scale, self.unallocated)
+        if self.failed_rotors:
+            om2_act = self._om2_act
+            self.last_code = allocate(w, self._pinv_act, self.om2_min, self.om2_max, om2_act)
+            unallocated_wrench(w, self._A_act, om2_act, self.last_code, self.full_scale, self.unallocated)
+            self._om2[self._active] = om2_act
+        else:
+            self.last_code = allocate(w, self.pinv, self.om2_min, self.om2_max, self._om2)
+            unallocated_wrench(w, self._A, self._om2, self.last_code, self.full_scale, self.unallocated)
         omega_to_commands(
             self._om2, self._level_code, self._ke, self._rdkm, self._vmax, self.omega_max_rad_s, self.chan, u
         )

@@ -395,6 +395,10 @@ class Controller:
         self.I[:] = 0.0
         self.allocator.unallocated[:] = 0.0
 
+    def set_failed_rotors(self, rotors) -> None:
+        """Fly without these rotors (rotor order): the allocation is solved again without them."""
+        self.allocator.set_failed_rotors(rotors)
+
     def update(
         self,
         ctrl: int,
