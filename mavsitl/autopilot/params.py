@@ -32,7 +32,9 @@ def _p(default: Any, *, unit: str, doc: str, lo: float, hi: float) -> Any:
 
 @dataclasses.dataclass(frozen=True, slots=True, kw_only=True)
 class AutopilotParams:
-    """Defaults are PX4's (v1.14 multicopter) where a PX4 parameter of that name exists."""
+    """Defaults are PX4's (v1.14 multicopter) where a PX4 parameter of that name exists, except the failsafes
+    that make a failure do out of the box what a user tests it for: COM_LOW_BAT_ACT 3 (PX4: 0, warning
+    only), CA_FAILURE_MODE 1 (PX4: 0) and COM_ACT_FAIL_ACT from the airframe (PX4: 0), each doc says."""
 
     # Mission, takeoff, return ---------------------------------------------------------------------
     MIS_TAKEOFF_ALT: float = _p(2.5, unit="m", doc="takeoff altitude above home", lo=0.0, hi=1000.0)
@@ -182,6 +184,50 @@ class AutopilotParams:
     COM_ARM_WO_GPS: int = _p(
         1, unit="1", doc="allow arming without GPS in modes that do not need it (0/1)", lo=0, hi=1
     )
+    # Battery failsafe (PX4 lib/battery, commander) ----------------------------------------------------
+    BAT_LOW_THR: float = _p(
+        0.15, unit="1", doc="remaining charge below which the battery is low (a warning)", lo=0.12, hi=0.5
+    )
+    BAT_CRIT_THR: float = _p(
+        0.07, unit="1", doc="remaining charge below which the battery is critical (COM_LOW_BAT_ACT)",
+        lo=0.05, hi=0.5,
+    )
+    BAT_EMERGEN_THR: float = _p(
+        0.05, unit="1", doc="remaining charge below which the battery is an emergency (COM_LOW_BAT_ACT)",
+        lo=0.03, hi=0.5,
+    )
+    COM_LOW_BAT_ACT: int = _p(
+        3,
+        unit="1",
+        doc="battery failsafe: 0 warning, 2 Land, 3 Return at critical and Land at emergency "
+        "(1: Return at both, PX4's hidden value); PX4's default 0, mavsitl's 3",
+        lo=0,
+        hi=3,
+    )
+    # Motor failure (PX4 failure detector, control allocator, commander) -------------------------------
+    FD_ACT_EN: int = _p(1, unit="1", doc="detect a motor failure from the ESC telemetry (0/1)", lo=0, hi=1)
+    FD_ACT_MOT_THR: float = _p(
+        0.2, unit="1", doc="motor failure: judged only above this command", lo=0.0, hi=1.0
+    )
+    FD_ACT_MOT_C2T: float = _p(
+        2.0, unit="A", doc="motor failure: a current below command × this (A at full command)", lo=0.0,
+        hi=50.0,
+    )
+    FD_ACT_MOT_TOUT: int = _p(
+        100, unit="ms", doc="motor failure: the undercurrent lasts this long", lo=10, hi=10000
+    )
+    CA_FAILURE_MODE: int = _p(
+        1, unit="1", doc="a failed motor: 0 ignored, 1 removed from the allocation (PX4's default 0)", lo=0,
+        hi=1,
+    )
+    COM_ACT_FAIL_ACT: int = _p(
+        0,
+        unit="1",
+        doc="motor failure failsafe: 0 warning, 1 Hold, 2 Land, 3 Return, 4 Terminate (PX4's default 0; "
+        "mavsitl's: 2 where the other rotors control every axis, else 4)",
+        lo=0,
+        hi=4,
+    )
     SYS_FAILURE_EN: int = _p(
         0, unit="1", doc="accept MAV_CMD_INJECT_FAILURE from a ground station (0/1), as PX4", lo=0, hi=1
     )
@@ -327,6 +373,7 @@ def default_params(airframe: Airframe, level: str | None = None) -> AutopilotPar
     roll_acc = np.abs(A[1]).sum() * om_max2 / 2.0 / J[0]
     k_yaw_rate = k_rate * min(1.0, max(0.3, math.sqrt(yaw_acc / roll_acc)))
     return AutopilotParams(
+        COM_ACT_FAIL_ACT=2 if survives_one_motor(airframe) else 4,
         MC_ROLLRATE_P=round(k_rate, 4),
         MC_PITCHRATE_P=round(k_rate, 4),
         MC_YAWRATE_P=round(k_yaw_rate * 0.6, 4),
@@ -337,6 +384,17 @@ def default_params(airframe: Airframe, level: str | None = None) -> AutopilotPar
         MC_PITCH_P=round(k_att, 4),
         MC_YAW_P=round(min(2.8, k_att / 2), 4),
     )
+
+
+def survives_one_motor(airframe: Airframe) -> bool:
+    """Whether the other rotors still span thrust and the three torques with any one motor gone.
+
+    A hexa or octa does (the allocation re-solved without the motor flies on); a quad does not: three
+    rotors cannot give a yaw torque independently of roll and pitch, and PX4 has no controller that
+    gives up yaw in mainline, so its honest answer is to terminate.
+    """
+    A = airframe.actuation_matrix
+    return all(np.linalg.matrix_rank(np.delete(A, i, axis=1)) == 4 for i in range(A.shape[1]))
 
 
 # The gains whose defaults default_params derives from the airframe, and the range kept around the
