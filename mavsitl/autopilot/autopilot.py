@@ -28,6 +28,12 @@ trigger the RC-loss failsafe NAV_RCL_ACT (PX4's default: Return). Without any st
 POSCTL and ALTCTL are still accepted and hold (the sticks count as centred) — PX4 would refuse them
 without RC; once a joystick was there and went silent, they are refused until it is back. MANUAL
 (stabilized) is not flown.
+
+Failures (PX4's failure detector and failsafes, see :mod:`mavsitl.autopilot.failsafe`): a battery
+reading below BAT_LOW_THR warns, below BAT_CRIT_THR / BAT_EMERGEN_THR acts per COM_LOW_BAT_ACT; a motor
+found failed from the ESC telemetry is reported, taken out of the allocation (CA_FAILURE_MODE 1) and
+acted on per COM_ACT_FAIL_ACT (Hold, Land, Return or flight termination: every output 0). A failsafe
+acts once per level or failure; the pilot may switch modes afterwards, as in PX4.
 """
 
 from __future__ import annotations
@@ -46,6 +52,16 @@ from mavsitl import mission as missionlib
 from mavsitl.autopilot import control as C
 from mavsitl.autopilot.control import Controller
 from mavsitl.autopilot.estimator import EKF_HEALTHY, Ekf, Estimate
+from mavsitl.autopilot.failsafe import (
+    CHARGE_CRITICAL,
+    CHARGE_EMERGENCY,
+    CHARGE_LOW,
+    CHARGE_OK,
+    BatteryMonitor,
+    BatteryReading,
+    EscReading,
+    MotorFailureDetector,
+)
 from mavsitl.autopilot.modes import FlightMode
 from mavsitl.autopilot.params import AutopilotParams, ParameterStore, default_params
 from mavsitl.geodesy import Home, LocalFrame
@@ -56,6 +72,7 @@ SEV_INFO = mavlink.MAV_SEVERITY_INFO
 SEV_NOTICE = mavlink.MAV_SEVERITY_NOTICE
 SEV_WARNING = mavlink.MAV_SEVERITY_WARNING
 SEV_CRITICAL = mavlink.MAV_SEVERITY_CRITICAL
+SEV_EMERGENCY = mavlink.MAV_SEVERITY_EMERGENCY
 
 LAND_DETECT_PERIOD_US = 100_000
 # PX4 commander's local position validity (check_posvel_validity, estimatorChecks.cpp checkPosVelValidity):
@@ -75,6 +92,10 @@ POSVEL_PROBATION_MIN_US = 1_000_000
 INERTIAL_RESET_GROUND_WINDOW_US = 10_000_000
 GROUND_THRUST_MISMATCH = 0.3  # |thrust − weight| beyond this fraction of the weight, not moving
 FORCE_MAGIC = 21196  # MAV_CMD_COMPONENT_ARM_DISARM param2 that forces arming/disarming (PX4)
+
+# PX4's failsafe actions by severity (FailsafeBase::Action order): a failsafe acts only if it is worse
+# than the one in force, which a mode switch of the pilot or a disarm ends.
+_ACTION_RANK = {"hold": 1, "RTL": 2, "land": 3, "terminate": 4}
 
 _MANUAL_MODES = frozenset({FlightMode.POSCTL, FlightMode.ALTCTL})
 _POSITION_MODES = frozenset(
@@ -194,9 +215,7 @@ class Status:
     sensors: SensorHealth
     thrust: float  # commanded collective, fraction of the rotors' maximum (OffboardSetpoint.thrust's scale)
     cruise_speed_m_s: float
-    # Placeholders (NaN, NaN, -1): the autopilot has no battery. The battery model is
-    # mavsitl.physics.battery.Battery, which the GCS link (gcs.attach) feeds and reads directly for SYS_STATUS
-    # and BATTERY_STATUS; these fields stay for callers that unpack Status whole.
+    # What the autopilot's power module last measured (NaN, NaN, -1 without a battery reading).
     battery_voltage_V: float
     battery_current_A: float
     battery_remaining_pct: int
@@ -207,6 +226,9 @@ class Status:
     estimator_test_ratios: tuple[tuple[str, float], ...] = ()
     estimator_accuracy: tuple[float, float, float, float] = (math.nan, math.nan, math.nan, math.nan)
     local_position_valid: bool = True
+    battery_warning: int = 1  # MAV_BATTERY_CHARGE_STATE, latched upwards while armed (1 OK, also: no battery)
+    motor_failure_mask: int = 0  # bit i: output channel i + 1 failed (PX4 failure_detector_status)
+    flight_terminated: bool = False  # PX4's flight termination: every output 0 until restart
 
 
 # Trajectories ----------------------------------------------------------------------------------------
@@ -407,6 +429,12 @@ class Autopilot:
         self._item_t_us = 0
         # RTL.
         self._rtl_phase = ""
+        # Failure detection and failsafes.
+        self._battery: BatteryReading | None = None
+        self._bat_monitor = BatteryMonitor()
+        self._fd = MotorFailureDetector(airframe.n_rotors)
+        self._terminated = False
+        self._failsafe_rank = 0
         # Sensor bookkeeping (health).
         self._last_imu_us = -(10**12)
         self._last_mag_us = -(10**12)
@@ -454,8 +482,20 @@ class Autopilot:
 
     # The tick --------------------------------------------------------------------------------------------
 
-    def update(self, t_us: int, readings, truth=None) -> np.ndarray:
-        """One 4 ms tick: the readings new at t_us (and the truth with --truth) → u per channel."""
+    def update(
+        self,
+        t_us: int,
+        readings,
+        truth=None,
+        *,
+        battery: BatteryReading | None = None,
+        esc: EscReading | None = None,
+    ) -> np.ndarray:
+        """One 4 ms tick: the readings new at t_us (and the truth with --truth) → u per channel.
+
+        ``battery``: the power module's measurement (None: no battery, no battery failsafe); ``esc``:
+        the ESC telemetry of the commands of the last tick (None: none, no motor failure detection).
+        """
         self.t_us = int(t_us)
         dt = (self.t_us - self._last_tick_us) * 1e-6 if self._last_tick_us is not None else 0.004
         if dt <= 0.0:
@@ -472,6 +512,8 @@ class Autopilot:
             self.ekf.update(self.t_us, readings)
             self._estimator_resets()
         est = self.estimate
+        self._battery_failsafe(battery)
+        self._motor_failure_check(esc)
         self._commander()
         ctrl = self._navigate(dt)
         if not est.valid:
@@ -653,6 +695,10 @@ class Autopilot:
                 return False, f"Preflight Fail: {why}"
         if not self.landed:
             return False, "Preflight Fail: vehicle not landed"
+        if self._terminated:
+            return False, "Preflight Fail: flight termination active (restart the simulator)"
+        if self._battery is not None and self._bat_monitor.level >= CHARGE_CRITICAL:
+            return False, "Preflight Fail: Low battery level"
         return True, ""
 
     def arm(self, force: bool = False) -> CommandResult:
@@ -692,8 +738,13 @@ class Autopilot:
 
     def _disarm(self, text: str) -> None:
         self.armed = False
+        self._failsafe_rank = 0
         self._pending_takeoff = False
         self.controller.reset()
+        # PX4 clears the motor failures on disarm (the failure detector re-checks from the next arming).
+        if self._fd.failed_mask:
+            self._fd.reset()
+            self.controller.set_failed_rotors(())
         self._phase = _Phase.IDLE
         self._event(SEV_INFO, text)
         if self.mode in (
@@ -757,6 +808,91 @@ class Autopilot:
         elif self._phase != _Phase.LAND:
             self._start_land(self.estimate.p_ned_m[:2])
 
+    # Failsafes of the failure detector and the battery (PX4 commander/failsafe) ------------------------
+
+    def _failsafe_action(self, action: str, cause: str) -> None:
+        """Enter a failsafe action (hold, RTL, land, terminate) with PX4's messages: its event's text
+        ("<cause>: switching to <action>") and the STATUSTEXT "Failsafe activated"."""
+        rank = _ACTION_RANK[action]
+        if rank <= self._failsafe_rank:
+            return
+        self._failsafe_rank = rank
+        self._event(SEV_CRITICAL, f"{cause}: switching to {action}")
+        self._event(SEV_CRITICAL, "Failsafe activated")
+        if action == "terminate":
+            self._terminated = True
+            self._segment = None
+            self.landed_state = mavlink.MAV_LANDED_STATE_UNDEFINED
+            self._event(SEV_CRITICAL, "Flight termination active")
+        elif action == "hold":
+            self._enter_mode(FlightMode.AUTO_LOITER)
+        elif action == "land":
+            if self.mode != FlightMode.AUTO_LAND or self._phase != _Phase.LAND:
+                self._enter_mode(FlightMode.AUTO_LAND)
+        elif action == "RTL":
+            # A landing under way already is the stronger action: it is not turned into a return.
+            if self.mode == FlightMode.AUTO_LAND and self._phase == _Phase.LAND:
+                return
+            if self.mode != FlightMode.AUTO_RTL:
+                self._enter_mode(FlightMode.AUTO_RTL)
+
+    def _battery_failsafe(self, reading: BatteryReading | None) -> None:
+        """PX4's battery warnings and COM_LOW_BAT_ACT, once per new (worse) level.
+
+        Low warns; critical and emergency act (0 warning only, 2 Land, 3 Return at critical and Land at
+        emergency, 1 Return at both), in the air only, and only if the level is worse than it was at
+        arming (PX4 lets a pilot who armed on a low pack fly it). Disarmed, the warnings are still sent."""
+        self._battery = reading
+        if reading is None:
+            return
+        p = self.params.values
+        mon = self._bat_monitor
+        before = mon.level
+        level = mon.update(reading, self.armed, p)
+        if level <= before:
+            return
+        act = int(p.COM_LOW_BAT_ACT)
+        action = "warn"
+        if self.armed and not self.landed and level > mon.level_at_arming:
+            if level == CHARGE_CRITICAL:
+                action = {1: "RTL", 2: "land", 3: "RTL"}.get(act, "warn")
+            elif level == CHARGE_EMERGENCY:
+                action = {1: "RTL", 2: "land", 3: "land"}.get(act, "warn")
+        if action != "warn":
+            cause = "Critical battery level" if level == CHARGE_CRITICAL else "Emergency battery level"
+            self._failsafe_action(action, cause)
+        elif level == CHARGE_LOW:
+            self._event(SEV_WARNING, "Low battery level, return advised")
+        elif level == CHARGE_CRITICAL:
+            self._event(SEV_CRITICAL, "Critical battery level, land now")
+        else:
+            self._event(SEV_EMERGENCY, "Emergency battery level, land immediately")
+
+    def _motor_failure_check(self, esc: EscReading | None) -> None:
+        """PX4's failure detector on the ESC telemetry (FD_ACT_*), then CA_FAILURE_MODE and COM_ACT_FAIL_ACT.
+
+        ``self.u`` still holds the commands the telemetry answers (those of the last tick)."""
+        p = self.params.values
+        if esc is None or not p.FD_ACT_EN or not self.armed or self._terminated:
+            return
+        new = self._fd.update(self.t_us, esc, self.u, p)
+        if not new:
+            return
+        what = "undercurrent" if esc.current_A is not None else "speed below its command"
+        for c in range(self.airframe.n_rotors):
+            if new >> c & 1:
+                self._event(SEV_CRITICAL, f"Motor failure: Motor {c + 1} {what} detected")
+        mask = self._fd.failed_mask
+        chan = self.airframe.channel_map
+        failed = [int(chan[c]) for c in range(self.airframe.n_rotors) if mask >> c & 1]
+        if p.CA_FAILURE_MODE >= 1 and len(failed) < self.airframe.n_rotors:
+            self.controller.set_failed_rotors(failed)
+        if self.landed:
+            return
+        action = {1: "hold", 2: "land", 3: "RTL", 4: "terminate"}.get(int(p.COM_ACT_FAIL_ACT))
+        if action is not None:
+            self._failsafe_action(action, "Failsafe activated")
+
     def _held_by_ground_after_inertial_reset(self) -> bool:
         """Shortly after a GPS reset of the inertial solution, a thrust that is not the weight moves a
         vehicle in the air: if it does not move (the caller's test), the ground holds it."""
@@ -802,6 +938,7 @@ class Autopilot:
             or (self._phase == _Phase.MANUAL and self._man_v_ref[2] > 0.1)  # throttle below centre
             or (self.mode == FlightMode.OFFBOARD and self.controller.thrust_N < 0.8 * self.airframe.weight_N)
             or self._held_by_ground_after_inertial_reset()
+            or self._terminated
         )
         still = abs(est.v_ned_m_s[2]) < 0.25 and math.hypot(est.v_ned_m_s[0], est.v_ned_m_s[1]) < 0.5
         if descending and still:
@@ -848,6 +985,7 @@ class Autopilot:
             return self._reject(str(exc))
 
     def _request_mode(self, mode: FlightMode) -> CommandResult:
+        self._failsafe_rank = 0  # the pilot takes over from a failsafe by switching modes (PX4)
         if mode == FlightMode.MANUAL and self.armed and not self.landed:
             return self._reject(
                 "Switching to MANUAL denied: MANUAL (stabilized) is not flown by the built-in "
@@ -1572,9 +1710,20 @@ class Autopilot:
         """Fill the setpoint S for this tick; returns the control mode."""
         S = self._S
         S[:] = np.nan
-        if not self.armed:
-            self._phase = _Phase.IDLE
+        if not self.armed or self._terminated:
+            if not self.armed:
+                self._phase = _Phase.IDLE
             return C.CTRL_OFF
+        ctrl = self._navigate_mode(S, dt)
+        if self._fd.failed_mask and ctrl == C.CTRL_POS:
+            # The rotors left may not balance the yaw torque (a hexa's may, only at the edge of their
+            # range): hold whatever heading the vehicle turns to, so that the yaw error does not wind up
+            # while the allocation gives yaw up first.
+            S[C.S_YAW] = math.nan
+            S[C.S_YAWRATE] = math.nan
+        return ctrl
+
+    def _navigate_mode(self, S: np.ndarray, dt: float) -> int:
         if self.mode == FlightMode.OFFBOARD:
             return self._offboard_setpoint(S)
         if self.mode is FlightMode.POSCTL or self.mode is FlightMode.ALTCTL:  # no Enum.__hash__ per tick
@@ -1691,6 +1840,7 @@ class Autopilot:
         converged, _ = (True, "") if self._truth_mode else self.ekf.converged()
         ok, why = self.prearm_check() if not self.armed else (True, "")
         yaw = math.degrees(self._yaw_now()) % 360.0
+        bat = self._battery
         return Status(
             t_us=self.t_us,
             armed=self.armed,
@@ -1721,12 +1871,15 @@ class Autopilot:
             sensors=self.sensor_health(),
             thrust=self.controller.thrust,
             cruise_speed_m_s=self.cruise_speed_m_s,
-            battery_voltage_V=math.nan,
-            battery_current_A=math.nan,
-            battery_remaining_pct=-1,
+            battery_voltage_V=math.nan if bat is None else float(bat.voltage_V),
+            battery_current_A=math.nan if bat is None else float(bat.current_A),
+            battery_remaining_pct=-1 if bat is None else round(100.0 * bat.remaining),
             manual_input=self._sticks_fresh(),
             estimator_flags=EKF_HEALTHY if self._truth_mode else self.ekf.status_flags(),
             estimator_test_ratios=tuple((k, float(v)) for k, v in self.ekf.innovation_ratios.items()),
             estimator_accuracy=tuple(float(v) for v in self.ekf.accuracy()),
             local_position_valid=self.local_position_ok()[0],
+            battery_warning=CHARGE_OK if bat is None else self._bat_monitor.level,
+            motor_failure_mask=self._fd.failed_mask,
+            flight_terminated=self._terminated,
         )

@@ -1,7 +1,11 @@
 """The built-in autopilot as an engine backend, in process.
 
 System state:  the autopilot (estimator, controllers, commander, navigator, missions).
-System input:  the block's samples (and the truth, when the user asks to fly on it).
+System input:  the block's samples (and the truth, when the user asks to fly on it); what the vehicle's
+               power module and ESCs would report: the battery (``engine.battery``: its voltage,
+               current and remaining charge; none without a battery model) and, per output channel,
+               the motor currents (MavFull only) and rotor speeds (MavFull and MavSimple; MavBase has
+               no ESC telemetry).
 System output: the motor commands per output channel, u ∈ [0, 1]; the autopilot's status and log columns.
 Parameters:    the autopilot itself; ``truth``.
 """
@@ -12,6 +16,8 @@ from typing import Any
 
 import numpy as np
 
+from mavsitl.autopilot.failsafe import BatteryReading, EscReading
+
 
 class BuiltinBackend:
     """Answers every block at once: the autopilot's update at the block's end time."""
@@ -21,6 +27,9 @@ class BuiltinBackend:
     def __init__(self, autopilot: Any, *, truth: bool = False) -> None:
         self.autopilot = autopilot
         self.truth = bool(truth)
+        # Rotor order → PX4's output channels, as the ESCs are numbered.
+        self._chan = np.asarray(autopilot.airframe.channel_map, dtype=np.int64)
+        self._omega_max_rad_s = float(autopilot.airframe.max_rotor_speed_rad_s)
 
     @property
     def armed(self) -> bool:
@@ -40,7 +49,21 @@ class BuiltinBackend:
 
     def exchange(self, engine: Any, readings: Any) -> np.ndarray:
         v = engine.vehicle
-        return self.autopilot.update(v.t_us, readings, v if self.truth else None)
+        bat = engine.battery
+        battery = None if bat is None else BatteryReading(float(bat.voltage_V), float(bat.current_A),
+                                                          float(bat.remaining))
+        return self.autopilot.update(v.t_us, readings, v if self.truth else None, battery=battery,
+                                     esc=self._esc(v))
+
+    def _esc(self, v: Any) -> EscReading | None:
+        if v.level == "base":
+            return None
+        chan = self._chan
+        # The magnitude: a rotor braked towards a lower command draws a reverse current for a while, which
+        # an ESC reports as current flowing; taken as signed it reads as "too low" for the whole descent
+        # (PX4's check is known for exactly that false alarm), while a dead motor reads 0 either way.
+        current = np.abs(v.current_A[chan]) if v.level == "full" else None
+        return EscReading(current, v.omega_rad_s[chan], self._omega_max_rad_s)
 
     def log_values(self) -> tuple:
         ap = self.autopilot
