@@ -138,6 +138,19 @@ class ActionSpec:
 
 
 @dataclasses.dataclass(frozen=True, slots=True, kw_only=True)
+class FaultTrigger:
+    """A ``[[faults]]`` entry that starts on a scenario event instead of at ``start_s``."""
+
+    on: str = param(unit="1", doc="scenario event the fault starts on", check=one_of(*_EVENTS))
+    item: int | None = param(None, unit="1", doc="on = item_reached: the mission item (seq)",
+                             check=non_negative())
+    delay_s: float = param(0.0, unit="s", doc="start this long after the event", check=non_negative())
+
+
+_TRIGGER_KEYS = ("on", "item", "delay_s")
+
+
+@dataclasses.dataclass(frozen=True, slots=True, kw_only=True)
 class AssertSpec:
     """One check evaluated on the run (``[[assert]]``)."""
 
@@ -148,6 +161,8 @@ class AssertSpec:
     from_s: float | None = param(None, unit="s", doc="evaluate log rows from this time on",
                                  check=non_negative())
     to_s: float | None = param(None, unit="s", doc="evaluate log rows up to this time", check=non_negative())
+    text: str | None = param(None, unit="1", doc="failsafe checks: a regular expression the autopilot's "
+                             "message must match (default: any failsafe message)")
 
 
 @dataclasses.dataclass(frozen=True, slots=True, kw_only=True)
@@ -193,6 +208,8 @@ class Scenario:
     home: Any  # mavsitl.geodesy.Home
     mission: tuple[Any, ...]  # mavsitl.mission.MissionItem
     speed: float | None  # None: as fast as possible
+    # Per [[faults]] entry: None (at its start_s) or the event it starts on.
+    fault_triggers: tuple[FaultTrigger | None, ...] = ()
 
     def check_names(self) -> list[str]:
         return [c.name or c.check for c in self.checks]
@@ -210,6 +227,7 @@ class CheckResult:
     unit: str
     passed: bool
     detail: str = ""
+    worst_t_s: float | None = None  # when the worst (or, for a reached-at-least check, best) value was
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -234,12 +252,17 @@ def _rows(log, spec: AssertSpec, *, from_first_arm: bool = False) -> np.ndarray:
     return m
 
 
-def _max_of(values: np.ndarray, spec: AssertSpec) -> tuple[float | None, bool, str]:
-    values = values[np.isfinite(values)]
-    if values.size == 0:
-        return None, False, "no log rows in the window"
-    v = float(values.max())
-    return v, v <= spec.limit, ""
+def _extreme(values: np.ndarray, t_s: np.ndarray, spec: AssertSpec, *,
+             at_least: bool = False, lowest: bool = False) -> tuple[float | None, bool, str, float | None]:
+    """The window's highest value (``lowest``: its lowest) and when it was; passed when it is within
+    the limit (``at_least``: at or above it)."""
+    ok = np.isfinite(values)
+    if not ok.any():
+        return None, False, "no log rows in the window", None
+    values, t_s = values[ok], t_s[ok]
+    k = int(np.argmin(values) if lowest else np.argmax(values))
+    v = float(values[k])
+    return v, (v >= spec.limit) if at_least else (v <= spec.limit), "", float(t_s[k])
 
 
 def tilt_rad(q_nb_wxyz: np.ndarray) -> np.ndarray:
@@ -254,10 +277,11 @@ def _check_landed_near_home(scn, run, spec):
     if lg.n == 0:
         return None, False, "empty log"
     d = float(math.hypot(lg.p_ned_m[-1, 0], lg.p_ned_m[-1, 1]))
+    t_end = float(lg.t_s[-1])
     # The truth, for every autopilot: at rest on the ground in the last row.
     if not bool(lg.on_ground[-1]):
-        return d, False, "not landed at the end"
-    return d, d <= spec.limit, ""
+        return d, False, "not landed at the end", t_end
+    return d, d <= spec.limit, "", t_end
 
 
 def _check_disarmed(scn, run, spec):
@@ -278,64 +302,131 @@ def _check_items(scn, run, spec):
 
 def _check_max_alt(scn, run, spec):
     lg = run.log
-    return _max_of(-lg.p_ned_m[_rows(lg, spec), 2], spec)
+    m = _rows(lg, spec)
+    return _extreme(-lg.p_ned_m[m, 2], lg.t_s[m], spec)
+
+
+def _check_min_alt(scn, run, spec):
+    lg = run.log
+    m = _rows(lg, spec)
+    return _extreme(-lg.p_ned_m[m, 2], lg.t_s[m], spec, at_least=True, lowest=True)
 
 
 def _check_max_tilt(scn, run, spec):
     lg = run.log
-    return _max_of(np.degrees(tilt_rad(lg.q_nb_wxyz[_rows(lg, spec)])), spec)
+    m = _rows(lg, spec)
+    return _extreme(np.degrees(tilt_rad(lg.q_nb_wxyz[m])), lg.t_s[m], spec)
 
 
 def _check_path_error(scn, run, spec):
     lg = run.log
+    m = _rows(lg, spec)
     segs = planned_path_ne_m(scn.mission, scn.home)
-    return _max_of(distance_to_path_m(lg.p_ned_m[_rows(lg, spec), :2], segs), spec)
+    return _extreme(distance_to_path_m(lg.p_ned_m[m, :2], segs), lg.t_s[m], spec)
 
 
 def _check_tracking(scn, run, spec):
     lg = run.log
     m = _rows(lg, spec, from_first_arm=True)
     d = np.hypot(*(lg.p_ned_m[m, :2] - lg.sp_p_ned_m[m, :2]).T)
-    return _max_of(d, spec)
+    return _extreme(d, lg.t_s[m], spec)
 
 
 def _check_speed(scn, run, spec):
     lg = run.log
     m = _rows(lg, spec)
-    return _max_of(np.hypot(lg.v_ned_m_s[m, 0], lg.v_ned_m_s[m, 1]), spec)
+    return _extreme(np.hypot(lg.v_ned_m_s[m, 0], lg.v_ned_m_s[m, 1]), lg.t_s[m], spec)
+
+
+def _check_speed_reached(scn, run, spec):
+    lg = run.log
+    m = _rows(lg, spec)
+    return _extreme(np.hypot(lg.v_ned_m_s[m, 0], lg.v_ned_m_s[m, 1]), lg.t_s[m], spec, at_least=True)
+
+
+def _check_airborne(scn, run, spec):
+    lg = run.log
+    m = _rows(lg, spec)
+    if m.sum() < 2:
+        return None, False, "fewer than two log rows in the window", None
+    # Each row stands for the log period up to the next one.
+    dt_s = 1.0 / scn.spec.log_rate_hz
+    air = ~lg.on_ground[m].astype(bool)
+    v = float(air.sum() * dt_s)
+    first = float(lg.t_s[m][air][0]) if air.any() else None
+    return v, v >= spec.limit - 1e-9, "", first
 
 
 def _check_touchdown(scn, run, spec):
     if not run.touchdowns:
-        return None, False, "no touchdown"
-    v = max(td["speed_m_s"] for td in run.touchdowns)
-    return v, v <= spec.limit, f"{len(run.touchdowns)} touchdown(s)"
+        return None, False, "no touchdown", None
+    worst = max(run.touchdowns, key=lambda td: td["speed_m_s"])
+    v = worst["speed_m_s"]
+    return v, v <= spec.limit, f"{len(run.touchdowns)} touchdown(s)", worst["t_s"]
 
 
 def _check_no_crash(scn, run, spec):
     n = sum(1 for td in run.touchdowns if td["crashed"])
     if run.outcome is RunEnd.DIVERGED:
-        return float(n), False, f"physics diverged: {run.failure}"
+        return float(n), False, f"physics diverged: {run.failure}", run.t_end_s
     if n:
         first = next(td for td in run.touchdowns if td["crashed"])
-        return float(n), False, f"crashed at t = {first['t_s']:.3f} s, {first['speed_m_s']:.2f} m/s"
+        return (float(n), False, f"crashed at t = {first['t_s']:.3f} s, {first['speed_m_s']:.2f} m/s",
+                first["t_s"])
     return 0.0, True, ""
+
+
+def is_failsafe_event(ev: Mapping[str, Any], pattern: str | None = None) -> bool:
+    """A STATUSTEXT that reports a failsafe: ``pattern`` when given, else any message that names one
+    or is CRITICAL or worse (PX4 says "Failsafe activated", "Critical battery level!", "Motor failure
+    detected" at those severities)."""
+    if pattern is not None:
+        return re.search(pattern, ev["text"]) is not None
+    return ev["severity"] <= 2 or "failsafe" in ev["text"].lower()
+
+
+def _failsafe_reference_s(run, spec) -> float:
+    """from_s, else when the first fault began, else 0."""
+    if spec.from_s is not None:
+        return spec.from_s
+    return min((f["start_s"] for f in run.faults), default=0.0)
+
+
+def _check_failsafe_within(scn, run, spec):
+    t0 = _failsafe_reference_s(run, spec)
+    hi = math.inf if spec.to_s is None else spec.to_s + 1e-9
+    after = [e for e in run.events if t0 - 1e-9 <= e["t_s"] <= hi and is_failsafe_event(e, spec.text)]
+    if not after:
+        return None, False, f"no failsafe after t = {t0:.3f} s", None
+    first = after[0]
+    v = first["t_s"] - t0
+    return v, v <= spec.limit, f"{first['text']!r} at t = {first['t_s']:.3f} s", first["t_s"]
+
+
+def _check_no_failsafe(scn, run, spec):
+    lo = -math.inf if spec.from_s is None else spec.from_s - 1e-9
+    hi = math.inf if spec.to_s is None else spec.to_s + 1e-9
+    hits = [e for e in run.events if lo <= e["t_s"] <= hi and is_failsafe_event(e, spec.text)]
+    if hits:
+        return False, False, f"{hits[0]['text']!r} at t = {hits[0]['t_s']:.3f} s", hits[0]["t_s"]
+    return True, True, ""
 
 
 def _check_finished(scn, run, spec):
     if run.finished_s is None:
-        return None, False, f"did not finish: {run.outcome.value}"
-    return run.finished_s, run.finished_s <= spec.limit, f"end condition '{scn.spec.end}'"
+        return None, False, f"did not finish: {run.outcome.value}", run.t_end_s
+    return run.finished_s, run.finished_s <= spec.limit, f"end condition '{scn.spec.end}'", run.finished_s
 
 
 def _check_ekf_rms(scn, run, spec):
     lg = run.log
     m = _rows(lg, spec, from_first_arm=True)
     if not m.any():
-        return None, False, "no log rows in the window"
-    e = lg.est_p_ned_m[m] - lg.p_ned_m[m]
-    v = float(np.sqrt(np.mean(np.sum(e * e, axis=1))))
-    return v, v <= spec.limit, ""
+        return None, False, "no log rows in the window", None
+    e2 = np.sum((lg.est_p_ned_m[m] - lg.p_ned_m[m]) ** 2, axis=1)
+    v = float(np.sqrt(np.mean(e2)))
+    # An RMS has no one worst instant; the largest error is where to look.
+    return v, v <= spec.limit, "", float(lg.t_s[m][int(np.argmax(e2))])
 
 
 CHECKS: Mapping[str, _CheckKind] = types.MappingProxyType({
@@ -348,12 +439,21 @@ CHECKS: Mapping[str, _CheckKind] = types.MappingProxyType({
                                           _check_landed_near_home),
     "finished_before_s": _CheckKind("s", True, False, "the end condition held by this time", _check_finished),
     "max_altitude_m": _CheckKind("m", True, True, "altitude above home (truth)", _check_max_alt),
+    "min_altitude_m": _CheckKind("m", True, True, "lowest altitude above home in the window (truth); at "
+                                 "least the limit", _check_min_alt),
     "max_tilt_deg": _CheckKind("deg", True, True, "tilt of body z from vertical (truth)", _check_max_tilt),
     "max_horizontal_error_m": _CheckKind("m", True, True, "horizontal distance from the planned path",
                                          _check_path_error),
     "max_tracking_error_m": _CheckKind("m", True, True, "horizontal distance from the position setpoint, "
                                        "from arming on", _check_tracking),
     "max_horizontal_speed_m_s": _CheckKind("m/s", True, True, "ground speed (truth)", _check_speed),
+    "reached_horizontal_speed_m_s": _CheckKind("m/s", True, True, "highest ground speed in the window "
+                                               "(truth); at least the limit", _check_speed_reached),
+    "min_airborne_s": _CheckKind("s", True, True, "time in the air within the window (truth); at least "
+                                 "the limit", _check_airborne),
+    "failsafe_within_s": _CheckKind("s", True, True, "the first failsafe message came this soon after "
+                                    "from_s (default: the first fault's start)", _check_failsafe_within),
+    "no_failsafe": _CheckKind("1", False, True, "no failsafe message in the window", _check_no_failsafe),
     "max_touchdown_speed_m_s": _CheckKind("m/s", True, False, "fastest touchdown (vertical speed)",
                                           _check_touchdown),
     "estimator_position_rms_m": _CheckKind("m", True, True, "RMS of |estimated − true position|, "
@@ -454,6 +554,7 @@ def load_scenario(path: str | Path) -> Scenario:
     raw_asserts = table.pop("assert", [])
     raw_params = table.pop("params", {})
     raw_sensors = table.pop("sensors", None)
+    triggers = _fault_triggers(table, file)
     spec: ScenarioSpec = config.build(ScenarioSpec, table, file=file)
 
     speed = _scenario_speed(spec.speed, file)
@@ -494,6 +595,7 @@ def load_scenario(path: str | Path) -> Scenario:
 
     mission = _load_mission(spec, file, base, home)
     _check_actions(spec, store, mission, file)
+    _check_fault_triggers(spec, triggers, mission, file)
     checks = _load_asserts(raw_asserts, spec, mission, file)
     return Scenario(
         path=p,
@@ -508,6 +610,7 @@ def load_scenario(path: str | Path) -> Scenario:
         home=home,
         mission=tuple(mission),
         speed=speed,
+        fault_triggers=triggers,
     )
 
 
@@ -623,6 +726,46 @@ def _item(i: int, it: ItemSpec, file: str, home: Any):
     return MissionItem.jump(i, it.target, it.repeat)
 
 
+def _fault_triggers(table: dict, file: str) -> tuple[FaultTrigger | None, ...]:
+    """Take ``on`` / ``item`` / ``delay_s`` out of each ``[[faults]]`` table (the rest is a FaultSpec)."""
+    raw = table.get("faults")
+    if not isinstance(raw, list):
+        return ()
+    out: list[FaultTrigger | None] = []
+    cleaned = []
+    for k, t in enumerate(raw):
+        if not isinstance(t, Mapping):
+            return ()  # config.build names what is wrong with it
+        t = dict(t)
+        trig = {key: t.pop(key) for key in _TRIGGER_KEYS if key in t}
+        if trig:
+            if "start_s" in t:
+                raise _err(file, f"faults[{k}].start_s", "give either start_s (a time) or on (an event: "
+                           + ", ".join(_EVENTS) + "), not both")
+            out.append(config.build(FaultTrigger, trig, file=file, prefix=f"faults[{k}]"))
+        else:
+            out.append(None)
+        cleaned.append(t)
+    table["faults"] = cleaned
+    return tuple(out)
+
+
+def _check_fault_triggers(spec: ScenarioSpec, triggers: Sequence[FaultTrigger | None], mission: list,
+                          file: str) -> None:
+    for k, trig in enumerate(triggers):
+        if trig is None:
+            continue
+        where = f"faults[{k}]"
+        if trig.on == "item_reached":
+            if trig.item is None:
+                raise _err(file, f"{where}.item", "missing: on = 'item_reached' needs the item's seq")
+            if trig.item not in expected_items(mission):
+                raise _err(file, f"{where}.item", f"the mission has no reachable item {trig.item} "
+                           f"(items: {expected_items(mission)})")
+        elif trig.item is not None:
+            raise _err(file, f"{where}.item", "only with on = 'item_reached'")
+
+
 def _check_actions(spec: ScenarioSpec, store: Any, mission: list, file: str) -> None:
     from mavsitl.autopilot.modes import FlightMode
     from mavsitl.autopilot.params import ParamError
@@ -691,6 +834,13 @@ def _load_asserts(raw: Any, spec: ScenarioSpec, mission: list, file: str) -> tup
             raise _err(file, f"{where}.from_s", f"'{a.check}' is not evaluated over a time window")
         if a.from_s is not None and a.to_s is not None and a.to_s < a.from_s:
             raise _err(file, f"{where}.to_s", f"{a.to_s} s is before from_s = {a.from_s} s")
+        if a.text is not None:
+            if a.check not in ("failsafe_within_s", "no_failsafe"):
+                raise _err(file, f"{where}.text", f"'{a.check}' takes no text (only the failsafe checks)")
+            try:
+                re.compile(a.text)
+            except re.error as exc:
+                raise _err(file, f"{where}.text", f"not a regular expression: {exc}") from None
         if a.check == "all_items_reached" and not mission:
             raise _err(file, f"{where}.check", "all_items_reached, but the scenario has no mission")
         name = a.name or a.check
@@ -750,6 +900,7 @@ class RunResult:
     milestones: dict[str, float]  # first time of each scenario event
     items_reached: dict[int, float]  # seq → first time reached
     touchdowns: tuple[dict, ...]  # {t_s, speed_m_s, crashed}
+    faults: tuple[dict, ...] = ()  # {index, unit, kind, instance, start_s, trigger}, in start order
 
     @property
     def real_time_factor(self) -> float:
@@ -819,10 +970,15 @@ def _fire(ap: Any, a: ActionSpec) -> Any:
 class _Monitor:
     """The per-tick hook: scenario events, actions, crash and end detection."""
 
-    def __init__(self, scn: Scenario, sim: Any, ap: Any) -> None:
+    def __init__(self, scn: Scenario, sim: Any, ap: Any, faults: Sequence[dict] = ()) -> None:
         from pymavlink.dialects.v20 import common as mav
 
         self.scn = scn
+        self.engine = sim
+        self.faults: list[dict] = list(faults)
+        triggers = scn.fault_triggers or (None,) * len(scn.spec.faults)
+        self._event_faults = [(k, spec, trig) for k, (spec, trig)
+                              in enumerate(zip(scn.spec.faults, triggers, strict=True)) if trig is not None]
         self.end = scn.spec.end
         self.every = int(round(250.0 / scn.spec.log_rate_hz))
         self.actions = [ActionRecord(i, a.do, _trigger_text(a), a.expect)
@@ -842,10 +998,27 @@ class _Monitor:
         self._terminal = frozenset({mav.MAV_CMD_NAV_RETURN_TO_LAUNCH, mav.MAV_CMD_NAV_LAND})
 
     def _mark(self, name: str, t_s: float) -> None:
-        self.milestones.setdefault(name, t_s)
+        if name in self.milestones:
+            return
+        self.milestones[name] = t_s
         for rec, a in zip(self.actions, self.scn.spec.actions, strict=True):
             if rec.due_s is None and a.on == name:
                 rec.due_s = t_s + a.delay_s
+        self._start_faults(name, None, t_s)
+
+    def _start_faults(self, event: str, item: int | None, t_s: float) -> None:
+        """Inject the faults waiting on this event (each once), starting ``delay_s`` after it."""
+        waiting = []
+        for k, spec, trig in self._event_faults:
+            if trig.on == event and trig.item == item:
+                start = dataclasses.replace(spec, start_s=t_s + trig.delay_s)
+                self.engine.inject_fault(start)
+                on = f"item_reached {item}" if item is not None else event
+                self.faults.append(_fault_record(k, start, f"on {on}" + (
+                    f" + {trig.delay_s:g} s" if trig.delay_s else "")))
+            else:
+                waiting.append((k, spec, trig))
+        self._event_faults = waiting
 
     def _item(self, seq: int, t_s: float) -> None:
         if seq in self.items:
@@ -855,6 +1028,7 @@ class _Monitor:
         for rec, a in zip(self.actions, self.scn.spec.actions, strict=True):
             if rec.due_s is None and a.on == "item_reached" and a.item == seq:
                 rec.due_s = t_s + a.delay_s
+        self._start_faults("item_reached", seq, t_s)
 
     def _end_holds(self, sim: Any) -> bool:
         if self.end == "duration" or self.end not in self.milestones:
@@ -1182,7 +1356,7 @@ def _run_external(scn: Scenario, seed: int, pace: float | None, ext: ExternalAut
     server = build_server(opts, airframe=scn.airframe, sensor_config=scn.sensors,
                           log_rate_hz=scn.spec.log_rate_hz, keep_log=True, wind_config=scn.spec.wind)
     try:
-        _inject_faults(scn, server.engine)
+        fault_records = _inject_faults(scn, server.engine)
     except ConfigError:
         server.close()
         raise
@@ -1198,7 +1372,7 @@ def _run_external(scn: Scenario, seed: int, pace: float | None, ext: ExternalAut
         server.close()
         raise ConfigError(str(exc)) from None
     ap = _RemoteAutopilot(client, scn)
-    mon = _Monitor(scn, engine, ap)
+    mon = _Monitor(scn, engine, ap, fault_records)
     stop = stop or threading.Event()
     problem: list[str] = []
     setup: list[Any] = []
@@ -1324,15 +1498,34 @@ def _result(scn: Scenario, sim: Any, mon: _Monitor, how: Any, failure: str, wall
         milestones=dict(mon.milestones),
         items_reached=dict(mon.items),
         touchdowns=touchdowns,
+        faults=tuple(sorted(mon.faults, key=lambda f: f["start_s"])),
     )
 
 
-def _inject_faults(scn: Scenario, engine: Any) -> None:
-    for k, spec in enumerate(scn.spec.faults):
+def _fault_record(k: int, spec: FaultSpec, trigger: str) -> dict:
+    return {"index": k, "unit": spec.unit, "kind": spec.kind, "instance": spec.instance,
+            "start_s": spec.start_s, "duration_s": spec.duration_s, "trigger": trigger}
+
+
+def _inject_faults(scn: Scenario, engine: Any) -> list[dict]:
+    """Inject the faults that start at a time; check the ones that start on an event against this
+    engine now (a battery fault on a run without a battery), so that a bad one fails before the flight,
+    not in it. Returns the records of the injected ones."""
+    from mavsitl.engine.faults import Faults
+
+    probe = Faults(engine, np.random.default_rng(0))  # validates, changes nothing of the engine
+    records = []
+    triggers = scn.fault_triggers or (None,) * len(scn.spec.faults)
+    for k, (spec, trig) in enumerate(zip(scn.spec.faults, triggers, strict=True)):
         try:
-            engine.inject_fault(spec)
+            if trig is None:
+                engine.inject_fault(spec)
+                records.append(_fault_record(k, spec, f"at {spec.start_s:g} s"))
+            else:
+                probe.inject(spec)
         except ValueError as exc:
             raise ConfigError(f"{scn.path}: faults[{k}]: {exc}") from None
+    return records
 
 
 def run_scenario(
@@ -1360,13 +1553,13 @@ def run_scenario(
                                  params=scn.params, home=scn.home, truth=scn.spec.truth,
                                  log_rate_hz=scn.spec.log_rate_hz, battery=battery, wind=scn.spec.wind)
     with sim:
-        _inject_faults(scn, sim)
+        fault_records = _inject_faults(scn, sim)
         ap = sim.autopilot
         if scn.mission:
             ok, reason = ap.load_mission(list(scn.mission))[:2]
             if not ok:
                 raise ConfigError(f"{scn.path}: the autopilot rejected the mission: {reason}")
-        mon = _Monitor(scn, sim, ap)
+        mon = _Monitor(scn, sim, ap, fault_records)
         sim.on_step.append(mon)
         # The limit on a logged tick, so the last row is the state at the limit.
         period_us = BLOCK_US * mon.every
@@ -1385,9 +1578,9 @@ def evaluate_checks(scn: Scenario, run: RunResult) -> list[CheckResult]:
     out = []
     for spec in scn.checks:
         kind = CHECKS[spec.check]
-        measured, passed, detail = kind.fn(scn, run, spec)
+        measured, passed, detail, *worst = kind.fn(scn, run, spec)
         out.append(CheckResult(spec.name or spec.check, spec.check, measured, spec.limit, kind.unit,
-                               bool(passed), detail))
+                               bool(passed), detail, worst[0] if worst else None))
     return out
 
 
@@ -1453,6 +1646,7 @@ def build_report(scn: Scenario, run: RunResult, checks: Sequence[CheckResult]) -
             for a in run.actions
         ],
         "touchdowns": list(run.touchdowns),
+        "faults": list(run.faults),
         "events": list(run.events),
     })
 
@@ -1463,12 +1657,16 @@ def _fmt(v: float | bool | None, unit: str) -> str:
     if isinstance(v, bool):
         return "yes" if v else "no"
     u = "" if unit == "1" else f" {unit}"
+    v = v + 0.0  # -0.0 prints as 0
     return f"{v:.3g}{u}" if abs(v) < 1e-3 and v != 0 else f"{v:.3f}".rstrip("0").rstrip(".") + u
 
 
 def check_line(c: CheckResult) -> str:
     lim = "" if c.limit is None else f"  (limit {_fmt(c.limit, c.unit)})"
-    detail = f"  [{c.detail}]" if c.detail else ""
+    where = (f"worst at t = {c.worst_t_s:.3f} s" if not c.passed and c.worst_t_s is not None
+             and "t = " not in c.detail else "")
+    detail = "; ".join(x for x in (c.detail, where) if x)
+    detail = f"  [{detail}]" if detail else ""
     return f"{'PASS' if c.passed else 'FAIL'}  {c.name:<28} {_fmt(c.measured, c.unit):>14}{lim}{detail}"
 
 
@@ -1476,7 +1674,8 @@ def _failure_message(c: CheckResult) -> str:
     if c.limit is None:
         return f"{c.check}: {c.detail or 'failed'}"
     got = _fmt(c.measured, c.unit)
-    return f"{c.check}: measured {got}, limit {_fmt(c.limit, c.unit)}" + (
+    at = f" at t = {c.worst_t_s:.3f} s" if c.worst_t_s is not None and "t = " not in c.detail else ""
+    return f"{c.check}: measured {got}{at}, limit {_fmt(c.limit, c.unit)}" + (
         f" ({c.detail})" if c.detail else "")
 
 

@@ -1,0 +1,186 @@
+"""Faults on scenario events, the at-least checks, the failsafe checks and the time of the worst value,
+each recomputed from the run's own log and report."""
+
+from __future__ import annotations
+
+import json
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+from test_scenario import SHORT
+
+from mavsitl import cli
+from mavsitl.config import ConfigError
+from mavsitl.engine.recorder import load_log
+from mavsitl.physics.airframe import load_airframe
+from mavsitl.physics.battery import spec_for_airframe
+from mavsitl.scenario import load_scenario
+
+LOG_PERIOD_S = 1.0 / 50.0  # the scenarios' default log rate
+
+
+def _fly(tmp_path: Path, extra: str, *, rc: int) -> tuple[dict, dict]:
+    p = tmp_path / "scn.toml"
+    p.write_text(textwrap.dedent(SHORT) + textwrap.dedent(extra))
+    log = tmp_path / "log.npz"
+    got = cli.main(["mission", str(p), "--log", str(log), "--report-dir", str(tmp_path / "rep")])
+    report = json.loads((tmp_path / "rep" / "scn.report.json").read_text())
+    assert got == rc, report["checks"]
+    return report, load_log(log)
+
+
+def _check(report: dict, name: str) -> dict:
+    return next(c for c in report["checks"] if c["name"] == name)
+
+
+@pytest.fixture(scope="module")
+def flown(tmp_path_factory):
+    """The short flight with a cell failure half a second after the takeoff completes, and checks that
+    fail on purpose so their worst instants can be compared with the log."""
+    tmp = tmp_path_factory.mktemp("checks")
+    return _fly(tmp, """
+        [[faults]]
+        unit = "battery"
+        kind = "cell"
+        value = 1
+        on = "takeoff_complete"
+        delay_s = 0.5
+
+        [[assert]]
+        check = "max_altitude_m"
+        limit = 1.0
+
+        [[assert]]
+        check = "min_altitude_m"
+        limit = 2.0
+        from_s = 3.8
+        to_s = 4.6
+        name = "low_in_window"
+
+        [[assert]]
+        check = "min_altitude_m"
+        limit = 3.5
+        from_s = 3.8
+        to_s = 4.6
+        name = "too_low_in_window"
+
+        [[assert]]
+        check = "reached_horizontal_speed_m_s"
+        limit = 5.0
+
+        [[assert]]
+        check = "min_airborne_s"
+        limit = 1.0
+
+        [[assert]]
+        check = "no_failsafe"
+    """, rc=1)
+
+
+def test_a_fault_on_an_event_starts_its_delay_after_that_event(flown):
+    report, log = flown
+    (fault,) = report["faults"]
+    t_event = report["milestones"]["takeoff_complete"]
+    assert fault["start_s"] == pytest.approx(t_event + 0.5, abs=1e-9)
+    assert fault["trigger"] == "on takeoff_complete + 0.5 s"
+    t, volts = log["t_s"], log["battery_V"]
+    # One of the pelican pack's cells gone: the voltage steps down within one log period of the start,
+    # by about a cell's share (the load moves it: 10 %).
+    start = fault["start_s"]
+    before = volts[(t > start - 0.5) & (t < start - LOG_PERIOD_S)]
+    after = volts[(t > start + LOG_PERIOD_S) & (t < start + 0.5)]
+    cells = spec_for_airframe(load_airframe("pelican").motor.max_voltage_V).cells
+    assert after.mean() / before.mean() == pytest.approx((cells - 1) / cells, rel=0.10)
+    # The flight's largest step down between two log rows is the fault's, not before it.
+    k = int(np.argmin(np.diff(volts)))
+    assert start <= t[k + 1] < start + LOG_PERIOD_S + 1e-9
+
+
+def test_a_failed_max_check_says_when_its_worst_value_was(flown):
+    report, log = flown
+    c = _check(report, "max_altitude_m")
+    alt = -log["p_ned_m"][:, 2]
+    assert not c["passed"]
+    assert c["measured"] == pytest.approx(alt.max(), abs=1e-12)
+    assert c["worst_t_s"] == pytest.approx(log["t_s"][np.argmax(alt)], abs=1e-12)
+
+
+def test_the_at_least_checks_hold_the_windows_lowest_or_highest_value_to_the_limit(flown):
+    report, log = flown
+    t, alt = log["t_s"], -log["p_ned_m"][:, 2]
+    w = (t >= 3.8 - 1e-9) & (t <= 4.6 + 1e-9)
+    for name, limit in (("low_in_window", 2.0), ("too_low_in_window", 3.5)):
+        low = _check(report, name)
+        assert low["measured"] == pytest.approx(alt[w].min(), abs=1e-12)
+        assert low["worst_t_s"] == pytest.approx(t[w][np.argmin(alt[w])], abs=1e-12)
+        assert low["passed"] == (alt[w].min() >= limit)
+    # A 3 m hover between the takeoff and the landing: the one passes, the other fails.
+    assert _check(report, "low_in_window")["passed"] and not _check(report, "too_low_in_window")["passed"]
+
+    fast = _check(report, "reached_horizontal_speed_m_s")
+    speed = np.hypot(log["v_ned_m_s"][:, 0], log["v_ned_m_s"][:, 1])
+    assert fast["measured"] == pytest.approx(speed.max(), abs=1e-12)
+    assert not fast["passed"]  # a vertical flight never reaches 5 m/s
+
+    air = _check(report, "min_airborne_s")
+    # Airborne from the truth's lift-off to the kernel's touchdown event, within a log period at each end
+    # (the autopilot's own "airborne" milestone waits for its land detector).
+    lift_off_s = log["t_s"][np.argmax(~log["on_ground"].astype(bool))]
+    airborne = report["touchdowns"][-1]["t_s"] - lift_off_s
+    assert air["measured"] == pytest.approx(airborne, abs=2 * LOG_PERIOD_S)
+    assert air["passed"]
+
+
+def test_no_failsafe_passes_a_calm_flight(flown):
+    report, _ = flown
+    assert _check(report, "no_failsafe")["passed"]
+
+
+def test_a_fix_lost_in_the_air_is_a_failsafe_the_checks_time_from_the_faults_start(tmp_path):
+    report, _ = _fly(tmp_path, """
+        [[faults]]
+        unit = "gps"
+        kind = "no_fix"
+        on = "takeoff_complete"
+
+        [[assert]]
+        check = "failsafe_within_s"
+        limit = 10.0
+
+        [[assert]]
+        check = "no_failsafe"
+
+        [[assert]]
+        check = "failsafe_within_s"
+        limit = 10.0
+        text = "battery"
+        name = "battery_failsafe"
+    """, rc=1)
+    (fault,) = report["faults"]
+    first = next(e for e in report["events"]
+                 if e["t_s"] >= fault["start_s"] and (e["severity"] <= 2 or "failsafe" in e["text"].lower()))
+    within = _check(report, "failsafe_within_s")
+    assert within["passed"]
+    assert within["measured"] == pytest.approx(first["t_s"] - fault["start_s"], abs=1e-9)
+    assert within["worst_t_s"] == pytest.approx(first["t_s"], abs=1e-9)
+    none = _check(report, "no_failsafe")
+    assert not none["passed"] and none["worst_t_s"] == pytest.approx(first["t_s"], abs=1e-9)
+    # Matched by text: no battery message in this flight.
+    assert not _check(report, "battery_failsafe")["passed"]
+
+
+@pytest.mark.parametrize("extra, named", [
+    ('[[faults]]\nunit = "gps"\nkind = "no_fix"\non = "armed"\nstart_s = 3.0\n', "faults[0].start_s"),
+    ('[[faults]]\nunit = "gps"\nkind = "no_fix"\non = "item_reached"\n', "faults[0].item"),
+    ('[[faults]]\nunit = "gps"\nkind = "no_fix"\non = "armed"\nitem = 2\n', "faults[0].item"),
+    ('[[faults]]\nunit = "gps"\nkind = "no_fix"\non = "lift_off"\n', "faults[0].on"),
+    ('[[assert]]\ncheck = "no_failsafe"\ntext = "(unclosed"\n', "assert[0].text"),
+    ('[[assert]]\ncheck = "max_altitude_m"\nlimit = 3.0\ntext = "x"\n', "assert[0].text"),
+])
+def test_bad_triggers_and_texts_are_refused_naming_the_field(tmp_path, extra, named):
+    p = tmp_path / "bad.toml"
+    p.write_text(textwrap.dedent(SHORT) + extra)
+    with pytest.raises(ConfigError, match=named.replace("[", r"\[").replace("]", r"\]")):
+        load_scenario(p)
