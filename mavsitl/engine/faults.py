@@ -17,12 +17,14 @@ accel,     ``stuck`` (the last sample before the fault, repeated with fresh time
 gyro, mag  (``vector`` added, in the sensor's unit and axes), ``noise`` (white noise added so the
            total per-sample σ is ``value`` × the configured one), ``interference`` (mag only: a
            field of ``vector`` gauss per ampere of the motors' total current, as a power lead near
-           the compass makes), ``dropout`` (mag only: no samples).
+           the compass makes), ``dropout`` (mag only: no samples), ``intermittent`` (mag, baro
+           and gps: samples for the first half of every ``value`` s from the fault's start, none for the
+           second half, a loose connector).
 baro       ``dropout``, ``stuck``, ``bias`` (``value`` m added to the pressure altitude, the pressure
-           moved consistently by the ISA), ``noise``, ``delay`` (``value`` s).
+           moved consistently by the ISA), ``noise``, ``delay`` (``value`` s), ``intermittent``.
 gps        ``dropout``, ``stuck``, ``no_fix`` (fix type 1 NO_FIX, no satellites), ``bias`` (``vector`` m
            N, E, D added to the position: a jump), ``jamming`` (eph and epv grow by ``value`` m per s
-           and one satellite is lost every 2 s; below 4 the fix is lost), ``delay``.
+           and one satellite is lost every 2 s; below 4 the fix is lost), ``delay``, ``intermittent``.
 battery    ``cell`` (``value`` cells of the pack fail short: its voltage drops by their share).
 =========  ===========================================================================================
 """
@@ -32,6 +34,7 @@ from __future__ import annotations
 import collections
 import dataclasses
 import math
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -43,9 +46,9 @@ KINDS: dict[str, tuple[str, ...]] = {
     "motor": ("off", "efficiency", "prop_lost"),
     "accel": ("stuck", "bias", "noise"),
     "gyro": ("stuck", "bias", "noise"),
-    "mag": ("dropout", "stuck", "bias", "noise", "interference"),
-    "baro": ("dropout", "stuck", "bias", "noise", "delay"),
-    "gps": ("dropout", "stuck", "no_fix", "bias", "jamming", "delay"),
+    "mag": ("dropout", "stuck", "bias", "noise", "interference", "intermittent"),
+    "baro": ("dropout", "stuck", "bias", "noise", "delay", "intermittent"),
+    "gps": ("dropout", "stuck", "no_fix", "bias", "jamming", "delay", "intermittent"),
     "battery": ("cell",),
 }
 FAULT_STREAM = 0xFA17  # the faults' generator: SeedSequence([seed, FAULT_STREAM])
@@ -64,8 +67,8 @@ class FaultSpec:
     instance: int = param(0, unit="1", doc="motor number, 1-based (0: every motor)",
                           check=config.Check(lambda v: 0 <= v <= 16, "an integer from 0 to 16"))
     value: float = param(math.nan, unit="1", doc="the kind's number: efficiency, σ factor, bias m, delay s, "
-                                                 "eph growth m/s, failed cells", check=config.Check(
-                                                     lambda v: not math.isinf(v), "a finite number"))
+                                                 "eph growth m/s, failed cells, intermittence period s",
+                         check=config.Check(lambda v: not math.isinf(v), "a finite number"))
     vector: tuple[float, float, float] = param(
         (0.0, 0.0, 0.0), unit="1", doc="the bias or interference vector", check=config.all_finite())
 
@@ -73,7 +76,7 @@ class FaultSpec:
         if self.unit in KINDS and self.kind not in KINDS[self.unit]:
             raise ValueError(f"field 'kind': a {self.unit} fault is one of {', '.join(KINDS[self.unit])}, "
                              f"got {self.kind!r}")
-        need_value = {"efficiency", "noise", "delay", "jamming", "cell"}
+        need_value = {"efficiency", "noise", "delay", "jamming", "cell", "intermittent"}
         if self.unit == "baro":
             need_value.add("bias")
         if self.kind in need_value and math.isnan(self.value):
@@ -82,7 +85,7 @@ class FaultSpec:
             raise ValueError(f"field 'value': an efficiency is in [0, 1], got {self.value}")
         if self.kind == "noise" and not self.value >= 1.0:
             raise ValueError(f"field 'value': a noise factor is >= 1, got {self.value}")
-        if self.kind in ("delay", "jamming") and not self.value > 0.0:
+        if self.kind in ("delay", "jamming", "intermittent") and not self.value > 0.0:
             raise ValueError(f"field 'value': a {self.kind} fault needs a value > 0, got {self.value}")
         if self.kind == "cell" and not (self.value >= 1 and float(self.value).is_integer()):
             raise ValueError(f"field 'value': the failed cells are a whole number >= 1, got {self.value}")
@@ -119,6 +122,32 @@ def parse_fault(text: str, *, where: str = "--fault") -> FaultSpec:
     return build_fault(table, file=where, prefix="")
 
 
+def check_fits(engine: Any, spec: FaultSpec, healthy_cells: int | None = None) -> None:
+    """ValueError naming the field when ``spec`` names something this engine's vehicle lacks
+    (``healthy_cells``: the pack's cells before any failed; default: as it is now)."""
+    if spec.unit == "battery" and engine.battery is None:
+        raise ValueError("a battery fault needs a battery model (this run has none)")
+    if spec.unit == "motor" and spec.instance > engine.airframe.n_rotors:
+        raise ValueError(f"field 'instance': the airframe has {engine.airframe.n_rotors} motors, "
+                         f"got motor {spec.instance}")
+    if spec.unit == "battery":
+        cells = engine.battery.spec.cells if healthy_cells is None else healthy_cells
+        if spec.value >= cells:
+            raise ValueError(f"field 'value': the pack has {cells} cells; {int(spec.value)} cannot fail")
+
+
+def _silent(faults: list[FaultSpec], t_us: int) -> bool:
+    """Whether a sensor gives no sample at t_us: dropped out, or in the off half of an intermittence."""
+    for s in faults:
+        if s.kind == "dropout":
+            return True
+        if s.kind == "intermittent":
+            period_us = max(2, round(s.value * 1e6))
+            if (t_us - round(s.start_s * 1e6)) % period_us >= period_us // 2:
+                return True
+    return False
+
+
 def _noise_sigmas(sensor_config: Any) -> dict[str, float]:
     """Per-sample white-noise σ of each sensor as configured (density × √rate)."""
     c = sensor_config
@@ -147,18 +176,42 @@ class Faults:
         self._delayed: dict[str, collections.deque] = {}
         self._rngs: dict[int, np.random.Generator] = {}
 
+    def check(self, spec: FaultSpec) -> None:
+        """ValueError when ``spec`` cannot be injected here (see :func:`check_fits`)."""
+        check_fits(self.engine, spec, self._cells)
+
     def inject(self, spec: FaultSpec) -> None:
-        if spec.unit == "battery" and self.engine.battery is None:
-            raise ValueError("a battery fault needs a battery model (this run has none)")
-        if spec.unit == "motor" and spec.instance > self.engine.airframe.n_rotors:
-            raise ValueError(f"field 'instance': the airframe has {self.engine.airframe.n_rotors} motors, "
-                             f"got motor {spec.instance}")
-        if spec.unit == "battery" and spec.value >= self._cells:
-            raise ValueError(f"field 'value': the pack has {self._cells} cells; "
-                             f"{int(spec.value)} cannot fail")
+        self.check(spec)
         self.specs.append(spec)
         # Each fault its own stream: adding one does not change another's noise.
         self._rngs[id(spec)] = self._rng.spawn(1)[0]
+
+    def end(self, unit: str, instance: int, t_us: int) -> int:
+        """End the ``unit`` faults under way at ``t_us`` (those still to begin are kept); for a motor,
+        ``instance`` 0 ends every motor's, another only that motor's (a fault on every motor goes on
+        for the others). Returns how many ended; the change acts from the next block on."""
+        ended = 0
+        for s in list(self.specs):
+            if s.unit != unit or not s.active(t_us):
+                continue
+            if unit == "motor" and instance != 0 and s.instance not in (0, instance):
+                continue
+            ended += 1
+            rng = self._rngs.pop(id(s))
+            self.specs.remove(s)
+            run_s = t_us * 1e-6 - s.start_s
+            if run_s > 0.0:
+                # Kept, ended, so that a log or report still shows the fault it had.
+                kept = dataclasses.replace(s, duration_s=run_s)
+                self.specs.append(kept)
+                self._rngs[id(kept)] = rng
+            if unit == "motor" and s.instance == 0 and instance != 0:
+                rest_s = 0.0 if s.duration_s == 0.0 else s.start_s + s.duration_s - t_us * 1e-6
+                for k in range(1, self.engine.airframe.n_rotors + 1):
+                    if k != instance:
+                        self.inject(dataclasses.replace(s, instance=k, start_s=t_us * 1e-6,
+                                                        duration_s=rest_s))
+        return ended
 
     # Per block -------------------------------------------------------------------------------------
 
@@ -230,9 +283,9 @@ class Faults:
         if imu is not None and ("accel" in by_unit or "gyro" in by_unit):
             imu = self._imu(imu, by_unit)
         if "mag" in by_unit:
-            mag = self._mag(mag, by_unit["mag"])
+            mag = self._mag(mag, by_unit["mag"], t_us)
         if "baro" in by_unit:
-            baro = self._delay("baro", self._baro(baro, by_unit["baro"]), by_unit["baro"], t_us)
+            baro = self._delay("baro", self._baro(baro, by_unit["baro"], t_us), by_unit["baro"], t_us)
         if "gps" in by_unit:
             gps = self._delay("gps", self._gps(gps, by_unit["gps"], t_us), by_unit["gps"], t_us)
         return SensorReadings(imu, mag, baro, gps)
@@ -264,17 +317,17 @@ class Faults:
             gyro = self._vec("gyro", gyro, by_unit["gyro"], None if h is None else h.gyro_frd_rad_s)
         return dataclasses.replace(imu, accel_frd_m_s2=accel, gyro_frd_rad_s=gyro)
 
-    def _mag(self, mag: Any, faults: list[FaultSpec]) -> Any:
-        if mag is None or any(s.kind == "dropout" for s in faults):
+    def _mag(self, mag: Any, faults: list[FaultSpec], t_us: int) -> Any:
+        if mag is None or _silent(faults, t_us):
             return None
         h = self._held.get("mag")
         return dataclasses.replace(mag, field_frd_gauss=self._vec(
             "mag", mag.field_frd_gauss, faults, None if h is None else h.field_frd_gauss))
 
-    def _baro(self, baro: Any, faults: list[FaultSpec]) -> Any:
+    def _baro(self, baro: Any, faults: list[FaultSpec], t_us: int) -> Any:
         from mavsitl.sensors.atmosphere import isa_pressure_Pa, pressure_altitude_m
 
-        if baro is None or any(s.kind == "dropout" for s in faults):
+        if baro is None or _silent(faults, t_us):
             return None
         p_pa, temp = baro.pressure_hPa * 100.0, baro.temperature_degC
         for s in faults:
@@ -289,7 +342,7 @@ class Faults:
                                    pressure_alt_m=pressure_altitude_m(p_pa))
 
     def _gps(self, gps: Any, faults: list[FaultSpec], t_us: int) -> Any:
-        if gps is None or any(s.kind == "dropout" for s in faults):
+        if gps is None or _silent(faults, t_us):
             return None
         out = gps
         for s in faults:
@@ -330,3 +383,168 @@ class Faults:
         while q and q[0][0] <= t_us:
             out = q.popleft()[1]  # the newest that is due (at most one per block, as live)
         return out
+
+
+# MAV_CMD_INJECT_FAILURE from a ground station ------------------------------------------------------
+#
+# What PX4 SITL does with it (commander's FailureInjector, simulator_mavlink's failure injections and
+# the newer failure_injection table): param1 FAILURE_UNIT, param2 FAILURE_TYPE, param3 instance
+# (1-based, 0 = every instance); FAILURE_TYPE_OK clears the unit; a new type replaces the unit's
+# earlier one; a pair it cannot do is answered UNSUPPORTED. The sizes below are ours (PX4's sensor
+# simulators have none: they block or freeze a sensor), each a clearly visible failure rather than
+# a subtle one, so that a ground station or a test sees it act.
+
+FAILURE_UNITS: dict[int, str] = {0: "gyro", 1: "accel", 2: "mag", 3: "baro", 4: "gps", 100: "battery",
+                                 101: "motor"}
+ABSENT_UNITS: dict[int, str] = {5: "optical flow sensor", 6: "visual-inertial odometry",
+                                7: "distance sensor", 8: "airspeed sensor", 102: "servo",
+                                103: "avoidance system", 104: "RC receiver", 105: "MAVLink signal"}
+FAILURE_TYPES = ("ok", "off", "stuck", "garbage", "wrong", "slow", "delayed", "intermittent")
+GARBAGE_NOISE_FACTOR = 10.0  # GARBAGE: the sensor's white-noise σ × 10
+WRONG_BIAS: dict[str, tuple[float, float, float]] = {
+    "gyro": (0.1, 0.0, 0.0),   # rad/s about x (5.7 °/s): a rate the estimator's gyro bias cannot absorb
+    "accel": (1.0, 0.0, 0.0),  # m/s² along x: 5.8° of apparent tilt
+    "mag": (0.2, 0.0, 0.0),    # gauss along x: a large fraction of the earth's 0.2-0.6 gauss
+    "gps": (50.0, 0.0, 0.0),   # m north: a position jump
+}
+WRONG_BARO_M = 20.0  # m added to the pressure altitude
+WRONG_MOTOR_EFFICIENCY = 0.5  # thrust and torque halved (PX4 falsifies the ESC report instead)
+WRONG_BATTERY_CELLS = 1  # one cell fails short
+SLOW_DELAY_S = 0.25
+DELAYED_DELAY_S = 0.5
+INTERMITTENT_PERIOD_S = 2.0  # 1 s of samples, 1 s without
+
+_NONE = (0.0, 0.0, 0.0)
+# (unit, FAILURE_TYPE name) → (kind, value, vector); a pair missing here is UNSUPPORTED.
+_FROM_TYPE: dict[tuple[str, str], tuple[str, float, tuple[float, float, float]]] = {
+    ("gyro", "stuck"): ("stuck", math.nan, _NONE),
+    ("gyro", "garbage"): ("noise", GARBAGE_NOISE_FACTOR, _NONE),
+    ("gyro", "wrong"): ("bias", math.nan, WRONG_BIAS["gyro"]),
+    ("accel", "stuck"): ("stuck", math.nan, _NONE),
+    ("accel", "garbage"): ("noise", GARBAGE_NOISE_FACTOR, _NONE),
+    ("accel", "wrong"): ("bias", math.nan, WRONG_BIAS["accel"]),
+    ("mag", "off"): ("dropout", math.nan, _NONE),
+    ("mag", "stuck"): ("stuck", math.nan, _NONE),
+    ("mag", "garbage"): ("noise", GARBAGE_NOISE_FACTOR, _NONE),
+    ("mag", "wrong"): ("bias", math.nan, WRONG_BIAS["mag"]),
+    ("mag", "intermittent"): ("intermittent", INTERMITTENT_PERIOD_S, _NONE),
+    ("baro", "off"): ("dropout", math.nan, _NONE),
+    ("baro", "stuck"): ("stuck", math.nan, _NONE),
+    ("baro", "garbage"): ("noise", GARBAGE_NOISE_FACTOR, _NONE),
+    ("baro", "wrong"): ("bias", WRONG_BARO_M, _NONE),
+    ("baro", "slow"): ("delay", SLOW_DELAY_S, _NONE),
+    ("baro", "delayed"): ("delay", DELAYED_DELAY_S, _NONE),
+    ("baro", "intermittent"): ("intermittent", INTERMITTENT_PERIOD_S, _NONE),
+    ("gps", "off"): ("dropout", math.nan, _NONE),
+    ("gps", "stuck"): ("stuck", math.nan, _NONE),
+    ("gps", "wrong"): ("bias", math.nan, WRONG_BIAS["gps"]),
+    ("gps", "slow"): ("delay", SLOW_DELAY_S, _NONE),
+    ("gps", "delayed"): ("delay", DELAYED_DELAY_S, _NONE),
+    ("gps", "intermittent"): ("intermittent", INTERMITTENT_PERIOD_S, _NONE),
+    ("battery", "wrong"): ("cell", WRONG_BATTERY_CELLS, _NONE),
+    ("motor", "off"): ("off", math.nan, _NONE),
+    ("motor", "wrong"): ("efficiency", WRONG_MOTOR_EFFICIENCY, _NONE),
+}
+
+# Why a pair we have the unit for is not done, for the ground station's STATUSTEXT.
+_WHY_NOT: dict[tuple[str, str], str] = {
+    ("gyro", "off"): "the gyro and the accelerometer come in one IMU sample; use STUCK",
+    ("accel", "off"): "the gyro and the accelerometer come in one IMU sample; use STUCK",
+    ("motor", "stuck"): "a motor cannot be held at one speed here; use OFF or WRONG",
+    ("battery", "off"): "the battery powers the motors; switching it off is not modelled",
+}
+
+
+class UnsupportedFailure(Exception):
+    """A FAILURE_UNIT or FAILURE_TYPE this vehicle does not have or cannot do (MAV_RESULT_UNSUPPORTED)."""
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class FailureRequest:
+    """A MAV_CMD_INJECT_FAILURE as faults: end ``unit``'s faults under way (for ``instance``), then
+    inject ``specs`` (none: FAILURE_TYPE_OK, only the end)."""
+
+    unit: str
+    type_name: str
+    instance: int
+    specs: tuple[FaultSpec, ...]
+
+
+def from_inject_failure(unit: int, failure_type: int, instance: int, t_s: float) -> FailureRequest:
+    """The faults of MAV_CMD_INJECT_FAILURE (``unit`` param1, ``failure_type`` param2, ``instance``
+    param3, all already whole numbers) at simulated time ``t_s``, each to the end of the run.
+
+    ========  =========  ======  =========  ============  =============  ============
+    unit      OFF        STUCK   GARBAGE    WRONG         SLOW, DELAYED  INTERMITTENT
+    ========  =========  ======  =========  ============  =============  ============
+    gyro      —          stuck   noise ×10  +0.1 rad/s x  —              —
+    accel     —          stuck   noise ×10  +1 m/s² x     —              —
+    mag       dropout    stuck   noise ×10  +0.2 G x      —              2 s period
+    baro      dropout    stuck   noise ×10  +20 m         0.25 s, 0.5 s  2 s period
+    gps       dropout    stuck   —          +50 m north   0.25 s, 0.5 s  2 s period
+    battery   —          —       —          1 cell fails  —              —
+    motor     off        —       —          thrust ×0.5   —              —
+    ========  =========  ======  =========  ============  =============  ============
+
+    "—" is UNSUPPORTED; OK ends the unit's faults. Raises :class:`UnsupportedFailure` for a unit the
+    vehicle lacks or a pair marked "—", ValueError for an instance that does not exist (one of each
+    sensor and the battery: 0 or 1; a motor: 0 to 16, checked against the airframe by the engine).
+    """
+    if unit in ABSENT_UNITS:
+        raise UnsupportedFailure(f"this vehicle has no {ABSENT_UNITS[unit]}")
+    if unit not in FAILURE_UNITS:
+        raise UnsupportedFailure(f"unknown failure unit {unit}")
+    if not 0 <= failure_type < len(FAILURE_TYPES):
+        raise UnsupportedFailure(f"unknown failure type {failure_type}")
+    name, type_name = FAILURE_UNITS[unit], FAILURE_TYPES[failure_type]
+    if name == "motor":
+        if not 0 <= instance <= 16:
+            raise ValueError(f"motor {instance}: motors are numbered 1 to 16 (0: every motor)")
+    elif instance not in (0, 1):
+        raise ValueError(f"{name} {instance}: this vehicle has one {name} (instance 1, or 0 for all)")
+    if type_name == "ok":
+        return FailureRequest(name, type_name, instance, ())
+    how = _FROM_TYPE.get((name, type_name))
+    if how is None:
+        why = _WHY_NOT.get((name, type_name), "not modelled")
+        raise UnsupportedFailure(f"{name} {type_name.upper()}: {why}")
+    kind, value, vector = how
+    spec = FaultSpec(unit=name, kind=kind, start_s=max(0.0, t_s), instance=instance if name == "motor" else 0,
+                     value=value, vector=vector)
+    return FailureRequest(name, type_name, instance, (spec,))
+
+
+def ground_station_injector(engine: Any) -> Callable[[int, int, int], tuple[int, str]]:
+    """The ``inject_failure`` callback of :class:`mavsitl.link.gcs.GcsLink` for ``engine``: takes
+    param1..3 of MAV_CMD_INJECT_FAILURE as whole numbers, acts at the engine's current time and
+    returns (MAV_RESULT, a text for the ground station). Called between blocks, from the loop."""
+    from pymavlink.dialects.v20 import common as mavlink
+
+    def inject(unit: int, failure_type: int, instance: int) -> tuple[int, str]:
+        t_us = engine.vehicle.t_us
+        try:
+            req = from_inject_failure(unit, failure_type, instance, t_us * 1e-6)
+            for spec in req.specs:
+                if engine.faults is None:
+                    check_fits(engine, spec)
+                else:
+                    engine.faults.check(spec)
+        except UnsupportedFailure as exc:
+            return mavlink.MAV_RESULT_UNSUPPORTED, str(exc)
+        except ValueError as exc:
+            return mavlink.MAV_RESULT_DENIED, str(exc)
+        which = req.unit if req.unit != "motor" else (
+            "every motor" if req.instance == 0 else f"motor {req.instance}")
+        # A unit is in one failure mode at a time (as PX4's failure table): the new one replaces it.
+        ended = 0 if engine.faults is None else engine.faults.end(req.unit, req.instance, t_us)
+        for spec in req.specs:
+            engine.inject_fault(spec)
+        if not req.specs:
+            return mavlink.MAV_RESULT_ACCEPTED, f"{which} ok" + ("" if ended else " (nothing had failed)")
+        spec = req.specs[0]
+        detail = spec.kind if math.isnan(spec.value) else f"{spec.kind} {spec.value:g}"
+        if any(spec.vector):
+            detail += " " + "/".join(f"{v:g}" for v in spec.vector)
+        return mavlink.MAV_RESULT_ACCEPTED, f"{which} {req.type_name} ({detail})"
+
+    return inject
