@@ -332,6 +332,7 @@ class _Builtin:
 
 def _build_builtin(args: argparse.Namespace) -> tuple[Any, _Builtin]:
     from mavsitl.cli import UserError
+    from mavsitl.engine.faults import ground_station_injector
     from mavsitl.engine.simulator import Simulator
     from mavsitl.link import gcs
     from mavsitl.physics.airframe import airframe_path, load_airframe
@@ -357,7 +358,7 @@ def _build_builtin(args: argparse.Namespace) -> tuple[Any, _Builtin]:
         raise
     sim.tick()
     try:
-        link = gcs.attach(sim, gcs_opts)
+        link = gcs.attach(sim, gcs_opts, inject_failure=ground_station_injector(sim))
     except OSError as exc:
         sim.close()
         raise UserError(f"ground-station link: {exc}") from None

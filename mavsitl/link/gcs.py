@@ -41,7 +41,10 @@ repeats such as a second OFFBOARD request once the setpoint stream ran); a comma
 another system or component gets FAILED, as PX4 does; an unknown command gets UNSUPPORTED): see
 :meth:`GcsLink._commands`. The frames of COMMAND_INT: 0 / 5 (GLOBAL, AMSL) and 3 / 6
 (GLOBAL_RELATIVE_ALT, above home). SET_MODE (#11, QGroundControl) changes the mode with no ACK (QGC
-watches the HEARTBEAT).
+watches the HEARTBEAT). MAV_CMD_INJECT_FAILURE (param1 FAILURE_UNIT, param2 FAILURE_TYPE, param3
+instance, 0 = all) as PX4: DENIED while the parameter SYS_FAILURE_EN is 0; otherwise handed to the
+simulated world's ``inject_failure`` (ACCEPTED, announced by a STATUSTEXT "CMD_INJECT_FAILURE, ...";
+UNSUPPORTED for what it cannot fail, with the reason; UNSUPPORTED without a world in the process).
 
 Hostile input: a parameter no client means (NaN or ±inf where a number is needed, a message id beyond
 MAVLink's 24 bits or, for MESSAGE_INTERVAL, its uint16, an interval beyond its int32 µs, an altitude
@@ -129,6 +132,7 @@ CAPABILITIES = (
 )
 RETRY_WINDOW_S = 3.0
 REFUSAL_TEXT_S = 2.0  # wall s: one STATUSTEXT per distinct refusal within this
+GPS_LOST_S = 1.0  # simulated s without a fix (several receiver periods) before GPS_RAW_INT says NO_FIX
 PEER_TIMEOUT_S = 10.0
 MAX_DATAGRAMS_PER_SERVICE = 200
 MIN_INTERVAL_US = 2000
@@ -1080,6 +1084,7 @@ class GcsLink:
         extra_params: Sequence[ParamRegistry] = (),
         load_mission: Callable[[Sequence[WireItem]], None] | None = None,
         wall_clock: Callable[[], float] = time.monotonic,
+        inject_failure: Callable[[int, int, int], tuple[int, str]] | None = None,
     ) -> None:
         self.vehicle = vehicle
         self.options = options
@@ -1089,6 +1094,9 @@ class GcsLink:
         self.battery = battery
         self._gps = gps
         self._wall = wall_clock
+        # The simulated world's failure injector (unit, type, instance) → (MAV_RESULT, text); None
+        # where this process has no world (an autopilot over HIL): INJECT_FAILURE is UNSUPPORTED.
+        self._inject_failure = inject_failure
         # Streams shared by all links (as ArduPilot's signing_streams): a frame heard on one link is
         # a replay on another.
         streams: dict = {}
@@ -1789,6 +1797,31 @@ class GcsLink:
         self._after_ack.append(out)  # QGC's RequestMessageCoordinator needs both the ACK and the message
         return mavlink.MAV_RESULT_ACCEPTED, ""
 
+    def _cmd_inject_failure(self, msg, is_int, p, reply):
+        """MAV_CMD_INJECT_FAILURE as PX4: DENIED while SYS_FAILURE_EN is 0 (mavlink_receiver), else
+        the world's answer (ACCEPTED, or UNSUPPORTED for a unit or type it cannot fail), announced
+        as PX4's failure injector logs it ("CMD_INJECT_FAILURE, ...", a warning that reaches the
+        ground station as STATUSTEXT)."""
+        if not self.params.get("SYS_FAILURE_EN"):
+            return mavlink.MAV_RESULT_DENIED, "failure injection is disabled (set SYS_FAILURE_EN to 1)"
+        # PX4 converts with (int)(p + 0.5f), undefined for NaN or out of range: refused here instead.
+        # A finite number out of the enums' range is the world's to name ("unknown failure unit 999").
+        unit, kind, instance = (int_param(v, -(2**31), 2**31 - 1) for v in p[:3])
+        for name, value, got in (("param1 (failure unit)", unit, p[0]), ("param2 (failure type)", kind, p[1]),
+                                 ("param3 (instance)", instance, p[2])):
+            if value is None:
+                return self._invalid("INJECT_FAILURE", f"{name} must be a finite number, got {got}")
+        if self._inject_failure is None:
+            return mavlink.MAV_RESULT_UNSUPPORTED, "no simulated world in this process to fail"
+        try:
+            result, text = self._inject_failure(unit, kind, instance)
+        except Exception as exc:  # a bug in the world must not end the link: the client gets FAILED
+            self.bad_input.note("INJECT_FAILURE: error", f"GCS: INJECT_FAILURE failed: {exc!r}")
+            return mavlink.MAV_RESULT_FAILED, f"the failure injection failed: {exc}"
+        if result == mavlink.MAV_RESULT_ACCEPTED:
+            self.statustext(mavlink.MAV_SEVERITY_WARNING, f"CMD_INJECT_FAILURE, {text}")
+        return result, text
+
     def _cmd_autopilot_capabilities(self, msg, is_int, p, reply):
         self._after_ack.append(self._message(mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION))
         return mavlink.MAV_RESULT_ACCEPTED, ""
@@ -1812,6 +1845,7 @@ class GcsLink:
         mavlink.MAV_CMD_REQUEST_MESSAGE: _cmd_request_message,
         mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: _cmd_autopilot_capabilities,
         mavlink.MAV_CMD_GET_HOME_POSITION: _cmd_home_position,
+        mavlink.MAV_CMD_INJECT_FAILURE: _cmd_inject_failure,
     }
 
     # Offboard and manual ---------------------------------------------------------------------------
@@ -1975,13 +2009,21 @@ class GcsLink:
 # Wiring into the simulator.
 
 
-def attach(sim: Any, options: GcsOptions, *, battery_spec: Any = None) -> GcsLink:
+def attach(
+    sim: Any,
+    options: GcsOptions,
+    *,
+    battery_spec: Any = None,
+    inject_failure: Callable[[int, int, int], tuple[int, str]] | None = None,
+) -> GcsLink:
     """Open the GCS link of a :class:`mavsitl.engine.simulator.Simulator` and service it from an
     ``on_step`` hook.
 
     Adds the battery model (fed by the motors' electrical power every tick; its BAT1_* parameters
-    are served with the autopilot's), the GPS receiver's last fix for GPS_RAW_INT, and the mission
-    file of ``options.mission_file``. The caller closes the returned link.
+    are served with the autopilot's), the GPS receiver's last fix for GPS_RAW_INT (as the autopilot
+    got it, faults applied; none for :data:`GPS_LOST_S`: NO_FIX), the mission file of
+    ``options.mission_file`` and ``inject_failure`` (see :class:`GcsLink`; the engine's is
+    :func:`mavsitl.engine.faults.ground_station_injector`). The caller closes the returned link.
     """
     from mavsitl.physics.battery import Battery, BatteryParams, motor_power_W, spec_for_airframe
 
@@ -1994,19 +2036,29 @@ def attach(sim: Any, options: GcsOptions, *, battery_spec: Any = None) -> GcsLin
         battery = Battery(battery_spec or spec_for_airframe(af.motor.max_voltage_V))
     elif battery_spec is not None:
         battery.set_spec(battery_spec)
+    # The newest fix the autopilot was given (faults applied: a GPS switched off is seen as off).
+    fix: list = [sim.sensors.latest.gps, sim.t_us]
+
+    def last_fix() -> Any:
+        return fix[0] if fix[0] is not None and sim.t_us - fix[1] < GPS_LOST_S * 1e6 else None
+
     link = open_link(
         sim.autopilot,
         options,
         n_rotors=af.n_rotors,
         origin=sim.home,
         battery=battery,
-        gps=lambda: sim.sensors.latest.gps,
+        gps=last_fix,
         extra_params=(BatteryParams(battery),),
+        inject_failure=inject_failure,
     )
     last = [sim.t_us]
 
     def hook(s: Any) -> None:
         t = s.t_us
+        got = getattr(s, "readings", None)
+        if got is not None and got.gps is not None:
+            fix[0], fix[1] = got.gps, t
         if own_battery:
             battery.step((t - last[0]) * 1e-6, motor_power_W(af, s.vehicle))
             last[0] = t
@@ -2026,6 +2078,7 @@ def open_link(
     battery: Any = None,
     gps: Callable[[], Any] | None = None,
     extra_params: Sequence[ParamRegistry] = (),
+    inject_failure: Callable[[int, int, int], tuple[int, str]] | None = None,
 ) -> GcsLink:
     """Open the GCS link of an autopilot: bind the sockets, apply ``options.params_file`` and load
     ``options.mission_file`` (a ConfigError names the file). What :func:`attach` does for the
@@ -2035,7 +2088,7 @@ def open_link(
     """
     link = GcsLink(
         vehicle, options, n_rotors=n_rotors, origin=origin, battery=battery, gps=gps,
-        extra_params=extra_params,
+        extra_params=extra_params, inject_failure=inject_failure,
     )
     try:
         link.open()  # a bad parameter file raises after the sockets are bound: close them too
