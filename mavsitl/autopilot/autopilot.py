@@ -810,12 +810,13 @@ class Autopilot:
 
     # Failsafes of the failure detector and the battery (PX4 commander/failsafe) ------------------------
 
-    def _failsafe_action(self, action: str, cause: str) -> None:
+    def _failsafe_action(self, action: str, cause: str) -> bool:
         """Enter a failsafe action (hold, RTL, land, terminate) with PX4's messages: its event's text
-        ("<cause>: switching to <action>") and the STATUSTEXT "Failsafe activated"."""
+        ("<cause>: switching to <action>") and the STATUSTEXT "Failsafe activated". False when a failsafe
+        as severe is in force already (nothing changes)."""
         rank = _ACTION_RANK[action]
         if rank <= self._failsafe_rank:
-            return
+            return False
         self._failsafe_rank = rank
         self._event(SEV_CRITICAL, f"{cause}: switching to {action}")
         self._event(SEV_CRITICAL, "Failsafe activated")
@@ -835,6 +836,7 @@ class Autopilot:
                 return
             if self.mode != FlightMode.AUTO_RTL:
                 self._enter_mode(FlightMode.AUTO_RTL)
+        return True
 
     def _battery_failsafe(self, reading: BatteryReading | None) -> None:
         """PX4's battery warnings and COM_LOW_BAT_ACT, once per new (worse) level.
@@ -858,10 +860,11 @@ class Autopilot:
                 action = {1: "RTL", 2: "land", 3: "RTL"}.get(act, "warn")
             elif level == CHARGE_EMERGENCY:
                 action = {1: "RTL", 2: "land", 3: "land"}.get(act, "warn")
-        if action != "warn":
-            cause = "Critical battery level" if level == CHARGE_CRITICAL else "Emergency battery level"
-            self._failsafe_action(action, cause)
-        elif level == CHARGE_LOW:
+        cause = "Critical battery level" if level == CHARGE_CRITICAL else "Emergency battery level"
+        # A failsafe as severe already in force: PX4 still tells of the new level, as a warning.
+        if action != "warn" and self._failsafe_action(action, cause):
+            return
+        if level == CHARGE_LOW:
             self._event(SEV_WARNING, "Low battery level, return advised")
         elif level == CHARGE_CRITICAL:
             self._event(SEV_CRITICAL, "Critical battery level, land now")
