@@ -206,7 +206,16 @@ class Allocator:
         self._active = np.ascontiguousarray(active, dtype=np.int64)
         A_act = np.ascontiguousarray(self._A[:, self._active])
         self._A_act = A_act
-        self._pinv_act = np.ascontiguousarray(np.linalg.pinv(A_act))
+        # Thrust and roll/pitch from the pseudo-inverse of their three rows alone, yaw on top of the yaw
+        # torque that leaves: the rotors left may give a pure thrust only with some yaw torque (a PNPNPN
+        # hexa without one motor balances yaw only at the edge of its range), and the full pseudo-inverse
+        # then asks for negative thrust of the opposite rotor and roll/pitch is what gets cut. Priority
+        # stays yaw last. For the healthy symmetric presets both inverses give the same Ω².
+        pinv3 = np.linalg.pinv(A_act[0:3])
+        pinv4 = np.linalg.pinv(A_act)
+        self._pinv_act = np.ascontiguousarray(np.column_stack([pinv3, pinv4[:, 3]]))
+        self._yaw_of_trp = A_act[3] @ pinv3  # the yaw torque of the thrust/roll/pitch part, per unit
+        self._w_act = np.zeros(4)
         self._om2_act = np.zeros(len(self._active))
 
     def set_failed_rotors(self, rotors) -> None:
@@ -228,7 +237,10 @@ class Allocator:
         w = np.asarray(wrench, dtype=float)
         if self.failed_rotors:
             om2_act = self._om2_act
-            self.last_code = allocate(w, self._pinv_act, self.om2_min, self.om2_max, om2_act)
+            wa = self._w_act
+            wa[0:3] = w[0:3]
+            wa[3] = w[3] - float(self._yaw_of_trp @ w[0:3])
+            self.last_code = allocate(wa, self._pinv_act, self.om2_min, self.om2_max, om2_act)
             unallocated_wrench(w, self._A_act, om2_act, self.last_code, self.full_scale, self.unallocated)
             self._om2[self._active] = om2_act
         else:
