@@ -62,12 +62,24 @@ class BodyDrag:
     quadratic_N_per_m2_s2: Vec3 = param(
         (0.0, 0.0, 0.0), unit="N/(m/s)^2", doc="quadratic drag per body axis", check=config.all_non_negative()
     )
+    rotor_N_s2_per_rad_m: float = param(
+        0.0, unit="N/((rad/s)*(m/s))",
+        doc="rotor drag (H-force) per rotor, F = -k*|Omega|*v_air in the rotor plane "
+            "(Gazebo's rotorDragCoefficient; 0 = none)",
+        check=config.non_negative(),
+    )
 
 
 @dataclasses.dataclass(frozen=True, slots=True, kw_only=True)
 class GroundSpec:
     crash_speed_m_s: float = param(
         3.0, unit="m/s", doc="a touchdown faster than this is a crash event", check=config.positive()
+    )
+    rotor_height_m: float = param(
+        0.0, unit="m",
+        doc="height of the rotor discs above the ground when the vehicle rests, for the ground effect "
+            "(0 = no ground effect; needs propeller_length_m)",
+        check=config.non_negative(),
     )
 
 
@@ -98,7 +110,8 @@ class Airframe:
         check=config.positive(),
     )
     propeller_length_m: float | None = param(
-        None, unit="m", doc="propeller length l_p (tip to tip), for eq. (35)", check=config.positive()
+        None, unit="m", doc="propeller length l_p (tip to tip), for eq. (35) and the ground effect's R",
+        check=config.positive(),
     )
     actuation_matrix_frd: tuple[tuple[float, ...], ...] | None = param(
         None, unit="N*s^2 / N*m*s^2", doc="explicit 4×n A in FRD (overrides the one derived from rotors)"
@@ -146,6 +159,11 @@ class Airframe:
                 )
             if not np.all(np.isfinite(np.asarray(rows, dtype=float))):
                 raise ValueError("field 'actuation_matrix_frd': expected finite numbers")
+        if self.ground.rotor_height_m > 0.0 and self.propeller_length_m is None:
+            raise ValueError(
+                "field 'ground.rotor_height_m': the ground effect needs the rotor radius; give "
+                "propeller_length_m (or set rotor_height_m = 0 for no ground effect)"
+            )
         A = self.actuation_matrix
         if np.linalg.matrix_rank(A / np.abs(A).max(axis=1, keepdims=True)) < 4:
             raise ValueError(
@@ -192,6 +210,11 @@ class Airframe:
             return self.rotor_inertia_kg_m2
         assert self.propeller_mass_kg is not None and self.propeller_length_m is not None
         return self.propeller_mass_kg * self.propeller_length_m**2 / 12.0
+
+    @property
+    def rotor_radius_m(self) -> float | None:
+        """R = l_p / 2, if the propeller's length is given."""
+        return None if self.propeller_length_m is None else self.propeller_length_m / 2.0
 
     @property
     def channel_map(self) -> np.ndarray:

@@ -22,6 +22,13 @@ each rotor, +1 for CCW seen from above (its reaction torque yaws the nose right,
 scale of its propeller's aerodynamic load d·Ω² (1; less for a damaged propeller, 0 without one),
 row 6 whether its motor is powered (1; 0: open circuit, no current, the rotor coasts).
 
+Aerodynamics, each skipped when its parameter is 0 (a drag-free airframe pays one comparison):
+body drag per body axis, linear and quadratic in the air-relative velocity v − wind; rotor drag
+(the H-force) −k·Σ|Ω_i|·v_air⊥ in the rotor plane, which at MavBase (no rotor speeds) takes
+Σ|Ω_i| = n·sqrt(T/Σb) from the commanded thrust; ground effect on the thrust (Cheeseman & Bennett,
+see GE_* below), with the rotor discs ``P_GE_HEIGHT`` above the ground when the centre of mass is
+at z = 0 (the ground plane holds it there at rest). The wind acts only through these forces.
+
 The paper (z-up body frame) writes the rotor momentum as h = (0, 0, I_zzm·W_g) with W_g = sign(A_z)·Ω
 (eqs. 27, 30). With its own yaw row, a rotor with A_z = −d spins CCW seen from above and so has
 angular momentum +z up, but sign(A_z) = −1 gives it −z: the paper's h is minus the rotors' physical
@@ -66,7 +73,16 @@ P_CRASH_SPEED = 35
 P_MAX_SPEED = 36  # divergence limits
 P_MAX_RATE = 37
 P_WIND = 38  # 3 entries, wind velocity NED m/s (for drag)
-NP = 41
+P_ROTOR_DRAG = 41  # N/((rad/s)·(m/s)) per rotor, the H-force coefficient (0 = off)
+P_GE_HEIGHT = 42  # m, rotor discs above the ground when resting (0 = no ground effect)
+P_GE_RADIUS = 43  # m, rotor radius R for the ground effect
+NP = 44
+
+# Ground effect (Cheeseman & Bennett 1955): T_IGE / T_OGE = 1 / (1 − (R / 4z)²). The formula has its
+# pole at z/R = 1/4 and is used only from z/R = 0.5 up (ratio 4/3); from z/R = 8 the ratio is within
+# 0.1 % of 1 (1.00098) and the effect is dropped, so a vehicle at altitude skips it.
+GE_MIN_Z_OVER_R = 0.5
+GE_MAX_Z_OVER_R = 8.0
 
 
 @njit(cache=True)
@@ -79,10 +95,22 @@ def derivatives(x, inp, P, A5, xdot, aux):
     wx, wy, wz = x[10], x[11], x[12]
 
     # Wrench (thrust up, torques FRD) and the rotors' net angular momentum along body z.
+    krd = P[P_ROTOR_DRAG]
+    om_sum = 0.0  # Σ|Ω_i| of the rotors with a propeller, for the rotor drag
     if level == LEVEL_BASE:
         T = inp[0]
         tx, ty, tz = inp[1], inp[2], inp[3]
         hz = inp[4]
+        if krd != 0.0 and T > 0.0:
+            # No rotor speeds at this level: each rotor's from the commanded thrust, shared equally
+            # (Σ b_i Ω² = T), weighted by its propeller as below.
+            b_sum = 0.0
+            prop_sum = 0.0
+            for i in range(n):
+                b_sum += A5[0, i]
+                prop_sum += A5[5, i]
+            if b_sum > 0.0:
+                om_sum = np.sqrt(T / b_sum) * prop_sum
     else:
         T = 0.0
         tx = 0.0
@@ -97,7 +125,22 @@ def derivatives(x, inp, P, A5, xdot, aux):
             ty += A5[2, i] * om2
             tz += A5[3, i] * om2
             spin_sum += A5[4, i] * om
+            om_sum += abs(om) * A5[5, i]  # a damaged propeller drags less, a lost one not at all
         hz = -P[P_IZZM] * spin_sum
+
+    if P[P_GE_HEIGHT] > 0.0:
+        # Ground effect on the rotors' thrust and so on its moments (roll, pitch); the yaw row is
+        # the rotors' drag torque, left as it is. One height for all discs: the hubs' offsets from
+        # the centre of mass are small against the range of heights where the effect matters.
+        R = P[P_GE_RADIUS]
+        zr = (P[P_GE_HEIGHT] - x[2]) / R
+        if zr < GE_MAX_Z_OVER_R:
+            if zr < GE_MIN_Z_OVER_R:
+                zr = GE_MIN_Z_OVER_R
+            ge = 1.0 / (1.0 - 1.0 / (16.0 * zr * zr))
+            T *= ge
+            tx *= ge
+            ty *= ge
 
     # Translational dynamics in NED: m·a = R·(F_thrust + F_drag) + m·g. R_nb from q, entry by entry
     # (scalars, not an array: this runs four times per step and must not allocate).
@@ -113,18 +156,26 @@ def derivatives(x, inp, P, A5, xdot, aux):
     fx = 0.0
     fy = 0.0
     fz = -T
-    if P[P_DRAG_LIN] != 0.0 or P[P_DRAG_LIN + 1] != 0.0 or P[P_DRAG_LIN + 2] != 0.0 or \
-            P[P_DRAG_QUAD] != 0.0 or P[P_DRAG_QUAD + 1] != 0.0 or P[P_DRAG_QUAD + 2] != 0.0:
+    body_drag = P[P_DRAG_LIN] != 0.0 or P[P_DRAG_LIN + 1] != 0.0 or P[P_DRAG_LIN + 2] != 0.0 or \
+        P[P_DRAG_QUAD] != 0.0 or P[P_DRAG_QUAD + 1] != 0.0 or P[P_DRAG_QUAD + 2] != 0.0
+    if body_drag or krd != 0.0:
         # Air-relative velocity in body axes: v_b = R^T (v - wind).
         rvx = x[3] - P[P_WIND]
         rvy = x[4] - P[P_WIND + 1]
         rvz = x[5] - P[P_WIND + 2]
         vbx = r00 * rvx + r10 * rvy + r20 * rvz
         vby = r01 * rvx + r11 * rvy + r21 * rvz
-        vbz = r02 * rvx + r12 * rvy + r22 * rvz
-        fx -= P[P_DRAG_LIN] * vbx + P[P_DRAG_QUAD] * abs(vbx) * vbx
-        fy -= P[P_DRAG_LIN + 1] * vby + P[P_DRAG_QUAD + 1] * abs(vby) * vby
-        fz -= P[P_DRAG_LIN + 2] * vbz + P[P_DRAG_QUAD + 2] * abs(vbz) * vbz
+        if body_drag:
+            vbz = r02 * rvx + r12 * rvy + r22 * rvz
+            fx -= P[P_DRAG_LIN] * vbx + P[P_DRAG_QUAD] * abs(vbx) * vbx
+            fy -= P[P_DRAG_LIN + 1] * vby + P[P_DRAG_QUAD + 1] * abs(vby) * vby
+            fz -= P[P_DRAG_LIN + 2] * vbz + P[P_DRAG_QUAD + 2] * abs(vbz) * vbz
+        # Rotor drag (the H-force, Gazebo's gazebo_motor_model.cpp after Martin & Salaün 2010): per
+        # rotor −k·|Ω_i|·v_air⊥, in the rotor plane (body x-y; the rotor axes are body z). Applied at
+        # the centre of mass: its moment about it (hub offsets × force) and Gazebo's rolling moment
+        # are left out.
+        fx -= krd * om_sum * vbx
+        fy -= krd * om_sum * vby
     xdot[0] = x[3]
     xdot[1] = x[4]
     xdot[2] = x[5]

@@ -4,8 +4,9 @@ System state:  see :mod:`mavsitl.physics.kernel` (NED position and velocity, qua
                FRD body rates, rotor speeds, ground flags), exposed as named views.
 System input:  ``set_motor_commands(u)``: normalized u ∈ [0, 1] per autopilot output channel, mapped
                through the airframe's channel→rotor map to the level's input (MavFull: v = u·v_max;
-               MavSimple: Ω = u·Ω_max); or the level's raw input (``set_wrench``, ``set_rotor_speeds``,
-               ``set_voltages``).
+               MavSimple: Ω = u·Ω_max), with v_max replaced by the battery's voltage when it is lower
+               (``set_supply_voltage``); or the level's raw input (``set_wrench``,
+               ``set_rotor_speeds``, ``set_voltages``); the wind (``set_wind``) for the aerodynamics.
 System output: truth (``p_ned_m``, ``v_ned_m_s``, ``a_ned_m_s2``, ``q_nb_wxyz``, ``w_frd_rad_s``,
                ``wdot_frd_rad_s2``, ``omega_rad_s``, ``current_A``, ``power_W``), contact events.
 Parameters:    an :class:`~mavsitl.physics.airframe.Airframe`.
@@ -62,6 +63,10 @@ def pack_params(af: Airframe, level: str, *, max_speed_m_s: float = 500.0, max_r
     P[K.P_MAX_SPEED] = max_speed_m_s
     P[K.P_MAX_RATE] = max_rate_rad_s
     P[K.P_WIND:K.P_WIND + 3] = wind_ned_m_s
+    P[K.P_ROTOR_DRAG] = af.drag.rotor_N_s2_per_rad_m
+    P[K.P_GE_HEIGHT] = af.ground.rotor_height_m
+    # 1 where there is no ground effect keeps the kernel's division defined either way.
+    P[K.P_GE_RADIUS] = af.rotor_radius_m if af.ground.rotor_height_m > 0.0 else 1.0
     n = af.n_rotors
     A5 = np.vstack([af.actuation_matrix, af.spin_signs[None, :], np.ones((1, n)), np.ones((1, n))])
     return P, np.ascontiguousarray(A5)
@@ -89,6 +94,10 @@ class Vehicle:
         self._work = np.zeros((6, self.x.shape[0]))
         self._chan = airframe.channel_map
         self._omega_max = float(airframe.max_rotor_speed_rad_s)
+        self._supply_V = float(airframe.motor.max_voltage_V)
+        # What u = 1 means at the supply voltage: the voltage (MavFull) or the rotor speed (the others).
+        self._u_volts = self._supply_V
+        self._u_omega = self._omega_max
         self._rotor_u = np.zeros(self.n)
         self._inp_rotors = self.inp[: self.n]  # a view: inp is only ever written in place
         self.t_us = 0
@@ -112,6 +121,8 @@ class Vehicle:
         if on_ground:
             x[2] = 0.0
         self.inp[:] = 0.0
+        self._rotor_u[:] = 0.0
+        self._commanded = False  # whether inp came from motor commands (the supply voltage rescales it)
         self.aux[:] = 0.0
         self.t_us = int(t_us)
         self.events.clear()
@@ -186,9 +197,32 @@ class Vehicle:
 
     # Inputs ----------------------------------------------------------------------------------------
 
+    @property
+    def supply_voltage_V(self) -> float:
+        """The voltage the ESCs are fed with (the battery's terminal voltage; v_max without one)."""
+        return self._supply_V
+
+    def set_supply_voltage(self, volts: float) -> None:
+        """Feed the ESCs from ``volts`` (the battery's terminal voltage), which caps what a motor command
+        can give: MavFull v_i = u_i·min(V, v_max); MavSimple and MavBase Ω_i = u_i·Ω_s(min(V, v_max)),
+        Ω_s the motor's stationary speed at that voltage (eq. 31), so a sagging pack loses thrust at
+        every level. Applies to the commands in force at once."""
+        try:
+            v = float(volts)
+        except (TypeError, ValueError):
+            v = math.nan
+        if not (math.isfinite(v) and v >= 0.0):
+            raise ValueError(f"set_supply_voltage: expected a finite voltage >= 0 V, got {volts!r}")
+        self._supply_V = v
+        v_esc = min(v, float(self.airframe.motor.max_voltage_V))
+        self._u_volts = v_esc
+        self._u_omega = float(self.airframe.stationary_rotor_speed(v_esc))
+        if self._commanded:
+            self._apply_rotor_u()
+
     def set_motor_commands(self, u_channels: np.ndarray) -> None:
         """Normalized commands per autopilot output channel (PX4 order), each clamped to [0, 1]; a
-        rotor whose channel is not given gets 0."""
+        rotor whose channel is not given gets 0. u = 1 is the supply voltage (see set_supply_voltage)."""
         # Called once per 4 ms block: ufuncs into preallocated buffers (1.8 µs) instead of np.clip and
         # fresh arrays (3.6 µs, 5 % of a Simulator tick).
         u = np.asarray(u_channels, dtype=float)[: self.n]
@@ -198,30 +232,40 @@ class Vehicle:
         rotor_u[self._chan[: len(u)]] = u
         np.maximum(rotor_u, 0.0, out=rotor_u)  # NaN stays NaN, as with np.clip
         np.minimum(rotor_u, 1.0, out=rotor_u)
+        self._apply_rotor_u()
+
+    def _apply_rotor_u(self) -> None:
+        rotor_u = self._rotor_u
         if self.level == "full":
-            np.multiply(rotor_u, self.P[K.P_VMAX], out=self._inp_rotors)
+            np.multiply(rotor_u, self._u_volts, out=self._inp_rotors)
         elif self.level == "simple":
-            np.multiply(rotor_u, self._omega_max, out=self._inp_rotors)
+            np.multiply(rotor_u, self._u_omega, out=self._inp_rotors)
         else:
             # The vehicle's own rotor rows (a fault may have changed them), an unpowered motor still.
-            omega = rotor_u * self._omega_max * self.A5[6]
+            omega = rotor_u * self._u_omega * self.A5[6]
             # The rotors' momentum along body z (physical sign, see kernel): its gyroscopic torque
             # −ω × h acts at MavBase too when the wrench comes from motor commands.
             h_z = -self.airframe.rotor_inertia * float(self.A5[4] @ omega)
             self.set_wrench(*(self.A5[0:4] @ omega**2), h_rotor_z_N_m_s=h_z)
+        self._commanded = True
 
     def set_voltages(self, voltage_V: np.ndarray) -> None:
+        """Raw armature voltages (MavFull), clamped to [0, v_max] by the kernel; the supply voltage
+        does not limit them (it limits motor commands)."""
         self._require("full")
         self.inp[: self.n] = voltage_V
+        self._commanded = False
 
     def set_rotor_speeds(self, omega_rad_s: np.ndarray) -> None:
         self._require("simple")
         self.inp[: self.n] = omega_rad_s
+        self._commanded = False
 
     def set_wrench(self, thrust_N: float, tau_x_N_m: float, tau_y_N_m: float, tau_z_N_m: float,
                    h_rotor_z_N_m_s: float = 0.0) -> None:
         self._require("base")
         self.inp[0:5] = (thrust_N, tau_x_N_m, tau_y_N_m, tau_z_N_m, h_rotor_z_N_m_s)
+        self._commanded = False  # _apply_rotor_u sets it again after its own call
 
     def _require(self, level: str) -> None:
         if self.level != level:
