@@ -6,7 +6,11 @@ Simulator (physics 1 kHz RK4, sensors, EKF, controllers). ``mission_realtime_fac
 seconds per wall second over the whole flight (start-up and the compile cache excluded).
 
 ``mission_wind_realtime_factor``: the same flight in a 5 m/s wind with moderate Dryden turbulence
-and body drag on the airframe; ``wind_tick_cost_pct`` is what the wind adds to the mean tick.
+(the airframe's own body and rotor drag act in every flight). ``wind_tick_cost_pct`` is what that
+wind adds to the mean tick; ``turbulence_tick_cost_pct`` what the turbulence adds to a flight in the
+same mean wind without it, the part the issue's 10 % bar is about. The three flights are flown in
+turn, ``repeats`` times, and each figure is the median, so a change of the machine's load during the
+bench hits all three alike.
 """
 
 from __future__ import annotations
@@ -23,22 +27,13 @@ def fly_standard_mission(
     log_rate_hz: float = 0.0,
     max_s: float = 600.0,
     wind: dict | None = None,
-    drag_N_per_m_s: float = 0.0,
 ):
     """(sim, script) after the standard flight; raises RuntimeError if the script failed."""
     from mavsitl.autopilot.script import FlightScript, standard_plan
     from mavsitl.engine.simulator import Simulator
 
-    af: object = airframe
-    if drag_N_per_m_s:
-        import dataclasses
-
-        from mavsitl.physics.airframe import BodyDrag, load_airframe
-
-        drag = BodyDrag(linear_N_per_m_s=(drag_N_per_m_s,) * 3)
-        af = dataclasses.replace(load_airframe(airframe), drag=drag)
     sim = Simulator.from_options(
-        airframe=af, seed=seed, truth=truth, log_rate_hz=log_rate_hz, params={"RTL_RETURN_ALT": 15.0},
+        airframe=airframe, seed=seed, truth=truth, log_rate_hz=log_rate_hz, params={"RTL_RETURN_ALT": 15.0},
         wind=wind,
     )
     script = FlightScript(standard_plan(sim.home, hold_s=hold_s))
@@ -49,25 +44,38 @@ def fly_standard_mission(
     return sim, script
 
 
-def bench_mission(quick: bool = False) -> dict:
+def bench_mission(quick: bool = False, repeats: int = 3) -> dict:
+    import statistics
+
+    from mavsitl.engine.core import BLOCK_US
+
     # Warm the compile caches (numba) so the figure is the steady-state loop.
     fly_standard_mission(hold_s=1.0, max_s=120.0)
-    t0 = time.perf_counter()
-    sim, _ = fly_standard_mission(hold_s=5.0 if quick else 30.0)
-    wall = time.perf_counter() - t0
-    tick_us = wall / sim.ticks * 1e6
-    t0 = time.perf_counter()
-    windy, _ = fly_standard_mission(hold_s=5.0 if quick else 30.0, wind=WINDY, drag_N_per_m_s=0.25)
-    wall_w = time.perf_counter() - t0
-    tick_w_us = wall_w / windy.ticks * 1e6
+    hold_s = 5.0 if quick else 30.0
+    flights = {"calm": None, "mean_wind": MEAN_WIND, "turbulent": WINDY}
+    tick_us: dict[str, list[float]] = {name: [] for name in flights}
+    walls: list[float] = []
+    sim_s = 0.0
+    for _ in range(1 if quick else repeats):
+        for name, wind in flights.items():
+            t0 = time.perf_counter()
+            sim, _ = fly_standard_mission(hold_s=hold_s, wind=wind)
+            wall = time.perf_counter() - t0
+            tick_us[name].append(wall / sim.ticks * 1e6)
+            if name == "calm":
+                walls.append(wall)
+                sim_s = sim.t_s
+    med = {name: statistics.median(v) for name, v in tick_us.items()}
     return {
-        "mission_realtime_factor": round(sim.t_s / wall, 1),
-        "mission_sim_s": round(sim.t_s, 3),
-        "mission_wall_s": round(wall, 3),
-        "mission_tick_us": round(tick_us, 1),
-        "mission_wind_realtime_factor": round(windy.t_s / wall_w, 1),
-        "wind_tick_cost_pct": round(100.0 * (tick_w_us / tick_us - 1.0), 1),
+        "mission_realtime_factor": round(BLOCK_US / med["calm"], 1),
+        "mission_sim_s": round(sim_s, 3),
+        "mission_wall_s": round(statistics.median(walls), 3),
+        "mission_tick_us": round(med["calm"], 1),
+        "mission_wind_realtime_factor": round(BLOCK_US / med["turbulent"], 1),
+        "wind_tick_cost_pct": round(100.0 * (med["turbulent"] / med["calm"] - 1.0), 1),
+        "turbulence_tick_cost_pct": round(100.0 * (med["turbulent"] / med["mean_wind"] - 1.0), 1),
     }
 
 
-WINDY = {"speed_m_s": 5.0, "from_deg": 250.0, "turbulence": "moderate"}
+MEAN_WIND = {"speed_m_s": 5.0, "from_deg": 250.0}
+WINDY = {**MEAN_WIND, "turbulence": "moderate"}
