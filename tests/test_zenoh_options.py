@@ -366,7 +366,9 @@ def test_attached_simulator_publishes_every_sample_the_autopilot_got_once_and_un
         if imu_rate_hz:  # the newest sample at or after a multiple of the 10 ms period
             last_imu_us = next(x.t_us for x in seen["imu"] if x.t_us >= last_imu_us // 10_000 * 10_000)
         # Wait for the last sample of every key: they arrive in the order of the final release's puts.
+        # The status key too: it is released on its own 100 ms grid and can arrive after the others.
         last = {"state": max(truth) // 20_000 * 20_000, "actuators": max(truth) // 20_000 * 20_000,
+                "status": max(truth) // 100_000 * 100_000,
                 "sensor/imu": last_imu_us,
                 **{f"sensor/{k}": seen[k][-1].t_us for k in ("mag", "baro", "gps")}}
         deadline = time.monotonic() + 10
