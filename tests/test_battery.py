@@ -21,7 +21,9 @@ from mavsitl.physics.model import Vehicle
 
 
 def flat(v_cell: float = 4.0, **kw) -> BatterySpec:
-    """A pack with a constant OCV, so that constant power means a constant current."""
+    """A pack with a constant OCV, so that constant power means a constant current; it drains to empty
+    (no PX4-SITL-style floor) unless told otherwise."""
+    kw.setdefault("min_remaining", 0.0)
     return BatterySpec(ocv_soc=(0.0, 1.0), ocv_cell_V=(v_cell, v_cell), **kw)
 
 
@@ -138,3 +140,52 @@ def test_motor_power_from_the_physics_at_hover_matches_the_motor_equations():
     assert motor_power_W(af, simple) == pytest.approx(expected, rel=2e-3)
     # The pelican hovers on ~21 A of motor current (5.2 A each): P/V of a 3S pack.
     assert expected / 11.1 == pytest.approx(4 * i * v / 11.1) and 4 * i == pytest.approx(20.7, abs=0.1)
+
+
+def test_the_pack_stops_draining_at_its_floor_as_px4_sitls_simulated_battery():
+    """Default floor 50 % (SIM_BAT_MIN_PCT): 10 A for longer than half the capacity stops exactly there;
+    a pack that starts below its floor stays where it starts."""
+    b = Battery(flat(capacity_mAh=100.0, internal_resistance_ohm=0.0, idle_current_A=0.0,
+                     min_remaining=0.5))
+    b.step(0.6 * 36.0, 120.0)  # 60 % of the charge asked for
+    assert b.remaining == pytest.approx(0.5, abs=1e-15)
+    b.step(100.0, 120.0)
+    assert b.remaining == pytest.approx(0.5, abs=1e-15)
+    assert b.current_A == pytest.approx(10.0)  # the load still flows: only the charge is held
+    low = Battery(flat(capacity_mAh=100.0, initial_soc=0.2, min_remaining=0.5))
+    low.step(10.0, 120.0)
+    assert low.remaining == pytest.approx(0.2, abs=1e-15)
+    assert BatterySpec().min_remaining == 0.5
+
+
+@pytest.mark.parametrize("soc, u", [(1.0, 0.2), (0.3, 0.7), (0.05, 1.0)])
+def test_the_bus_voltage_is_where_the_pack_and_the_kernels_motors_agree(soc, u):
+    """V = E' − R·P(V)/V with P(V) from the kernel's own motor equations (derivatives at u·V), solved
+    by bracketing: the closed form agrees to 1e-9 V, spin-up (Ω = 0) included."""
+    from scipy.optimize import brentq
+
+    from mavsitl.physics import kernel as K
+
+    af = load_airframe("iris")
+    veh = Vehicle(af)
+    spec = spec_for_airframe(af.motor.max_voltage_V, initial_soc=soc, min_remaining=0.0)
+    bat = Battery(spec)
+    rng = np.random.default_rng(7)
+    for omega in (np.zeros(af.n_rotors), rng.uniform(0.3, 0.9, af.n_rotors) * af.max_rotor_speed_rad_s):
+        veh.reset(p_ned_m=(0.0, 0.0, -5.0), omega_rad_s=omega)
+        rotor_u = np.full(af.n_rotors, u)
+        rotor_u[1] = 0.0  # one idle motor
+        powered = veh.A5[6].copy()
+
+        def mismatch(v_bus: float, rotor_u: np.ndarray = rotor_u) -> float:
+            inp = np.zeros_like(veh.inp)
+            inp[: af.n_rotors] = rotor_u * v_bus
+            xdot, aux = np.zeros_like(veh.x), np.zeros_like(veh.aux)
+            K.derivatives(veh.x, inp, veh.P, veh.A5, xdot, aux)
+            p_W = max(float(aux[7 + af.n_rotors]), 0.0)
+            e = bat.open_circuit_V() - spec.internal_resistance_ohm * spec.idle_current_A
+            return v_bus - (e - spec.internal_resistance_ohm * p_W / v_bus)
+
+        expected = brentq(mismatch, 1e-3, af.motor.max_voltage_V * 1.5, xtol=1e-13)
+        got = bat.bus_voltage_V(af.motor, rotor_u, veh.omega_rad_s, powered)
+        assert got == pytest.approx(expected, abs=1e-9)

@@ -31,7 +31,8 @@ THRESHOLDS = {"low": 0.15, "critical": 0.07, "emergency": 0.05}  # PX4's BAT_*_T
 def _flight(params: dict | None = None, *, soc: float = 0.17, until_disarm: bool = True):
     """Take off to 10 m on a nearly empty pack; returns (sim, events, first crossing time per level)."""
     af = load_airframe("quad_x")
-    bat = Battery(spec_for_airframe(af.motor.max_voltage_V, capacity_mAh=300.0, initial_soc=soc))
+    bat = Battery(spec_for_airframe(af.motor.max_voltage_V, capacity_mAh=300.0, initial_soc=soc,
+                                    min_remaining=0.0))
     sim = Simulator.from_options(airframe=af, seed=2, log_rate_hz=0, battery=bat, params=params)
     ap = sim.autopilot
     sim.run(predicate=lambda s: ap.status.prearm_ok, max_us=30_000_000)
@@ -114,7 +115,7 @@ def test_warning_only_with_com_low_bat_act_0():
 
 def test_a_critical_pack_on_the_ground_warns_and_refuses_to_arm_without_changing_mode():
     af = load_airframe("quad_x")
-    bat = Battery(spec_for_airframe(af.motor.max_voltage_V, initial_soc=0.06))
+    bat = Battery(spec_for_airframe(af.motor.max_voltage_V, initial_soc=0.06, min_remaining=0.0))
     sim = Simulator.from_options(airframe=af, seed=2, log_rate_hz=0, battery=bat)
     ap = sim.autopilot
     sim.run_for(3.0)

@@ -15,8 +15,8 @@ from mavsitl.sensors.atmosphere import pressure_altitude_m
 SENSORS = ("imu", "mag", "baro", "gps")
 
 
-def _hovering(seed: int = 3) -> Simulator:
-    sim = Simulator.from_options(airframe="iris", seed=seed, log_rate_hz=0)
+def _hovering(seed: int = 3, params: dict | None = None) -> Simulator:
+    sim = Simulator.from_options(airframe="iris", seed=seed, log_rate_hz=0, params=params)
     ap = sim.autopilot
     sim.run(predicate=lambda s: ap.status.prearm_ok, max_us=60_000_000)
     ap.takeoff(10.0)
@@ -131,8 +131,10 @@ def test_gyro_noise_scales_the_per_sample_sigma_by_k():
 
 
 def test_a_motor_off_draws_no_current_and_coasts_down_on_its_drag():
-    """Open circuit: I_zzm Ω̇ = −d Ω², so Ω(t) = Ω0 / (1 + d Ω0 t / I_zzm) exactly (no braking)."""
-    sim = _hovering()
+    """Open circuit: I_zzm Ω̇ = −d Ω², so Ω(t) = Ω0 / (1 + d Ω0 t / I_zzm) exactly (no braking). The
+    autopilot's failure action is off (COM_ACT_FAIL_ACT 0, PX4's default): on this quad it would
+    terminate 0.1 s in and stop the other motors too."""
+    sim = _hovering(params={"COM_ACT_FAIL_ACT": 0})
     sim.inject_fault(FaultSpec(unit="motor", kind="off", start_s=sim.t_s, instance=1))
     sim.run_for(0.004)  # the block that applies it
     rotor = int(sim.airframe.channel_map[0])

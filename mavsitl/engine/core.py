@@ -235,6 +235,8 @@ class Engine:
             self._recorders.append(self._memory)
         self._log: SimLog | None = None
         self._battery_last_us = vehicle.t_us
+        self._v_max = float(self.airframe.motor.max_voltage_V)
+        self._supply_V = self._v_max
 
     # Context manager -------------------------------------------------------------------------------
 
@@ -385,6 +387,17 @@ class Engine:
             t = v.t_us
             bat.step((t - self._battery_last_us) * 1e-6, motor_power_W(self.airframe, v))
             self._battery_last_us = t
+            # The pack feeds the ESCs: its sagging voltage caps this block's motor voltage (MavFull:
+            # the voltage at which pack and motors agree now; else the pack's at the last load).
+            # Only a change below v_max changes anything.
+            if self.level == "full":
+                bus_V = bat.bus_voltage_V(self.airframe.motor, v.rotor_u, v.omega_rad_s, v.A5[6])
+            else:
+                bus_V = bat.voltage_V
+            supply_V = min(bus_V, self._v_max)
+            if supply_V != self._supply_V:
+                self._supply_V = supply_V
+                v.set_supply_voltage(supply_V)
         self.ticks += 1
         if self._log_every and self.ticks % self._log_every == 0 and self._recorders:
             row = log_row(self)

@@ -25,6 +25,7 @@ from __future__ import annotations
 import bisect
 import dataclasses
 import math
+from typing import Any
 
 import numpy as np
 
@@ -67,6 +68,13 @@ class BatterySpec:
         0.15,
         unit="1",
         doc="remaining fraction below which the state is LOW (PX4 BAT_LOW_THR)",
+        check=config.in_range(0.0, 1.0),
+    )
+    min_remaining: float = param(
+        0.5,
+        unit="1",
+        doc="the pack stops draining at this fraction, as PX4 SITL's simulated battery (SIM_BAT_MIN_PCT "
+            "50 %), so a long session does not end in an empty pack; 0: it drains to empty",
         check=config.in_range(0.0, 1.0),
     )
     critical_remaining: float = param(
@@ -207,8 +215,34 @@ class Battery:
         v = e - self.spec.internal_resistance_ohm * i
         self.current_A = i
         self.voltage_V = v if v > 0.0 else 0.0
-        self.consumed_C += i * dt_s
+        # The floor holds the charge where it is, also a pack that starts below it.
+        floor_C = (1.0 - self.spec.min_remaining) * self.spec.capacity_C
+        if self.consumed_C < floor_C:
+            self.consumed_C = min(self.consumed_C + i * dt_s, floor_C)
         self.consumed_J += self.voltage_V * i * dt_s
+
+    def bus_voltage_V(self, motor: Any, rotor_u: np.ndarray, omega_rad_s: np.ndarray,
+                      powered: np.ndarray) -> float:
+        """The terminal voltage at which this pack and the MavFull motors it feeds agree, for the
+        commands and rotor speeds at the start of a block (the ESCs give motor i the voltage u_i·V).
+
+        Motor i draws i_i = (u_i·V − K_e·Ω_i)/R_m, so the motors' power is P(V) = a·V² − b·V with
+        a = Σ u_i²/R_m and b = Σ u_i·K_e·Ω_i/R_m over the powered motors; the pack gives
+        V = E' − R·P/V (E' its open-circuit voltage less the idle current's drop), whose root is
+        V = (E' + R·b)/(1 + R·a). Solved here rather than fed back from the last block's power: a motor
+        at stall draws V/R_m, and the one-block lag of that loop rang between E and E/2 at every spin-up.
+        """
+        sp = self.spec
+        r = sp.internal_resistance_ohm
+        e = self.open_circuit_V() - r * sp.idle_current_A
+        up = rotor_u * powered
+        a = float(up @ rotor_u) / motor.resistance_ohm
+        b = float(up @ omega_rad_s) * motor.back_emf_constant_V_s_rad / motor.resistance_ohm
+        v = (e + r * b) / (1.0 + r * a)
+        # Ideal ESCs do not regenerate: a net braking load draws nothing from the pack.
+        if v * (a * v - b) < 0.0:
+            v = e
+        return v if v > 0.0 else 0.0
 
 
 def motor_power_W(airframe, vehicle) -> float:

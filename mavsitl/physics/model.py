@@ -198,6 +198,11 @@ class Vehicle:
     # Inputs ----------------------------------------------------------------------------------------
 
     @property
+    def rotor_u(self) -> np.ndarray:
+        """The normalized commands in rotor order, clamped to [0, 1], as last set (a view: read only)."""
+        return self._rotor_u
+
+    @property
     def supply_voltage_V(self) -> float:
         """The voltage the ESCs are fed with (the battery's terminal voltage; v_max without one)."""
         return self._supply_V
