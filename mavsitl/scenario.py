@@ -210,6 +210,7 @@ class Scenario:
     speed: float | None  # None: as fast as possible
     # Per [[faults]] entry: None (at its start_s) or the event it starts on.
     fault_triggers: tuple[FaultTrigger | None, ...] = ()
+    battery: Any = None  # mavsitl.physics.battery.BatterySpec (None: the airframe voltage's default)
 
     def check_names(self) -> list[str]:
         return [c.name or c.check for c in self.checks]
@@ -547,13 +548,14 @@ def load_scenario(path: str | Path) -> Scenario:
     file = str(p)
     table = dict(config.load_toml(p))
     base = p.parent
-    known = {f.name for f in dataclasses.fields(ScenarioSpec)} | {"assert", "params", "sensors"}
+    known = {f.name for f in dataclasses.fields(ScenarioSpec)} | {"assert", "params", "sensors", "battery"}
     unknown = sorted(set(table) - known)
     if unknown:
         raise _err(file, unknown[0], f"unknown key (expected one of: {', '.join(sorted(known))})")
     raw_asserts = table.pop("assert", [])
     raw_params = table.pop("params", {})
     raw_sensors = table.pop("sensors", None)
+    raw_battery = table.pop("battery", {})
     triggers = _fault_triggers(table, file)
     spec: ScenarioSpec = config.build(ScenarioSpec, table, file=file)
 
@@ -573,6 +575,7 @@ def load_scenario(path: str | Path) -> Scenario:
         raise _err(file, "airframe", f"'{af_name}': thrust-to-weight ratio {airframe.thrust_to_weight:.3f} "
                                      "<= 1: its rotors cannot lift its weight")
     level = spec.model or airframe.model
+    battery = _battery_spec(raw_battery, airframe, file)
 
     if raw_sensors is None:
         sensors = load_sensor_config(None)
@@ -611,6 +614,7 @@ def load_scenario(path: str | Path) -> Scenario:
         mission=tuple(mission),
         speed=speed,
         fault_triggers=triggers,
+        battery=battery,
     )
 
 
@@ -724,6 +728,16 @@ def _item(i: int, it: ItemSpec, file: str, home: Any):
     if it.command == "change_speed":
         return MissionItem.change_speed(i, it.speed_m_s)
     return MissionItem.jump(i, it.target, it.repeat)
+
+
+def _battery_spec(raw: Any, airframe: Any, file: str) -> Any:
+    """The ``[battery]`` table (BatterySpec fields; cells default to the airframe's voltage's)."""
+    from mavsitl.physics.battery import BatterySpec, spec_for_airframe
+
+    if not isinstance(raw, Mapping):
+        raise _err(file, "battery", f"expected a table of battery fields, got {raw!r}")
+    default = spec_for_airframe(airframe.motor.max_voltage_V)
+    return config.build(BatterySpec, {"cells": default.cells, **raw}, file=file, prefix="battery")
 
 
 def _fault_triggers(table: dict, file: str) -> tuple[FaultTrigger | None, ...]:
@@ -1354,7 +1368,8 @@ def _run_external(scn: Scenario, seed: int, pace: float | None, ext: ExternalAut
     except (UriError, ValueError) as exc:
         raise ConfigError(f"--hil: {exc}") from None
     server = build_server(opts, airframe=scn.airframe, sensor_config=scn.sensors,
-                          log_rate_hz=scn.spec.log_rate_hz, keep_log=True, wind_config=scn.spec.wind)
+                          log_rate_hz=scn.spec.log_rate_hz, keep_log=True, wind_config=scn.spec.wind,
+                          battery_spec=scn.battery)
     try:
         fault_records = _inject_faults(scn, server.engine)
     except ConfigError:
@@ -1548,7 +1563,7 @@ def run_scenario(
     from mavsitl.physics.battery import Battery, spec_for_airframe
 
     af = scn.airframe
-    battery = Battery(spec_for_airframe(af.motor.max_voltage_V)) if af.motor is not None else None
+    battery = Battery(scn.battery or spec_for_airframe(af.motor.max_voltage_V))
     sim = Simulator.from_options(airframe=af, level=scn.level, seed=seed, sensors=scn.sensors,
                                  params=scn.params, home=scn.home, truth=scn.spec.truth,
                                  log_rate_hz=scn.spec.log_rate_hz, battery=battery, wind=scn.spec.wind)

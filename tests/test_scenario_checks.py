@@ -184,3 +184,59 @@ def test_bad_triggers_and_texts_are_refused_naming_the_field(tmp_path, extra, na
     p.write_text(textwrap.dedent(SHORT) + extra)
     with pytest.raises(ConfigError, match=named.replace("[", r"\[").replace("]", r"\]")):
         load_scenario(p)
+
+
+def test_a_scenarios_battery_table_drains_into_the_autopilots_battery_failsafe(tmp_path):
+    """A 400 mAh pack at 10 % that drains to empty (min_remaining 0) under a 5 m hover: the pelican's
+    draw takes it below BAT_CRIT_THR (7 %) in the air, COM_LOW_BAT_ACT 3 returns, the emergency level
+    lands, and the flight ends disarmed. The check times the critical message from the arming, and the
+    message comes when coulomb counting of the logged current says the charge crossed 7 %."""
+    p = tmp_path / "scn.toml"
+    p.write_text(textwrap.dedent("""
+        duration_s = 120.0
+        seed = 3
+        log_rate_hz = 250.0
+        [battery]
+        capacity_mAh = 400.0
+        initial_soc = 0.10
+        min_remaining = 0.0
+        [params]
+        COM_LOW_BAT_ACT = 3
+        [[actions]]
+        on = "prearm_ok"
+        do = "arm"
+        [[actions]]
+        on = "armed"
+        do = "takeoff"
+        alt_m = 5.0
+        [[assert]]
+        check = "failsafe_within_s"
+        text = "Critical battery"
+        from_s = 1.0
+        limit = 60.0
+        [[assert]]
+        check = "no_crash"
+    """))
+    log_path = tmp_path / "log.npz"
+    rc = cli.main(["mission", str(p), "--log", str(log_path), "--report-dir", str(tmp_path / "rep")])
+    report = json.loads((tmp_path / "rep" / "scn.report.json").read_text())
+    assert rc == 0, (report["checks"], report["run"]["problems"])
+    log = load_log(log_path)
+    crit = next(e for e in report["events"] if "Critical battery" in e["text"])
+    c = _check(report, "failsafe_within_s")
+    assert c["measured"] == pytest.approx(crit["t_s"] - 1.0, abs=1e-9)
+    # Every 4 ms block in the log: the current each row shows is the one its block drew.
+    t, amps = log["t_s"], log["battery_A"]
+    drawn_mAh = np.cumsum(amps * 0.004) / 3.6
+    remaining = 0.10 - drawn_mAh / 400.0
+    assert np.allclose(np.maximum(remaining, 0.0), log["battery_remaining"], atol=1e-9)
+    t_cross = t[np.argmax(remaining < 0.07)]
+    assert crit["t_s"] == pytest.approx(t_cross, abs=0.0041)
+    assert any("Emergency battery" in e["text"] for e in report["events"])
+
+
+def test_a_bad_battery_field_is_refused_naming_it(tmp_path):
+    p = tmp_path / "bad.toml"
+    p.write_text(textwrap.dedent(SHORT) + "[battery]\ncells = 40\n")
+    with pytest.raises(ConfigError, match=r"battery\.cells"):
+        load_scenario(p)

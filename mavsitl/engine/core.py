@@ -106,6 +106,8 @@ class SimLog:
     battery_V: np.ndarray = _arr("V", "battery terminal voltage (NaN: no battery model)")
     on_ground: np.ndarray = _arr("1", "truth: the vehicle rests on the ground plane")
     wind_ned_m_s: np.ndarray = _arr("m/s", "the air's velocity at the vehicle, NED (mean, gusts, turbulence)")
+    battery_A: np.ndarray = _arr("A", "battery current, positive discharging (NaN: no battery model)")
+    battery_remaining: np.ndarray = _arr("1", "battery charge left, 0..1 (NaN: no battery model)")
 
     @property
     def n(self) -> int:
@@ -167,7 +169,8 @@ def log_row(engine: Engine) -> tuple:
     bat = engine.battery
     return (v.t_us * 1e-6, v.p_ned_m, v.v_ned_m_s, v.q_nb_wxyz, v.w_frd_rad_s, v.omega_rad_s, est_p, est_v,
             est_q, sp_p, sp_v, engine.u, thrust, b.armed, custom_mode, landed_state,
-            math.nan if bat is None else bat.voltage_V, v.on_ground, v.wind_ned_m_s)
+            math.nan if bat is None else bat.voltage_V, v.on_ground, v.wind_ned_m_s,
+            math.nan if bat is None else bat.current_A, math.nan if bat is None else bat.remaining)
 
 
 def log_metadata(engine: Engine, **extra: Any) -> dict:

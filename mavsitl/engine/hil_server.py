@@ -197,10 +197,13 @@ def build_server(
     airframe: Any = None,
     sensor_config: Any = None,
     wind_config: Any = None,
+    battery_spec: Any = None,
 ) -> HilServer:
     """Airframe, vehicle, sensor suite, battery and server for ``options`` (the transport opens on
     ``open()``); ``airframe`` and ``sensor_config`` objects replace the options' names (a scenario
-    has them already); ``wind_config`` (a :class:`mavsitl.physics.wind.WindConfig`) sets the air."""
+    has them already); ``wind_config`` (a :class:`mavsitl.physics.wind.WindConfig`) sets the air,
+    ``battery_spec`` (a :class:`mavsitl.physics.battery.BatterySpec`) the pack (default: the
+    airframe's voltage's)."""
     from mavsitl.geodesy import Home
     from mavsitl.physics.airframe import airframe_path, load_airframe
     from mavsitl.physics.battery import Battery, spec_for_airframe
@@ -216,7 +219,7 @@ def build_server(
     cfg = sensor_config if sensor_config is not None else sensor_config_for_run(
         airframe_path(options.airframe), options.sensors_file)
     sensors = SensorSuite(cfg, rng, home, af.gravity_m_s2)
-    battery = Battery(spec_for_airframe(af.motor.max_voltage_V)) if af.motor is not None else None
+    battery = Battery(battery_spec or spec_for_airframe(af.motor.max_voltage_V))
     wind = make_wind(wind_config, rng, BLOCK_US * 1e-6)  # after the suite's children: as in-process
     return HilServer(vehicle, sensors, options, home=home, transport=transport, on_step=on_step,
                      status=status, log_rate_hz=log_rate_hz, battery=battery, keep_log=keep_log, wind=wind)
