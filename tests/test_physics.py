@@ -11,7 +11,7 @@ from scipy.integrate import solve_ivp
 
 from mavsitl import frames
 from mavsitl.physics import kernel as K
-from mavsitl.physics.airframe import load_airframe
+from mavsitl.physics.airframe import BodyDrag, load_airframe
 from mavsitl.physics.model import DivergenceError, Vehicle, VehicleBatch, pack_params
 
 PAPER_OMEGA0 = 569.3572  # rad/s, Table 1
@@ -19,6 +19,13 @@ PAPER_OMEGA0 = 569.3572  # rad/s, Table 1
 
 def airborne(v: Vehicle, z_m: float = -100.0, omega=0.0, **kw) -> None:
     v.reset(p_ned_m=(0.0, 0.0, z_m), omega_rad_s=omega, **kw)
+
+
+def no_aero(name: str):
+    """A preset without body drag, rotor drag and ground effect: the rigid-body and contact
+    solutions below leave them out (tests/test_aero.py tests them)."""
+    af = load_airframe(name)
+    return dataclasses.replace(af, drag=BodyDrag(), ground=dataclasses.replace(af.ground, rotor_height_m=0.0))
 
 
 # --- MavSimple hover ------------------------------------------------------------------------------
@@ -32,7 +39,7 @@ def test_pelican_hover_speed_matches_table1():
 
 
 def test_pelican_simple_hover_after_liftoff_has_zero_vertical_acceleration():
-    af = load_airframe("pelican")
+    af = no_aero("pelican")
     v = Vehicle(af, level="simple")
     om0 = af.hover_rotor_speed_rad_s
     assert om0 == pytest.approx(PAPER_OMEGA0, rel=1e-6)
@@ -148,7 +155,7 @@ def test_motor_commands_follow_the_channel_map():
 
 
 def test_free_fall_is_half_g_t_squared():
-    af = load_airframe("iris")
+    af = no_aero("iris")
     v = Vehicle(af, level="full")
     airborne(v, z_m=-100.0)
     for _ in range(2):
@@ -206,6 +213,7 @@ def test_gyroscopic_torque_is_minus_omega_cross_rotor_momentum(preset):
     omega = af.hover_rotor_speed_rad_s * (1 + 0.2 * rng.standard_normal(n))
     w = np.array([0.7, -1.3, 0.4])
     x = np.zeros(K.NX_BASE + n)
+    x[2] = -100.0  # out of ground effect, which would scale the roll and pitch torques
     x[6] = 1.0
     x[10:13] = w
     x[13:13 + n] = omega
@@ -338,7 +346,7 @@ def _paper_mavbase_rhs(af, thrust_N, tau_frd, h_z):
 
 
 def test_quaternion_solution_matches_euler_rate_form_at_small_angles():
-    af = load_airframe("pelican")
+    af = no_aero("pelican")
     v = Vehicle(af, level="base")
     thrust, tau, hz = 1.1 * af.weight_N, np.array([2e-4, -3e-4, 1e-4]), 4.3011e-5 * 40.0
     airborne(v, z_m=-100.0, v_ned_m_s=(0.5, -0.2, 0.1))
@@ -421,7 +429,7 @@ def test_idle_thrust_below_weight_stays_on_the_ground():
 
 
 def test_gentle_touchdown_comes_to_rest():
-    af = load_airframe("iris")
+    af = no_aero("iris")
     v = Vehicle(af)
     # Descending at 0.5 m/s with the rotors at hover speed: the descent rate holds until touchdown.
     airborne(v, z_m=-0.2, v_ned_m_s=(0.0, 0.0, 0.5), omega=af.hover_rotor_speed_rad_s)
@@ -436,7 +444,7 @@ def test_gentle_touchdown_comes_to_rest():
 
 
 def test_fast_impact_is_a_crash_event_not_nan():
-    af = load_airframe("iris")
+    af = no_aero("iris")
     v = Vehicle(af)
     h = 10.0**2 / (2 * af.gravity_m_s2)  # falls from rest to 10 m/s
     airborne(v, z_m=-h)
