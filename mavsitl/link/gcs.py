@@ -313,6 +313,10 @@ class Snapshot:
     mission_reached_count: int | None = None
     # MANUAL_CONTROL sticks fresh (within COM_RC_LOSS_T); None: the vehicle takes no manual input.
     manual_input: bool | None = None
+    # The autopilot's battery warning level (MAV_BATTERY_CHARGE_STATE, PX4's BAT_*_THR); None: the
+    # vehicle has none, BATTERY_STATUS then says the pack's own state.
+    battery_warning: int | None = None
+    flight_terminated: bool = False  # PX4's flight termination: HEARTBEAT says FLIGHT_TERMINATION
 
 
 def snapshot_of(status: Any) -> Snapshot:
@@ -342,6 +346,8 @@ def snapshot_of(status: Any) -> Snapshot:
         gps_ok=bool(sensors.gps),
         mission_reached_count=_optional(status, "mission_reached_count", int),
         manual_input=_optional(status, "manual_input", bool),
+        battery_warning=_optional(status, "battery_warning", int),
+        flight_terminated=bool(getattr(status, "flight_terminated", False)),
     )
 
 
@@ -712,6 +718,8 @@ def to_mavlink_heartbeat(mav, s: Snapshot, mav_type: int):
     if s.mode in ("MANUAL", "ALTCTL", "POSCTL", "STABILIZED", "ACRO"):
         base |= mavlink.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
     state = mavlink.MAV_STATE_ACTIVE if s.armed else mavlink.MAV_STATE_STANDBY
+    if s.flight_terminated:
+        state = mavlink.MAV_STATE_FLIGHT_TERMINATION
     return mav.heartbeat_encode(mav_type, mavlink.MAV_AUTOPILOT_PX4, base, s.custom_mode, state)
 
 
@@ -837,7 +845,9 @@ def to_mavlink_sys_status(mav, s: Snapshot, battery: Any):
     return mav.sys_status_encode(present, enabled, health, 0, mv, ca, rem, 0, 0, 0, 0, 0, 0)
 
 
-def to_mavlink_battery_status(mav, battery: Any):
+def to_mavlink_battery_status(mav, battery: Any, charge_state: int | None = None):
+    """``charge_state``: the autopilot's warning level (PX4 reports its own thresholds' level, latched
+    in flight); None: the pack's."""
     cells = battery.spec.cells
     cell_mv = _clamp_int(battery.cell_voltage_V * 1000, 0, 65534)
     voltages = [cell_mv] * min(cells, 10) + [65535] * (10 - min(cells, 10))
@@ -854,7 +864,7 @@ def to_mavlink_battery_status(mav, battery: Any):
         _clamp_int(battery.consumed_J / 100.0, 0, 2**31 - 1),
         _clamp_int(battery.remaining * 100, 0, 100),
         _clamp_int(t_rem, 0, 2**31 - 1) if math.isfinite(t_rem) else 0,
-        battery.charge_state,
+        battery.charge_state if charge_state is None else charge_state,
         ext,
     )
 
@@ -1444,7 +1454,8 @@ class GcsLink:
         if msgid == mavlink.MAVLINK_MSG_ID_HOME_POSITION:
             return to_mavlink_home_position(m, self._t_us, s, self.frame)
         if msgid == mavlink.MAVLINK_MSG_ID_BATTERY_STATUS:
-            return None if self.battery is None else to_mavlink_battery_status(m, self.battery)
+            return None if self.battery is None else to_mavlink_battery_status(m, self.battery,
+                                                                                s.battery_warning)
         if msgid == mavlink.MAVLINK_MSG_ID_MISSION_CURRENT:
             return to_mavlink_mission_current(m, s)
         if msgid == mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
