@@ -93,32 +93,47 @@ class MotorFailureDetector:
     def __init__(self, n_motors: int) -> None:
         self.n = int(n_motors)
         self.failed_mask = 0
-        self._since_us = np.full(self.n, -1, dtype=np.int64)
-        self._has_current = np.zeros(self.n, dtype=bool)
+        # Python lists, not arrays: the check runs every 4 ms tick over 4-8 motors, where numpy's
+        # per-call overhead (asarray, nan_to_num, masks) was most of a tick's failsafe cost.
+        self._since_us = [-1] * self.n
+        self._has_current = [False] * self.n
 
     def reset(self) -> None:
         self.failed_mask = 0
-        self._since_us[:] = -1
-        self._has_current[:] = False
+        self._since_us = [-1] * self.n
+        self._has_current = [False] * self.n
 
     def update(self, t_us: int, esc: EscReading, command: np.ndarray, params) -> int:
         """New failures this tick, as a mask (the failures so far are in ``failed_mask``)."""
-        u = np.abs(np.nan_to_num(np.asarray(command, dtype=float)[: self.n]))
-        if esc.current_A is not None:
-            cur = np.asarray(esc.current_A, dtype=float)[: self.n]
-            self._has_current |= cur > 1e-6
-            bad = (u > params.FD_ACT_MOT_THR) & (cur < u * params.FD_ACT_MOT_C2T) & self._has_current
-        else:
-            om = np.asarray(esc.omega_rad_s, dtype=float)[: self.n]
-            bad = (u > params.FD_ACT_MOT_THR) & (om < SPEED_FAIL_FRACTION * u * esc.omega_max_rad_s)
-        since = self._since_us
-        since[~bad] = -1
-        since[bad & (since < 0)] = t_us
+        n = self.n
+        u_all = command.tolist() if hasattr(command, "tolist") else list(command)
+        thr = params.FD_ACT_MOT_THR
         timeout_us = int(params.FD_ACT_MOT_TOUT) * 1000
+        since, has_current = self._since_us, self._has_current
+        if esc.current_A is not None:
+            cur = esc.current_A.tolist()
+            c2t = params.FD_ACT_MOT_C2T
+        else:
+            om = esc.omega_rad_s.tolist()
+            om_fail = SPEED_FAIL_FRACTION * esc.omega_max_rad_s
         new = 0
-        for i in np.flatnonzero(bad & (t_us - since > timeout_us)):
-            bit = 1 << int(i)
-            if not self.failed_mask & bit:
+        for i in range(n):
+            u = abs(u_all[i]) if i < len(u_all) else 0.0
+            if esc.current_A is not None:
+                c = cur[i]
+                if c > 1e-6:
+                    has_current[i] = True
+                # A NaN command compares False: never flagged, as nan_to_num's 0 was not.
+                bad = u > thr and c < u * c2t and has_current[i]
+            else:
+                bad = u > thr and om[i] < om_fail * u
+            if not bad:
+                since[i] = -1
+                continue
+            if since[i] < 0:
+                since[i] = t_us
+            bit = 1 << i
+            if t_us - since[i] > timeout_us and not self.failed_mask & bit:
                 new |= bit
         self.failed_mask |= new
         return new
