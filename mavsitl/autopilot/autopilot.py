@@ -528,7 +528,9 @@ class Autopilot:
             est.w_frd_rad_s,
             self._S,
             dt,
-            integrate=not self.landed,
+            # PX4's rate controller integrates neither landed nor maybe-landed: on the ground the
+            # vehicle cannot turn, and an integrator winding against it swings the motors apart.
+            integrate=not self.landed and self._maybe_landed_since_us is None,
         )
         self._detect_landing()
         return self.u
