@@ -271,3 +271,139 @@ def test_a_battery_fault_of_every_cell_is_refused():
     sim = Simulator.from_options(airframe="iris", battery=Battery(spec_for_airframe(11.1)))
     with pytest.raises(ValueError, match="3 cells; 3 cannot fail"):
         sim.inject_fault(FaultSpec(unit="battery", kind="cell", value=3))
+
+
+def _fault_stream(n: int = 1) -> np.random.Generator:
+    """The n-th injected fault's own generator in a _twins flight (seed 3)."""
+    from mavsitl.engine.faults import FAULT_STREAM
+
+    return np.random.default_rng([3, FAULT_STREAM]).spawn(n)[n - 1]
+
+
+def _ned(frame, g) -> np.ndarray:
+    return np.array(frame.to_ned(g.lat_deg, g.lon_deg, g.alt_msl_m))
+
+
+def test_gps_noise_adds_k_times_the_white_sigma_to_position_and_velocity_and_keeps_eph():
+    """k = 4: at the first fix the faulted twin's position and velocity minus the healthy one's are
+    √(k² − 1)·σ (the configured white σ per axis, N E D) times the fault's own normals, so the total
+    white σ is k·σ; eph/epv and the other sensors are untouched."""
+    from mavsitl.geodesy import LocalFrame
+
+    k = 4.0
+    a, b, ra, rb, _ = _twins(lambda t: FaultSpec(unit="gps", kind="noise", start_s=t, value=k), blocks=30)
+    first = next(i for i, r in enumerate(ra) if r.gps is not None)
+    _only("gps", ra[first:], rb[first:])
+    x, y = ra[first].gps, rb[first].gps
+    g = a.sensor_config.gps
+    sigma = np.array([g.horizontal_noise_sigma_m, g.horizontal_noise_sigma_m, g.vertical_noise_sigma_m,
+                      g.horizontal_velocity_noise_sigma_m_s, g.horizontal_velocity_noise_sigma_m_s,
+                      g.vertical_velocity_noise_sigma_m_s])
+    want = math.sqrt(k * k - 1) * sigma * _fault_stream().standard_normal(6)
+    frame = LocalFrame(a.home)
+    assert _ned(frame, y) - _ned(frame, x) == pytest.approx(want[:3], abs=1e-6)
+    assert y.vel_ned_m_s - x.vel_ned_m_s == pytest.approx(want[3:], abs=1e-12)
+    assert y.ground_speed_m_s == pytest.approx(math.hypot(*y.vel_ned_m_s[:2]), rel=1e-12)
+    assert (y.eph_m, y.epv_m, y.fix_type) == (x.eph_m, x.epv_m, x.fix_type)
+
+
+def test_gps_jamming_moves_the_first_fix_by_the_wander_at_its_grown_sigma():
+    """At the first jammed fix the twins' truth is still one: the faulted fix minus the healthy one
+    is σ·x, x the wander's stationary draw from the fault's own generator and σ = √((eph² − eph₀²)/2)
+    N and E, √(epv² − epv₀²) D; the velocity moves by σ·x'."""
+    from mavsitl.engine.faults import JAMMING_WANDER_TIME_S
+    from mavsitl.geodesy import LocalFrame
+
+    a, b, ra, rb, spec = _twins(lambda t: FaultSpec(unit="gps", kind="jamming", start_s=t, value=3.0),
+                                blocks=30)
+    first = next(i for i, r in enumerate(ra) if r.gps is not None)
+    _only("gps", ra[first:], rb[first:])
+    x, y = ra[first].gps, rb[first].gps
+    since = x.t_us * 1e-6 - spec.start_s
+    assert since > 0
+    eph, epv = x.eph_m + 3.0 * since, x.epv_m + 3.0 * since
+    assert (y.eph_m, y.epv_m) == pytest.approx((eph, epv), abs=1e-12)
+    sig = np.array([math.sqrt((eph**2 - x.eph_m**2) / 2)] * 2 + [math.sqrt(epv**2 - x.epv_m**2)])
+    z = _fault_stream().standard_normal((3, 2)) * (1.0, 1.0 / JAMMING_WANDER_TIME_S)
+    frame = LocalFrame(a.home)
+    assert _ned(frame, y) - _ned(frame, x) == pytest.approx(sig * z[:, 0], abs=1e-6)
+    assert y.vel_ned_m_s - x.vel_ned_m_s == pytest.approx(sig * z[:, 1], abs=1e-12)
+
+
+def test_a_jammed_fix_is_as_far_off_as_the_eph_and_epv_it_reports():
+    """The GPS model's own error (DRMS eph₀ = 0.43 m) plus the wander, over the first 60 s of jamming
+    at 0.5 m/s (eph from 0.43 to 30.4 m), 128 receivers each with their own streams, truth fixed: the
+    RMS over the window of the horizontal error in units of the eph each fix reports is 1, and of the
+    vertical one in units of epv, within 10 % (the estimate's own 1σ, from 4 × 128 receivers: 3 %
+    horizontally, 1.6 % vertically; the wander is correlated over 2τ = 10 s). The velocity error is
+    the wander's rate: its RMS in units of √(eph² − eph₀²)/τ is 1 as well."""
+    from types import SimpleNamespace
+
+    from mavsitl.engine.faults import FAULT_STREAM, JAMMING_WANDER_TIME_S, Faults
+    from mavsitl.geodesy import LocalFrame
+    from mavsitl.sensors.models import Gps
+    from mavsitl.sensors.samples import SensorReadings
+
+    sim = Simulator.from_options(airframe="iris", seed=3, log_rate_hz=0)
+    frame = LocalFrame(sim.home)
+    truth = SimpleNamespace(p_ned_m=np.array([3.0, -4.0, -10.0]), v_ned_m_s=np.array([1.0, 0.5, 0.0]))
+    spec = FaultSpec(unit="gps", kind="jamming", start_s=0.0, value=0.5)
+    cfg = sim.sensor_config.gps
+    h2, v2, dv2 = [], [], []
+    for r in range(128):
+        gps = Gps(cfg, np.random.default_rng([r, 1]), frame)
+        faults = Faults(sim, np.random.default_rng([r, FAULT_STREAM]))
+        faults.inject(spec)
+        for k in range(1, 601):
+            t_us = k * 100_000
+            faults.update(t_us)
+            healthy = gps.measure(k, t_us, truth)
+            got = faults.readings(SensorReadings(gps=healthy), t_us).gps
+            e = _ned(frame, got) - truth.p_ned_m
+            h2.append((e[0] ** 2 + e[1] ** 2) / got.eph_m**2)
+            v2.append(e[2] ** 2 / got.epv_m**2)
+            dv = got.vel_ned_m_s - healthy.vel_ned_m_s
+            wander_rate_m_s = math.sqrt(got.eph_m**2 - healthy.eph_m**2) / JAMMING_WANDER_TIME_S
+            dv2.append((dv[0] ** 2 + dv[1] ** 2) / wander_rate_m_s**2)
+    assert math.sqrt(np.mean(h2)) == pytest.approx(1.0, abs=0.10)
+    assert math.sqrt(np.mean(v2)) == pytest.approx(1.0, abs=0.10)
+    assert math.sqrt(np.mean(dv2)) == pytest.approx(1.0, abs=0.10)
+    sim.close()
+
+
+@pytest.mark.parametrize("unit", ["accel", "gyro"])
+def test_an_accel_or_gyro_delay_delays_the_whole_imu_sample(unit):
+    """0.1 s = 25 blocks: block i gets the IMU sample taken 25 blocks before, both of its vectors
+    (the gyro and the accelerometer are one sample); before the first one is due it gets the last
+    live sample again, as the engine does for an IMU slower than the block; afterwards live again."""
+    a, b, ra, rb, spec = _twins(lambda t: FaultSpec(unit=unit, kind="delay", start_s=t, duration_s=0.5,
+                                                    value=0.1), blocks=200)
+    _only("imu", ra, rb)
+    lag = 25
+    for i in range(lag):
+        assert rb[i].imu.t_us == ra[0].imu.t_us - 4000  # the last sample before the fault
+    # Block `lag` delivers what was sampled at the fault's first block, when the twins were one.
+    assert rb[lag].imu.t_us == ra[0].imu.t_us
+    assert np.array_equal(rb[lag].imu.gyro_frd_rad_s, ra[0].imu.gyro_frd_rad_s)
+    assert np.array_equal(rb[lag].imu.accel_frd_m_s2, ra[0].imu.accel_frd_m_s2)
+    end = round(0.5e6 / 4000)
+    for i in range(lag, end):
+        assert rb[i].imu.t_us == ra[i].imu.t_us - 100_000
+    for i in range(end, 200):
+        assert rb[i].imu.t_us == ra[i].imu.t_us
+
+
+def test_a_mag_delay_delivers_every_sample_late_by_its_value_and_touches_nothing_else():
+    a, b, ra, rb, spec = _twins(lambda t: FaultSpec(unit="mag", kind="delay", start_s=t, value=0.2),
+                                blocks=150)
+    _only("mag", ra, rb)
+    healthy = [r.mag.t_us for r in ra if r.mag is not None]
+    late = [(i, r.mag) for i, r in enumerate(rb) if r.mag is not None]
+    assert all(r.mag is None for r in rb[:50])  # nothing due for the first 0.2 s = 50 blocks
+    # The first late one is the first sample of the fault, when the twins were still one.
+    first = next(r.mag for r in ra if r.mag is not None)
+    assert late[0][1].t_us == first.t_us and np.array_equal(late[0][1].field_frd_gauss, first.field_frd_gauss)
+    stamps = [m.t_us for _, m in late]
+    assert stamps == healthy[:len(stamps)]  # every sample, in order, none lost
+    for i, m in late:
+        assert ra[i].mag is not None and m.t_us == ra[i].mag.t_us - 200_000

@@ -239,6 +239,25 @@ def _gps_lat(rows):
     return [s.lat_deg for s in samples(rows, "gps")]
 
 
+def _gps_vel(rows):
+    return [s.vel_ned_m_s for s in samples(rows, "gps")]
+
+
+def _check_gps_garbage(before, after, get):
+    # The three axes pooled, each in its configured σ: 10 fixes a second give one axis's σ to ±24 %
+    # only, too loose for the factor's bounds.
+    from mavsitl.sensors.config import GpsConfig
+
+    g = GpsConfig()
+    sigma = np.array([g.horizontal_velocity_noise_sigma_m_s, g.horizontal_velocity_noise_sigma_m_s,
+                      g.vertical_velocity_noise_sigma_m_s])
+
+    def rms(rows):
+        return math.sqrt(np.mean((np.array(get(rows)) / sigma) ** 2))
+
+    assert 6.0 < rms(after) / rms(before) < 14.0  # × 10, resting: the velocity is all noise
+
+
 def _check_stuck(before, after, get):
     vals = np.array(get(after), dtype=float)
     assert len(vals) > 5 and np.all(vals == vals[0])
@@ -285,13 +304,19 @@ EFFECTS = {
     ("gyro", "stuck"): (_check_stuck, _gyro),
     ("gyro", "garbage"): (_check_garbage, _gyro),
     ("gyro", "wrong"): (_check_shift((0.1, 0.0, 0.0)), _gyro),
+    ("gyro", "slow"): (_check_delay(0.25), "imu"),
+    ("gyro", "delayed"): (_check_delay(0.5), "imu"),
     ("accel", "stuck"): (_check_stuck, _accel),
     ("accel", "garbage"): (_check_garbage, _accel),
     ("accel", "wrong"): (_check_shift((1.0, 0.0, 0.0)), _accel),
+    ("accel", "slow"): (_check_delay(0.25), "imu"),
+    ("accel", "delayed"): (_check_delay(0.5), "imu"),
     ("mag", "off"): (_check_none, _mag),
     ("mag", "stuck"): (_check_stuck, _mag),
     ("mag", "garbage"): (_check_garbage, _mag),
     ("mag", "wrong"): (_check_shift((0.2, 0.0, 0.0)), _mag),
+    ("mag", "slow"): (_check_delay(0.25), "mag"),
+    ("mag", "delayed"): (_check_delay(0.5), "mag"),
     ("mag", "intermittent"): (_check_intermittent, _mag),
     ("baro", "off"): (_check_none, _baro_alt),
     ("baro", "stuck"): (_check_stuck, _baro_alt),
@@ -302,6 +327,7 @@ EFFECTS = {
     ("baro", "intermittent"): (_check_intermittent, _baro_alt),
     ("gps", "off"): (_check_none, _gps_lat),
     ("gps", "stuck"): (_check_stuck, _gps_lat),
+    ("gps", "garbage"): (_check_gps_garbage, _gps_vel),
     ("gps", "wrong"): (_check_shift(50.0 / 111_195.0), _gps_lat),  # 50 m north in degrees
     ("gps", "slow"): (_check_delay(0.25), "gps"),
     ("gps", "delayed"): (_check_delay(0.5), "gps"),

@@ -15,16 +15,20 @@ motor      ``off`` (no power: the rotor spins down as its motor model says); ``e
            ``instance`` is PX4's motor number (the output channel, 1-based); 0: every motor.
 accel,     ``stuck`` (the last sample before the fault, repeated with fresh timestamps), ``bias``
 gyro, mag  (``vector`` added, in the sensor's unit and axes), ``noise`` (white noise added so the
-           total per-sample σ is ``value`` × the configured one), ``interference`` (mag only: a
-           field of ``vector`` gauss per ampere of the motors' total current, as a power lead near
-           the compass makes), ``dropout`` (mag only: no samples), ``intermittent`` (mag, baro
-           and gps: samples for the first half of every ``value`` s from the fault's start, none for the
-           second half, a loose connector).
+           total per-sample σ is ``value`` × the configured one), ``delay`` (``value`` s; the gyro
+           and the accelerometer come in one IMU sample, so either delays both), ``interference``
+           (mag only: a field of ``vector`` gauss per ampere of the motors' total current, as a
+           power lead near the compass makes), ``dropout`` (mag only: no samples), ``intermittent``
+           (mag, baro and gps: samples for the first half of every ``value`` s from the fault's
+           start, none for the second half, a loose connector).
 baro       ``dropout``, ``stuck``, ``bias`` (``value`` m added to the pressure altitude, the pressure
            moved consistently by the ISA), ``noise``, ``delay`` (``value`` s), ``intermittent``.
 gps        ``dropout``, ``stuck``, ``no_fix`` (fix type 1 NO_FIX, no satellites), ``bias`` (``vector`` m
-           N, E, D added to the position: a jump), ``jamming`` (eph and epv grow by ``value`` m per s
-           and one satellite is lost every 2 s; below 4 the fix is lost), ``delay``, ``intermittent``.
+           N, E, D added to the position: a jump), ``noise`` (white position and velocity noise, the
+           total per-fix σ ``value`` × the configured white one; eph/epv stay: the receiver does not
+           know), ``jamming`` (eph and epv grow by ``value`` m per s, one satellite is lost every 2 s,
+           below 4 the fix is lost, and the position wanders off by as much as eph/epv say: see
+           :class:`_Wander`), ``delay``, ``intermittent``.
 battery    ``cell`` (``value`` cells of the pack fail short: its voltage drops by their share).
 =========  ===========================================================================================
 """
@@ -44,16 +48,25 @@ from mavsitl.config import param
 
 KINDS: dict[str, tuple[str, ...]] = {
     "motor": ("off", "efficiency", "prop_lost"),
-    "accel": ("stuck", "bias", "noise"),
-    "gyro": ("stuck", "bias", "noise"),
-    "mag": ("dropout", "stuck", "bias", "noise", "interference", "intermittent"),
+    "accel": ("stuck", "bias", "noise", "delay"),
+    "gyro": ("stuck", "bias", "noise", "delay"),
+    "mag": ("dropout", "stuck", "bias", "noise", "interference", "delay", "intermittent"),
     "baro": ("dropout", "stuck", "bias", "noise", "delay", "intermittent"),
-    "gps": ("dropout", "stuck", "no_fix", "bias", "jamming", "delay", "intermittent"),
+    "gps": ("dropout", "stuck", "no_fix", "bias", "noise", "jamming", "delay", "intermittent"),
     "battery": ("cell",),
 }
 FAULT_STREAM = 0xFA17  # the faults' generator: SeedSequence([seed, FAULT_STREAM])
 JAMMING_SATELLITE_LOSS_S = 2.0
 MIN_FIX_SATELLITES = 4
+# The jammed fix's wander: slow against the 10 Hz fixes and EKF2's innovation gates (it reads as a
+# drift, not as noise, as a real degraded solution does), fast enough that its RMS over a minute is
+# the eph it reports rather than one frozen offset.
+JAMMING_WANDER_TIME_S = 5.0
+
+
+def _sample_of(unit: str) -> str:
+    """The sample a unit's faults act on: the gyro and the accelerometer share the IMU's."""
+    return "imu" if unit in ("accel", "gyro") else unit
 
 
 @dataclasses.dataclass(frozen=True, slots=True, kw_only=True)
@@ -148,14 +161,54 @@ def _silent(faults: list[FaultSpec], t_us: int) -> bool:
     return False
 
 
-def _noise_sigmas(sensor_config: Any) -> dict[str, float]:
-    """Per-sample white-noise σ of each sensor as configured (density × √rate)."""
+def _noise_sigmas(sensor_config: Any) -> dict[str, Any]:
+    """Per-sample white-noise σ of each sensor as configured (density × √rate); the GPS's per axis,
+    position N, E, D (m) then velocity N, E, D (m/s)."""
     c = sensor_config
     imu_hz = c.imu.rate_hz
+    g = c.gps
     return {"accel": c.imu.accel.noise_density_m_s2_per_sqrt_Hz * math.sqrt(imu_hz),
             "gyro": c.imu.gyro.noise_density_rad_s_per_sqrt_Hz * math.sqrt(imu_hz),
             "mag": c.mag.noise_density_gauss_per_sqrt_Hz * math.sqrt(c.mag.rate_hz),
-            "baro": c.baro.pressure_noise_sigma_Pa}
+            "baro": c.baro.pressure_noise_sigma_Pa,
+            "gps": np.array([g.horizontal_noise_sigma_m, g.horizontal_noise_sigma_m, g.vertical_noise_sigma_m,
+                             g.horizontal_velocity_noise_sigma_m_s, g.horizontal_velocity_noise_sigma_m_s,
+                             g.vertical_velocity_noise_sigma_m_s])}
+
+
+class _Wander:
+    """How far a jammed fix has wandered: per axis (N, E, D) a critically damped second-order
+    Gauss-Markov process x'' + 2a x' + a² x = √(4a³) w (a = 1/τ, w unit white noise), stationary with
+    var x = 1, var x' = a² and no cross term, scaled by the σ the caller asks for. Second order so
+    that the velocity error is the position error's own rate (σ x', the growth of σ left out: it is
+    unbounded at the onset), not an independent noise an estimator would see disagree with it."""
+
+    def __init__(self, rng: np.random.Generator, tau_s: float) -> None:
+        self._rng = rng
+        self._a = 1.0 / tau_s
+        self._x: np.ndarray | None = None  # (3, 2): (x, x') per axis
+        self._t_us = 0
+        self._steps: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+    def offsets(self, t_us: int, sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(position m, velocity m/s) NED of the fix at ``t_us``, the process at ``sigma`` (3,)."""
+        a = self._a
+        if self._x is None:
+            # From its stationary law: σ x has the asked-for RMS from the first fix on.
+            self._x = self._rng.standard_normal((3, 2)) * (1.0, a)
+        elif t_us > self._t_us:
+            dt_us = t_us - self._t_us
+            step = self._steps.get(dt_us)
+            if step is None:
+                from mavsitl.physics.wind import discretize_closed_form
+
+                # The Dryden v/w filters' double pole: their exact discretization, one block of it.
+                phi, chol = discretize_closed_form(a, a, a, 4.0 * a**3, dt_us * 1e-6)
+                step = self._steps[dt_us] = (phi[1:3, 1:3].T.copy(), chol[1:3, 1:3].T.copy())
+            phi_t, chol_t = step
+            self._x = self._x @ phi_t + self._rng.standard_normal((3, 2)) @ chol_t
+        self._t_us = max(self._t_us, t_us)
+        return sigma * self._x[:, 0], sigma * self._x[:, 1]
 
 
 class Faults:
@@ -175,6 +228,8 @@ class Faults:
         self._held: dict[str, Any] = {}   # the sample a stuck sensor repeats
         self._delayed: dict[str, collections.deque] = {}
         self._rngs: dict[int, np.random.Generator] = {}
+        self._wanders: dict[int, _Wander] = {}
+        self._imu_given: Any = None  # the IMU sample the autopilot got at the last block
 
     def check(self, spec: FaultSpec) -> None:
         """ValueError when ``spec`` cannot be injected here (see :func:`check_fits`)."""
@@ -198,6 +253,7 @@ class Faults:
                 continue
             ended += 1
             rng = self._rngs.pop(id(s))
+            self._wanders.pop(id(s), None)
             self.specs.remove(s)
             run_s = t_us * 1e-6 - s.start_s
             if run_s > 0.0:
@@ -221,10 +277,12 @@ class Faults:
             return
         for s in active:
             if s not in self.active and s.kind == "stuck":
-                self._held[s.unit] = self._last.get("imu" if s.unit in ("accel", "gyro") else s.unit)
+                self._held[s.unit] = self._last.get(_sample_of(s.unit))
         for s in self.active:
             if s not in active and s.kind == "delay":
-                self._delayed.pop(s.unit, None)  # back to live samples; the held-back ones are lost
+                name = _sample_of(s.unit)
+                if not any(a.kind == "delay" and _sample_of(a.unit) == name for a in active):
+                    self._delayed.pop(name, None)  # back to live samples; the held-back ones are lost
         self.active = active
         self._apply_rotors()
         self._apply_battery()
@@ -276,14 +334,21 @@ class Faults:
         for unit in ("accel", "gyro", "mag", "baro", "gps"):
             stuck = unit in by_unit and any(s.kind == "stuck" for s in by_unit[unit])
             if stuck and self._held.get(unit) is None:
-                self._held[unit] = self._last.get("imu" if unit in ("accel", "gyro") else unit)
+                self._held[unit] = self._last.get(_sample_of(unit))
         # Stuck first, then the additive faults, whatever order they were injected in.
         for faults in by_unit.values():
             faults.sort(key=lambda f: f.kind != "stuck")
-        if imu is not None and ("accel" in by_unit or "gyro" in by_unit):
+        imu_faults = by_unit.get("accel", []) + by_unit.get("gyro", [])
+        if imu is not None and imu_faults:
             imu = self._imu(imu, by_unit)
+        if any(s.kind == "delay" for s in imu_faults):
+            due = self._delay("imu", imu, imu_faults, t_us)
+            # Nothing due yet (the delay's first value s): the last sample again, as the engine does
+            # for an IMU slower than the block; a gap would be a dropout, which HIL cannot carry.
+            imu = due if due is not None else self._imu_given
+        self._imu_given = imu
         if "mag" in by_unit:
-            mag = self._mag(mag, by_unit["mag"], t_us)
+            mag = self._delay("mag", self._mag(mag, by_unit["mag"], t_us), by_unit["mag"], t_us)
         if "baro" in by_unit:
             baro = self._delay("baro", self._baro(baro, by_unit["baro"], t_us), by_unit["baro"], t_us)
         if "gps" in by_unit:
@@ -355,25 +420,47 @@ class Faults:
                 out = dataclasses.replace(out, fix_type=1, satellites_visible=0)
             elif s.kind == "bias":
                 out = self._gps_moved(out, s.vector)
+            elif s.kind == "noise":
+                sigma = self._sigma.get("gps", 0.0) * math.sqrt(s.value**2 - 1.0)
+                e = sigma * self._rngs[id(s)].standard_normal(6)
+                out = self._gps_moved(out, e[:3], e[3:])
             elif s.kind == "jamming":
                 since_s = max(0.0, out.t_us * 1e-6 - s.start_s)  # on the fix's own clock
                 sats = max(0, out.satellites_visible - int(since_s // JAMMING_SATELLITE_LOSS_S))
                 fix = out.fix_type if sats >= MIN_FIX_SATELLITES else 1
-                out = dataclasses.replace(out, eph_m=out.eph_m + s.value * since_s,
-                                          epv_m=out.epv_m + s.value * since_s,
+                eph0, epv0 = out.eph_m, out.epv_m
+                eph, epv = eph0 + s.value * since_s, epv0 + s.value * since_s
+                # On top of the healthy error (eph0, epv0: its own RMS) so that the total's RMS is
+                # the grown eph (DRMS: N and E share it) and epv.
+                sig_h = math.sqrt(0.5 * (eph * eph - eph0 * eph0))
+                sigma = np.array([sig_h, sig_h, math.sqrt(epv * epv - epv0 * epv0)])
+                wander = self._wanders.get(id(s))
+                if wander is None:
+                    wander = self._wanders[id(s)] = _Wander(self._rngs[id(s)], JAMMING_WANDER_TIME_S)
+                dp, dv = wander.offsets(out.t_us, sigma)
+                out = dataclasses.replace(self._gps_moved(out, dp, dv), eph_m=eph, epv_m=epv,
                                           satellites_visible=sats, fix_type=fix)
         return out
 
-    def _gps_moved(self, gps: Any, offset_ned_m: Any) -> Any:
+    def _gps_moved(self, gps: Any, offset_ned_m: Any, dv_ned_m_s: Any = None) -> Any:
         from mavsitl.geodesy import LocalFrame
 
         frame = LocalFrame(self.engine.home)
         n, e, d = frame.to_ned(gps.lat_deg, gps.lon_deg, gps.alt_msl_m)
         lat, lon, alt = frame.to_geodetic(n + offset_ned_m[0], e + offset_ned_m[1], d + offset_ned_m[2])
-        return dataclasses.replace(gps, lat_deg=lat, lon_deg=lon, alt_msl_m=alt)
+        if dv_ned_m_s is None:
+            return dataclasses.replace(gps, lat_deg=lat, lon_deg=lon, alt_msl_m=alt)
+        vn, ve, vd = (float(x) for x in np.add(gps.vel_ned_m_s, dv_ned_m_s))
+        course = math.degrees(math.atan2(ve, vn)) % 360.0
+        # As the GPS model: a tiny negative angle rounds up to 360.0, out of [0, 360).
+        course = 0.0 if course >= 360.0 else course
+        return dataclasses.replace(gps, lat_deg=lat, lon_deg=lon, alt_msl_m=alt,
+                                   vel_ned_m_s=np.array((vn, ve, vd)), ground_speed_m_s=math.hypot(vn, ve),
+                                   course_deg=course)
 
     def _delay(self, name: str, sample: Any, faults: list[FaultSpec], t_us: int) -> Any:
-        delay = next((s.value for s in faults if s.kind == "delay"), None)
+        # The longest, when the gyro and the accelerometer both delay their one IMU sample.
+        delay = max((s.value for s in faults if s.kind == "delay"), default=None)
         if delay is None:
             return sample
         q = self._delayed.setdefault(name, collections.deque())
@@ -420,13 +507,19 @@ _FROM_TYPE: dict[tuple[str, str], tuple[str, float, tuple[float, float, float]]]
     ("gyro", "stuck"): ("stuck", math.nan, _NONE),
     ("gyro", "garbage"): ("noise", GARBAGE_NOISE_FACTOR, _NONE),
     ("gyro", "wrong"): ("bias", math.nan, WRONG_BIAS["gyro"]),
+    ("gyro", "slow"): ("delay", SLOW_DELAY_S, _NONE),
+    ("gyro", "delayed"): ("delay", DELAYED_DELAY_S, _NONE),
     ("accel", "stuck"): ("stuck", math.nan, _NONE),
     ("accel", "garbage"): ("noise", GARBAGE_NOISE_FACTOR, _NONE),
     ("accel", "wrong"): ("bias", math.nan, WRONG_BIAS["accel"]),
+    ("accel", "slow"): ("delay", SLOW_DELAY_S, _NONE),
+    ("accel", "delayed"): ("delay", DELAYED_DELAY_S, _NONE),
     ("mag", "off"): ("dropout", math.nan, _NONE),
     ("mag", "stuck"): ("stuck", math.nan, _NONE),
     ("mag", "garbage"): ("noise", GARBAGE_NOISE_FACTOR, _NONE),
     ("mag", "wrong"): ("bias", math.nan, WRONG_BIAS["mag"]),
+    ("mag", "slow"): ("delay", SLOW_DELAY_S, _NONE),
+    ("mag", "delayed"): ("delay", DELAYED_DELAY_S, _NONE),
     ("mag", "intermittent"): ("intermittent", INTERMITTENT_PERIOD_S, _NONE),
     ("baro", "off"): ("dropout", math.nan, _NONE),
     ("baro", "stuck"): ("stuck", math.nan, _NONE),
@@ -437,6 +530,7 @@ _FROM_TYPE: dict[tuple[str, str], tuple[str, float, tuple[float, float, float]]]
     ("baro", "intermittent"): ("intermittent", INTERMITTENT_PERIOD_S, _NONE),
     ("gps", "off"): ("dropout", math.nan, _NONE),
     ("gps", "stuck"): ("stuck", math.nan, _NONE),
+    ("gps", "garbage"): ("noise", GARBAGE_NOISE_FACTOR, _NONE),
     ("gps", "wrong"): ("bias", math.nan, WRONG_BIAS["gps"]),
     ("gps", "slow"): ("delay", SLOW_DELAY_S, _NONE),
     ("gps", "delayed"): ("delay", DELAYED_DELAY_S, _NONE),
@@ -448,8 +542,8 @@ _FROM_TYPE: dict[tuple[str, str], tuple[str, float, tuple[float, float, float]]]
 
 # Why a pair we have the unit for is not done, for the ground station's STATUSTEXT.
 _WHY_NOT: dict[tuple[str, str], str] = {
-    ("gyro", "off"): "the gyro and the accelerometer come in one IMU sample; use STUCK",
-    ("accel", "off"): "the gyro and the accelerometer come in one IMU sample; use STUCK",
+    ("gyro", "off"): "an IMU without samples is not modelled (HIL_SENSOR always carries them); use STUCK",
+    ("accel", "off"): "an IMU without samples is not modelled (HIL_SENSOR always carries them); use STUCK",
     ("motor", "stuck"): "a motor cannot be held at one speed here; use OFF or WRONG",
     ("battery", "off"): "the battery powers the motors; switching it off is not modelled",
 }
@@ -477,16 +571,17 @@ def from_inject_failure(unit: int, failure_type: int, instance: int, t_s: float)
     ========  =========  ======  =========  ============  =============  ============
     unit      OFF        STUCK   GARBAGE    WRONG         SLOW, DELAYED  INTERMITTENT
     ========  =========  ======  =========  ============  =============  ============
-    gyro      —          stuck   noise ×10  +0.1 rad/s x  —              —
-    accel     —          stuck   noise ×10  +1 m/s² x     —              —
-    mag       dropout    stuck   noise ×10  +0.2 G x      —              2 s period
+    gyro      —          stuck   noise ×10  +0.1 rad/s x  0.25 s, 0.5 s  —
+    accel     —          stuck   noise ×10  +1 m/s² x     0.25 s, 0.5 s  —
+    mag       dropout    stuck   noise ×10  +0.2 G x      0.25 s, 0.5 s  2 s period
     baro      dropout    stuck   noise ×10  +20 m         0.25 s, 0.5 s  2 s period
-    gps       dropout    stuck   —          +50 m north   0.25 s, 0.5 s  2 s period
+    gps       dropout    stuck   noise ×10  +50 m north   0.25 s, 0.5 s  2 s period
     battery   —          —       —          1 cell fails  —              —
     motor     off        —       —          thrust ×0.5   —              —
     ========  =========  ======  =========  ============  =============  ============
 
-    "—" is UNSUPPORTED; OK ends the unit's faults. Raises :class:`UnsupportedFailure` for a unit the
+    "—" is UNSUPPORTED; OK ends the unit's faults. A gyro or accelerometer delay delays the whole IMU
+    sample (they come in one). Raises :class:`UnsupportedFailure` for a unit the
     vehicle lacks or a pair marked "—", ValueError for an instance that does not exist (one of each
     sensor and the battery: 0 or 1; a motor: 0 to 16, checked against the airframe by the engine).
     """
