@@ -224,3 +224,52 @@ def test_turbulence_without_a_mean_wind_drifts_at_the_levels_wind():
     assert w._min_airspeed_m_s == pytest.approx(15 * W.KT_M_S)
     w = W.Wind(W.WindConfig(turbulence="light", speed_m_s=3.0), np.random.default_rng(0), 0.02)
     assert w._min_airspeed_m_s == W.MIN_AIRSPEED_M_S
+
+
+def _axes_twins(v_ned_m_s, speed_m_s=5.0, from_deg=270.0, seed=4):
+    """A Wind stepped with the vehicle at v_ned_m_s, and its twin's filter outputs (u, v, w) fed the
+    same airspeed directly: the same generator, so the same draws."""
+    cfg = W.WindConfig(speed_m_s=speed_m_s, from_deg=from_deg, turbulence="moderate")
+    p = np.array([0.0, 0.0, -20.0])
+    w, twin = W.Wind(cfg, np.random.default_rng(seed)), W.Wind(cfg, np.random.default_rng(seed))
+    mean = np.array(w.mean_ned_m_s(20.0))
+    airspeed = float(np.linalg.norm(np.asarray(v_ned_m_s) - mean))
+    got, uvw = [], []
+    for k in range(200):
+        w.step(k * 20_000, p, np.asarray(v_ned_m_s, dtype=float))
+        got.append(w.turbulence_ned_m_s.copy())
+        uvw.append(twin.turbulence_step(20.0, max(airspeed, W.MIN_AIRSPEED_M_S)))
+    return mean, np.array(got), np.array(uvw)
+
+
+def test_a_vehicle_flying_crosswind_gets_the_longitudinal_turbulence_along_its_own_airspeed():
+    """10 m/s north in a 5 m/s wind from the west (the air goes east): the relative wind, the mean air
+    relative to the vehicle, is (−10, 5) m/s, so u lies along (−10, 5)/√125 — not along the mean wind
+    (east) — and v 90° to its right, w down; each NED component is exactly that rotation of the
+    filters' (u, v, w)."""
+    v_vehicle = (10.0, 0.0, 0.0)
+    mean, got, uvw = _axes_twins(v_vehicle)
+    rel = (mean - np.array(v_vehicle))[:2]
+    ax = rel / np.linalg.norm(rel)
+    right = np.array([-ax[1], ax[0]])  # 90° clockwise from the axis, seen from above (NED)
+    assert got[:, 0] == pytest.approx(uvw[:, 0] * ax[0] + uvw[:, 1] * right[0], abs=1e-12)
+    assert got[:, 1] == pytest.approx(uvw[:, 0] * ax[1] + uvw[:, 1] * right[1], abs=1e-12)
+    assert got[:, 2] == pytest.approx(uvw[:, 2], abs=1e-12)
+    assert got @ np.r_[ax, 0.0] == pytest.approx(uvw[:, 0], abs=1e-12)  # along its airspeed: u
+    # Along the mean wind (east) it would have been u: it is not.
+    assert not np.allclose(got[:, 1], uvw[:, 0], atol=1e-3)
+
+
+def test_below_the_axis_floor_the_turbulence_axes_are_the_mean_winds():
+    """Drifting with the air (0.5 m/s of horizontal airspeed, under AXIS_MIN_AIRSPEED_M_S), the
+    direction of the relative wind means nothing: u lies along the mean wind (east, from 270°)."""
+    mean, got, uvw = _axes_twins((0.5, 5.0, 0.0))
+    assert got[:, 1] == pytest.approx(uvw[:, 0], abs=1e-12)   # u east
+    assert got[:, 0] == pytest.approx(-uvw[:, 1], abs=1e-12)  # v to its right: south
+    assert got[:, 2] == pytest.approx(uvw[:, 2], abs=1e-12)
+
+
+def test_in_a_hover_the_turbulence_axes_are_the_mean_winds():
+    mean, got, uvw = _axes_twins((0.0, 0.0, 0.0), from_deg=0.0)  # from the north: the air goes south
+    assert got[:, 0] == pytest.approx(-uvw[:, 0], abs=1e-12)
+    assert got[:, 1] == pytest.approx(-uvw[:, 1], abs=1e-12)

@@ -8,20 +8,23 @@ only through the airspeed (the kernel's drag uses v − wind), never as a force 
   profile with the height above home: ``constant``; ``power``, u(h) = u_ref (h / h_ref)^α (the
   Hellmann law, α = 1/7 for open country); ``log``, u(h) = u_ref ln(h / z0) / ln(h_ref / z0) (the
   neutral surface layer, z0 = 0.03 m for open flat terrain, Wieringa 1992).
-- **Dryden turbulence**, the low-altitude forms of MIL-F-8785C §3.7.2 (MIL-HDBK-1797 Appendix B):
-  scales L_w = h, L_u = L_v = h / (0.177 + 0.000823 h)^1.2 and intensities σ_w = 0.1 W20,
-  σ_u = σ_v = σ_w / (0.177 + 0.000823 h)^0.4 (h in ft, 10 ≤ h ≤ 1000, clamped), W20 the wind at
-  20 ft: 15, 30, 45 kt for light, moderate, severe, or the mean wind's own at 6.1 m. Each component
-  is white noise through the spec's transfer function at the airspeed V (the speed of the vehicle
-  through the mean air mass, at least ``MIN_AIRSPEED_M_S``):
+- **Dryden turbulence**, the low-altitude forms of MIL-F-8785C §3.7.2 (MIL-HDBK-1797 Appendix B): scales
+  L_w = h, L_u = L_v = h / (0.177 + 0.000823 h)^1.2 and intensities σ_w = 0.1 W20, σ_u = σ_v = σ_w /
+  (0.177 + 0.000823 h)^0.4 (h in ft, 10 ≤ h ≤ 1000, clamped), W20 the wind at 20 ft: 15, 30, 45 kt for
+  light, moderate, severe, or the mean wind's own at 6.1 m. Each component is white noise through the
+  spec's transfer function at the airspeed V (the speed of the vehicle through the mean air mass, at
+  least ``MIN_AIRSPEED_M_S``):
   H_u(s) = σ_u √(2 L_u / (π V)) / (1 + (L_u / V) s),
   H_v,w(s) = σ √(L / (π V)) (1 + √3 (L / V) s) / (1 + (L / V) s)²,
-  so that |H(jω)|² is the spec's one-sided PSD Φ(ω). u lies along the mean wind, v 90° to its right,
-  w down. The filters are discretized exactly for the update interval (the state transition and the
-  process noise by Van Loan's method), so the sampled process has exactly the continuous one's
+  so that |H(jω)|² is the spec's one-sided PSD Φ(ω). u lies along the relative wind (the air's velocity
+  relative to the vehicle, mean wind − v, horizontal part: the spec's axes follow the flight path through
+  the air), v 90° to its right, w down; below ``AXIS_MIN_AIRSPEED_M_S`` of horizontal airspeed that
+  direction is the vehicle's own wobble, and u lies along the mean wind instead (the same axes in a hover
+  in a steady wind). The filters are discretized exactly for the update interval (the state transition
+  and the process noise by Van Loan's method), so the sampled process has exactly the continuous one's
   covariance; they are recomputed when V or h moves to another 5 % bucket. The turbulence is updated
-  every ``TURBULENCE_DT_S`` (50 Hz, more than 10× the highest corner frequency V/L of the forms at
-  the 10 ft floor and 15 m/s) and held in between: it costs the loop a fifth of a per-block update.
+  every ``TURBULENCE_DT_S`` (50 Hz, more than 10× the highest corner frequency V/L of the forms at the
+  10 ft floor and 15 m/s) and held in between: it costs the loop a fifth of a per-block update.
 - **Discrete gusts** of the 1 − cos shape (CS-25.341): u(t) = (U/2)(1 − cos(2π (t − t0) / T)) for
   t0 ≤ t ≤ t0 + T, zero outside, horizontal from ``from_deg`` plus an optional vertical part.
 """
@@ -46,6 +49,9 @@ MAX_HEIGHT_M = 1000.0 * FT_M   # ... to 1000 ft
 # Dryden's shaping filters have time constants L/V: a hovering vehicle in calm air (V → 0) would
 # freeze the field. 1 m/s keeps L/V at most ~L seconds, the eddies a still vehicle sees drift past.
 MIN_AIRSPEED_M_S = 1.0
+# Below this horizontal airspeed the relative wind's direction is set by the vehicle's own small
+# motions and would spin the turbulence axes about; the mean wind's direction is used instead.
+AXIS_MIN_AIRSPEED_M_S = 1.0
 TURBULENCE_DT_S = 0.02
 _BUCKET = math.log(1.05)
 _MAX_CACHED = 512
@@ -224,6 +230,8 @@ class Wind:
         else:
             self._w20 = W20_BY_LEVEL_M_S[level]
         self._x = np.zeros(5)
+        self._phi_x = np.empty(5)  # work buffers: the per-update path allocates no arrays
+        self._uvw = np.zeros(3)
         # Without a mean wind the eddies of a turbulence level still drift past a hovering vehicle
         # with the wind that level stands for (W20); at 1 m/s they would be a quasi-static offset.
         self._min_airspeed_m_s = max(MIN_AIRSPEED_M_S, self._w20 if cfg.speed_m_s == 0.0 else 0.0)
@@ -281,7 +289,11 @@ class Wind:
         return got
 
     def turbulence_step(self, height_m: float, airspeed_m_s: float) -> np.ndarray:
-        """Advance the Dryden filters by dt_s; the (u, v, w) turbulence in the mean-wind axes."""
+        """Advance the Dryden filters by dt_s; the (u, v, w) turbulence in the spec's axes (a new array)."""
+        return self._advance(height_m, airspeed_m_s).copy()
+
+    def _advance(self, height_m: float, airspeed_m_s: float) -> np.ndarray:
+        """turbulence_step into a buffer that the next call overwrites."""
         got = self._filters(height_m, airspeed_m_s)
         phi, chol, C, sd = got
         if got is not self._current:
@@ -297,9 +309,11 @@ class Wind:
             # In blocks: one generator call per 1024 steps instead of one per step.
             self._noise = self._rng.standard_normal((1024, 5))
             self._k = 0
-        self._x = phi @ self._x + chol @ self._noise[self._k]
+        np.dot(phi, self._x, out=self._phi_x)
+        np.dot(chol, self._noise[self._k], out=self._x)
+        self._x += self._phi_x
         self._k += 1
-        return C @ self._x
+        return np.dot(C, self._x, out=self._uvw)
 
     def step(self, t_us: int, p_ned_m: np.ndarray, v_ned_m_s: np.ndarray) -> np.ndarray:
         """The wind at the vehicle (NED, m/s) for the next dt_s; also kept in ``wind_ned_m_s``."""
@@ -312,11 +326,19 @@ class Wind:
             t = self.turbulence_ned_m_s
             if t_us >= self._next_turbulence_us:
                 self._next_turbulence_us = t_us + self._dt_us
-                airspeed = math.sqrt((v_ned_m_s[0] - mn) ** 2 + (v_ned_m_s[1] - me) ** 2
-                                     + (v_ned_m_s[2] - md) ** 2)
-                u, v, w = self.turbulence_step(height_m, max(airspeed, self._min_airspeed_m_s))
-                to_n, to_e = self._to_n, self._to_e
-                # u along the mean wind, v 90° to its right (east of a northward wind), w down.
-                t[0], t[1], t[2] = u * to_n - v * to_e, u * to_e + v * to_n, w
+                # The relative wind (the mean air's velocity relative to the vehicle): its sign makes
+                # the axes those of the mean wind in a hover, so a vehicle that starts moving turns
+                # them instead of flipping them.
+                rn, re, rd = mn - v_ned_m_s[0], me - v_ned_m_s[1], md - v_ned_m_s[2]
+                horizontal2 = rn * rn + re * re
+                airspeed = math.sqrt(horizontal2 + rd * rd)
+                u, v, w = self._advance(height_m, max(airspeed, self._min_airspeed_m_s))
+                if horizontal2 > AXIS_MIN_AIRSPEED_M_S * AXIS_MIN_AIRSPEED_M_S:
+                    k = 1.0 / math.sqrt(horizontal2)
+                    ax_n, ax_e = rn * k, re * k
+                else:
+                    ax_n, ax_e = self._to_n, self._to_e
+                # u along the axis, v 90° to its right (east of a northward one), w down.
+                t[0], t[1], t[2] = u * ax_n - v * ax_e, u * ax_e + v * ax_n, w
             out += t
         return out
