@@ -117,9 +117,13 @@ def test_square_numbers_match_the_flight_plan(square):
     r, c = square["report"], square["checks"]
     # Take off to 10 m: the peak is the target plus a small overshoot.
     assert 10.0 <= c["max_altitude_m"]["measured"] < 10.5
-    # Below MPC_LAND_ALT2 the descent is MPC_LAND_SPEED = 0.7 m/s: the touchdown speed.
-    assert c["max_touchdown_speed_m_s"]["measured"] == pytest.approx(0.7, abs=0.05)
-    assert len(r["touchdowns"]) == 1 and not r["touchdowns"][0]["crashed"]
+    # Below MPC_LAND_ALT2 the descent is MPC_LAND_SPEED = 0.7 m/s; the ground cushion under the rotors
+    # slows the last half metre (tests/test_ground_contact.py compares the landing with it on and off).
+    assert 0.55 < c["max_touchdown_speed_m_s"]["measured"] <= 0.7 + 0.05
+    # The feet settle flat over a few tens of ms; the thrust, upright again, can lift it once more by
+    # a hop: any later contact is a settling one, far below the landing's speed.
+    first, *settling = r["touchdowns"]
+    assert not first["crashed"] and all(td["speed_m_s"] < 0.1 for td in settling)
     # The run ends at the first logged tick (50 Hz) at or after the disarm on the ground.
     disarm = next(e["t_s"] for e in r["events"] if e["text"] == "Disarmed by landing")
     assert c["finished_before_s"]["measured"] == pytest.approx(disarm, abs=1e-9)
@@ -225,17 +229,25 @@ def test_terminate_in_flight_is_a_crash(tmp_path):
     assert rep["run"]["outcome"] == "crashed"
     td = rep["touchdowns"]
     assert len(td) == 1 and td[0]["crashed"]
-    # Energy bound of the fall from the terminate instant (rotors spin down, drag): v ≤ √(v0² + 2gh).
+    # The fall from the terminate instant with the body's quadratic drag and no thrust is the fastest
+    # it can be: v² = v_t² + (v0² − v_t²)·exp(−2gh/v_t²), v_t² = m·g/c_z; the rotors spinning down
+    # still lift a little, so the touchdown is a few per cent slower.
     lg = np.load(tmp_path / "l.npz")
     t_kill = rep["actions"][2]["fired_s"]
     i = int(np.argmin(np.abs(lg["t_s"] - t_kill)))
     h, vz0 = -lg["p_ned_m"][i, 2], lg["v_ned_m_s"][i, 2]
-    g = S.load_scenario(p).airframe.gravity_m_s2  # the pelican's 9.81
+    af = S.load_scenario(p).airframe
+    g = af.gravity_m_s2  # the pelican's 9.81
+    assert af.drag.linear_N_per_m_s[2] == 0.0  # the closed form is for quadratic drag alone
+    vt2 = af.mass_kg * g / af.drag.quadratic_N_per_m2_s2[2]
+
+    def v_fall(height_m: float) -> float:
+        return math.sqrt(vt2 + (vz0**2 - vt2) * math.exp(-2 * g * height_m / vt2))
+
     # Contact is resolved at the end of the 1 ms physics step that crossed z = 0, up to one step's
     # travel (v·dt ≈ 1 cm) below the ground: that much more fall height at most.
-    v_free = math.sqrt(vz0**2 + 2 * g * h)
-    v_free = math.sqrt(vz0**2 + 2 * g * (h + v_free * 1e-3))
-    assert 0.97 * v_free < td[0]["speed_m_s"] <= v_free
+    v_max = v_fall(h + v_fall(h) * 1e-3)
+    assert 0.97 * v_max < td[0]["speed_m_s"] <= v_max
     # The run stopped at the first logged tick after the crash: the vehicle lies on the ground.
     assert 0 <= rep["run"]["sim_time_s"] - td[0]["t_s"] < 0.02 and lg["p_ned_m"][-1, 2] == 0.0
     _, cases = _junit(tmp_path / "j.xml")

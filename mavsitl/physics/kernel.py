@@ -42,6 +42,8 @@ import numpy as np
 from numba import njit, prange
 
 NX_BASE = 15
+# How fast a vehicle that touches down tilted settles flat on its feet (rad/s): 10° in 87 ms.
+GROUND_LEVELING_RATE_RAD_S = 2.0
 NAUX_BASE = 8
 
 LEVEL_BASE = 0
@@ -249,7 +251,7 @@ def derivatives(x, inp, P, A5, xdot, aux):
 
 
 @njit(cache=True)
-def _ground_contact(x, x_prev, P, aux):
+def _ground_contact(x, x_prev, P, aux, dt):
     """Resolve contact with the ground plane z = 0 after a step; returns a STATUS_* code."""
     n = x.shape[0] - NX_BASE
     status = STATUS_OK
@@ -262,7 +264,7 @@ def _ground_contact(x, x_prev, P, aux):
         # Static friction: a vehicle resting on the ground does not slide or turn.
         x[0] = x_prev[0]
         x[1] = x_prev[1]
-        q0, q3 = x_prev[6], x_prev[9]
+        q0, q1, q2, q3 = x_prev[6], x_prev[7], x_prev[8], x_prev[9]
     else:
         speed = x[5]
         aux[6] = speed
@@ -270,22 +272,61 @@ def _ground_contact(x, x_prev, P, aux):
         if speed > P[P_CRASH_SPEED]:
             x[14 + n] = 1.0
             status = STATUS_CRASH
-        # Keep the heading, drop roll and pitch: the feet settle flat.
-        w, qx, qy, qz = x[6], x[7], x[8], x[9]
-        yaw = np.arctan2(2.0 * (w * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
-        q0 = np.cos(0.5 * yaw)
-        q3 = np.sin(0.5 * yaw)
+        q0, q1, q2, q3 = x[6], x[7], x[8], x[9]
+    # The feet settle flat: the vehicle rotates about the horizontal axis that brings body z to the
+    # vertical, at GROUND_LEVELING_RATE_RAD_S, and the body rates say so. Snapped flat in one step (as
+    # before), the rotation was invisible to the gyro, and an estimator kept the last tilt in flight:
+    # 9° into a 6 m/s wind leaked 1.6 m/s² of gravity into its horizontal velocity on the ground.
+    zx = 2.0 * (q1 * q3 + q0 * q2)  # body z in NED: the third column of R_nb
+    zy = 2.0 * (q2 * q3 - q0 * q1)
+    zz = 1.0 - 2.0 * (q1 * q1 + q2 * q2)
+    s = np.sqrt(zx * zx + zy * zy)
+    tilt = np.arctan2(s, zz)
+    wx = 0.0
+    wy = 0.0
+    wz = 0.0
+    if s > 1e-12:
+        step = GROUND_LEVELING_RATE_RAD_S * dt
+        angle = tilt if tilt < step else step
+        # Axis z_b × e3 (horizontal, NED), unit; the rotation acts in the world frame: q ← dq ⊗ q.
+        ax = zy / s
+        ay = -zx / s
+        c = np.cos(0.5 * angle)
+        sn = np.sin(0.5 * angle)
+        dx = ax * sn
+        dy = ay * sn
+        n0 = c * q0 - dx * q1 - dy * q2
+        n1 = c * q1 + dx * q0 + dy * q3
+        n2 = c * q2 + dy * q0 - dx * q3
+        n3 = c * q3 + dx * q2 - dy * q1
+        # The body rates of that rotation: R^T (axis · angle / dt), R of the attitude before it.
+        r00 = 1.0 - 2.0 * (q2 * q2 + q3 * q3)
+        r10 = 2.0 * (q1 * q2 + q0 * q3)
+        r01 = 2.0 * (q1 * q2 - q0 * q3)
+        r11 = 1.0 - 2.0 * (q1 * q1 + q3 * q3)
+        r02 = 2.0 * (q1 * q3 + q0 * q2)
+        r12 = 2.0 * (q2 * q3 - q0 * q1)
+        rate = angle / dt
+        wx = (r00 * ax + r10 * ay) * rate
+        wy = (r01 * ax + r11 * ay) * rate
+        wz = (r02 * ax + r12 * ay) * rate
+        if angle >= tilt:
+            # Flat: only the heading is left (exactly, not to rounding).
+            n1 = 0.0
+            n2 = 0.0
+        qn = np.sqrt(n0 * n0 + n1 * n1 + n2 * n2 + n3 * n3)
+        q0, q1, q2, q3 = n0 / qn, n1 / qn, n2 / qn, n3 / qn
     x[2] = 0.0
     x[3] = 0.0
     x[4] = 0.0
     x[5] = 0.0
     x[6] = q0
-    x[7] = 0.0
-    x[8] = 0.0
+    x[7] = q1
+    x[8] = q2
     x[9] = q3
-    x[10] = 0.0
-    x[11] = 0.0
-    x[12] = 0.0
+    x[10] = wx
+    x[11] = wy
+    x[12] = wz
     x[13 + n] = 1.0
     return status
 
@@ -336,7 +377,7 @@ def rk4_step(x, inp, dt, P, A5, aux, W):
         return STATUS_DIVERGED
     for i in range(6, 10):
         x[i] /= qn
-    status = _ground_contact(x, x0, P, aux)
+    status = _ground_contact(x, x0, P, aux, dt)
     # Outputs at the end of the step (what an IMU sampled now would feel).
     derivatives(x, inp, P, A5, k1, aux)
     if x[13 + n] > 0.5:
