@@ -251,6 +251,9 @@ def test_sys_status_sensor_bits_and_prearm(rig):
     veh.snap = dataclasses.replace(veh.snap, armable=False, gps_ok=False)
     s = of_type(exchange(link, gs, t_us=1_000_000), "SYS_STATUS")[0]
     assert not s.onboard_control_sensors_health & m2.MAV_SYS_STATUS_PREARM_CHECK
+    # Still present and enabled: QGroundControl updates "Ready to Fly" only while the bit is enabled.
+    assert s.onboard_control_sensors_present & m2.MAV_SYS_STATUS_PREARM_CHECK
+    assert s.onboard_control_sensors_enabled & m2.MAV_SYS_STATUS_PREARM_CHECK
     assert s.onboard_control_sensors_present & m2.MAV_SYS_STATUS_SENSOR_GPS
     assert not s.onboard_control_sensors_health & m2.MAV_SYS_STATUS_SENSOR_GPS
 

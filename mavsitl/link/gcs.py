@@ -21,7 +21,7 @@ and the legacy REQUEST_AUTOPILOT_CAPABILITIES (520).
 Telemetry, scheduled in simulated time, per link, changeable by SET_MESSAGE_INTERVAL (µs; 0 = the
 default, −1 = off) — the default rates in Hz are :data:`DEFAULT_RATES_HZ`:
 HEARTBEAT, SYS_STATUS (present/enabled/health bits of gyro, accel, mag, baro, GPS, control loops,
-battery; PREARM_CHECK when armable; the RC receiver present and healthy while MANUAL_CONTROL sticks
+battery; PREARM_CHECK always present and enabled, healthy when armable; the RC receiver present and healthy while MANUAL_CONTROL sticks
 are fresh, as PX4; the geofence health bit so MAVProxy does not report a breach),
 ATTITUDE, ATTITUDE_QUATERNION, GLOBAL_POSITION_INT (alt AMSL, relative_alt above home),
 LOCAL_POSITION_NED, GPS_RAW_INT (the GPS receiver's last fix), VFR_HUD, EXTENDED_SYS_STATE (landed
@@ -832,10 +832,14 @@ def to_mavlink_sys_status(mav, s: Snapshot, battery: Any):
         if s.manual_input:
             present |= rc
             health |= rc
+    # Always present and enabled, as PX4: QGroundControl reads "Ready to Fly" from the health bit only
+    # while the enabled bit is set, so a bit dropped with the checks left it showing ready.
+    present |= mavlink.MAV_SYS_STATUS_PREARM_CHECK
+    enabled |= mavlink.MAV_SYS_STATUS_PREARM_CHECK
     if s.armable:
-        present |= mavlink.MAV_SYS_STATUS_PREARM_CHECK
-        enabled |= mavlink.MAV_SYS_STATUS_PREARM_CHECK
         health |= mavlink.MAV_SYS_STATUS_PREARM_CHECK
+    else:
+        health &= ~mavlink.MAV_SYS_STATUS_PREARM_CHECK
     if battery is not None:
         mv = _clamp_int(battery.voltage_V * 1000, 0, 65534)
         ca = _clamp_int(battery.current_A * 100, -1, 32767)
