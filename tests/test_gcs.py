@@ -753,3 +753,15 @@ def test_a_busy_local_port_is_reported_with_the_link_name():
             gcs.GcsLink(FakeVehicle(), opts).open()
     finally:
         s.close()
+
+
+def test_timesync_answers_in_simulated_time_as_px4(rig):
+    """TIMESYNC with tc1 = 0 is answered with tc1 = the vehicle's clock in ns — the simulated one, as
+    PX4's in SITL — and the request's ts1 echoed, so a companion's offset estimate works at any speed."""
+    veh, link, gs = rig
+    t_us = 123_456_789
+    exchange(link, gs, t_us=t_us)
+    got = of_type(exchange(link, gs, gs.mav.timesync_encode(0, 42_000), t_us=t_us), "TIMESYNC")
+    assert [(m.tc1, m.ts1) for m in got] == [(t_us * 1000, 42_000)]
+    # An answer (tc1 ≠ 0) is not answered again.
+    assert of_type(exchange(link, gs, gs.mav.timesync_encode(5, 6), t_us=t_us), "TIMESYNC") == []

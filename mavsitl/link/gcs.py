@@ -21,8 +21,9 @@ and the legacy REQUEST_AUTOPILOT_CAPABILITIES (520).
 Telemetry, scheduled in simulated time, per link, changeable by SET_MESSAGE_INTERVAL (µs; 0 = the
 default, −1 = off) — the default rates in Hz are :data:`DEFAULT_RATES_HZ`:
 HEARTBEAT, SYS_STATUS (present/enabled/health bits of gyro, accel, mag, baro, GPS, control loops,
-battery; PREARM_CHECK always present and enabled, healthy when armable; the RC receiver present and healthy while MANUAL_CONTROL sticks
-are fresh, as PX4; the geofence health bit so MAVProxy does not report a breach),
+battery; PREARM_CHECK always present and enabled, healthy when armable; the RC receiver present and
+healthy while MANUAL_CONTROL sticks are fresh, as PX4; the geofence health bit so MAVProxy does not
+report a breach),
 ATTITUDE, ATTITUDE_QUATERNION, GLOBAL_POSITION_INT (alt AMSL, relative_alt above home),
 LOCAL_POSITION_NED, GPS_RAW_INT (the GPS receiver's last fix), VFR_HUD, EXTENDED_SYS_STATE (landed
 state), HOME_POSITION, BATTERY_STATUS (the battery model; without one, none, and SYS_STATUS claims no
@@ -1401,7 +1402,9 @@ class GcsLink:
                 )
         elif t == "TIMESYNC":
             if msg.tc1 == 0:
-                reply(self._mav.timesync_encode(time.monotonic_ns(), msg.ts1))
+                # In simulated time, as PX4 (its clock is the simulator's in SITL), so a companion's
+                # offset estimate (MAVROS) holds at any --speed; the wall clock drifted from it.
+                reply(self._mav.timesync_encode(self._t_us * 1000, msg.ts1))
         # HEARTBEAT of a GCS, REQUEST_DATA_STREAM (PX4 ignores it too), FTP, ...: nothing to answer.
 
     def _for_us(self, msg) -> bool:
