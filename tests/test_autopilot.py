@@ -346,9 +346,10 @@ def test_offboard_body_rates_are_flown_with_the_given_thrust():
     assert ap.controller.thrust_N == pytest.approx(sim.airframe.weight_N, rel=1e-12)
     assert ap.status.thrust == pytest.approx(hover, rel=1e-12)  # VFR_HUD throttle: the same scale
     assert abs(sim.vehicle.v_ned_m_s[2]) < 0.5  # hover thrust, level: no big climb or sink
-    # A rate setpoint needs a thrust in [0, 1].
-    ok, why = ap.set_offboard_setpoint(OffboardSetpoint(rates_frd_rad_s=(0.0, 0.0, 0.0)))
-    assert not ok and why == "Offboard body-rate setpoint denied: thrust nan outside [0, 1]"
+    # A rate setpoint without a thrust (THROTTLE_IGNORE) keeps the last one's, as PX4.
+    assert ap.set_offboard_setpoint(OffboardSetpoint(rates_frd_rad_s=(0.0, 0.0, 0.0))).accepted
+    assert ap._offboard.thrust == pytest.approx(hover, rel=1e-12)
+    # A thrust outside [0, 1] is refused.
     assert ap.set_offboard_rates((0.1, 0.0, 0.0), 1.5) == (
         False,
         "Offboard body-rate setpoint denied: thrust 1.5 outside [0, 1]",
@@ -371,3 +372,12 @@ def test_a_bad_change_speed_item_in_a_mission_set_in_code_is_skipped_with_a_warn
     warned = [e for e in ap.pop_events() if "Mission item 1: speed not changed" in e.text]
     assert len(warned) == 1 and warned[0].severity == mavlink.MAV_SEVERITY_WARNING
     assert ap.landed  # the flight went on to its landing
+
+
+def test_a_first_rate_setpoint_without_a_thrust_is_refused():
+    """THROTTLE_IGNORE keeps the last thrust; with no earlier attitude or rate setpoint there is none."""
+    sim = Simulator.from_options(airframe="iris", seed=1, log_rate_hz=0)
+    ok, why = sim.autopilot.set_offboard_setpoint(OffboardSetpoint(rates_frd_rad_s=(0.0, 0.0, 0.0)))
+    assert not ok and why == ("Offboard body-rate setpoint denied: thrust ignored, and no earlier "
+                              "attitude or rate setpoint to keep it from")
+    sim.close()

@@ -288,6 +288,10 @@ def test_mission_current_on_change_and_item_reached_once_per_item(rig):
     assert [m.seq for m in of_type(msgs, "MISSION_ITEM_REACHED")] == [0]
     msgs = exchange(link, gs, t_us=20_000)
     assert not of_type(msgs, "MISSION_ITEM_REACHED") and not of_type(msgs, "MISSION_CURRENT")
+    # Out of mission mode: mission_mode 2 (suspended), as PX4; 0 would be "unknown".
+    veh.snap = dataclasses.replace(veh.snap, mode="AUTO.LOITER", mission_current=2)
+    mc = of_type(exchange(link, gs, t_us=30_000), "MISSION_CURRENT")
+    assert [(m.seq, m.mission_mode) for m in mc] == [(2, 2)]
 
 
 def test_sys_status_rc_receiver_bits_follow_the_sticks_as_px4(rig):
@@ -668,13 +672,17 @@ def test_attitude_target_body_rates_and_yaw_rate_feed_forward(rig):
     assert sp.yaw_rate_rad_s == 0.75
     sp = send(0b111, (0.0, 0.0, 0.75), quat=q)
     assert math.isnan(sp.yaw_rate_rad_s)
-    # Nothing to fly, a thrust outside [0, 1], a throttle ignored: refused with one warning each.
-    for mask, thrust in ((att_ignore | 0b111, 0.5), (att_ignore, 1.5), (att_ignore | 64, 0.5)):
+    # Throttle ignored: passed on as NaN, the vehicle's "keep the last thrust" (PX4's THROTTLE_IGNORE),
+    # whatever the thrust field says.
+    sp = send(att_ignore | m2.ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE, (0.0, 0.0, 0.5), thrust=7.0)
+    assert math.isnan(sp.thrust) and sp.rates_frd_rad_s == (0.0, 0.0, 0.5)
+    # Nothing to fly, a thrust outside [0, 1]: refused with one warning each.
+    for mask, thrust in ((att_ignore | 0b111, 0.5), (att_ignore, 1.5)):
         assert send(mask, (0.0, 0.0, 0.5), thrust=thrust) is None
     assert send(att_ignore, (0.0, 0.0, 0.5), thrust=1.5) is None  # the same warning is not repeated
     warnings = [t for t in texts(gs.received) if t.startswith("SET_ATTITUDE_TARGET")]
-    assert len(warnings) == 3, warnings
-    assert "nothing to fly" in warnings[0] and "thrust 1.5" in warnings[1] and "thrust nan" in warnings[2]
+    assert len(warnings) == 2, warnings
+    assert "nothing to fly" in warnings[0] and "thrust 1.5" in warnings[1]
 
 
 def test_ping_is_answered_and_garbage_is_survived(rig):

@@ -188,6 +188,16 @@ def test_body_rate_setpoints_yaw_at_the_commanded_rate(flight):
     heading = np.unwrap(yaws)
     assert (heading[-1] - heading[0]) / (ts[-1] - ts[0]) == pytest.approx(yaw_rate, rel=0.05)
     assert abs(sim.vehicle.p_ned_m[2] - z0) < 0.5
+    # THROTTLE_IGNORE with a thrust field of 0: PX4 keeps the last thrust, so the vehicle neither
+    # drops nor climbs, and the rates still fly.
+    keep_sp = gs.mav.set_attitude_target_encode(
+        0, 1, 1, m2.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE | m2.ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE,
+        [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, yaw_rate, 0.0,
+    )
+    stream(f, keep_sp, 3.0)
+    assert ap.status.mode_name == "OFFBOARD"
+    assert abs(sim.vehicle.p_ned_m[2] - z0) < 0.5
+    assert sim.vehicle.w_frd_rad_s[2] == pytest.approx(yaw_rate, rel=0.05)
 
 
 def test_mavsdk_offboard_position_then_velocity_then_stop():

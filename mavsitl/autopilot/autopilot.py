@@ -132,7 +132,7 @@ class OffboardSetpoint:
     optional ``yaw_rate_rad_s`` feed-forward) takes precedence over them; body rates
     ``rates_frd_rad_s`` (FRD, rad/s; a NaN component is held at 0, as PX4's rate controller does)
     with ``thrust`` come next: SET_ATTITUDE_TARGET with the attitude ignored. Both need a finite
-    thrust.
+    thrust, or NaN (SET_ATTITUDE_TARGET's THROTTLE_IGNORE): the last such setpoint's.
 
     ``thrust`` is PX4's normalized thrust: the collective as a fraction in [0, 1] of the rotors'
     maximum (``Controller.max_thrust_N``, every rotor at Ω_max), the scale :attr:`Status.thrust`
@@ -1119,6 +1119,13 @@ class Autopilot:
         """Stream setpoints (≥ 2 Hz) before and while in OFFBOARD."""
         if sp.attitude_q_nb_wxyz is not None or sp.rates_frd_rad_s is not None:
             kind = "attitude" if sp.attitude_q_nb_wxyz is not None else "body-rate"
+            if math.isnan(sp.thrust):
+                # THROTTLE_IGNORE: PX4 keeps the thrust of the last attitude or rate setpoint.
+                last = self._offboard
+                if last is None or (last.attitude_q_nb_wxyz is None and last.rates_frd_rad_s is None):
+                    return self._reject(f"Offboard {kind} setpoint denied: thrust ignored, and no earlier "
+                                        "attitude or rate setpoint to keep it from")
+                sp = dataclasses.replace(sp, thrust=last.thrust)
             if not (math.isfinite(sp.thrust) and 0.0 <= sp.thrust <= 1.0):
                 return self._reject(f"Offboard {kind} setpoint denied: thrust {sp.thrust} outside [0, 1]")
             if sp.attitude_q_nb_wxyz is None and (

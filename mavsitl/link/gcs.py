@@ -894,7 +894,8 @@ def to_mavlink_home_position(mav, t_us: int, s: Snapshot, frame: LocalFrame):
 
 def to_mavlink_mission_current(mav, s: Snapshot):
     seq = max(0, s.mission_current)
-    mode = 1 if s.mode == "AUTO.MISSION" else 0
+    # MISSION_CURRENT.mission_mode: 1 in mission mode, 2 suspended (not in it), as PX4; 0 is "unknown".
+    mode = 1 if s.mode == "AUTO.MISSION" else 2
     return mav.mission_current_encode(seq, s.mission_count, s.mission_state, mode)
 
 
@@ -1963,8 +1964,10 @@ class GcsLink:
         elif any(math.isinf(r) for r in rates):
             self._warn_once(f"SET_ATTITUDE_TARGET: body rates {rates} rad/s are not finite")
             return
-        thrust = math.nan if m & mavlink.ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE else float(msg.thrust)
-        if not 0.0 <= thrust <= 1.0:
+        ignore_thrust = bool(m & mavlink.ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE)
+        # Ignored: NaN, which the vehicle reads as "keep the last thrust" (PX4's THROTTLE_IGNORE).
+        thrust = math.nan if ignore_thrust else float(msg.thrust)
+        if not ignore_thrust and not 0.0 <= thrust <= 1.0:
             self._warn_once(f"SET_ATTITUDE_TARGET: thrust {thrust} outside [0, 1]")
             return
         from mavsitl.autopilot.autopilot import OffboardSetpoint
