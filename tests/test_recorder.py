@@ -391,9 +391,9 @@ def test_a_bad_path_is_a_value_error_naming_it(tmp_path, make, what):
     assert sorted(os.listdir(tmp_path)) == before
 
 
-@pytest.mark.parametrize("name", ["run.csv", "run.tlog", "run"])
+@pytest.mark.parametrize("name", ["run.txt", "run.npy", "run"])
 def test_open_log_writer_names_the_supported_extensions(tmp_path, name):
-    with pytest.raises(ValueError, match=r"supported: \.npz") as e:
+    with pytest.raises(ValueError, match=r"supported: \.npz, \.csv, \.mcap, \.tlog") as e:
         open_log_writer(tmp_path / name, simlog_like_schema(), {})
     assert str(tmp_path / name) in str(e.value)
     assert os.listdir(tmp_path) == []

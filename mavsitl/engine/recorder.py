@@ -6,10 +6,14 @@ order (arrays or scalars; each is copied into the row, so the caller may reuse i
 
 - :class:`MemoryLog` keeps the rows for a consumer that reads arrays at the end (a scenario's checks, a
   test): preallocated structured chunks, ``itemsize`` bytes per row and nothing per value.
-- :class:`LogWriter` is what a file format implements; :func:`open_log_writer` picks one by the file's
-  extension. :class:`NpzLogWriter` (``.npz``) streams the rows to a spool ``<path>.partial.npy`` one
-  chunk at a time, so memory stays flat however long the run, and writes the ``.npz`` at ``close()``.
-- :func:`load_log` reads a ``.npz`` log, or the spool a killed run left behind.
+- :class:`LogWriter` is what a file format implements: rows, the sample streams of other rates (the
+  sensors; ``streams``), and MAVLink frames for the formats that keep them. :func:`open_log_writer`
+  picks one by the file's extension (:data:`WRITERS`: ``.npz`` here, ``.csv``, ``.mcap`` and
+  ``.tlog`` in :mod:`mavsitl.engine.logformats`). :class:`NpzLogWriter` (``.npz``) streams the rows to
+  a spool ``<path>.partial.npy`` one chunk at a time, so memory stays flat however long the run, and
+  writes the ``.npz`` at ``close()``.
+- :func:`load_log` reads a ``.npz`` log, or the spool a killed run left behind; :func:`load_log_streams`
+  its sample streams, :func:`load_log_metadata` its metadata.
 
 Cost per row (17 columns as in SimLog with 4 rotors, 337 bytes; timeit with process_time, best of
 15 x 20000, on a shared 2-core VM at load 5): ``MemoryLog.add`` 5.7 µs, ``NpzLogWriter.add`` 5.5 µs
@@ -22,6 +26,7 @@ from __future__ import annotations
 
 import abc
 import dataclasses
+import glob
 import json
 import os
 import struct
@@ -35,14 +40,19 @@ import numpy as np
 from mavsitl.files import write_atomically
 
 __all__ = [
+    "WRITERS",
     "Column",
     "LogSchema",
+    "Spool",
     "LogWriter",
     "MemoryLog",
     "NpzLogWriter",
     "check_log_path",
     "load_log",
     "load_log_metadata",
+    "load_log_streams",
+    "log_format",
+    "check_log_file",
     "open_log_writer",
     "write_atomically",
 ]
@@ -186,25 +196,54 @@ class MemoryLog:
 
 
 class LogWriter(abc.ABC):
-    """A log file format: rows in (``add``), a whole file out at ``close()``.
+    """A log file format: rows in (``add``), sensor samples in (``add_sample``), MAVLink frames in
+    (``add_frame``), a whole file out at ``close()``.
+
+    ``streams`` (name -> LogSchema) are the sample streams besides the rows, each at its own rate
+    (the sensors: ``imu``, ``mag``, ``baro``, ``gps``); every format keeps them. ``add_frame`` is for
+    MAVLink frames the vehicle sent: only the formats with ``takes_frames`` keep them (.tlog), the
+    others drop them (their rows hold the same state in SI units).
 
     The constructor validates the path, so a bad ``--log`` fails before the simulation starts (a
     ValueError naming the path). ``close()`` is idempotent; as a context manager the writer closes
-    on exceptions too. Implementations are picked by :func:`open_log_writer` from ``suffix``.
+    on exceptions too. ``end_metadata(**kw)`` adds what is only known at the end (touchdowns, the
+    run's outcome) to the metadata the file carries, before ``close()``. Implementations are picked
+    by :func:`open_log_writer` from ``suffix``.
     """
 
     suffix: ClassVar[str]
+    takes_frames: ClassVar[bool] = False
     path: Path
     schema: LogSchema
+    streams: dict[str, LogSchema]
+    metadata: dict[str, Any]
 
     @property
     @abc.abstractmethod
     def n(self) -> int:
         """Rows added so far."""
 
+    @property
+    @abc.abstractmethod
+    def closed(self) -> bool:
+        """Whether close() ran."""
+
     @abc.abstractmethod
     def add(self, values: tuple) -> None:
         """Append one row, ``values`` in column order (arrays or scalars)."""
+
+    def add_sample(self, stream: str, values: tuple) -> None:
+        """Append one sample of ``stream`` (values in its schema's column order)."""
+        raise ValueError(f"log file {str(self.path)!r}: no stream {stream!r} (declared: "
+                         f"{sorted(self.streams) or 'none'})")
+
+    def add_frame(self, t_us: int, frame: bytes) -> None:  # noqa: B027 — a no-op by default, on purpose
+        """A MAVLink frame the vehicle sent at simulated ``t_us`` (kept by the formats that hold frames)."""
+
+    def end_metadata(self, **metadata: Any) -> None:
+        """Add ``metadata`` to what the file says of its run (written at close)."""
+        json.dumps(metadata, default=_json_default, allow_nan=False)  # refuse now, not at close
+        self.metadata.update(metadata)
 
     @abc.abstractmethod
     def close(self) -> None:
@@ -245,11 +284,26 @@ def _json_default(obj: Any) -> Any:
     raise TypeError(f"log metadata: {type(obj).__name__} is not JSON-serializable: {obj!r}")
 
 
-def _metadata_text(schema: LogSchema, metadata: Mapping[str, Any] | None) -> str:
-    doc = {"format": _FORMAT, "version": _FORMAT_VERSION, "metadata": dict(metadata or {}),
-           "columns": schema.describe()}
+def _metadata_text(schema: LogSchema, metadata: Mapping[str, Any] | None,
+                   streams: Mapping[str, LogSchema] | None = None) -> str:
+    doc: dict[str, Any] = {"format": _FORMAT, "version": _FORMAT_VERSION, "metadata": dict(metadata or {}),
+                           "columns": schema.describe()}
+    if streams:
+        doc["streams"] = {name: s.describe() for name, s in streams.items()}
     # allow_nan=False: the text is JSON any reader takes, not Python's NaN extension.
     return json.dumps(doc, default=_json_default, allow_nan=False, ensure_ascii=False)
+
+
+def _check_streams(path: Any, schema: LogSchema, streams: Mapping[str, LogSchema] | None
+                   ) -> dict[str, LogSchema]:
+    out = dict(streams or {})
+    for name, s in out.items():
+        # A stream's arrays are named "<stream>.<column>" beside the rows' columns: no clash possible
+        # when the stream name is an identifier.
+        if not (isinstance(name, str) and name.isidentifier()) or not isinstance(s, LogSchema):
+            raise ValueError(f"log file {str(path)!r}: stream {name!r}: expected an identifier and a "
+                             "LogSchema")
+    return out
 
 
 def _npy_header(dtype: np.dtype, shape: tuple[int, ...], room: int = 0) -> bytes:
@@ -272,28 +326,109 @@ def _pwrite_all(fd: int, data: Any, offset: int) -> None:
         view, offset = view[k:], offset + k
 
 
+class Spool:
+    """Rows of one schema streamed to a ``.npy`` file chunk by chunk (see :class:`NpzLogWriter`).
+
+    The file is a valid ``.npy`` of ``dtype`` at every moment: after each chunk of ``chunk_rows`` rows
+    the chunk goes to the end of the data and then the row count in the header is rewritten in place
+    (the header has room for any count, so the data never moves). Both are ``pwrite`` calls on an
+    unbuffered file, so the bytes are in the kernel when ``add`` returns.
+    """
+
+    def __init__(self, path: Path, dtype: np.dtype, chunk_rows: int, owner: str) -> None:
+        self.path = path
+        self.dtype = dtype
+        self.chunk_rows = int(chunk_rows)
+        self.header_len = len(_npy_header(dtype, (_MAX_ROWS,)))
+        self.flushed = 0  # rows in the file, as its header says
+        self.i = 0  # rows in the buffer after those
+        try:
+            # Exclusive: a spool left by a killed run holds its rows, and a second run on the same path
+            # would interleave its chunks with this one's.
+            self.fh = open(path, "xb+", buffering=0)
+        except FileExistsError:
+            raise ValueError(f"log file {owner!r}: {str(path)!r} exists (a run still writing it, or one "
+                             "that was killed: load_log reads it); remove it first") from None
+        except OSError as e:
+            raise ValueError(f"log file {owner!r}: cannot create {str(path)!r}: {e.strerror}") from None
+        try:
+            self._write_header()
+        except BaseException:
+            self.fh.close()
+            path.unlink(missing_ok=True)
+            raise
+        self.buf = np.zeros(self.chunk_rows, dtype)
+
+    @property
+    def n(self) -> int:
+        return self.flushed + self.i
+
+    def add(self, values: tuple) -> None:
+        if self.i == self.chunk_rows:  # the last flush failed (disk full?): try again first
+            self.flush()
+        self.buf[self.i] = values
+        self.i += 1
+        if self.i == self.chunk_rows:
+            self.flush()
+
+    def _write_header(self) -> None:
+        _pwrite_all(self.fh.fileno(), _npy_header(self.dtype, (self.flushed,), self.header_len), 0)
+
+    def flush(self) -> None:
+        if not self.i:
+            return
+        # Data before count: a kill between the two leaves uncounted bytes, never a count without data.
+        offset = self.header_len + self.flushed * self.dtype.itemsize
+        _pwrite_all(self.fh.fileno(), self.buf[: self.i].view(np.uint8), offset)
+        self.flushed += self.i
+        self.i = 0
+        self._write_header()
+
+    def blocks(self) -> Iterator[np.ndarray]:
+        """The flushed rows, in blocks of about 2 MiB (one reused buffer: copy what you keep)."""
+        rows = max(1, _READ_BLOCK_BYTES // self.dtype.itemsize)
+        buf = np.empty(rows, self.dtype)
+        raw = buf.view(np.uint8)
+        fd, size = self.fh.fileno(), self.dtype.itemsize
+        for start in range(0, self.flushed, rows):
+            k = min(rows, self.flushed - start)
+            view, offset = memoryview(raw)[: k * size], self.header_len + start * size
+            while view:
+                got = os.preadv(fd, [view], offset)
+                if got == 0:
+                    raise OSError(f"{self.path}: ends before its {self.flushed} rows")
+                view, offset = view[got:], offset + got
+            yield buf[:k]
+
+    def close(self, *, remove: bool) -> None:
+        self.fh.close()
+        if remove:
+            self.path.unlink(missing_ok=True)
+
+
 class NpzLogWriter(LogWriter):
     """Streams rows to ``<path>.partial.npy`` chunk by chunk; writes ``path`` (.npz) at ``close()``.
 
-    The spool is a valid ``.npy`` of ``schema.row_dtype``. After each chunk of ``chunk_rows`` rows the
-    chunk goes to the end of the data and then the row count in the header is rewritten in place
-    (the header has room for any count, so the data never moves). Both are ``pwrite`` calls on an
-    unbuffered file, so the bytes are in the kernel when ``add`` returns: ``np.load(spool)`` at any
+    The spool is a valid ``.npy`` of ``schema.row_dtype`` (:class:`Spool`): ``np.load(spool)`` at any
     moment, also after a SIGKILL, gives every completed chunk (no fsync: a power cut may lose more).
     A run killed while writing a chunk leaves extra bytes after the counted rows, which readers ignore.
+    Each sample stream has a spool of its own, ``<path>.partial.<stream>.npy``.
 
     ``<path>.partial.json`` holds the metadata from the start, for a spool that outlives its run.
 
-    ``close()`` writes the last rows to the spool, then the ``.npz`` atomically (a temporary file in the
-    same directory, then ``os.replace``): one array per column, shape (n,) or (n, width) in the
-    column's dtype, plus ``metadata_json``, a 0-d unicode array holding
-    ``{"format", "version", "metadata": metadata, "columns": {name: {unit, doc, width, dtype}}}``.
-    Then it deletes the spool and its JSON. It reads the spool back one column at a time in blocks of
-    about 2 MiB, so memory stays flat at the end too; that is one read of the spool per column (500k
-    rows, 160 MiB: 1.5 s on this VM idle, 5 s at load 5). If writing the .npz fails, or the process is
-    killed meanwhile, the spool stays, for :func:`load_log`.
+    ``close()`` writes the last rows to the spools, then the ``.npz`` atomically (a temporary file in
+    the same directory, then ``os.replace``): one array per column, shape (n,) or (n, width) in the
+    column's dtype, one array ``<stream>.<column>`` per column of each stream, plus ``metadata_json``,
+    a 0-d unicode array holding ``{"format", "version", "metadata": metadata, "columns": {name:
+    {unit, doc, width, dtype}}, "streams": {stream: {column: {...}}}}``. Then it deletes the spools
+    and the JSON. It reads a spool back one column at a time in blocks of about 2 MiB, so memory
+    stays flat at the end too; that is one read of the spool per column (500k rows, 160 MiB: 1.5 s on
+    this VM idle, 5 s at load 5). If writing the .npz fails, or the process is killed meanwhile, the
+    spools stay, for :func:`load_log`.
 
-    The default ``chunk_rows`` (250) is 5 s of log at 50 Hz: what a SIGKILL may lose at most.
+    What a SIGKILL may lose at most: the rows of one chunk (``chunk_rows``, default 50: 1 s at the
+    engine's 50 Hz) and ``sample_chunk_rows`` samples of each stream (default 250: 1 s of a 250 Hz
+    IMU, 25 s of a 10 Hz GPS).
     """
 
     suffix = ".npz"
@@ -304,114 +439,134 @@ class NpzLogWriter(LogWriter):
         schema: LogSchema,
         metadata: Mapping[str, Any] | None = None,
         *,
-        chunk_rows: int = 250,
+        chunk_rows: int = 50,
+        streams: Mapping[str, LogSchema] | None = None,
+        sample_chunk_rows: int = 250,
     ) -> None:
-        if int(chunk_rows) < 1:
-            raise ValueError(f"chunk_rows: expected an int >= 1, got {chunk_rows!r}")
+        for name, v in (("chunk_rows", chunk_rows), ("sample_chunk_rows", sample_chunk_rows)):
+            if int(v) < 1:
+                raise ValueError(f"{name}: expected an int >= 1, got {v!r}")
         self.path = check_log_path(path, self.suffix)
         self.schema = schema
+        self.streams = _check_streams(path, schema, streams)
         self.metadata = dict(metadata or {})
-        self._text = _metadata_text(schema, self.metadata)
+        _metadata_text(schema, self.metadata, self.streams)  # not JSON: refused before any file
         self.spool_path = self.path.with_name(self.path.name + SPOOL_SUFFIX)
         self._meta_path = self.path.with_name(self.path.name + SPOOL_METADATA_SUFFIX)
-        self._dtype = schema.row_dtype
-        self._chunk_rows = int(chunk_rows)
-        self._header_len = len(_npy_header(self._dtype, (_MAX_ROWS,)))
-        self._flushed = 0  # rows in the spool, as its header says
-        self._i = 0  # rows in the buffer after those
         self._closed = False
+        self._spool = Spool(self.spool_path, schema.row_dtype, int(chunk_rows), str(path))
+        self._streams: dict[str, Spool] = {}
         try:
-            # Exclusive: a spool left by a killed run holds its rows, and a second run on the same path
-            # would interleave its chunks with this one's.
-            self._fh = open(self.spool_path, "xb+", buffering=0)
-        except FileExistsError:
-            raise ValueError(f"log file {str(path)!r}: {str(self.spool_path)!r} exists (a run still "
-                             "writing it, or one that was killed: load_log reads it); remove it "
-                             "first") from None
-        except OSError as e:
-            raise ValueError(f"log file {str(path)!r}: cannot create {str(self.spool_path)!r}: "
-                             f"{e.strerror}") from None
-        try:
-            self._write_header()
-            write_atomically(self._meta_path, lambda fh: fh.write(self._text.encode()))
+            for name, s in self.streams.items():
+                self._streams[name] = Spool(_stream_spool(self.path, name), s.row_dtype,
+                                            int(sample_chunk_rows), str(path))
+            self._write_side_metadata()
         except BaseException:
-            self._fh.close()
-            self.spool_path.unlink(missing_ok=True)
+            for sp in (self._spool, *self._streams.values()):
+                sp.close(remove=True)
             raise
-        self._buf = np.zeros(self._chunk_rows, self._dtype)
 
     @property
     def n(self) -> int:
-        return self._flushed + self._i
+        return self._spool.n
 
     @property
     def closed(self) -> bool:
         return self._closed
 
+    def samples(self, stream: str) -> int:
+        """Samples of ``stream`` added so far."""
+        return self._streams[stream].n
+
     def add(self, values: tuple) -> None:
         if self._closed:
             raise ValueError(f"log file {str(self.path)!r}: add() after close()")
-        if self._i == self._chunk_rows:  # the last flush failed (disk full?): try again first
-            self._flush()
-        self._buf[self._i] = values
-        self._i += 1
-        if self._i == self._chunk_rows:
-            self._flush()
+        self._spool.add(values)
+
+    def add_sample(self, stream: str, values: tuple) -> None:
+        sp = self._streams.get(stream)
+        if sp is None or self._closed:
+            if self._closed:
+                raise ValueError(f"log file {str(self.path)!r}: add_sample() after close()")
+            super().add_sample(stream, values)
+        sp.add(values)  # type: ignore[union-attr]
+
+    def end_metadata(self, **metadata: Any) -> None:
+        super().end_metadata(**metadata)
+        if not self._closed:
+            self._write_side_metadata()
+
+    def _write_side_metadata(self) -> None:
+        text = _metadata_text(self.schema, self.metadata, self.streams)
+        write_atomically(self._meta_path, lambda fh: fh.write(text.encode()))
 
     def close(self) -> None:
         if self._closed:
             return
         self._closed = True
+        spools = (self._spool, *self._streams.values())
         try:
-            if self._i:
-                self._flush()
+            for sp in spools:
+                sp.flush()
             write_atomically(self.path, self._write_npz)
         finally:
-            self._fh.close()
-        # Only now: until the .npz is in place the spool is the only copy of the rows.
-        self.spool_path.unlink(missing_ok=True)
+            for sp in spools:
+                sp.fh.close()
+        # Only now: until the .npz is in place the spools are the only copy of the rows.
+        for sp in spools:
+            sp.path.unlink(missing_ok=True)
         self._meta_path.unlink(missing_ok=True)
-
-    def _write_header(self) -> None:
-        _pwrite_all(self._fh.fileno(), _npy_header(self._dtype, (self._flushed,), self._header_len), 0)
-
-    def _flush(self) -> None:
-        # Data before count: a kill between the two leaves uncounted bytes, never a count without data.
-        offset = self._header_len + self._flushed * self._dtype.itemsize
-        _pwrite_all(self._fh.fileno(), self._buf[: self._i].view(np.uint8), offset)
-        self._flushed += self._i
-        self._i = 0
-        self._write_header()
-
-    def _spool_blocks(self) -> Iterator[np.ndarray]:
-        rows = max(1, _READ_BLOCK_BYTES // self._dtype.itemsize)
-        buf = np.empty(rows, self._dtype)
-        raw = buf.view(np.uint8)
-        fd, size = self._fh.fileno(), self._dtype.itemsize
-        for start in range(0, self._flushed, rows):
-            k = min(rows, self._flushed - start)
-            view, offset = memoryview(raw)[: k * size], self._header_len + start * size
-            while view:
-                got = os.preadv(fd, [view], offset)
-                if got == 0:
-                    raise OSError(f"{self.spool_path}: ends before its {self._flushed} rows")
-                view, offset = view[got:], offset + got
-            yield buf[:k]
 
     def _write_npz(self, fh: IO[bytes]) -> None:
         # The layout np.savez writes (stored members "<name>.npy"), so np.load reads it as ever.
+        text = _metadata_text(self.schema, self.metadata, self.streams)
+        parts = [("", self.schema, self._spool)] + [
+            (name + ".", self.streams[name], sp) for name, sp in self._streams.items()]
         with zipfile.ZipFile(fh, "w", zipfile.ZIP_STORED, allowZip64=True) as zf:
-            for col in self.schema.columns:
-                with zf.open(col.name + ".npy", "w", force_zip64=True) as out:
-                    out.write(_npy_header(col.dtype, (self._flushed, *col.shape)))
-                    for block in self._spool_blocks():
-                        out.write(np.ascontiguousarray(block[col.name]))
+            for prefix, schema, sp in parts:
+                for col in schema.columns:
+                    with zf.open(prefix + col.name + ".npy", "w", force_zip64=True) as out:
+                        out.write(_npy_header(col.dtype, (sp.flushed, *col.shape)))
+                        for block in sp.blocks():
+                            out.write(np.ascontiguousarray(block[col.name]))
             with zf.open(METADATA_KEY + ".npy", "w", force_zip64=True) as out:
-                np.lib.format.write_array(out, np.array(self._text))
+                np.lib.format.write_array(out, np.array(text))
 
 
-# Extension -> writer class; a later format (.csv, .tlog, .mcap) is one more entry.
-_WRITERS: tuple[tuple[str, type[LogWriter]], ...] = ((".npz", NpzLogWriter),)
+def _stream_spool(path: Path, stream: str) -> Path:
+    return path.with_name(f"{path.name}.partial.{stream}.npy")
+
+
+# Extension -> "module:class" of its writer, imported when a file of that kind is opened (the .mcap
+# writer needs the mcap package; nothing is imported for a format nobody asked for).
+WRITERS: dict[str, str] = {
+    ".npz": "mavsitl.engine.recorder:NpzLogWriter",
+    ".csv": "mavsitl.engine.logformats.csvlog:CsvLogWriter",
+    ".mcap": "mavsitl.engine.logformats.mcaplog:McapLogWriter",
+    ".tlog": "mavsitl.engine.logformats.tlog:TlogWriter",
+}
+
+
+def log_format(path: str | os.PathLike[str]) -> str:
+    """``path``'s log extension (``.npz`` ...), or a ValueError naming the path and the supported ones."""
+    suffix = Path(path).suffix.lower()
+    if suffix not in WRITERS:
+        raise ValueError(f"log file {str(path)!r}: unsupported extension {suffix or '(none)'} "
+                         f"(supported: {', '.join(WRITERS)})")
+    return suffix
+
+
+def writer_class(suffix: str) -> type[LogWriter]:
+    import importlib
+
+    module, name = WRITERS[suffix].split(":")
+    return getattr(importlib.import_module(module), name)
+
+
+def check_log_file(path: str | os.PathLike[str]) -> Path:
+    """``path`` as a Path if a log of its extension can be written there (see :func:`check_log_path`),
+    else a ValueError naming it."""
+    return check_log_path(path, log_format(path))
 
 
 def open_log_writer(
@@ -420,19 +575,24 @@ def open_log_writer(
     metadata: Mapping[str, Any] | None = None,
     **options: Any,
 ) -> LogWriter:
-    """The writer for ``path``'s extension (``options`` go to it), or a ValueError naming the path and
-    the supported extensions."""
-    suffix = Path(path).suffix.lower()
-    for ext, writer in _WRITERS:
-        if suffix == ext:
-            return writer(path, schema, metadata, **options)
-    supported = ", ".join(ext for ext, _ in _WRITERS)
-    raise ValueError(f"log file {str(path)!r}: unsupported extension {suffix or '(none)'} "
-                     f"(supported: {supported})")
+    """The writer for ``path``'s extension (``options`` go to it: ``streams`` for every format), or a
+    ValueError naming the path and the supported extensions."""
+    return writer_class(log_format(path))(path, schema, metadata, **options)
 
 
 def _spool_of(path: Path) -> Path:
     return path.with_name(path.name + SPOOL_SUFFIX)
+
+
+def _load_spool(p: Path) -> dict[str, np.ndarray]:
+    rows = np.load(p, mmap_mode="r", max_header_size=_MAX_HEADER_SIZE)
+    if rows.ndim != 1 or rows.dtype.names is None:
+        raise ValueError(f"{str(p)!r}: not a log spool (expected a 1-d structured array, got "
+                         f"shape {rows.shape} of {rows.dtype})")
+    # Copies out of the mapping: contiguous columns, and the file is not held open by the result.
+    out = {name: np.array(rows[name]) for name in rows.dtype.names}
+    del rows
+    return out
 
 
 def load_log(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
@@ -440,21 +600,36 @@ def load_log(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
     ``<log>.partial.npy`` (every chunk a killed run completed)."""
     p = Path(path)
     if p.name.endswith(SPOOL_SUFFIX):
-        rows = np.load(p, mmap_mode="r", max_header_size=_MAX_HEADER_SIZE)
-        if rows.ndim != 1 or rows.dtype.names is None:
-            raise ValueError(f"{str(path)!r}: not a log spool (expected a 1-d structured array, got "
-                             f"shape {rows.shape} of {rows.dtype})")
-        # Copies out of the mapping: contiguous columns, and the file is not held open by the result.
-        out = {name: np.array(rows[name]) for name in rows.dtype.names}
-        del rows
-        return out
+        return _load_spool(p)
     if p.suffix.lower() != ".npz":
         raise ValueError(f"{str(path)!r}: expected a .npz log or a {SPOOL_SUFFIX} spool")
     if not p.exists() and _spool_of(p).exists():
         raise FileNotFoundError(f"{str(path)!r} does not exist; the run writing it did not finish: its "
                                 f"rows so far are in {str(_spool_of(p))!r} (load_log reads it)")
     with np.load(p, allow_pickle=False, max_header_size=_MAX_HEADER_SIZE) as z:
-        return {k: z[k] for k in z.files if k != METADATA_KEY}
+        # The rows' columns only: a stream's arrays are "<stream>.<column>" (load_log_streams).
+        return {k: z[k] for k in z.files if k != METADATA_KEY and "." not in k}
+
+
+def load_log_streams(path: str | os.PathLike[str]) -> dict[str, dict[str, np.ndarray]]:
+    """Stream name -> column name -> array, from a ``.npz`` log or from the spools a killed run left
+    (``<log>.partial.<stream>.npy`` beside ``<log>.partial.npy``, given either name)."""
+    p = Path(path)
+    out: dict[str, dict[str, np.ndarray]] = {}
+    if p.name.endswith(SPOOL_SUFFIX):
+        base = p.with_name(p.name[: -len(SPOOL_SUFFIX)])
+        for sp in sorted(p.parent.glob(glob.escape(base.name) + ".partial.*.npy")):
+            stream = sp.name[len(base.name) + len(".partial."): -len(".npy")]
+            if not stream.isidentifier():
+                continue
+            out[stream] = _load_spool(sp)
+        return out
+    with np.load(p, allow_pickle=False, max_header_size=_MAX_HEADER_SIZE) as z:
+        for k in z.files:
+            stream, dot, col = k.partition(".")
+            if dot:
+                out.setdefault(stream, {})[col] = z[k]
+    return out
 
 
 def load_log_metadata(path: str | os.PathLike[str]) -> dict[str, Any]:
