@@ -16,7 +16,8 @@ NAV_LOITER_TIME       p1 time s; x, y, z the loiter point
 NAV_LOITER_UNLIM      x, y, z: hold there until the mission is changed
 NAV_LAND              x = y = 0 lands where the vehicle is, else at x, y
 NAV_RETURN_TO_LAUNCH  return home and land (RTL)
-DO_CHANGE_SPEED       p1 speed type (0/1 horizontal, 2 climb, 3 descent), p2 speed m/s (−1: unchanged)
+DO_CHANGE_SPEED       p1 speed type (0/1 horizontal, 2 climb, 3 descent), p2 speed m/s (−1: unchanged,
+                      −2: back to the parameter)
 DO_JUMP               p1 target seq, p2 repeat count (−1: forever)
 ====================  =========================================================================
 
@@ -224,8 +225,8 @@ def _nan_or_finite(v) -> bool:
 # Bounds of what an item may carry, beyond which it is refused on upload with the field named.
 INT32_MAX = 2**31 - 1  # MISSION_ITEM_INT x / y: what a stored item must fit to be downloaded again
 ALT_LIMIT_M = 100_000.0  # |z| of a positioned item: above any multicopter's ceiling, far inside float32
-# DO_CHANGE_SPEED climb (2) / descent (3): the autopilot sets MPC_Z_VEL_MAX_UP / _DN, whose lower bound
-# (PX4's) is 0.5 m/s; a slower speed would be refused in flight, so it is refused on upload.
+# DO_CHANGE_SPEED climb (2) / descent (3): the autopilot flies them within MPC_Z_VEL_MAX_UP / _DN's
+# range, whose lower bound (PX4's) is 0.5 m/s; a slower speed is refused on upload.
 MIN_VERTICAL_SPEED_M_S = 0.5
 
 _R = mavlink  # MAV_MISSION_RESULT names, shorter
@@ -362,13 +363,13 @@ def validate_item(it: MissionItem, index: int | None = None) -> MissionItem:
                 f"DO_CHANGE_SPEED: speed param2 = {speed!r} is not a finite number",
                 _R.MAV_MISSION_INVALID_PARAM2,
             )
-        if speed != -1 and not speed > 0:
+        if speed not in (-1, -2) and not speed > 0:
             raise MissionError(
                 i,
-                f"DO_CHANGE_SPEED: speed param2 = {speed} must be > 0 (or -1: unchanged)",
+                f"DO_CHANGE_SPEED: speed param2 = {speed} must be > 0 (or -1: unchanged, -2: the default)",
                 _R.MAV_MISSION_INVALID_PARAM2,
             )
-        if speed != -1 and int(kind) in (2, 3) and speed < MIN_VERTICAL_SPEED_M_S:
+        if speed > 0 and int(kind) in (2, 3) and speed < MIN_VERTICAL_SPEED_M_S:
             raise MissionError(
                 i,
                 f"DO_CHANGE_SPEED: {'climb' if int(kind) == 2 else 'descent'} speed param2 = {speed} m/s is "

@@ -381,3 +381,46 @@ def test_a_first_rate_setpoint_without_a_thrust_is_refused():
     assert not ok and why == ("Offboard body-rate setpoint denied: thrust ignored, and no earlier "
                               "attitude or rate setpoint to keep it from")
     sim.close()
+
+
+def _leg_speed_m_s(sim, ap, north_m: float) -> float:
+    """Fly to ``north_m`` north of here at 10 m; the median ground speed of the leg's middle third."""
+    start = sim.vehicle.p_ned_m[0]
+    lat, lon, alt = ap.frame.to_geodetic(start + north_m, 0.0, -10.0)
+    assert ap.reposition(lat, lon, alt).accepted
+    speeds = []
+
+    def sample(s):
+        d = s.vehicle.p_ned_m[0] - start
+        if north_m / 3 < d < 2 * north_m / 3:
+            speeds.append(float(np.hypot(*s.vehicle.v_ned_m_s[:2])))
+
+    sim.on_step.append(sample)
+    sim.run(predicate=lambda s: abs(s.vehicle.p_ned_m[0] - start - north_m) < 0.5
+            and np.hypot(*s.vehicle.v_ned_m_s[:2]) < 0.3, max_us=sim.t_us + 120_000_000)
+    sim.on_step.remove(sample)
+    return float(np.median(speeds))
+
+
+def test_cruise_speed_follows_the_parameter_when_set_and_do_change_speed_until_reset():
+    """MPC_XY_CRUISE set in flight is the next leg's speed (it was read once at start); DO_CHANGE_SPEED
+    overrides it as run state, not by rewriting the parameter; -2 returns to the parameter."""
+    sim = _sim(truth=True, params={"MIS_TAKEOFF_ALT": 10.0})
+    ap = sim.autopilot
+    sim.run(predicate=lambda s: ap.status.prearm_ok, max_us=30_000_000)
+    assert ap.takeoff(10.0).accepted and ap.arm().accepted
+    sim.run(predicate=lambda s: ap.mode == FlightMode.AUTO_LOITER, max_us=sim.t_us + 30_000_000)
+    ap.params.set("MPC_XY_CRUISE", 3.0)
+    assert _leg_speed_m_s(sim, ap, 40.0) == pytest.approx(3.0, rel=0.05)
+    assert ap.change_speed(6.0).accepted and ap.params.values.MPC_XY_CRUISE == 3.0
+    assert _leg_speed_m_s(sim, ap, 60.0) == pytest.approx(6.0, rel=0.05)
+    assert ap.change_speed(-2.0).accepted
+    assert _leg_speed_m_s(sim, ap, 40.0) == pytest.approx(3.0, rel=0.05)
+    # Climb and descent: overrides within the parameters' ranges, the parameters untouched.
+    up, dn = ap.params.values.MPC_Z_VEL_MAX_UP, ap.params.values.MPC_Z_VEL_MAX_DN
+    assert ap.change_speed(1.5, 2).accepted and ap.climb_speed_m_s == 1.5
+    assert ap.change_speed(99.0, 3).accepted and ap.descent_speed_m_s == 4.0  # the range's top
+    assert not ap.change_speed(0.1, 2).accepted  # below the range
+    assert (ap.params.values.MPC_Z_VEL_MAX_UP, ap.params.values.MPC_Z_VEL_MAX_DN) == (up, dn)
+    assert ap.change_speed(-2.0, 2).accepted and ap.climb_speed_m_s == up
+    sim.close()

@@ -559,14 +559,17 @@ def test_change_speed_mission_start_and_set_current(rig):
         == m2.MAV_RESULT_ACCEPTED
     )
     assert veh.calls[-1] == ("change_speed", 7.5)
-    assert (
-        acks(exchange(link, gs, cmd_long(gs, m2.MAV_CMD_DO_CHANGE_SPEED, 2, 1.0)))[0].result
-        == m2.MAV_RESULT_DENIED
-    )
-    assert (
-        acks(exchange(link, gs, cmd_long(gs, m2.MAV_CMD_DO_CHANGE_SPEED, 1, -3.0)))[0].result
-        == m2.MAV_RESULT_DENIED
-    )
+    # Climb (2) and descent (3) speeds, and -2 (back to the default), go to the vehicle with their type.
+    for kind, speed, call in ((2, 1.0, ("change_speed", 1.0, 2)), (3, -2.0, ("change_speed", -2.0, 3)),
+                              (1, -2.0, ("change_speed", -2.0))):
+        assert (acks(exchange(link, gs, cmd_long(gs, m2.MAV_CMD_DO_CHANGE_SPEED, kind, speed)))[0].result
+                == m2.MAV_RESULT_ACCEPTED)
+        assert veh.calls[-1] == call
+    n = len(veh.calls)
+    for kind, speed in ((1, -3.0), (7, 2.0), (1.5, 2.0), (1, math.inf)):
+        assert (acks(exchange(link, gs, cmd_long(gs, m2.MAV_CMD_DO_CHANGE_SPEED, kind, speed)))[0].result
+                == m2.MAV_RESULT_DENIED)
+    assert len(veh.calls) == n
     exchange(link, gs, cmd_long(gs, m2.MAV_CMD_MISSION_START, 2, 3))
     assert veh.calls[-2:] == [("set_mission_current", 2), ("start_mission",)]
     veh.answers["set_mission_current"] = (False, "Set mission current denied: item 9 does not exist")

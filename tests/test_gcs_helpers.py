@@ -130,8 +130,11 @@ class FakeVehicle:
     def set_mission_current(self, seq):
         return self._call("set_mission_current", seq)
 
-    def change_speed(self, speed_m_s):
-        return self._call("change_speed", speed_m_s)
+    def change_speed(self, speed_m_s, speed_type=1):
+        # A horizontal change is recorded as before (speed only), the others with their type.
+        if speed_type == 1:
+            return self._call("change_speed", speed_m_s)
+        return self._call("change_speed", speed_m_s, speed_type)
 
     def set_offboard_setpoint(self, sp):
         return self._call("set_offboard_setpoint", sp)

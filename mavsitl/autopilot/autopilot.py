@@ -386,7 +386,11 @@ class Autopilot:
         self.events: collections.deque[Event] = collections.deque(maxlen=256)
         self.home_ned = np.zeros(3)
         self.home = self.origin
-        self.cruise_speed_m_s = self.params.get("MPC_XY_CRUISE")
+        # DO_CHANGE_SPEED overrides, run state (None: the parameter, read when used, so a parameter
+        # set from a ground station takes effect at once); -2 resets them, as the command's spec says.
+        self._cruise_override_m_s: float | None = None
+        self._climb_override_m_s: float | None = None
+        self._descent_override_m_s: float | None = None
         self._S = C.empty_setpoint()
         self._ctrl = C.CTRL_OFF
         self.u = np.zeros(airframe.n_rotors)
@@ -1104,13 +1108,51 @@ class Autopilot:
         self._start_goto(target, yaw_rad)
         return CommandResult(True, "")
 
-    def change_speed(self, speed_m_s: float) -> CommandResult:
-        if not (math.isfinite(speed_m_s) and speed_m_s > 0):
-            return self._reject(f"Change speed denied: {speed_m_s!r} m/s is not a positive speed")
-        self.cruise_speed_m_s = min(float(speed_m_s), self.params.get("MPC_XY_VEL_MAX"))
+    @property
+    def cruise_speed_m_s(self) -> float:
+        """Horizontal speed of missions, gotos and RTL: DO_CHANGE_SPEED's, else MPC_XY_CRUISE, at most
+        MPC_XY_VEL_MAX."""
         p = self.params.values
+        v = p.MPC_XY_CRUISE if self._cruise_override_m_s is None else self._cruise_override_m_s
+        return min(v, p.MPC_XY_VEL_MAX)
+
+    @property
+    def climb_speed_m_s(self) -> float:
+        p = self.params.values
+        return p.MPC_Z_VEL_MAX_UP if self._climb_override_m_s is None else self._climb_override_m_s
+
+    @property
+    def descent_speed_m_s(self) -> float:
+        p = self.params.values
+        return p.MPC_Z_VEL_MAX_DN if self._descent_override_m_s is None else self._descent_override_m_s
+
+    def change_speed(self, speed_m_s: float, speed_type: int = 1) -> CommandResult:
+        """DO_CHANGE_SPEED: ``speed_type`` 0/1 horizontal (air or ground speed: the same for a
+        multicopter), 2 climb, 3 descent; ``speed_m_s`` −1 leaves it, −2 returns it to its parameter."""
+        if speed_type not in (0, 1, 2, 3):
+            return self._reject(f"Change speed denied: speed type {speed_type!r} is not 0..3")
+        if speed_m_s == -1.0:
+            return CommandResult(True, "")
+        if not (speed_m_s == -2.0 or (math.isfinite(speed_m_s) and speed_m_s > 0)):
+            return self._reject(f"Change speed denied: {speed_m_s!r} m/s is not a positive speed")
+        value = None if speed_m_s == -2.0 else float(speed_m_s)
+        if speed_type in (0, 1):
+            self._cruise_override_m_s = value
+        else:
+            # Within the parameter's own range: a mission asks no more, and no less, than a ground
+            # station setting it could.
+            name = "MPC_Z_VEL_MAX_UP" if speed_type == 2 else "MPC_Z_VEL_MAX_DN"
+            field = next(f for f in dataclasses.fields(self.params.values) if f.name == name)
+            lo, hi = float(field.metadata["min"]), float(field.metadata["max"])
+            if value is not None and value < lo:
+                return self._reject(f"Change speed denied: {value:g} m/s is below {name}'s minimum {lo:g}")
+            value = None if value is None else min(value, hi)
+            if speed_type == 2:
+                self._climb_override_m_s = value
+            else:
+                self._descent_override_m_s = value
         if self._segment is not None:
-            self._segment.set_speed(self.cruise_speed_m_s, p.MPC_Z_VEL_MAX_UP, p.MPC_Z_VEL_MAX_DN)
+            self._segment.set_speed(self.cruise_speed_m_s, self.climb_speed_m_s, self.descent_speed_m_s)
         return CommandResult(True, "")
 
     # Offboard --------------------------------------------------------------------------------------------
@@ -1477,12 +1519,10 @@ class Autopilot:
                 kind = it.param1 if math.isfinite(it.param1) else -1.0
                 speed = it.param2 if math.isfinite(it.param2) else -1.0
                 try:
-                    if speed > 0 and int(kind) in (0, 1):
-                        self.change_speed(speed)
-                    elif speed > 0 and int(kind) == 2:
-                        self.params.set("MPC_Z_VEL_MAX_UP", min(speed, 8.0))
-                    elif speed > 0 and int(kind) == 3:
-                        self.params.set("MPC_Z_VEL_MAX_DN", min(speed, 4.0))
+                    if int(kind) in (0, 1, 2, 3):
+                        r = self.change_speed(speed, int(kind))
+                        if not r.accepted:
+                            raise ValueError(r.reason)
                 except ValueError as exc:
                     self._event(SEV_WARNING, f"Mission item {it.seq}: speed not changed ({exc})"[:50])
                 self._reached(it.seq)
@@ -1666,8 +1706,8 @@ class Autopilot:
             start,
             target,
             v_xy=self.cruise_speed_m_s,
-            v_up=p.MPC_Z_VEL_MAX_UP,
-            v_dn=p.MPC_Z_VEL_MAX_DN,
+            v_up=self.climb_speed_m_s,
+            v_dn=self.descent_speed_m_s,
             acc_xy=p.MPC_ACC_HOR,
             acc_z=p.MPC_ACC_UP_MAX * 0.5,
             v0=v0,

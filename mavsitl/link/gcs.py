@@ -1737,13 +1737,15 @@ class GcsLink:
 
     def _cmd_change_speed(self, msg, is_int, p, reply):
         kind, speed = p[0], p[1]
-        if not math.isfinite(speed) or speed in (-1.0, -2.0):
-            return mavlink.MAV_RESULT_ACCEPTED, ""  # no change requested
-        if math.isfinite(kind) and int(kind) not in (0, 1):
-            return mavlink.MAV_RESULT_DENIED, f"speed type {int(kind)} (climb/descent) is not supported"
-        if not speed > 0:
-            return mavlink.MAV_RESULT_DENIED, f"speed {speed} m/s must be > 0"
-        return self._res(self.vehicle.change_speed(speed))
+        # param1 speed type (0 air, 1 ground: both horizontal here; 2 climb, 3 descent), param2 the
+        # speed (-1 unchanged, -2 back to the default, as the command's definition says).
+        if math.isnan(speed):
+            return mavlink.MAV_RESULT_ACCEPTED, ""  # no speed given: no change (as -1)
+        if not (math.isfinite(kind) and kind == int(kind) and int(kind) in (0, 1, 2, 3)):
+            return mavlink.MAV_RESULT_DENIED, f"speed type {kind!r} is not 0..3"
+        if not (speed in (-1.0, -2.0) or (math.isfinite(speed) and speed > 0)):
+            return mavlink.MAV_RESULT_DENIED, f"speed {speed!r} m/s must be > 0 (or -1, -2)"
+        return self._res(self.vehicle.change_speed(speed, int(kind)))
 
     def _cmd_message_interval(self, msg, is_int, p, reply):
         # PX4 (MavlinkReceiver::set_message_interval) rounds param1 and answers FAILED for an id it
