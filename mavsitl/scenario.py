@@ -1725,10 +1725,59 @@ def junit_xml(scn: Scenario, run: RunResult, checks: Sequence[CheckResult]) -> b
     return ET.tostring(root, encoding="utf-8", xml_declaration=True)
 
 
-def write_log(path: str | Path, log: Any) -> None:
-    """The SimLog as .npz (one array per field, the format of ``mavsitl run --log``)."""
-    arrays = {f.name: getattr(log, f.name) for f in dataclasses.fields(log)}
-    write_atomically(path, lambda fh: np.savez(fh, **arrays))
+def write_log(path: str | Path, log: Any, *, scn: Scenario | None = None, run: RunResult | None = None,
+              checks: Sequence[CheckResult] = ()) -> None:
+    """The SimLog in the format of ``path``'s extension (.npz, .csv, .mcap, .tlog): the columns of
+    ``mavsitl run --log`` with the scenario's and the run's metadata (events, actions, faults,
+    touchdowns, checks). Written after the run from the rows kept for the checks, so it holds no raw
+    sensor samples (``mavsitl run --log`` does). ValueError naming a path it cannot write."""
+    from mavsitl.engine.core import log_schema
+    from mavsitl.engine.recorder import open_log_writer
+
+    schema = log_schema(int(log.u.shape[1]) if log.u.ndim == 2 else 4)
+    meta, end = _log_metadata(scn, run, checks)
+    cols = [getattr(log, name) for name in schema.names]
+    with open_log_writer(path, schema, meta) as w:
+        for i in range(log.n):
+            w.add(tuple(c[i] for c in cols))
+        w.end_metadata(**end)
+
+
+def _log_metadata(scn: Scenario | None, run: RunResult | None,
+                  checks: Sequence[CheckResult]) -> tuple[dict, dict]:
+    """(metadata known at the start, what the run added) of a scenario's log, JSON-safe."""
+    import mavsitl
+
+    meta: dict[str, Any] = {"mavsitl_version": mavsitl.__version__}
+    end: dict[str, Any] = {}
+    if scn is not None:
+        from mavsitl.engine.runlog import file_sha256
+        from mavsitl.physics.airframe import airframe_path
+
+        spec = scn.spec
+        local = scn.path.parent / spec.airframe
+        af_file = local if local.suffix == ".toml" and local.is_file() else airframe_path(spec.airframe)
+        try:
+            digest = file_sha256(af_file)
+        except OSError:
+            digest = None
+        meta.update({"airframe": scn.airframe.name, "airframe_file": str(af_file), "airframe_sha256": digest,
+                     "model_level": scn.level, "autopilot": spec.autopilot, "seed": spec.seed,
+                     "home": dataclasses.asdict(scn.home), "log_rate_hz": spec.log_rate_hz,
+                     "scenario": {"file": str(scn.path), "name": scn.name, "description": spec.description}})
+    if run is not None:
+        meta["seed"] = run.seed
+        meta["start_unix_us"] = int((time.time() - run.wall_s) * 1e6)
+        meta["speed"] = "max" if run.speed is None else run.speed
+        end = {"outcome": run.outcome.name.lower(), "end_t_s": run.t_end_s,
+               "touchdowns": list(run.touchdowns), "events": list(run.events),
+               "milestones": run.milestones, "faults": list(run.faults),
+               "actions": [{"do": a.do, "trigger": a.trigger, "fired_s": a.fired_s, "accepted": a.accepted,
+                            "reason": a.reason} for a in run.actions],
+               "checks": [dataclasses.asdict(c) for c in checks],
+               "passed": not run.run_problems() and all(c.passed for c in checks)}
+    meta.setdefault("start_unix_us", int(time.time() * 1e6))
+    return _clean(meta), _clean(end)
 
 
 def write_plot(path: str | Path, scn: Scenario, run: RunResult) -> None:

@@ -229,7 +229,10 @@ def _add_common_run_arguments(p: argparse.ArgumentParser) -> None:
                    help="vehicle instance: shifts every port by N and uses system id 1+N, as PX4's -i N")
     p.add_argument("--duration", type=float, default=None, metavar="S",
                    help="stop after S simulated seconds (default: run until Ctrl-C)")
-    p.add_argument("--log", default=None, metavar="FILE", help="write a log of the run to FILE")
+    p.add_argument("--log", default=None, metavar="FILE",
+                   help="write a log of the run to FILE; the extension picks the format: .npz, .csv, "
+                        ".mcap (Foxglove, PlotJuggler) or .tlog (MAVExplorer, QGroundControl); "
+                        "see docs/logs.md")
     p.add_argument("--home", default=None, metavar="LAT,LON,ALT",
                    help="home (where the vehicle starts): latitude and longitude in degrees, "
                         "altitude AMSL in m (default PX4's 47.397742,8.545594,488)")

@@ -42,7 +42,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--report-dir", default=None, metavar="DIR",
                    help="write DIR/<name>.report.json (and DIR/<name>.png with --plot); created if missing")
     p.add_argument("--junit", default=None, metavar="FILE", help="write JUnit XML (one testcase per check)")
-    p.add_argument("--log", default=None, metavar="FILE", help="write the log of the run (.npz)")
+    p.add_argument("--log", default=None, metavar="FILE",
+                   help="write the log of the run; .npz, .csv, .mcap or .tlog (docs/logs.md)")
     p.add_argument("--plot", action="store_true",
                    help="write a PNG of the track and the altitude (needs matplotlib: "
                         "pip install mavsitl[plot])")
@@ -112,11 +113,11 @@ def main(args: argparse.Namespace) -> int:
         check_external(scn)
     check_output_file(args.junit, "--junit")
     if args.log is not None:
-        from mavsitl.engine.recorder import check_log_path
+        from mavsitl.engine.recorder import check_log_file
 
         check_output_file(args.log, "--log")
         try:
-            check_log_path(args.log, ".npz")
+            check_log_file(args.log)
         except ValueError as exc:
             raise UserError(f"--log: {exc}") from None
     report_dir = None
@@ -163,7 +164,10 @@ def main(args: argparse.Namespace) -> int:
 
     try:
         if args.log is not None:
-            write_log(args.log, run.log)
+            try:
+                write_log(args.log, run.log, scn=scn, run=run, checks=checks)
+            except ValueError as exc:
+                raise UserError(f"--log: {exc}") from None
             print(f"log: {args.log}")
         if report_dir is not None:
             rpath = report_dir / f"{scn.name}.report.json"

@@ -162,11 +162,11 @@ def check_log_path(path: str | None) -> None:
     if path is None:
         return
     from mavsitl.cli import UserError, check_output_file
-    from mavsitl.engine.recorder import check_log_path as check
+    from mavsitl.engine.recorder import check_log_file as check
 
     check_output_file(path, "--log")
     try:
-        check(path, ".npz")
+        check(path)
     except ValueError as exc:
         raise UserError(f"--log: {exc}") from None
 
@@ -219,7 +219,7 @@ def run(args: argparse.Namespace) -> int:
     mirror = detach_mirror = None
     try:
         if args.log:
-            log_writer = engine.open_log(args.log)
+            log_writer = _open_log(args, engine, handle)
         # Opened only now, next to the engine's first tick: a subscriber that connected to a session
         # opened before the build would see the attach instant's sample, off the mirror's time grid.
         mirror = _open_mirror(args, engine)
@@ -233,11 +233,19 @@ def run(args: argparse.Namespace) -> int:
         until = None if args.duration is None else engine.t_us + int(round(args.duration * 1e6))
         stop = threading.Event()
         wall0 = time.monotonic()
+        progress = None
+        if until is not None and args.speed_factor is None:
+            from mavsitl.cli.progress import engine_progress
+
+            progress = engine_progress(engine, until, "simulating")
         try:
             with stop_on_sigterm(stop.set):
                 engine.run(until_us=until, stop_event=stop, speed=args.speed_factor)
         except KeyboardInterrupt:
             pass
+        finally:
+            if progress is not None:
+                progress()
         wall = max(time.monotonic() - wall0, 1e-9)
         print(handle.summary(wall), flush=True)
         return 0
@@ -249,9 +257,60 @@ def run(args: argparse.Namespace) -> int:
             detach_mirror()  # the last blocks' sensor samples reach the mirror's final flush
         if mirror is not None:
             mirror.close()
+        if log_writer is not None and not log_writer.closed:
+            _end_log(log_writer, engine)
         engine.close()  # closes the log: written whole, also after Ctrl-C or SIGTERM
         if log_writer is not None and log_writer.closed:
             print(f"mavsitl: log written to {args.log} ({log_writer.n} rows)", flush=True)
+
+
+def _open_log(args: argparse.Namespace, engine: Any, handle: Any) -> Any:
+    """The --log writer on the engine (any backend), with the ground-station frames for a .tlog."""
+    from mavsitl.cli import UserError
+    from mavsitl.engine.recorder import log_format
+    from mavsitl.engine.runlog import open_run_log
+    from mavsitl.physics.airframe import airframe_path
+
+    link = getattr(handle, "link", None)
+    taps = log_format(args.log) == ".tlog" and _gcs_first_link(link) is not None
+    try:
+        writer = open_run_log(engine, args.log, airframe_file=airframe_path(args.airframe),
+                              vehicle_frames=taps, speed=args.speed_factor)
+    except ValueError as exc:
+        raise UserError(f"--log: {exc}") from None
+    if taps:
+        _tap_gcs(link, engine, writer)
+    return writer
+
+
+def _gcs_first_link(link: Any) -> Any:
+    links = getattr(link, "_links", None)
+    return links[0] if links else None
+
+
+def _tap_gcs(link: Any, engine: Any, writer: Any) -> None:
+    """Every datagram the vehicle sends on its first ground-station link (the one QGroundControl
+    listens to, UDP 14550) goes to the log too, stamped with the simulated time.
+
+    GcsLink has no public hook for its outgoing frames, so this wraps the one method every send goes
+    through (``_Link.send_bytes``: one call per frame, whatever the number of destinations), on this
+    instance only; tests/test_log_formats.py checks the frames against a client's. A public hook on
+    GcsLink would replace it."""
+    ln = _gcs_first_link(link)
+    send, add = ln.send_bytes, writer.add_frame
+
+    def send_bytes(buf: bytes, addrs: Any) -> None:
+        add(engine.t_us, buf)
+        send(buf, addrs)
+
+    ln.send_bytes = send_bytes
+
+
+def _end_log(writer: Any, engine: Any) -> None:
+    """What a log can say only at the end: the touchdowns (crashes among them) and where it stopped."""
+    events = getattr(engine.vehicle, "events", ())
+    writer.end_metadata(end_t_s=engine.t_s, touchdowns=[
+        {"t_s": e.t_us * 1e-6, "speed_m_s": float(e.speed_m_s), "crashed": bool(e.crashed)} for e in events])
 
 
 def _run_config(args: argparse.Namespace, airframe: Any) -> dict:

@@ -20,8 +20,9 @@ What it holds:
   as the autopilot got them: HIL_SENSOR per IMU sample (with the magnetometer and barometer groups
   in ``fields_updated`` when they were new in that block) and HIL_GPS per GPS sample — the very
   encoders of the HIL link (:class:`mavsitl.link.hil.HilCodec`), so units and saturation are PX4's;
-- a STATUSTEXT from component 51 first, ``mavsitl <version> log: airframe ..., model ..., seed ...,
-  autopilot ...``, and STATUSTEXTs of the touchdowns at the end (``mavsitl log`` reads them).
+- a STATUSTEXT from component 51 first, ``mavsitl <version> log: airframe=... model=... seed=...
+  autopilot=... rotors=... home=lat,lon,alt start_unix_us=...`` (in 50-byte chunks with an id), and
+  a STATUSTEXT per touchdown at the end (``mavsitl log`` reads them).
 
 Frames are collected in memory and written every ``flush_rows`` rows (1 s at 50 Hz): a SIGKILL loses
 at most that and may leave half a frame at the end, which pymavlink reads as BAD_DATA and stops at.
@@ -46,10 +47,16 @@ SIM_COMPONENT = 51
 _TS = struct.Struct(">Q")
 
 
-def header_text(meta: Mapping[str, Any]) -> str:
-    return (f"mavsitl {meta.get('mavsitl_version', '?')} log: airframe {meta.get('airframe', '?')}, "
-            f"model {meta.get('model_level', '?')}, seed {meta.get('seed', '?')}, "
-            f"autopilot {meta.get('autopilot', '?')}")
+def header_text(meta: Mapping[str, Any], n_rotors: int) -> str:
+    """The first STATUSTEXT: ``mavsitl <version> log: key=value ...`` (parsed by ``read.parse_header``)."""
+    home = meta.get("home") or {}
+    parts = [f"airframe={meta.get('airframe', '?')}", f"model={meta.get('model_level', '?')}",
+             f"seed={meta.get('seed', '?')}", f"autopilot={meta.get('autopilot', '?')}",
+             f"rotors={n_rotors}"]
+    if home:
+        parts.append(f"home={home['lat_deg']:.7f},{home['lon_deg']:.7f},{home['alt_msl_m']:.3f}")
+    parts.append(f"start_unix_us={int(meta.get('start_unix_us', 0))}")
+    return f"mavsitl {meta.get('mavsitl_version', '?')} log: " + " ".join(parts)
 
 
 class TlogWriter(StreamingWriter):
@@ -91,7 +98,7 @@ class TlogWriter(StreamingWriter):
             self._fh = open(self.path, "wb", buffering=0)
         except OSError as exc:
             raise ValueError(f"log file {str(path)!r}: {exc.strerror or exc}") from None
-        self._statustext(mav.MAV_SEVERITY_INFO, header_text(self.metadata))
+        self._statustext(mav.MAV_SEVERITY_INFO, header_text(self.metadata, n_u))
 
     # Frames -------------------------------------------------------------------------------------------
 
@@ -222,8 +229,8 @@ class TlogWriter(StreamingWriter):
             for td in self.metadata.get("touchdowns") or ():
                 self._statustext(self._mav.MAV_SEVERITY_CRITICAL if td.get("crashed") else
                                  self._mav.MAV_SEVERITY_INFO,
-                                 f"mavsitl touchdown t={float(td['t_s']):.3f} s "
-                                 f"speed={float(td['speed_m_s']):.2f} m/s"
+                                 f"mavsitl touchdown t={float(td['t_s']):.3f} "
+                                 f"speed={float(td['speed_m_s']):.2f}"
                                  + (" crashed" if td.get("crashed") else ""), t_end_us)
             self.flush()
         finally:
