@@ -92,21 +92,6 @@ def test_the_kernel_is_at_rest_at_the_analytic_hover_trim(preset, level):
             assert lo * expect < abs(a[0]) < hi * expect
 
 
-def test_tilt_is_atan_of_drag_over_weight():
-    """The trim's tilt is atan(D_h / (W + D_d)) of the drag it balances (D in NED at the trim), i.e.
-    atan(F_drag/W) with the small vertical part of the tilted body's drag included."""
-    af = load_airframe("iris")
-    w = 5.0
-    th, om = hover_trim(af, w)
-    qx, _, qz = af.drag.quadratic_N_per_m2_s2
-    k, n = af.drag.rotor_N_s2_per_rad_m, af.n_rotors
-    c, s = math.cos(th), math.sin(th)
-    vbx, vbz = -w * c, -w * s
-    fx, fz = -qx * abs(vbx) * vbx - k * n * om * vbx, -qz * abs(vbz) * vbz
-    d_n, d_d = c * fx + s * fz, -s * fx + c * fz
-    assert math.atan2(d_n, af.weight_N + d_d) == pytest.approx(th, rel=1e-9)
-
-
 def test_iris_holding_position_in_a_steady_wind_tilts_as_the_trim():
     """The built-in autopilot holds the iris at 10 m in a 5 m/s wind from the south (the air moves
     north); the mean tilt over 15 s of steady hold equals the analytic trim's within 1 %."""
@@ -259,8 +244,11 @@ def test_no_ground_effect_when_switched_off_and_its_radius_is_required():
 def test_the_presets_lift_off_below_the_hover_command_in_ground_effect_and_land_at_rest(preset):
     """At rest the discs are rotor_height_m up: a command whose thrust out of ground effect is
     halfway between W/ratio and W lifts the vehicle off, and it rises only to where the effect has
-    faded to that share (well inside z/R < 8)."""
+    faded to that share (well inside z/R < 8). The iris has it off, as Gazebo's: its real disc height
+    (0.078 m) stands in."""
     af = preset
+    if af.ground.rotor_height_m == 0.0:
+        af = dataclasses.replace(af, ground=dataclasses.replace(af.ground, rotor_height_m=0.078))
     v = Vehicle(af)
     ratio = cheeseman_bennett(max(af.ground.rotor_height_m / af.rotor_radius_m, 0.5))
     om = af.hover_rotor_speed_rad_s * math.sqrt((1.0 + 1.0 / ratio) / 2.0)

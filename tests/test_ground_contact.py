@@ -92,3 +92,25 @@ def test_the_ground_cushion_slows_the_touchdown_below_the_land_speed():
     cushioned = _touchdown_speed_m_s(af)
     assert free == pytest.approx(0.7, abs=0.05)
     assert cushioned < free - 0.03
+
+
+def test_a_lift_off_while_settling_keeps_none_of_the_settling_rate():
+    """The settling rotation is the ground's kinematics: a vehicle that lifts off mid-way (full,
+    balanced thrust: no torque) leaves with no body rate, where it kept 2 rad/s and swung over."""
+    af = load_airframe("pelican")
+    veh = Vehicle(af, dt_us=1000, level="simple")
+    th = math.radians(10.0)
+    veh.reset(p_ned_m=(0.0, 0.0, -1e-4), v_ned_m_s=(0.0, 0.0, 0.5),
+              q_nb_wxyz=(math.cos(th / 2), 0.0, math.sin(th / 2), 0.0))
+    veh.step(1)
+    assert veh.on_ground and abs(veh.w_frd_rad_s[1]) == pytest.approx(K.GROUND_LEVELING_RATE_RAD_S)
+    veh.set_motor_commands(np.ones(af.n_rotors))
+    for _ in range(50):
+        veh.step(1)
+        if not veh.on_ground:
+            break
+    assert not veh.on_ground
+    assert np.abs(veh.w_frd_rad_s).max() < 1e-9
+    tilt = _tilt_rad(veh.q_nb_wxyz)
+    veh.step(200)
+    assert _tilt_rad(veh.q_nb_wxyz) == pytest.approx(tilt, abs=1e-9)  # no swing: it holds its attitude

@@ -256,10 +256,16 @@ def _ground_contact(x, x_prev, P, aux, dt):
     n = x.shape[0] - NX_BASE
     status = STATUS_OK
     aux[6] = 0.0
+    was_on_ground = x_prev[13 + n] > 0.5
     if x[2] < 0.0:
+        if was_on_ground:
+            # Lift-off: the settling rotation of the feet (below) was the ground's kinematics, not the
+            # body's motion; the flight starts from the rates the step's torques gave.
+            x[10] -= x_prev[10]
+            x[11] -= x_prev[11]
+            x[12] -= x_prev[12]
         x[13 + n] = 0.0
         return status
-    was_on_ground = x_prev[13 + n] > 0.5
     if was_on_ground:
         # Static friction: a vehicle resting on the ground does not slide or turn.
         x[0] = x_prev[0]
