@@ -364,6 +364,8 @@ def _add_optional_subcommands(sub, handlers) -> None:
          "fly a scripted mission headless, faster than real time, with assertions and an exit code"),
         ("fig10", "mavsitl.cli.fig10", "add_arguments", "main",
          "repeat the paper's Fig. 10 experiment and write a PNG"),
+        ("log", "mavsitl.cli.log", "add_arguments", "main",
+         "summarize a log (.npz, .csv, .mcap, .tlog) or convert it to another format"),
     )
     for name, modname, add_fn, main_fn, help_text in specs:
         mod = _optional_module(modname)
