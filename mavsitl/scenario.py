@@ -1780,44 +1780,39 @@ def _log_metadata(scn: Scenario | None, run: RunResult | None,
     return _clean(meta), _clean(end)
 
 
-def write_plot(path: str | Path, scn: Scenario, run: RunResult) -> None:
-    """A PNG: the track over the planned path (north up) and altitude against time.
+def write_plot(path: str | Path | None, scn: Scenario, run: RunResult,
+               checks: Sequence[CheckResult] = ()) -> bytes:
+    """The run's panels as a PNG (the HTML report's too, :func:`mavsitl.report.figure_png`): plan vs
+    flown track with waypoints and home, altitude with setpoint and limits, speed, tilt, estimator
+    error, motor commands, battery, wind, the time of every action, event and fault; a failed check
+    red where it failed. Written to ``path`` (None: only returned).
 
     Raises ImportError when matplotlib (the ``plot`` extra) is missing. Uses the object-oriented
     API with the Agg canvas, so it neither needs a display nor touches pyplot's global state.
     """
-    import io
+    from mavsitl.report import figure_png
 
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    lg = run.log
-    fig = Figure(figsize=(11, 4.8), dpi=100)
-    FigureCanvasAgg(fig)
-    ax1, ax2 = fig.subplots(1, 2, gridspec_kw={"width_ratios": [1, 1.4]})
-    for k, seg in enumerate(planned_path_ne_m(scn.mission, scn.home)):
-        ax1.plot(seg[:, 1], seg[:, 0], "--", color="0.6", lw=1, label="planned" if k == 0 else None)
-    ax1.plot(lg.p_ned_m[:, 1], lg.p_ned_m[:, 0], lw=1.2, label="flown (truth)")
-    ax1.plot([0], [0], "k^", label="home")
-    if lg.n:
-        ax1.plot([lg.p_ned_m[-1, 1]], [lg.p_ned_m[-1, 0]], "rx", label="end")
-    ax1.set_xlabel("east (m)")
-    ax1.set_ylabel("north (m)")
-    ax1.set_aspect("equal", adjustable="datalim")
-    ax1.grid(True, alpha=0.3)
-    ax1.legend(fontsize=8)
-    ax2.plot(lg.t_s, -lg.p_ned_m[:, 2], label="altitude (truth)")
-    ax2.plot(lg.t_s, -lg.est_p_ned_m[:, 2], lw=0.8, label="altitude (estimate)")
-    ax2.plot(lg.t_s, -lg.sp_p_ned_m[:, 2], ":", lw=1, label="setpoint")
-    ax2.set_xlabel("time (s)")
-    ax2.set_ylabel("altitude above home (m)")
-    ax2.grid(True, alpha=0.3)
-    ax2.legend(fontsize=8)
-    fig.suptitle(f"{scn.name}: {run.outcome.value}, seed {run.seed}")
-    fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png")
-    write_atomically(path, lambda fh: fh.write(buf.getvalue()))
+    plan = planned_path_ne_m(scn.mission, scn.home)
+    pts = [p for seg in plan for p in np.asarray(seg)]
+    wps: list = []
+    for p in pts:
+        if (wps and np.allclose(p, wps[-1])) or np.allclose(p, 0.0):
+            continue
+        wps.append(p)
+    marks = ([(a.fired_s, f"{a.do} ({a.trigger})", "action") for a in run.actions]
+             + [(e["t_s"], e["text"], "event") for e in run.events]
+             + [(f["start_s"], f"{f['unit']}:{f['kind']}", "fault") for f in run.faults])
+    passed = not run.run_problems() and all(c.passed for c in checks)
+    n_fail = sum(not c.passed for c in checks)
+    title = (f"{scn.name}: {'PASSED' if passed else 'FAILED'} — run {run.outcome.value}"
+             + (f", {n_fail} of {len(checks)} checks failed" if n_fail else
+                f", {len(checks)} checks passed" if checks else "") + f" (seed {run.seed})")
+    png = figure_png({"name": scn.name, "title": title, "passed": passed, "log": run.log, "plan": plan,
+                      "waypoints_ne_m": np.array(wps).reshape(-1, 2), "checks": list(checks),
+                      "marks": sorted(marks, key=lambda m: math.inf if m[0] is None else m[0])})
+    if path is not None:
+        write_atomically(path, lambda fh: fh.write(png))
+    return png
 
 
 # CLI -------------------------------------------------------------------------------------------------

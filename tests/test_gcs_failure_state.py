@@ -1,4 +1,5 @@
-"""What a ground station is told of a failure: HEARTBEAT's system_status after a flight termination and
+"""What a ground station is told of a failure: HEARTBEAT's system_status after a flight termination (the
+CRITICAL of a failsafe in force: tests/test_failsafe_px4.py) and
 BATTERY_STATUS's charge_state at the autopilot's own BAT_*_THR level (PX4 reports its warning level,
 not the pack's), through the link's real encoders and pymavlink's decoder."""
 
@@ -45,7 +46,8 @@ def test_battery_status_says_the_autopilots_warning_level():
     and so does BATTERY_STATUS, whatever the pack's own copy of the thresholds says."""
     af = load_airframe("quad_x")
     for params, want in ((None, mavlink.MAV_BATTERY_CHARGE_STATE_CRITICAL),
-                         ({"BAT_CRIT_THR": 0.05, "BAT_EMERGEN_THR": 0.03},
+                         # Emergency first: one at a time, critical must stay above it (ParamError).
+                         ({"BAT_EMERGEN_THR": 0.03, "BAT_CRIT_THR": 0.05},
                           mavlink.MAV_BATTERY_CHARGE_STATE_LOW)):
         bat = Battery(spec_for_airframe(af.motor.max_voltage_V, initial_soc=0.06, min_remaining=0.0))
         sim = Simulator.from_options(airframe=af, seed=4, log_rate_hz=0, battery=bat, params=params)

@@ -185,16 +185,20 @@ class AutopilotParams:
         1, unit="1", doc="allow arming without GPS in modes that do not need it (0/1)", lo=0, hi=1
     )
     # Battery failsafe (PX4 lib/battery, commander) ----------------------------------------------------
+    # PX4's ranges (lib/battery battery_params_common.c, v1.15 on). PX4 only documents that low > critical
+    # > emergency (its ranges overlap: critical from 0.05, emergency up to 0.07); ParameterStore.set
+    # enforces it, since a level that cannot be reached (emergency at or above critical) would skip an
+    # action silently.
     BAT_LOW_THR: float = _p(
-        0.15, unit="1", doc="remaining charge below which the battery is low (a warning)", lo=0.12, hi=0.5
+        0.15, unit="1", doc="remaining charge below which the battery is low (a warning)", lo=0.12, hi=0.4
     )
     BAT_CRIT_THR: float = _p(
         0.07, unit="1", doc="remaining charge below which the battery is critical (COM_LOW_BAT_ACT)",
-        lo=0.05, hi=0.5,
+        lo=0.05, hi=0.1,
     )
     BAT_EMERGEN_THR: float = _p(
         0.05, unit="1", doc="remaining charge below which the battery is an emergency (COM_LOW_BAT_ACT)",
-        lo=0.03, hi=0.5,
+        lo=0.03, hi=0.07,
     )
     COM_LOW_BAT_ACT: int = _p(
         3,
@@ -217,14 +221,14 @@ class AutopilotParams:
         100, unit="ms", doc="motor failure: the undercurrent lasts this long", lo=10, hi=10000
     )
     CA_FAILURE_MODE: int = _p(
-        1, unit="1", doc="a failed motor: 0 ignored, 1 removed from the allocation (PX4's default 0)", lo=0,
-        hi=1,
+        1, unit="1", doc="a failed motor: 0 ignored, 1 the first removed from the allocation, if it failed "
+        "alone (PX4's default 0)", lo=0, hi=1,
     )
     COM_ACT_FAIL_ACT: int = _p(
         0,
         unit="1",
         doc="motor failure failsafe: 0 warning, 1 Hold, 2 Land, 3 Return, 4 Terminate (PX4's default 0; "
-        "mavsitl's: 2 where the other rotors control every axis, else 4)",
+        "mavsitl's: 2 where the other rotors keep rank 4 (hexa: yaw given up, octa), else 4)",
         lo=0,
         hi=4,
     )
@@ -387,11 +391,15 @@ def default_params(airframe: Airframe, level: str | None = None) -> AutopilotPar
 
 
 def survives_one_motor(airframe: Airframe) -> bool:
-    """Whether the other rotors still span thrust and the three torques with any one motor gone.
+    """Whether, with any one motor gone, the other rotors' columns of A still have rank 4.
 
-    A hexa or octa does (the allocation re-solved without the motor flies on); a quad does not: three
-    rotors cannot give a yaw torque independently of roll and pitch, and PX4 has no controller that
-    gives up yaw in mainline, so its honest answer is to terminate.
+    A rank test only, not controllability under the thrust bounds 0 ≤ Ω² ≤ Ω_max²: rank 4 says thrust and
+    the three torques are still independent directions, not that every wrench near hover can be given.
+    Octas pass and do hold every axis. A PNPNPN hexa passes but does not: without one rotor it balances
+    yaw only at the edge of its range (Du, Quan & Cai 2015), so the allocation gives up yaw (last_code 1)
+    while thrust, roll and pitch are met; it still lands under control, slowly yawing, which is why it
+    chooses Land. A quad fails the test (three rotors: rank 3), and PX4 has no controller that gives up
+    yaw in mainline, so its honest answer is to terminate. Used to choose COM_ACT_FAIL_ACT's default.
     """
     A = airframe.actuation_matrix
     return all(np.linalg.matrix_rank(np.delete(A, i, axis=1)) == 4 for i in range(A.shape[1]))
@@ -462,8 +470,24 @@ class ParameterStore:
             raise ParamError(f"unknown parameter {name!r}")
         return getattr(self._values, name)
 
+    def set_many(self, values) -> None:
+        """Set several parameters (a mapping name → value) as one change: the battery thresholds' order
+        is checked on the result, so a table may move them in any order. Nothing is set on a ParamError."""
+        trial = ParameterStore(self._values)
+        trial._ranges = self._ranges
+        for name, value in values.items():
+            trial._set(name, value, check_order=False)
+        _check_battery_order(trial._values)
+        self._values = trial._values
+        self.version += 1
+
     def set(self, name: str, value: float | int) -> float | int:
-        """Set one parameter; returns the stored value (ints stay ints). Raises ParamError."""
+        """Set one parameter; returns the stored value (ints stay ints). Raises ParamError, also when
+        a battery threshold would not stay between its neighbours (BAT_LOW_THR > BAT_CRIT_THR >
+        BAT_EMERGEN_THR): one at a time, as a ground station sets them, the order of the sets matters."""
+        return self._set(name, value, check_order=True)
+
+    def _set(self, name: str, value: float | int, *, check_order: bool) -> float | int:
         f = _meta(name)
         is_int = isinstance(f.default, int)
         if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
@@ -477,6 +501,21 @@ class ParameterStore:
         lo, hi = self.range_of(name)
         if not math.isfinite(v) or not (lo <= v <= hi):
             raise ParamError(f"parameter {name}: {v!r} is out of range [{lo:g}, {hi:g}] {f.metadata['unit']}")
+        if check_order and name in _BATTERY_THRESHOLDS:
+            _check_battery_order(dataclasses.replace(self._values, **{name: v}))
         self._values = dataclasses.replace(self._values, **{name: v})
         self.version += 1
         return v
+
+
+# Highest first: each must stay above the next (PX4's "has to be higher than the critical threshold").
+_BATTERY_THRESHOLDS = ("BAT_LOW_THR", "BAT_CRIT_THR", "BAT_EMERGEN_THR")
+
+
+def _check_battery_order(p: AutopilotParams) -> None:
+    for upper, lower in zip(_BATTERY_THRESHOLDS, _BATTERY_THRESHOLDS[1:], strict=False):
+        hi, lo = getattr(p, upper), getattr(p, lower)
+        if not hi > lo:
+            raise ParamError(
+                f"parameters {upper} ({hi:g}) and {lower} ({lo:g}): {upper} must be above {lower}"
+            )
