@@ -730,14 +730,19 @@ def _item(i: int, it: ItemSpec, file: str, home: Any):
     return MissionItem.jump(i, it.target, it.repeat)
 
 
+def _spec_fields(spec: Any) -> dict:
+    return {f.name: getattr(spec, f.name) for f in dataclasses.fields(spec)}
+
+
 def _battery_spec(raw: Any, airframe: Any, file: str) -> Any:
-    """The ``[battery]`` table (BatterySpec fields; cells default to the airframe's voltage's)."""
+    """The ``[battery]`` table: BatterySpec fields over the airframe's own pack (its file's, else the
+    cells for its voltage and the defaults)."""
     from mavsitl.physics.battery import BatterySpec, spec_for_airframe
 
     if not isinstance(raw, Mapping):
         raise _err(file, "battery", f"expected a table of battery fields, got {raw!r}")
-    default = spec_for_airframe(airframe.motor.max_voltage_V)
-    return config.build(BatterySpec, {"cells": default.cells, **raw}, file=file, prefix="battery")
+    default = spec_for_airframe(airframe)
+    return config.build(BatterySpec, {**_spec_fields(default), **raw}, file=file, prefix="battery")
 
 
 def _fault_triggers(table: dict, file: str) -> tuple[FaultTrigger | None, ...]:
@@ -1563,7 +1568,7 @@ def run_scenario(
     from mavsitl.physics.battery import Battery, spec_for_airframe
 
     af = scn.airframe
-    battery = Battery(scn.battery or spec_for_airframe(af.motor.max_voltage_V))
+    battery = Battery(scn.battery or spec_for_airframe(af))
     sim = Simulator.from_options(airframe=af, level=scn.level, seed=seed, sensors=scn.sensors,
                                  params=scn.params, home=scn.home, truth=scn.spec.truth,
                                  log_rate_hz=scn.spec.log_rate_hz, battery=battery, wind=scn.spec.wind)

@@ -107,7 +107,13 @@ def test_cells_from_the_airframe_voltage():
 def test_parameters_change_the_pack_and_reject_bad_values():
     b = Battery(BatterySpec())
     reg = BatteryParams(b)
-    assert reg.names() == ["BAT1_N_CELLS", "BAT1_CAPACITY", "BAT1_R_INTERNAL"]
+    assert reg.names() == ["BAT1_N_CELLS", "BAT1_CAPACITY", "BAT1_R_INTERNAL", "SIM_BAT_MIN_PCT"]
+    # PX4 SITL's floor in percent: the pack's min_remaining as a fraction; out of 0..100 refused.
+    assert reg.get("SIM_BAT_MIN_PCT") == pytest.approx(50.0)
+    reg.set("SIM_BAT_MIN_PCT", 20.0)
+    assert b.spec.min_remaining == pytest.approx(0.20)
+    with pytest.raises(ValueError, match=r"SIM_BAT_MIN_PCT: expected 0\.\.100 %"):
+        reg.set("SIM_BAT_MIN_PCT", 150.0)
     assert reg.get("BAT1_N_CELLS") == 3 and isinstance(reg.get("BAT1_N_CELLS"), int)
     b.step(360.0, 0.0)  # 0.5 A idle for 6 min: 50 mAh
     reg.set("BAT1_CAPACITY", 1000.0)
@@ -189,3 +195,14 @@ def test_the_bus_voltage_is_where_the_pack_and_the_kernels_motors_agree(soc, u):
         expected = brentq(mismatch, 1e-3, af.motor.max_voltage_V * 1.5, xtol=1e-13)
         got = bat.bus_voltage_V(af.motor, rotor_u, veh.omega_rad_s, powered)
         assert got == pytest.approx(expected, abs=1e-9)
+
+
+def test_the_iris_pack_is_its_files_and_a_scenario_or_override_replaces_fields():
+    """An airframe's [battery] is its pack (the iris's, sized for the draw of Gazebo's motor constants);
+    without one the cells follow v_max."""
+    iris = load_airframe("iris")
+    spec = spec_for_airframe(iris)
+    assert (spec.cells, spec.capacity_mAh, spec.internal_resistance_ohm) == (3, 5100.0, 0.006)
+    assert spec_for_airframe(iris, initial_soc=0.4).initial_soc == 0.4
+    pelican = load_airframe("pelican")
+    assert pelican.battery is None and spec_for_airframe(pelican) == spec_for_airframe(11.1)

@@ -407,7 +407,7 @@ def _build_builtin(args: argparse.Namespace) -> tuple[Any, _Builtin]:
     except ValueError as exc:
         raise UserError(str(exc)) from None
     _compile_ahead(Simulator, options)
-    battery = Battery(spec_for_airframe(airframe.motor.max_voltage_V)) if airframe.motor is not None else None
+    battery = Battery(spec_for_airframe(airframe))
     wind, faults = world_from_args(args)
     sim = Simulator.from_options(**options, log_rate_hz=50.0 if args.log else 0.0, battery=battery, wind=wind)
     try:

@@ -219,7 +219,7 @@ def build_server(
     cfg = sensor_config if sensor_config is not None else sensor_config_for_run(
         airframe_path(options.airframe), options.sensors_file)
     sensors = SensorSuite(cfg, rng, home, af.gravity_m_s2)
-    battery = Battery(battery_spec or spec_for_airframe(af.motor.max_voltage_V))
+    battery = Battery(battery_spec or spec_for_airframe(af))
     wind = make_wind(wind_config, rng, BLOCK_US * 1e-6)  # after the suite's children: as in-process
     return HilServer(vehicle, sensors, options, home=home, transport=transport, on_step=on_step,
                      status=status, log_rate_hz=log_rate_hz, battery=battery, keep_log=keep_log, wind=wind)

@@ -24,6 +24,7 @@ import numpy as np
 
 from mavsitl import config
 from mavsitl.config import ConfigError, param
+from mavsitl.physics.battery import BatterySpec
 
 G_M_S2 = 9.80665  # standard gravity, as PX4's CONSTANTS_ONE_G
 
@@ -125,6 +126,8 @@ class Airframe:
     )
     drag: BodyDrag = param(BodyDrag(), unit="1", doc="aerodynamic body drag (off by default)")
     ground: GroundSpec = param(GroundSpec(), unit="1", doc="ground contact")
+    battery: BatterySpec | None = param(
+        None, unit="1", doc="the pack that feeds the motors (default: cells for v_max, the defaults)")
 
     def __post_init__(self) -> None:
         J = np.asarray(self.inertia_kg_m2, dtype=float)
@@ -312,6 +315,15 @@ def _load_file(path: Path, display: str) -> Airframe:
     table = config.load_toml(path)
     # A [sensors] table configures this airframe's sensor suite; mavsitl.sensors reads and checks it.
     table.pop("sensors", None)
+    battery = table.get("battery")
+    motor = table.get("motor")
+    if isinstance(battery, dict) and "cells" not in battery and isinstance(motor, dict):
+        # As spec_for_airframe: the cells whose nominal voltage is the motors' v_max.
+        from mavsitl.physics.battery import cells_for_voltage
+
+        vmax = motor.get("max_voltage_V")
+        if isinstance(vmax, int | float) and vmax > 0:
+            table["battery"] = {"cells": cells_for_voltage(vmax), **battery}
     try:
         return config.build(Airframe, table, file=display)
     except ConfigError as exc:

@@ -108,10 +108,20 @@ class BatterySpec:
         return self.ocv_cell_V[0]
 
 
-def spec_for_airframe(max_voltage_V: float, **overrides) -> BatterySpec:
-    """A pack whose nominal voltage matches the airframe's v_max (11.1 V → 3S), with the defaults."""
-    cells = max(1, min(14, round(max_voltage_V / NOMINAL_CELL_V)))
-    return BatterySpec(cells=cells, **overrides)
+def cells_for_voltage(max_voltage_V: float) -> int:
+    """The cells whose nominal voltage is ``max_voltage_V`` (11.1 V → 3S)."""
+    return max(1, min(14, round(max_voltage_V / NOMINAL_CELL_V)))
+
+
+def spec_for_airframe(airframe_or_max_voltage_V: Any, **overrides) -> BatterySpec:
+    """The airframe's own pack (its file's ``[battery]``), else one whose nominal voltage matches its
+    v_max (11.1 V → 3S) with the defaults; ``overrides`` replace fields. A number is taken as v_max."""
+    own = getattr(airframe_or_max_voltage_V, "battery", None)
+    if own is not None:
+        return dataclasses.replace(own, **overrides) if overrides else own
+    v = airframe_or_max_voltage_V
+    vmax = float(v if isinstance(v, int | float) else v.motor.max_voltage_V)
+    return BatterySpec(cells=cells_for_voltage(vmax), **overrides)
 
 
 class BatteryState:
@@ -134,13 +144,15 @@ class Battery:
         self._xs = tuple(float(x) for x in spec.ocv_soc)
         self._ys = tuple(float(y) for y in spec.ocv_cell_V)
         self.current_A = spec.idle_current_A
-        self.voltage_V = self.open_circuit_V() - spec.internal_resistance_ohm * self.current_A
+        self._ocv_V = self.open_circuit_V()
+        self.voltage_V = self._ocv_V - spec.internal_resistance_ohm * self.current_A
 
     def set_spec(self, spec: BatterySpec) -> None:
         """Change capacity, cells or resistance mid-run (parameter set); the drawn charge is kept."""
         self.spec = spec
         self._xs = tuple(float(x) for x in spec.ocv_soc)
         self._ys = tuple(float(y) for y in spec.ocv_cell_V)
+        self._ocv_V = self.open_circuit_V()
 
     @property
     def soc(self) -> float:
@@ -211,6 +223,7 @@ class Battery:
     def step(self, dt_s: float, load_power_W: float) -> None:
         """Advance by ``dt_s`` with the motors drawing ``load_power_W`` (current held over the step)."""
         e = self.open_circuit_V()  # once: the charge drawn changes only below
+        self._ocv_V = e  # for bus_voltage_V in the same block (a block's drain moves it by ~1e-6)
         i = self._current_A(e, load_power_W)
         v = e - self.spec.internal_resistance_ohm * i
         self.current_A = i
@@ -234,10 +247,15 @@ class Battery:
         """
         sp = self.spec
         r = sp.internal_resistance_ohm
-        e = self.open_circuit_V() - r * sp.idle_current_A
-        up = rotor_u * powered
-        a = float(up @ rotor_u) / motor.resistance_ohm
-        b = float(up @ omega_rad_s) * motor.back_emf_constant_V_s_rad / motor.resistance_ohm
+        e = self._ocv_V - r * sp.idle_current_A
+        # Python floats over the 4-8 motors: numpy's per-call cost on arrays this small was most of it.
+        a = b = 0.0
+        for u, om, on in zip(rotor_u.tolist(), omega_rad_s.tolist(), powered.tolist(), strict=True):
+            if on > 0.5:
+                a += u * u
+                b += u * om
+        a /= motor.resistance_ohm
+        b *= motor.back_emf_constant_V_s_rad / motor.resistance_ohm
         v = (e + r * b) / (1.0 + r * a)
         # Ideal ESCs do not regenerate: a net braking load draws nothing from the pack.
         if v * (a * v - b) < 0.0:
@@ -270,7 +288,10 @@ class BatteryParams:
         "BAT1_N_CELLS": ("cells", int),
         "BAT1_CAPACITY": ("capacity_mAh", float),
         "BAT1_R_INTERNAL": ("internal_resistance_ohm", float),
+        # PX4 SITL's simulated battery floor, in percent as PX4's parameter.
+        "SIM_BAT_MIN_PCT": ("min_remaining", float),
     }
+    _SCALE = {"SIM_BAT_MIN_PCT": 100.0}
 
     def __init__(self, battery: Battery) -> None:
         self.battery = battery
@@ -280,14 +301,17 @@ class BatteryParams:
 
     def get(self, name: str) -> float | int:
         field, _ = self._FIELDS[name]
-        return getattr(self.battery.spec, field)
+        return getattr(self.battery.spec, field) * self._SCALE.get(name, 1)
 
     def set(self, name: str, value: float | int) -> float | int:
         field, tp = self._FIELDS[name]
         v = tp(value)
+        if name == "SIM_BAT_MIN_PCT" and not 0.0 <= v <= 100.0:
+            raise ValueError(f"{name}: expected 0..100 %, got {value!r}")
         try:
             spec = config.build(
-                BatterySpec, {**_spec_table(self.battery.spec), field: v}, file="parameter", prefix=""
+                BatterySpec, {**_spec_table(self.battery.spec), field: v / self._SCALE.get(name, 1)},
+                file="parameter", prefix=""
             )
         except config.ConfigError as exc:
             raise ValueError(f"{name}: {str(exc).split(': ', 2)[-1]}") from None

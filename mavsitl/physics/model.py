@@ -94,7 +94,8 @@ class Vehicle:
         self._work = np.zeros((6, self.x.shape[0]))
         self._chan = airframe.channel_map
         self._omega_max = float(airframe.max_rotor_speed_rad_s)
-        self._supply_V = float(airframe.motor.max_voltage_V)
+        self._v_max = float(airframe.motor.max_voltage_V)
+        self._supply_V = self._v_max
         # What u = 1 means at the supply voltage: the voltage (MavFull) or the rotor speed (the others).
         self._u_volts = self._supply_V
         self._u_omega = self._omega_max
@@ -219,9 +220,12 @@ class Vehicle:
         if not (math.isfinite(v) and v >= 0.0):
             raise ValueError(f"set_supply_voltage: expected a finite voltage >= 0 V, got {volts!r}")
         self._supply_V = v
-        v_esc = min(v, float(self.airframe.motor.max_voltage_V))
+        v_esc = min(v, self._v_max)
         self._u_volts = v_esc
-        self._u_omega = float(self.airframe.stationary_rotor_speed(v_esc))
+        if self.level != "full":
+            # Only the levels without motor electrics need the speed (numpy on a scalar: ~8 µs, which
+            # MavFull, called every block while the pack sags, does not pay).
+            self._u_omega = float(self.airframe.stationary_rotor_speed(v_esc))
         if self._commanded:
             self._apply_rotor_u()
 
