@@ -72,8 +72,8 @@ def test_return_at_critical_and_land_at_emergency_within_a_block_of_each_thresho
     sim, events, crossed, modes = _flight()
     assert set(crossed) == set(THRESHOLDS)
     low = _at(events, "Low battery level, return advised")
-    crit = _at(events, "Critical battery level: switching to RTL")
-    emerg = _at(events, "Emergency battery level: switching to land")
+    crit = _at(events, "Critical battery level: switching to Return")
+    emerg = _at(events, "Emergency battery level: switching to Land")
     assert low.severity == mavlink.MAV_SEVERITY_WARNING
     assert crit.severity == emerg.severity == mavlink.MAV_SEVERITY_CRITICAL
     assert sum(e.text == "Failsafe activated" for e in events) == 2  # PX4's STATUSTEXT, once per action
@@ -90,7 +90,7 @@ def test_return_at_critical_and_land_at_emergency_within_a_block_of_each_thresho
 
 def test_land_at_critical_with_com_low_bat_act_2():
     sim, events, crossed, modes = _flight({"COM_LOW_BAT_ACT": 2}, until_disarm=False)
-    crit = _at(events, "Critical battery level: switching to land")
+    crit = _at(events, "Critical battery level: switching to Land")
     assert 0.0 <= crit.t_us * 1e-6 - crossed["critical"] <= BLOCK_S + 1e-9
     assert _mode_at(modes, crit.t_us * 1e-6) == "AUTO.LAND"
     # Already landing: the emergency level asks for no worse action, so it is only told (PX4).

@@ -76,7 +76,7 @@ def test_one_motor_off_is_detected_the_allocation_resolved_and_the_vehicle_lands
 
     detect_s = w.after_s("Motor failure: Motor 1 undercurrent detected")
     assert FD_TOUT_S <= detect_s <= FD_TOUT_S + DETECT_MARGIN_S
-    assert w.first("Failsafe activated: switching to land").t_us * 1e-6 - t0 == pytest.approx(detect_s)
+    assert w.first("Failsafe activated: switching to Land").t_us * 1e-6 - t0 == pytest.approx(detect_s)
     assert w.first("Mode AUTO.LAND").t_us * 1e-6 - t0 == pytest.approx(detect_s)
     # Only motor 1: the others, braked by the new allocation, are not taken for dead ones.
     assert [e.text for e in w.events if e.text.startswith("Motor failure")] == [
@@ -105,7 +105,7 @@ def test_a_quad_reports_the_failure_and_terminates():
     sim.run_for(0.5)
     detect_s = w.after_s("Motor failure: Motor 1 undercurrent detected")
     assert FD_TOUT_S <= detect_s <= FD_TOUT_S + DETECT_MARGIN_S
-    texts = ("Failsafe activated: switching to terminate", "Failsafe activated", "Flight termination active")
+    texts = ("Failsafe activated: switching to Terminate", "Failsafe activated", "Flight termination active")
     for text in texts:
         assert w.after_s(text) == pytest.approx(detect_s)
     # Every output 0 from the detection tick on.

@@ -15,7 +15,9 @@ roll/pitch alone do not fit, the collective is shifted (the smallest thrust chan
 roll/pitch spread); only if the spread itself is wider than the rotors' range is roll/pitch scaled.
 
 A failed motor (:meth:`Allocator.set_failed_rotors`, PX4's CA_FAILURE_MODE 1) is taken out of A and the
-rest is allocated as above through the pseudo-inverse of what is left; it gets u = 0.
+rest is allocated as above through the pseudo-inverse of what is left; it gets u = 0. The allocator takes
+any set; the autopilot applies PX4's policy and gives it at most one motor: the first failure, and only
+if it failed alone (PX4's REMOVE_FIRST_FAILING_MOTOR).
 
 Motor model: MavFull drives voltages, so u = v/v_max with v the stationary voltage of eq. (31) for
 the wanted Ω (``airframe.stationary_voltage``) as a feed-forward; MavSimple and MavBase take
@@ -219,9 +221,10 @@ class Allocator:
         self._om2_act = np.zeros(len(self._active))
 
     def set_failed_rotors(self, rotors) -> None:
-        """Allocate without these rotors (indices in rotor order), PX4's CA_FAILURE_MODE 1: the
-        effectiveness matrix loses their columns and is inverted again, and their commands are 0 (a dead
-        motor's ESC gets nothing). An empty set restores the healthy allocation."""
+        """Allocate without these rotors (indices in rotor order): the effectiveness matrix loses their
+        columns and is inverted again, and their commands are 0 (a dead motor's ESC gets nothing). An
+        empty set restores the healthy allocation. PX4's CA_FAILURE_MODE 1 removes one motor only (the
+        first failure, if alone); that policy is the autopilot's, this takes any set of rotors."""
         failed = tuple(sorted({int(r) for r in rotors}))
         if any(not 0 <= r < self.n for r in failed):
             raise ValueError(f"set_failed_rotors: rotor indices are 0..{self.n - 1}, got {failed}")

@@ -31,9 +31,13 @@ without RC; once a joystick was there and went silent, they are refused until it
 
 Failures (PX4's failure detector and failsafes, see :mod:`mavsitl.autopilot.failsafe`): a battery
 reading below BAT_LOW_THR warns, below BAT_CRIT_THR / BAT_EMERGEN_THR acts per COM_LOW_BAT_ACT; a motor
-found failed from the ESC telemetry is reported, taken out of the allocation (CA_FAILURE_MODE 1) and
-acted on per COM_ACT_FAIL_ACT (Hold, Land, Return or flight termination: every output 0). A failsafe
-acts once per level or failure; the pilot may switch modes afterwards, as in PX4.
+found failed from the ESC telemetry is reported, taken out of the allocation (CA_FAILURE_MODE 1: as in
+PX4 only the first failed motor, and only if it failed alone) and acted on per COM_ACT_FAIL_ACT (Hold,
+Land, Return or flight termination: every output 0). A failsafe acts once per level or failure and only
+if worse than the one in force; a Return is not started over a landing or a return (a warning instead);
+an accepted mode switch of the pilot ends it, as in PX4. Texts as PX4's: "<cause>: switching to
+<action>" (its event; mavsitl has no events interface, so this is a STATUSTEXT too), then the
+STATUSTEXT "Failsafe activated"; a cause that changes nothing gets only its warning text.
 """
 
 from __future__ import annotations
@@ -93,9 +97,16 @@ INERTIAL_RESET_GROUND_WINDOW_US = 10_000_000
 GROUND_THRUST_MISMATCH = 0.3  # |thrust − weight| beyond this fraction of the weight, not moving
 FORCE_MAGIC = 21196  # MAV_CMD_COMPONENT_ARM_DISARM param2 that forces arming/disarming (PX4)
 
-# PX4's failsafe actions by severity (FailsafeBase::Action order): a failsafe acts only if it is worse
-# than the one in force, which a mode switch of the pilot or a disarm ends.
-_ACTION_RANK = {"hold": 1, "RTL": 2, "land": 3, "terminate": 4}
+# PX4's failsafe actions by severity (FailsafeBase::Action order), under the names its user messages
+# give them: a failsafe acts only if it is worse than the one in force, which an accepted mode switch
+# of the pilot or a disarm ends (a termination never ends).
+_ACTION_RANK = {"Hold": 1, "Return": 2, "Land": 3, "Terminate": 4}
+
+_FAILSAFE_ACTION_OF_MODE = {
+    FlightMode.AUTO_LOITER: "Hold",
+    FlightMode.AUTO_RTL: "Return",
+    FlightMode.AUTO_LAND: "Land",
+}
 
 _MANUAL_MODES = frozenset({FlightMode.POSCTL, FlightMode.ALTCTL})
 _POSITION_MODES = frozenset(
@@ -229,6 +240,10 @@ class Status:
     battery_warning: int = 1  # MAV_BATTERY_CHARGE_STATE, latched upwards while armed (1 OK, also: no battery)
     motor_failure_mask: int = 0  # bit i: output channel i + 1 failed (PX4 failure_detector_status)
     flight_terminated: bool = False  # PX4's flight termination: every output 0 until restart
+    # PX4's vehicle_status.failsafe: armed with a failsafe action (Hold, Return, Land, a descent without
+    # position, Terminate) in force; a warning only, or a pilot who took over, is not one. HEARTBEAT
+    # then says MAV_STATE_CRITICAL.
+    failsafe: bool = False
 
 
 # Trajectories ----------------------------------------------------------------------------------------
@@ -439,6 +454,8 @@ class Autopilot:
         self._fd = MotorFailureDetector(airframe.n_rotors)
         self._terminated = False
         self._failsafe_rank = 0
+        # The motors CA_FAILURE_MODE took out of the allocation (PX4's _handled_motor_failure_bitmask).
+        self._ca_removed_mask = 0
         # Sensor bookkeeping (health).
         self._last_imu_us = -(10**12)
         self._last_mag_us = -(10**12)
@@ -750,6 +767,7 @@ class Autopilot:
         # PX4 clears the motor failures on disarm (the failure detector re-checks from the next arming).
         if self._fd.failed_mask:
             self._fd.reset()
+            self._ca_removed_mask = 0
             self.controller.set_failed_rotors(())
         self._phase = _Phase.IDLE
         self._event(SEV_INFO, text)
@@ -817,31 +835,36 @@ class Autopilot:
     # Failsafes of the failure detector and the battery (PX4 commander/failsafe) ------------------------
 
     def _failsafe_action(self, action: str, cause: str) -> bool:
-        """Enter a failsafe action (hold, RTL, land, terminate) with PX4's messages: its event's text
-        ("<cause>: switching to <action>") and the STATUSTEXT "Failsafe activated". False when a failsafe
-        as severe is in force already (nothing changes)."""
+        """Enter a failsafe action (Hold, Return, Land, Terminate) with PX4's messages: its event's text
+        ("<cause>: switching to <action>") and the STATUSTEXT "Failsafe activated". False when nothing
+        is done, and the caller warns instead (PX4's Warn):
+
+        - a failsafe as severe is in force already (PX4 selects the worst action in force and tells of
+          a new cause only as a warning);
+        - a Return while the vehicle lands or returns already (PX4's getSelectedAction turns a Return
+          into a warning when the mode is Land or Return: a landing is not turned into a return, and a
+          return is not restarted).
+        """
         rank = _ACTION_RANK[action]
         if rank <= self._failsafe_rank:
+            return False
+        if action == "Return" and self.mode in (FlightMode.AUTO_LAND, FlightMode.AUTO_RTL):
             return False
         self._failsafe_rank = rank
         self._event(SEV_CRITICAL, f"{cause}: switching to {action}")
         self._event(SEV_CRITICAL, "Failsafe activated")
-        if action == "terminate":
+        if action == "Terminate":
             self._terminated = True
             self._segment = None
             self.landed_state = mavlink.MAV_LANDED_STATE_UNDEFINED
             self._event(SEV_CRITICAL, "Flight termination active")
-        elif action == "hold":
+        elif action == "Hold":
             self._enter_mode(FlightMode.AUTO_LOITER)
-        elif action == "land":
+        elif action == "Land":
             if self.mode != FlightMode.AUTO_LAND or self._phase != _Phase.LAND:
                 self._enter_mode(FlightMode.AUTO_LAND)
-        elif action == "RTL":
-            # A landing under way already is the stronger action: it is not turned into a return.
-            if self.mode == FlightMode.AUTO_LAND and self._phase == _Phase.LAND:
-                return
-            if self.mode != FlightMode.AUTO_RTL:
-                self._enter_mode(FlightMode.AUTO_RTL)
+        else:  # Return; not landing or returning already (above)
+            self._enter_mode(FlightMode.AUTO_RTL)
         return True
 
     def _battery_failsafe(self, reading: BatteryReading | None) -> None:
@@ -863,11 +886,12 @@ class Autopilot:
         action = "warn"
         if self.armed and not self.landed and level > mon.level_at_arming:
             if level == CHARGE_CRITICAL:
-                action = {1: "RTL", 2: "land", 3: "RTL"}.get(act, "warn")
+                action = {1: "Return", 2: "Land", 3: "Return"}.get(act, "warn")
             elif level == CHARGE_EMERGENCY:
-                action = {1: "RTL", 2: "land", 3: "land"}.get(act, "warn")
+                action = {1: "Return", 2: "Land", 3: "Land"}.get(act, "warn")
         cause = "Critical battery level" if level == CHARGE_CRITICAL else "Emergency battery level"
-        # A failsafe as severe already in force: PX4 still tells of the new level, as a warning.
+        # No action taken (see _failsafe_action): PX4 still tells of the new level, as its warning, and
+        # only that (no "switching to", no "Failsafe activated").
         if action != "warn" and self._failsafe_action(action, cause):
             return
         if level == CHARGE_LOW:
@@ -891,15 +915,19 @@ class Autopilot:
         for c in range(self.airframe.n_rotors):
             if new >> c & 1:
                 self._event(SEV_CRITICAL, f"Motor failure: Motor {c + 1} {what} detected")
+        # CA_FAILURE_MODE 1 (PX4's REMOVE_FIRST_FAILING_MOTOR): the motor is taken out of the allocation
+        # only if it is the first failure and the only one; a second failure later, or two found on the
+        # same tick, leave the allocation as it is (PX4 has no answer for two failed motors).
         mask = self._fd.failed_mask
-        chan = self.airframe.channel_map
-        failed = [int(chan[c]) for c in range(self.airframe.n_rotors) if mask >> c & 1]
-        if p.CA_FAILURE_MODE >= 1 and len(failed) < self.airframe.n_rotors:
-            self.controller.set_failed_rotors(failed)
+        if p.CA_FAILURE_MODE >= 1 and self._ca_removed_mask == 0 and mask.bit_count() == 1:
+            self._ca_removed_mask = mask
+            channel = mask.bit_length() - 1
+            self.controller.set_failed_rotors([int(self.airframe.channel_map[channel])])
         if self.landed:
             return
-        action = {1: "hold", 2: "land", 3: "RTL", 4: "terminate"}.get(int(p.COM_ACT_FAIL_ACT))
+        action = {1: "Hold", 2: "Land", 3: "Return", 4: "Terminate"}.get(int(p.COM_ACT_FAIL_ACT))
         if action is not None:
+            # PX4's motor failure has no cause of its own (Generic): "Failsafe activated: switching to ..."
             self._failsafe_action(action, "Failsafe activated")
 
     def _held_by_ground_after_inertial_reset(self) -> bool:
@@ -994,7 +1022,15 @@ class Autopilot:
             return self._reject(str(exc))
 
     def _request_mode(self, mode: FlightMode) -> CommandResult:
-        self._failsafe_rank = 0  # the pilot takes over from a failsafe by switching modes (PX4)
+        result = self._switch_mode(mode)
+        # The pilot takes over from a failsafe by switching modes (PX4), but only by a switch that is
+        # done: a refused request leaves the failsafe in force (PX4 PR #24424), and a termination never
+        # ends.
+        if result.accepted and not self._terminated:
+            self._failsafe_rank = 0
+        return result
+
+    def _switch_mode(self, mode: FlightMode) -> CommandResult:
         if mode == FlightMode.MANUAL and self.armed and not self.landed:
             return self._reject(
                 "Switching to MANUAL denied: MANUAL (stabilized) is not flown by the built-in "
@@ -1274,6 +1310,9 @@ class Autopilot:
             self._event(SEV_WARNING, "Manual control lost: no failsafe (NAV_RCL_ACT 0), holding")
             return
         self._event(SEV_CRITICAL, f"Manual control lost: failsafe {target.px4_name}")
+        # A failsafe in force (PX4's NAV_RCL_ACT action, cleared by a mode switch or a disarm): HEARTBEAT
+        # says CRITICAL, and a later failsafe acts only if it is worse.
+        self._failsafe_rank = max(self._failsafe_rank, _ACTION_RANK[_FAILSAFE_ACTION_OF_MODE[target]])
         self._enter_mode(target)
 
     def _start_manual(self) -> None:
@@ -1882,6 +1921,14 @@ class Autopilot:
         return self._S
 
     @property
+    def in_failsafe(self) -> bool:
+        """PX4's vehicle_status.failsafe (see :attr:`Status.failsafe`). A termination never clears;
+        everything else needs the vehicle armed, as PX4 selects no action while disarmed."""
+        if self._terminated:
+            return True
+        return self.armed and (self._failsafe_rank > 0 or self._lpos_failsafe)
+
+    @property
     def status(self) -> Status:
         est = self.estimate
         p = tuple(float(v) for v in est.p_ned_m)
@@ -1934,4 +1981,5 @@ class Autopilot:
             battery_warning=CHARGE_OK if bat is None else self._bat_monitor.level,
             motor_failure_mask=self._fd.failed_mask,
             flight_terminated=self._terminated,
+            failsafe=self.in_failsafe,
         )

@@ -318,6 +318,7 @@ class Snapshot:
     # vehicle has none, BATTERY_STATUS then says the pack's own state.
     battery_warning: int | None = None
     flight_terminated: bool = False  # PX4's flight termination: HEARTBEAT says FLIGHT_TERMINATION
+    failsafe: bool = False  # PX4's vehicle_status.failsafe: armed, HEARTBEAT says CRITICAL
 
 
 def snapshot_of(status: Any) -> Snapshot:
@@ -349,6 +350,7 @@ def snapshot_of(status: Any) -> Snapshot:
         manual_input=_optional(status, "manual_input", bool),
         battery_warning=_optional(status, "battery_warning", int),
         flight_terminated=bool(getattr(status, "flight_terminated", False)),
+        failsafe=bool(getattr(status, "failsafe", False)),
     )
 
 
@@ -709,6 +711,9 @@ def heading_cdeg(q_nb_wxyz: np.ndarray) -> int:
 
 
 def to_mavlink_heartbeat(mav, s: Snapshot, mav_type: int):
+    """PX4's HEARTBEAT stream: system_status STANDBY disarmed; armed, CRITICAL while a failsafe is in
+    force (vehicle_status.failsafe) and ACTIVE otherwise; FLIGHT_TERMINATION overrides both (PX4 checks
+    the termination after the arming state)."""
     base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
     if s.armed:
         base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
@@ -718,7 +723,10 @@ def to_mavlink_heartbeat(mav, s: Snapshot, mav_type: int):
         base |= mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED
     if s.mode in ("MANUAL", "ALTCTL", "POSCTL", "STABILIZED", "ACRO"):
         base |= mavlink.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
-    state = mavlink.MAV_STATE_ACTIVE if s.armed else mavlink.MAV_STATE_STANDBY
+    if s.armed:
+        state = mavlink.MAV_STATE_CRITICAL if s.failsafe else mavlink.MAV_STATE_ACTIVE
+    else:
+        state = mavlink.MAV_STATE_STANDBY
     if s.flight_terminated:
         state = mavlink.MAV_STATE_FLIGHT_TERMINATION
     return mav.heartbeat_encode(mav_type, mavlink.MAV_AUTOPILOT_PX4, base, s.custom_mode, state)
