@@ -378,12 +378,12 @@ def _check_no_crash(scn, run, spec):
 
 
 def is_failsafe_event(ev: Mapping[str, Any], pattern: str | None = None) -> bool:
-    """A STATUSTEXT that reports a failsafe: ``pattern`` when given, else any message that names one
-    or is CRITICAL or worse (PX4 says "Failsafe activated", "Critical battery level!", "Motor failure
-    detected" at those severities)."""
+    """A STATUSTEXT that reports a failsafe: ``pattern`` when given, else one that says so (PX4's
+    "Failsafe activated" with every failsafe action). Not every CRITICAL message: "Arming denied" is
+    one, and a motor failure with COM_ACT_FAIL_ACT 0 is a warning that triggers nothing."""
     if pattern is not None:
         return re.search(pattern, ev["text"]) is not None
-    return ev["severity"] <= 2 or "failsafe" in ev["text"].lower()
+    return "failsafe" in ev["text"].lower()
 
 
 def _failsafe_reference_s(run, spec) -> float:

@@ -160,7 +160,7 @@ def test_a_fix_lost_in_the_air_is_a_failsafe_the_checks_time_from_the_faults_sta
     """, rc=1)
     (fault,) = report["faults"]
     first = next(e for e in report["events"]
-                 if e["t_s"] >= fault["start_s"] and (e["severity"] <= 2 or "failsafe" in e["text"].lower()))
+                 if e["t_s"] >= fault["start_s"] and "failsafe" in e["text"].lower())
     within = _check(report, "failsafe_within_s")
     assert within["passed"]
     assert within["measured"] == pytest.approx(first["t_s"] - fault["start_s"], abs=1e-9)
