@@ -202,6 +202,9 @@ def test_rows_keys_use_the_rows_encoding_and_the_others_json(flight):
         assert (p[:4] == S.ROWS_MAGIC) == spec.rows, k
 
 
+ECEF_ULP_M = float(np.spacing(6_378_137.0))  # one float64 step at the WGS-84 equatorial radius
+
+
 def test_rows_decoded_with_the_documented_columns_equal_the_simulators_numbers(flight):
     """The raw state and actuator messages, cut with numpy at the columns docs/zenoh.md gives (not with
     the schema module's own decoder), hold the publisher's own numbers bit for bit: the doc describes
@@ -230,8 +233,10 @@ def test_rows_decoded_with_the_documented_columns_equal_the_simulators_numbers(f
                     got = row[a2:b2].tolist()
                     expect = want[name] if isinstance(want[name], list) else [want[name]]
                     if name in ("lat_deg", "lon_deg", "alt_msl_m"):
-                        # The mirror's numpy WGS-84 formulas against the scalar ones of mavsitl.geodesy.
-                        np.testing.assert_allclose(got, expect, rtol=1e-14, atol=1e-9, err_msg=name)
+                        # The mirror's numpy WGS-84 formulas against the scalar ones of mavsitl.geodesy:
+                        # both go through ECEF, where one ulp is 0.93 nm at the Earth's radius, so the
+                        # altitudes may differ by a few of those (seen: 1.9 nm); 4 ulps allowed.
+                        np.testing.assert_allclose(got, expect, rtol=1e-14, atol=4 * ECEF_ULP_M, err_msg=name)
                     else:
                         assert got == expect, (suffix, t_us, name, got, expect)
                 checked += 1
