@@ -13,7 +13,8 @@ in the last 10 s. ``--gcs-udp HOST:PORT[:LOCAL_PORT]`` (repeatable) replaces the
 Identity: system 1 + N, component 1 (MAV_COMP_ID_AUTOPILOT1), MAVLink 2, MAV_AUTOPILOT_PX4,
 MAV_TYPE by rotor count (QUADROTOR / HEXAROTOR / OCTOROTOR), PX4's custom-mode encoding
 ``(sub << 24) | (main << 16)``, base_mode CUSTOM_MODE_ENABLED (+ SAFETY_ARMED), system_status STANDBY
-(disarmed) / ACTIVE (armed). AUTOPILOT_VERSION (v1.15.0 official, capabilities MISSION_FLOAT,
+(disarmed) / ACTIVE (armed) / CRITICAL (armed, a failsafe in force) / FLIGHT_TERMINATION, as PX4.
+AUTOPILOT_VERSION (v1.15.0 official, capabilities MISSION_FLOAT,
 PARAM_FLOAT, MISSION_INT, COMMAND_INT, PARAM_ENCODE_BYTEWISE, SET_ATTITUDE_TARGET,
 SET_POSITION_TARGET_LOCAL_NED, SET_POSITION_TARGET_GLOBAL_INT, MAVLINK2) on REQUEST_MESSAGE(148)
 and the legacy REQUEST_AUTOPILOT_CAPABILITIES (520).
