@@ -160,17 +160,18 @@ def test_square_junit_and_files(square):
     assert not any(c.find("failure") is not None for c in cases.values())
     # Each file whole, no temporaries left beside them.
     assert sorted(x.name for x in out.iterdir()) == ["junit.xml", "log.npz", "rep"]
-    assert sorted(x.name for x in (out / "rep").iterdir()) == ["square.png", "square.report.json"]
+    assert sorted(x.name for x in (out / "rep").iterdir()) == ["index.html", "square.png",
+                                                              "square.report.json", "square.section.html"]
     import dataclasses
 
     from mavsitl.engine.simulator import SimLog
 
-    assert set(square["log"]) == {f.name for f in dataclasses.fields(SimLog)}
+    assert set(square["log"]) == {f.name for f in dataclasses.fields(SimLog)} | {"metadata_json"}
     png = (out / "rep" / "square.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n"
     import matplotlib.image
 
-    assert matplotlib.image.imread(out / "rep" / "square.png").shape == (480, 1100, 4)
+    assert matplotlib.image.imread(out / "rep" / "square.png").shape == (1170, 1260, 4)  # the report's panels
 
 
 # Failing runs -----------------------------------------------------------------------------------------
@@ -555,4 +556,7 @@ def test_plot_without_matplotlib_says_so_and_goes_on(tmp_path, capsys, monkeypat
     assert rc == 0
     assert "--plot: matplotlib is not installed" in cap.err
     assert "result: PASSED (1 of 1 checks passed)" in cap.out
-    assert sorted(x.name for x in (tmp_path / "r").iterdir()) == ["scn.report.json"]
+    # The page is still written, saying why it has no panels.
+    assert sorted(x.name for x in (tmp_path / "r").iterdir()) == ["index.html", "scn.report.json",
+                                                                  "scn.section.html"]
+    assert "No panels: matplotlib is not installed" in (tmp_path / "r" / "index.html").read_text()

@@ -40,13 +40,14 @@ from mavsitl.scenario import (
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("file", metavar="FILE", help="scenario file (TOML; see docs/scenarios.md)")
     p.add_argument("--report-dir", default=None, metavar="DIR",
-                   help="write DIR/<name>.report.json (and DIR/<name>.png with --plot); created if missing")
+                   help="write DIR/<name>.report.json and DIR/index.html, one self-contained page of every "
+                        "run reported to DIR (and DIR/<name>.png with --plot); created if missing")
     p.add_argument("--junit", default=None, metavar="FILE", help="write JUnit XML (one testcase per check)")
     p.add_argument("--log", default=None, metavar="FILE",
                    help="write the log of the run; .npz, .csv, .mcap or .tlog (docs/logs.md)")
     p.add_argument("--plot", action="store_true",
-                   help="write a PNG of the track and the altitude (needs matplotlib: "
-                        "pip install mavsitl[plot])")
+                   help="write a PNG of the run's panels: track, altitude, speed, tilt, estimator, motors, "
+                        "battery, wind, events (needs matplotlib: pip install mavsitl[plot])")
     p.add_argument("--seed", type=int, default=None, help="override the scenario's seed")
     p.add_argument("--speed", default=None, metavar="X|max",
                    help="override the scenario's pacing: a factor of real time, or 'max' (the default)")
@@ -178,14 +179,22 @@ def main(args: argparse.Namespace) -> int:
             xml = junit_xml(scn, run, checks)
             write_atomically(args.junit, lambda fh: fh.write(xml))
             print(f"junit: {args.junit}")
-        if args.plot:
-            ppath = (report_dir or Path(".")) / f"{scn.name}.png"
+        png, no_png = None, ""
+        if args.plot or report_dir is not None:
+            ppath = (report_dir or Path(".")) / f"{scn.name}.png" if args.plot else None
             try:
-                write_plot(ppath, scn, run)
-                print(f"plot: {ppath}")
+                png = write_plot(ppath, scn, run, checks)
+                if ppath is not None:
+                    print(f"plot: {ppath}")
             except ImportError:
-                print("mavsitl mission: --plot: matplotlib is not installed (pip install 'mavsitl[plot]'); "
-                      "no plot written", file=sys.stderr)
+                no_png = "matplotlib is not installed (pip install 'mavsitl[plot]')"
+                if args.plot:
+                    print(f"mavsitl mission: --plot: {no_png}; no plot written", file=sys.stderr)
+        if report_dir is not None:
+            from mavsitl.report import write_html
+
+            page = write_html(report_dir, report, png, no_png)
+            print(f"report: {page}")
     except OSError as exc:
         raise UserError(f"writing the results: {exc}") from None
 
