@@ -774,15 +774,19 @@ def _check_fault_triggers(spec: ScenarioSpec, triggers: Sequence[FaultTrigger | 
     for k, trig in enumerate(triggers):
         if trig is None:
             continue
-        where = f"faults[{k}]"
-        if trig.on == "item_reached":
-            if trig.item is None:
-                raise _err(file, f"{where}.item", "missing: on = 'item_reached' needs the item's seq")
-            if trig.item not in expected_items(mission):
-                raise _err(file, f"{where}.item", f"the mission has no reachable item {trig.item} "
-                           f"(items: {expected_items(mission)})")
-        elif trig.item is not None:
-            raise _err(file, f"{where}.item", "only with on = 'item_reached'")
+        _check_item_trigger(trig.on, trig.item, mission, file, f"faults[{k}]")
+
+
+def _check_item_trigger(on: str | None, item: int | None, mission: list, file: str, where: str) -> None:
+    """``item`` goes with ``on = "item_reached"`` and names an item the mission reaches."""
+    if on == "item_reached":
+        if item is None:
+            raise _err(file, f"{where}.item", "missing: on = 'item_reached' needs the item's seq")
+        if item not in expected_items(mission):
+            raise _err(file, f"{where}.item", f"the mission has no reachable item {item} "
+                       f"(items: {expected_items(mission)})")
+    elif item is not None:
+        raise _err(file, f"{where}.item", "only with on = 'item_reached'")
 
 
 def _check_actions(spec: ScenarioSpec, store: Any, mission: list, file: str) -> None:
@@ -802,14 +806,7 @@ def _check_actions(spec: ScenarioSpec, store: Any, mission: list, file: str) -> 
             raise _err(file, f"{where}.at_s", f"{a.at_s} s is not before duration_s = {spec.duration_s} s")
         if a.at_s is not None and a.delay_s:
             raise _err(file, f"{where}.delay_s", "only with on (at_s is already a time)")
-        if a.on == "item_reached":
-            if a.item is None:
-                raise _err(file, f"{where}.item", "missing: on = 'item_reached' needs the item's seq")
-            if a.item not in expected_items(mission):
-                raise _err(file, f"{where}.item", f"the mission has no reachable item {a.item} "
-                           f"(items: {expected_items(mission)})")
-        elif a.item is not None:
-            raise _err(file, f"{where}.item", "only with on = 'item_reached'")
+        _check_item_trigger(a.on, a.item, mission, file, where)
         if a.do == "start_mission" and not mission:
             raise _err(file, f"{where}.do", "start_mission, but the scenario has no mission")
         wanted = needs.get(a.do, set())
