@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
+from test_motor_failure import _hover as hover
 
 from mavsitl.autopilot.allocation import Allocator
 from mavsitl.autopilot.params import AutopilotParams, ParamError, ParameterStore, survives_one_motor
@@ -136,14 +137,7 @@ def test_a_critical_battery_while_returning_is_only_a_warning():
 
 
 def _hexa_hover(params: dict | None = None) -> Simulator:
-    sim = Simulator.from_options(airframe="hexa_x", seed=4, log_rate_hz=0, params=params)
-    ap = sim.autopilot
-    sim.run(predicate=lambda s: ap.status.prearm_ok, max_us=30_000_000)
-    assert ap.takeoff(10.0).accepted and ap.arm().accepted
-    sim.run(predicate=lambda s: ap.mode.px4_name == "AUTO.LOITER", max_us=sim.t_us + 30_000_000)
-    sim.run_for(2.0)
-    ap.pop_events()
-    return sim
+    return hover("hexa_x", params=params)
 
 
 def test_ca_failure_mode_removes_the_first_failure_only():
