@@ -25,6 +25,7 @@ GROUPS: dict[str, tuple[str, str]] = {
     "mission": ("mavsitl.bench.mission", "bench_mission"),
     "zenoh": ("mavsitl.bench", "bench_zenoh_on_the_simulator"),
     "soak": ("mavsitl.bench.soak", "bench_soak"),
+    "logs": ("mavsitl.bench.logs", "bench_logs"),
 }
 
 

@@ -318,7 +318,8 @@ def _build_parser() -> tuple[argparse.ArgumentParser, dict[str, Callable[[argpar
                        description="Measure mavsitl's performance figures on this machine and print them.")
     p.add_argument("--json", action="store_true", help="print JSON")
     p.add_argument("--only", action="append", metavar="GROUP",
-                   help="measure only this group (physics, sensors, hil, mission, zenoh, soak); repeatable")
+                   help="measure only this group (physics, sensors, hil, mission, zenoh, soak, logs); "
+                        "repeatable")
     p.add_argument("--quick", action="store_true", help="shorter measurements (noisier figures)")
     handlers["bench"] = _cmd_bench
 
