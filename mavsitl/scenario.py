@@ -211,6 +211,8 @@ class Scenario:
     # Per [[faults]] entry: None (at its start_s) or the event it starts on.
     fault_triggers: tuple[FaultTrigger | None, ...] = ()
     battery: Any = None  # mavsitl.physics.battery.BatterySpec (None: the airframe voltage's default)
+    # The [wind] gusts that start on an event (taken out of spec.wind), with their triggers.
+    event_gusts: tuple[tuple[Any, FaultTrigger], ...] = ()
 
     def check_names(self) -> list[str]:
         return [c.name or c.check for c in self.checks]
@@ -557,7 +559,14 @@ def load_scenario(path: str | Path) -> Scenario:
     raw_sensors = table.pop("sensors", None)
     raw_battery = table.pop("battery", {})
     triggers = _fault_triggers(table, file)
+    gust_triggers = _gust_triggers(table, file)
     spec: ScenarioSpec = config.build(ScenarioSpec, table, file=file)
+    # Gusts on an event join the air when the event comes (the monitor adds them), not at t = 0.
+    event_gusts = tuple((g, trig) for g, trig in zip(spec.wind.gusts, gust_triggers or (None,) * len(
+        spec.wind.gusts), strict=True) if trig is not None)
+    if event_gusts:
+        timed = tuple(g for g, trig in zip(spec.wind.gusts, gust_triggers, strict=True) if trig is None)
+        spec = dataclasses.replace(spec, wind=dataclasses.replace(spec.wind, gusts=timed))
 
     speed = _scenario_speed(spec.speed, file)
     try:
@@ -599,6 +608,10 @@ def load_scenario(path: str | Path) -> Scenario:
     mission = _load_mission(spec, file, base, home)
     _check_actions(spec, store, mission, file)
     _check_fault_triggers(spec, triggers, mission, file)
+    for k, trig in enumerate(gust_triggers):
+        if trig is not None:
+            _check_item_trigger(trig.on, trig.item, mission, file, f"wind.gusts[{k}]")
+
     checks = _load_asserts(raw_asserts, spec, mission, file)
     return Scenario(
         path=p,
@@ -615,6 +628,7 @@ def load_scenario(path: str | Path) -> Scenario:
         speed=speed,
         fault_triggers=triggers,
         battery=battery,
+        event_gusts=event_gusts,
     )
 
 
@@ -747,7 +761,23 @@ def _battery_spec(raw: Any, airframe: Any, file: str) -> Any:
 
 def _fault_triggers(table: dict, file: str) -> tuple[FaultTrigger | None, ...]:
     """Take ``on`` / ``item`` / ``delay_s`` out of each ``[[faults]]`` table (the rest is a FaultSpec)."""
-    raw = table.get("faults")
+    return _take_triggers(table, "faults", file, "faults")
+
+
+def _gust_triggers(table: dict, file: str) -> tuple[FaultTrigger | None, ...]:
+    """The same for the ``[wind]`` table's gusts: a gust at a time, or on an event (start_s then 0)."""
+    wind = table.get("wind")
+    if not isinstance(wind, Mapping):
+        return ()
+    wind = dict(wind)
+    triggers = _take_triggers(wind, "gusts", file, "wind.gusts", start_default=True)
+    table["wind"] = wind
+    return triggers
+
+
+def _take_triggers(table: dict, key: str, file: str, where: str, *,
+                   start_default: bool = False) -> tuple[FaultTrigger | None, ...]:
+    raw = table.get(key)
     if not isinstance(raw, list):
         return ()
     out: list[FaultTrigger | None] = []
@@ -756,16 +786,18 @@ def _fault_triggers(table: dict, file: str) -> tuple[FaultTrigger | None, ...]:
         if not isinstance(t, Mapping):
             return ()  # config.build names what is wrong with it
         t = dict(t)
-        trig = {key: t.pop(key) for key in _TRIGGER_KEYS if key in t}
+        trig = {name: t.pop(name) for name in _TRIGGER_KEYS if name in t}
         if trig:
             if "start_s" in t:
-                raise _err(file, f"faults[{k}].start_s", "give either start_s (a time) or on (an event: "
+                raise _err(file, f"{where}[{k}].start_s", "give either start_s (a time) or on (an event: "
                            + ", ".join(_EVENTS) + "), not both")
-            out.append(config.build(FaultTrigger, trig, file=file, prefix=f"faults[{k}]"))
+            if start_default:
+                t["start_s"] = 0.0  # replaced by the event's time + delay_s when it comes
+            out.append(config.build(FaultTrigger, trig, file=file, prefix=f"{where}[{k}]"))
         else:
             out.append(None)
         cleaned.append(t)
-    table["faults"] = cleaned
+    table[key] = cleaned
     return tuple(out)
 
 
@@ -917,6 +949,7 @@ class RunResult:
     items_reached: dict[int, float]  # seq → first time reached
     touchdowns: tuple[dict, ...]  # {t_s, speed_m_s, crashed}
     faults: tuple[dict, ...] = ()  # {index, unit, kind, instance, start_s, trigger}, in start order
+    gusts: tuple[dict, ...] = ()  # the gusts that started on an event: {start_s, duration_s, peak_m_s, from_deg}
 
     @property
     def real_time_factor(self) -> float:
@@ -995,6 +1028,8 @@ class _Monitor:
         triggers = scn.fault_triggers or (None,) * len(scn.spec.faults)
         self._event_faults = [(k, spec, trig) for k, (spec, trig)
                               in enumerate(zip(scn.spec.faults, triggers, strict=True)) if trig is not None]
+        self._event_gusts = list(scn.event_gusts)
+        self.gusts: list[dict] = []  # the event gusts as they started
         self.end = scn.spec.end
         self.every = int(round(250.0 / scn.spec.log_rate_hz))
         self.actions = [ActionRecord(i, a.do, _trigger_text(a), a.expect)
@@ -1035,6 +1070,16 @@ class _Monitor:
             else:
                 waiting.append((k, spec, trig))
         self._event_faults = waiting
+        gusts = []
+        for gust, trig in self._event_gusts:
+            if trig.on == event and trig.item == item:
+                start = dataclasses.replace(gust, start_s=t_s + trig.delay_s)
+                self.engine.add_gust(start)
+                self.gusts.append({"start_s": start.start_s, "duration_s": start.duration_s,
+                                   "peak_m_s": start.peak_m_s, "from_deg": start.from_deg})
+            else:
+                gusts.append((gust, trig))
+        self._event_gusts = gusts
 
     def _item(self, seq: int, t_s: float) -> None:
         if seq in self.items:
@@ -1516,6 +1561,7 @@ def _result(scn: Scenario, sim: Any, mon: _Monitor, how: Any, failure: str, wall
         items_reached=dict(mon.items),
         touchdowns=touchdowns,
         faults=tuple(sorted(mon.faults, key=lambda f: f["start_s"])),
+        gusts=tuple(mon.gusts),
     )
 
 
@@ -1664,6 +1710,7 @@ def build_report(scn: Scenario, run: RunResult, checks: Sequence[CheckResult]) -
         ],
         "touchdowns": list(run.touchdowns),
         "faults": list(run.faults),
+        "event_gusts": list(run.gusts),
         "events": list(run.events),
     })
 

@@ -240,3 +240,32 @@ def test_a_bad_battery_field_is_refused_naming_it(tmp_path):
     p.write_text(textwrap.dedent(SHORT) + "[battery]\ncells = 40\n")
     with pytest.raises(ConfigError, match=r"battery\.cells"):
         load_scenario(p)
+
+
+def test_a_gust_on_an_event_blows_its_1_minus_cos_from_that_event(tmp_path):
+    """[wind] gusts with on/delay_s: none of it before, then exactly
+    U/2·(1 − cos(2π(t − t0)/T)) from the south (the air moves north), held over each 4 ms block (a log
+    row shows the wind of the block it ends)."""
+    report, log = _fly(tmp_path, """
+        [wind]
+        gusts = [{on = "takeoff_complete", delay_s = 0.5, duration_s = 2.0, peak_m_s = 5.0, from_deg = 180.0}]
+    """, rc=0)
+    (gust,) = report["event_gusts"]
+    t0 = report["milestones"]["takeoff_complete"] + 0.5
+    assert gust["start_s"] == pytest.approx(t0, abs=1e-9)
+    t = log["t_s"] - 0.004  # the block's start
+    tau = t - t0
+    inside = (tau >= -1e-9) & (tau <= 2.0)
+    want_n = np.where(inside, 0.5 * 5.0 * (1.0 - np.cos(2.0 * np.pi * np.clip(tau, 0.0, 2.0) / 2.0)), 0.0)
+    wind = log["wind_ned_m_s"]
+    assert np.allclose(wind[:, 0], want_n, atol=1e-9)
+    assert np.allclose(wind[:, 1:], 0.0, atol=1e-9)
+    assert wind[:, 0].max() == pytest.approx(5.0, abs=0.05)
+
+
+def test_a_gust_may_not_have_both_a_time_and_an_event(tmp_path):
+    p = tmp_path / "bad.toml"
+    p.write_text(textwrap.dedent(SHORT) + '[wind]\ngusts = [{on = "armed", start_s = 2.0, duration_s = 1.0, '
+                 'peak_m_s = 3.0}]\n')
+    with pytest.raises(ConfigError, match=r"wind\.gusts\[0\]\.start_s"):
+        load_scenario(p)

@@ -45,6 +45,7 @@ from mavsitl.sensors.samples import SensorReadings
 from mavsitl.sensors.suite import NEVER_US
 
 BLOCK_US = 4000  # one HIL_SENSOR period (250 Hz), the autopilot's tick
+GUST_STREAM = 0x6057  # the generator of a Wind made for an event's gust in calm air (unused: no turbulence)
 
 
 class RunOutcome(enum.Enum):
@@ -278,6 +279,15 @@ class Engine:
         writer = open_log_writer(path, log_schema(self.airframe.n_rotors), log_metadata(self, **metadata))
         self.record_to(writer)
         return writer
+
+    def add_gust(self, gust: Any) -> None:
+        """Add a :class:`mavsitl.physics.wind.GustSpec` (from its own start_s) to the air, calm air
+        included (a gust needs no generator)."""
+        if self.wind is None:
+            from mavsitl.physics.wind import Wind, WindConfig
+
+            self.wind = Wind(WindConfig(), np.random.default_rng([self.seed, GUST_STREAM]), BLOCK_US * 1e-6)
+        self.wind.add_gust(gust)
 
     def inject_fault(self, spec: Any) -> None:
         """Add a :class:`mavsitl.engine.faults.FaultSpec` (active on its own start and duration). Its

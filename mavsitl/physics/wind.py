@@ -103,6 +103,11 @@ def build_wind(table: dict, *, file: str = "<config>", prefix: str = "wind") -> 
     return config.build(WindConfig, table, file=file, prefix=prefix)
 
 
+def _gust_entry(g: GustSpec) -> tuple:
+    return (round(g.start_s * 1e6), g.duration_s, g.peak_m_s, -math.cos(math.radians(g.from_deg)),
+            -math.sin(math.radians(g.from_deg)), g.peak_down_m_s)
+
+
 def make_wind(cfg: WindConfig | None, rng: np.random.Generator, dt_s: float) -> Wind | None:
     """The run's Wind (None in calm air), its generator a child spawned from the run's ``rng`` (so the
     streams drawn from ``rng`` before it stay the same with or without wind); ``dt_s`` is the caller's
@@ -220,8 +225,7 @@ class Wind:
         th = math.radians(cfg.from_deg)
         # Where the air goes: opposite to where it comes from.
         self._to_n, self._to_e = -math.cos(th), -math.sin(th)
-        self._gusts = [(round(g.start_s * 1e6), g.duration_s, g.peak_m_s, -math.cos(math.radians(g.from_deg)),
-                        -math.sin(math.radians(g.from_deg)), g.peak_down_m_s) for g in cfg.gusts]
+        self._gusts = [_gust_entry(g) for g in cfg.gusts]
         level = cfg.turbulence
         if level == "none":
             self._w20 = 0.0
@@ -242,6 +246,10 @@ class Wind:
         self._k = 0
         self.turbulence_ned_m_s = np.zeros(3)
         self.wind_ned_m_s = np.zeros(3)
+
+    def add_gust(self, gust: GustSpec) -> None:
+        """One more 1 − cos gust (a scenario event's), from its own start_s on."""
+        self._gusts.append(_gust_entry(gust))
 
     @property
     def turbulent(self) -> bool:
