@@ -949,7 +949,7 @@ class RunResult:
     items_reached: dict[int, float]  # seq → first time reached
     touchdowns: tuple[dict, ...]  # {t_s, speed_m_s, crashed}
     faults: tuple[dict, ...] = ()  # {index, unit, kind, instance, start_s, trigger}, in start order
-    gusts: tuple[dict, ...] = ()  # the gusts that started on an event: {start_s, duration_s, peak_m_s, from_deg}
+    gusts: tuple[dict, ...] = ()  # gusts started by an event: {start_s, duration_s, peak_m_s, from_deg}
 
     @property
     def real_time_factor(self) -> float:
