@@ -138,11 +138,14 @@ class Vehicle:
         return self.P[K.P_WIND:K.P_WIND + 3]
 
     def set_wind(self, wind_ned_m_s: Any) -> None:
-        w = self.P[K.P_WIND:K.P_WIND + 3]
-        w[:] = wind_ned_m_s
-        if not np.all(np.isfinite(w)):
-            w[:] = 0.0
+        # Called every block in wind: three scalar checks instead of numpy's on a 3-vector (~3x less).
+        n, e, d = wind_ned_m_s
+        if not (math.isfinite(n) and math.isfinite(e) and math.isfinite(d)):
             raise ValueError(f"set_wind: expected finite numbers, got {wind_ned_m_s!r}")
+        P = self.P
+        P[K.P_WIND] = n
+        P[K.P_WIND + 1] = e
+        P[K.P_WIND + 2] = d
 
     @property
     def v_ned_m_s(self) -> np.ndarray:
