@@ -33,6 +33,7 @@ from mavsitl.autopilot.params import (
     ParameterStore,
     default_params,
 )
+from mavsitl.engine.faults import FaultSpec
 from mavsitl.engine.simulator import Simulator
 from mavsitl.link.params import ParamServer
 from mavsitl.physics.airframe import load_airframe, preset_names
@@ -56,7 +57,7 @@ class Faults:
         self._dlat_per_m = math.degrees(1.0 / 6_371_000.0)
         ap.update = self._faulty_update
 
-    def _faulty_update(self, t_us, readings, truth=None):
+    def _faulty_update(self, t_us, readings, truth=None, **inputs):
         gps, baro = readings.gps, readings.baro
         if gps is not None and self.gps_north_m:
             gps = dataclasses.replace(gps, lat_deg=gps.lat_deg + self.gps_north_m * self._dlat_per_m)
@@ -64,7 +65,20 @@ class Faults:
             baro = dataclasses.replace(baro, pressure_alt_m=baro.pressure_alt_m + self.baro_up_m)
         if gps is not readings.gps or baro is not readings.baro:
             readings = dataclasses.replace(readings, gps=gps, baro=baro)
-        return self._update(t_us, readings, truth)
+        return self._update(t_us, readings, truth, **inputs)  # the battery and ESC readings, unchanged
+
+
+def _breaks_its_propellers_in_a_crash(sim: Simulator) -> None:
+    """The impacts below are tens of m/s: the propellers break (all of them lost, from the crash on),
+    so the vehicle stays where it fell whatever the autopilot commands; with them intact it flies off
+    again on the wrong estimate, which is not what these tests are about. The failure detector is off in
+    these flights (FD_ACT_EN 0) for the same reason."""
+    def hook(s):
+        if s.vehicle.crashed:
+            s.inject_fault(FaultSpec(unit="motor", kind="prop_lost", instance=0, start_s=s.t_s))
+            s.on_step.remove(hook)
+
+    sim.on_step.append(hook)
 
 
 def _hover(alt_m: float = 10.0, airframe: str = "pelican", params=None) -> Simulator:
@@ -203,13 +217,16 @@ def test_rate_gain_at_the_ends_of_its_range_flies_and_lands(airframe, end):
     assert _est_error_m(sim) <= EST_TOL_M
 
 
-def test_tumble_at_60_m_estimate_reset_failsafe_lands_and_disarms():
+def test_tumble_at_60_m_estimate_reset_lands_and_disarms():
     """The issue's flight: body rates at the limit for 2.5 s at 60 m, and the vehicle hits the ground
     (here forced: zero thrust until the impact, then AUTO.LAND). The ground contact stops it without
-    an acceleration the IMU could see, so the estimate keeps the fall's velocity and every measurement
-    is rejected: PX4's bad-vertical-accel reset (0.5 s), the failsafe on the invalid local position
-    (EKF2_NOAID_TOUT 5 s), the GPS reset (7 s), and it lands and disarms."""
-    sim = _hover(alt_m=60.0, params={"MPC_TKO_SPEED": 5.0})
+    an acceleration the IMU could see, so the estimate keeps the fall's vertical velocity: PX4's
+    bad-vertical-accel reset (0.5 s) puts the height back on the baro. The feet settling flat is seen
+    by the gyro, so the tilt and with it the horizontal estimate hold: no GPS reset and no failsafe
+    (when the ground snapped the tilt unseen, the horizontal estimate diverged too: the GPS reset
+    after 7 s, the local-position failsafe after 5 s). It lands and disarms."""
+    sim = _hover(alt_m=60.0, params={"MPC_TKO_SPEED": 5.0, "FD_ACT_EN": 0})
+    _breaks_its_propellers_in_a_crash(sim)
     ap = sim.autopilot
     sim.run(predicate=lambda s: -s.vehicle.p_ned_m[2] > 59.5, max_us=sim.t_us + 30_000_000)
     limits = ("MC_ROLLRATE_MAX", "MC_PITCHRATE_MAX", "MC_YAWRATE_MAX")
@@ -239,12 +256,13 @@ def test_tumble_at_60_m_estimate_reset_failsafe_lands_and_disarms():
     # Bounded: every reset comes PX4's timeout after the divergence, not never.
     vert = _event_times(ap, "bad vertical accel - reset to baro")
     assert vert and 0 <= vert[0] - t_impact <= BAD_ACC_RESET_DELAY_US + GPS_PERIOD_US + BARO_PERIOD_US
-    gps = _event_times(ap, "GPS fusion timeout - reset to GPS")
-    assert last_aided_us[0] >= t_impact - GPS_PERIOD_US
-    assert gps and 0 <= gps[0] - last_aided_us[0] - RESET_TIMEOUT_MAX_US <= GPS_PERIOD_US
-    fs = _event_times(ap, "Failsafe activated: no valid local position")
-    assert fs and 0 <= fs[0] - last_aided_us[0] - ap.params.get("EKF2_NOAID_TOUT") <= GPS_PERIOD_US
-    assert "Disarmed by landing" in [e.text for e in ap.events]
+    assert _event_times(ap, "GPS fusion timeout - reset to GPS") == []
+    assert _event_times(ap, "Failsafe activated") == []
+    # The GPS kept being fused up to the disarm: the horizontal estimate never left it.
+    assert last_aided_us[0] >= sim.t_us - 2 * GPS_PERIOD_US
+    disarm = _event_times(ap, "Disarmed by landing")
+    # The vertical reset, the land detector (0.3 s) and COM_DISARM_LAND (2 s): measured 2.9 s.
+    assert disarm and (disarm[0] - t_impact) * 1e-6 <= 4.0
     assert sim.vehicle.on_ground
     assert _est_error_m(sim) <= EST_TOL_M
     # Once disarmed on a good estimate the pre-arm checks pass again.
@@ -280,7 +298,8 @@ DISARM_AFTER_IMPACT_S = 14.0
 
 @pytest.mark.parametrize("thrust", [0.0, 0.35, 0.6, "hover"])
 def test_tumble_into_the_ground_resets_at_most_twice_and_disarms(thrust):
-    sim = _hover(alt_m=60.0, params={"MPC_TKO_SPEED": 5.0})
+    sim = _hover(alt_m=60.0, params={"MPC_TKO_SPEED": 5.0, "FD_ACT_EN": 0})
+    _breaks_its_propellers_in_a_crash(sim)
     ap = sim.autopilot
     if thrust == "hover":
         thrust = ap.controller.hover_thrust_N / ap.controller.max_thrust_N
@@ -297,6 +316,17 @@ def test_tumble_into_the_ground_resets_at_most_twice_and_disarms(thrust):
     assert ap.set_mode("OFFBOARD").accepted
     sim.run(predicate=lambda s: s.vehicle.crashed or s.vehicle.on_ground, max_us=sim.t_us + 30_000_000)
     t_impact = sim.t_us
+    if not sim.vehicle.crashed:
+        # At 0.6 the rotors' thrust brings it out of the tumble: it comes down slowly in Hold (0.09 m/s
+        # at contact) instead of falling. Nothing to land from: it rests there, its estimate with it
+        # (Hold commands no descent, so neither this land detector nor PX4's confirms a landing).
+        assert sim.vehicle.events[-1].speed_m_s < 0.5
+        sim.run_for(20.0)
+        assert len(_event_times(ap, "GPS fusion timeout - reset to GPS")) <= MAX_GPS_RESETS
+        assert len(_event_times(ap, "Failsafe activated")) <= MAX_FAILSAFES
+        assert sim.vehicle.on_ground and not sim.vehicle.crashed
+        assert _est_error_m(sim) <= EST_TOL_M
+        return
     sim.run(predicate=lambda s: not ap.armed, max_us=t_impact + 60_000_000)
     gps = _event_times(ap, "GPS fusion timeout - reset to GPS")
     fs = _event_times(ap, "Failsafe activated")
