@@ -55,9 +55,11 @@ def main(args: argparse.Namespace) -> int:
             raise UserError(f"--to: {args.to} is the file being read")
     if args.events < 0:
         raise UserError(f"--events: expected a count >= 0, got {args.events}")
+    import zipfile
+
     try:
         data = read_log(src)
-    except (ValueError, OSError, KeyError) as exc:
+    except (ValueError, OSError, KeyError, EOFError, zipfile.BadZipFile) as exc:
         raise UserError(f"FILE: {args.file}: cannot read it as a log ({exc})") from None
     if args.to is None:
         s = summarize(data)

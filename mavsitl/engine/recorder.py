@@ -427,8 +427,8 @@ class NpzLogWriter(LogWriter):
     spools stay, for :func:`load_log`.
 
     What a SIGKILL may lose at most: the rows of one chunk (``chunk_rows``, default 50: 1 s at the
-    engine's 50 Hz) and ``sample_chunk_rows`` samples of each stream (default 250: 1 s of a 250 Hz
-    IMU, 25 s of a 10 Hz GPS).
+    engine's 50 Hz) and what each stream gathered since (the streams are flushed with every row
+    chunk, or at ``sample_chunk_rows`` samples, default 250, whichever comes first).
     """
 
     suffix = ".npz"
@@ -481,7 +481,13 @@ class NpzLogWriter(LogWriter):
     def add(self, values: tuple) -> None:
         if self._closed:
             raise ValueError(f"log file {str(self.path)!r}: add() after close()")
-        self._spool.add(values)
+        spool = self._spool
+        spool.add(values)
+        if spool.i == 0:
+            # The rows' chunk went to disk (1 s of them): the sensor streams with it, so a SIGKILL
+            # costs every stream the same last second, not 25 s of a 10 Hz GPS.
+            for sp in self._streams.values():
+                sp.flush()
 
     def add_sample(self, stream: str, values: tuple) -> None:
         sp = self._streams.get(stream)

@@ -51,15 +51,18 @@ def json_schema(name: str, schema: LogSchema) -> dict:
     """The JSON Schema of one message: every column a property with its unit and doc."""
     props: dict[str, Any] = {}
     for c in schema.columns:
+        # One type name each: Foxglove's and Lichtblick's schema readers refuse a list of types. A NaN
+        # (unknown) is written as null, which the description says.
         scalar: dict[str, Any] = ({"type": "boolean"} if c.dtype.kind == "b" else
                                   {"type": "integer"} if c.dtype.kind in "iu" else
-                                  {"type": ["number", "null"]})
+                                  {"type": "number"})
         if c.width:
             prop = {"type": "array", "items": scalar, "minItems": c.width, "maxItems": c.width}
         else:
             prop = dict(scalar)
         prop["unit"] = c.unit
-        prop["description"] = f"{c.doc} [{c.unit}]" if c.doc else f"[{c.unit}]"
+        prop["description"] = (f"{c.doc} [{c.unit}]" if c.doc else f"[{c.unit}]") + (
+            "; null: unknown" if c.dtype.kind == "f" else "")
         props[c.name] = prop
     return {"$schema": "https://json-schema.org/draft/2020-12/schema", "title": name, "type": "object",
             "properties": props, "required": list(schema.names), "additionalProperties": False}
