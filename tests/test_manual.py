@@ -7,6 +7,7 @@ PX4 stick shaping: deadzone MPC_HOLD_DZ rescaled, then expo (1 − e)·x + e·x�
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -15,6 +16,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from mavsitl.autopilot.autopilot import FlightMode, expo_deadzone
 from mavsitl.engine.simulator import Simulator
+from mavsitl.physics.airframe import BodyDrag, load_airframe
 
 STICK_PERIOD_TICKS = 10  # 25 Hz at the 250 Hz tick
 
@@ -36,8 +38,11 @@ class Pilot:
         self, *, params=None, airborne_alt_m: float | None = 10.0, seed: int = 3, truth: bool = False
     ) -> None:
         base = {"MIS_TAKEOFF_ALT": airborne_alt_m or 2.5}
+        # Without aerodynamic drag: these tests measure the stick mapping against PX4's parameters,
+        # and a drag the velocity loop's integrator takes seconds to cancel would blur every figure.
+        iris = dataclasses.replace(load_airframe("iris"), drag=BodyDrag())
         self.sim = Simulator.from_options(
-            airframe="iris", seed=seed, log_rate_hz=0, truth=truth, params=base | (params or {})
+            airframe=iris, seed=seed, log_rate_hz=0, truth=truth, params=base | (params or {})
         )
         self.ap = self.sim.autopilot
         self.sticks = {"pitch": 0.0, "roll": 0.0, "throttle": 0.5, "yaw": 0.0}

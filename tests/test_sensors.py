@@ -125,9 +125,14 @@ def test_accelerometer_on_a_real_vehicle_at_rest_and_in_free_fall():
     suite = SensorSuite(quiet(), np.random.default_rng(0), Home(), af.gravity_m_s2, start_us=veh.t_us)
     np.testing.assert_allclose(first(suite, veh, "imu").accel_frd_m_s2, [0, 0, -af.gravity_m_s2], atol=1e-12)
     veh.reset(p_ned_m=(0.0, 0.0, -100.0))
-    veh.step(4)  # released at rest, no drag yet to speak of
+    veh.step(4)  # released at rest: falling at 4 cm/s, level, motors off
     suite = SensorSuite(quiet(), np.random.default_rng(0), Home(), af.gravity_m_s2, start_us=veh.t_us)
-    np.testing.assert_allclose(first(suite, veh, "imu").accel_frd_m_s2, [0, 0, 0], atol=1e-6)
+    # In free fall the accelerometer feels only the air: the body's quadratic drag on the fall
+    # (the rotors are still, so no rotor drag), f_z = −c_z·|v_z|·v_z / m.
+    vz = float(veh.v_ned_m_s[2])
+    drag_z = -af.drag.quadratic_N_per_m2_s2[2] * abs(vz) * vz / af.mass_kg
+    assert 0 < vz < 0.05 and drag_z < 0
+    np.testing.assert_allclose(first(suite, veh, "imu").accel_frd_m_s2, [0, 0, drag_z], atol=1e-9)
 
 
 def test_accelerometer_nose_up_and_free_fall_exact():

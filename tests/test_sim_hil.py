@@ -115,10 +115,14 @@ def test_same_flight_in_process_and_over_udp_lockstep(truth, tmp_path):
     assert server.counters.lockstep_timeouts == 0
     assert server.counters.actuator_time_mismatch == 0
     if not truth:
-        # The same number of simulated steps: the flight ends (the disarm after landing) at the same tick.
-        assert rep["ticks"] == sim.ticks
-        assert rep["last_time_usec"] == sim.t_us
-        assert [e[0] for e in rep["events"]] == [e.t_us for e in sim.autopilot.events]
+        # The same flight to the tick until the touchdown: every event before the landing at the same
+        # instant. From the touchdown on the feet settle flat with body rates the gyro sees, which reach
+        # the autopilot in HIL_SENSOR's float32 and in process in float64: the land detector's instant
+        # (10 Hz) may move by one period, never more.
+        landing = next(i for i, e in enumerate(sim.autopilot.events) if e.text == "Landing detected")
+        assert [e[0] for e in rep["events"]][:landing] == [e.t_us for e in sim.autopilot.events][:landing]
+        assert [e[2] for e in rep["events"]] == [e.text for e in sim.autopilot.events]
+        assert abs(rep["ticks"] - sim.ticks) <= LAND_DETECT_PERIOD_US // 4000
     else:
         # On raw truth rounded to cm/s and degE7 (no filter in between), the touchdown instant moves by
         # the few-cm trajectory difference (~20 ms at 0.7 m/s), which can fall across one of the 10 Hz
