@@ -7,11 +7,12 @@ from __future__ import annotations
 import math
 import socket
 import struct
+import sys
 import time
 
 import numpy as np
 import pytest
-from procs import ROOT, process, read_line
+from procs import process, read_line
 from pymavlink.dialects.v20 import common as m2
 from test_gcs_helpers import GroundStation, of_type, texts
 
@@ -488,7 +489,7 @@ def _free_udp_port() -> int:
 def test_mavsitl_run_answers_inject_failure_from_a_ground_station(tmp_path):
     gs = GroundStation()
     port = _free_udp_port()
-    args = [str(ROOT / ".venv/bin/mavsitl"), "run", "--airframe", "quad_x", "--speed", "4", "--no-zenoh",
+    args = [sys.executable, "-m", "mavsitl.cli", "run", "--airframe", "quad_x", "--speed", "4", "--no-zenoh",
             "--gcs-udp", f"127.0.0.1:{gs.port}:{port}"]
     try:
         with process(args) as p:
