@@ -776,3 +776,15 @@ def test_timesync_answers_in_simulated_time_as_px4(rig):
     assert [(m.tc1, m.ts1) for m in got] == [(t_us * 1000, 42_000)]
     # An answer (tc1 ≠ 0) is not answered again.
     assert of_type(exchange(link, gs, gs.mav.timesync_encode(5, 6), t_us=t_us), "TIMESYNC") == []
+
+
+def test_every_frame_carries_the_next_sequence_number(rig):
+    """A ground station counts gaps in the MAVLink sequence as lost messages (QGroundControl's link
+    quality, mavutil's mav_loss): the frames of a link number 0, 1, 2, ... mod 256, none repeated."""
+    veh, link, gs = rig
+    msgs = []
+    for k in range(80):
+        msgs += exchange(link, gs, t_us=k * 100_000)
+    seqs = [m.get_seq() for m in msgs]
+    assert len(seqs) > 256  # the counter wraps within the test
+    assert all((b - a) % 256 == 1 for a, b in zip(seqs, seqs[1:], strict=False)), seqs[:20]

@@ -1074,8 +1074,16 @@ class _Link:
                 out.append(addr)
         return out
 
+    def pack(self, msg) -> bytes:
+        """The frame of ``msg`` with this link's next sequence number: pymavlink's pack() leaves the
+        counter alone (only MAVLink.send() advances it), and a ground station counts the gaps as loss."""
+        mav = self.mav
+        data = msg.pack(mav)
+        mav.seq = (mav.seq + 1) % 256
+        return data
+
     def sendto(self, msg, addr) -> None:
-        self.send_bytes(msg.pack(self.mav), [addr])
+        self.send_bytes(self.pack(msg), [addr])
 
     def send_bytes(self, buf: bytes, addrs: Iterable[tuple[str, int]]) -> None:
         if self.sock is None:
@@ -1424,7 +1432,7 @@ class GcsLink:
     def broadcast(self, msg) -> None:
         wall = self._wall()
         for ln in self._links:
-            ln.send_bytes(msg.pack(ln.mav), ln.destinations(wall))
+            ln.send_bytes(ln.pack(msg), ln.destinations(wall))
 
     def statustext(self, severity: int, text: str) -> None:
         """STATUSTEXT on every link; texts over 50 characters are split into chunks with an id."""
@@ -1500,7 +1508,7 @@ class GcsLink:
                     continue
                 if dests is None:
                     dests = ln.destinations(wall)
-                ln.send_bytes(msg.pack(ln.mav), dests)
+                ln.send_bytes(ln.pack(msg), dests)
 
     def _events(self, wall: float) -> None:
         for ev in self.vehicle.pop_events():

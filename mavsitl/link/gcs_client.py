@@ -159,6 +159,7 @@ class GcsClient:
         if self.peer is not None:
             try:
                 self.sock.sendto(msg.pack(self.mav), self.peer)
+                self.mav.seq = (self.mav.seq + 1) % 256  # pack() does not advance it; send() would
             except OSError:
                 pass  # the autopilot is gone; its silence ends the run, not this send
 
