@@ -601,9 +601,13 @@ def load_scenario(path: str | Path) -> Scenario:
     overrides = []
     for name, value in raw_params.items():
         try:
-            overrides.append((name, store.set(name, value)))
+            overrides.append((name, store.set(name, value, check_order=False)))
         except ParamError as exc:
             raise _err(file, f"params.{name}", str(exc)) from None
+    try:
+        store.check_order()  # the table as a whole, in whatever order the file lists it
+    except ParamError as exc:
+        raise _err(file, "params", str(exc)) from None
 
     mission = _load_mission(spec, file, base, home)
     _check_actions(spec, store, mission, file)

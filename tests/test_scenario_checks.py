@@ -269,3 +269,23 @@ def test_a_gust_may_not_have_both_a_time_and_an_event(tmp_path):
                  'peak_m_s = 3.0}]\n')
     with pytest.raises(ConfigError, match=r"wind\.gusts\[0\]\.start_s"):
         load_scenario(p)
+
+
+def test_a_params_table_moves_the_battery_thresholds_as_one_change(tmp_path):
+    """Set one at a time, BAT_EMERGEN_THR = 0.07 first would meet BAT_CRIT_THR's 0.07 and be refused;
+    as a table (a scenario's, Simulator.from_options') only the result must be ordered."""
+    from mavsitl.engine.simulator import Simulator
+
+    ok = "[params]\nBAT_EMERGEN_THR = 0.07\nBAT_CRIT_THR = 0.10\nBAT_LOW_THR = 0.12\n"
+    p = tmp_path / "ok.toml"
+    p.write_text(textwrap.dedent(SHORT) + ok)
+    scn = load_scenario(p)
+    assert (scn.params.BAT_LOW_THR, scn.params.BAT_CRIT_THR, scn.params.BAT_EMERGEN_THR) == (0.12, 0.10, 0.07)
+    sim = Simulator.from_options(airframe="quad_x", log_rate_hz=0,
+                                 params={"BAT_EMERGEN_THR": 0.07, "BAT_CRIT_THR": 0.10, "BAT_LOW_THR": 0.12})
+    assert sim.autopilot.params.values.BAT_EMERGEN_THR == 0.07
+    sim.close()
+    bad = tmp_path / "bad.toml"
+    bad.write_text(textwrap.dedent(SHORT) + "[params]\nBAT_CRIT_THR = 0.05\nBAT_EMERGEN_THR = 0.07\n")
+    with pytest.raises(ConfigError, match=r"field 'params': .*BAT_CRIT_THR must be above BAT_EMERGEN_THR"):
+        load_scenario(bad)

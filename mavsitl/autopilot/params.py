@@ -481,11 +481,16 @@ class ParameterStore:
         self._values = trial._values
         self.version += 1
 
-    def set(self, name: str, value: float | int) -> float | int:
+    def set(self, name: str, value: float | int, *, check_order: bool = True) -> float | int:
         """Set one parameter; returns the stored value (ints stay ints). Raises ParamError, also when
         a battery threshold would not stay between its neighbours (BAT_LOW_THR > BAT_CRIT_THR >
-        BAT_EMERGEN_THR): one at a time, as a ground station sets them, the order of the sets matters."""
-        return self._set(name, value, check_order=True)
+        BAT_EMERGEN_THR): one at a time, as a ground station sets them, the order of the sets matters.
+        A table set entry by entry passes ``check_order=False`` and calls :meth:`check_order` last."""
+        return self._set(name, value, check_order=check_order)
+
+    def check_order(self) -> None:
+        """ParamError unless BAT_LOW_THR > BAT_CRIT_THR > BAT_EMERGEN_THR (after a table's sets)."""
+        _check_battery_order(self._values)
 
     def _set(self, name: str, value: float | int, *, check_order: bool) -> float | int:
         f = _meta(name)

@@ -244,8 +244,7 @@ def main_autopilot(args: argparse.Namespace) -> int:
     level = args.level or af.model
     store = ParameterStore(default_params(af, level))
     try:
-        for name, value in overrides.items():
-            store.set(name, value)
+        store.set_many(overrides)
     except ParamError as exc:
         return fail(str(exc))
     ap = Autopilot(af, store.values, home, level)

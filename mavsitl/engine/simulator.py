@@ -103,8 +103,8 @@ class Simulator(Engine):
             ap_params = params
         else:
             store = ParameterStore(default_params(af, lvl))
-            for name, value in (params or {}).items():
-                store.set(name, value)
+            # As one change: a table may move the ordered battery thresholds in any order.
+            store.set_many(params or {})
             ap_params = store.values
         return cls(
             af,
