@@ -154,3 +154,18 @@ def test_a_missing_parameter_file_is_created_on_the_first_set(tmp_path):
     assert server.load() == 0
     server.set("RTL_RETURN_ALT", 30.0)
     assert "RTL_RETURN_ALT\t30.0\t9" in (tmp_path / "new.params").read_text()
+
+
+def test_a_parameter_file_moves_the_battery_thresholds_as_one_change(tmp_path):
+    """QGroundControl saves by name, so BAT_CRIT_THR comes before BAT_EMERGEN_THR and BAT_LOW_THR; a
+    valid set whose lines one at a time would cross (critical 0.10 before emergency moves to 0.07 and
+    low to 0.12) loads whole; one whose result is out of order is refused naming the file."""
+    path = tmp_path / "bat.params"
+    path.write_text("1\t1\tBAT_CRIT_THR\t0.1\t9\n1\t1\tBAT_EMERGEN_THR\t0.07\t9\n1\t1\tBAT_LOW_THR\t0.12\t9\n")
+    store = ParameterStore(AutopilotParams())
+    assert ParamServer([store], mav=m2.MAVLink(None), file=path).load() == 3
+    got = (store.get("BAT_LOW_THR"), store.get("BAT_CRIT_THR"), store.get("BAT_EMERGEN_THR"))
+    assert got == pytest.approx((0.12, 0.10, 0.07))
+    path.write_text("1\t1\tBAT_CRIT_THR\t0.05\t9\n1\t1\tBAT_EMERGEN_THR\t0.07\t9\n")
+    with pytest.raises(ConfigError, match=r"bat\.params: .*BAT_CRIT_THR must be above BAT_EMERGEN_THR"):
+        ParamServer([ParameterStore(AutopilotParams())], mav=m2.MAVLink(None), file=path).load()

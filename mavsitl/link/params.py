@@ -299,10 +299,21 @@ class ParamServer:
                     )
                     value = clamped
             try:
-                registry.set(name, value)
+                if hasattr(registry, "check_order"):
+                    # A file is one change (QGroundControl writes it sorted by name, so the ordered
+                    # battery thresholds come CRIT, EMERGEN, LOW): checked as a whole below.
+                    registry.set(name, value, check_order=False)
+                else:
+                    registry.set(name, value)
             except (ValueError, TypeError) as exc:
                 raise ConfigError(f"{where}: {exc}") from None
             n += 1
+        for registry in {id(e.registry): e.registry for e in self._entries}.values():
+            if hasattr(registry, "check_order"):
+                try:
+                    registry.check_order()
+                except ValueError as exc:
+                    raise ConfigError(f"{self.file}: {exc}") from None
         return n
 
     def save(self) -> None:
