@@ -424,3 +424,31 @@ def test_cruise_speed_follows_the_parameter_when_set_and_do_change_speed_until_r
     assert (ap.params.values.MPC_Z_VEL_MAX_UP, ap.params.values.MPC_Z_VEL_MAX_DN) == (up, dn)
     assert ap.change_speed(-2.0, 2).accepted and ap.climb_speed_m_s == up
     sim.close()
+
+
+def test_rtl_descends_to_rtl_descend_alt_and_waits_rtl_land_delay_there():
+    """PX4's Return: climb to RTL_RETURN_ALT, fly home, descend to RTL_DESCEND_ALT, wait RTL_LAND_DELAY
+    there, land. From 30 m with RTL_DESCEND_ALT 15 and a 3 s delay: the hover over home is at 15 m
+    (within 0.5 m) for 3 s (within one 0.25 s sample), then the landing."""
+    sim = _sim(truth=True, params={"MIS_TAKEOFF_ALT": 30.0, "RTL_RETURN_ALT": 30.0, "RTL_DESCEND_ALT": 15.0,
+                                   "RTL_LAND_DELAY": 3.0, "MPC_TKO_SPEED": 3.0})
+    ap = sim.autopilot
+    sim.run(predicate=lambda s: ap.status.prearm_ok, max_us=30_000_000)
+    assert ap.takeoff().accepted and ap.arm().accepted
+    sim.run(predicate=lambda s: ap.mode == FlightMode.AUTO_LOITER, max_us=sim.t_us + 60_000_000)
+    assert ap.return_to_launch().accepted
+    alts, ts = [], []
+    sim.on_step.append(lambda s: (alts.append(-s.vehicle.p_ned_m[2]), ts.append(s.t_s)))
+    texts = []
+    sim.on_step.append(lambda s: texts.extend((s.t_s, e.text) for e in ap.pop_events()))
+    sim.run(predicate=lambda s: not ap.armed, max_us=sim.t_us + 120_000_000)
+    t_desc = next(t for t, x in texts if x == "RTL: descending to 15.0 m above home")
+    t_land = next(t for t, x in texts if x == "RTL: landing")
+    alts, ts = np.array(alts), np.array(ts)
+    held = (ts > t_land - 3.0) & (ts < t_land)
+    assert np.abs(alts[held] - 15.0).max() <= 0.5
+    assert t_land - t_desc >= 3.0
+    # Before the descent it flew at the return altitude; it ends on the ground.
+    assert np.abs(alts[(ts > t_desc - 1.0) & (ts < t_desc)] - 30.0).max() <= 0.5
+    assert sim.vehicle.on_ground
+    sim.close()

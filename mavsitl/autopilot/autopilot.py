@@ -1704,6 +1704,17 @@ class Autopilot:
             self._rtl_phase = "return"
             self._event(SEV_INFO, "RTL: returning home")
         elif self._rtl_phase == "return" and self._segment is not None and self._segment.done:
+            if self._rtl_alt > p.RTL_DESCEND_ALT + 0.1:
+                # PX4's RTL: over home, down to RTL_DESCEND_ALT, where RTL_LAND_DELAY is waited out.
+                target = self.home_ned.copy()
+                target[2] = self.home_ned[2] - p.RTL_DESCEND_ALT
+                self._start_goto(target, math.nan, keep_yaw=True)
+                self._rtl_phase = "descend"
+                self._event(SEV_INFO, f"RTL: descending to {p.RTL_DESCEND_ALT:.1f} m above home")
+            else:
+                self._rtl_phase = "delay"
+                self._phase_t_us = self.t_us
+        elif self._rtl_phase == "descend" and self._segment is not None and self._segment.done:
             self._rtl_phase = "delay"
             self._phase_t_us = self.t_us
         elif self._rtl_phase == "delay":
