@@ -452,3 +452,17 @@ def test_rtl_descends_to_rtl_descend_alt_and_waits_rtl_land_delay_there():
     assert np.abs(alts[(ts > t_desc - 1.0) & (ts < t_desc)] - 30.0).max() <= 0.5
     assert sim.vehicle.on_ground
     sim.close()
+
+
+def test_com_arm_wo_gps_decides_whether_a_mode_without_position_needs_the_gps():
+    """PX4's COM_ARM_WO_GPS: 1 (default) does not ask for the GPS in a mode that needs no position
+    (ALTCTL); 0 asks for it in every mode."""
+    for allow, want_gps_failure in ((1, False), (0, True)):
+        sim = _sim(sensors={"gps": {"time_to_first_fix_s": 100.0}}, params={"COM_ARM_WO_GPS": allow})
+        ap = sim.autopilot
+        assert ap.set_mode("ALTCTL").accepted
+        sim.run(until_us=5_000_000)
+        ok, why = ap.prearm_check()
+        # (With the GPS check passed, the estimator's own convergence check is the next one asked.)
+        assert not ok and ("no GPS data" in why) == want_gps_failure, why
+        sim.close()

@@ -705,7 +705,9 @@ class Autopilot:
             return False, "Preflight Fail: Compass Sensor 0 missing (no magnetometer data)"
         if not h.baro:
             return False, "Preflight Fail: barometer 0 missing (no barometer data)"
-        if self.mode in _POSITION_MODES and not h.gps:
+        # COM_ARM_WO_GPS 1 (PX4's default): a mode that needs no position arms without GPS; 0: none does.
+        needs_gps = self.mode in _POSITION_MODES or not self.params.values.COM_ARM_WO_GPS
+        if needs_gps and not h.gps:
             if self.t_us - self._last_gps_us > 1_000_000:
                 return False, "Preflight Fail: no GPS data"
             return False, (
