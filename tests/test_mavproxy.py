@@ -143,8 +143,17 @@ def test_mavproxy_sees_vehicle_modes_and_parameters(setup):
     assert value == pytest.approx(ap.params.get("COM_DISARM_PRFLT"), abs=1e-6)
     mp.send("param set MPC_XY_CRUISE 7.5")
     loop.wait(lambda: ap.params.get("MPC_XY_CRUISE") == 7.5, 5.0, "MPC_XY_CRUISE set by MAVProxy")
-    mp.send("param show MPC_XY_CRUISE")  # the echo updated MAVProxy's own copy
-    assert float(mp.expect(r"^MPC_XY_CRUISE\s+(\S+)$", 5.0, loop).group(1)) == 7.5
+    # The echo updates MAVProxy's own copy; its stdin and its link are served by one loop in no set
+    # order, so a "param show" right after the vehicle took the value may still print the old one:
+    # asked again (at most 5 times, 1 s apart) until MAVProxy has the echo.
+    shown = []
+    for _ in range(5):
+        mp.send("param show MPC_XY_CRUISE")
+        shown.append(float(mp.expect(r"^MPC_XY_CRUISE\s+(\S+)$", 5.0, loop).group(1)))
+        if shown[-1] == 7.5:
+            break
+        time.sleep(1.0)  # the simulator runs on in its own thread meanwhile
+    assert shown[-1] == 7.5, shown
 
     # The mode list MAVProxy offers for a PX4 vehicle; every mode of ours that MAVProxy names maps, by
     # pymavlink's table, to the custom_mode the vehicle uses for it.
