@@ -81,6 +81,20 @@ def check_input_file(path: str | None, opt: str) -> None:
         raise UserError(f"{opt}: {path}: {problem}" if path else f"{opt}: {problem}")
 
 
+def check_log_output(path: str | None, opt: str) -> None:
+    """A log file to write: writable (check_output_file) and of a format mavsitl writes, else one
+    UserError naming the option."""
+    if path is None:
+        return
+    from mavsitl.engine.recorder import check_log_file
+
+    check_output_file(path, opt)
+    try:
+        check_log_file(path)
+    except ValueError as exc:
+        raise UserError(f"{opt}: {exc}") from None
+
+
 def check_output_file(path: str | None, opt: str) -> None:
     """A file the run writes (at the end, or on every change): refused before the first tick, naming
     the option, if it could not be written, instead of losing it after the run."""

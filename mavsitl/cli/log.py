@@ -12,7 +12,7 @@ import json
 import math
 from pathlib import Path
 
-from mavsitl.cli import UserError, check_output_file
+from mavsitl.cli import UserError, check_log_output
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -44,13 +44,7 @@ def main(args: argparse.Namespace) -> int:
     if not src.exists():
         raise UserError(f"FILE: {args.file}: no such file")
     if args.to is not None:
-        from mavsitl.engine.recorder import check_log_file
-
-        check_output_file(args.to, "--to")
-        try:
-            check_log_file(args.to)
-        except ValueError as exc:
-            raise UserError(f"--to: {exc}") from None
+        check_log_output(args.to, "--to")
         if Path(args.to).resolve() == src.resolve():
             raise UserError(f"--to: {args.to} is the file being read")
     if args.events < 0:

@@ -16,6 +16,7 @@ from pathlib import Path
 from mavsitl.cli import (
     UserError,
     check_instance,
+    check_log_output,
     check_output_file,
     check_seed,
     parse_speed,
@@ -113,14 +114,7 @@ def main(args: argparse.Namespace) -> int:
     if external is not None:
         check_external(scn)
     check_output_file(args.junit, "--junit")
-    if args.log is not None:
-        from mavsitl.engine.recorder import check_log_file
-
-        check_output_file(args.log, "--log")
-        try:
-            check_log_file(args.log)
-        except ValueError as exc:
-            raise UserError(f"--log: {exc}") from None
+    check_log_output(args.log, "--log")
     report_dir = None
     if args.report_dir is not None:
         if not args.report_dir:

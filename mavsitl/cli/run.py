@@ -161,14 +161,9 @@ def check_log_path(path: str | None) -> None:
     """Refuse a log the run could not write, before the first block (not after an hour of flight)."""
     if path is None:
         return
-    from mavsitl.cli import UserError, check_output_file
-    from mavsitl.engine.recorder import check_log_file as check
+    from mavsitl.cli import check_log_output
 
-    check_output_file(path, "--log")
-    try:
-        check(path)
-    except ValueError as exc:
-        raise UserError(f"--log: {exc}") from None
+    check_log_output(path, "--log")
 
 
 # MAVLink's SET_MESSAGE_INTERVAL carries the interval as an int32 of µs.
