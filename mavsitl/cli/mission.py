@@ -22,6 +22,7 @@ from mavsitl.cli import (
     parse_speed,
     stop_on_sigterm,
 )
+from mavsitl.files import write_atomically
 from mavsitl.scenario import (
     ExternalAutopilot,
     Scenario,
@@ -32,7 +33,6 @@ from mavsitl.scenario import (
     junit_xml,
     load_scenario,
     run_scenario,
-    write_atomically,
     write_log,
     write_plot,
 )
