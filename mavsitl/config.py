@@ -36,6 +36,7 @@ class Check:
 
     predicate: Callable[[Any], bool]
     expected: str
+    choices: tuple[str, ...] = ()  # one_of's, for a "did you mean" on a wrong case
 
 
 def positive() -> Check:
@@ -55,7 +56,7 @@ def in_range(lo: float, hi: float) -> Check:
 
 
 def one_of(*choices: str) -> Check:
-    return Check(lambda v: v in choices, "one of " + ", ".join(repr(c) for c in choices))
+    return Check(lambda v: v in choices, "one of " + ", ".join(repr(c) for c in choices), choices)
 
 
 def all_finite() -> Check:
@@ -115,13 +116,19 @@ def _convert(value: Any, tp: Any, where: str, file: str) -> Any:
         args = typing.get_args(tp)
         if value is None and type(None) in args:
             return None
+        deeper: list[ConfigError] = []
         for a in args:
             if a is type(None):
                 continue
             try:
                 return _convert(value, a, where, file)
-            except ConfigError:
-                continue
+            except ConfigError as exc:
+                # An error inside the value (a field of a table, an element of a list) says more than
+                # "expected a table or ...": the value had the alternative's shape, one part was wrong.
+                if not str(exc).startswith(f"{file}: field '{where}': expected"):
+                    deeper.append(exc)
+        if deeper:
+            raise deeper[0]
         raise fail
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
@@ -188,7 +195,10 @@ def build(cls: type, table: Mapping[str, Any], *, file: str = "<config>", prefix
             except TypeError:
                 ok = False
             if not ok:
-                raise ConfigError(f"{file}: field '{where}': expected {check.expected}, got {table[name]!r}")
+                hint = next((f" (did you mean {c!r}?)" for c in check.choices
+                             if isinstance(value, str) and c.lower() == value.strip().lower()), "")
+                raise ConfigError(f"{file}: field '{where}': expected {check.expected}, got {table[name]!r}"
+                                  + hint)
         kwargs[name] = value
     try:
         return cls(**kwargs)
