@@ -112,6 +112,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from mavsitl.autopilot.modes import PX4_MODES, px4_custom_mode, px4_mode_name  # noqa: F401 (re-exported)
 from mavsitl.frames import euler_from_quat, wrap_pi
 from mavsitl.geodesy import Home, LocalFrame
+from mavsitl.link import gcs_streams as xs
 from mavsitl.link.hil import BadInputLog, MavlinkStream, mav_type_for_rotors  # noqa: F401 (re-exported)
 from mavsitl.link.mission_server import MissionServer, WireItem
 from mavsitl.link.params import ParamRegistry, ParamServer
@@ -156,7 +157,8 @@ UNSIGNED_ALLOWED = frozenset({mavlink.MAVLINK_MSG_ID_RADIO_STATUS})
 # Loopback only: a SITL with no options must not take commands from the network it happens to be on.
 LOOPBACK_NETWORKS = ("127.0.0.0/8", "::1/128")
 
-# Default telemetry rates per link (Hz). MISSION_CURRENT is also sent on every change.
+# Default telemetry rates per link (Hz; 0: off until asked for). MISSION_CURRENT is also sent on every
+# change. The streams of :mod:`mavsitl.link.gcs_streams` at PX4's rates for the mode of the link.
 DEFAULT_RATES_HZ: dict[str, dict[int, float]] = {
     "gcs": {
         mavlink.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
@@ -171,6 +173,7 @@ DEFAULT_RATES_HZ: dict[str, dict[int, float]] = {
         mavlink.MAVLINK_MSG_ID_HOME_POSITION: 0.5,
         mavlink.MAVLINK_MSG_ID_BATTERY_STATUS: 0.5,
         mavlink.MAVLINK_MSG_ID_MISSION_CURRENT: 1.0,
+        **xs.EXTRA_RATES_HZ["gcs"],
     },
     "api": {
         mavlink.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
@@ -185,8 +188,14 @@ DEFAULT_RATES_HZ: dict[str, dict[int, float]] = {
         mavlink.MAVLINK_MSG_ID_HOME_POSITION: 0.5,
         mavlink.MAVLINK_MSG_ID_BATTERY_STATUS: 1.0,
         mavlink.MAVLINK_MSG_ID_MISSION_CURRENT: 1.0,
+        **xs.EXTRA_RATES_HZ["api"],
     },
 }
+
+
+def interval_us(hz: float) -> int:
+    """A rate as a stream interval (µs); 0 Hz: 0, the stream is off."""
+    return int(round(1e6 / hz)) if hz > 0 else 0
 
 # Commands whose effect is a state change: a retry must not execute them twice.
 _STATEFUL_COMMANDS = frozenset(
@@ -320,6 +329,11 @@ class Snapshot:
     battery_warning: int | None = None
     flight_terminated: bool = False  # PX4's flight termination: HEARTBEAT says FLIGHT_TERMINATION
     failsafe: bool = False  # PX4's vehicle_status.failsafe: armed, HEARTBEAT says CRITICAL
+    # The estimator's health for ESTIMATOR_STATUS (None: the vehicle reports none, none is sent):
+    # ESTIMATOR_STATUS_FLAGS, the innovation test ratios by source, the 1σ (eph, epv m, evh, evv m/s).
+    estimator_flags: int | None = None
+    estimator_test_ratios: tuple[tuple[str, float], ...] = ()
+    estimator_accuracy: tuple[float, float, float, float] | None = None
 
 
 def snapshot_of(status: Any) -> Snapshot:
@@ -352,6 +366,9 @@ def snapshot_of(status: Any) -> Snapshot:
         battery_warning=_optional(status, "battery_warning", int),
         flight_terminated=bool(getattr(status, "flight_terminated", False)),
         failsafe=bool(getattr(status, "failsafe", False)),
+        estimator_flags=_optional(status, "estimator_flags", int),
+        estimator_test_ratios=tuple(getattr(status, "estimator_test_ratios", ())),
+        estimator_accuracy=_optional(status, "estimator_accuracy", tuple),
     )
 
 
@@ -1019,10 +1036,8 @@ class _Link:
         self.stream = MavlinkStream(self.rx)  # the HIL link's framer: garbage-tolerant, per datagram
         self.remote = (ep.remote_host, ep.remote_port)
         self.peers: dict[tuple[str, int], float] = {}
-        self.intervals_us: dict[int, int] = {
-            mid: int(round(1e6 / hz))
-            for mid, hz in DEFAULT_RATES_HZ.get(ep.name, DEFAULT_RATES_HZ["gcs"]).items()
-        }
+        self.intervals_us: dict[int, int] = dict(self.default_intervals_us)
+        self.seen: dict[str, int] = {}  # the sensor samples this link's HIGHRES_IMU reported
         self.next_us: dict[int, int] = {}
         self.sent = 0
         self.send_errors = 0
@@ -1040,7 +1055,7 @@ class _Link:
     @property
     def default_intervals_us(self) -> dict[int, int]:
         rates = DEFAULT_RATES_HZ.get(self.ep.name, DEFAULT_RATES_HZ["gcs"])
-        return {mid: int(round(1e6 / hz)) for mid, hz in rates.items()}
+        return {mid: interval_us(hz) for mid, hz in rates.items()}
 
     def open(self) -> None:
         s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -1118,9 +1133,12 @@ class GcsLink:
         load_mission: Callable[[Sequence[WireItem]], None] | None = None,
         wall_clock: Callable[[], float] = time.monotonic,
         inject_failure: Callable[[int, int, int], tuple[int, str]] | None = None,
+        sensors: xs.SensorTap | None = None,
     ) -> None:
         self.vehicle = vehicle
         self.options = options
+        # The simulated world's sensor samples (HIGHRES_IMU, SCALED_IMU, VIBRATION); None: none sent.
+        self.sensors = sensors
         self.sysid = options.sysid
         self.mav_type = mav_type_for_rotors(n_rotors)
         self.frame = LocalFrame(origin if origin is not None else Home())
@@ -1450,12 +1468,15 @@ class GcsLink:
                 self._mav.statustext_encode(severity, b"\0" * 50, self._statustext_id, len(chunks))
             )
 
-    def _message(self, msgid: int):
-        """The message of a stream id, built from the present state (None: not available)."""
+    def _message(self, msgid: int, ln: _Link | None = None):
+        """The message of a stream id, built from the present state (None: not available); ``ln``:
+        the link it goes to (streams with a memory per link, as PX4's per-instance streams)."""
         s = self._snap
         assert s is not None
         t_ms = (self._t_us // 1000) & 0xFFFFFFFF
         m = self._mav
+        if msgid in xs.EXTRA_IDS:
+            return self._extra_message(msgid, ln or self._cur_link, t_ms)
         if msgid == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
             return to_mavlink_heartbeat(m, s, self.mav_type)
         if msgid == mavlink.MAVLINK_MSG_ID_SYS_STATUS:
@@ -1487,7 +1508,40 @@ class GcsLink:
             return to_mavlink_autopilot_version(m, self.sysid)
         return None
 
-    STREAMABLE = frozenset(DEFAULT_RATES_HZ["gcs"])
+    def _extra_message(self, msgid: int, ln: _Link | None, t_ms: int):
+        s = self._snap
+        assert s is not None
+        m, t_us, veh = self._mav, self._t_us, self.vehicle
+        if msgid == mavlink.MAVLINK_MSG_ID_ESTIMATOR_STATUS:
+            return xs.estimator_status(m, t_us, s.estimator_flags, dict(s.estimator_test_ratios),
+                                       s.estimator_accuracy)
+        if msgid == mavlink.MAVLINK_MSG_ID_ODOMETRY:
+            return xs.odometry(m, t_us, s.p_ned_m, s.v_ned_m_s, s.q_nb_wxyz, s.w_frd_rad_s,
+                               getattr(veh, "ekf", None))
+        if msgid == mavlink.MAVLINK_MSG_ID_WIND_COV:
+            return xs.wind_cov(m, t_us, veh, self.frame.home.alt_msl_m - float(s.p_ned_m[2]))
+        tap = self.sensors
+        if msgid == mavlink.MAVLINK_MSG_ID_HIGHRES_IMU:
+            seen = ln.seen if ln is not None else {}
+            return None if tap is None else xs.highres_imu(m, tap, seen, getattr(veh, "ekf", None))
+        if msgid == mavlink.MAVLINK_MSG_ID_SCALED_IMU:
+            return None if tap is None else xs.scaled_imu(m, tap)
+        if msgid == mavlink.MAVLINK_MSG_ID_VIBRATION:
+            return None if tap is None else xs.vibration(m, t_us, tap)
+        view = xs.autopilot_view(veh, armed=s.armed, terminated=s.flight_terminated)
+        if msgid == mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW:
+            return xs.servo_output_raw(m, t_us, view)
+        if msgid == mavlink.MAVLINK_MSG_ID_ACTUATOR_OUTPUT_STATUS:
+            return xs.actuator_output_status(m, t_us, view)
+        if msgid == mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET:
+            return xs.attitude_target(m, t_ms, view)
+        if msgid == mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED:
+            return xs.position_target_local_ned(m, t_ms, view)
+        if msgid == mavlink.MAVLINK_MSG_ID_POSITION_TARGET_GLOBAL_INT:
+            return xs.position_target_global_int(m, t_ms, view, self.frame)
+        return None
+
+    STREAMABLE = frozenset(DEFAULT_RATES_HZ["gcs"]) | frozenset(DEFAULT_RATES_HZ["api"])
     REQUESTABLE = STREAMABLE | {mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION}
 
     def _streams(self, now_us: int, wall: float) -> None:
@@ -1501,7 +1555,7 @@ class GcsLink:
                     due = now_us
                 if now_us < due:
                     continue
-                msg = self._message(mid)
+                msg = self._message(mid, ln)
                 # Keep the phase unless we fell a whole interval behind (a stalled loop): no bursts.
                 ln.next_us[mid] = due + interval if now_us - due < interval else now_us + interval
                 if msg is None:
@@ -2082,6 +2136,8 @@ def attach(
     def last_fix() -> Any:
         return fix[0] if fix[0] is not None and sim.t_us - fix[1] < GPS_LOST_S * 1e6 else None
 
+    imu_cfg = getattr(getattr(getattr(sim.sensors, "cfg", None), "imu", None), "accel", None)
+    tap = xs.SensorTap(getattr(imu_cfg, "saturation_m_s2", None))
     link = open_link(
         sim.autopilot,
         options,
@@ -2091,12 +2147,14 @@ def attach(
         gps=last_fix,
         extra_params=(BatteryParams(battery),),
         inject_failure=inject_failure,
+        sensors=tap,
     )
     last = [sim.t_us]
 
     def hook(s: Any) -> None:
         t = s.t_us
         got = getattr(s, "readings", None)
+        tap.feed(got)
         if got is not None and got.gps is not None:
             fix[0], fix[1] = got.gps, t
         if own_battery:
@@ -2119,6 +2177,7 @@ def open_link(
     gps: Callable[[], Any] | None = None,
     extra_params: Sequence[ParamRegistry] = (),
     inject_failure: Callable[[int, int, int], tuple[int, str]] | None = None,
+    sensors: xs.SensorTap | None = None,
 ) -> GcsLink:
     """Open the GCS link of an autopilot: bind the sockets, apply ``options.params_file`` and load
     ``options.mission_file`` (a ConfigError names the file). What :func:`attach` does for the
@@ -2128,7 +2187,7 @@ def open_link(
     """
     link = GcsLink(
         vehicle, options, n_rotors=n_rotors, origin=origin, battery=battery, gps=gps,
-        extra_params=extra_params, inject_failure=inject_failure,
+        extra_params=extra_params, inject_failure=inject_failure, sensors=sensors,
     )
     try:
         link.open()  # a bad parameter file raises after the sockets are bound: close them too
