@@ -26,8 +26,27 @@ import math
 from collections.abc import Sequence
 
 import numpy as np
+from numba import njit
 
 DEFAULT_BLOCK = 1024
+
+
+@njit(cache=True)
+def _first_order(drive, phi, bias, out):
+    """out[k] = φ·out[k−1] + drive[k] per column from out[−1] = bias, which ends as out[−1].
+
+    The same operations, in the same order, as scipy.signal.lfilter([1], [1, −φ], drive, zi=φ·bias)
+    (a transposed direct form II: y = x + z, z = φ·y), so the streams are bit-identical to it; scipy
+    is not imported for it (its signal package takes 0.7 s of a run's start-up).
+    """
+    for j in range(drive.shape[1]):
+        z = phi * bias[j]
+        y = 0.0
+        for k in range(drive.shape[0]):
+            y = drive[k, j] + z
+            out[k, j] = y
+            z = phi * y
+        bias[j] = y
 
 
 def white_sigma(noise_density: float, dt_s: float) -> float:
@@ -107,13 +126,8 @@ class ErrorStream:
         z = self._rng.standard_normal((self.block, 2 * n))
         err = z[:, :n] * self._white
         if self._bias_on:
-            # Imported here, not with the module: scipy.signal takes 0.5-5 s to import on this VM, which
-            # every command that only parses options (mavsitl echo, --help) paid.
-            from scipy.signal import lfilter
-
-            b, zf = lfilter([1.0], [1.0, -self._phi], z[:, n:] * self._q, axis=0,
-                            zi=(self._phi * self._bias)[None, :])
-            self._bias = b[-1].copy()
+            b = np.empty((self.block, n))
+            _first_order(z[:, n:] * self._q, self._phi, self._bias, b)
             err += b
         else:
             err += self._bias
