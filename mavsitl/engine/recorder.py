@@ -31,7 +31,7 @@ import json
 import os
 import struct
 import zipfile
-from collections.abc import Iterable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from pathlib import Path
 from typing import IO, Any, ClassVar
 
@@ -213,6 +213,11 @@ class LogWriter(abc.ABC):
 
     suffix: ClassVar[str]
     takes_frames: ClassVar[bool] = False
+    # True: samples may come in batches (``add_samples``) after the rows of their time, pulled from
+    # the sources (``add_sample_source``) before each flush; False (.tlog, one stream in time order):
+    # each sample must come by ``add_sample`` as it happens.
+    batch_samples: ClassVar[bool] = False
+    _sources: tuple[Callable[[], None], ...] = ()
     path: Path
     schema: LogSchema
     streams: dict[str, LogSchema]
@@ -236,6 +241,22 @@ class LogWriter(abc.ABC):
         """Append one sample of ``stream`` (values in its schema's column order)."""
         raise ValueError(f"log file {str(self.path)!r}: no stream {stream!r} (declared: "
                          f"{sorted(self.streams) or 'none'})")
+
+    def add_samples(self, stream: str, columns: tuple) -> None:
+        """Append ``k`` samples of ``stream`` at once: ``columns`` in its schema's column order, each
+        an array of shape (k,) or (k, width)."""
+        for values in zip(*columns, strict=True):
+            self.add_sample(stream, values)
+
+    def add_sample_source(self, drain: Callable[[], None]) -> None:
+        """``drain()`` hands over (``add_samples``) what its producer buffered; the writer calls it
+        before every flush and at close, so buffered samples reach the disk with the rows of their
+        second (for the writers with ``batch_samples``)."""
+        self._sources = (*self._sources, drain)
+
+    def _pull(self) -> None:
+        for drain in self._sources:
+            drain()
 
     def add_frame(self, t_us: int, frame: bytes) -> None:  # noqa: B027 — a no-op by default, on purpose
         """A MAVLink frame the vehicle sent at simulated ``t_us`` (kept by the formats that hold frames)."""
@@ -306,10 +327,13 @@ def _check_streams(path: Any, schema: LogSchema, streams: Mapping[str, LogSchema
     return out
 
 
-def _npy_header(dtype: np.dtype, shape: tuple[int, ...], room: int = 0) -> bytes:
+def _npy_header(dtype: np.dtype, shape: tuple[int, ...], room: int = 0, descr: Any = None) -> bytes:
     """A .npy version 1.0 (or 2.0, for a longer header) header, at least ``room`` bytes long and padded
-    to 64 bytes (the alignment numpy writes)."""
-    text = repr({"descr": np.lib.format.dtype_to_descr(dtype), "fortran_order": False, "shape": shape})
+    to 64 bytes (the alignment numpy writes). ``descr``: ``dtype_to_descr(dtype)`` if the caller has
+    it (~80 µs for a structured dtype: a spool rewrites its header every chunk)."""
+    if descr is None:
+        descr = np.lib.format.dtype_to_descr(dtype)
+    text = repr({"descr": descr, "fortran_order": False, "shape": shape})
     body = len(text) + 1  # the header ends in a newline
     version, fmt = ((1, 0), "<H") if body + 64 <= 0xFFFF else ((2, 0), "<I")
     prefix = len(np.lib.format.MAGIC_PREFIX) + 2 + struct.calcsize(fmt)
@@ -339,7 +363,8 @@ class Spool:
         self.path = path
         self.dtype = dtype
         self.chunk_rows = int(chunk_rows)
-        self.header_len = len(_npy_header(dtype, (_MAX_ROWS,)))
+        self._descr = np.lib.format.dtype_to_descr(dtype)
+        self.header_len = len(_npy_header(dtype, (_MAX_ROWS,), descr=self._descr))
         self.flushed = 0  # rows in the file, as its header says
         self.i = 0  # rows in the buffer after those
         try:
@@ -371,8 +396,24 @@ class Spool:
         if self.i == self.chunk_rows:
             self.flush()
 
+    def add_block(self, columns: Mapping[str, np.ndarray], k: int) -> None:
+        """Append ``k`` rows given column by column (one numpy copy per column and chunk)."""
+        done = 0
+        while done < k:
+            if self.i == self.chunk_rows:
+                self.flush()
+            m = min(k - done, self.chunk_rows - self.i)
+            part = self.buf[self.i: self.i + m]
+            for name, a in columns.items():
+                part[name] = a[done: done + m]
+            self.i += m
+            done += m
+        if self.i == self.chunk_rows:
+            self.flush()
+
     def _write_header(self) -> None:
-        _pwrite_all(self.fh.fileno(), _npy_header(self.dtype, (self.flushed,), self.header_len), 0)
+        header = _npy_header(self.dtype, (self.flushed,), self.header_len, self._descr)
+        _pwrite_all(self.fh.fileno(), header, 0)
 
     def flush(self) -> None:
         if not self.i:
@@ -432,6 +473,7 @@ class NpzLogWriter(LogWriter):
     """
 
     suffix = ".npz"
+    batch_samples = True
 
     def __init__(
         self,
@@ -486,6 +528,7 @@ class NpzLogWriter(LogWriter):
         if spool.i == 0:
             # The rows' chunk went to disk (1 s of them): the sensor streams with it, so a SIGKILL
             # costs every stream the same last second, not 25 s of a 10 Hz GPS.
+            self._pull()
             for sp in self._streams.values():
                 sp.flush()
 
@@ -496,6 +539,20 @@ class NpzLogWriter(LogWriter):
                 raise ValueError(f"log file {str(self.path)!r}: add_sample() after close()")
             super().add_sample(stream, values)
         sp.add(values)  # type: ignore[union-attr]
+
+    def add_samples(self, stream: str, columns: tuple) -> None:
+        sp = self._streams.get(stream)
+        if sp is None or self._closed:
+            if self._closed:
+                raise ValueError(f"log file {str(self.path)!r}: add_samples() after close()")
+            super().add_sample(stream, ())
+        names = self.streams[stream].names
+        if len(columns) != len(names):
+            raise ValueError(f"log file {str(self.path)!r}: stream {stream!r}: expected {len(names)} "
+                             f"columns, got {len(columns)}")
+        k = len(columns[0])
+        if k:
+            sp.add_block(dict(zip(names, columns, strict=True)), k)  # type: ignore[union-attr]
 
     def end_metadata(self, **metadata: Any) -> None:
         super().end_metadata(**metadata)
@@ -509,7 +566,10 @@ class NpzLogWriter(LogWriter):
     def close(self) -> None:
         if self._closed:
             return
-        self._closed = True
+        try:
+            self._pull()
+        finally:
+            self._closed = True
         spools = (self._spool, *self._streams.values())
         try:
             for sp in spools:

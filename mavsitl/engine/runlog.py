@@ -84,11 +84,27 @@ def run_metadata(engine: Any, *, airframe_file: str | Path | None = None, **extr
 
 class SensorTap:
     """The ``on_step`` hook that writes each new sensor sample once (mag and baro before the IMU sample
-    of their block: a .tlog packs them into that block's HIL_SENSOR)."""
+    of their block: a .tlog packs them into that block's HIL_SENSOR).
+
+    For a writer that takes batches (``batch_samples``: .npz, .mcap, .csv) a block costs one list
+    append: the tap keeps the block's readings (immutable samples, so a reference is a copy) and the
+    writer pulls them (:meth:`drain`) before each flush, as columns, one numpy conversion per stream
+    and second instead of one row assignment per sample (~5 µs each, 2 samples a block: 10 µs of a
+    ~170 µs block at --speed max)."""
 
     def __init__(self, writer: LogWriter) -> None:
         self.add = writer.add_sample
         self._last: list[Any] = [None, None, None, None]
+        self._writer = writer
+        self._pending: list[Any] = []
+        self.hook: Callable[[Any], None] = self
+        if writer.batch_samples:
+            writer.add_sample_source(self.drain)
+            self.hook = self.keep
+
+    def keep(self, engine: Any) -> None:
+        """The hook for a writer that takes batches."""
+        self._pending.append(engine.readings)
 
     def __call__(self, engine: Any) -> None:
         r = engine.readings
@@ -110,6 +126,49 @@ class SensorTap:
                         gps.ground_speed_m_s, gps.course_deg, gps.eph_m, gps.epv_m, gps.fix_type,
                         gps.satellites_visible))
 
+    def _new(self, samples: list[Any], k: int) -> list[Any]:
+        """The samples not seen before (a slower sensor repeats its last sample over blocks)."""
+        out = []
+        last = self._last[k]
+        for s in samples:
+            if s is not None and s is not last:
+                out.append(s)
+                last = s
+        self._last[k] = last
+        return out
+
+    def drain(self) -> None:
+        """Hand the kept readings to the writer, as columns per stream."""
+        rs, self._pending = self._pending, []
+        if not rs:
+            return
+        add = self._writer.add_samples
+        mag = self._new([r.mag for r in rs], 0)
+        if mag:
+            add("mag", (_t_s(mag), np.array([s.field_frd_gauss for s in mag], dtype=float)))
+        baro = self._new([r.baro for r in rs], 1)
+        if baro:
+            add("baro", (_t_s(baro), np.array([s.pressure_hPa for s in baro], dtype=float),
+                         np.array([s.temperature_degC for s in baro], dtype=float),
+                         np.array([s.pressure_alt_m for s in baro], dtype=float)))
+        imu = self._new([r.imu for r in rs], 2)
+        if imu:
+            add("imu", (_t_s(imu), np.array([s.accel_frd_m_s2 for s in imu], dtype=float),
+                        np.array([s.gyro_frd_rad_s for s in imu], dtype=float)))
+        gps = self._new([r.gps for r in rs], 3)
+        if gps:
+            def col(name: str, dt: Any = float) -> np.ndarray:
+                return np.array([getattr(s, name) for s in gps], dtype=dt)
+
+            add("gps", (_t_s(gps), col("lat_deg"), col("lon_deg"), col("alt_msl_m"), col("vel_ned_m_s"),
+                        col("ground_speed_m_s"), col("course_deg"), col("eph_m"), col("epv_m"),
+                        col("fix_type", np.int64), col("satellites_visible", np.int64)))
+
+
+def _t_s(samples: list[Any]) -> np.ndarray:
+    # µs to s as the per-sample path does it (t_us * 1e-6 in float64), bit for bit.
+    return np.array([s.t_us for s in samples], dtype=np.int64) * 1e-6
+
 
 def open_run_log(engine: Any, path: str | Path, *, airframe_file: str | Path | None = None,
                  sensors: bool = True, vehicle_frames: bool = False, **metadata: Any) -> LogWriter:
@@ -125,7 +184,7 @@ def open_run_log(engine: Any, path: str | Path, *, airframe_file: str | Path | N
         writer.vehicle_frames = bool(vehicle_frames)
     engine.record_to(writer)
     if sensors:
-        engine.on_step.append(SensorTap(writer))
+        engine.on_step.append(SensorTap(writer).hook)
     return writer
 
 

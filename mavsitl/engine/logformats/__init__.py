@@ -66,6 +66,7 @@ class StreamingWriter(LogWriter):
         self._since_flush += 1
         if self._since_flush >= self._flush_rows:
             self._since_flush = 0
+            self._pull()
             self.flush()
 
     def flush(self) -> None:
@@ -74,8 +75,11 @@ class StreamingWriter(LogWriter):
     def close(self) -> None:
         if self._closed:
             return
-        self._closed = True
-        self._finish()
+        try:
+            self._pull()
+        finally:
+            self._closed = True
+            self._finish()
 
     def _finish(self) -> None:
         raise NotImplementedError

@@ -13,11 +13,16 @@ run's outcome).
 
 The file is written with the ``mcap`` package's record classes; the message records themselves are
 packed here (the package's ``Writer.add_message`` costs ~15 µs a message on the 2-core CI VM, ~35 µs
-per 4 ms block at 250 Hz IMU: over the 10 % budget at --speed max; this costs ~1 µs). Messages go to
-a chunk (zstd-compressed when ``zstandard`` is installed, as the mcap package needs anyway) that is
-written with its message indexes every ``flush_rows`` rows (1 s at 50 Hz), so a SIGKILL loses at most
-the current chunk and leaves a file without its summary and footer: ``mcap``'s non-seeking reader
-(``mcap.stream_reader.StreamReader``) reads every chunk before the cut. ``close()`` writes the
+per 4 ms block at 250 Hz IMU: over the 10 % budget at --speed max). Rows go in one by one
+(``add``); the sensor samples come in batches (``add_samples``, from :class:`SensorTap`, before each
+flush): one orjson call per batch, the record headers and index entries packed in numpy, each
+channel's MessageIndex packed in one call. Messages go to a chunk (zstd level 1 when ``zstandard``
+is installed, as the mcap package needs anyway: smaller than level 3 on this JSON and twice as fast,
+~4 µs per block) that is written with its message indexes every ``flush_rows`` rows (1 s at 50 Hz),
+so a SIGKILL loses at most the current chunk and leaves a file without its summary and footer:
+``mcap``'s non-seeking reader (``mcap.stream_reader.StreamReader``) reads every chunk before the
+cut. Within a chunk the rows precede the samples of their second (the message indexes give each
+message's time; readers order by them). ``close()`` writes the
 summary (schemas, channels, statistics, chunk and metadata indexes) and the footer.
 """
 
@@ -29,6 +34,7 @@ import zlib
 from collections.abc import Mapping
 from typing import Any
 
+import numpy as np
 import orjson
 
 from mavsitl.engine.logformats import StreamingWriter
@@ -40,6 +46,8 @@ STATE_TOPIC = "/mavsitl/state"
 _MAGIC = b"\x89MCAP0\r\n"
 _MSG = struct.Struct("<BQHIQQ")  # opcode, record length, channel id, sequence, log time, publish time
 _MSG_FIXED = 2 + 4 + 8 + 8
+_MSG_DTYPE = np.dtype([("opcode", "u1"), ("length", "<u8"), ("channel", "<u2"), ("sequence", "<u4"),
+                       ("log_time", "<u8"), ("publish_time", "<u8")])  # packed: _MSG's layout
 _OPT = orjson.OPT_SERIALIZE_NUMPY
 
 
@@ -73,11 +81,12 @@ def _compressor() -> tuple[str, Any]:
         import zstandard
     except ImportError:
         return "", None
-    return "zstd", zstandard.ZstdCompressor(level=3).compress
+    return "zstd", zstandard.ZstdCompressor(level=1).compress
 
 
 class McapLogWriter(StreamingWriter):
     suffix = ".mcap"
+    batch_samples = True
 
     def __init__(self, path: str | os.PathLike[str], schema: LogSchema,
                  metadata: Mapping[str, Any] | None = None, *,
@@ -158,8 +167,9 @@ class McapLogWriter(StreamingWriter):
             self._chunk_t[1] = t
         idx = self._index.get(channel)
         if idx is None:
-            idx = self._index[channel] = []
-        idx.append((t, len(chunk)))
+            idx = self._index[channel] = ([], [])
+        idx[0].append(t)
+        idx[1].append(len(chunk))
         seq = self._seq[channel]
         self._seq[channel] = seq + 1
         self._counts[channel] += 1
@@ -181,11 +191,59 @@ class McapLogWriter(StreamingWriter):
                       orjson.dumps(dict(zip(self._stream_names[stream], values, strict=True)), option=_OPT))
         self.sample_counts[stream] += 1
 
+    def add_samples(self, stream: str, columns: tuple) -> None:
+        """k samples in one go: JSON per message (orjson), but times, record headers and index entries
+        for the batch in numpy, and one append to the chunk."""
+        ch = self._stream_id.get(stream)
+        if ch is None:
+            super().add_sample(stream, ())
+        self._check_open("add_samples")
+        names = self._stream_names[stream]
+        k = len(columns[0])
+        if not k:
+            return
+        lists = [c.tolist() if isinstance(c, np.ndarray) else list(c) for c in columns]
+        # One orjson call for the batch, cut between the objects: a message holds numbers, null and
+        # flat arrays only (a Column is bool, int or float), so "},{" occurs only between two of them.
+        # A third of the cost of one dumps per message.
+        text = orjson.dumps([dict(zip(names, vals, strict=True)) for vals in zip(*lists, strict=True)])
+        bodies = text[2:-2].split(b"},{")
+        t = self._t0_ns + np.round(np.asarray(columns[0], dtype=np.float64) * 1e9).astype(np.int64)
+        lens = np.fromiter(map(len, bodies), np.int64, k) + 2  # the braces
+        head = np.zeros(k, _MSG_DTYPE)
+        head["opcode"] = 0x05
+        head["length"] = _MSG_FIXED + lens
+        head["channel"] = ch
+        seq0 = self._seq[ch]
+        head["sequence"] = (seq0 + np.arange(k, dtype=np.int64)) & 0xFFFFFFFF
+        head["log_time"] = t
+        head["publish_time"] = t
+        self._seq[ch] = seq0 + k
+        self._counts[ch] += k
+        chunk = self._chunk
+        ends = np.cumsum(lens + _MSG.size)
+        offsets = len(chunk) + ends - (lens + _MSG.size)
+        t_min, t_max = int(t.min()), int(t.max())
+        if not chunk:
+            self._chunk_t = [t_min, t_max]
+        else:
+            self._chunk_t = [min(self._chunk_t[0], t_min), max(self._chunk_t[1], t_max)]
+        idx = self._index.get(ch)
+        if idx is None:
+            idx = self._index[ch] = ([], [])
+        idx[0].extend(t.tolist())
+        idx[1].extend(offsets.tolist())
+        rows = head.tobytes()
+        size = _MSG.size
+        chunk += b"".join([part for i, d in enumerate(bodies)
+                           for part in (rows[i * size:(i + 1) * size], b"{", d, b"}")])
+        self.sample_counts[stream] += k
+
     def flush(self) -> None:
         """Write the chunk so far, with its message indexes (the part a SIGKILL cannot take back)."""
         if not self._chunk:
             return
-        from mcap.records import Chunk, ChunkIndex, MessageIndex
+        from mcap.records import Chunk, ChunkIndex, Opcode
 
         raw = bytes(self._chunk)
         data = self._compress(raw) if self._compress is not None else raw
@@ -197,10 +255,19 @@ class McapLogWriter(StreamingWriter):
         chunk_len = b.count
         offsets = {}
         start = self._pos
+        parts = [b.end()]
+        at = start + chunk_len
         for ch in sorted(self._index):
-            offsets[ch] = start + b.count
-            MessageIndex(channel_id=ch, records=self._index[ch]).write(b)
-        out = b.end()
+            offsets[ch] = at
+            times, offs = self._index[ch]
+            entries = np.empty((len(times), 2), "<u8")
+            entries[:, 0] = times
+            entries[:, 1] = offs
+            # The MessageIndex record, packed in one go (its write() packs 16 bytes per message).
+            body = struct.pack("<HI", ch, entries.nbytes) + entries.tobytes()
+            parts.append(struct.pack("<BQ", Opcode.MESSAGE_INDEX, len(body)) + body)
+            at += 9 + len(body)
+        out = b"".join(parts)
         self._chunk_indexes.append(ChunkIndex(
             message_start_time=self._chunk_t[0], message_end_time=self._chunk_t[1],
             chunk_start_offset=start, chunk_length=chunk_len, message_index_offsets=offsets,
