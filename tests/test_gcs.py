@@ -109,14 +109,12 @@ def test_autopilot_version_on_request_message_and_legacy_request(rig):
             m2.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE,
             m2.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED,
             m2.MAV_PROTOCOL_CAPABILITY_MAVLINK2,
+            m2.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE,  # QGC transfers fence and rally only with these
+            m2.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY,
         ):
             assert av.capabilities & cap
-        for cap in (
-            m2.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE,
-            m2.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY,
-            m2.MAV_PROTOCOL_CAPABILITY_FTP,
-        ):
-            assert not av.capabilities & cap  # not implemented, so not advertised
+        # FTP is answered (PX4's NAKs, test_gcs_ftp.py) but serves no file, so it is not advertised.
+        assert not av.capabilities & m2.MAV_PROTOCOL_CAPABILITY_FTP
         assert av.flight_sw_version == (1 << 24) | (15 << 16) | 255  # v1.15.0 official
 
 

@@ -207,12 +207,16 @@ def test_clear_all_and_set_current(rig):
     assert [m.seq for m in of_type(got, "MISSION_CURRENT")] == [2]
 
 
-def test_fence_and_rally_are_empty_and_not_uploadable(rig):
+def test_fence_and_rally_start_empty_and_an_upload_of_all_types_is_unsupported(rig):
+    """Fence and rally transfers are tested in test_gcs_geofence.py; MISSION_TYPE_ALL names no list to
+    upload into (PX4 answers it with an error too)."""
     veh, link, gs = rig
-    got = exchange(link, gs, gs.mav.mission_request_list_encode(1, 1, m2.MAV_MISSION_TYPE_FENCE))
-    assert of_type(got, "MISSION_COUNT")[0].count == 0
-    got = exchange(link, gs, gs.mav.mission_count_encode(1, 1, 3, m2.MAV_MISSION_TYPE_RALLY))
+    for mtype in (m2.MAV_MISSION_TYPE_FENCE, m2.MAV_MISSION_TYPE_RALLY):
+        got = exchange(link, gs, gs.mav.mission_request_list_encode(1, 1, mtype))
+        assert [(m.count, m.mission_type) for m in of_type(got, "MISSION_COUNT")] == [(0, mtype)]
+    got = exchange(link, gs, gs.mav.mission_count_encode(1, 1, 3, m2.MAV_MISSION_TYPE_ALL))
     assert of_type(got, "MISSION_ACK")[0].type == m2.MAV_MISSION_UNSUPPORTED
+    assert not of_type(got, "MISSION_REQUEST_INT")
 
 
 def test_a_second_uploader_is_refused_while_the_first_is_busy(rig):

@@ -16,7 +16,8 @@ MAV_TYPE by rotor count (QUADROTOR / HEXAROTOR / OCTOROTOR), PX4's custom-mode e
 (disarmed) / ACTIVE (armed) / CRITICAL (armed, a failsafe in force) / FLIGHT_TERMINATION, as PX4.
 AUTOPILOT_VERSION (v1.15.0 official, capabilities MISSION_FLOAT,
 PARAM_FLOAT, MISSION_INT, COMMAND_INT, PARAM_ENCODE_BYTEWISE, SET_ATTITUDE_TARGET,
-SET_POSITION_TARGET_LOCAL_NED, SET_POSITION_TARGET_GLOBAL_INT, MAVLINK2) on REQUEST_MESSAGE(148)
+SET_POSITION_TARGET_LOCAL_NED, SET_POSITION_TARGET_GLOBAL_INT, MAVLINK2, MISSION_FENCE, MISSION_RALLY;
+not FTP, which is answered with PX4's NAKs but serves no file) on REQUEST_MESSAGE(148)
 and the legacy REQUEST_AUTOPILOT_CAPABILITIES (520).
 
 Telemetry, scheduled in simulated time, per link, changeable by SET_MESSAGE_INTERVAL (µs; 0 = the
@@ -28,7 +29,9 @@ report a breach),
 ATTITUDE, ATTITUDE_QUATERNION, GLOBAL_POSITION_INT (alt AMSL, relative_alt above home),
 LOCAL_POSITION_NED, GPS_RAW_INT (the GPS receiver's last fix), VFR_HUD, EXTENDED_SYS_STATE (landed
 state), HOME_POSITION, BATTERY_STATUS (the battery model; without one, none, and SYS_STATUS claims no
-battery), MISSION_CURRENT (with total and mission_state; also on every change). Events:
+battery), MISSION_CURRENT (with total and mission_state; also on every change), and the PX4 streams
+of :mod:`mavsitl.link.gcs_streams` (ODOMETRY, HIGHRES_IMU, ESTIMATOR_STATUS, ATTITUDE_TARGET, ...;
+some off until asked for, as on PX4). Events:
 MISSION_ITEM_REACHED once per reach in the order of the reaches (an item reached again after a
 DO_JUMP is announced again), STATUSTEXT for every autopilot event and every rejected command (with
 its reason).
@@ -76,7 +79,9 @@ Security (issue #15 item 8), as PX4 and ArduPilot offer it:
 
 Each refusal is counted per link (:meth:`GcsLink.counters`) and logged one line per kind every 10 s.
 
-Missions: :mod:`mavsitl.link.mission_server`. Parameters: :mod:`mavsitl.link.params`.
+Missions, geofence and rally points: :mod:`mavsitl.link.mission_server` (:attr:`GcsLink.geofence`,
+:attr:`GcsLink.rally_points`). Parameters: :mod:`mavsitl.link.params`. MAVLink FTP:
+:mod:`mavsitl.link.mavlink_ftp`.
 
 Offboard: SET_POSITION_TARGET_LOCAL_NED (frames LOCAL_NED, LOCAL_OFFSET_NED, BODY_NED,
 BODY_OFFSET_NED, BODY_FRD), SET_POSITION_TARGET_GLOBAL_INT (GLOBAL / GLOBAL_RELATIVE_ALT, *_INT) and
@@ -114,6 +119,7 @@ from mavsitl.frames import euler_from_quat, wrap_pi
 from mavsitl.geodesy import Home, LocalFrame
 from mavsitl.link import gcs_streams as xs
 from mavsitl.link.hil import BadInputLog, MavlinkStream, mav_type_for_rotors  # noqa: F401 (re-exported)
+from mavsitl.link.mavlink_ftp import FtpServer
 from mavsitl.link.mission_server import MissionServer, WireItem
 from mavsitl.link.params import ParamRegistry, ParamServer
 
@@ -132,6 +138,8 @@ CAPABILITIES = (
     | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
     | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT
     | mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+    | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE
+    | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY
 )
 RETRY_WINDOW_S = 3.0
 REFUSAL_TEXT_S = 2.0  # wall s: one STATUSTEXT per distinct refusal within this
@@ -1182,6 +1190,7 @@ class GcsLink:
             compid=COMPID,
         )
         self.missions.on_current_changed = self._mission_changed
+        self.ftp = FtpServer(mav=self._mav, sysid=self.sysid, compid=COMPID)
         self._snap: Snapshot | None = None
         self._t_us = 0
         self._last_mission: tuple[int, int, int] | None = None
@@ -1231,6 +1240,18 @@ class GcsLink:
         return {ln.ep.name: {"sent": ln.sent, "send_errors": ln.send_errors, "received": ln.received,
                              "bad": ln.bad, "peers": len(ln.peers),
                              **{f"refused_{k}": v for k, v in ln.refused.items()}} for ln in self._links}
+
+    @property
+    def geofence(self) -> Any:
+        """The fence ground stations uploaded (:class:`mavsitl.link.geofence.Geofence`, empty if none):
+        the autopilot's to enforce (GF_ACTION), read-only here; ``missions.on_fence_changed`` is
+        called after every change."""
+        return self.missions.geofence
+
+    @property
+    def rally_points(self) -> tuple:
+        """The rally points uploaded (:class:`mavsitl.link.geofence.RallyPoint` s)."""
+        return self.missions.rally_points
 
     @property
     def signing(self) -> bool:
@@ -1417,6 +1438,8 @@ class GcsLink:
             self._set_mode_message(msg)
         elif t == "SETUP_SIGNING":
             self._setup_signing(msg, ln, addr)
+        elif t == "FILE_TRANSFER_PROTOCOL":
+            self.ftp.handle(msg, reply, (id(ln), addr, msg.get_srcSystem(), msg.get_srcComponent()))
         elif self.params.handle(msg, reply, self.broadcast, self.statustext, (id(ln), addr)):
             pass
         elif self.missions.handle(
@@ -1441,7 +1464,7 @@ class GcsLink:
                 # In simulated time, as PX4 (its clock is the simulator's in SITL), so a companion's
                 # offset estimate (MAVROS) holds at any --speed; the wall clock drifted from it.
                 reply(self._mav.timesync_encode(self._t_us * 1000, msg.ts1))
-        # HEARTBEAT of a GCS, REQUEST_DATA_STREAM (PX4 ignores it too), FTP, ...: nothing to answer.
+        # HEARTBEAT of a GCS, REQUEST_DATA_STREAM (PX4 ignores it too), ...: nothing to answer.
 
     def _for_us(self, msg) -> bool:
         return msg.target_system in (0, self.sysid) and msg.target_component in (0, COMPID)

@@ -36,8 +36,12 @@ Download::
 Clear: MISSION_CLEAR_ALL → ACK ACCEPTED. Set current: MISSION_SET_CURRENT(seq) → the owner sends
 MISSION_CURRENT (MAVSDK re-sends until it matches).
 
-Fence and rally (mission_type 1, 2) are not implemented and not advertised in AUTOPILOT_VERSION:
-downloads report 0 items, clears succeed, uploads get ACK UNSUPPORTED.
+Fence and rally (mission_type 1, 2): the same transfers, stored apart from the mission and echoed by
+a download item for item (with their mission_type); their rules are :mod:`mavsitl.link.geofence`'s
+(each item as it arrives, the whole fence at the end: polygon vertex counts, PX4's "too few
+vertices"). MISSION_CLEAR_ALL clears the type it names (ALL: the three). The stored fence and rally
+points are read through :attr:`MissionServer.geofence` and :attr:`MissionServer.rally_points`;
+``on_fence_changed`` / ``on_rally_changed`` are called after each change.
 
 The server keeps no sockets: each call gets a ``reply`` callable for the sender and ``now_s`` wall
 seconds for its timeouts.
@@ -53,7 +57,12 @@ from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from mavsitl.link import geofence as gf
+
 MAX_ITEMS = 2000  # PX4's data-manager limit for a mission
+_FENCE, _RALLY = mavlink.MAV_MISSION_TYPE_FENCE, mavlink.MAV_MISSION_TYPE_RALLY
+MAX_ITEMS_BY_TYPE = {mavlink.MAV_MISSION_TYPE_MISSION: MAX_ITEMS, _FENCE: gf.FENCE_ITEMS_MAX,
+                     _RALLY: gf.RALLY_ITEMS_MAX}
 RETRY_S = 0.75
 MAX_RETRIES = 6
 
@@ -179,6 +188,7 @@ LoadFn = Callable[[Sequence[WireItem]], None]
 SetCurrentFn = Callable[[int], tuple[bool, str]]
 # One item's own rules, checked as it arrives (raise MissionRejected), as PX4 parses each item.
 CheckItemFn = Callable[[WireItem], None]
+_KIND = {mavlink.MAV_MISSION_TYPE_MISSION: "Mission", _FENCE: "Geofence", _RALLY: "Rally point"}
 
 
 @dataclasses.dataclass(slots=True)
@@ -217,10 +227,16 @@ class MissionServer:
         self._statustext = statustext
         self.sysid, self.compid = sysid, compid
         self.items: list[WireItem] = []
+        self.fence_items: list[WireItem] = []
+        self.rally_items: list[WireItem] = []
+        self._geofence = gf.Geofence()
+        self._rally: tuple[gf.RallyPoint, ...] = ()
         self._up: _Upload | None = None
-        # The last finished upload (partner, count, ack), to re-ACK a re-sent last item.
-        self._done: tuple[Any, int, int] | None = None
+        # The last finished upload (partner, count, ack, mission type), to re-ACK a re-sent last item.
+        self._done: tuple[Any, int, int, int] | None = None
         self.on_current_changed: Callable[[], None] = lambda: None
+        self.on_fence_changed: Callable[[], None] = lambda: None
+        self.on_rally_changed: Callable[[], None] = lambda: None
 
     @property
     def uploading(self) -> bool:
@@ -229,6 +245,54 @@ class MissionServer:
     def set_items(self, items: Sequence[WireItem]) -> None:
         """Replace the stored mission (a mission file given at start); the owner loads the autopilot."""
         self.items = list(items)
+
+    @property
+    def geofence(self) -> gf.Geofence:
+        """The stored fence (empty: none), as the autopilot reads it; changed only by a transfer."""
+        return self._geofence
+
+    @property
+    def rally_points(self) -> tuple[gf.RallyPoint, ...]:
+        return self._rally
+
+    def set_fence(self, items: Sequence[WireItem]) -> gf.Geofence:
+        """Replace the fence (a plan file's, for instance): the upload's rules, MissionRejected if broken."""
+        items = [dataclasses.replace(it, mission_type=_FENCE) for it in items]
+        if len(items) > gf.FENCE_ITEMS_MAX:
+            raise MissionRejected(f"{len(items)} fence items, at most {gf.FENCE_ITEMS_MAX}",
+                                  mavlink.MAV_MISSION_NO_SPACE)
+        try:
+            for it in items:
+                gf.check_item(it, _FENCE)
+            fence = gf.fence_from_items(items)
+        except gf.FenceRejected as exc:
+            raise MissionRejected(str(exc), exc.result) from None
+        self.fence_items, self._geofence = items, fence
+        self.on_fence_changed()
+        return fence
+
+    def set_rally(self, items: Sequence[WireItem]) -> tuple[gf.RallyPoint, ...]:
+        """Replace the rally points; MissionRejected if one is not a rally point."""
+        items = [dataclasses.replace(it, mission_type=_RALLY) for it in items]
+        if len(items) > gf.RALLY_ITEMS_MAX:
+            raise MissionRejected(f"{len(items)} rally points, at most {gf.RALLY_ITEMS_MAX}",
+                                  mavlink.MAV_MISSION_NO_SPACE)
+        try:
+            for it in items:
+                gf.check_item(it, _RALLY)
+        except gf.FenceRejected as exc:
+            raise MissionRejected(str(exc), exc.result) from None
+        self.rally_items, self._rally = items, gf.rally_from_items(items)
+        self.on_rally_changed()
+        return self._rally
+
+    def stored(self, mission_type: int) -> list[WireItem]:
+        """The items of a mission type ([] for a type the vehicle keeps none of)."""
+        if mission_type == mavlink.MAV_MISSION_TYPE_MISSION:
+            return self.items
+        if mission_type == _FENCE:
+            return self.fence_items
+        return self.rally_items if mission_type == _RALLY else []
 
     def _ack(self, reply, msg, result: int, mission_type: int = 0) -> None:
         reply(self._mav.mission_ack_encode(msg.get_srcSystem(), msg.get_srcComponent(), result, mission_type))
@@ -247,7 +311,7 @@ class MissionServer:
     # Upload -----------------------------------------------------------------------------------------
     def _on_count(self, msg, reply, partner, now_s) -> None:
         mtype = getattr(msg, "mission_type", 0)
-        if mtype != mavlink.MAV_MISSION_TYPE_MISSION:
+        if mtype not in MAX_ITEMS_BY_TYPE:
             self._ack(reply, msg, mavlink.MAV_MISSION_UNSUPPORTED, mtype)
             return
         up = self._up
@@ -257,19 +321,20 @@ class MissionServer:
                 mavlink.MAV_SEVERITY_WARNING, "Mission upload refused: another upload is running"
             )
             return
-        if msg.count > MAX_ITEMS:
+        limit = MAX_ITEMS_BY_TYPE[mtype]
+        if msg.count > limit:
             self._up = None
             self._ack(reply, msg, mavlink.MAV_MISSION_NO_SPACE, mtype)
             self._statustext(
                 mavlink.MAV_SEVERITY_WARNING,
-                f"Mission upload refused: {msg.count} items, at most {MAX_ITEMS}",
+                f"{_KIND[mtype]} upload refused: {msg.count} items, at most {limit}",
             )
             return
         if msg.count == 0:
             self._up = None
-            self._finish(reply, msg, partner, [])
+            self._finish(reply, msg, partner, [], mtype)
             return
-        if up is not None and up.count == msg.count and not up.items:
+        if up is not None and up.count == msg.count and up.mission_type == mtype and not up.items:
             up.last_s = now_s  # a re-sent COUNT: our first request got lost
             self._request(up)
             return
@@ -287,14 +352,14 @@ class MissionServer:
         if up is None or up.partner != partner:
             done = self._done
             if done is not None and done[0] == partner and msg.seq == done[1] - 1:
-                self._ack(reply, msg, done[2])  # our final ACK got lost
+                self._ack(reply, msg, done[2], done[3])  # our final ACK got lost
             return
         expected = len(up.items)
         if msg.seq < expected:
             return
         if msg.seq > expected:
             self._up = None
-            self._ack(reply, msg, mavlink.MAV_MISSION_INVALID_SEQUENCE)
+            self._ack(reply, msg, mavlink.MAV_MISSION_INVALID_SEQUENCE, up.mission_type)
             self._statustext(
                 mavlink.MAV_SEVERITY_WARNING,
                 f"Mission upload failed: item {msg.seq} received, expected {expected}",
@@ -307,19 +372,23 @@ class MissionServer:
                 msg,
                 mavlink.MAV_MISSION_ERROR,
                 f"mission type {msg.mission_type}, the upload is of type {up.mission_type}",
+                up.mission_type,
             )
             return
         if msg.frame not in SUPPORTED_FRAMES:
             self._refuse_item(
-                reply, msg, mavlink.MAV_MISSION_UNSUPPORTED_FRAME, f"unsupported frame {msg.frame}"
+                reply, msg, mavlink.MAV_MISSION_UNSUPPORTED_FRAME, f"unsupported frame {msg.frame}",
+                up.mission_type,
             )
             return
         try:
             item = WireItem.from_msg(msg)
-            if self._check_item is not None:
+            if up.mission_type != mavlink.MAV_MISSION_TYPE_MISSION:
+                gf.check_item(item, up.mission_type)
+            elif self._check_item is not None:
                 self._check_item(item)
-        except MissionRejected as exc:
-            self._refuse_item(reply, msg, exc.result, str(exc))
+        except (MissionRejected, gf.FenceRejected) as exc:
+            self._refuse_item(reply, msg, exc.result, str(exc), up.mission_type)
             return
         up.items.append(item)
         up.last_s, up.retries = now_s, 0
@@ -327,27 +396,35 @@ class MissionServer:
             self._request(up)
             return
         self._up = None
-        self._finish(reply, msg, partner, up.items)
+        self._finish(reply, msg, partner, up.items, up.mission_type)
 
-    def _refuse_item(self, reply, msg, result: int, reason: str) -> None:
+    def _refuse_item(self, reply, msg, result: int, reason: str, mission_type: int = 0) -> None:
         """End the upload at this item with ``result``, as PX4 answers the item it cannot parse; the
-        stored mission stays as it was."""
+        stored items stay as they were."""
         self._up = None
-        self._ack(reply, msg, result)
-        self._statustext(mavlink.MAV_SEVERITY_WARNING, f"Mission rejected: mission item {msg.seq}: {reason}")
+        self._ack(reply, msg, result, mission_type)
+        kind = _KIND.get(mission_type, "Mission")
+        text = f"{kind} rejected: {kind.lower()} item {msg.seq}: {reason}"
+        self._statustext(mavlink.MAV_SEVERITY_WARNING, text)
 
-    def _finish(self, reply, msg, partner, items: list[WireItem]) -> None:
+    def _finish(self, reply, msg, partner, items: list[WireItem], mission_type: int = 0) -> None:
         try:
-            self._load(items)
+            if mission_type == _FENCE:
+                self.set_fence(items)
+            elif mission_type == _RALLY:
+                self.set_rally(items)
+            else:
+                self._load(items)
         except MissionRejected as exc:
             result = exc.result
-            self._statustext(mavlink.MAV_SEVERITY_WARNING, f"Mission rejected: {exc}")
+            self._statustext(mavlink.MAV_SEVERITY_WARNING, f"{_KIND[mission_type]} rejected: {exc}")
         else:
             result = mavlink.MAV_MISSION_ACCEPTED
-            self.items = list(items)
-            self.on_current_changed()
-        self._done = (partner, len(items), result)
-        self._ack(reply, msg, result)
+            if mission_type == mavlink.MAV_MISSION_TYPE_MISSION:
+                self.items = list(items)
+                self.on_current_changed()
+        self._done = (partner, len(items), result, mission_type)
+        self._ack(reply, msg, result, mission_type)
 
     def _on_ack(self, msg, reply, partner, now_s) -> None:
         up = self._up
@@ -357,17 +434,17 @@ class MissionServer:
     # Download -----------------------------------------------------------------------------------------
     def _on_request_list(self, msg, reply, partner, now_s) -> None:
         mtype = getattr(msg, "mission_type", 0)
-        n = len(self.items) if mtype == mavlink.MAV_MISSION_TYPE_MISSION else 0
+        n = len(self.stored(mtype))
         reply(self._mav.mission_count_encode(msg.get_srcSystem(), msg.get_srcComponent(), n, mtype))
 
     def _on_request(self, msg, reply, partner, now_s) -> None:
         mtype = getattr(msg, "mission_type", 0)
-        items = self.items if mtype == mavlink.MAV_MISSION_TYPE_MISSION else []
+        items = self.stored(mtype)
         if not 0 <= msg.seq < len(items):
             self._ack(reply, msg, mavlink.MAV_MISSION_INVALID_SEQUENCE, mtype)
             return
         it = items[msg.seq]
-        current = 1 if it.seq == self._current() else 0
+        current = 1 if mtype == mavlink.MAV_MISSION_TYPE_MISSION and it.seq == self._current() else 0
         head = (
             msg.get_srcSystem(),
             msg.get_srcComponent(),
@@ -409,6 +486,10 @@ class MissionServer:
                 return
             self.items = []
             self.on_current_changed()
+        if mtype in (_FENCE, mavlink.MAV_MISSION_TYPE_ALL) and self.fence_items:
+            self.set_fence([])
+        if mtype in (_RALLY, mavlink.MAV_MISSION_TYPE_ALL) and self.rally_items:
+            self.set_rally([])
         self._ack(reply, msg, mavlink.MAV_MISSION_ACCEPTED, mtype)
 
     def _on_set_current(self, msg, reply, partner, now_s) -> None:

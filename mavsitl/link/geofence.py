@@ -1,0 +1,203 @@
+"""Geofence and rally points as the mission protocol stores them (MISSION_TYPE_FENCE / _RALLY).
+
+Items (MISSION_ITEM_INT, as QGroundControl and MAVSDK send them; frames GLOBAL (0, 5) or
+GLOBAL_RELATIVE_ALT (3, 6), x / y in degE7):
+
+- MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION (5001) / _EXCLUSION (5002): one vertex; param1 = the
+  polygon's vertex count, the same on each of its vertices, which follow one another; param2 (the
+  inclusion group) is kept.
+- MAV_CMD_NAV_FENCE_CIRCLE_INCLUSION (5003) / _EXCLUSION (5004): the centre; param1 = radius (m).
+- MAV_CMD_NAV_FENCE_RETURN_POINT (5000): where to go on a breach (at most one).
+- MAV_CMD_NAV_RALLY_POINT (5100): a safe point for Return (RTL_TYPE).
+
+What is refused, with the MISSION_ACK result: a command of another kind (UNSUPPORTED), another frame
+(UNSUPPORTED_FRAME), a latitude / longitude out of range (INVALID_PARAM5_X / 6_Y) — as each item
+arrives; then for the whole fence, as PX4's mavlink_mission.cpp and navigator/geofence.cpp do: a
+polygon of fewer than 3 vertices ("Fence: too few vertices", MAV_MISSION_ERROR, as PX4), a polygon
+whose items do not run as its vertex count says (fewer items follow, or another command or count in
+between: what PX4's Geofence::_updateFence would read as a different polygon), a circle whose radius is
+not a positive number (INVALID_PARAM1; PX4 takes it and the area never contains anything), a second
+return point (ERROR). More than :data:`FENCE_ITEMS_MAX` / :data:`RALLY_ITEMS_MAX` items: NO_SPACE, at
+the MISSION_COUNT (PX4's dataman limits DM_KEY_FENCE_POINTS_MAX / DM_KEY_SAFE_POINTS_MAX).
+
+What the autopilot reads (nothing here enforces anything): :class:`Geofence` — polygons, circles, the
+return point — with :meth:`Geofence.inside`, PX4's rule (Geofence::checkPolygons): inside at least one
+inclusion area if there are any, and outside every exclusion area; and the :class:`RallyPoint` s.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+from typing import Any
+
+from pymavlink.dialects.v20 import common as mavlink
+
+FENCE_ITEMS_MAX = 64
+RALLY_ITEMS_MAX = 8
+EARTH_RADIUS_M = 6371000.0  # PX4's CONSTANTS_RADIUS_OF_EARTH, for the circles' distances
+
+VERTEX_INCLUSION = mavlink.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION
+VERTEX_EXCLUSION = mavlink.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_EXCLUSION
+CIRCLE_INCLUSION = mavlink.MAV_CMD_NAV_FENCE_CIRCLE_INCLUSION
+CIRCLE_EXCLUSION = mavlink.MAV_CMD_NAV_FENCE_CIRCLE_EXCLUSION
+RETURN_POINT = mavlink.MAV_CMD_NAV_FENCE_RETURN_POINT
+RALLY_POINT = mavlink.MAV_CMD_NAV_RALLY_POINT
+FENCE_COMMANDS = frozenset({VERTEX_INCLUSION, VERTEX_EXCLUSION, CIRCLE_INCLUSION, CIRCLE_EXCLUSION,
+                            RETURN_POINT})
+FRAMES_AMSL = frozenset({mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_FRAME_GLOBAL_INT})
+FRAMES_RELATIVE = frozenset({mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+                             mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT})
+
+
+class FenceRejected(ValueError):
+    """An item or a whole fence the vehicle refuses: ``result`` is the MISSION_ACK's MAV_MISSION_RESULT."""
+
+    def __init__(self, message: str, result: int) -> None:
+        super().__init__(message)
+        self.result = result
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class FencePolygon:
+    inclusion: bool
+    vertices: tuple[tuple[float, float], ...]  # (lat, lon) degrees, in upload order
+    group: int = 0  # the inclusion group (param2), as uploaded
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class FenceCircle:
+    inclusion: bool
+    lat_deg: float
+    lon_deg: float
+    radius_m: float
+    group: int = 0
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class RallyPoint:
+    lat_deg: float
+    lon_deg: float
+    alt_m: float
+    relative: bool  # True: alt_m above home (GLOBAL_RELATIVE_ALT); False: AMSL
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class Geofence:
+    """The stored fence, read-only; empty when none was uploaded."""
+
+    polygons: tuple[FencePolygon, ...] = ()
+    circles: tuple[FenceCircle, ...] = ()
+    return_point: tuple[float, float, float] | None = None  # (lat, lon deg, alt m as its frame says)
+
+    @property
+    def empty(self) -> bool:
+        return not self.polygons and not self.circles
+
+    def inside(self, lat_deg: float, lon_deg: float) -> bool:
+        """PX4's Geofence::checkPolygons: inside one inclusion area at least (when there are any) and
+        outside every exclusion area. Polygons by ray casting on latitude / longitude as PX4's
+        insidePolygon; circles by the great-circle distance to the centre."""
+        had_inclusion = inside_inclusion = False
+        for area in (*self.polygons, *self.circles):
+            if isinstance(area, FencePolygon):
+                hit = inside_polygon(area.vertices, lat_deg, lon_deg)
+            else:
+                hit = distance_m(lat_deg, lon_deg, area.lat_deg, area.lon_deg) < area.radius_m
+            if area.inclusion:
+                had_inclusion = True
+                inside_inclusion = inside_inclusion or hit
+            elif hit:
+                return False
+        return inside_inclusion or not had_inclusion
+
+
+def inside_polygon(vertices: Sequence[tuple[float, float]], lat: float, lon: float) -> bool:
+    """Ray casting (PX4's Geofence::insidePolygon: even-odd rule on lat / lon)."""
+    inside = False
+    n = len(vertices)
+    j = n - 1
+    for i in range(n):
+        yi, xi = vertices[i]
+        yj, xj = vertices[j]
+        if (yi > lat) != (yj > lat) and lon < (xj - xi) * (lat - yi) / (yj - yi) + xi:
+            inside = not inside
+        j = i
+    return inside
+
+
+def distance_m(lat1: float, lon1: float, lat2: float, lon2: float) -> float:
+    """Great-circle distance (haversine), as PX4's get_distance_to_next_waypoint."""
+    p1, p2 = math.radians(lat1), math.radians(lat2)
+    dp, dl = p2 - p1, math.radians(lon2 - lon1)
+    a = math.sin(dp / 2) ** 2 + math.cos(p1) * math.cos(p2) * math.sin(dl / 2) ** 2
+    return 2.0 * EARTH_RADIUS_M * math.atan2(math.sqrt(a), math.sqrt(max(0.0, 1.0 - a)))
+
+
+def _latlon(item: Any) -> tuple[float, float]:
+    return item.x * 1e-7, item.y * 1e-7
+
+
+def check_item(item: Any, mission_type: int) -> None:
+    """One fence or rally item's own rules, as it arrives (FenceRejected)."""
+    allowed = FENCE_COMMANDS if mission_type == mavlink.MAV_MISSION_TYPE_FENCE else {RALLY_POINT}
+    kind = "fence" if mission_type == mavlink.MAV_MISSION_TYPE_FENCE else "rally"
+    if item.command not in allowed:
+        raise FenceRejected(f"command {item.command} is not a {kind} item", mavlink.MAV_MISSION_UNSUPPORTED)
+    if item.frame not in FRAMES_AMSL | FRAMES_RELATIVE:
+        raise FenceRejected(f"unsupported frame {item.frame} (use 0/5 AMSL or 3/6 relative)",
+                            mavlink.MAV_MISSION_UNSUPPORTED_FRAME)
+    lat, lon = _latlon(item)
+    if not -90.0 <= lat <= 90.0:
+        raise FenceRejected(f"x (latitude) {lat:g} is out of range", mavlink.MAV_MISSION_INVALID_PARAM5_X)
+    if not -180.0 <= lon <= 180.0:
+        raise FenceRejected(f"y (longitude) {lon:g} is out of range", mavlink.MAV_MISSION_INVALID_PARAM6_Y)
+
+
+def fence_from_items(items: Sequence[Any]) -> Geofence:
+    """The fence of a complete upload, checked as a whole (FenceRejected naming the item at fault)."""
+    polygons: list[FencePolygon] = []
+    circles: list[FenceCircle] = []
+    ret = None
+    i = 0
+    while i < len(items):
+        it = items[i]
+        if it.command in (VERTEX_INCLUSION, VERTEX_EXCLUSION):
+            n = round(it.param1) if math.isfinite(it.param1) else 0
+            if n < 3:
+                # PX4 (handle_mission_item_both): "Fence: too few vertices", MAV_MISSION_ERROR.
+                raise FenceRejected(f"Fence: too few vertices (item {i}: a polygon of {n})",
+                                    mavlink.MAV_MISSION_ERROR)
+            group = items[i:i + n]
+            for k, v in enumerate(group):
+                if v.command != it.command or (round(v.param1) if math.isfinite(v.param1) else 0) != n:
+                    raise FenceRejected(
+                        f"Fence: item {i + k} breaks the polygon of {n} vertices starting at item {i}",
+                        mavlink.MAV_MISSION_ERROR)
+            if len(group) < n:
+                raise FenceRejected(
+                    f"Fence: the polygon starting at item {i} has {len(group)} of its {n} vertices",
+                    mavlink.MAV_MISSION_ERROR)
+            grp = int(it.param2) if math.isfinite(it.param2) else 0
+            vertices = tuple(_latlon(v) for v in group)
+            polygons.append(FencePolygon(it.command == VERTEX_INCLUSION, vertices, grp))
+            i += n
+            continue
+        if it.command in (CIRCLE_INCLUSION, CIRCLE_EXCLUSION):
+            if not (math.isfinite(it.param1) and it.param1 > 0.0):
+                raise FenceRejected(f"Fence: item {i}: circle radius {it.param1:g} m is not > 0",
+                                    mavlink.MAV_MISSION_INVALID_PARAM1)
+            lat, lon = _latlon(it)
+            grp = int(it.param2) if math.isfinite(it.param2) else 0
+            circles.append(FenceCircle(it.command == CIRCLE_INCLUSION, lat, lon, float(it.param1), grp))
+        elif it.command == RETURN_POINT:
+            if ret is not None:
+                raise FenceRejected(f"Fence: item {i} is a second return point", mavlink.MAV_MISSION_ERROR)
+            ret = (*_latlon(it), float(it.z))
+        i += 1
+    return Geofence(tuple(polygons), tuple(circles), ret)
+
+
+def rally_from_items(items: Sequence[Any]) -> tuple[RallyPoint, ...]:
+    return tuple(RallyPoint(*_latlon(it), float(it.z), it.frame in FRAMES_RELATIVE) for it in items)
