@@ -113,8 +113,16 @@ def _dcm(q, R):
 
 
 @njit(cache=True)
-def predict(X, P, gyro, accel, dt, Q, out_w, out_a):
-    """Propagate the nominal state and the covariance over one IMU interval dt."""
+def predict(X, P, gyro, accel, dt, Q, out_w, out_a, lp=None, a_lp=0.0, hist_pv=None, i_hist=0):
+    """Propagate the nominal state and the covariance over one IMU interval dt.
+
+    The filter's other per-sample work rides along when given (one call instead of a dozen numpy
+    operations): the specific force and the rate low-passed into lp's rows 0 and 1 with gain a_lp,
+    and the predicted p, v stored as row i_hist of the delayed-measurement history hist_pv."""
+    if lp is not None:
+        for k in range(3):
+            lp[0, k] += a_lp * (accel[k] - lp[0, k])
+            lp[1, k] += a_lp * (gyro[k] - lp[1, k])
     R = np.empty((3, 3))
     q = X[X_Q : X_Q + 4]
     _dcm(q, R)
@@ -203,6 +211,9 @@ def predict(X, P, gyro, accel, dt, Q, out_w, out_a):
         P[E_BA + k, E_BA + k] += ab
         P[E_BGPS + k, E_BGPS + k] += qg
     P[E_BBARO, E_BBARO] += qb
+    if hist_pv is not None:
+        for k in range(6):
+            hist_pv[i_hist, k] = X[k]
 
 
 @njit(cache=True)
@@ -254,6 +265,55 @@ def fuse(X, P, idx, h, innov, var, gate_sigma):
             P[j, i] = v
     _inject(X, dx)
     return ratio
+
+
+@njit(cache=True)
+def _mag_prediction(X, B, H, pred):
+    """H = Rᵀ[B]× (the body field's sensitivity to δθ) and pred = Rᵀ·B, at the state's attitude."""
+    R = np.empty((3, 3))
+    _dcm(X[X_Q : X_Q + 4], R)
+    for i in range(3):
+        r0, r1, r2 = R[0, i], R[1, i], R[2, i]
+        H[i, 0] = r1 * B[2] - r2 * B[1]
+        H[i, 1] = r2 * B[0] - r0 * B[2]
+        H[i, 2] = r0 * B[1] - r1 * B[0]
+        pred[i] = r0 * B[0] + r1 * B[1] + r2 * B[2]
+
+
+@njit(cache=True)
+def fuse_mag(X, P, B, m, var, gate_sigma):
+    """The three magnetometer axes, one after the other, re-linearised after each (the state moved);
+    returns the worst test ratio."""
+    idx = np.array([E_TH, E_TH + 1, E_TH + 2])
+    H = np.empty((3, 3))
+    pred = np.empty(3)
+    h = np.empty(3)
+    worst = 0.0
+    for k in range(3):
+        _mag_prediction(X, B, H, pred)
+        for j in range(3):
+            h[j] = H[k, j]
+        r = fuse(X, P, idx, h, m[k] - pred[k], var, gate_sigma)
+        if r > worst:
+            worst = r
+    return worst
+
+
+@njit(cache=True)
+def shift_history(X, pv_before, hist_pv):
+    """Move the stored past p, v by what a fusion just moved the state (X − pv_before), and make
+    pv_before the state again: a delayed measurement compared with an uncorrected past state would
+    undo the other sensors' corrections (and drive the filter along its least observable direction)."""
+    moved = False
+    for k in range(6):
+        if X[k] - pv_before[k] != 0.0:
+            moved = True
+    if moved:
+        for k in range(6):
+            d = X[k] - pv_before[k]
+            for i in range(hist_pv.shape[0]):
+                hist_pv[i, k] += d
+            pv_before[k] = X[k]
 
 
 _SEV_WARNING = 4  # MAV_SEVERITY_WARNING: PX4's ECL_WARN
@@ -343,8 +403,6 @@ class Ekf:
         self._h1 = np.ones(1)
         self._idx2 = np.zeros(2, dtype=np.int64)
         self._h2 = np.ones(2)
-        self._idx3 = np.zeros(3, dtype=np.int64)
-        self._h3 = np.zeros(3)
         self.last_gps_us = -1
         self.last_baro_us = -1
         self.last_mag_us = -1
@@ -378,8 +436,9 @@ class Ekf:
         self.reset_count_inertial = 0
         self.reset_count_bad_acc = 0  # height resets on a vertical inertial runaway (bad vertical accel)
         self.tilt_reset_from_accel = False
-        self._acc_lp = np.zeros(3)
-        self._gyro_lp = np.zeros(3)
+        self._lp = np.zeros((2, 3))  # the low-passed specific force and rate, filled by predict()
+        self._acc_lp = self._lp[0]
+        self._gyro_lp = self._lp[1]
 
     def set_params(self, p: AutopilotParams) -> None:
         Q = self.Q
@@ -468,52 +527,31 @@ class Ekf:
             last = self._t_last_imu_us if self._t_last_imu_us is not None else t_us - 4000
             dt = max(t_us - last, 1) * 1e-6
             self._t_last_imu_us = t_us
-            a = min(1.0, dt / ACC_LP_TAU_S)
-            self._acc_lp += a * (imu.accel_frd_m_s2 - self._acc_lp)
-            self._gyro_lp += a * (imu.gyro_frd_rad_s - self._gyro_lp)
-            predict(
-                self.X,
-                self.P,
-                imu.gyro_frd_rad_s,
-                imu.accel_frd_m_s2,
-                dt,
-                self.Q,
-                est.w_frd_rad_s,
-                est.a_ned_m_s2,
-            )
             i = self._hist_i = (self._hist_i + 1) % _HIST
             self._hist_t[i] = t_us
-            self._hist_pv[i, 0:6] = self.X[0:6]
+            predict(self.X, self.P, imu.gyro_frd_rad_s, imu.accel_frd_m_s2, dt, self.Q, est.w_frd_rad_s,
+                    est.a_ned_m_s2, self._lp, min(1.0, dt / ACC_LP_TAU_S), self._hist_pv, i)
         # Samples are stamped with their arrival tick and the configured delays (as PX4's EKF2_*_DELAY),
         # so the filter behaves the same in-process and over HIL, where samples carry no own time.
-        prm = self.params
+        X = self.X
         if baro is not None or mag is not None or gps is not None:
-            pv_before = self.X[0:6].copy()
+            prm = self.params
+            pv_before = X[0:6].copy()
             if baro is not None:
                 self._fuse_baro(baro, t_us - int(prm.EKF2_BARO_DELAY * 1000))
-                self._shift_history(pv_before)
+                shift_history(X, pv_before, self._hist_pv)
             if mag is not None:
                 self._fuse_heading(mag, t_us)
-                self._shift_history(pv_before)
+                shift_history(X, pv_before, self._hist_pv)
             if gps is not None:
                 self._fuse_gps(gps, t_us - int(prm.EKF2_GPS_DELAY * 1000))
-                self._shift_history(pv_before)
-        X = self.X
+                shift_history(X, pv_before, self._hist_pv)
         est.p_ned_m[:] = X[0:3]
         est.v_ned_m_s[:] = X[3:6]
         est.q_nb_wxyz[:] = X[6:10]
         est.valid = True
         est.t_us = t_us
         return est
-
-    def _shift_history(self, pv_before: np.ndarray) -> None:
-        """Apply a correction to the stored past p, v too: a delayed measurement compared with an
-        uncorrected past state would undo the other sensors' corrections (and drive the filter along
-        its least observable direction)."""
-        d = self.X[0:6] - pv_before
-        if d.any():
-            self._hist_pv += d
-            pv_before[:] = self.X[0:6]
 
     def _past_pv(self, t_us: int) -> np.ndarray:
         """p, v at the IMU tick nearest before t_us (the current state if not in the history)."""
@@ -621,28 +659,8 @@ class Ekf:
         B = self.b_ned_gauss
         if B is None:
             return
-        R = np.empty((3, 3))
-        dcm = _dcm
-        dcm(self.X[X_Q : X_Q + 4], R)
-        # [B]× and Rᵀ[B]×
-        Bx = np.array([[0.0, -B[2], B[1]], [B[2], 0.0, -B[0]], [-B[1], B[0], 0.0]])
-        H = R.T @ Bx
-        pred = R.T @ B
-        var = self.params.EKF2_MAG_NOISE**2
-        worst = 0.0
-        m = mag.field_frd_gauss
-        idx = self._idx3
-        idx[0], idx[1], idx[2] = E_TH, E_TH + 1, E_TH + 2
-        for k in range(3):
-            self._h3[:] = H[k]
-            innov = float(m[k] - pred[k])
-            worst = max(worst, fuse(self.X, self.P, idx, self._h3, innov, var, MAG_GATE_SIGMA))
-            if k < 2:
-                # The state moved: re-linearize for the next axis (sequential update).
-                dcm(self.X[X_Q : X_Q + 4], R)
-                H = R.T @ Bx
-                pred = R.T @ B
-        self.innovation_ratios["heading"] = worst
+        r = fuse_mag(self.X, self.P, B, mag.field_frd_gauss, self.params.EKF2_MAG_NOISE**2, MAG_GATE_SIGMA)
+        self.innovation_ratios["heading"] = r
         self.last_mag_us = t_sample_us
 
     def _fuse_gps(self, gps, t_sample_us: int) -> None:
@@ -794,7 +812,7 @@ class Ekf:
         """(eph m, epv m, evh m/s, evv m/s), PX4's get_ekf_lpos_accuracy / get_ekf_vel_accuracy: the
         1σ of the state, and past EKF2_NOAID_TOUT of dead reckoning at least the GPS position
         innovation — a filter that rejects every measurement is not as good as its covariance says."""
-        d = np.diag(self.P)
+        d = self.P.diagonal().tolist()
         eph = math.sqrt(d[E_P] + d[E_P + 1])
         evh = math.sqrt(d[E_V] + d[E_V + 1])
         if not self.local_position_valid()[0] and self.pos_valid:
