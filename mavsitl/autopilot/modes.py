@@ -1,30 +1,33 @@
 """PX4 flight modes: names, and the custom_mode encoding of HEARTBEAT / DO_SET_MODE / SET_MODE.
 
 ``custom_mode = (sub_mode << 24) | (main_mode << 16)`` with PX4's main and sub modes
-(pymavlink's ``PX4_CUSTOM_MAIN_MODE_*`` / ``PX4_CUSTOM_SUB_MODE_*``); the names are PX4's
-(``commander`` / MAVSDK / QGC), e.g. ``AUTO.LOITER`` shown by QGC as "Hold".
+(PX4's px4_custom_mode.h, as pymavlink's ``PX4_CUSTOM_MAIN_MODE_*`` / ``PX4_CUSTOM_SUB_MODE_*``); the
+names are PX4's (``commander`` / MAVSDK / QGC), e.g. ``AUTO.LOITER`` shown by QGC as "Hold".
 """
 
 from __future__ import annotations
 
 import enum
 
-from pymavlink import mavutil
+# px4_custom_mode.h, written out: pymavlink's mavutil, which has them too, costs a run 0.1 s to import
+# (it loads the MAVLink 1 dialect as well); tests/test_speed_kernels.py checks them against it.
+MAIN_MANUAL, MAIN_ALTCTL, MAIN_POSCTL, MAIN_AUTO, MAIN_OFFBOARD = 1, 2, 3, 4, 6
+SUB_AUTO_READY, SUB_AUTO_TAKEOFF, SUB_AUTO_LOITER, SUB_AUTO_MISSION, SUB_AUTO_RTL, SUB_AUTO_LAND = range(1, 7)
 
 
 class FlightMode(enum.Enum):
     """value = (main_mode, sub_mode); ``.px4_name`` is PX4's dotted name."""
 
-    MANUAL = (mavutil.PX4_CUSTOM_MAIN_MODE_MANUAL, 0)
-    ALTCTL = (mavutil.PX4_CUSTOM_MAIN_MODE_ALTCTL, 0)
-    POSCTL = (mavutil.PX4_CUSTOM_MAIN_MODE_POSCTL, 0)
-    AUTO_READY = (mavutil.PX4_CUSTOM_MAIN_MODE_AUTO, mavutil.PX4_CUSTOM_SUB_MODE_AUTO_READY)
-    AUTO_TAKEOFF = (mavutil.PX4_CUSTOM_MAIN_MODE_AUTO, mavutil.PX4_CUSTOM_SUB_MODE_AUTO_TAKEOFF)
-    AUTO_LOITER = (mavutil.PX4_CUSTOM_MAIN_MODE_AUTO, mavutil.PX4_CUSTOM_SUB_MODE_AUTO_LOITER)
-    AUTO_MISSION = (mavutil.PX4_CUSTOM_MAIN_MODE_AUTO, mavutil.PX4_CUSTOM_SUB_MODE_AUTO_MISSION)
-    AUTO_RTL = (mavutil.PX4_CUSTOM_MAIN_MODE_AUTO, mavutil.PX4_CUSTOM_SUB_MODE_AUTO_RTL)
-    AUTO_LAND = (mavutil.PX4_CUSTOM_MAIN_MODE_AUTO, mavutil.PX4_CUSTOM_SUB_MODE_AUTO_LAND)
-    OFFBOARD = (mavutil.PX4_CUSTOM_MAIN_MODE_OFFBOARD, 0)
+    MANUAL = (MAIN_MANUAL, 0)
+    ALTCTL = (MAIN_ALTCTL, 0)
+    POSCTL = (MAIN_POSCTL, 0)
+    AUTO_READY = (MAIN_AUTO, SUB_AUTO_READY)
+    AUTO_TAKEOFF = (MAIN_AUTO, SUB_AUTO_TAKEOFF)
+    AUTO_LOITER = (MAIN_AUTO, SUB_AUTO_LOITER)
+    AUTO_MISSION = (MAIN_AUTO, SUB_AUTO_MISSION)
+    AUTO_RTL = (MAIN_AUTO, SUB_AUTO_RTL)
+    AUTO_LAND = (MAIN_AUTO, SUB_AUTO_LAND)
+    OFFBOARD = (MAIN_OFFBOARD, 0)
 
     @property
     def main_mode(self) -> int:
@@ -63,7 +66,7 @@ class FlightMode(enum.Enum):
     def from_main_sub(cls, main_mode: int, sub_mode: int = 0) -> FlightMode:
         for m in cls:
             if m.main_mode == main_mode and (
-                m.sub_mode == sub_mode or (m.main_mode != mavutil.PX4_CUSTOM_MAIN_MODE_AUTO and sub_mode == 0)
+                m.sub_mode == sub_mode or (m.main_mode != MAIN_AUTO and sub_mode == 0)
             ):
                 return m
         raise ValueError(f"unsupported PX4 mode main={main_mode} sub={sub_mode}")
