@@ -87,6 +87,7 @@ LAND_DETECT_PERIOD_US = 100_000
 # within [POSVEL_PROBATION_MIN, COM_POS_FS_PROB], and is the minimum again while landed (PX4's commander
 # before v1.14; v1.14 keeps the 2.5 and a fixed 1 s).
 POSVEL_RELAX_FACTOR = 2.5
+_RELAXED = f"{POSVEL_RELAX_FACTOR:g} × "  # in the reasons, once valid
 POSVEL_PROBATION_MIN_US = 1_000_000
 # mavsitl: after a reset of a runaway inertial solution (a GPS reset while the GPS velocity was rejected
 # too, or a bad-vertical-accel height reset), a vehicle that does not move while its thrust is not its
@@ -287,6 +288,9 @@ class _Segment:
         self.s = 0.0
         self.sd = min(max(v0, 0.0), self.vmax)
         self.done = self.length <= 1e-6
+        # Floats for step(), every tick: scalar products instead of numpy's on 3-vectors (the same numbers).
+        self._a3 = tuple(self.a.tolist())
+        self._dir3 = tuple(self.dir.tolist())
 
     def set_speed(self, v_xy: float, v_up: float, v_dn: float) -> None:
         h = math.hypot(self.dir[0], self.dir[1])
@@ -316,10 +320,11 @@ class _Segment:
             acc = (self.sd - sd_old) / dt if dt > 0 else 0.0
         else:
             acc = 0.0
-        p = self.a + self.s * self.dir
-        S[C.S_POS : C.S_POS + 3] = p
-        S[C.S_VEL : C.S_VEL + 3] = self.sd * self.dir
-        S[C.S_ACC : C.S_ACC + 3] = acc * self.dir
+        (a0, a1, a2), (d0, d1, d2) = self._a3, self._dir3
+        s, sd = self.s, self.sd
+        S[C.S_POS], S[C.S_POS + 1], S[C.S_POS + 2] = a0 + s * d0, a1 + s * d1, a2 + s * d2
+        S[C.S_VEL], S[C.S_VEL + 1], S[C.S_VEL + 2] = sd * d0, sd * d1, sd * d2
+        S[C.S_ACC], S[C.S_ACC + 1], S[C.S_ACC + 2] = acc * d0, acc * d1, acc * d2
 
 
 def _clip(x: float, lo: float, hi: float) -> float:
@@ -619,16 +624,16 @@ class Autopilot:
         now = self.t_us
         was_valid = self._lpos_valid
         k = POSVEL_RELAX_FACTOR if was_valid else 1.0
-        relaxed = f"{POSVEL_RELAX_FACTOR:g} × " if was_valid else ""
-        xy, _ = self.ekf.local_position_valid()
-        eph, _, evh, _ = self.ekf.accuracy()
         why = ""
-        if not xy:
+        if not self.ekf.local_position_valid()[0]:
             why = "no horizontal aiding for EKF2_NOAID_TOUT"
-        elif not eph < k * p.COM_POS_FS_EPH:
-            why = f"horizontal position accuracy {eph:.1f} m > {relaxed}COM_POS_FS_EPH"
-        elif not evh < k * p.COM_VEL_FS_EVH:
-            why = f"horizontal velocity accuracy {evh:.1f} m/s > {relaxed}COM_VEL_FS_EVH"
+        else:
+            eph, _, evh, _ = self.ekf.accuracy()
+            relaxed = _RELAXED if was_valid else ""
+            if not eph < k * p.COM_POS_FS_EPH:
+                why = f"horizontal position accuracy {eph:.1f} m > {relaxed}COM_POS_FS_EPH"
+            elif not evh < k * p.COM_VEL_FS_EVH:
+                why = f"horizontal velocity accuracy {evh:.1f} m/s > {relaxed}COM_VEL_FS_EVH"
         if why:
             self._lpos_valid = False
             self._lpos_last_fail_us = now
@@ -1813,7 +1818,7 @@ class Autopilot:
     def _navigate(self, dt: float) -> int:
         """Fill the setpoint S for this tick; returns the control mode."""
         S = self._S
-        S[:] = np.nan
+        S.fill(math.nan)
         if not self.armed or self._terminated:
             if not self.armed:
                 self._phase = _Phase.IDLE
