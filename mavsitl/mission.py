@@ -519,8 +519,9 @@ def load_wpl(path: str | Path, *, first_is_home: bool = False) -> list[MissionIt
     return validate_mission(items)
 
 
-def load_mission_file(path: str | Path) -> list[MissionItem]:
-    """A ``.plan`` (JSON) or WPL 110 (``.waypoints``/``.txt``/``.mission``) file, by content."""
+def load_mission_file(path: str | Path, *, first_is_home: bool = False) -> list[MissionItem]:
+    """A ``.plan`` (JSON) or WPL 110 (``.waypoints``/``.txt``/``.mission``) file, by content;
+    ``first_is_home``: a WPL file's row 0 is the home position (see :func:`load_wpl`)."""
     p = Path(path)
     try:
         head = p.read_text()[:64].lstrip()
@@ -528,7 +529,7 @@ def load_mission_file(path: str | Path) -> list[MissionItem]:
         raise MissionError(None, f"{p}: file not found") from None
     if head.startswith("{"):
         return load_plan(p)
-    return load_wpl(p)
+    return load_wpl(p, first_is_home=first_is_home)
 
 
 def save_wpl(items: Sequence[MissionItem], path: str | Path) -> None:

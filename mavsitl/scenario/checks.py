@@ -68,6 +68,7 @@ class RunResult:
     touchdowns: tuple[dict, ...]  # {t_s, speed_m_s, crashed}
     faults: tuple[dict, ...] = ()  # {index, unit, kind, instance, start_s, trigger}, in start order
     gusts: tuple[dict, ...] = ()  # gusts started by an event: {start_s, duration_s, peak_m_s, from_deg}
+    items_reached_all: dict[int, tuple[float, ...]] = dataclasses.field(default_factory=dict)  # every time
 
     @property
     def real_time_factor(self) -> float:

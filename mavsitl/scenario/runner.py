@@ -21,6 +21,7 @@ from mavsitl.scenario.spec import ActionSpec, Scenario
 # The autopilot's STATUSTEXT for MISSION_ITEM_REACHED; two items can be reached in one tick (a
 # takeoff and the DO_CHANGE_SPEED after it), which Status.mission_reached alone would merge.
 REACHED_RE = re.compile(r"^Mission item (\d+) reached$")
+_SAME_REACH_S = 0.1
 
 # Running ---------------------------------------------------------------------------------------------
 
@@ -91,6 +92,7 @@ class _Monitor:
         self.events: list[dict] = []
         self.milestones: dict[str, float] = {}
         self.items: dict[int, float] = {}
+        self.reached_times: dict[int, list[float]] = {}
         self.finished_s: float | None = None
         self.crash_s: float | None = None
         self.ap = ap  # the built-in Autopilot, or an external one's telemetry view (_RemoteAutopilot)
@@ -133,6 +135,11 @@ class _Monitor:
         self._event_gusts = gusts
 
     def _item(self, seq: int, t_s: float) -> None:
+        times = self.reached_times.setdefault(seq, [])
+        # One reach comes by up to three ways (MISSION_ITEM_REACHED, its STATUSTEXT, the status) within
+        # a tick; a DO_JUMP loop comes back seconds later.
+        if not times or t_s - times[-1] > _SAME_REACH_S:
+            times.append(t_s)
         if seq in self.items:
             return
         self.items[seq] = t_s
@@ -610,6 +617,7 @@ def _result(scn: Scenario, sim: Any, mon: _Monitor, how: Any, failure: str, wall
         events=tuple(mon.events),
         milestones=dict(mon.milestones),
         items_reached=dict(mon.items),
+        items_reached_all={k: tuple(v) for k, v in mon.reached_times.items()},
         touchdowns=touchdowns,
         faults=tuple(sorted(mon.faults, key=lambda f: f["start_s"])),
         gusts=tuple(mon.gusts),

@@ -41,6 +41,7 @@ _ACTIONS = (
     "change_speed",
     "set_param",
 )
+_SEEDS_MAX = 100_000  # runs of one scenario in one suite
 _ITEM_COMMANDS = ("takeoff", "waypoint", "loiter_time", "loiter_unlim", "land", "rtl", "change_speed", "jump")
 
 
@@ -155,6 +156,12 @@ class ScenarioSpec:
                              "([wind], docs/environment.md)")
     faults: tuple[FaultSpec, ...] = param((), unit="1",
                                           doc="injected faults ([[faults]], docs/environment.md)")
+    seeds: tuple[int, ...] | str | None = param(None, unit="1", doc="the seeds a suite flies it with: a "
+                                                "list, or 'A..B' (default: seed alone)")
+    expect: str = param("pass", unit="1", doc="'fail': the run passes when a check fails (a negative "
+                        "test)", check=one_of("pass", "fail"))
+    wpl_home_row: bool = param(True, unit="1", doc="a QGC WPL mission_file's row 0 is the home position, "
+                               "not an item (as QGroundControl and MAVProxy read it)")
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -178,6 +185,11 @@ class Scenario:
     battery: Any = None  # mavsitl.physics.battery.BatterySpec (None: the airframe voltage's default)
     # The [wind] gusts that start on an event (taken out of spec.wind), with their triggers.
     event_gusts: tuple[tuple[Any, FaultTrigger], ...] = ()
+    seeds: tuple[int, ...] = ()  # a suite's seeds (empty: spec.seed alone)
+    dispersions: tuple[Any, ...] = ()  # mavsitl.scenario.dispersions.Dispersion, in file order
+    # What the file asks that mavsitl changed or will not do as written (a cleaned name, a capped
+    # speed): printed before the run and kept in the report.
+    notes: tuple[str, ...] = ()
 
     def check_names(self) -> list[str]:
         return [c.name or c.check for c in self.checks]
@@ -196,18 +208,66 @@ def _rel(base: Path, value: str) -> Path:
     return p if p.is_absolute() else base / p
 
 
-def load_scenario(path: str | Path) -> Scenario:
-    """Read and validate a scenario file; raises ConfigError naming the file and the field."""
+def parse_seeds(value: Any, where: str) -> tuple[int, ...]:
+    """A seed list: ``[1, 2, 5]``, ``"1..50"`` (both ends included), ``"1,2,5"`` or one integer;
+    ConfigError naming ``where`` (a field or an option) otherwise."""
+    def bad(why: str) -> ConfigError:
+        return ConfigError(f"{where}: {why}, got {value!r}")
+
+    if isinstance(value, bool):
+        raise bad("expected seeds (a list, 'A..B' or 'A,B,C')")
+    if isinstance(value, int):
+        value = [value]
+    if isinstance(value, str):
+        text = value.strip()
+        m = re.fullmatch(r"(\d+)\s*\.\.\s*(\d+)", text)
+        if m:
+            lo, hi = int(m.group(1)), int(m.group(2))
+            if hi < lo:
+                raise bad(f"the range ends before it starts ({hi} < {lo})")
+            if hi - lo >= _SEEDS_MAX:
+                raise bad(f"more than {_SEEDS_MAX} seeds")
+            value = list(range(lo, hi + 1))
+        elif re.fullmatch(r"\d+(\s*,\s*\d+)*", text):
+            value = [int(x) for x in text.split(",")]
+        else:
+            raise bad("expected seeds as 'A..B' or 'A,B,C' (integers >= 0)")
+    if not isinstance(value, list | tuple) or not value:
+        raise bad("expected a non-empty list of seeds")
+    for v in value:
+        if isinstance(v, bool) or not isinstance(v, int) or not 0 <= v <= config.SEED_MAX:
+            raise bad(f"a seed is an integer from 0 to {config.SEED_MAX}")
+    if len(set(value)) != len(value):
+        raise bad("a seed is listed twice (its runs would be the same run)")
+    if len(value) > _SEEDS_MAX:
+        raise bad(f"more than {_SEEDS_MAX} seeds")
+    return tuple(value)
+
+
+def safe_name(name: str) -> str:
+    """``name`` as one file name: no separators, no leading dots (reports are ``<name>.seed<N>...``)."""
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip("._") or "scenario"
+
+
+def load_scenario(path: str | Path | Mapping[str, Any], *, base_dir: str | Path | None = None) -> Scenario:
+    """Read and validate a scenario file, or a table of its fields (``base_dir``: where the table's
+    relative file names start; default the working directory); raises ConfigError naming the file and
+    the field."""
     from mavsitl.autopilot.params import ParamError, ParameterStore, default_params
     from mavsitl.geodesy import Home
     from mavsitl.physics.airframe import load_airframe, preset_names
     from mavsitl.sensors.config import SensorConfig, load_sensor_config
 
-    p = Path(path)
-    file = str(p)
-    table = dict(config.load_toml(p))
-    base = p.parent
-    known = {f.name for f in dataclasses.fields(ScenarioSpec)} | {"assert", "params", "sensors", "battery"}
+    if isinstance(path, Mapping):
+        base = Path(base_dir if base_dir is not None else ".")
+        p, file, table = base / "inline.toml", "inline scenario", dict(path)
+    else:
+        p = Path(path)
+        file = str(p)
+        table = dict(config.load_toml(p))
+        base = p.parent
+    known = ({f.name for f in dataclasses.fields(ScenarioSpec)}
+             | {"assert", "params", "sensors", "battery", "dispersions"})
     unknown = sorted(set(table) - known)
     if unknown:
         raise _err(file, unknown[0], f"unknown key (expected one of: {', '.join(sorted(known))})")
@@ -215,6 +275,8 @@ def load_scenario(path: str | Path) -> Scenario:
     raw_params = table.pop("params", {})
     raw_sensors = table.pop("sensors", None)
     raw_battery = table.pop("battery", {})
+    raw_dispersions = table.pop("dispersions", {})
+    home_given = "home" in table
     triggers = _fault_triggers(table, file)
     gust_triggers = _gust_triggers(table, file)
     spec: ScenarioSpec = config.build(ScenarioSpec, table, file=file)
@@ -226,8 +288,24 @@ def load_scenario(path: str | Path) -> Scenario:
         spec = dataclasses.replace(spec, wind=dataclasses.replace(spec.wind, gusts=timed))
 
     speed = _scenario_speed(spec.speed, file)
+    from mavsitl.scenario import dispersions as disp
+
+    dispersions = disp.parse(raw_dispersions, file)
+    seeds = () if spec.seeds is None else parse_seeds(spec.seeds, f"{file}: field 'seeds'")
+    notes = []
+    scn_name = spec.name or p.stem
+    if safe_name(scn_name) != scn_name:
+        notes.append(f"name {scn_name!r} is not a file name: its reports are named {safe_name(scn_name)!r}")
+        scn_name = safe_name(scn_name)
+    home_spec = spec.home
+    if spec.mission_file is not None and spec.wpl_home_row and not home_given:
+        row0 = _wpl_home(_rel(base, spec.mission_file), file)
+        if row0 is not None:
+            home_spec = HomeSpec(lat_deg=row0[0], lon_deg=row0[1], alt_msl_m=row0[2])
+            notes.append(f"home from row 0 of {spec.mission_file}: {row0[0]:.7f}, {row0[1]:.7f}, "
+                         f"{row0[2]:g} m MSL")
     try:
-        home = Home(spec.home.lat_deg, spec.home.lon_deg, spec.home.alt_msl_m)
+        home = Home(home_spec.lat_deg, home_spec.lon_deg, home_spec.alt_msl_m)
     except ValueError as exc:
         raise ConfigError(f"{file}: home: {exc}") from None
 
@@ -267,7 +345,9 @@ def load_scenario(path: str | Path) -> Scenario:
         raise _err(file, "params", str(exc)) from None
 
     mission = _load_mission(spec, file, base, home)
+    _check_mission_heights(mission, home, file, "mission_file" if spec.mission_file else "mission.items")
     _check_actions(spec, store, mission, file)
+    notes += _capped_speeds(spec, mission, store)
     _check_fault_triggers(spec, triggers, mission, file)
     for k, trig in enumerate(gust_triggers):
         if trig is not None:
@@ -276,7 +356,7 @@ def load_scenario(path: str | Path) -> Scenario:
     checks = _load_asserts(raw_asserts, spec, mission, file)
     return Scenario(
         path=p,
-        name=spec.name or p.stem,
+        name=scn_name,
         spec=spec,
         checks=checks,
         airframe=airframe,
@@ -290,7 +370,57 @@ def load_scenario(path: str | Path) -> Scenario:
         fault_triggers=triggers,
         battery=battery,
         event_gusts=event_gusts,
+        seeds=seeds,
+        dispersions=dispersions,
+        notes=tuple(notes),
     )
+
+
+def _wpl_home(path: Path, file: str) -> tuple[float, float, float] | None:
+    """Row 0 of a QGC WPL file, as (lat, lon, alt MSL), when it is a position (None: not a WPL file)."""
+    try:
+        lines = [ln.split() for ln in config.read_text(path).splitlines() if ln.strip()]
+    except ConfigError:
+        return None  # the mission loader says what is wrong with the file
+    if not lines or lines[0][:3] != ["QGC", "WPL", "110"] or len(lines) < 2 or len(lines[1]) != 12:
+        return None
+    try:
+        lat, lon, alt = (float(v) for v in lines[1][8:11])
+    except ValueError:
+        return None
+    if not (-90 < lat < 90 and -180 <= lon <= 180 and math.isfinite(alt)) or (lat == 0 and lon == 0):
+        raise _err(file, "mission_file", f"{path}: row 0 is the home position (wpl_home_row = true) but "
+                   f"holds no position ({lat}, {lon}); set wpl_home_row = false if it is an item")
+    return lat, lon, alt
+
+
+def _check_mission_heights(mission: list, home: Any, file: str, where: str) -> None:
+    """A position item below home flies into the ground: refuse it now, naming it."""
+    from pymavlink.dialects.v20 import common as mav
+
+    for it in mission:
+        if (it.has_position and it.command != mav.MAV_CMD_NAV_LAND
+                and it.altitude_relative(home.alt_msl_m) < 0.0):
+            raise _err(file, f"{where}[{it.seq}]", f"altitude {it.altitude_relative(home.alt_msl_m):g} m is "
+                       "below home (altitudes are above home; the vehicle would fly into the ground)")
+
+
+def _capped_speeds(spec: ScenarioSpec, mission: list, store: Any) -> list[str]:
+    """A horizontal speed above MPC_XY_VEL_MAX is flown at MPC_XY_VEL_MAX, as PX4 does: say so."""
+    from pymavlink.dialects.v20 import common as mav
+
+    vmax = float(store.get("MPC_XY_VEL_MAX"))
+    out = []
+    for it in mission:
+        if (it.command == mav.MAV_CMD_DO_CHANGE_SPEED and int(it.param1) in (0, 1)
+                and it.param2 > vmax):
+            out.append(f"mission item {it.seq}: change_speed {it.param2:g} m/s is above MPC_XY_VEL_MAX = "
+                       f"{vmax:g} m/s; flown at {vmax:g} m/s")
+    for i, a in enumerate(spec.actions):
+        if a.do == "change_speed" and a.speed_m_s is not None and a.speed_m_s > vmax:
+            out.append(f"actions[{i}]: change_speed {a.speed_m_s:g} m/s is above MPC_XY_VEL_MAX = "
+                       f"{vmax:g} m/s; flown at {vmax:g} m/s")
+    return out
 
 
 def _scenario_speed(value: float | str, file: str) -> float | None:
@@ -312,7 +442,7 @@ def _load_mission(spec: ScenarioSpec, file: str, base: Path, home: Any) -> list:
         path = _rel(base, spec.mission_file)
         try:
             config.read_text(path)  # a directory, a binary file: one line here, not the loader's OSError
-            return load_mission_file(path)
+            return load_mission_file(path, first_is_home=spec.wpl_home_row)
         except ConfigError as exc:
             raise _err(file, "mission_file", str(exc)) from None
         except MissionError as exc:
