@@ -191,6 +191,7 @@ def _num(v: Any, unit: str = "") -> str:
 def section_html(report: Mapping[str, Any], png: bytes | None, png_problem: str = "") -> str:
     """One run's part of the page."""
     name = report["scenario"]["name"]
+    rid = _run_id(report)
     r = report["run"]
     ok = report["passed"]
     rows = []
@@ -204,8 +205,8 @@ def section_html(report: Mapping[str, Any], png: bytes | None, png_problem: str 
     problems = "".join(f"<li>{_esc(p)}</li>" for p in r["problems"])
     img = (f'<img alt="panels of {_esc(name)}" src="data:image/png;base64,{base64.b64encode(png).decode()}">'
            if png else f'<p class="small">No panels: {_esc(png_problem or "not drawn")}</p>')
-    return f"""<section id="run-{_esc(name)}">
-<h2>{_esc(name)}: <span class="{'pass' if ok else 'fail'}">{'PASSED' if ok else 'FAILED'}</span></h2>
+    return f"""<section id="run-{_esc(rid)}">
+<h2>{_esc(rid)}: <span class="{'pass' if ok else 'fail'}">{'PASSED' if ok else 'FAILED'}</span></h2>
 <p>{_esc(report['scenario'].get('description', ''))}</p>
 <p class="small">{_esc(report['scenario']['file'])} &middot; outcome {_esc(r['outcome_text'])} at t =
 {r['sim_time_s']:.3f} s simulated, {r['wall_time_s']:.2f} s wall &middot; airframe {_esc(r['airframe'])}
@@ -220,22 +221,26 @@ def section_html(report: Mapping[str, Any], png: bytes | None, png_problem: str 
 """
 
 
+def _run_id(report: Mapping[str, Any]) -> str:
+    """``<name>.seed<N>``: one scenario's runs with several seeds are several sections."""
+    return report.get("run_id") or report["scenario"]["name"]
+
+
 def write_html(report_dir: str | Path, report: Mapping[str, Any], png: bytes | None,
                png_problem: str = "") -> Path:
     """Write the run's section and rebuild ``index.html`` of ``report_dir``; returns its path."""
     from mavsitl.files import write_atomically
 
     d = Path(report_dir)
-    name = report["scenario"]["name"]
     text = section_html(report, png, png_problem)
-    write_atomically(d / f"{name}.section.html", lambda fh: fh.write(text.encode()))
+    write_atomically(d / f"{_run_id(report)}.section.html", lambda fh: fh.write(text.encode()))
     runs = []
     for rp in sorted(d.glob("*.report.json")):
         try:
             rep = json.loads(rp.read_text(encoding="utf-8"))
         except (OSError, ValueError):
             continue
-        sec = d / f"{rep['scenario']['name']}.section.html"
+        sec = d / f"{_run_id(rep)}.section.html"
         runs.append((rep, sec.read_text(encoding="utf-8") if sec.is_file() else ""))
     page = _page(runs)
     out = d / "index.html"
@@ -251,7 +256,7 @@ def _page(runs: Sequence[tuple[Mapping[str, Any], str]]) -> str:
         name = _esc(rep["scenario"]["name"])
         verdict = "PASSED" if ok else "FAILED"
         rows.append(f'<tr class="{"pass" if ok else "fail"}"><td class="result">{verdict}'
-                    f'</td><td><a href="#run-{name}">{name}</a></td>'
+                    f'</td><td><a href="#run-{_esc(_run_id(rep))}">{name}</a></td>'
                     f"<td>{_esc(r['outcome'])}</td><td>{rep['checks_passed']} / {rep['checks_total']}</td>"
                     f"<td>{r['sim_time_s']:.1f}</td><td>{_esc(r['airframe'])}</td><td>{_esc(r['seed'])}</td></tr>")
     n_fail = sum(not rep["passed"] for rep, _ in runs)

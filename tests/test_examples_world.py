@@ -21,7 +21,7 @@ def _run(tmp_path: Path, name: str) -> tuple[dict, dict]:
     log = tmp_path / f"{name}.npz"
     rc = cli.main(["mission", str(EXAMPLES / f"{name}.toml"), "--report-dir", str(tmp_path),
                    "--log", str(log)])
-    report = json.loads((tmp_path / f"{name}.report.json").read_text())
+    report = json.loads(next(tmp_path.glob(f"{name}.seed*.report.json")).read_text())
     assert rc == 0, [c for c in report["checks"] if not c["passed"]] or report["run"]["problems"]
     return report, load_log(log)
 

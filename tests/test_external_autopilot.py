@@ -88,7 +88,7 @@ def fly_scenario(tmp_path: Path, name: str,
                   "--autopilot-gcs", f"127.0.0.1:{gcs}", "--autopilot-cmd", cmd, "--autopilot-timeout", "60",
                   "--report-dir", str(tmp_path), "--junit", str(tmp_path / f"{name}.xml"),
                   "--log", str(tmp_path / f"{name}.npz"))
-    report = json.loads((tmp_path / f"{name}.report.json").read_text())
+    report = json.loads(next(tmp_path.glob(f"{name}.seed*.report.json")).read_text())
     return out, report, (tmp_path / f"{name}.xml").read_text()
 
 

@@ -89,7 +89,7 @@ def test_page_is_self_contained_and_its_summary_matches_the_runs(report):
     rows = [r for r in parser.rows if r]
     want = {}
     for name in ("square", "tilted"):
-        rep = json.loads((report["dir"] / f"{name}.report.json").read_text())
+        rep = json.loads(next(report["dir"].glob(f"{name}.seed*.report.json")).read_text())
         want[name] = ["PASSED" if rep["passed"] else "FAILED", name, rep["run"]["outcome"],
                       f"{rep['checks_passed']} / {rep['checks_total']}", f"{rep['run']['sim_time_s']:.1f}",
                       rep["run"]["airframe"], str(rep["run"]["seed"])]
@@ -119,7 +119,7 @@ def test_failed_check_is_red_on_its_panel(report):
     # Pure red is only drawn for a failure: none in the passing run's panels, plenty in the failing one's.
     counts = sorted(red(p) for p in pngs)
     assert counts[0] == 0 and counts[1] > 300, counts
-    png = matplotlib.image.imread(report["dir"] / "tilted.png")  # --plot: the same panels
+    png = matplotlib.image.imread(next(report["dir"].glob("tilted.seed*.png")))  # --plot: the same panels
     assert red(png) > 300
 
 

@@ -65,7 +65,7 @@ def square(tmp_path_factory):
     out = tmp_path_factory.mktemp("square")
     rc = _mission(EXAMPLES / "square.toml", "--report-dir", str(out / "rep"),
                   "--junit", str(out / "junit.xml"), "--log", str(out / "log.npz"), "--plot")
-    report = json.loads((out / "rep" / "square.report.json").read_text())
+    report = json.loads((out / "rep" / "square.seed1.report.json").read_text())
     log = dict(np.load(out / "log.npz"))
     return {"rc": rc, "out": out, "report": report, "log": log,
             "checks": {c["name"]: c for c in report["checks"]}}
@@ -160,18 +160,20 @@ def test_square_junit_and_files(square):
     assert not any(c.find("failure") is not None for c in cases.values())
     # Each file whole, no temporaries left beside them.
     assert sorted(x.name for x in out.iterdir()) == ["junit.xml", "log.npz", "rep"]
-    assert sorted(x.name for x in (out / "rep").iterdir()) == ["index.html", "square.png",
-                                                              "square.report.json", "square.section.html"]
+    assert sorted(x.name for x in (out / "rep").iterdir()) == ["index.html", "square.seed1.png",
+                                                              "square.seed1.report.json",
+                                                              "square.seed1.section.html"]
     import dataclasses
 
     from mavsitl.engine.simulator import SimLog
 
     assert set(square["log"]) == {f.name for f in dataclasses.fields(SimLog)} | {"metadata_json"}
-    png = (out / "rep" / "square.png").read_bytes()
+    png = (out / "rep" / "square.seed1.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n"
     import matplotlib.image
 
-    assert matplotlib.image.imread(out / "rep" / "square.png").shape == (1170, 1260, 4)  # the report's panels
+    # the report's panels
+    assert matplotlib.image.imread(out / "rep" / "square.seed1.png").shape == (1170, 1260, 4)
 
 
 # Failing runs -----------------------------------------------------------------------------------------
@@ -194,7 +196,7 @@ def test_impossible_limit_exits_1_with_exactly_that_failure(tmp_path, capsys):
     assert suite.get("tests") == "4" and suite.get("failures") == "1"
     failed = [n for n, c in cases.items() if c.find("failure") is not None]
     assert failed == ["max_altitude_m"]
-    rep = json.loads((tmp_path / "scn.report.json").read_text())
+    rep = json.loads(next(tmp_path.glob("scn.seed*.report.json")).read_text())
     alt = next(c for c in rep["checks"] if c["name"] == "max_altitude_m")
     assert alt["limit"] == 1.0 and alt["passed"] is False
     assert alt["measured"] == pytest.approx(3.0, abs=0.2)  # the takeoff altitude
@@ -226,7 +228,7 @@ def test_terminate_in_flight_is_a_crash(tmp_path):
     rc = _mission(p, "--junit", str(tmp_path / "j.xml"), "--report-dir", str(tmp_path), "--log",
                   str(tmp_path / "l.npz"))
     assert rc == 1
-    rep = json.loads((tmp_path / "scn.report.json").read_text())
+    rep = json.loads(next(tmp_path.glob("scn.seed*.report.json")).read_text())
     assert rep["run"]["outcome"] == "crashed"
     td = rep["touchdowns"]
     assert len(td) == 1 and td[0]["crashed"]
@@ -387,7 +389,7 @@ def test_speed_option_paces_the_run(tmp_path, capsys):
     # (the pacer re-anchors after one instead of bursting), not a wrong speed (0.5 s or 2 s).
     p = _write(tmp_path, "duration_s = 2.0\nend = 'duration'\n")
     assert _mission(p, "--speed", "2", "--report-dir", str(tmp_path)) == 0
-    rep = json.loads((tmp_path / "scn.report.json").read_text())
+    rep = json.loads(next(tmp_path.glob("scn.seed*.report.json")).read_text())
     assert rep["run"]["speed"] == 2.0 and rep["run"]["sim_time_s"] == pytest.approx(2.0, abs=1e-9)
     assert rep["run"]["wall_time_s"] == pytest.approx(1.0, abs=0.15)
     assert "2x real time" in capsys.readouterr().out
@@ -529,8 +531,15 @@ def test_bad_options_exit_2(tmp_path, capsys):
     p = _write(tmp_path, "duration_s = 1\n")
     assert _mission(p, "--speed", "fast") == 2
     assert "--speed: expected a positive number or 'max'" in capsys.readouterr().err
-    assert _mission(p, "--junit", str(tmp_path / "no" / "j.xml")) == 2
-    assert "--junit: directory" in capsys.readouterr().err
+    # A results file's missing directory is made, as --report-dir's always was (and for --log too).
+    # (1: the 1 s run ends at its time limit before it disarms; the files are written all the same.)
+    assert _mission(p, "--junit", str(tmp_path / "no" / "j.xml"), "--log", str(tmp_path / "l" / "x.npz")) == 1
+    assert (tmp_path / "no" / "j.xml").is_file() and (tmp_path / "l" / "x.npz").is_file()
+    capsys.readouterr()
+    (tmp_path / "plain").write_text("")
+    assert _mission(p, "--junit", str(tmp_path / "plain" / "j.xml")) == 2
+    err = capsys.readouterr().err
+    assert f"--junit: {tmp_path / 'plain'} is a file, expected a directory" in err
     assert _mission(tmp_path / "missing.toml") == 2
     assert "missing.toml: file not found" in capsys.readouterr().err
 
@@ -557,6 +566,6 @@ def test_plot_without_matplotlib_says_so_and_goes_on(tmp_path, capsys, monkeypat
     assert "--plot: matplotlib is not installed" in cap.err
     assert "result: PASSED (1 of 1 checks passed)" in cap.out
     # The page is still written, saying why it has no panels.
-    assert sorted(x.name for x in (tmp_path / "r").iterdir()) == ["index.html", "scn.report.json",
-                                                                  "scn.section.html"]
+    assert sorted(x.name for x in (tmp_path / "r").iterdir()) == ["index.html", "scn.seed3.report.json",
+                                                                  "scn.seed3.section.html"]
     assert "No panels: matplotlib is not installed" in (tmp_path / "r" / "index.html").read_text()

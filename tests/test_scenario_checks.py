@@ -26,7 +26,7 @@ def _fly(tmp_path: Path, extra: str, *, rc: int) -> tuple[dict, dict]:
     p.write_text(textwrap.dedent(SHORT) + textwrap.dedent(extra))
     log = tmp_path / "log.npz"
     got = cli.main(["mission", str(p), "--log", str(log), "--report-dir", str(tmp_path / "rep")])
-    report = json.loads((tmp_path / "rep" / "scn.report.json").read_text())
+    report = json.loads((tmp_path / "rep" / "scn.seed3.report.json").read_text())
     assert got == rc, report["checks"]
     return report, load_log(log)
 
@@ -219,7 +219,7 @@ def test_a_scenarios_battery_table_drains_into_the_autopilots_battery_failsafe(t
     """))
     log_path = tmp_path / "log.npz"
     rc = cli.main(["mission", str(p), "--log", str(log_path), "--report-dir", str(tmp_path / "rep")])
-    report = json.loads((tmp_path / "rep" / "scn.report.json").read_text())
+    report = json.loads((tmp_path / "rep" / "scn.seed3.report.json").read_text())
     assert rc == 0, (report["checks"], report["run"]["problems"])
     log = load_log(log_path)
     crit = next(e for e in report["events"] if "Critical battery" in e["text"])

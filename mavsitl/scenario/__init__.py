@@ -1,4 +1,4 @@
-"""`mavsitl mission FILE`: scripted missions for CI — headless, faster than real time, with checks.
+"""`mavsitl mission PATH...`: scripted missions for CI — headless, faster than real time, with checks.
 
 A scenario file (TOML) names the vehicle and its set-up, the mission, a timeline of actions and the
 checks; see ``docs/scenarios.md`` for every field. The run:
@@ -16,15 +16,16 @@ checks; see ``docs/scenarios.md`` for every field. The run:
    anyone can recompute from the ``.npz`` log — and :func:`build_report` makes the JSON report;
    :func:`junit_xml` the JUnit XML (one testcase per check, plus ``run`` for the run itself).
 
-Exit codes of :func:`main`: 0 every check passed and the run completed; 1 a check failed, an action
-was not answered as expected, the vehicle crashed or diverged, or the time limit passed; 2 a bad
-scenario file or option (one line on stderr, no traceback).
+The API (:mod:`mavsitl.scenario.api`): :func:`load` a file or a dict, :func:`run` one run in this
+process, a :class:`Result` back. Suites (:mod:`mavsitl.scenario.suite`): many files × seeds with the
+per-seed draws of :mod:`mavsitl.scenario.dispersions`, in a process pool or on a Dask cluster.
 
 Frames and units: positions NED in m from home (the NED origin where the vehicle powers up, on the
 ground plane z = 0), so altitude above home is −p_D; times are simulated seconds unless named
 ``wall``.
 """
 
+from mavsitl.scenario.api import Result, load, run
 from mavsitl.scenario.checks import (
     CHECKS,
     ActionRecord,
@@ -53,6 +54,7 @@ from mavsitl.scenario.spec import (
 )
 
 __all__ = [
+    "Result", "load", "run",
     "CHECKS", "ActionRecord", "ActionSpec", "AssertSpec", "CheckResult", "ExternalAutopilot", "FaultTrigger",
     "HomeSpec", "ItemSpec", "MissionSpec", "RunEnd", "RunResult", "Scenario", "ScenarioSpec", "build_report",
     "check_external", "check_line", "distance_to_path_m", "evaluate_checks", "expected_items",

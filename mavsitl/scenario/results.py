@@ -32,16 +32,43 @@ def _clean(v: Any) -> Any:
     return v
 
 
-def build_report(scn: Scenario, run: RunResult, checks: Sequence[CheckResult]) -> dict:
-    """The JSON report: scenario, run information, every check, actions, events, touchdowns."""
+def verdict(scn: Scenario, run: RunResult, checks: Sequence[CheckResult]) -> tuple[bool, str]:
+    """(passed, why) of a run: every check passed and the run completed, or, for ``expect = "fail"``,
+    something failed (``why`` names what)."""
+    problems = run.run_problems()
+    failed = [c for c in checks if not c.passed]
+    if scn.spec.expect == "pass":
+        return not problems and not failed, ""
+    if not problems and not failed:
+        return False, "expected a failure (expect = \"fail\"), but every check passed and the run completed"
+    what = [f"{c.name} ({_failure_message(c)})" for c in failed] + [f"run ({p})" for p in problems]
+    return True, "failed as expected: " + "; ".join(what)
+
+
+def run_id(scn: Scenario, seed: int) -> str:
+    """The run's name in file names and test names: ``<name>.seed<N>``."""
+    return f"{scn.name}.seed{seed}"
+
+
+def build_report(scn: Scenario, run: RunResult, checks: Sequence[CheckResult], *,
+                 draw: dict[str, float] | None = None) -> dict:
+    """The JSON report: scenario, run information, every check, actions, events, touchdowns, and
+    the run's dispersion draws (``draw``: quantity → drawn value)."""
     import mavsitl
 
     problems = run.run_problems()
     spec = scn.spec
+    passed, why = verdict(scn, run, checks)
     return _clean({
         "mavsitl_version": mavsitl.__version__,
         "scenario": {"file": str(scn.path), "name": scn.name, "description": spec.description},
-        "passed": not problems and all(c.passed for c in checks),
+        "run_id": run_id(scn, run.seed),
+        "passed": passed,
+        "expect": spec.expect,
+        "verdict": why,
+        "notes": list(scn.notes),
+        "dispersions": [{"quantity": d.target, "distribution": d.describe(),
+                         "drawn": (draw or {}).get(d.target)} for d in scn.dispersions],
         "checks_passed": sum(c.passed for c in checks),
         "checks_total": len(checks),
         "run": {
@@ -70,6 +97,8 @@ def build_report(scn: Scenario, run: RunResult, checks: Sequence[CheckResult]) -
             "items": len(scn.mission),
             "expected": expected_items(scn.mission),
             "reached": {str(k): v for k, v in sorted(run.items_reached.items())},
+            # every time each item was reached (a DO_JUMP loop reaches its items once per pass)
+            "reached_all": {str(k): list(v) for k, v in sorted(run.items_reached_all.items())},
         },
         "milestones": run.milestones,
         "actions": [
@@ -112,35 +141,83 @@ def _failure_message(c: CheckResult) -> str:
         f" ({c.detail})" if c.detail else "")
 
 
-def junit_xml(scn: Scenario, run: RunResult, checks: Sequence[CheckResult]) -> bytes:
-    """JUnit XML: one testsuite, the testcase ``run`` (the run itself), then one per check."""
-    suite_name = f"mavsitl.mission.{scn.name}"
+def junit_suite(scn: Scenario, run: RunResult, checks: Sequence[CheckResult], *,
+                draw: dict[str, float] | None = None) -> ET.Element:
+    """One run as a JUnit testsuite named ``mavsitl.mission.<name>.seed<N>``: the testcase ``run`` (the
+    run itself), then one per check. Under ``expect = "fail"`` what failed is a skipped testcase
+    ("expected failure", as pytest's xfail), and a run where nothing failed gets a failing
+    ``expect_fail`` testcase."""
+    suite_name = f"mavsitl.mission.{run_id(scn, run.seed)}"
     problems = run.run_problems()
-    n_fail = sum(not c.passed for c in checks) + (1 if problems else 0)
-    n_tests = len(checks) + 1
-    attrs = {"name": suite_name, "tests": str(n_tests), "failures": str(n_fail), "errors": "0",
-             "skipped": "0", "time": f"{run.wall_s:.3f}"}
-    root = ET.Element("testsuites", attrs)
-    suite = ET.SubElement(root, "testsuite", {**attrs, "timestamp": time.strftime("%Y-%m-%dT%H:%M:%S")})
+    xfail = scn.spec.expect == "fail"
+    passed, why = verdict(scn, run, checks)
+    cases: list[tuple[str, str, str | None, str, str]] = []  # name, time, kind, message, text
+    run_msg = problems[0] if problems else ""
+    cases.append(("run", f"{run.wall_s:.3f}", ("skipped" if xfail else "failure") if problems else None,
+                  run_msg, "\n".join(problems)))
+    for c in checks:
+        kind = None if c.passed else ("skipped" if xfail else "failure")
+        cases.append((c.name, "0", kind, _failure_message(c) if not c.passed else "", check_line(c)))
+    if xfail and not passed:
+        cases.append(("expect_fail", "0", "failure", why, why))
+    n_fail = sum(k == "failure" for _, _, k, _, _ in cases)
+    n_skip = sum(k == "skipped" for _, _, k, _, _ in cases)
+    suite = ET.Element("testsuite", {"name": suite_name, "tests": str(len(cases)), "failures": str(n_fail),
+                                     "errors": "0", "skipped": str(n_skip), "time": f"{run.wall_s:.3f}",
+                                     "timestamp": time.strftime("%Y-%m-%dT%H:%M:%S")})
     props = ET.SubElement(suite, "properties")
     for k, v in (("file", str(scn.path)), ("seed", str(run.seed)), ("airframe", scn.airframe.name),
                  ("model", scn.level), ("sim_time_s", f"{run.t_end_s:.3f}"),
-                 ("real_time_factor", f"{run.real_time_factor:.1f}"), ("outcome", run.outcome.name.lower())):
+                 ("real_time_factor", f"{run.real_time_factor:.1f}"), ("outcome", run.outcome.name.lower()),
+                 ("expect", scn.spec.expect),
+                 *((f"draw.{q}", repr(float(x))) for q, x in (draw or {}).items())):
         ET.SubElement(props, "property", {"name": k, "value": v})
-    case = ET.SubElement(suite, "testcase",
-                         {"classname": suite_name, "name": "run", "time": f"{run.wall_s:.3f}"})
-    if problems:
-        f = ET.SubElement(case, "failure", {"message": problems[0], "type": "ScenarioRunFailure"})
-        f.text = "\n".join(problems)
-    for c in checks:
-        case = ET.SubElement(suite, "testcase", {"classname": suite_name, "name": c.name, "time": "0"})
-        if not c.passed:
-            f = ET.SubElement(case, "failure", {"message": _failure_message(c), "type": "CheckFailure"})
-            f.text = check_line(c)
+    for name, t, kind, message, text in cases:
+        case = ET.SubElement(suite, "testcase", {"classname": suite_name, "name": name, "time": t})
+        if kind == "failure":
+            kind_name = "CheckFailure" if name != "run" else "ScenarioRunFailure"
+            f = ET.SubElement(case, "failure", {"message": message, "type": kind_name})
+            f.text = text
+        elif kind == "skipped":
+            f = ET.SubElement(case, "skipped", {"message": f"expected failure: {message}", "type": "xfail"})
+            f.text = text
     out = ET.SubElement(suite, "system-out")
-    out.text = "\n".join(f"{e['t_s']:9.3f} s  {e['text']}" for e in run.events)
+    out.text = "\n".join([f"{e['t_s']:9.3f} s  {e['text']}" for e in run.events]
+                         + [f"note: {n}" for n in scn.notes])
+    return suite
+
+
+def junit_error_suite(file: str, name: str, message: str) -> ET.Element:
+    """A scenario that could not be loaded or run, as a testsuite with one errored testcase, so that it
+    stays in the CI report instead of vanishing from it."""
+    suite_name = f"mavsitl.mission.{name}"
+    suite = ET.Element("testsuite", {"name": suite_name, "tests": "1", "failures": "0", "errors": "1",
+                                     "skipped": "0", "time": "0",
+                                     "timestamp": time.strftime("%Y-%m-%dT%H:%M:%S")})
+    props = ET.SubElement(suite, "properties")
+    ET.SubElement(props, "property", {"name": "file", "value": file})
+    case = ET.SubElement(suite, "testcase", {"classname": suite_name, "name": "load", "time": "0"})
+    e = ET.SubElement(case, "error", {"message": message, "type": "ScenarioError"})
+    e.text = message
+    return suite
+
+
+def junit_document(suites: Sequence[ET.Element]) -> bytes:
+    """The testsuites in one JUnit XML document, their counts summed in ``<testsuites>``."""
+    root = ET.Element("testsuites", {
+        "name": "mavsitl.mission",
+        **{k: str(sum(int(s.get(k, "0")) for s in suites))
+           for k in ("tests", "failures", "errors", "skipped")},
+        "time": f"{sum(float(s.get('time', '0')) for s in suites):.3f}"})
+    root.extend(suites)
     ET.indent(root)
     return ET.tostring(root, encoding="utf-8", xml_declaration=True)
+
+
+def junit_xml(scn: Scenario, run: RunResult, checks: Sequence[CheckResult], *,
+              draw: dict[str, float] | None = None) -> bytes:
+    """JUnit XML of one run (see :func:`junit_suite`)."""
+    return junit_document([junit_suite(scn, run, checks, draw=draw)])
 
 
 def write_log(path: str | Path, log: Any, *, scn: Scenario | None = None, run: RunResult | None = None,
