@@ -6,6 +6,9 @@ import pytest
 
 from mavsitl.physics.airframe import load_airframe, preset_names
 
+# pytest's own fixture for running pytest in a subprocess: the plugin's tests run it as a project would.
+pytest_plugins = ["pytester"]
+
 
 @pytest.fixture(params=preset_names())
 def preset(request):

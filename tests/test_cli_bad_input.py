@@ -123,7 +123,7 @@ IN_PROCESS = [
     ("scenario-latin1", ["mission", "{latin1.toml}"], "latin1.toml"),
     ("scenario-dir-toml", ["mission", "{dir.toml}"], "dir.toml"),
     ("scenario-dir", ["mission", "{plain}"], "plain"),
-    ("scenario-empty", ["mission", ""], "FILE"),
+    ("scenario-empty", ["mission", ""], "PATH ''"),
     ("scenario-airframe-binary", ["mission", "{bin_airframe.toml}"], "bin.toml"),
     ("scenario-mission-binary", ["mission", "{bin_mission.toml}"], "mission_file"),
     ("scenario-mission-dir", ["mission", "{dir_mission.toml}"], "mission_file"),
@@ -152,7 +152,8 @@ IN_PROCESS = [
     ("px4-log-onto-dir", [*PX4, "--log", "{dir.npz}"], "--log"),
     ("px4-log-missing-dir", [*PX4, "--log", "/nonexistent/run.npz"], "--log"),
     ("mission-log-onto-dir", ["mission", SQUARE, "--log", "{dir.npz}"], "--log"),
-    ("mission-log-missing-dir", ["mission", SQUARE, "--log", "/nonexistent/run.npz"], "--log"),
+    # A missing directory is made for mission's results (as --report-dir's); under a file it cannot be.
+    ("mission-log-under-a-file", ["mission", SQUARE, "--log", "{afile}/run.npz"], "--log"),
     ("mission-junit-onto-dir", ["mission", SQUARE, "--junit", "{plain}"], "--junit"),
     ("mission-report-dir-file", ["mission", SQUARE, "--report-dir", "{afile}"], "--report-dir"),
     ("mission-report-dir-empty", ["mission", SQUARE, "--report-dir", ""], "--report-dir"),

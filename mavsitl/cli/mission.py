@@ -1,8 +1,13 @@
-"""`mavsitl mission FILE`: the command line of the scripted missions (:mod:`mavsitl.scenario`).
+"""`mavsitl mission PATH...`: the command line of the scripted missions (:mod:`mavsitl.scenario`).
 
-Exit codes: 0 every check passed and the run completed; 1 a check failed, an action was not answered
-as expected, the vehicle crashed or diverged, the autopilot failed, or the time limit passed; 2 a bad
-scenario file or option (one line on stderr, no traceback).
+One run prints its actions and checks; a suite (several files, a directory, a glob, ``--seeds``)
+runs in a process pool (``--jobs``) or on a Dask cluster (``--dask``), shows its progress, and ends
+with a summary table, the statistics of each sweep and the command that re-runs each failed run.
+
+Exit codes: 0 every run passed; 1 a check failed, an action was not answered as expected, the vehicle
+crashed or diverged, the autopilot failed, or the time limit passed (in any run); 2 a bad scenario
+file or option (one line on stderr, no traceback; in a suite, the other files still run and the bad
+one is an errored testcase in the JUnit file).
 """
 
 from __future__ import annotations
@@ -10,8 +15,11 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
+from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 from mavsitl.cli import (
     UserError,
@@ -26,30 +34,38 @@ from mavsitl.files import write_atomically
 from mavsitl.scenario import (
     ExternalAutopilot,
     Scenario,
-    build_report,
     check_external,
     check_line,
-    evaluate_checks,
     junit_xml,
-    load_scenario,
-    run_scenario,
     write_log,
     write_plot,
 )
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("file", metavar="FILE", help="scenario file (TOML; see docs/scenarios.md)")
+    p.add_argument("paths", nargs="+", metavar="PATH",
+                   help="scenario files (TOML; see docs/scenarios.md), directories (every scenario *.toml "
+                        "below, sorted) or globs")
+    p.add_argument("--jobs", "-j", type=int, default=None, metavar="N",
+                   help="runs at a time, each in a process of its own (default: the number of cores)")
+    p.add_argument("--seeds", default=None, metavar="A..B|A,B,...",
+                   help="run each scenario once per seed (over the files' own seeds)")
+    p.add_argument("--dask", default=None, metavar="ADDRESS",
+                   help="send the runs to the Dask scheduler at ADDRESS (tcp://host:8786; needs "
+                        "pip install 'mavsitl[dask]'); results come back, files are written here")
+    p.add_argument("--quiet", "-q", action="store_true",
+                   help="no progress and no per-run lines; the summary and the result only")
     p.add_argument("--report-dir", default=None, metavar="DIR",
                    help="write DIR/<name>.report.json and DIR/index.html, one self-contained page of every "
                         "run reported to DIR (and DIR/<name>.png with --plot); created if missing")
-    p.add_argument("--junit", default=None, metavar="FILE", help="write JUnit XML (one testcase per check)")
+    p.add_argument("--junit", default=None, metavar="FILE",
+                   help="write JUnit XML: a testsuite per scenario and seed, a testcase per check")
     p.add_argument("--log", default=None, metavar="FILE",
                    help="write the log of the run; .npz, .csv, .mcap or .tlog (docs/logs.md)")
     p.add_argument("--plot", action="store_true",
                    help="write a PNG of the run's panels: track, altitude, speed, tilt, estimator, motors, "
                         "battery, wind, events (needs matplotlib: pip install mavsitl[plot])")
-    p.add_argument("--seed", type=int, default=None, help="override the scenario's seed")
+    p.add_argument("--seed", type=int, default=None, help="override the scenario's seed (one run per file)")
     p.add_argument("--speed", default=None, metavar="X|max",
                    help="override the scenario's pacing: a factor of real time, or 'max' (the default)")
     g = p.add_argument_group(
@@ -101,83 +117,129 @@ def external_from_args(args: argparse.Namespace, scn: Scenario) -> ExternalAutop
                              gcs_bind=gcs_bind, command=args.autopilot_cmd, connect_timeout_s=timeout_s)
 
 
+def _default_jobs() -> int:
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+def _output_dir(value: str | None, opt: str) -> Path | None:
+    """A directory the results go to, created with its parents (refused if it is a file)."""
+    if value is None:
+        return None
+    if not value:
+        raise UserError(f"{opt}: expected a directory name, got ''")
+    d = Path(value).expanduser()
+    if d.exists() and not d.is_dir():
+        raise UserError(f"{opt}: {value} is a file, expected a directory")
+    try:
+        d.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UserError(f"{opt}: {value}: {exc.strerror or exc}") from None
+    return d
+
+
+def _output_file(value: str | None, opt: str) -> None:
+    """A result file: its directory is created (as --report-dir's is), then checked writable."""
+    if value:
+        parent = Path(value).expanduser().parent
+        if parent.exists() and not parent.is_dir():
+            raise UserError(f"{opt}: {parent} is a file, expected a directory")
+        if not parent.exists():
+            _output_dir(str(parent), opt)
+    check_output_file(value, opt)
+
+
 def main(args: argparse.Namespace) -> int:
-    # The options first (no file read yet), then the file, then what the results are written to: all
-    # before the flight, so that a bad one is one line now, not a run whose results are lost.
+    # The options first (no file read yet), then the files, then what the results are written to: all
+    # before the first flight, so that a bad one is one line now, not a suite whose results are lost.
+    from mavsitl.config import ConfigError
+    from mavsitl.scenario.spec import parse_seeds
+    from mavsitl.scenario.suite import expand_paths, plan
+
     if args.seed is not None:
         check_seed(args.seed)
+        if args.seeds is not None:
+            raise UserError("--seed and --seeds: give one (--seeds A..B runs each scenario once per seed)")
+    try:
+        seeds = (args.seed,) if args.seed is not None else (
+            None if args.seeds is None else parse_seeds(args.seeds, "--seeds"))
+    except ConfigError as exc:
+        raise UserError(str(exc)) from None
+    if args.jobs is not None and args.jobs < 1:
+        raise UserError(f"--jobs: expected a number of processes >= 1, got {args.jobs}")
+    if args.dask is not None and not args.dask.strip():
+        raise UserError("--dask: expected a scheduler address (tcp://host:8786), got ''")
     speed: float | None | str = "scenario" if args.speed is None else parse_speed(args.speed)
-    if args.file == "":
-        raise UserError("FILE: expected a scenario file, got ''")
-    scn = load_scenario(args.file)
+    files, problems, skipped = expand_paths(args.paths)
+    if problems:
+        raise UserError("; ".join(problems))
+    _output_file(args.junit, "--junit")
+    _output_file(args.log, "--log")
+    check_log_output(args.log, "--log")
+    report_dir = _output_dir(args.report_dir, "--report-dir")
+
+    plot = args.plot or report_dir is not None
+    jobs, load_errors = plan(files, seeds=seeds, speed=speed, plot=plot)
+    if len(jobs) + len(load_errors) == 1:
+        if load_errors:
+            _write_junit(args.junit, [], load_errors)
+            raise UserError(load_errors[0].message)
+        return _single(args, jobs[0], report_dir)
+    return _suite(args, jobs, load_errors, skipped, report_dir)
+
+
+def _single(args: argparse.Namespace, job: Any, report_dir: Path | None) -> int:
+    """One run, in this process: its actions and checks line by line, as before there were suites."""
+    import threading
+
+    from mavsitl.scenario.api import run
+
+    scn = job.scenario
     external = external_from_args(args, scn)
     if external is not None:
         check_external(scn)
-    check_output_file(args.junit, "--junit")
-    check_log_output(args.log, "--log")
-    report_dir = None
-    if args.report_dir is not None:
-        if not args.report_dir:
-            raise UserError("--report-dir: expected a directory name, got ''")
-        report_dir = Path(args.report_dir).expanduser()
-        if report_dir.exists() and not report_dir.is_dir():
-            raise UserError(f"--report-dir: {args.report_dir} is a file, expected a directory")
-        try:
-            report_dir.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise UserError(f"--report-dir: {args.report_dir}: {exc.strerror or exc}") from None
-
-    pace = scn.speed if speed == "scenario" else speed
+    pace = scn.speed if job.speed == "scenario" else job.speed
     print(f"mavsitl mission {scn.path}: '{scn.name}', airframe {scn.airframe.name} ({scn.level}), seed "
-          f"{scn.spec.seed if args.seed is None else args.seed}, "
-          f"{'as fast as possible' if pace is None else f'{pace:g}x real time'}"
+          f"{job.seed}, {'as fast as possible' if pace is None else f'{pace:g}x real time'}"
           + ("" if external is None else f", external autopilot on {external.hil_uri} (instance "
              f"{external.instance}), its telemetry on UDP "
              f"{external.gcs_address[0]}:{external.gcs_address[1]}"),
           flush=True)
-    import threading
-
+    for n in scn.notes:
+        print(f"  note: {n}")
     stop = threading.Event()
     with stop_on_sigterm(stop.set):
-        run = run_scenario(scn, seed=args.seed, speed=speed, external=external, stop=stop)
-    checks = evaluate_checks(scn, run)
-    report = build_report(scn, run, checks)
-
-    for a in run.actions:
+        res = run(scn, seed=job.seed, speed=job.speed, external=external, stop=stop)
+    run_rec, checks = res.run, res.checks
+    for q, v in res.draw.items():
+        print(f"  drawn: {q} = {v:.6g}")
+    for a in run_rec.actions:
         when = "never" if a.fired_s is None else f"t = {a.fired_s:8.3f} s"
         answer = "" if a.accepted is None else ("accepted" if a.accepted else f"rejected: {a.reason}")
         flag = "" if a.as_expected else f"   <-- expected {a.expect}"
         print(f"  {when}  {a.do} ({a.trigger}) {answer}{flag}")
-    problems = run.run_problems()
-    print(f"{'PASS' if not problems else 'FAIL'}  {'run':<28} {run.outcome.name.lower():>14}"
+    problems = run_rec.run_problems()
+    print(f"{'PASS' if not problems else 'FAIL'}  {'run':<28} {run_rec.outcome.name.lower():>14}"
           + (f"  [{'; '.join(problems)}]" if problems else ""))
     for c in checks:
         print(check_line(c))
-    n_fail = sum(not c.passed for c in checks)
-    print(f"run: {run.outcome.value} at t = {run.t_end_s:.3f} s simulated (end: {scn.spec.end}), "
-          f"{run.wall_s:.2f} s wall, real-time factor {run.real_time_factor:.1f}")
-
+    print(f"run: {run_rec.outcome.value} at t = {run_rec.t_end_s:.3f} s simulated (end: {scn.spec.end}), "
+          f"{run_rec.wall_s:.2f} s wall, real-time factor {run_rec.real_time_factor:.1f}")
+    report = res.report()
     try:
         if args.log is not None:
             try:
-                write_log(args.log, run.log, scn=scn, run=run, checks=checks)
+                write_log(args.log, run_rec.log, scn=res.scenario, run=run_rec, checks=checks)
             except ValueError as exc:
                 raise UserError(f"--log: {exc}") from None
             print(f"log: {args.log}")
-        if report_dir is not None:
-            rpath = report_dir / f"{scn.name}.report.json"
-            text = json.dumps(report, indent=2, allow_nan=False).encode()
-            write_atomically(rpath, lambda fh: fh.write(text))
-            print(f"report: {rpath}")
-        if args.junit is not None:
-            xml = junit_xml(scn, run, checks)
-            write_atomically(args.junit, lambda fh: fh.write(xml))
-            print(f"junit: {args.junit}")
         png, no_png = None, ""
         if args.plot or report_dir is not None:
-            ppath = (report_dir or Path(".")) / f"{scn.name}.png" if args.plot else None
+            ppath = (report_dir or Path(".")) / f"{res.name}.png" if args.plot else None
             try:
-                png = write_plot(ppath, scn, run, checks)
+                png = write_plot(ppath, res.scenario, run_rec, checks)
                 if ppath is not None:
                     print(f"plot: {ppath}")
             except ImportError:
@@ -185,14 +247,139 @@ def main(args: argparse.Namespace) -> int:
                 if args.plot:
                     print(f"mavsitl mission: --plot: {no_png}; no plot written", file=sys.stderr)
         if report_dir is not None:
+            print(f"report: {_write_report(report_dir, res.name, report)}")
             from mavsitl.report import write_html
 
-            page = write_html(report_dir, report, png, no_png)
-            print(f"report: {page}")
+            print(f"report: {write_html(report_dir, report, png, no_png)}")
+        if args.junit is not None:
+            xml = junit_xml(res.scenario, run_rec, checks, draw=res.draw)
+            write_atomically(args.junit, lambda fh: fh.write(xml))
+            print(f"junit: {args.junit}")
     except OSError as exc:
         raise UserError(f"writing the results: {exc}") from None
 
+    n_fail = len(res.failed_checks)
     passed = report["passed"]
+    why = f"; {report['verdict']}" if report["verdict"] else ""
     print(f"result: {'PASSED' if passed else 'FAILED'} ({len(checks) - n_fail} of {len(checks)} checks passed"
-          + ("" if not problems else "; the run failed") + ")")
+          + ("" if not problems else "; the run failed") + why + ")")
     return 0 if passed else 1
+
+
+def _write_report(report_dir: Path, run_name: str, report: dict) -> Path:
+    path = report_dir / f"{run_name}.report.json"
+    text = json.dumps(report, indent=2, allow_nan=False).encode()
+    write_atomically(path, lambda fh: fh.write(text))
+    return path
+
+
+def _write_junit(path: str | None, outcomes: Sequence[Any], load_errors: Sequence[Any]) -> None:
+    if path is None:
+        return
+    import xml.etree.ElementTree as ET
+
+    from mavsitl.scenario.results import junit_document, junit_error_suite
+
+    suites = [junit_error_suite(e.file, e.name, e.message) for e in load_errors]
+    for o in sorted(outcomes, key=lambda o: o.index):
+        suites.append(ET.fromstring(o.junit) if o.junit else
+                      junit_error_suite(o.file, o.name, o.error or "the run gave no result"))
+    xml = junit_document(suites)
+    write_atomically(path, lambda fh: fh.write(xml))
+
+
+def _rerun_command(args: argparse.Namespace, o: Any) -> str:
+    import shlex
+
+    extra = "" if args.speed is None else f" --speed {shlex.quote(args.speed)}"
+    return f"mavsitl mission {shlex.quote(o.file)} --seed {o.seed}{extra}"
+
+
+def _suite(args: argparse.Namespace, jobs: list, load_errors: list, skipped: list[str],
+           report_dir: Path | None) -> int:
+    import threading
+
+    from mavsitl.cli.suite_display import SuiteProgress, print_statistics, print_summary
+    from mavsitl.config import ConfigError
+    from mavsitl.scenario.suite import execute, statistics
+
+    if args.log is not None:
+        raise UserError(f"--log: one log file for {len(jobs)} runs; log one run (one file and --seed N; "
+                        "the summary prints the command that re-runs a failed one)")
+    external = external_from_args(args, jobs[0].scenario) if jobs else None
+    if external is not None:
+        if args.dask is not None:
+            raise UserError("--dask: an external autopilot runs on this machine's HIL port; "
+                            "fly it without --dask")
+        raise UserError(f"--autopilot px4: one run at a time on one HIL port; give one scenario and one seed "
+                        f"(this suite has {len(jobs)} runs)")
+    workers = 1 if args.dask is not None else (args.jobs or _default_jobs())
+    n_scn = len({j.scenario.name for j in jobs})
+    where = f"on the Dask cluster at {args.dask}" if args.dask else f"{min(workers, len(jobs))} at a time"
+    print(f"mavsitl mission: {len(jobs)} runs of {n_scn} scenarios, {where}"
+          + (f"; {len(load_errors)} files could not be loaded" if load_errors else ""), flush=True)
+    if not args.quiet:
+        for s in skipped:
+            print(f"  {s}")
+    for e in load_errors:
+        print(f"ERROR {e.file}: {e.message}", file=sys.stderr)
+
+    stop = threading.Event()
+    outcomes = []
+    progress = SuiteProgress(len(jobs), min(workers, len(jobs)) if args.dask is None else None,
+                             quiet=args.quiet)
+    try:
+        with stop_on_sigterm(stop.set):
+            for o in execute(jobs, workers=workers, dask=args.dask, stop=stop):
+                outcomes.append(o)
+                progress.finished(o)
+                if report_dir is not None and o.report is not None:
+                    _write_report(report_dir, o.name, o.report)
+    except ConfigError as exc:
+        raise UserError(str(exc)) from None
+    except KeyboardInterrupt:
+        stop.set()
+    finally:
+        progress.close()
+    if len(outcomes) < len(jobs):
+        print(f"stopped: {len(jobs) - len(outcomes)} of {len(jobs)} runs did not run", file=sys.stderr)
+
+    try:
+        if report_dir is not None:
+            from mavsitl.report import write_html
+
+            page = None
+            for o in sorted(outcomes, key=lambda o: o.index):
+                if o.report is not None:
+                    page = write_html(report_dir, o.report, o.png, o.png_problem)
+            if page is not None:
+                print(f"report: {page}")
+        if args.plot:
+            for o in outcomes:
+                if o.png is not None:
+                    ppath = (report_dir or Path(".")) / f"{o.name}.png"
+                    png = o.png
+                    write_atomically(ppath, lambda fh, png=png: fh.write(png))
+        _write_junit(args.junit, outcomes, load_errors)
+        if args.junit is not None:
+            print(f"junit: {args.junit}")
+    except OSError as exc:
+        raise UserError(f"writing the results: {exc}") from None
+
+    print_summary(outcomes, load_errors)
+    stats = statistics(outcomes)
+    print_statistics(stats)
+    failed = [o for o in sorted(outcomes, key=lambda o: o.index) if not o.passed]
+    if failed:
+        print("re-run a failed run alone:")
+        for o in failed[:20]:
+            print(f"  {_rerun_command(args, o)}")
+        if len(failed) > 20:
+            print(f"  ... and {len(failed) - 20} more (each report names its seed)")
+    n_ok = len(outcomes) - len(failed)
+    ok = not failed and not load_errors and len(outcomes) == len(jobs)
+    print(f"result: {'PASSED' if ok else 'FAILED'} ({n_ok} of {len(jobs)} runs passed"
+          + (f"; {len(load_errors)} files could not be loaded" if load_errors else "") + ")")
+    if load_errors:
+        return 2
+    return 0 if ok else 1
