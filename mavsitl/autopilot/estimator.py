@@ -329,13 +329,17 @@ def _uncorrelate(P: np.ndarray, i: int, var: float) -> None:
 class Estimate:
     """What the controllers read: NED position, velocity, acceleration, attitude and body rates."""
 
-    __slots__ = ("p_ned_m", "v_ned_m_s", "a_ned_m_s2", "q_nb_wxyz", "w_frd_rad_s", "valid", "t_us")
+    __slots__ = ("pvq", "p_ned_m", "v_ned_m_s", "a_ned_m_s2", "q_nb_wxyz", "w_frd_rad_s", "valid", "t_us")
 
     def __init__(self) -> None:
-        self.p_ned_m = np.zeros(3)
-        self.v_ned_m_s = np.zeros(3)
+        # p, v, q are views of one array laid out as the filter's X[0:10], so that publishing the
+        # estimate is one copy per tick.
+        self.pvq = np.zeros(10)
+        self.pvq[6] = 1.0
+        self.p_ned_m = self.pvq[0:3]
+        self.v_ned_m_s = self.pvq[3:6]
         self.a_ned_m_s2 = np.zeros(3)
-        self.q_nb_wxyz = np.array([1.0, 0.0, 0.0, 0.0])
+        self.q_nb_wxyz = self.pvq[6:10]
         self.w_frd_rad_s = np.zeros(3)
         self.valid = False
         self.t_us = 0
@@ -546,9 +550,7 @@ class Ekf:
             if gps is not None:
                 self._fuse_gps(gps, t_us - int(prm.EKF2_GPS_DELAY * 1000))
                 shift_history(X, pv_before, self._hist_pv)
-        est.p_ned_m[:] = X[0:3]
-        est.v_ned_m_s[:] = X[3:6]
-        est.q_nb_wxyz[:] = X[6:10]
+        est.pvq[:] = X[0:10]
         est.valid = True
         est.t_us = t_us
         return est

@@ -24,20 +24,13 @@ def advance_block(vehicle: Any, sensors: Any, block_us: int) -> tuple[Any, Any, 
     v, s = vehicle, sensors
     dt = v.dt_us
     t_end = v.t_us + block_us
-    imu = mag = baro = gps = None
+    got = [None, None, None, None]  # the newest of each sensor in the block
+    update_into = s.update_into
     while True:
-        if s.next_event_us() <= v.t_us:
-            r = s.update(v)
-            if r.imu is not None:
-                imu = r.imu
-            if r.mag is not None:
-                mag = r.mag
-            if r.baro is not None:
-                baro = r.baro
-            if r.gps is not None:
-                gps = r.gps
         t = v.t_us
+        if s.next_event_us() <= t:
+            update_into(v, got)
         if t >= t_end:
-            return imu, mag, baro, gps
+            return got[0], got[1], got[2], got[3]
         n = (min(t_end, s.next_event_us()) - t + dt - 1) // dt
         v.step(n if n > 0 else 1)

@@ -421,6 +421,25 @@ def rk4_steps(x, inp, dt, nsteps, P, A5, aux, W, status_out):
     return nsteps
 
 
+@njit(cache=True)
+def set_rotor_inputs(u, chan, rotor_u, scale, inp_rotors):
+    """rotor_u[chan[i]] = u[i] clamped to [0, 1] (NaN stays NaN), 0 for a rotor without a channel in
+    u; inp_rotors = rotor_u·scale. The commands of MavFull (scale: volts) and MavSimple (rad/s)."""
+    n = rotor_u.shape[0]
+    m = min(u.shape[0], n)
+    if m < n:
+        rotor_u[:] = 0.0
+    for i in range(m):
+        x = u[i]
+        if x < 0.0:
+            x = 0.0
+        elif x > 1.0:
+            x = 1.0
+        rotor_u[chan[i]] = x
+    for j in range(n):
+        inp_rotors[j] = rotor_u[j] * scale
+
+
 @njit(cache=True, parallel=True)
 def rk4_step_batch(X, INP, dt, P, A5, AUX, WB, STATUS):
     """One RK4 step for each row of X (N vehicles of one airframe), same code as rk4_step.

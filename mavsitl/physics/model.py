@@ -235,9 +235,15 @@ class Vehicle:
     def set_motor_commands(self, u_channels: np.ndarray) -> None:
         """Normalized commands per autopilot output channel (PX4 order), each clamped to [0, 1]; a
         rotor whose channel is not given gets 0. u = 1 is the supply voltage (see set_supply_voltage)."""
-        # Called once per 4 ms block: ufuncs into preallocated buffers (1.8 µs) instead of np.clip and
-        # fresh arrays (3.6 µs, 5 % of a Simulator tick).
-        u = np.asarray(u_channels, dtype=float)[: self.n]
+        # Called once per 4 ms block: one kernel call for MavFull and MavSimple (the six ufuncs and
+        # indexings it replaces were 5 % of a Simulator tick).
+        u = np.asarray(u_channels, dtype=float)
+        if self.level != "base" and u.ndim == 1:
+            scale = self._u_volts if self.level == "full" else self._u_omega
+            K.set_rotor_inputs(u, self._chan, self._rotor_u, scale, self._inp_rotors)
+            self._commanded = True
+            return
+        u = u[: self.n]
         rotor_u = self._rotor_u
         if len(u) < self.n:
             rotor_u[:] = 0.0

@@ -121,18 +121,29 @@ class SensorSuite:
 
     def update(self, truth) -> SensorReadings:
         """Samples that became available at ``truth.t_us``."""
-        t = truth.t_us
-        if t < self._next_event:
+        if truth.t_us < self._next_event:
             return NOTHING
         got = [None, None, None, None]
+        self._poll(truth, got, True)
+        return SensorReadings(*got)
+
+    def update_into(self, truth, got: list) -> None:
+        """:meth:`update`, for the engine's block: each new sample (imu, mag, baro, gps) replaces
+        ``got[i]``, the others are left as they are (no SensorReadings per sensor instant)."""
+        if truth.t_us >= self._next_event:
+            self._poll(truth, got, False)
+
+    def _poll(self, truth, got: list, keep_none: bool) -> None:
+        t = truth.t_us
         nxt = NEVER_US
         for i, c in self._slots:
             if c.next_event_us <= t:
-                got[i] = c.poll(t, truth)
+                sample = c.poll(t, truth)
+                if sample is not None or keep_none:
+                    got[i] = sample
             if c.next_event_us < nxt:
                 nxt = c.next_event_us
         self._next_event = nxt
-        return SensorReadings(*got)
 
     @property
     def latest(self) -> SensorReadings:
