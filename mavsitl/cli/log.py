@@ -54,7 +54,11 @@ def main(args: argparse.Namespace) -> int:
     try:
         data = read_log(src)
     except (ValueError, OSError, KeyError, EOFError, zipfile.BadZipFile) as exc:
-        raise UserError(f"FILE: {args.file}: cannot read it as a log ({exc})") from None
+        text = str(exc)
+        # The readers' own messages name the file already ("'x.tlog': not a MAVLink telemetry log").
+        if str(src) in text:
+            raise UserError(f"FILE: {text}") from None
+        raise UserError(f"FILE: {args.file}: cannot read it as a log ({text})") from None
     if args.to is None:
         s = summarize(data)
         print(json.dumps(_clean(s), indent=2, allow_nan=False) if args.json

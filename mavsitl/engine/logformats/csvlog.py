@@ -10,11 +10,14 @@ booleans as 0/1.
 
 Rows are buffered in a structured chunk and written as one text block every ``flush_rows`` rows (1 s
 at 50 Hz) — the formatting is done per chunk, not per row. A SIGKILL loses the rows of the current
-chunk and may leave the last line cut short (the readers in mavsitl drop a short last line).
+chunk and may leave the last line cut short (the readers in mavsitl drop a last line with no newline).
+``close()`` rewrites ``run.meta.json`` with ``"closed": true`` and the line count of every file, so a
+reader tells a closed log from a killed run's, even one cut on a line boundary.
 """
 
 from __future__ import annotations
 
+import json
 import os
 from collections.abc import Mapping
 from pathlib import Path
@@ -60,6 +63,20 @@ class _CsvFile:
         self.i += 1
         self.n += 1
 
+    def add_block(self, columns: tuple, k: int) -> None:
+        done = 0
+        names = self.schema.names
+        while done < k:
+            if self.i == len(self.buf):
+                self.flush()
+            m = min(k - done, len(self.buf) - self.i)
+            part = self.buf[self.i: self.i + m]
+            for name, a in zip(names, columns, strict=True):
+                part[name] = a[done: done + m]
+            self.i += m
+            self.n += m
+            done += m
+
     def flush(self) -> None:
         if not self.i:
             return
@@ -92,6 +109,7 @@ class _CsvFile:
 
 class CsvLogWriter(StreamingWriter):
     suffix = ".csv"
+    batch_samples = True  # one file per stream: a batch after its rows changes no file's order
 
     def __init__(self, path: str | os.PathLike[str], schema: LogSchema,
                  metadata: Mapping[str, Any] | None = None, *,
@@ -114,8 +132,15 @@ class CsvLogWriter(StreamingWriter):
                 f.fh.close()
             raise ValueError(f"log file {str(path)!r}: {exc.strerror or exc}") from None
 
-    def _write_meta(self) -> None:
+    def _write_meta(self, closed: bool = False) -> None:
         text = self.metadata_text()
+        if closed:
+            # What tells a closed log from a killed run's (whose last chunk may end on a whole line):
+            # the close says so, with the count of each file's lines for the reader to check.
+            doc = json.loads(text)
+            doc["closed"] = True
+            doc["counts"] = {"rows": self._rows.n, **{k: f.n for k, f in self._streams.items()}}
+            text = json.dumps(doc, ensure_ascii=False, allow_nan=False)
         write_atomically(self.meta_path, lambda fh: fh.write(text.encode()))
 
     def add(self, values: tuple) -> None:
@@ -131,6 +156,18 @@ class CsvLogWriter(StreamingWriter):
         f.add(values)  # type: ignore[union-attr]
         self.sample_counts[stream] += 1
 
+    def add_samples(self, stream: str, columns: tuple) -> None:
+        f = self._streams.get(stream)
+        if f is None:
+            super().add_sample(stream, ())
+        self._check_open("add_samples")
+        if len(columns) != len(f.schema.columns):  # type: ignore[union-attr]
+            raise ValueError(f"log file {str(self.path)!r}: stream {stream!r}: expected "
+                             f"{len(f.schema.columns)} columns, got {len(columns)}")  # type: ignore[union-attr]
+        k = len(columns[0])
+        f.add_block(columns, k)  # type: ignore[union-attr]
+        self.sample_counts[stream] += k
+
     def flush(self) -> None:
         for f in self.files:
             f.flush()
@@ -140,4 +177,4 @@ class CsvLogWriter(StreamingWriter):
             for f in self.files:
                 f.close()
         finally:
-            self._write_meta()
+            self._write_meta(closed=True)

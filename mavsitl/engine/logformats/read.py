@@ -40,6 +40,7 @@ class LogData:
     stream_columns: dict[str, dict[str, dict[str, Any]]]
     events: list[dict] = dataclasses.field(default_factory=list)  # {t_s, severity, text}
     complete: bool = True  # False: a killed run's file (spool, no mcap summary, ...)
+    truncation: str | None = None  # what shows it incomplete ("last line cut short", ...)
 
     @property
     def n(self) -> int:
@@ -82,8 +83,10 @@ def _read_npz(p: Path) -> LogData:
     except (ValueError, OSError):
         doc = {}  # an .npz of the time before the recorder
     meta, cols, scols = _doc_parts(doc)
-    return LogData(p, ".npz", rows, streams, meta, cols, scols, _events_of(meta),
-                   complete=not p.name.endswith(SPOOL_SUFFIX))
+    spool = p.name.endswith(SPOOL_SUFFIX)
+    return LogData(p, ".npz", rows, streams, meta, cols, scols, _events_of(meta), complete=not spool,
+                   truncation="the spool of a run that did not close its log (killed?): every chunk "
+                   "it completed" if spool else None)
 
 
 # .csv ----------------------------------------------------------------------------------------------
@@ -92,22 +95,41 @@ _HEAD = re.compile(r"^(?P<name>[A-Za-z_]\w*)(?:\.(?P<k>\d+))? \[(?P<unit>[^\]]*)
 
 
 def _read_csv_file(p: Path, described: dict[str, dict]) -> tuple[dict[str, np.ndarray], bool]:
-    with open(p, newline="") as fh:
+    try:
+        return _read_csv_text(p, described)
+    except (UnicodeDecodeError, csv.Error) as exc:
+        raise ValueError(f"{str(p)!r}: not a mavsitl .csv log (not CSV text: {exc})") from None
+
+
+def _read_csv_text(p: Path, described: dict[str, dict]) -> tuple[dict[str, np.ndarray], bool]:
+    with open(p, newline="", encoding="utf-8") as fh:
         reader = csv.reader(fh)
         header = next(reader, None)
         if header is None:
-            raise ValueError(f"{str(p)!r}: empty (no header)")
+            raise ValueError(f"{str(p)!r}: empty (not a mavsitl .csv log: no header)")
         slots: list[tuple[str, int | None]] = []
         for h in header:
             m = _HEAD.match(h)
             if m is None:
-                raise ValueError(f"{str(p)!r}: header {h!r} is not '<column> [<unit>]'")
+                raise ValueError(f"{str(p)!r}: not a mavsitl .csv log (header {h[:40]!r} is not "
+                                 "'<column> [<unit>]')")
             slots.append((m["name"], None if m["k"] is None else int(m["k"])))
         lines = [r for r in reader]
+        fh.seek(0, 2)
+        size = fh.tell()
+    with open(p, "rb") as raw:
+        raw.seek(max(size - 1, 0))
+        ends_whole = raw.read(1) == b"\n"
     complete = True
-    if lines and len(lines[-1]) != len(header):
-        lines.pop()  # cut short by a kill
+    # A kill mid-write leaves the last line without its newline, cut anywhere: in a number too, which
+    # keeps the count of fields ("...,0.25" read as "...,0").
+    if lines and (not ends_whole or len(lines[-1]) != len(header)):
+        lines.pop()
         complete = False
+    bad = next((i for i, r in enumerate(lines) if len(r) != len(header)), None)
+    if bad is not None:
+        raise ValueError(f"{str(p)!r}: line {bad + 2} has {len(lines[bad])} values, the header "
+                         f"{len(header)}: not a mavsitl .csv log")
     table = np.array(lines, dtype=object).reshape(len(lines), len(header)) if lines else \
         np.zeros((0, len(header)), dtype=object)
     out: dict[str, np.ndarray] = {}
@@ -134,16 +156,33 @@ def _read_csv(p: Path) -> LogData:
     from mavsitl.engine.logformats.csvlog import meta_path
 
     mp = meta_path(p)
-    doc = json.loads(mp.read_text(encoding="utf-8")) if mp.is_file() else {}
+    try:
+        doc = json.loads(mp.read_text(encoding="utf-8")) if mp.is_file() else {}
+    except (ValueError, UnicodeDecodeError):
+        raise ValueError(f"{str(mp)!r}: not JSON (the metadata of a mavsitl .csv log)") from None
     meta, cols, scols = _doc_parts(doc)
     rows, complete = _read_csv_file(p, cols)
+    why = [] if complete else [f"{p.name}: last line cut short"]
     streams = {}
     for name in scols:
         sp = sibling(p, name, ".csv")
         if sp.is_file():
             streams[name], ok = _read_csv_file(sp, scols[name])
-            complete = complete and ok
-    return LogData(p, ".csv", rows, streams, meta, cols, scols, _events_of(meta), complete)
+            if not ok:
+                why.append(f"{sp.name}: last line cut short")
+        else:
+            why.append(f"{sp.name}: missing")
+    counts = doc.get("counts") or {}
+    if doc and not doc.get("closed"):
+        why.insert(0, "not closed by its run (killed?)")
+    elif counts:
+        got = {"rows": len(rows.get("t_s", ())), **{k: len(v.get("t_s", ())) for k, v in streams.items()}}
+        short = [f"{k} {got.get(k, 0)} of {n}" for k, n in counts.items() if got.get(k, 0) != n]
+        if short:
+            why.append("fewer lines than the run wrote: " + ", ".join(short))
+    data = LogData(p, ".csv", rows, streams, meta, cols, scols, _events_of(meta), not why)
+    data.truncation = "; ".join(why) or None
+    return data
 
 
 # .mcap ---------------------------------------------------------------------------------------------
@@ -154,6 +193,7 @@ def _read_mcap(p: Path) -> LogData:
     from mcap.records import Channel, Footer, Message, Metadata, Schema
     from mcap.stream_reader import StreamReader
 
+    from mavsitl.engine.logformats.mcaplog import _MAGIC as MCAP_MAGIC
     from mavsitl.engine.logformats.mcaplog import STATE_TOPIC
 
     topics: dict[int, str] = {}
@@ -162,7 +202,14 @@ def _read_mcap(p: Path) -> LogData:
     by_topic: dict[str, list[dict]] = {}
     doc: dict = {}
     complete = False
+    broken: str | None = None
+    size = p.stat().st_size
     with open(p, "rb") as fh:
+        magic = fh.read(len(MCAP_MAGIC))
+        if magic != MCAP_MAGIC:
+            raise ValueError(f"{str(p)!r}: not an MCAP file (it does not begin with MCAP's magic bytes)"
+                             if size else f"{str(p)!r}: empty (not an MCAP file)")
+        fh.seek(0)
         try:
             for rec in StreamReader(fh, skip_magic=False).records:
                 if isinstance(rec, Message):
@@ -176,9 +223,15 @@ def _read_mcap(p: Path) -> LogData:
                     doc = json.loads(rec.metadata["json"])  # the last one ("mavsitl.end") wins
                 elif isinstance(rec, Footer):
                     complete = True
-        except (McapError, EOFError, struct_error(), ValueError):
+        except (McapError, EOFError, struct_error(), ValueError, KeyError) as exc:
             complete = False  # a file cut by a kill: every record before the cut
+            broken = f"unreadable after byte {fh.tell()} of {size} ({type(exc).__name__})"
+    if STATE_TOPIC not in topics.values() and not doc:
+        raise ValueError(f"{str(p)!r}: an MCAP file, but not a mavsitl log (no {STATE_TOPIC} channel)")
     meta, cols, scols = _doc_parts(doc)
+    why = [] if complete else ["no summary and footer: not closed by its run (killed?)"]
+    if broken:
+        why.append(broken)
 
     def arrays(msgs: list[dict], described: dict) -> dict[str, np.ndarray]:
         names = list(described) or (list(msgs[0]) if msgs else [])
@@ -199,7 +252,8 @@ def _read_mcap(p: Path) -> LogData:
 
     rows = arrays(by_topic.get(STATE_TOPIC, []), cols)
     streams = {name: arrays(by_topic.get(f"/mavsitl/{name}", []), scols[name]) for name in scols}
-    return LogData(p, ".mcap", rows, streams, meta, cols, scols, _events_of(meta), complete)
+    return LogData(p, ".mcap", rows, streams, meta, cols, scols, _events_of(meta), complete,
+                   "; ".join(why) or None)
 
 
 def struct_error() -> type[Exception]:
@@ -222,21 +276,24 @@ def parse_header(text: str) -> dict[str, Any]:
     for key, value in re.findall(r"(\w+)=(\S+)", m["rest"]):
         meta[key] = value
     if "seed" in meta:
-        meta["seed"] = int(meta["seed"])
+        meta["seed"] = int(meta["seed"]) if re.fullmatch(r"-?\d+", meta["seed"]) else None
     if "model" in meta:
         meta["model_level"] = meta.pop("model")
-    if "home" in meta:
-        lat, lon, alt = (float(x) for x in meta["home"].split(","))
-        meta["home"] = {"lat_deg": lat, "lon_deg": lon, "alt_msl_m": alt}
-    if "start_unix_us" in meta:
-        meta["start_unix_us"] = int(meta["start_unix_us"])
+    try:
+        if "home" in meta:
+            lat, lon, alt = (float(x) for x in meta["home"].split(","))
+            meta["home"] = {"lat_deg": lat, "lon_deg": lon, "alt_msl_m": alt}
+        if "start_unix_us" in meta:
+            meta["start_unix_us"] = int(meta["start_unix_us"])
+    except ValueError:
+        raise ValueError(f"the header text {text!r} is not one mavsitl writes") from None
     return meta
 
 
 def _read_tlog(p: Path) -> LogData:
     from pymavlink import mavutil
 
-    from mavsitl.engine.logformats.tlog import SIM_COMPONENT
+    from mavsitl.engine.logformats.tlog import END_TEXT, SIM_COMPONENT
     from mavsitl.geodesy import Home, LocalFrame
 
     conn = mavutil.mavlink_connection(str(p), dialect="common")
@@ -251,17 +308,26 @@ def _read_tlog(p: Path) -> LogData:
     meta: dict[str, Any] = {}
     touchdowns: list[dict] = []
     t0 = None
-    complete = True
+    known = bad = end_pos = 0
+    ended = False
+    broken: str | None = None
     try:
         while True:
-            m = conn.recv_match()
+            try:
+                m = conn.recv_match()
+            except Exception as exc:  # noqa: BLE001 — pymavlink's reader on a cut frame: what came before
+                broken = f"unreadable frame near byte {conn.f.tell()}: {exc}"
+                break
             if m is None:
                 break
             kind = m.get_type()
             ts_us = int(round(m._timestamp * 1e6))
             if kind == "BAD_DATA":
-                complete = False
+                bad += 1
                 continue
+            if not kind.startswith("UNKNOWN"):
+                known += 1
+                end_pos = conn.f.tell()
             if kind == "HIL_STATE_QUATERNION":
                 truth.append(m)
             elif kind == "HIL_ACTUATOR_CONTROLS":
@@ -287,6 +353,8 @@ def _read_tlog(p: Path) -> LogData:
                     if text.startswith("mavsitl ") and " log: " in text and not meta:
                         meta = parse_header(text)
                         t0 = meta.get("start_unix_us")
+                    elif text.startswith(END_TEXT):
+                        ended = True
                     elif text.startswith("mavsitl touchdown "):
                         td = dict(re.findall(r"(\w+)=([\d.]+)", text))
                         touchdowns.append({"t_s": float(td.get("t", "nan")),
@@ -294,10 +362,22 @@ def _read_tlog(p: Path) -> LogData:
                                            "crashed": text.endswith("crashed")})
                 else:
                     events.append({"t_us_unix": ts_us, "severity": int(m.severity), "text": text})
-    except Exception:  # noqa: BLE001 — pymavlink's reader on a truncated frame: what came before
-        complete = False
     finally:
         conn.close()
+    size = p.stat().st_size
+    if not known:
+        # Random bytes parse as a few frames of unknown ids (no CRC to check them by) among BAD_DATA.
+        raise ValueError(f"{str(p)!r}: not a MAVLink telemetry log (no MAVLink message in its {size} "
+                         "bytes)" if size else f"{str(p)!r}: empty (not a MAVLink telemetry log)")
+    why = []
+    if meta and not ended:
+        why.append("no end record: not closed by its run (killed?)")
+    if 0 < size - end_pos <= 8 + 280:  # a timestamp and at most one MAVLink 2 frame
+        why.append(f"its last {size - end_pos} bytes are part of a frame (cut mid-write)")
+    elif bad:
+        why.append(f"{bad} unreadable stretch{'es' if bad > 1 else ''} of bytes")
+    if broken:
+        why.append(broken)
     frame = LocalFrame(Home(**meta["home"]) if "home" in meta else Home())
     n = len(truth)
     rows: dict[str, np.ndarray] = {
@@ -336,4 +416,4 @@ def _read_tlog(p: Path) -> LogData:
                 "fix_type": np.array([g.fix_type for g in gps], dtype=np.int64),
                 "satellites_visible": np.array([g.satellites_visible for g in gps], dtype=np.int64)},
     }
-    return LogData(p, ".tlog", rows, streams, meta, {}, {}, events, complete)
+    return LogData(p, ".tlog", rows, streams, meta, {}, {}, events, not why, "; ".join(why) or None)

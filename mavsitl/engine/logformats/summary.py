@@ -39,7 +39,8 @@ def summarize(data: LogData) -> dict[str, Any]:
     r, meta = data.rows, data.metadata
     t = r.get("t_s", np.zeros(0))
     out: dict[str, Any] = {
-        "file": str(data.path), "format": data.format, "complete": data.complete, "rows": data.n,
+        "file": str(data.path), "format": data.format, "complete": data.complete,
+        "truncation": data.truncation, "rows": data.n,
         "duration_s": float(t[-1] - t[0]) if len(t) > 1 else 0.0,
         "t_start_s": float(t[0]) if len(t) else None, "t_end_s": float(t[-1]) if len(t) else None,
         "mavsitl_version": meta.get("mavsitl_version"), "airframe": meta.get("airframe"),
@@ -97,8 +98,16 @@ def format_summary(s: dict[str, Any], max_events: int = 20) -> str:
     def f(x: Any, fmt: str = ".2f", unit: str = "") -> str:
         return "n/a" if x is None else f"{x:{fmt}}{unit}"
 
-    lines = [f"{s['file']}: {s['format']} log, {s['rows']} rows"
-             + ("" if s["complete"] else " (incomplete: the run was killed before it closed the file)"),
+    head = f"{s['file']}: {s['format']} log, {s['rows']} rows"
+    if not s["complete"]:
+        # How much there is: the rows, to which simulated time, and the samples of each stream.
+        read = f"read {s['rows']} rows"
+        if s["t_end_s"] is not None:
+            read += f" to t = {s['t_end_s']:.2f} s"
+        samples = ", ".join(f"{k} {v['samples']}" for k, v in s["sensors"].items())
+        head += (f" -- TRUNCATED ({s.get('truncation') or 'not closed by its run'}); {read}"
+                 + (f", samples {samples}" if samples else ""))
+    lines = [head,
              f"  duration     {f(s['duration_s'], '.3f', ' s')} simulated (t = {f(s['t_start_s'], '.3f')} "
              f"to {f(s['t_end_s'], '.3f')} s)",
              f"  airframe     {s['airframe'] or 'n/a'} (model {s['model_level'] or 'n/a'}), autopilot "

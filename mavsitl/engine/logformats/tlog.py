@@ -13,7 +13,9 @@ What it holds:
 - when nothing hands frames over (``vehicle_frames`` False: a mission, ``--no-gcs``, PX4 over HIL,
   which talks to ground stations itself), a HEARTBEAT at 1 Hz, ATTITUDE and GLOBAL_POSITION_INT at
   the log rate made from the rows (the estimate where the autopilot gives one, else the truth), from
-  system 1, component 1, so a replay still shows the vehicle;
+  component 1 of ``system_id``, so a replay still shows the vehicle. ``system_id`` is the vehicle's:
+  1 + the instance (``--instance N``), as PX4's MAV_SYS_ID and the built-in vehicle's GCS link, and
+  every frame written here carries it, so two instances' logs replay as two vehicles;
 - from component 51 (the simulator's id on the HIL link, as jMAVSim): the truth as
   HIL_STATE_QUATERNION at the log rate (acceleration: the difference of the velocities of two rows),
   the motor commands applied as HIL_ACTUATOR_CONTROLS (mode 128 when armed), and the sensor samples
@@ -22,7 +24,8 @@ What it holds:
   encoders of the HIL link (:class:`mavsitl.link.hil.HilCodec`), so units and saturation are PX4's;
 - a STATUSTEXT from component 51 first, ``mavsitl <version> log: airframe=... model=... seed=...
   autopilot=... rotors=... home=lat,lon,alt start_unix_us=...`` (in 50-byte chunks with an id), and
-  a STATUSTEXT per touchdown at the end (``mavsitl log`` reads them).
+  a STATUSTEXT per touchdown at the end (``mavsitl log`` reads them), and last ``mavsitl log end
+  rows=N``: a file without it was not closed by its run.
 
 Frames are collected in memory and written every ``flush_rows`` rows (1 s at 50 Hz): a SIGKILL loses
 at most that and may leave half a frame at the end, which pymavlink reads as BAD_DATA and stops at.
@@ -41,9 +44,10 @@ import numpy as np
 from mavsitl.engine.logformats import StreamingWriter
 from mavsitl.engine.recorder import LogSchema
 
-__all__ = ["SIM_COMPONENT", "TlogWriter", "header_text"]
+__all__ = ["END_TEXT", "SIM_COMPONENT", "TlogWriter", "header_text"]
 
 SIM_COMPONENT = 51
+END_TEXT = "mavsitl log end"
 _TS = struct.Struct(">Q")
 
 
@@ -66,7 +70,9 @@ class TlogWriter(StreamingWriter):
     def __init__(self, path: str | os.PathLike[str], schema: LogSchema,
                  metadata: Mapping[str, Any] | None = None, *,
                  streams: Mapping[str, LogSchema] | None = None, flush_rows: int = 50,
-                 vehicle_frames: bool = False) -> None:
+                 vehicle_frames: bool = False, system_id: int = 1) -> None:
+        if isinstance(system_id, bool) or not isinstance(system_id, int) or not 1 <= system_id <= 255:
+            raise ValueError(f"log file {str(path)!r}: system_id: expected an int 1..255, got {system_id!r}")
         super().__init__(path, schema, metadata, streams=streams, flush_rows=flush_rows)
         from pymavlink.dialects.v20 import common as mav
 
@@ -75,9 +81,10 @@ class TlogWriter(StreamingWriter):
 
         self._mav = mav
         self.vehicle_frames = vehicle_frames
-        self._codec = HilCodec(1, SIM_COMPONENT)
-        self._sim = new_mavlink(1, SIM_COMPONENT)  # the simulator's other messages (STATUSTEXT, ...)
-        self._ap = new_mavlink(1, 1)  # the telemetry made from the rows
+        self.system_id = system_id
+        self._codec = HilCodec(system_id, SIM_COMPONENT)
+        self._sim = new_mavlink(system_id, SIM_COMPONENT)  # the simulator's other messages (STATUSTEXT, ...)
+        self._ap = new_mavlink(system_id, 1)  # the telemetry made from the rows
         home = self.metadata.get("home") or {}
         self._frame = LocalFrame(Home(**home) if home else Home())
         self._t0_us = int(self.metadata.get("start_unix_us", 0))
@@ -232,6 +239,8 @@ class TlogWriter(StreamingWriter):
                                  f"mavsitl touchdown t={float(td['t_s']):.3f} "
                                  f"speed={float(td['speed_m_s']):.2f}"
                                  + (" crashed" if td.get("crashed") else ""), t_end_us)
+            # The last frame: what tells a closed log from a killed run's cut on a frame boundary.
+            self._statustext(self._mav.MAV_SEVERITY_INFO, f"{END_TEXT} rows={self._n}", t_end_us)
             self.flush()
         finally:
             self._fh.close()
