@@ -24,9 +24,10 @@ from typing import Any
 import numpy as np
 
 from mavsitl.engine.core import log_metadata, log_schema
-from mavsitl.engine.recorder import Column, LogSchema, LogWriter, open_log_writer
+from mavsitl.engine.recorder import Column, LogSchema, LogWriter, log_format, open_log_writer
 
-__all__ = ["SENSOR_STREAMS", "SensorTap", "file_sha256", "open_run_log", "run_metadata", "sensor_streams"]
+__all__ = ["SENSOR_STREAMS", "LogHandle", "SensorTap", "attach_log_writer", "file_sha256", "open_run_log",
+           "run_metadata", "sensor_streams"]
 
 _I64 = np.dtype(np.int64)
 
@@ -171,14 +172,19 @@ def _t_s(samples: list[Any]) -> np.ndarray:
 
 
 def open_run_log(engine: Any, path: str | Path, *, airframe_file: str | Path | None = None,
-                 sensors: bool = True, vehicle_frames: bool = False, **metadata: Any) -> LogWriter:
+                 sensors: bool = True, vehicle_frames: bool = False, system_id: int = 1,
+                 **metadata: Any) -> LogWriter:
     """Stream ``engine``'s log to ``path`` (the extension picks the format), closed with the engine.
 
     ``sensors``: also the raw samples (streams ``imu``, ``mag``, ``baro``, ``gps``). ``vehicle_frames``:
     the caller will hand the writer the frames the vehicle sends (``frame_tap``); a .tlog then
-    writes no telemetry of its own made from the rows. Raises ValueError naming a bad path."""
-    meta = run_metadata(engine, airframe_file=airframe_file, **metadata)
+    writes no telemetry of its own made from the rows. ``system_id``: the vehicle's MAVLink system
+    id, 1 + its instance (the frames a .tlog makes carry it; every log's metadata says it). Raises
+    ValueError naming a bad path."""
+    meta = run_metadata(engine, airframe_file=airframe_file, system_id=system_id, **metadata)
     opts: dict[str, Any] = {"streams": sensor_streams() if sensors else {}}
+    if log_format(path) == ".tlog":
+        opts["system_id"] = system_id
     writer = open_log_writer(path, log_schema(engine.airframe.n_rotors), meta, **opts)
     if hasattr(writer, "vehicle_frames"):
         writer.vehicle_frames = bool(vehicle_frames)
@@ -195,3 +201,71 @@ def frame_tap(engine: Any, writer: LogWriter) -> Callable[[bytes], None]:
         return lambda frame: None
     add = writer.add_frame
     return lambda frame: add(engine.t_us, frame)
+
+
+class LogHandle:
+    """A log streaming from an engine (:func:`attach_log_writer`): ``finish(**end)`` adds what is known
+    only at the end (outcome, touchdowns, checks) and closes it; ``detach()`` stops the recording and
+    leaves the file open for a ``finish`` after the engine is gone (a scenario's checks are judged
+    after its run). Until one of them, the engine closes the log with itself (Ctrl-C, an error)."""
+
+    def __init__(self, engine: Any, writer: LogWriter, hooks: list[Callable[[Any], None]]) -> None:
+        self.engine: Any = engine
+        self.writer = writer
+        self._hooks = hooks
+
+    @property
+    def path(self) -> Path:
+        return self.writer.path
+
+    @property
+    def n(self) -> int:
+        return self.writer.n
+
+    @property
+    def closed(self) -> bool:
+        return self.writer.closed
+
+    def detach(self) -> None:
+        """Stop recording: the engine neither feeds nor closes the writer any more."""
+        e, self.engine = self.engine, None
+        if e is None:
+            return
+        if self.writer in e._recorders:
+            e._recorders.remove(self.writer)
+        for h in self._hooks:
+            if h in e.on_step:
+                e.on_step.remove(h)
+
+    def finish(self, **end_metadata: Any) -> None:
+        """Detach, add ``end_metadata`` (JSON values) to the log's metadata, close it (written whole).
+        Later calls do nothing; after the engine closed the log, the metadata cannot be added (a
+        ValueError says so)."""
+        self.detach()
+        if self.writer.closed:
+            if end_metadata:
+                raise ValueError(f"log file {str(self.writer.path)!r}: closed with its engine before "
+                                 "finish(); finish() before the engine closes")
+            return
+        try:
+            if end_metadata:
+                self.writer.end_metadata(**end_metadata)
+        finally:
+            self.writer.close()
+
+
+def attach_log_writer(engine: Any, path: str | Path, meta: Any = None, *,
+                      airframe_file: str | Path | None = None, sensors: bool = True,
+                      system_id: int = 1) -> LogHandle:
+    """Stream ``engine``'s rows and raw sensor samples to ``path`` while it runs, as ``mavsitl run
+    --log`` does (:func:`open_run_log`), ``meta`` (a mapping: the scenario, ...) merged over the run's
+    metadata. Returns the :class:`LogHandle` to ``finish(**end_metadata)``. Raises ValueError naming a
+    path it cannot write, before any block runs."""
+    extra = dict(meta or {})
+    airframe_file = extra.pop("airframe_file", airframe_file)
+    extra.pop("system_id", None)
+    before = list(engine.on_step)
+    writer = open_run_log(engine, path, airframe_file=airframe_file, sensors=sensors,
+                          system_id=system_id, **extra)
+    hooks = [h for h in engine.on_step if not any(h is b for b in before)]
+    return LogHandle(engine, writer, hooks)

@@ -13,16 +13,17 @@ run's outcome).
 
 The file is written with the ``mcap`` package's record classes; the message records themselves are
 packed here (the package's ``Writer.add_message`` costs ~15 µs a message on the 2-core CI VM, ~35 µs
-per 4 ms block at 250 Hz IMU: over the 10 % budget at --speed max). Rows go in one by one
-(``add``); the sensor samples come in batches (``add_samples``, from :class:`SensorTap`, before each
-flush): one orjson call per batch, the record headers and index entries packed in numpy, each
-channel's MessageIndex packed in one call. Messages go to a chunk (zstd level 1 when ``zstandard``
-is installed, as the mcap package needs anyway: smaller than level 3 on this JSON and twice as fast,
-~4 µs per block) that is written with its message indexes every ``flush_rows`` rows (1 s at 50 Hz),
-so a SIGKILL loses at most the current chunk and leaves a file without its summary and footer:
-``mcap``'s non-seeking reader (``mcap.stream_reader.StreamReader``) reads every chunk before the
-cut. Within a chunk the rows precede the samples of their second (the message indexes give each
-message's time; readers order by them). ``close()`` writes the
+per 4 ms block at 250 Hz IMU: over the 10 % budget at --speed max). Rows are copied into a
+structured chunk as they come (``add``) and the sensor samples come in batches (``add_samples``,
+from :class:`SensorTap`, before each flush); both are encoded at the flush: one orjson call per
+batch, the record headers and index entries packed in numpy, each channel's MessageIndex packed in
+one call. Messages go to a chunk (zstd level 1 when ``zstandard`` is installed, as the mcap package
+needs anyway: smaller than level 3 on this JSON and twice as fast, ~4 µs per block) that is written
+with its message indexes every ``flush_rows`` rows (1 s at 50 Hz), so a SIGKILL loses at most the
+current chunk and leaves a file without its summary and footer: ``mcap``'s non-seeking reader
+(``mcap.stream_reader.StreamReader``) reads every chunk before the cut. Within a chunk the rows
+precede the samples of their second (the message indexes give each message's time; readers order by
+them). ``close()`` writes the
 summary (schemas, channels, statistics, chunk and metadata indexes) and the footer.
 """
 
@@ -113,6 +114,8 @@ class McapLogWriter(StreamingWriter):
                                           metadata={}))
             self._channel_of[topic] = i
         self._state_id = 1
+        self._rowbuf = np.zeros(self._flush_rows, schema.row_dtype)
+        self._ri = 0
         self._stream_id = {k: self._channel_of[topic_of(k)] for k in self.streams}
         self._seq = dict.fromkeys(range(1, len(self._channels) + 1), 0)
         self._counts = dict.fromkeys(range(1, len(self._channels) + 1), 0)
@@ -178,9 +181,22 @@ class McapLogWriter(StreamingWriter):
 
     def add(self, values: tuple) -> None:
         self._check_open("add")
-        data = orjson.dumps(dict(zip(self._names, values, strict=True)), option=_OPT)
-        self._message(self._state_id, float(values[0]), data)
+        # A copy into the rows' chunk (one C loop over the fields); the JSON of the chunk's rows is
+        # made at the flush in one batch, as the samples' is: one pass of the encoder per second, not
+        # an orjson call between two blocks of the simulation 50 times a second.
+        i = self._ri
+        if i == len(self._rowbuf):
+            self._encode_rows()
+            i = 0
+        self._rowbuf[i] = values
+        self._ri = i + 1
         self._row_added()
+
+    def _encode_rows(self) -> None:
+        k, self._ri = self._ri, 0
+        if k:
+            rows = self._rowbuf[:k]
+            self._add_batch(self._state_id, self._names, [rows[name] for name in self._names])
 
     def add_sample(self, stream: str, values: tuple) -> None:
         ch = self._stream_id.get(stream)
@@ -199,9 +215,15 @@ class McapLogWriter(StreamingWriter):
             super().add_sample(stream, ())
         self._check_open("add_samples")
         names = self._stream_names[stream]
+        if len(columns) != len(names):
+            raise ValueError(f"log file {str(self.path)!r}: stream {stream!r}: expected {len(names)} "
+                             f"columns, got {len(columns)}")
+        self.sample_counts[stream] += self._add_batch(ch, names, columns)  # type: ignore[arg-type]
+
+    def _add_batch(self, ch: int, names: tuple[str, ...], columns: Any) -> int:
         k = len(columns[0])
         if not k:
-            return
+            return 0
         lists = [c.tolist() if isinstance(c, np.ndarray) else list(c) for c in columns]
         # One orjson call for the batch, cut between the objects: a message holds numbers, null and
         # flat arrays only (a Column is bool, int or float), so "},{" occurs only between two of them.
@@ -237,10 +259,11 @@ class McapLogWriter(StreamingWriter):
         size = _MSG.size
         chunk += b"".join([part for i, d in enumerate(bodies)
                            for part in (rows[i * size:(i + 1) * size], b"{", d, b"}")])
-        self.sample_counts[stream] += k
+        return k
 
     def flush(self) -> None:
         """Write the chunk so far, with its message indexes (the part a SIGKILL cannot take back)."""
+        self._encode_rows()
         if not self._chunk:
             return
         from mcap.records import Chunk, ChunkIndex, Opcode
