@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["PANEL_OF_CHECK", "figure_png", "write_html"]
+__all__ = ["PANEL_OF_CHECK", "figure", "figure_png", "write_html"]
 
 # Which panel shows a check (the rest: the altitude panel, as a red line at the worst time).
 PANEL_OF_CHECK = {
@@ -51,6 +51,15 @@ def figure_png(d: Mapping[str, Any], *, dpi: int = 90) -> bytes:
     """The panels of one run as PNG bytes. ``d``: name, title, ``log`` (a SimLog), ``plan`` (list of
     (k, 2) north/east arrays), ``waypoints_ne_m`` ((k, 2)), ``checks`` (CheckResult-like), ``marks``
     ([(t_s, label, kind)], kind action|event|fault)."""
+    fig, _ = figure(d, dpi=dpi)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    return buf.getvalue()
+
+
+def figure(d: Mapping[str, Any], *, dpi: int = 90) -> tuple[Any, dict[str, Any]]:
+    """The matplotlib Figure of :func:`figure_png`, laid out, and its axes by panel name (track, alt,
+    speed, tilt, est, u, bat, wind, text)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -131,20 +140,27 @@ def figure_png(d: Mapping[str, Any], *, dpi: int = 90) -> bytes:
     txt.set_title("actions, events, faults")
     txt.text(0.0, 1.0, "\n".join(lines[:24]) + (f"\n... {len(lines) - 24} more" if len(lines) > 24 else ""),
              va="top", ha="left", family="monospace", fontsize=6.5, transform=txt.transAxes)
-    # A failed check: red where it failed.
+    # A failed check: red where it failed, on its panel: a line across the panel at the time of its
+    # worst value and a ring on the curve there (the track: a ring where the vehicle was then).
+    curves = {"alt": -lg.p_ned_m[:, 2], "speed": np.hypot(v[:, 0], v[:, 1]), "tilt": _tilt_deg(lg.q_nb_wxyz),
+              "est": np.linalg.norm(lg.est_p_ned_m - lg.p_ned_m, axis=1)}
     for c in d.get("checks") or ():
         if c.passed:
             continue
         panel = PANEL_OF_CHECK.get(c.check, "alt")
         a = ax[panel]
+        worst = c.worst_t_s if c.worst_t_s is not None and math.isfinite(c.worst_t_s) else None
+        i = int(np.argmin(np.abs(t - worst))) if worst is not None and lg.n else None
         if panel == "track":
-            if c.worst_t_s is not None and lg.n:
-                i = int(np.argmin(np.abs(t - c.worst_t_s)))
+            if i is not None:
                 a.plot([lg.p_ned_m[i, 1]], [lg.p_ned_m[i, 0]], "o", color="red", ms=12, mfc="none", mew=2,
-                       label=f"FAILED {c.name}", zorder=6)
+                       label=f"FAILED {c.name} (t = {worst:.2f} s)", zorder=6)
             continue
-        if c.worst_t_s is not None:
-            a.axvline(c.worst_t_s, color="red", lw=2, label=f"FAILED {c.name} (t = {c.worst_t_s:.2f} s)")
+        if worst is not None:
+            a.axvline(worst, color="red", lw=2, label=f"FAILED {c.name} (t = {worst:.2f} s)", zorder=6)
+            y = curves.get(panel)
+            if i is not None and y is not None and math.isfinite(float(y[i])):
+                a.plot([t[i]], [y[i]], "o", color="red", ms=10, mfc="none", mew=2, zorder=7)
         if c.limit is not None and panel in ("speed", "tilt"):
             a.axhline(c.limit, color="red", ls="--", lw=1, label=f"{c.name} limit")
     for a in (*time_axes, tr):
@@ -154,9 +170,7 @@ def figure_png(d: Mapping[str, Any], *, dpi: int = 90) -> bytes:
     fig.suptitle(d.get("title", d.get("name", "")), fontsize=13,
                  color="red" if not d.get("passed", True) else "black")
     fig.tight_layout(rect=(0, 0, 1, 0.97))
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png")
-    return buf.getvalue()
+    return fig, ax
 
 
 # HTML ---------------------------------------------------------------------------------------------

@@ -80,6 +80,17 @@ def report(tmp_path_factory):
     return {"dir": rep, "rcs": rcs}
 
 
+def _want_rows(report_dir: Path) -> dict[str, list[str]]:
+    """The summary row each run's report JSON asks for."""
+    want = {}
+    for name in ("square", "tilted"):
+        rep = json.loads(next(report_dir.glob(f"{name}.seed*.report.json")).read_text())
+        want[name] = ["PASSED" if rep["passed"] else "FAILED", name, rep["run"]["outcome"],
+                      f"{rep['checks_passed']} / {rep['checks_total']}", f"{rep['run']['sim_time_s']:.1f}",
+                      rep["run"]["airframe"], str(rep["run"]["seed"])]
+    return want
+
+
 def test_page_is_self_contained_and_its_summary_matches_the_runs(report):
     page = (report["dir"] / "index.html").read_text()
     parser = _Page()
@@ -87,12 +98,7 @@ def test_page_is_self_contained_and_its_summary_matches_the_runs(report):
     assert parser.external == []  # no network, nothing beside the page
     assert len(parser.imgs) == 2 and all(s.startswith("data:image/png;base64,") for s in parser.imgs)
     rows = [r for r in parser.rows if r]
-    want = {}
-    for name in ("square", "tilted"):
-        rep = json.loads(next(report["dir"].glob(f"{name}.seed*.report.json")).read_text())
-        want[name] = ["PASSED" if rep["passed"] else "FAILED", name, rep["run"]["outcome"],
-                      f"{rep['checks_passed']} / {rep['checks_total']}", f"{rep['run']['sim_time_s']:.1f}",
-                      rep["run"]["airframe"], str(rep["run"]["seed"])]
+    want = _want_rows(report["dir"])
     assert sorted(rows) == sorted(want.values())
     assert want["square"][0] == "PASSED" and report["rcs"]["square"] == 0
     assert want["tilted"][0] == "FAILED" and report["rcs"]["tilted"] == 1
@@ -144,6 +150,22 @@ def test_page_renders_in_headless_chromium(report, tmp_path):
             os.killpg(p.pid, signal.SIGKILL)  # chromium's own children too: its session is its own
             p.wait(10)
     assert shot.is_file(), f"chromium wrote no screenshot (rc {p.returncode})"
+    # The page as Chromium built it (its DOM after parsing, not our text): the summary's rows are the
+    # runs'.
+    dom = subprocess.Popen([_chromium(), "--headless", "--disable-gpu", "--no-sandbox",
+                            f"--user-data-dir={tmp_path / 'profile-dom'}", "--dump-dom",
+                            (report["dir"] / "index.html").as_uri()],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True, text=True)
+    try:
+        out, _ = dom.communicate(timeout=120)
+    finally:
+        if dom.poll() is None:
+            os.killpg(dom.pid, signal.SIGKILL)
+            dom.wait(10)
+    parser = _Page()
+    parser.feed(out)
+    assert sorted(r for r in parser.rows if r) == sorted(_want_rows(report["dir"]).values()), out[:2000]
+    assert len(parser.imgs) == 2
     img = matplotlib.image.imread(shot)
     assert img.shape[:2] == (2400, 1280)
     gray = img[..., :3].mean(axis=2)
@@ -152,3 +174,61 @@ def test_page_renders_in_headless_chromium(report, tmp_path):
     r, g, b = img[..., 0], img[..., 1], img[..., 2]
     assert np.sum((g > 0.8) & (r < 0.95) & (b < 0.95) & (g - r > 0.05)) > 100
     assert np.sum((r > 0.95) & (g < 0.9) & (b < 0.9) & (r - g > 0.05)) > 100
+
+
+def _synthetic_run(failed: bool):
+    """A 20 s hover log whose tilt peaks at 8 deg at t = 12 s, and a max_tilt_deg check of 5 deg whose
+    worst value is there."""
+    import types
+
+    from mavsitl.scenario import CheckResult
+
+    n = 1001
+    t = np.linspace(0.0, 20.0, n)
+    tilt = np.radians(8.0) * np.exp(-((t - 12.0) / 0.5) ** 2)
+    q = np.column_stack([np.cos(tilt / 2), np.sin(tilt / 2), np.zeros(n), np.zeros(n)])
+    p = np.column_stack([np.zeros(n), np.zeros(n), -np.minimum(t, 5.0) * 2.0])
+    lg = types.SimpleNamespace(
+        n=n, t_s=t, p_ned_m=p, est_p_ned_m=p + 0.05, sp_p_ned_m=p, v_ned_m_s=np.zeros((n, 3)), q_nb_wxyz=q,
+        est_q_nb_wxyz=q, u=np.full((n, 4), 0.5), battery_V=np.full(n, np.nan),
+        battery_remaining=np.full(n, np.nan), wind_ned_m_s=np.zeros((n, 3)))
+    check = CheckResult(name="max tilt", check="max_tilt_deg", measured=8.0, limit=5.0, unit="deg",
+                        passed=not failed, worst_t_s=12.0)
+    return {"name": "synthetic", "title": "synthetic", "passed": not failed, "log": lg, "plan": None,
+            "waypoints_ne_m": None, "checks": [check], "marks": []}
+
+
+def _red_column(fig, ax, t_s: float) -> float:
+    """Of the pixels of the panel ``ax`` in the column of time ``t_s`` (3 px wide), the red share."""
+    import io
+
+    import matplotlib.image
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")  # as figure_png does
+    img = matplotlib.image.imread(io.BytesIO(buf.getvalue()))
+    h = img.shape[0]
+    x = int(round(ax.transData.transform((t_s, 0.0))[0]))
+    box = ax.get_window_extent()
+    rows = slice(int(h - box.y1) + 3, int(h - box.y0) - 3)  # the panel's inside, frame left out
+    col = img[rows, x - 1: x + 2, :3]
+    red = (col[..., 0] > 0.85) & (col[..., 1] < 0.25) & (col[..., 2] < 0.25)
+    return float(red.any(axis=1).mean())
+
+
+def test_a_failed_check_is_a_red_line_at_its_worst_time_on_its_own_panel():
+    """Sampled in the PNG's pixels: the tilt panel's column at t = 12 s is red from top to bottom (a
+    legend may cover a little), the same column of another panel is not, and nothing is red there when
+    the check passed."""
+    from mavsitl.report import figure
+
+    fig, ax = figure(_synthetic_run(failed=True))
+    assert _red_column(fig, ax["tilt"], 12.0) > 0.8
+    assert _red_column(fig, ax["tilt"], 4.0) < 0.1  # not a red panel: the mark is at the worst time
+    assert _red_column(fig, ax["u"], 12.0) < 0.1  # not on every panel
+    reds = [ln for ln in ax["tilt"].get_lines() if ln.get_color() == "red"]
+    assert any(list(ln.get_xdata()) == [12.0, 12.0] for ln in reds)  # the vertical line at worst_t_s
+    ring = [ln for ln in reds if ln.get_marker() == "o"]
+    assert ring and ring[0].get_ydata()[0] == pytest.approx(8.0, abs=0.05)  # on the curve, at the peak
+    fig_ok, ax_ok = figure(_synthetic_run(failed=False))
+    assert _red_column(fig_ok, ax_ok["tilt"], 12.0) < 0.1
