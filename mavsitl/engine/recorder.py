@@ -37,6 +37,7 @@ from typing import IO, Any, ClassVar
 
 import numpy as np
 
+from mavsitl.config import ConfigError
 from mavsitl.files import write_atomically
 
 __all__ = [
@@ -68,6 +69,23 @@ _MAX_ROWS = 2**63 - 1
 _MAX_HEADER_SIZE = 1 << 24
 # The spool is read back in blocks of about this many bytes when the .npz is written: bounded memory.
 _READ_BLOCK_BYTES = 1 << 21
+
+
+class LogWriteError(OSError, ConfigError):
+    """A log file could not be written (disk full, a quota, a file-size limit): names the log, the
+    file that failed, why, and what the disk keeps. An OSError (errno kept) and a ConfigError, so the
+    command line prints it as its one line wherever it surfaces, the engine's close included."""
+
+    def __init__(self, message: str, exc: OSError) -> None:
+        super().__init__(exc.errno, exc.strerror)
+        self.message = message
+
+    def __str__(self) -> str:
+        return self.message
+
+
+def _ignore(*_args: Any, **_kw: Any) -> None:
+    return None
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -258,6 +276,24 @@ class LogWriter(abc.ABC):
         for drain in self._sources:
             drain()
 
+    # Set by the first failed write; the writer then takes every call and does nothing, and never
+    # becomes ``closed`` (the file is not whole): the user hears of it once, from that first write.
+    error: LogWriteError | None = None
+
+    def _write_failed(self, exc: OSError, file: Any = None, kept: str = "") -> LogWriteError:
+        """The LogWriteError of a failed write (raise it); the writer is dead from now on."""
+        if isinstance(exc, LogWriteError):
+            return exc
+        name = str(file or exc.filename or self.path)
+        why = exc.strerror or str(exc)
+        err = LogWriteError(f"log file {str(self.path)!r}: cannot write {name!r}: {why}"
+                            + (f"; {kept}" if kept else ""), exc)
+        self.error = err
+        for method in ("add", "add_sample", "add_samples", "add_frame", "end_metadata", "flush"):
+            setattr(self, method, _ignore)
+        self._sources = ()
+        return err
+
     def add_frame(self, t_us: int, frame: bytes) -> None:  # noqa: B027 — a no-op by default, on purpose
         """A MAVLink frame the vehicle sent at simulated ``t_us`` (kept by the formats that hold frames)."""
 
@@ -420,10 +456,14 @@ class Spool:
             return
         # Data before count: a kill between the two leaves uncounted bytes, never a count without data.
         offset = self.header_len + self.flushed * self.dtype.itemsize
-        _pwrite_all(self.fh.fileno(), self.buf[: self.i].view(np.uint8), offset)
-        self.flushed += self.i
-        self.i = 0
-        self._write_header()
+        try:
+            _pwrite_all(self.fh.fileno(), self.buf[: self.i].view(np.uint8), offset)
+            self.flushed += self.i
+            self.i = 0
+            self._write_header()
+        except OSError as exc:
+            exc.filename = str(self.path)  # which spool: the rows' or a sensor's
+            raise
 
     def blocks(self) -> Iterator[np.ndarray]:
         """The flushed rows, in blocks of about 2 MiB (one reused buffer: copy what you keep)."""
@@ -524,13 +564,22 @@ class NpzLogWriter(LogWriter):
         if self._closed:
             raise ValueError(f"log file {str(self.path)!r}: add() after close()")
         spool = self._spool
-        spool.add(values)
-        if spool.i == 0:
-            # The rows' chunk went to disk (1 s of them): the sensor streams with it, so a SIGKILL
-            # costs every stream the same last second, not 25 s of a 10 Hz GPS.
-            self._pull()
-            for sp in self._streams.values():
-                sp.flush()
+        try:
+            spool.add(values)
+            if spool.i == 0:
+                # The rows' chunk went to disk (1 s of them): the sensor streams with it, so a SIGKILL
+                # costs every stream the same last second, not 25 s of a 10 Hz GPS.
+                self._pull()
+                for sp in self._streams.values():
+                    sp.flush()
+        except OSError as exc:
+            raise self._npz_failed(exc) from None
+
+    def _npz_failed(self, exc: OSError) -> LogWriteError:
+        for sp in (self._spool, *self._streams.values()):
+            sp.fh.close()
+        return self._write_failed(exc, kept=f"its first {self._spool.flushed} rows stay in "
+                                  f"{str(self.spool_path)!r} (mavsitl log reads it)")
 
     def add_sample(self, stream: str, values: tuple) -> None:
         sp = self._streams.get(stream)
@@ -538,7 +587,10 @@ class NpzLogWriter(LogWriter):
             if self._closed:
                 raise ValueError(f"log file {str(self.path)!r}: add_sample() after close()")
             super().add_sample(stream, values)
-        sp.add(values)  # type: ignore[union-attr]
+        try:
+            sp.add(values)  # type: ignore[union-attr]
+        except OSError as exc:
+            raise self._npz_failed(exc) from None
 
     def add_samples(self, stream: str, columns: tuple) -> None:
         sp = self._streams.get(stream)
@@ -551,33 +603,41 @@ class NpzLogWriter(LogWriter):
             raise ValueError(f"log file {str(self.path)!r}: stream {stream!r}: expected {len(names)} "
                              f"columns, got {len(columns)}")
         k = len(columns[0])
-        if k:
-            sp.add_block(dict(zip(names, columns, strict=True)), k)  # type: ignore[union-attr]
+        try:
+            if k:
+                sp.add_block(dict(zip(names, columns, strict=True)), k)  # type: ignore[union-attr]
+        except OSError as exc:
+            raise self._npz_failed(exc) from None
 
     def end_metadata(self, **metadata: Any) -> None:
         super().end_metadata(**metadata)
         if not self._closed:
-            self._write_side_metadata()
+            try:
+                self._write_side_metadata()
+            except OSError as exc:
+                raise self._npz_failed(exc) from None
 
     def _write_side_metadata(self) -> None:
         text = _metadata_text(self.schema, self.metadata, self.streams)
         write_atomically(self._meta_path, lambda fh: fh.write(text.encode()))
 
     def close(self) -> None:
-        if self._closed:
+        if self._closed or self.error is not None:
             return
-        try:
-            self._pull()
-        finally:
-            self._closed = True
         spools = (self._spool, *self._streams.values())
         try:
+            self._pull()
             for sp in spools:
                 sp.flush()
             write_atomically(self.path, self._write_npz)
+        except OSError as exc:
+            if self.error is None:
+                raise self._npz_failed(exc) from None
+            return
         finally:
             for sp in spools:
                 sp.fh.close()
+        self._closed = True
         # Only now: until the .npz is in place the spools are the only copy of the rows.
         for sp in spools:
             sp.path.unlink(missing_ok=True)

@@ -43,6 +43,7 @@ class StreamingWriter(LogWriter):
         self._flush_rows = int(flush_rows)
         self._n = 0
         self._since_flush = 0
+        self._on_disk = 0  # rows flushed
         self._closed = False
         self.sample_counts = dict.fromkeys(self.streams, 0)
 
@@ -58,7 +59,7 @@ class StreamingWriter(LogWriter):
         return _metadata_text(self.schema, self.metadata, self.streams)
 
     def _check_open(self, what: str) -> None:
-        if self._closed:
+        if self._closed or self.error is not None:
             raise ValueError(f"log file {str(self.path)!r}: {what}() after close()")
 
     def _row_added(self) -> None:
@@ -66,20 +67,43 @@ class StreamingWriter(LogWriter):
         self._since_flush += 1
         if self._since_flush >= self._flush_rows:
             self._since_flush = 0
-            self._pull()
-            self.flush()
+            try:
+                self._pull()
+                self.flush()
+            except OSError as exc:
+                raise self._failed(exc) from None
+            self._on_disk = self._n
+
+    def _failed(self, exc: OSError) -> Any:
+        """The LogWriteError of a failed write; the files are released, the writer does nothing more."""
+        err = self._write_failed(exc, kept=f"it holds its first {self._on_disk} rows (mavsitl log reads "
+                                 "them)")
+        self._release()
+        return err
+
+    def _release(self) -> None:
+        """Close the files without writing (after a failed write)."""
+        fh = getattr(self, "_fh", None)  # .mcap, .tlog: one file
+        for f in [fh, *(x.fh for x in getattr(self, "files", ()))]:  # .csv: one per stream
+            if f is not None:
+                f.close()
 
     def flush(self) -> None:
         """Hand everything buffered to the kernel (a SIGKILL after this loses nothing before it)."""
 
     def close(self) -> None:
-        if self._closed:
+        if self._closed or self.error is not None:
             return
         try:
-            self._pull()
-        finally:
-            self._closed = True
-            self._finish()
+            try:
+                self._pull()
+            finally:
+                self._finish()
+        except OSError as exc:
+            if self.error is None:
+                raise self._failed(exc) from None
+            return
+        self._closed = True
 
     def _finish(self) -> None:
         raise NotImplementedError

@@ -96,8 +96,12 @@ class _CsvFile:
             lines.append(",".join(map(str, vals)))  # str(float) is the shortest round-trip form
         data = ("\n".join(lines) + "\n").encode()
         view = memoryview(data)
-        while view:
-            view = view[self.fh.write(view):]
+        try:
+            while view:
+                view = view[self.fh.write(view):]
+        except OSError as exc:
+            exc.filename = str(self.path)  # which of the log's files (the rows', a sensor's)
+            raise
         self.i = 0
 
     def close(self) -> None:
@@ -175,6 +179,9 @@ class CsvLogWriter(StreamingWriter):
     def _finish(self) -> None:
         try:
             for f in self.files:
-                f.close()
+                f.flush()
         finally:
-            self._write_meta(closed=True)
+            for f in self.files:
+                f.fh.close()
+        # Only after every file is whole: "closed" is the reader's sign of a complete log.
+        self._write_meta(closed=True)
