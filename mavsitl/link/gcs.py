@@ -1047,6 +1047,9 @@ class _Link:
         self.intervals_us: dict[int, int] = dict(self.default_intervals_us)
         self.seen: dict[str, int] = {}  # the sensor samples this link's HIGHRES_IMU reported
         self.next_us: dict[int, int] = {}
+        # The earliest next_us: a block before it sends nothing on this link, and skips the streams' loop
+        # (with PX4's two dozen streams, most blocks of 4 ms have nothing due). 0: look again.
+        self.due_us = 0
         self.sent = 0
         self.send_errors = 0
         self.received = 0  # MAVLink messages from a peer (not our own looped back)
@@ -1289,6 +1292,7 @@ class GcsLink:
         if now_us < self._t_us:
             for ln in self._links:  # the simulation restarted
                 ln.next_us.clear()
+                ln.due_us = 0
         self._t_us = now_us
         wall = self._wall()
         self._snap = snapshot_of(self.vehicle.status)
@@ -1569,7 +1573,10 @@ class GcsLink:
 
     def _streams(self, now_us: int, wall: float) -> None:
         for ln in self._links:
+            if now_us < ln.due_us:
+                continue
             dests = None
+            earliest = 2**62
             for mid, interval in ln.intervals_us.items():
                 if interval <= 0:
                     continue
@@ -1577,15 +1584,19 @@ class GcsLink:
                 if due is None:
                     due = now_us
                 if now_us < due:
+                    earliest = min(earliest, due)
                     continue
                 msg = self._message(mid, ln)
                 # Keep the phase unless we fell a whole interval behind (a stalled loop): no bursts.
-                ln.next_us[mid] = due + interval if now_us - due < interval else now_us + interval
+                nxt = due + interval if now_us - due < interval else now_us + interval
+                ln.next_us[mid] = nxt
+                earliest = min(earliest, nxt)
                 if msg is None:
                     continue
                 if dests is None:
                     dests = ln.destinations(wall)
                 ln.send_bytes(ln.pack(msg), dests)
+            ln.due_us = earliest
 
     def _events(self, wall: float) -> None:
         for ev in self.vehicle.pop_events():
@@ -1866,6 +1877,7 @@ class GcsLink:
             else:
                 ln.intervals_us[mid] = max(MIN_INTERVAL_US, int(interval))
             ln.next_us.pop(mid, None)
+            ln.due_us = 0
         return mavlink.MAV_RESULT_ACCEPTED, ""
 
     def _requesting_links(self, reply) -> list[_Link]:
