@@ -26,6 +26,7 @@ GROUPS: dict[str, tuple[str, str]] = {
     "zenoh": ("mavsitl.bench", "bench_zenoh_on_the_simulator"),
     "soak": ("mavsitl.bench.soak", "bench_soak"),
     "logs": ("mavsitl.bench.logs", "bench_logs"),
+    "suite": ("mavsitl.bench.suite", "bench_suite"),
 }
 
 
