@@ -283,3 +283,46 @@ def test_mavsdk_uploads_downloads_and_clears_a_geofence():
                 client.destroy()
             link.close()
             sim.close()
+
+
+def test_mavsdk_grpc_uploads_and_downloads_a_geofence(tmp_path):
+    """The same through mavsdk_server (mavsdk-grpc)."""
+    from test_mavsdk import GrpcClient
+
+    from mavsitl.engine.simulator import Simulator
+    from mavsitl.link import gcs
+
+    port = free_udp_port()
+    sim = Simulator.from_options(airframe="pelican", seed=3, log_rate_hz=0)
+    link = gcs.attach(sim, gcs.GcsOptions(endpoints=(gcs.Endpoint("api", "127.0.0.1", port),)))
+    loop = SimThread(sim, 1.0).start()
+    client = None
+    try:
+        client = GrpcClient(port, tmp_path / "mavsdk_server.log")
+        from mavsdk_grpc.geofence import Circle, FenceType, GeofenceData, Point, Polygon
+
+        home = sim.home
+        corners_ne = ((-1, -1), (-1, 1), (1, 1), (1, -1))
+        square = [Point(home.lat_deg + a * D, home.lon_deg + b * D) for a, b in corners_ne]
+        data = GeofenceData([Polygon(square, FenceType.INCLUSION)],
+                            [Circle(Point(home.lat_deg, home.lon_deg), 5.0, FenceType.EXCLUSION)])
+        client.run(client.drone.geofence.upload_geofence(data))  # raises unless ACCEPTED
+        g = link.geofence
+        corners = [(p.latitude_deg, p.longitude_deg) for p in square]
+        assert np.allclose(g.polygons[0].vertices, corners, atol=1e-7, rtol=0) and g.polygons[0].inclusion
+        assert g.circles[0].radius_m == pytest.approx(5.0) and not g.circles[0].inclusion
+        back = client.run(client.drone.geofence.download_geofence())
+        assert np.allclose([(p.latitude_deg, p.longitude_deg) for p in back.polygons[0].points], corners,
+                           atol=1e-7, rtol=0)
+        client.run(client.drone.geofence.clear_geofence())
+        assert link.geofence.empty
+    finally:
+        try:
+            if client is not None:
+                client.close()
+        finally:
+            try:
+                loop.close()
+            finally:
+                link.close()
+                sim.close()

@@ -415,3 +415,43 @@ def test_mavsdk_subscribes_to_the_streams_it_was_denied(tmp_path):
                 client.destroy()
             link.close()
             sim.close()
+
+
+def test_mavsdk_grpc_subscribes_to_odometry_and_imu(tmp_path):
+    """The same through mavsdk_server (mavsdk-grpc): set_rate_* accepted, values against the truth."""
+    from test_gcs_helpers import SimThread, free_udp_port
+    from test_mavsdk import GrpcClient
+
+    port = free_udp_port()
+    sim = Simulator.from_options(airframe="pelican", seed=3, log_rate_hz=0)
+    link = gcs.attach(sim, gcs.GcsOptions(endpoints=(gcs.Endpoint("api", "127.0.0.1", port),)))
+    loop = SimThread(sim, 2.0).start()
+    client = None
+    try:
+        client = GrpcClient(port, tmp_path / "mavsdk_server.log")
+        tel = client.drone.telemetry
+        for set_rate in (tel.set_rate_odometry, tel.set_rate_imu, tel.set_rate_actuator_output_status):
+            client.run(set_rate(20.0))  # raises TelemetryError on a refusal (COMMAND_DENIED before)
+
+        async def first(stream):
+            async for value in stream():
+                return value
+
+        o = client.run(first(tel.odometry), 10.0)
+        imu = client.run(first(tel.imu), 10.0)
+        act = client.run(first(tel.actuator_output_status), 10.0)
+        assert np.allclose((o.position_body.x_m, o.position_body.y_m, o.position_body.z_m),
+                           sim.vehicle.p_ned_m, atol=1.0)
+        a = imu.acceleration_frd
+        assert (a.forward_m_s2, a.right_m_s2, a.down_m_s2) == pytest.approx((0.0, 0.0, -9.81), abs=0.5)
+        assert list(act.actuator[:4]) == [900.0] * 4
+    finally:
+        try:
+            if client is not None:
+                client.close()
+        finally:
+            try:
+                loop.close()
+            finally:
+                link.close()
+                sim.close()
