@@ -386,6 +386,17 @@ def test_suite_reports_hold_the_measured_values_and_the_verdicts(suite):
         alt = next(c for c in rep["checks"] if c["check"] == "max_altitude_m")
         assert rep["passed"] and not alt["passed"] and alt["measured"] > 2.0
         assert rep["verdict"].startswith("failed as expected: max_altitude_m")
+    summary = json.loads((suite["out"] / "rep" / "suite.json").read_text())
+    hop_stats = summary["statistics"]["hop"]
+    alts = [
+        json.loads((suite["out"] / "rep" / f"hop.seed{s}.report.json").read_text())["checks"][0]["measured"]
+        for s in range(1, 5)
+    ]
+    assert hop_stats["runs"] == 4 and hop_stats["checks"]["max_altitude_m"]["max"] == max(alts)
+    assert hop_stats["checks"]["max_altitude_m"]["p50"] == pytest.approx(float(np.median(alts)), rel=1e-12)
+    assert [e["file"] for e in summary["load_errors"]] == [str(suite["dir"] / "s" / "neg" / "broken.toml")]
+    rep = json.loads((suite["out"] / "rep" / "tight.seed2.report.json").read_text())
+    assert rep["rerun"] == f"mavsitl mission {suite['dir'] / 's' / 'neg' / 'tight.toml'} --seed 2"
     page = (suite["out"] / "rep" / "index.html").read_text()
     assert page.count('<tr class="pass">') >= 8 and "hop.seed3" in page
 

@@ -368,6 +368,17 @@ def _suite(args: argparse.Namespace, jobs: list, load_errors: list, skipped: lis
 
     print_summary(outcomes, load_errors)
     stats = statistics(outcomes)
+    if report_dir is not None:
+        summary = {"runs": [{"name": o.name, "file": o.file, "seed": o.seed, "passed": o.passed,
+                             "failed": list(o.failed), "wall_s": o.wall_s, "sim_s": o.sim_s, "draw": o.draw}
+                            for o in sorted(outcomes, key=lambda o: o.index)],
+                   "load_errors": [{"file": e.file, "message": e.message} for e in load_errors],
+                   "statistics": stats}
+        text = json.dumps(summary, indent=2, allow_nan=False).encode()
+        try:
+            write_atomically(report_dir / "suite.json", lambda fh: fh.write(text))
+        except OSError as exc:
+            raise UserError(f"writing the results: {exc}") from None
     print_statistics(stats)
     failed = [o for o in sorted(outcomes, key=lambda o: o.index) if not o.passed]
     if failed:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import shlex
 import time
 import xml.etree.ElementTree as ET
 from collections.abc import Sequence
@@ -63,6 +64,8 @@ def build_report(scn: Scenario, run: RunResult, checks: Sequence[CheckResult], *
         "mavsitl_version": mavsitl.__version__,
         "scenario": {"file": str(scn.path), "name": scn.name, "description": spec.description},
         "run_id": run_id(scn, run.seed),
+        # One run of a sweep alone, its draws included (they come from the seed).
+        "rerun": f"mavsitl mission {shlex.quote(str(scn.path))} --seed {run.seed}",
         "passed": passed,
         "expect": spec.expect,
         "verdict": why,
