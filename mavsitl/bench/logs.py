@@ -30,7 +30,7 @@ def _size(path: Path) -> int:
     return path.stat().st_size
 
 
-def bench_logs(quick: bool = False, pairs: int = 15) -> dict:
+def bench_logs(quick: bool = False, pairs: int = 25) -> dict:
     from mavsitl.bench import hovering_simulator
     from mavsitl.engine.core import BLOCK_US
     from mavsitl.engine.runlog import open_run_log
