@@ -144,3 +144,20 @@ def test_sigkill_leaves_a_readable_log_missing_about_a_second(tmp_path, ext):
     assert killed_at_s - 1.3 <= t[-1] <= killed_at_s + 0.3, (t[-1], killed_at_s)
     assert np.allclose(np.diff(t), 0.02, atol=1e-6) and t[0] == pytest.approx(0.02, abs=1e-9)
     assert len(d.streams["imu"]["t_s"]) > 200 * (killed_at_s - 1.5)
+
+
+def test_a_tlog_of_instance_n_carries_system_id_1_plus_n(tmp_path):
+    """PX4's `px4 -i 2` is system 3 on every link; its tlog says so, as QGroundControl's would."""
+    from pymavlink import mavutil
+
+    log = tmp_path / "i2.tlog"
+    res = subprocess.run([sys.executable, "-m", "mavsitl.cli", "run", "--instance", "2", "--speed", "max",
+                          "--duration", "3", "--no-gcs", "--no-zenoh", "--log", str(log)],
+                         capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    m = mavutil.mavlink_connection(str(log))
+    systems = set()
+    while (msg := m.recv_match()) is not None:
+        if msg.get_type() != "BAD_DATA":
+            systems.add(msg.get_srcSystem())
+    assert systems == {3}

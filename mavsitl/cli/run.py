@@ -269,8 +269,10 @@ def _open_log(args: argparse.Namespace, engine: Any, handle: Any) -> Any:
     link = getattr(handle, "link", None)
     taps = log_format(args.log) == ".tlog" and _gcs_first_link(link) is not None
     try:
+        # The vehicle's system id in the tlog's frames, as on its links: 1 + the PX4 instance.
         writer = open_run_log(engine, args.log, airframe_file=airframe_path(args.airframe),
-                              vehicle_frames=taps, speed=args.speed_factor)
+                              vehicle_frames=taps, speed=args.speed_factor,
+                              system_id=1 + int(getattr(args, "instance", 0) or 0))
     except ValueError as exc:
         raise UserError(f"--log: {exc}") from None
     if taps:
