@@ -167,7 +167,15 @@ def test_square_junit_and_files(square):
 
     from mavsitl.engine.simulator import SimLog
 
-    assert set(square["log"]) == {f.name for f in dataclasses.fields(SimLog)} | {"metadata_json"}
+    log = square["log"]
+    rows = {k for k in log if "." not in k}
+    assert rows == {f.name for f in dataclasses.fields(SimLog)} | {"metadata_json"}
+    # Streamed while it flew, the mission's log holds the raw sensor samples at their own rates too.
+    assert {k.split(".")[0] for k in log if "." in k} == {"imu", "mag", "baro", "gps"}
+    for unit, hz in (("imu", 250.0), ("mag", 100.0), ("baro", 50.0), ("gps", 10.0)):
+        dt = np.diff(log[f"{unit}.t_s"])
+        assert np.allclose(dt, 1.0 / hz, atol=1e-9), unit
+        assert 0.0 <= log["t_s"][-1] - log[f"{unit}.t_s"][-1] <= 1.0 / hz + 1e-9, unit  # to the last period
     png = (out / "rep" / "square.seed1.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n"
     import matplotlib.image

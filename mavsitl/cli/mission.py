@@ -13,6 +13,7 @@ one is an errored testcase in the JUnit file).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -37,7 +38,6 @@ from mavsitl.scenario import (
     check_external,
     check_line,
     junit_xml,
-    write_log,
     write_plot,
 )
 
@@ -117,6 +117,9 @@ def external_from_args(args: argparse.Namespace, scn: Scenario) -> ExternalAutop
                              gcs_bind=gcs_bind, command=args.autopilot_cmd, connect_timeout_s=timeout_s)
 
 
+_PANELS_FOR_EVERY_RUN_MAX = 50
+
+
 def _default_jobs() -> int:
     try:
         return max(1, len(os.sched_getaffinity(0)))
@@ -180,8 +183,11 @@ def main(args: argparse.Namespace) -> int:
     check_log_output(args.log, "--log")
     report_dir = _output_dir(args.report_dir, "--report-dir")
 
-    plot = args.plot or report_dir is not None
-    jobs, load_errors = plan(files, seeds=seeds, speed=speed, plot=plot)
+    jobs, load_errors = plan(files, seeds=seeds, speed=speed,
+                             plot="all" if args.plot or report_dir is not None else "none")
+    if not args.plot and len(jobs) > _PANELS_FOR_EVERY_RUN_MAX:
+        # A sweep's page shows the panels of its failed runs: 10,000 inline PNGs would be ~1 GB.
+        jobs = [dataclasses.replace(j, plot="failed") for j in jobs]
     if len(jobs) + len(load_errors) == 1:
         if load_errors:
             _write_junit(args.junit, [], load_errors)
@@ -211,7 +217,7 @@ def _single(args: argparse.Namespace, job: Any, report_dir: Path | None) -> int:
         print(f"  note: {n}")
     stop = threading.Event()
     with stop_on_sigterm(stop.set):
-        res = run(scn, seed=job.seed, speed=job.speed, external=external, stop=stop)
+        res = run(scn, seed=job.seed, speed=job.speed, external=external, stop=stop, log=args.log)
     run_rec, checks = res.run, res.checks
     for q, v in res.draw.items():
         print(f"  drawn: {q} = {v:.6g}")
@@ -231,7 +237,7 @@ def _single(args: argparse.Namespace, job: Any, report_dir: Path | None) -> int:
     try:
         if args.log is not None:
             try:
-                write_log(args.log, run_rec.log, scn=res.scenario, run=run_rec, checks=checks)
+                res.finish_log()
             except ValueError as exc:
                 raise UserError(f"--log: {exc}") from None
             print(f"log: {args.log}")
@@ -346,14 +352,12 @@ def _suite(args: argparse.Namespace, jobs: list, load_errors: list, skipped: lis
 
     try:
         if report_dir is not None:
-            from mavsitl.report import write_html
+            from mavsitl.report import rebuild_index, write_html
 
-            page = None
             for o in sorted(outcomes, key=lambda o: o.index):
                 if o.report is not None:
-                    page = write_html(report_dir, o.report, o.png, o.png_problem)
-            if page is not None:
-                print(f"report: {page}")
+                    write_html(report_dir, o.report, o.png, o.png_problem, rebuild=False)
+            print(f"report: {rebuild_index(report_dir)}")
         if args.plot:
             for o in outcomes:
                 if o.png is not None:

@@ -63,6 +63,14 @@ class Result:
         """The JSON report ``mavsitl mission --report-dir`` writes."""
         return build_report(self.scenario, self.run, self.checks, draw=self.draw)
 
+    def finish_log(self) -> None:
+        """Close the log ``run(log=...)`` streamed, with the outcome, events and checks in its
+        metadata (written whole; nothing to do without a log)."""
+        if self.run.log_handle is not None:
+            from mavsitl.scenario.results import _log_metadata
+
+            self.run.log_handle.finish(**_log_metadata(self.scenario, self.run, self.checks)[1])
+
     def summary(self) -> str:
         """The lines ``mavsitl mission`` prints for the run: verdict, run problems, every check."""
         ok, why = verdict(self.scenario, self.run, self.checks)
@@ -84,16 +92,16 @@ def load(source: str | Path | Mapping[str, Any] | Scenario, *,
 
 def run(source: str | Path | Mapping[str, Any] | Scenario, *, seed: int | None = None,
         speed: float | None | str = "scenario", base_dir: str | Path | None = None,
-        external: Any = None, stop: Any = None) -> Result:
+        external: Any = None, stop: Any = None, log: str | Path | None = None) -> Result:
     """Fly one run: ``seed`` overrides the file's (and picks the dispersion draws); ``speed`` a factor
     of real time, None for as fast as possible, ``"scenario"`` for the file's; ``external`` an
     :class:`~mavsitl.scenario.runner.ExternalAutopilot`; ``stop`` a threading.Event that ends the
-    run early."""
+    run early; ``log`` a log file streamed while it flies (see :meth:`Result.finish_log`)."""
     from mavsitl.scenario.runner import run_scenario
 
     scn = load(source, base_dir=base_dir)
     seed = scn.spec.seed if seed is None else int(seed)
     draw = _dispersions.draw(scn.dispersions, seed)
     flown = _dispersions.apply(scn, draw)
-    record = run_scenario(flown, seed=seed, speed=speed, external=external, stop=stop)
+    record = run_scenario(flown, seed=seed, speed=speed, external=external, stop=stop, log=log)
     return Result(flown, record, tuple(evaluate_checks(flown, record)), draw)

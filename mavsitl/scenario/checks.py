@@ -69,6 +69,7 @@ class RunResult:
     faults: tuple[dict, ...] = ()  # {index, unit, kind, instance, start_s, trigger}, in start order
     gusts: tuple[dict, ...] = ()  # gusts started by an event: {start_s, duration_s, peak_m_s, from_deg}
     items_reached_all: dict[int, tuple[float, ...]] = dataclasses.field(default_factory=dict)  # every time
+    log_handle: Any = None  # mavsitl.engine.runlog.LogHandle of a log streamed while it flew (run(log=...))
 
     @property
     def real_time_factor(self) -> float:

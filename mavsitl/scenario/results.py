@@ -273,7 +273,8 @@ def _log_metadata(scn: Scenario | None, run: RunResult | None,
                "actions": [{"do": a.do, "trigger": a.trigger, "fired_s": a.fired_s, "accepted": a.accepted,
                             "reason": a.reason} for a in run.actions],
                "checks": [dataclasses.asdict(c) for c in checks],
-               "passed": not run.run_problems() and all(c.passed for c in checks)}
+               "passed": verdict(scn, run, checks)[0] if scn is not None else (
+                   not run.run_problems() and all(c.passed for c in checks))}
     meta.setdefault("start_unix_us", int(time.time() * 1e6))
     return _clean(meta), _clean(end)
 

@@ -449,8 +449,32 @@ def _tail(path: Path, n: int = 5) -> str:
     return " | ".join(lines[-n:])
 
 
+def _attach_log(scn: Scenario, engine: Any, log: str | Path | None) -> Any:
+    """A log streaming from the engine while it flies (rows and raw sensor samples, as ``mavsitl run
+    --log``), or None; the handle's ``finish`` adds the outcome and the checks after the run."""
+    if log is None:
+        return None
+    from mavsitl.engine.runlog import attach_log_writer
+    from mavsitl.scenario.results import _log_metadata
+
+    meta, _ = _log_metadata(scn, None, ())
+    # Only the scenario over the run's own metadata: the file's seed is not necessarily the run's.
+    try:
+        return attach_log_writer(engine, log, {"scenario": meta["scenario"]},
+                                 airframe_file=meta["airframe_file"])
+    except ValueError as exc:
+        raise ConfigError(f"--log: {exc}") from None
+
+
+def _with_log(result: RunResult, handle: Any) -> RunResult:
+    if handle is None:
+        return result
+    handle.detach()  # open past the engine: the checks are judged after the run
+    return dataclasses.replace(result, log_handle=handle)
+
+
 def _run_external(scn: Scenario, seed: int, pace: float | None, ext: ExternalAutopilot,
-                  stop: Any = None) -> RunResult:
+                  stop: Any = None, log: str | Path | None = None) -> RunResult:
     """The scenario against an external autopilot: the engine with the HIL backend, a ground station on
     the autopilot's MAVLink link for the mission, the parameters and the actions, every check from the
     truth log."""
@@ -491,6 +515,12 @@ def _run_external(scn: Scenario, seed: int, pace: float | None, ext: ExternalAut
     except OSError as exc:
         server.close()
         raise ConfigError(str(exc)) from None
+    try:
+        log_handle = _attach_log(scn, engine, log)
+    except ConfigError:
+        client.close()
+        server.close()
+        raise
     ap = _RemoteAutopilot(client, scn)
     mon = _Monitor(scn, engine, ap, fault_records)
     stop = stop or threading.Event()
@@ -569,8 +599,9 @@ def _run_external(scn: Scenario, seed: int, pace: float | None, ext: ExternalAut
         done.set()
         guard.join(2.0)
         if problem:
-            return _result(scn, engine, mon, RunEnd.AUTOPILOT_FAILED, problem[0], wall, seed, pace)
-        return _result(scn, engine, mon, how, failure, wall, seed, pace)
+            return _with_log(_result(scn, engine, mon, RunEnd.AUTOPILOT_FAILED, problem[0], wall, seed, pace),
+                             log_handle)
+        return _with_log(_result(scn, engine, mon, how, failure, wall, seed, pace), log_handle)
     finally:
         done.set()
         if proc is not None:
@@ -652,12 +683,13 @@ def _inject_faults(scn: Scenario, engine: Any) -> list[dict]:
 
 def run_scenario(
     scn: Scenario, *, seed: int | None = None, speed: float | None | str = "scenario",
-    external: ExternalAutopilot | None = None, stop: Any = None,
+    external: ExternalAutopilot | None = None, stop: Any = None, log: str | Path | None = None,
 ) -> RunResult:
     """Fly the scenario; ``seed`` and ``speed`` (None = as fast as possible) override the file's;
     ``external`` flies it against an external autopilot (also what ``autopilot = "px4"`` in the file
     means, with the default ports). ``stop`` (a threading.Event) ends the run early, as the time
-    limit does."""
+    limit does. ``log`` streams the run's log to that file (.npz, .csv, .mcap, .tlog) while it flies;
+    ``RunResult.log_handle.finish(**end)`` closes it with the outcome (else the engine closes it)."""
     from mavsitl.engine.simulator import BLOCK_US, Simulator
     from mavsitl.physics.model import DivergenceError
 
@@ -666,7 +698,7 @@ def run_scenario(
     if external is None and scn.spec.autopilot == "px4":
         external = ExternalAutopilot()
     if external is not None:
-        return _run_external(scn, seed, pace, external, stop=stop)
+        return _run_external(scn, seed, pace, external, stop=stop, log=log)
     from mavsitl.physics.battery import Battery, spec_for_airframe
 
     af = scn.airframe
@@ -683,6 +715,7 @@ def run_scenario(
                 raise ConfigError(f"{scn.path}: the autopilot rejected the mission: {reason}")
         mon = _Monitor(scn, sim, ap, fault_records)
         sim.on_step.append(mon)
+        log_handle = _attach_log(scn, sim, log)
         # The limit on a logged tick, so the last row is the state at the limit.
         period_us = BLOCK_US * mon.every
         limit_us = -(-int(round(scn.spec.duration_s * 1e6)) // period_us) * period_us
@@ -692,6 +725,7 @@ def run_scenario(
             how = sim.run(until_us=limit_us, speed=pace, stop_event=stop)
         except DivergenceError as exc:
             how, failure = None, str(exc)
-        return _result(scn, sim, mon, how, failure, time.perf_counter() - wall0, seed, pace)
+        wall = time.perf_counter() - wall0
+        return _with_log(_result(scn, sim, mon, how, failure, wall, seed, pace), log_handle)
 
 
