@@ -241,13 +241,23 @@ def _run_id(report: Mapping[str, Any]) -> str:
 
 
 def write_html(report_dir: str | Path, report: Mapping[str, Any], png: bytes | None,
-               png_problem: str = "") -> Path:
-    """Write the run's section and rebuild ``index.html`` of ``report_dir``; returns its path."""
+               png_problem: str = "", *, rebuild: bool = True) -> Path:
+    """Write the run's section and (``rebuild``) rebuild ``index.html`` of ``report_dir``; returns
+    the page's path. A suite writes every section with ``rebuild=False`` and the page once, by
+    :func:`rebuild_index`: the page is built from every report in the directory."""
     from mavsitl.files import write_atomically
 
     d = Path(report_dir)
     text = section_html(report, png, png_problem)
     write_atomically(d / f"{_run_id(report)}.section.html", lambda fh: fh.write(text.encode()))
+    return rebuild_index(d) if rebuild else d / "index.html"
+
+
+def rebuild_index(report_dir: str | Path) -> Path:
+    """``index.html`` of every ``*.report.json`` in ``report_dir`` (with its section, if written)."""
+    from mavsitl.files import write_atomically
+
+    d = Path(report_dir)
     runs = []
     for rp in sorted(d.glob("*.report.json")):
         try:

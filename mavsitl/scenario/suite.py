@@ -42,7 +42,7 @@ class Job:
     scenario: Scenario
     seed: int
     speed: float | None | str = "scenario"
-    plot: bool = False  # draw the PNG panels in the worker (the report page, --plot)
+    plot: str = "none"  # the PNG panels, drawn in the worker: "all", "failed" (runs that fail), "none"
     keep_result: bool = False  # bring the whole Result back (in this process only: it holds the log)
 
 
@@ -131,7 +131,7 @@ def _scenarios_below(d: Path, notes: list[str]) -> list[Path]:
 
 
 def plan(files: Sequence[Path], *, seeds: Sequence[int] | None = None, speed: float | None | str = "scenario",
-         plot: bool = False) -> tuple[list[Job], list[LoadError]]:
+         plot: str = "none") -> tuple[list[Job], list[LoadError]]:
     """One job per file × seed (``seeds`` over the files' own ``seeds``, over their ``seed``)."""
     jobs: list[Job] = []
     errors: list[LoadError] = []
@@ -177,7 +177,7 @@ def _run_job(job: Job, base: dict) -> Outcome:
 
     passed, why = verdict(res.scenario, res.run, res.checks)
     png, problem = None, ""
-    if job.plot:
+    if job.plot == "all" or (job.plot == "failed" and not passed):
         try:
             png = write_plot(None, res.scenario, res.run, res.checks)
         except ImportError:
