@@ -786,3 +786,40 @@ def test_every_frame_carries_the_next_sequence_number(rig):
     seqs = [m.get_seq() for m in msgs]
     assert len(seqs) > 256  # the counter wraps within the test
     assert all((b - a) % 256 == 1 for a, b in zip(seqs, seqs[1:], strict=False)), seqs[:20]
+
+
+class SnapshotCountingVehicle(FakeVehicle):
+    """A fake vehicle with the autopilot's mission attributes, counting the snapshots taken."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.snapshots = 0
+        self.mission_current, self.mission_state = 0, m2.MISSION_STATE_NO_MISSION
+        self.mission_reached, self.mission_reached_count = -1, 0
+
+    @property
+    def status(self):
+        self.snapshots += 1
+        return dataclasses.replace(self.snap, mission_current=self.mission_current)
+
+
+def test_a_quiet_service_takes_no_snapshot_and_a_mission_change_does():
+    """The autopilot's status is the dearest part of a service: it is read when a stream is due, a
+    request came in, or what MISSION_CURRENT follows moved (read from the autopilot's attributes)."""
+    gs = GroundStation()
+    veh = SnapshotCountingVehicle()
+    link = make_link(veh, gs)
+    try:
+        link.service(0)  # t = 0: every stream is due
+        gs.drain()
+        n = veh.snapshots
+        for t in range(4000, 100_000, 4000):  # ATTITUDE (10 Hz) is next due at 100 ms
+            link.service(t)
+        assert veh.snapshots == n and gs.drain() == []
+        veh.mission_current = 3
+        link.service(100_000 - 2000)
+        assert veh.snapshots == n + 1
+        assert [m.seq for m in of_type(gs.drain(), "MISSION_CURRENT")] == [3]  # announced on the change
+    finally:
+        link.close()
+        gs.close()

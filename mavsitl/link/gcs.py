@@ -1195,6 +1195,8 @@ class GcsLink:
         self.missions.on_current_changed = self._mission_changed
         self.ftp = FtpServer(mav=self._mav, sysid=self.sysid, compid=COMPID)
         self._snap: Snapshot | None = None
+        self._fresh = False  # self._snap taken in this service
+        self._progress: tuple | None = None
         self._t_us = 0
         self._last_mission: tuple[int, int, int] | None = None
         self._reached = -1
@@ -1295,7 +1297,11 @@ class GcsLink:
                 ln.due_us = 0
         self._t_us = now_us
         wall = self._wall()
-        self._snap = snapshot_of(self.vehicle.status)
+        # The snapshot is taken when something needs it (a request, a stream due, a change of the
+        # mission's progress): the autopilot's status costs more than the rest of a quiet service.
+        self._fresh = False
+        if self._snap is None:
+            self._refresh()
         if self.signing:
             # One increment per message sent would fall behind the clients' clocks within minutes
             # and their new-stream check (≤ 60 s behind) would refuse us after a client restart.
@@ -1312,6 +1318,23 @@ class GcsLink:
         self._expire_cache(wall)
 
     poll = service
+
+    def _refresh(self) -> Snapshot:
+        """The vehicle's snapshot, taken at most once per service."""
+        if not self._fresh:
+            self._snap = snapshot_of(self.vehicle.status)
+            self._fresh = True
+        return self._snap
+
+    def _progress_key(self) -> tuple | None:
+        """What MISSION_CURRENT and MISSION_ITEM_REACHED follow, read from the autopilot's attributes
+        without a snapshot; None for a vehicle without them (then every service takes one)."""
+        v = self.vehicle
+        try:
+            return (v.mission_current, len(v.mission), v.mission_state, v.mission_reached,
+                    v.mission_reached_count)
+        except (AttributeError, TypeError):
+            return None
 
     # Receiving -------------------------------------------------------------------------------------
     def _drain(self, ln: _Link, wall: float) -> None:
@@ -1432,6 +1455,7 @@ class GcsLink:
     def _dispatch(self, msg, ln: _Link, addr, wall: float) -> None:
         t = msg.get_type()
         self._cur_link = ln
+        self._refresh()
 
         def reply(m) -> None:
             ln.sendto(m, addr)
@@ -1575,6 +1599,7 @@ class GcsLink:
         for ln in self._links:
             if now_us < ln.due_us:
                 continue
+            self._refresh()
             dests = None
             earliest = 2**62
             for mid, interval in ln.intervals_us.items():
@@ -1599,10 +1624,14 @@ class GcsLink:
             ln.due_us = earliest
 
     def _events(self, wall: float) -> None:
-        for ev in self.vehicle.pop_events():
+        events = self.vehicle.pop_events()
+        for ev in events:
             self.statustext(*_event_pair(ev))
-        s = self._snap
-        assert s is not None
+        key = self._progress_key()
+        if key is not None and key == self._progress and not self._mission_dirty and not events:
+            return  # nothing the mission messages follow has moved
+        self._progress = key
+        s = self._refresh()
         self._announce_reached(s)
         key = (s.mission_current, s.mission_count, s.mission_state)
         if key != self._last_mission or self._mission_dirty:
@@ -1638,6 +1667,7 @@ class GcsLink:
     def _mission_changed(self) -> None:
         self._mission_dirty = True
         self._snap = snapshot_of(self.vehicle.status)
+        self._fresh = True
 
     # Commands --------------------------------------------------------------------------------------
     def _command(self, msg, reply, wall: float) -> None:
