@@ -248,7 +248,7 @@ class MissionServer:
 
     @property
     def geofence(self) -> gf.Geofence:
-        """The stored fence (empty: none), as the autopilot reads it; changed only by a transfer."""
+        """The stored fence (empty: none), as the autopilot reads it; changed by a transfer or set_fence."""
         return self._geofence
 
     @property
