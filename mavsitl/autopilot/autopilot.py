@@ -346,7 +346,10 @@ def expo_deadzone(x: float, expo: float, deadzone: float) -> float:
     return (1.0 - e) * x + e * x * x * x
 
 
-class _Phase(enum.Enum):
+class _Phase:
+    """The navigator's phase; plain strings, not an Enum: compared a dozen times a tick, where an Enum
+    member's lookup costs ~5x a class attribute's."""
+
     IDLE = "idle"  # on the ground (armed: rotors idle)
     HOLD = "hold"  # hold a point
     GOTO = "goto"  # fly a segment, then hold its end

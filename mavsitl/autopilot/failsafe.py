@@ -110,16 +110,18 @@ class MotorFailureDetector:
         thr = params.FD_ACT_MOT_THR
         timeout_us = int(params.FD_ACT_MOT_TOUT) * 1000
         since, has_current = self._since_us, self._has_current
-        if esc.current_A is not None:
+        by_current = esc.current_A is not None
+        if by_current:
             cur = esc.current_A.tolist()
             c2t = params.FD_ACT_MOT_C2T
         else:
             om = esc.omega_rad_s.tolist()
             om_fail = SPEED_FAIL_FRACTION * esc.omega_max_rad_s
         new = 0
+        n_u = len(u_all)
         for i in range(n):
-            u = abs(u_all[i]) if i < len(u_all) else 0.0
-            if esc.current_A is not None:
+            u = abs(u_all[i]) if i < n_u else 0.0
+            if by_current:
                 c = cur[i]
                 if c > 1e-6:
                     has_current[i] = True
