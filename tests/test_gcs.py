@@ -256,6 +256,16 @@ def test_sys_status_sensor_bits_and_prearm(rig):
     assert not s.onboard_control_sensors_health & m2.MAV_SYS_STATUS_SENSOR_GPS
 
 
+def test_sys_status_geofence_bit_follows_an_enforcing_vehicle_as_px4(rig):
+    veh, link, gs = rig
+    fence = m2.MAV_SYS_STATUS_GEOFENCE
+    for t, breached in ((0, False), (1_000_000, True)):
+        veh.snap = dataclasses.replace(veh.snap, geofence_breached=breached)
+        s = of_type(exchange(link, gs, t_us=t), "SYS_STATUS")[0]
+        assert s.onboard_control_sensors_present & fence and s.onboard_control_sensors_enabled & fence
+        assert bool(s.onboard_control_sensors_health & fence) is not breached
+
+
 def test_events_become_statustext_and_long_texts_are_chunked(rig):
     veh, link, gs = rig
     long_text = "Mission rejected: mission item 3: unsupported command MAV_CMD_31000 (31000); more text"

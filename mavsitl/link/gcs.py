@@ -342,6 +342,8 @@ class Snapshot:
     estimator_flags: int | None = None
     estimator_test_ratios: tuple[tuple[str, float], ...] = ()
     estimator_accuracy: tuple[float, float, float, float] | None = None
+    # The autopilot's geofence state (None: it enforces none; False: inside; True: breached).
+    geofence_breached: bool | None = None
 
 
 def snapshot_of(status: Any) -> Snapshot:
@@ -377,6 +379,7 @@ def snapshot_of(status: Any) -> Snapshot:
         estimator_flags=_optional(status, "estimator_flags", int),
         estimator_test_ratios=tuple(getattr(status, "estimator_test_ratios", ())),
         estimator_accuracy=_optional(status, "estimator_accuracy", tuple),
+        geofence_breached=_optional(status, "geofence_breached", bool),
     )
 
 
@@ -856,8 +859,15 @@ def to_mavlink_sys_status(mav, s: Snapshot, battery: Any):
     ):
         if not ok:
             health &= ~bits
-    # MAVProxy reports a "fence breach" while this health bit is clear; no fence is present.
-    health |= mavlink.MAV_SYS_STATUS_GEOFENCE
+    # MAVProxy reports a "fence breach" while this health bit is clear. A vehicle that enforces a fence
+    # (geofence_breached not None) says so as PX4: present and enabled, unhealthy while breached.
+    if s.geofence_breached is None:
+        health |= mavlink.MAV_SYS_STATUS_GEOFENCE
+    else:
+        present |= mavlink.MAV_SYS_STATUS_GEOFENCE
+        enabled |= mavlink.MAV_SYS_STATUS_GEOFENCE
+        if not s.geofence_breached:
+            health |= mavlink.MAV_SYS_STATUS_GEOFENCE
     if s.manual_input is not None:
         # As PX4 1.14+ (SYS_STATUS from the health report): the receiver is present and healthy
         # while sticks are fresh; without them the "No manual control input" check leaves it
