@@ -519,9 +519,10 @@ def load_wpl(path: str | Path, *, first_is_home: bool = False) -> list[MissionIt
     return validate_mission(items)
 
 
-def load_mission_file(path: str | Path, *, first_is_home: bool = False) -> list[MissionItem]:
+def load_mission_file(path: str | Path, *, first_is_home: bool = True) -> list[MissionItem]:
     """A ``.plan`` (JSON) or WPL 110 (``.waypoints``/``.txt``/``.mission``) file, by content;
-    ``first_is_home``: a WPL file's row 0 is the home position (see :func:`load_wpl`)."""
+    ``first_is_home``: a WPL file's row 0 is the home position, as QGroundControl and MAVProxy read
+    and write it (see :func:`load_wpl`)."""
     p = Path(path)
     try:
         head = p.read_text()[:64].lstrip()
@@ -532,22 +533,28 @@ def load_mission_file(path: str | Path, *, first_is_home: bool = False) -> list[
     return load_wpl(p, first_is_home=first_is_home)
 
 
-def save_wpl(items: Sequence[MissionItem], path: str | Path) -> None:
-    """Write items as QGC WPL 110 (lat/lon in degrees)."""
-    out = ["QGC WPL 110"]
+def save_wpl(items: Sequence[MissionItem], path: str | Path, *, home: object) -> None:
+    """Write items as QGC WPL 110 (lat/lon in degrees), row 0 the home position as QGroundControl
+    writes it (``home``: anything with ``lat_deg``, ``lon_deg``, ``alt_msl_m``, e.g. a
+    :class:`mavsitl.geodesy.Home`), so the items are rows 1..n and a DO_JUMP's target counts that row
+    (what :func:`load_wpl` with ``first_is_home`` reads)."""
+    row0 = (0, 1, mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_CMD_NAV_WAYPOINT, 0.0, 0.0, 0.0, 0.0,
+            f"{home.lat_deg:.8f}", f"{home.lon_deg:.8f}", home.alt_msl_m, 1)  # type: ignore[attr-defined]
+    out = ["QGC WPL 110", "\t".join(str(v) for v in row0)]
     for it in items:
         glob = it.frame in GLOBAL_FRAMES
         lat = it.x * 1e-7 if glob else it.x
         lon = it.y * 1e-7 if glob else it.y
+        p1 = it.param1 + 1 if it.command == mavlink.MAV_CMD_DO_JUMP else it.param1
         out.append(
             "\t".join(
                 str(v)
                 for v in (
-                    it.seq,
+                    it.seq + 1,
                     it.current,
                     it.frame,
                     it.command,
-                    it.param1,
+                    p1,
                     it.param2,
                     it.param3,
                     it.param4,

@@ -433,7 +433,7 @@ def test_fly_flies_the_mission_loaded_at_start_with_the_params_file(tmp_path):
              for i, (la, lo) in enumerate(wps)]
     items.append(MissionItem.return_to_launch(len(items)))
     plan = tmp_path / "square.waypoints"
-    save_wpl(items, plan)
+    save_wpl(items, plan, home=Home())
     params = tmp_path / "vehicle.params"
     # RTL_RETURN_ALT from the file: the Return at the end of the mission climbs to it, which the log shows.
     params.write_text("# Vehicle-Id Component-Id Name Value Type\n"

@@ -240,9 +240,11 @@ def test_plan_with_complex_item_or_bad_jump_is_rejected(tmp_path):
 def test_wpl_roundtrip(tmp_path):
     items = validate_mission(_square())
     p = tmp_path / "m.waypoints"
-    save_wpl(items, p)
-    assert p.read_text().startswith("QGC WPL 110\n")
-    back = load_wpl(p)
+    from mavsitl.geodesy import Home
+
+    save_wpl(items, p, home=Home())
+    assert p.read_text().startswith("QGC WPL 110\n0\t1\t0\t16\t")  # row 0: home, as QGroundControl writes
+    back = load_wpl(p, first_is_home=True)
     assert len(back) == len(items)
     for a, b in zip(items, back, strict=False):
         assert (a.seq, a.frame, a.command, a.x, a.y) == (b.seq, b.frame, b.command, b.x, b.y)

@@ -2281,7 +2281,7 @@ def load_mission_file_into(link: GcsLink, path: str) -> list:
     from mavsitl.mission import MissionError, load_mission_file
 
     try:
-        items = load_mission_file(path)
+        items = load_mission_file(path)  # a WPL file's row 0 is home, as QGroundControl reads it
     except MissionError as exc:
         raise ConfigError(f"--mission {path}: {exc}") from None
     wire = [mission_item_to_wire(it) for it in items]
