@@ -11,11 +11,70 @@ wind adds to the mean tick; ``turbulence_tick_cost_pct`` what the turbulence add
 same mean wind without it, the part the issue's 10 % bar is about. The three flights are flown in
 turn, ``repeats`` times, and each figure is the median, so a change of the machine's load during the
 bench hits all three alike.
+
+``mission_startup_s``: wall seconds from the start of a ``mavsitl mission`` process (interpreter
+start-up, imports, the scenario's validation, the simulator's construction, the numba cache's
+loading) to its first tick, on a small fixed scenario (:data:`STARTUP_SCENARIO`); the median of
+``STARTUP_RUNS`` processes after one that warms the compile cache. The child stops at its first tick,
+which it reports on stdout as ``time.monotonic()`` (one clock for both processes on Linux and macOS).
+``mission_startup_cpu_s`` is the CPU time (user + system) of the same processes, start to exit at
+that tick: on a machine shared with other work it moves much less than the wall time.
 """
 
 from __future__ import annotations
 
 import time
+
+STARTUP_RUNS = 5
+STARTUP_SCENARIO = """\
+name = "startup"
+airframe = "pelican"
+seed = 1
+duration_s = 1.0
+end = "duration"
+"""
+# The child: `mavsitl mission FILE`, with the engine's tick replaced by "print the clock and leave".
+# Importing the engine first changes nothing a run would not import anyway.
+_STARTUP_CHILD = """\
+import os, sys, time
+from mavsitl.engine import core
+def _first_tick(self, *args, **kwargs):
+    sys.stdout.write("first tick %r\\n" % time.monotonic())
+    sys.stdout.flush()
+    os._exit(0)
+core.Engine.tick = _first_tick
+from mavsitl.cli import main
+sys.exit(main(["mission", sys.argv[1]]))
+"""
+
+
+def measure_mission_startup(runs: int = STARTUP_RUNS) -> tuple[float, float]:
+    """Median (wall s, CPU s) from process start to the first tick of `mavsitl mission` (module doc)."""
+    import resource
+    import statistics
+    import subprocess
+    import sys
+    import tempfile
+    from pathlib import Path
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "startup.toml"
+        path.write_text(STARTUP_SCENARIO)
+        cmd = [sys.executable, "-c", _STARTUP_CHILD, str(path)]
+        out, cpu = [], []
+        for k in range(runs + 1):  # the first warms the compile cache
+            r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+            t0 = time.monotonic()
+            res = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=tmp)
+            r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+            line = next((x for x in res.stdout.splitlines() if x.startswith("first tick ")), None)
+            if line is None:
+                raise RuntimeError(f"mission_startup_s: the child never ticked (exit {res.returncode}): "
+                                   f"{res.stderr.strip().splitlines()[-1:] or res.stdout.strip()}")
+            if k:
+                out.append(float(line.split()[-1]) - t0)
+                cpu.append(r1.ru_utime + r1.ru_stime - r0.ru_utime - r0.ru_stime)
+    return statistics.median(out), statistics.median(cpu)
 
 
 def fly_standard_mission(
@@ -66,6 +125,7 @@ def bench_mission(quick: bool = False, repeats: int = 3) -> dict:
                 walls.append(wall)
                 sim_s = sim.t_s
     med = {name: statistics.median(v) for name, v in tick_us.items()}
+    startup_s, startup_cpu_s = measure_mission_startup(3 if quick else STARTUP_RUNS)
     return {
         "mission_realtime_factor": round(BLOCK_US / med["calm"], 1),
         "mission_sim_s": round(sim_s, 3),
@@ -74,6 +134,8 @@ def bench_mission(quick: bool = False, repeats: int = 3) -> dict:
         "mission_wind_realtime_factor": round(BLOCK_US / med["turbulent"], 1),
         "wind_tick_cost_pct": round(100.0 * (med["turbulent"] / med["calm"] - 1.0), 1),
         "turbulence_tick_cost_pct": round(100.0 * (med["turbulent"] / med["mean_wind"] - 1.0), 1),
+        "mission_startup_s": round(startup_s, 3),
+        "mission_startup_cpu_s": round(startup_cpu_s, 3),
     }
 
 
