@@ -41,6 +41,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from mavsitl.engine.block import advance_block
+from mavsitl.physics.battery import motor_power_W  # loaded with the sensors anyway; used every tick
 from mavsitl.sensors.samples import SensorReadings
 from mavsitl.sensors.suite import NEVER_US
 
@@ -395,8 +396,6 @@ class Engine:
         v.set_motor_commands(self.u)
         bat = self.battery
         if bat is not None:
-            from mavsitl.physics.battery import motor_power_W
-
             t = v.t_us
             bat.step((t - self._battery_last_us) * 1e-6, motor_power_W(self.airframe, v))
             self._battery_last_us = t

@@ -141,8 +141,7 @@ class Battery:
         self.spec = spec
         self.consumed_C = (1.0 - spec.initial_soc) * spec.capacity_C
         self.consumed_J = 0.0
-        self._xs = tuple(float(x) for x in spec.ocv_soc)
-        self._ys = tuple(float(y) for y in spec.ocv_cell_V)
+        self._tables(spec)
         self.current_A = spec.idle_current_A
         self._ocv_V = self.open_circuit_V()
         self.voltage_V = self._ocv_V - spec.internal_resistance_ohm * self.current_A
@@ -150,14 +149,21 @@ class Battery:
     def set_spec(self, spec: BatterySpec) -> None:
         """Change capacity, cells or resistance mid-run (parameter set); the drawn charge is kept."""
         self.spec = spec
+        self._tables(spec)
+        self._ocv_V = self.open_circuit_V()
+
+    def _tables(self, spec: BatterySpec) -> None:
+        # What step() reads every 4 ms block, as floats (the spec's properties each time cost ~15 % of
+        # the battery's share of a tick).
         self._xs = tuple(float(x) for x in spec.ocv_soc)
         self._ys = tuple(float(y) for y in spec.ocv_cell_V)
-        self._ocv_V = self.open_circuit_V()
+        self._capacity_C = spec.capacity_C
+        self._floor_C = (1.0 - spec.min_remaining) * spec.capacity_C
 
     @property
     def soc(self) -> float:
         """The state of charge, 0..1 (clamped: an over-drawn pack reads 0)."""
-        return min(1.0, max(0.0, 1.0 - self.consumed_C / self.spec.capacity_C))
+        return min(1.0, max(0.0, 1.0 - self.consumed_C / self._capacity_C))
 
     @property
     def remaining(self) -> float:
@@ -222,14 +228,16 @@ class Battery:
 
     def step(self, dt_s: float, load_power_W: float) -> None:
         """Advance by ``dt_s`` with the motors drawing ``load_power_W`` (current held over the step)."""
-        e = self.open_circuit_V()  # once: the charge drawn changes only below
+        sp = self.spec
+        soc = min(1.0, max(0.0, 1.0 - self.consumed_C / self._capacity_C))  # self.soc, inlined
+        e = sp.cells * self._ocv_cell_V(soc)  # once: the charge drawn changes only below
         self._ocv_V = e  # for bus_voltage_V in the same block (a block's drain moves it by ~1e-6)
         i = self._current_A(e, load_power_W)
-        v = e - self.spec.internal_resistance_ohm * i
+        v = e - sp.internal_resistance_ohm * i
         self.current_A = i
         self.voltage_V = v if v > 0.0 else 0.0
         # The floor holds the charge where it is, also a pack that starts below it.
-        floor_C = (1.0 - self.spec.min_remaining) * self.spec.capacity_C
+        floor_C = self._floor_C
         if self.consumed_C < floor_C:
             self.consumed_C = min(self.consumed_C + i * dt_s, floor_C)
         self.consumed_J += self.voltage_V * i * dt_s
