@@ -180,21 +180,28 @@ def predict(X, P, gyro, accel, dt, Q, out_w, out_a, lp=None, a_lp=0.0, hist_pv=N
         for j in range(3):
             F[E_V + i, E_BA + j] = -R[i, j] * dt
             F[E_TH + i, E_BG + j] = -R[i, j] * dt
-    # P ← F P Fᵀ + Q, using the sparsity: rows of F have at most 7 nonzeros.
-    FP = np.zeros((NE, NE))
+    # P ← F P Fᵀ + Q, using the sparsity: rows of F have at most 7 nonzeros, listed once per row
+    # (ascending, so each sum adds the same terms in the same order as over the full row).
+    nz = np.empty((NE, NE), dtype=np.int64)
+    nnz = np.zeros(NE, dtype=np.int64)
     for i in range(NE):
         for k in range(NE):
+            if F[i, k] != 0.0:
+                nz[i, nnz[i]] = k
+                nnz[i] += 1
+    FP = np.zeros((NE, NE))
+    for i in range(NE):
+        for a in range(nnz[i]):
+            k = nz[i, a]
             f = F[i, k]
-            if f != 0.0:
-                for j in range(NE):
-                    FP[i, j] += f * P[k, j]
+            for j in range(NE):
+                FP[i, j] += f * P[k, j]
     for i in range(NE):
         for j in range(i, NE):
             acc = 0.0
-            for k in range(NE):
-                f = F[j, k]
-                if f != 0.0:
-                    acc += FP[i, k] * f
+            for a in range(nnz[j]):
+                k = nz[j, a]
+                acc += FP[i, k] * F[j, k]
             P[i, j] = acc
             P[j, i] = acc
     ga = (Q[Q_GYR] * dt) ** 2
