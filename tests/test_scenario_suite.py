@@ -62,7 +62,13 @@ def test_paths_expand_files_directories_and_globs_sorted_and_skip_what_is_not_a_
     files, problems, notes = expand_paths([str(tmp_path / "d"), str(tmp_path / "*.toml"), str(a)])
     # The directory's scenarios sorted by path (b.toml before sub/a.toml), then the glob; a repeat once.
     assert files == [a, b, c] and problems == []
-    assert notes == [f"{tmp_path / 'd' / 'airframe.toml'}: skipped (no duration_s: not a scenario file)"]
+    assert notes == [
+        f"{tmp_path / 'd' / 'airframe.toml'}: skipped (not a scenario file: no duration_s, actions, assert "
+        "or mission)"
+    ]
+    # A scenario that forgot its duration_s is kept, to fail loading with the field named.
+    (tmp_path / "d" / "forgot.toml").write_text('[[actions]]\non = "prearm_ok"\ndo = "arm"\n')
+    assert tmp_path / "d" / "forgot.toml" in expand_paths([str(tmp_path / "d")])[0]
     got, problems, _ = expand_paths(
         [str(tmp_path / "nothing*.toml"), str(tmp_path / "missing.toml"), str(tmp_path / "d" / ".hidden")]
     )
@@ -238,6 +244,16 @@ def test_a_draw_changes_exactly_what_it_names(tmp_path):
     assert n == pytest.approx(30.0, abs=0.012) and e == pytest.approx(-20.0, abs=0.012)
     assert it.z == scn.mission[0].z  # above home, as before
     assert scn.airframe.mass_kg == load_scenario(p).airframe.mass_kg  # the loaded scenario is unchanged
+    # The autopilot is built for the file's vehicle and flies the drawn one.
+    assert got.nominal_airframe == scn.airframe and D.apply(got, drawn).nominal_airframe == scn.airframe
+    from mavsitl.engine.simulator import Simulator
+
+    sim = Simulator.from_options(
+        airframe=got.airframe, autopilot_airframe=got.nominal_airframe, log_rate_hz=0
+    )
+    with sim:
+        assert sim.autopilot.airframe.mass_kg == scn.airframe.mass_kg != sim.vehicle.airframe.mass_kg
+        assert sim.vehicle.airframe.mass_kg == got.airframe.mass_kg
 
 
 # What a user trips over -----------------------------------------------------------------------------
@@ -496,3 +512,119 @@ def test_do_jump_report_keeps_every_time_an_item_was_reached(tmp_path):
     assert [k for _, k in seq] == [1, 2, 1, 2, 1, 2]
     assert all(b - a > 1.0 for (a, _), (b, _) in zip(seq, seq[1:], strict=False))
     assert rep["mission"]["reached"]["1"] == times["1"][0]
+
+
+# What goes wrong in a suite -------------------------------------------------------------------------
+
+_CRASH_FLAG = "MAVSITL_TEST_CRASH_FLAG"
+
+
+def _crash_once_then_answer(job):
+    """A pool job (run in a forked worker): the job with index 1 kills its worker once, as an OOM kill
+    would; every other job answers at once without flying."""
+    import os
+
+    from mavsitl.scenario.suite import Outcome
+
+    flag = Path(os.environ[_CRASH_FLAG])
+    if job.index == 1 and not flag.exists():
+        flag.write_text("crashed")
+        os._exit(9)
+    return Outcome(job.index, str(job.scenario.path), f"x.seed{job.seed}", "x", job.seed, True, sim_s=1.0)
+
+
+def test_a_worker_that_dies_costs_a_new_pool_not_the_suite(tmp_path, monkeypatch):
+    from mavsitl.scenario import suite as S
+
+    scn = load_scenario(hop(tmp_path / "a.toml"))
+    jobs = [S.Job(i, scn, i) for i in range(6)]
+    monkeypatch.setenv(_CRASH_FLAG, str(tmp_path / "crashed"))
+    monkeypatch.setattr(S, "run_job", _crash_once_then_answer)  # the forked workers inherit it
+    got = sorted(S.execute(jobs, workers=2), key=lambda o: o.index)
+    assert (tmp_path / "crashed").read_text() == "crashed"
+    assert [o.index for o in got] == list(range(6)) and all(o.passed and not o.error for o in got)
+
+
+def _always_crash(job):
+    import os
+
+    os._exit(9)
+
+
+def test_a_worker_that_always_dies_is_reported_lost_after_three_new_pools(tmp_path, monkeypatch):
+    from mavsitl.scenario import suite as S
+
+    scn = load_scenario(hop(tmp_path / "a.toml"))
+    monkeypatch.setattr(S, "run_job", _always_crash)
+    got = list(S.execute([S.Job(i, scn, i) for i in range(3)], workers=2))
+    assert sorted(o.index for o in got) == [0, 1, 2]
+    assert all(
+        not o.passed and o.error.startswith("the run was lost: worker processes died 4 times") for o in got
+    )
+
+
+def test_a_stopped_suite_keeps_its_unfinished_runs_in_the_junit_as_errors(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from junitparser import Error, JUnitXml
+
+    hop(tmp_path / "a.toml", extra='seeds = "1..6"')
+    junit = tmp_path / "j.xml"
+    p = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "mavsitl.cli",
+            "mission",
+            str(tmp_path / "a.toml"),
+            "--jobs",
+            "1",
+            "--junit",
+            str(junit),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        line = ""
+        deadline = time.monotonic() + 300
+        while not line.startswith("PASS") and time.monotonic() < deadline:
+            line = p.stdout.readline()
+        assert line.startswith("PASS  a.seed1"), line
+        p.send_signal(signal.SIGTERM)
+        out, err = p.communicate(timeout=120)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait(10)
+    assert p.returncode == 1 and "runs did not run" in err
+    suites = list(JUnitXml.fromfile(str(junit)))
+    names = sorted(s.name for s in suites)
+    assert names == [f"mavsitl.mission.a.seed{k}" for k in range(1, 7)]
+    not_run = [s for s in suites if any(isinstance(r, Error) for c in s for r in c.result)]
+    assert 1 <= len(not_run) <= 5 and "mavsitl.mission.a.seed1" not in {s.name for s in not_run}
+    assert all("not run: the suite was stopped" in next(iter(s)).result[0].message for s in not_run)
+
+
+def test_a_px4_scenario_anywhere_in_a_suite_is_refused_before_any_flight(tmp_path, capsys):
+    hop(tmp_path / "a.toml")
+    hop(tmp_path / "b.toml", extra='autopilot = "px4"')
+    assert cli.main(["mission", str(tmp_path / "a.toml"), str(tmp_path / "b.toml")]) == 2
+    assert "--autopilot px4: one run at a time on one HIL port" in capsys.readouterr().err
+
+
+def test_an_expected_failure_is_a_failed_check_not_a_run_that_timed_out(tmp_path):
+    from mavsitl.scenario import api
+
+    # Too short to land: the run times out, which is not the failure the negative test is about.
+    p = hop(tmp_path / "t.toml", extra='expect = "fail"\nend = "disarmed"', alt_limit=2.0)
+    p.write_text(p.read_text().replace("duration_s = 60.0", "duration_s = 8.0"))
+    r = api.run(p)
+    assert r.check("max_altitude_m").passed is False and not r.passed
+    assert r.report()["verdict"].startswith(
+        'expected a failed check (expect = "fail"), but the run itself failed'
+    )

@@ -51,6 +51,7 @@ class Simulator(Engine):
         start_at_home: bool = True,
         battery: Any = None,
         wind: WindConfig | None = None,
+        autopilot_airframe: Airframe | None = None,
     ) -> None:
         if BLOCK_US % physics_dt_us:
             raise ValueError(f"physics_dt_us: expected a divisor of {BLOCK_US} µs, got {physics_dt_us}")
@@ -62,7 +63,10 @@ class Simulator(Engine):
         # The suite spawns its children first (one per sensor); later consumers spawn after it.
         sensors = SensorSuite(self.sensor_config, rng, home, airframe.gravity_m_s2)
         self.rng = rng
-        autopilot = Autopilot(airframe, params, home, level, start_at_home=start_at_home)
+        # The autopilot's model of the vehicle may be another airframe than the one flown: a Monte Carlo
+        # draw flies a perturbed vehicle with the controller built for the nominal one, as a real one is.
+        autopilot = Autopilot(autopilot_airframe or airframe, params, home, level,
+                              start_at_home=start_at_home)
         self.truth = bool(truth)
         super().__init__(vehicle, sensors, BuiltinBackend(autopilot, truth=truth), home=home, seed=seed,
                          log_rate_hz=log_rate_hz, battery=battery,
@@ -88,6 +92,7 @@ class Simulator(Engine):
         start_at_home: bool = True,
         battery: Any = None,
         wind: WindConfig | Mapping[str, Any] | None = None,
+        autopilot_airframe: Airframe | None = None,
     ) -> Simulator:
         """Build from names and plain values: an airframe preset or file, a sensor TOML file or nested
         override dict, autopilot parameters by PX4 name (applied over the airframe's defaults)."""
@@ -119,4 +124,5 @@ class Simulator(Engine):
             start_at_home=start_at_home,
             battery=battery,
             wind=build_wind(wind) if isinstance(wind, Mapping) else wind,
+            autopilot_airframe=autopilot_airframe,
         )

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import zlib
 from collections.abc import Mapping
 from typing import Any
 
@@ -143,10 +144,11 @@ def draw(dispersions: tuple[Dispersion, ...], seed: int) -> dict[str, float]:
 
     if not dispersions:
         return {}
-    # A stream of its own, keyed by the seed: the simulation's streams draw the same noise whether or
+    # Streams of their own, keyed by the seed: the simulation's streams draw the same noise whether or
     # not the vehicle is dispersed.
-    rng = np.random.default_rng([int(seed), 0x5EED_D15])
-    return {d.target: d.draw(rng) for d in dispersions}
+    # One stream per quantity, keyed by its name: adding an entry to the table leaves the others' draws.
+    return {d.target: d.draw(np.random.default_rng([int(seed), 0x5EED_D15, zlib.crc32(d.target.encode())]))
+            for d in dispersions}
 
 
 def _scale_noise(cfg: Any, k: float) -> Any:
@@ -195,6 +197,9 @@ def apply(scn: Any, drawn: Mapping[str, float]) -> Any:
             af = dataclasses.replace(af, **af_changes)
         except ValueError as exc:
             raise ConfigError(f"{scn.path}: dispersions: the drawn airframe is not valid ({exc})") from None
+        if af.thrust_to_weight <= 1.0:
+            raise ConfigError(f"{scn.path}: dispersions: the drawn airframe cannot lift itself "
+                              f"(thrust-to-weight {af.thrust_to_weight:.3f}; draws {dict(drawn)})")
     sensor_changes = {unit: _scale_noise(getattr(sensors, unit), g(f"{unit}_noise"))
                       for unit in ("imu", "mag", "baro", "gps") if f"{unit}_noise" in drawn}
     if sensor_changes:
@@ -212,7 +217,10 @@ def apply(scn: Any, drawn: Mapping[str, float]) -> Any:
         mission = tuple(_move_item(it, home, new_home) for it in mission)
         home = new_home
     spec = scn.spec if wind is scn.spec.wind else dataclasses.replace(scn.spec, wind=wind)
-    return dataclasses.replace(scn, airframe=af, sensors=sensors, spec=spec, home=home, mission=mission)
+    # The autopilot keeps the file's airframe: its controller and allocator are built for the nominal
+    # vehicle, and fly the drawn one as a real autopilot flies a real, slightly different vehicle.
+    return dataclasses.replace(scn, airframe=af, sensors=sensors, spec=spec, home=home, mission=mission,
+                               nominal_airframe=scn.nominal_airframe or scn.airframe)
 
 
 def _move_item(it: Any, old: Any, new: Any) -> Any:

@@ -705,7 +705,8 @@ def run_scenario(
     battery = Battery(scn.battery or spec_for_airframe(af))
     sim = Simulator.from_options(airframe=af, level=scn.level, seed=seed, sensors=scn.sensors,
                                  params=scn.params, home=scn.home, truth=scn.spec.truth,
-                                 log_rate_hz=scn.spec.log_rate_hz, battery=battery, wind=scn.spec.wind)
+                                 log_rate_hz=scn.spec.log_rate_hz, battery=battery, wind=scn.spec.wind,
+                                 autopilot_airframe=scn.nominal_airframe)
     with sim:
         fault_records = _inject_faults(scn, sim)
         ap = sim.autopilot

@@ -186,6 +186,8 @@ class Scenario:
     # The [wind] gusts that start on an event (taken out of spec.wind), with their triggers.
     event_gusts: tuple[tuple[Any, FaultTrigger], ...] = ()
     seeds: tuple[int, ...] = ()  # a suite's seeds (empty: spec.seed alone)
+    # After a dispersion draw: the file's airframe, which the autopilot is built for (None: airframe).
+    nominal_airframe: Any = None
     dispersions: tuple[Any, ...] = ()  # mavsitl.scenario.dispersions.Dispersion, in file order
     # What the file asks that mavsitl changed or will not do as written (a cleaned name, a capped
     # speed): printed before the run and kept in the report.
