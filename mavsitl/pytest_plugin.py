@@ -2,10 +2,12 @@
 
 A project's own ``pytest`` flies its scenarios beside its unit tests:
 
-- ``pytest --mavsitl-scenarios DIR`` collects every scenario file below DIR (``*.toml`` with
+- ``pytest --mavsitl-scenarios=DIR`` (with ``=``: pytest would take a separate value for a path
+  when it looks for the project's ini file) collects every scenario file below DIR (``*.toml`` with
   ``duration_s``) as test items, one per seed (``--mavsitl-seeds 1..20`` over the files' own
   ``seeds``), named ``<name>.seed<N>``; a failing item prints the checks as ``mavsitl mission`` does,
-  and a file that does not load is a failing item naming the field.
+  and a file that does not load is a failing item naming the field. Every item has the marker
+  ``mavsitl`` (``-m "not mavsitl"`` leaves the flights out).
 - the fixture ``mavsitl_scenario`` flies a file or an inline table (a dict of the file's fields) in
   the test's process and returns a :class:`mavsitl.scenario.api.Result`::
 
@@ -48,6 +50,15 @@ def pytest_configure(config: Any) -> None:
             seeds = parse_seeds(seeds, "--mavsitl-seeds")
         except ConfigError as exc:
             raise pytest.UsageError(str(exc)) from None
+    config.addinivalue_line("markers", "mavsitl: a mavsitl flight scenario (deselect with -m 'not mavsitl')")
+    for d in dirs:
+        if not d.resolve().is_relative_to(config.rootpath):
+            # pytest takes the option's value for a path when it looks for the rootdir and ini file.
+            import warnings
+
+            warnings.warn(f"--mavsitl-scenarios {d}: outside the rootdir {config.rootpath}; give it as "
+                          f"--mavsitl-scenarios={d} so pytest keeps finding the project's ini file",
+                          pytest.PytestConfigWarning, stacklevel=1)
     config.stash[_DIRS] = [d.resolve() for d in dirs]
     config.stash[_SEEDS] = seeds
     # Collect the directories even when the command line names other paths (or none: testpaths).
@@ -73,10 +84,13 @@ def pytest_collect_file(file_path: Path, parent: Any) -> Any:
 def _is_scenario(path: Path) -> bool:
     import tomllib
 
+    from mavsitl.scenario.suite import _SCENARIO_KEYS
+
     try:
-        return "duration_s" in tomllib.loads(path.read_text(encoding="utf-8"))
+        table = tomllib.loads(path.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
         return True  # a broken scenario file is a failing item, not a silent skip
+    return "duration_s" in table or bool(_SCENARIO_KEYS & set(table))
 
 
 class ScenarioFile(pytest.File):
@@ -103,6 +117,7 @@ class ScenarioItem(pytest.Item):
     def __init__(self, *, scenario: Any, seed: int, error: str = "", **kwargs: Any) -> None:
         super().__init__(**kwargs)
         self.scenario, self.seed, self.error = scenario, seed, error
+        self.add_marker("mavsitl")
 
     def runtest(self) -> None:
         if self.error:
@@ -113,7 +128,8 @@ class ScenarioItem(pytest.Item):
         for q, v in result.draw.items():
             self.user_properties.append((f"draw.{q}", v))
         for c in result.checks:
-            self.user_properties.append((c.name, c.measured))
+            if isinstance(c.measured, int | float) and not isinstance(c.measured, bool):
+                self.user_properties.append((c.name, c.measured))
         if not result.passed:
             raise ScenarioFailed(result.summary()
                                  + f"\nre-run: mavsitl mission {self.path} --seed {self.seed}")

@@ -253,13 +253,16 @@ def write_html(report_dir: str | Path, report: Mapping[str, Any], png: bytes | N
     return rebuild_index(d) if rebuild else d / "index.html"
 
 
-def rebuild_index(report_dir: str | Path) -> Path:
-    """``index.html`` of every ``*.report.json`` in ``report_dir`` (with its section, if written)."""
+def rebuild_index(report_dir: str | Path, run_ids: Sequence[str] | None = None) -> Path:
+    """``index.html`` of every ``*.report.json`` in ``report_dir`` (``run_ids``: of those runs only),
+    each with its section, if written."""
     from mavsitl.files import write_atomically
 
     d = Path(report_dir)
     runs = []
-    for rp in sorted(d.glob("*.report.json")):
+    paths = (sorted(d.glob("*.report.json")) if run_ids is None
+             else [d / f"{r}.report.json" for r in sorted(run_ids)])
+    for rp in paths:
         try:
             rep = json.loads(rp.read_text(encoding="utf-8"))
         except (OSError, ValueError):

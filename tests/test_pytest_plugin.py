@@ -69,6 +69,17 @@ def test_pytest_collects_every_scenario_below_a_directory_as_items(pytester):
         "--mavsitl-scenarios", str(d), "-k", "good", "-p", "no:cacheprovider", timeout=600
     )
     res.assert_outcomes(passed=1, deselected=3)
+    # The items are marked: -m "not mavsitl" leaves the flights out and runs the unit tests.
+    res = pytester.runpytest_subprocess(
+        f"--mavsitl-scenarios={d}",
+        "-m",
+        "not mavsitl",
+        "-p",
+        "no:cacheprovider",
+        "--strict-markers",
+        timeout=600,
+    )
+    res.assert_outcomes(passed=1, deselected=3)  # good, low, broken (one seed each)
 
 
 def test_a_missing_scenario_directory_is_a_usage_error(pytester):

@@ -63,3 +63,44 @@ def test_an_unreachable_scheduler_is_one_line_and_exit_2(tmp_path, capsys):
     err = capsys.readouterr().err
     assert rc == 2 and f"--dask tcp://127.0.0.1:{port}: cannot reach the scheduler" in err
     assert len(err.strip().splitlines()) == 1
+
+
+def test_a_port_that_accepts_and_never_answers_is_one_line_within_the_connect_deadline(tmp_path, capsys):
+    """A typo's port (the dashboard's 8787 for 8786, any TCP service) accepts and says nothing Dask
+    understands: the suite says so after its 15 s deadline, instead of waiting for ever."""
+    import socket
+    import threading
+    import time
+
+    hop(tmp_path / "a.toml", extra='seeds = "1..2"')
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(8)
+    held: list = []
+    done = threading.Event()
+
+    def accept() -> None:
+        srv.settimeout(0.2)
+        while not done.is_set():
+            try:
+                held.append(srv.accept()[0])
+            except OSError:
+                continue
+
+    t = threading.Thread(target=accept, daemon=True)
+    t.start()
+    try:
+        t0 = time.monotonic()
+        rc = cli.main(
+            ["mission", str(tmp_path / "a.toml"), "--dask", f"tcp://127.0.0.1:{srv.getsockname()[1]}"]
+        )
+        wall = time.monotonic() - t0
+    finally:
+        done.set()
+        t.join(5)
+        for c in held:
+            c.close()
+        srv.close()
+    err = capsys.readouterr().err
+    assert rc == 2 and "cannot reach the scheduler" in err and len(err.strip().splitlines()) == 1, err
+    assert wall < 40

@@ -185,7 +185,7 @@ def main(args: argparse.Namespace) -> int:
 
     jobs, load_errors = plan(files, seeds=seeds, speed=speed,
                              plot="all" if args.plot or report_dir is not None else "none")
-    if not args.plot and len(jobs) > _PANELS_FOR_EVERY_RUN_MAX:
+    if report_dir is not None and not args.plot and len(jobs) > _PANELS_FOR_EVERY_RUN_MAX:
         # A sweep's page shows the panels of its failed runs: 10,000 inline PNGs would be ~1 GB.
         jobs = [dataclasses.replace(j, plot="failed") for j in jobs]
     if len(jobs) + len(load_errors) == 1:
@@ -279,7 +279,28 @@ def _write_report(report_dir: Path, run_name: str, report: dict) -> Path:
     return path
 
 
-def _write_junit(path: str | None, outcomes: Sequence[Any], load_errors: Sequence[Any]) -> None:
+def _n(k: int, what: str) -> str:
+    return f"{k} {what}{'' if k == 1 else 's'}"
+
+
+def _keep_files(o: Any, report_dir: Path | None, plot: bool) -> None:
+    """The run's report, page section and PNG written as it arrives, and dropped from the outcome: a
+    10,000-run sweep keeps only what the summary needs."""
+    o.written = False
+    if report_dir is not None and o.report is not None:
+        from mavsitl.report import write_html
+
+        _write_report(report_dir, o.name, o.report)
+        write_html(report_dir, o.report, o.png, o.png_problem, rebuild=False)
+        o.written = True
+    if plot and o.png is not None:
+        png = o.png
+        write_atomically((report_dir or Path(".")) / f"{o.name}.png", lambda fh: fh.write(png))
+    o.png = o.report = None
+
+
+def _write_junit(path: str | None, outcomes: Sequence[Any], load_errors: Sequence[Any],
+                 not_run: Sequence[Any] = ()) -> None:
     if path is None:
         return
     import xml.etree.ElementTree as ET
@@ -290,6 +311,12 @@ def _write_junit(path: str | None, outcomes: Sequence[Any], load_errors: Sequenc
     for o in sorted(outcomes, key=lambda o: o.index):
         suites.append(ET.fromstring(o.junit) if o.junit else
                       junit_error_suite(o.file, o.name, o.error or "the run gave no result"))
+    # A stopped suite's runs that did not finish stay in the report, as errors: reporters would
+    # otherwise show a green stage of fewer tests.
+    for j in not_run:
+        suites.append(junit_error_suite(str(j.scenario.path), f"{j.scenario.name}.seed{j.seed}",
+                                        "not run: the suite was stopped (SIGTERM or Ctrl-C) before this "
+                                        "run ended"))
     xml = junit_document(suites)
     write_atomically(path, lambda fh: fh.write(xml))
 
@@ -312,7 +339,9 @@ def _suite(args: argparse.Namespace, jobs: list, load_errors: list, skipped: lis
     if args.log is not None:
         raise UserError(f"--log: one log file for {len(jobs)} runs; log one run (one file and --seed N; "
                         "the summary prints the command that re-runs a failed one)")
-    external = external_from_args(args, jobs[0].scenario) if jobs else None
+    # Any run with an external autopilot (its file, or --autopilot): one HIL port cannot serve a pool.
+    external = next((x for x in (external_from_args(args, j.scenario) for j in jobs) if x is not None),
+                    None)
     if external is not None:
         if args.dask is not None:
             raise UserError("--dask: an external autopilot runs on this machine's HIL port; "
@@ -322,13 +351,15 @@ def _suite(args: argparse.Namespace, jobs: list, load_errors: list, skipped: lis
     workers = 1 if args.dask is not None else (args.jobs or _default_jobs())
     n_scn = len({j.scenario.name for j in jobs})
     where = f"on the Dask cluster at {args.dask}" if args.dask else f"{min(workers, len(jobs))} at a time"
-    print(f"mavsitl mission: {len(jobs)} runs of {n_scn} scenarios, {where}"
-          + (f"; {len(load_errors)} files could not be loaded" if load_errors else ""), flush=True)
+    print(f"mavsitl mission: {_n(len(jobs), 'run')} of {_n(n_scn, 'scenario')}, {where}"
+          + (f"; {_n(len(load_errors), 'file')} could not be loaded" if load_errors else ""), flush=True)
     if not args.quiet:
         for s in skipped:
             print(f"  {s}")
     for e in load_errors:
-        print(f"ERROR {e.file}: {e.message}", file=sys.stderr)
+        # The message names the file already (ConfigError's form: "FILE: field ...").
+        print(f"ERROR {e.message if e.message.startswith(e.file) else e.file + ': ' + e.message}",
+              file=sys.stderr)
 
     stop = threading.Event()
     outcomes = []
@@ -337,34 +368,26 @@ def _suite(args: argparse.Namespace, jobs: list, load_errors: list, skipped: lis
     try:
         with stop_on_sigterm(stop.set):
             for o in execute(jobs, workers=workers, dask=args.dask, stop=stop):
-                outcomes.append(o)
                 progress.finished(o)
-                if report_dir is not None and o.report is not None:
-                    _write_report(report_dir, o.name, o.report)
+                _keep_files(o, report_dir, args.plot)
+                outcomes.append(o)
     except ConfigError as exc:
         raise UserError(str(exc)) from None
     except KeyboardInterrupt:
         stop.set()
     finally:
         progress.close()
-    if len(outcomes) < len(jobs):
-        print(f"stopped: {len(jobs) - len(outcomes)} of {len(jobs)} runs did not run", file=sys.stderr)
+    not_run = [j for j in jobs if j.index not in {o.index for o in outcomes}]
+    if not_run:
+        print(f"stopped: {len(not_run)} of {len(jobs)} runs did not run", file=sys.stderr)
 
     try:
         if report_dir is not None:
-            from mavsitl.report import rebuild_index, write_html
+            from mavsitl.report import rebuild_index
 
-            for o in sorted(outcomes, key=lambda o: o.index):
-                if o.report is not None:
-                    write_html(report_dir, o.report, o.png, o.png_problem, rebuild=False)
-            print(f"report: {rebuild_index(report_dir)}")
-        if args.plot:
-            for o in outcomes:
-                if o.png is not None:
-                    ppath = (report_dir or Path(".")) / f"{o.name}.png"
-                    png = o.png
-                    write_atomically(ppath, lambda fh, png=png: fh.write(png))
-        _write_junit(args.junit, outcomes, load_errors)
+            # This suite's runs only: a report left in DIR by an earlier suite is not one of them.
+            print(f"report: {rebuild_index(report_dir, run_ids=[o.name for o in outcomes if o.written])}")
+        _write_junit(args.junit, outcomes, load_errors, not_run)
         if args.junit is not None:
             print(f"junit: {args.junit}")
     except OSError as exc:
@@ -393,8 +416,9 @@ def _suite(args: argparse.Namespace, jobs: list, load_errors: list, skipped: lis
             print(f"  ... and {len(failed) - 20} more (each report names its seed)")
     n_ok = len(outcomes) - len(failed)
     ok = not failed and not load_errors and len(outcomes) == len(jobs)
-    print(f"result: {'PASSED' if ok else 'FAILED'} ({n_ok} of {len(jobs)} runs passed"
-          + (f"; {len(load_errors)} files could not be loaded" if load_errors else "") + ")")
+    print(f"result: {'PASSED' if ok else 'FAILED'} ({n_ok} of {_n(len(jobs), 'run')} passed"
+          + (f"; {_n(len(load_errors), 'file')} could not be loaded" if load_errors else "")
+          + (f"; {len(not_run)} not run" if not_run else "") + ")")
     if load_errors:
         return 2
     return 0 if ok else 1

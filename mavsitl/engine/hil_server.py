@@ -118,10 +118,6 @@ class HilServer:
         """Open the transport now (raises UriError/TransportError) rather than in ``run``, and load the
         compiled physics kernel, so the first HIL_SENSOR leaves within milliseconds of a connection."""
         self.backend.open()
-        # The sensors' bias filter imports scipy.signal at its first noise block (0.5-5 s here): before
-        # a peer connects, not between its connection and the first HIL_SENSOR.
-        import scipy.signal  # noqa: F401
-
         from mavsitl.physics.model import Vehicle
 
         v = self.vehicle

@@ -40,10 +40,23 @@ def verdict(scn: Scenario, run: RunResult, checks: Sequence[CheckResult]) -> tup
     failed = [c for c in checks if not c.passed]
     if scn.spec.expect == "pass":
         return not problems and not failed, ""
-    if not problems and not failed:
-        return False, "expected a failure (expect = \"fail\"), but every check passed and the run completed"
-    what = [f"{c.name} ({_failure_message(c)})" for c in failed] + [f"run ({p})" for p in problems]
-    return True, "failed as expected: " + "; ".join(what)
+    hard = _hard_problems(run)
+    if hard:
+        # A negative test is about its checks: a run that timed out, diverged or lost its autopilot
+        # did not show the failure it was written for.
+        return False, ("expected a failed check (expect = \"fail\"), but the run itself failed: "
+                       + "; ".join(hard))
+    if not failed:
+        return False, "expected a failed check (expect = \"fail\"), but every check passed"
+    return True, "failed as expected: " + "; ".join(f"{c.name} ({_failure_message(c)})" for c in failed)
+
+
+def _hard_problems(run: RunResult) -> list[str]:
+    """The run's problems but a crash (what a negative test may be written to show)."""
+    from mavsitl.scenario.checks import RunEnd
+
+    crash = RunEnd.CRASHED.value
+    return [p for p in run.run_problems() if not p.startswith(crash)]
 
 
 def run_id(scn: Scenario, seed: int) -> str:
@@ -156,8 +169,10 @@ def junit_suite(scn: Scenario, run: RunResult, checks: Sequence[CheckResult], *,
     passed, why = verdict(scn, run, checks)
     cases: list[tuple[str, str, str | None, str, str]] = []  # name, time, kind, message, text
     run_msg = problems[0] if problems else ""
-    cases.append(("run", f"{run.wall_s:.3f}", ("skipped" if xfail else "failure") if problems else None,
-                  run_msg, "\n".join(problems)))
+    run_kind = None
+    if problems:
+        run_kind = "skipped" if xfail and not _hard_problems(run) else "failure"
+    cases.append(("run", f"{run.wall_s:.3f}", run_kind, run_msg, "\n".join(problems)))
     for c in checks:
         kind = None if c.passed else ("skipped" if xfail else "failure")
         cases.append((c.name, "0", kind, _failure_message(c) if not c.passed else "", check_line(c)))

@@ -24,6 +24,9 @@ from mavsitl.config import ConfigError
 from mavsitl.scenario.spec import Scenario, load_scenario, safe_name
 
 _GLOB_CHARS = frozenset("*?[")
+# Keys only a scenario file has (an airframe has mass_kg, a sensor file its units' tables).
+_SCENARIO_KEYS = frozenset({"actions", "assert", "mission", "mission_file", "expect", "seeds", "dispersions",
+                            "end", "faults"})
 _POLL_S = 0.2  # how often a waiting suite looks at its stop event
 
 
@@ -69,6 +72,7 @@ class Outcome:
     measured: dict = dataclasses.field(default_factory=dict)  # check name → number, for the statistics
     notes: tuple[str, ...] = ()
     result: Any = None  # mavsitl.scenario.api.Result, when the job asked to keep it
+    written: bool = False  # its report and page section are on disk (the caller's to say)
 
     @property
     def real_time_factor(self) -> float:
@@ -116,17 +120,19 @@ def expand_paths(args: Sequence[str]) -> tuple[list[Path], list[str], list[str]]
 def _scenarios_below(d: Path, notes: list[str]) -> list[Path]:
     out = []
     for p in sorted(d.rglob("*.toml")):
-        if any(part.startswith(".") for part in p.relative_to(d).parts):
+        if any(part.startswith(".") for part in p.relative_to(d).parts) or not p.is_file():
             continue
         try:
             table = tomllib.loads(p.read_text(encoding="utf-8"))
         except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
             out.append(p)  # a broken file is reported as the error it is
             continue
-        if "duration_s" in table:
+        # A scenario that forgot duration_s is a load error, not a silent skip: only a file with none of
+        # a scenario's keys (an airframe, a sensor file) is left out.
+        if "duration_s" in table or _SCENARIO_KEYS & set(table):
             out.append(p)
         else:
-            notes.append(f"{p}: skipped (no duration_s: not a scenario file)")
+            notes.append(f"{p}: skipped (not a scenario file: no duration_s, actions, assert or mission)")
     return out
 
 
@@ -220,36 +226,53 @@ def _worker_init() -> None:
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
+_POOL_RESTARTS_MAX = 3  # a worker that dies (OOM, a crash) costs a new pool, this many times a suite
+
+
 def _execute_pool(jobs: Sequence[Job], workers: int, stop: Any) -> Iterator[Outcome]:
     import concurrent.futures as cf
     import multiprocessing as mp
 
     # fork: a worker starts with every module the parent imported (numpy, the numba kernels), where
-    # spawn would pay the ~1 s import per worker again. The parent has no threads of its own yet.
+    # spawn would pay the ~1 s import per worker again. The CLI's parent has no threads of its own.
     ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
-    pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init)
-    pending = {pool.submit(run_job, dataclasses.replace(j, keep_result=False)): j for j in jobs}
-    try:
-        while pending:
-            done, _ = cf.wait(pending, timeout=_POLL_S, return_when=cf.FIRST_COMPLETED)
-            for fut in done:
-                job = pending.pop(fut)
-                try:
-                    outcome = fut.result()
-                except cf.process.BrokenProcessPool as exc:
-                    outcome = _lost(job, f"its worker process died ({exc})")
-                except Exception as exc:  # noqa: BLE001 — e.g. a result that would not pickle
-                    outcome = _lost(job, f"{type(exc).__name__}: {exc}")
-                yield outcome
-            if stop is not None and stop.is_set():
+    todo = [dataclasses.replace(j, keep_result=False) for j in jobs]
+    restarts = 0
+    while todo:
+        pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init)
+        pending = {pool.submit(run_job, j): j for j in todo}
+        todo, broken = [], ""
+        try:
+            while pending:
+                done, _ = cf.wait(pending, timeout=_POLL_S, return_when=cf.FIRST_COMPLETED)
+                for fut in done:
+                    job = pending.pop(fut)
+                    try:
+                        yield fut.result()
+                    except cf.process.BrokenProcessPool as exc:
+                        # Every unfinished future of a broken pool fails, not only the dead worker's:
+                        # they run again in a new pool.
+                        todo.append(job)
+                        broken = str(exc)
+                    except Exception as exc:  # noqa: BLE001 — e.g. a result that would not pickle
+                        yield _lost(job, f"{type(exc).__name__}: {exc}")
+                if stop is not None and stop.is_set():
+                    return
+        finally:
+            procs = list((getattr(pool, "_processes", None) or {}).values())
+            for fut in pending:
+                fut.cancel()
+            if pending:
+                for proc in procs:  # the pool's own workers only, not the caller's other children
+                    if proc.is_alive():
+                        proc.terminate()
+            pool.shutdown(wait=True, cancel_futures=True)
+        if todo:
+            restarts += 1
+            if restarts > _POOL_RESTARTS_MAX:
+                for job in todo:
+                    yield _lost(job, f"worker processes died {restarts} times ({broken})")
                 return
-    finally:
-        for fut in pending:
-            fut.cancel()
-        if pending:
-            for child in mp.active_children():
-                child.terminate()
-        pool.shutdown(wait=True, cancel_futures=True)
 
 
 def _lost(job: Job, why: str) -> Outcome:
@@ -258,16 +281,74 @@ def _lost(job: Job, why: str) -> Outcome:
                    error=f"the run was lost: {why}", failed=(f"the run was lost: {why}",))
 
 
-def _execute_dask(jobs: Sequence[Job], address: str, stop: Any) -> Iterator[Outcome]:
+_DASK_CONNECT_S = 15.0  # a scheduler's answer, or not one (a wrong port can accept and never answer)
+_DASK_WORKERS_S = 60.0  # for a first worker, and for every worker to say its mavsitl version
+
+
+def _in_thread(fn: Any, deadline_s: float, what: str) -> Any:
+    """fn() in a daemon thread, or a ConfigError after ``deadline_s``: distributed's own timeouts do not
+    cover a peer that accepts a connection and says nothing."""
+    import threading
+
+    box: list = []
+
+    def target() -> None:
+        try:
+            box.append((True, fn()))
+        except BaseException as exc:  # noqa: BLE001 — handed to the caller
+            box.append((False, exc))
+
+    t = threading.Thread(target=target, name="mavsitl-dask-connect", daemon=True)
+    t.start()
+    t.join(deadline_s)
+    if not box:
+        raise ConfigError(f"{what}: no answer within {deadline_s:g} s")
+    ok, value = box[0]
+    if not ok:
+        raise ConfigError(f"{what}: {type(value).__name__}: {value}")
+    return value
+
+
+def _connect_dask(address: str) -> Any:
+    """A client of the scheduler at ``address`` whose workers (at least one) run this mavsitl version;
+    ConfigError naming what is wrong otherwise."""
+    import importlib.metadata
+
     try:
         from distributed import Client
     except ImportError:
         raise ConfigError("--dask: the Dask client is not installed (pip install 'mavsitl[dask]')") from None
+    client = _in_thread(lambda: Client(address, timeout=10, set_as_default=False), _DASK_CONNECT_S,
+                        f"--dask {address}: cannot reach the scheduler")
     try:
-        client = Client(address, timeout=10, set_as_default=False)
-    except (OSError, TimeoutError, ValueError) as exc:
-        raise ConfigError(f"--dask {address}: cannot reach the scheduler "
-                          f"({type(exc).__name__}: {exc})") from None
+        _in_thread(lambda: client.wait_for_workers(1, timeout=_DASK_WORKERS_S), _DASK_WORKERS_S + 5,
+                   f"--dask {address}: the cluster has no worker")
+        # Run by value (cloudpickle), so a worker without mavsitl answers with its ImportError instead
+        # of failing to unpickle the task and being restarted for ever.
+        versions = _in_thread(lambda: client.run(lambda: __import__("importlib.metadata").metadata.version(
+            "mavsitl"), on_error="return"), _DASK_WORKERS_S, f"--dask {address}: asking the workers' mavsitl")
+        here = importlib.metadata.version("mavsitl")
+        bad = {w: v for w, v in versions.items() if v != here}
+        if bad:
+            w, v = next(iter(bad.items()))
+            got = f"{type(v).__name__}: {v}" if isinstance(v, BaseException) else f"mavsitl {v}"
+            raise ConfigError(f"--dask {address}: {len(bad)} of {len(versions)} workers do not run mavsitl "
+                              f"{here} (e.g. {w}: {got}); install this version on every worker")
+    except BaseException:
+        _close_quietly(client)
+        raise
+    return client
+
+
+def _close_quietly(client: Any) -> None:
+    try:
+        _in_thread(lambda: client.close(timeout=10), 15.0, "closing the Dask client")
+    except ConfigError:
+        pass
+
+
+def _execute_dask(jobs: Sequence[Job], address: str, stop: Any) -> Iterator[Outcome]:
+    client = _connect_dask(address)
     try:
         futures = client.map(run_job, [dataclasses.replace(j, keep_result=False) for j in jobs], pure=False)
         pending = dict(zip(futures, jobs, strict=True))
@@ -286,7 +367,7 @@ def _execute_dask(jobs: Sequence[Job], address: str, stop: Any) -> Iterator[Outc
                 else:
                     yield _lost(job, f"the cluster reported it {fut.status} ({fut.exception()})")
     finally:
-        client.close(timeout=10)
+        _close_quietly(client)
 
 
 def wilson_interval(k: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
