@@ -628,3 +628,32 @@ def test_an_expected_failure_is_a_failed_check_not_a_run_that_timed_out(tmp_path
     assert r.report()["verdict"].startswith(
         'expected a failed check (expect = "fail"), but the run itself failed'
     )
+
+
+def _hang_job_0(job):
+    import time
+
+    from mavsitl.scenario.suite import Outcome
+
+    if job.index == 0:
+        time.sleep(3600)  # a hung run (the test's pool ends it)
+    return Outcome(job.index, str(job.scenario.path), f"x.seed{job.seed}", "x", job.seed, True, sim_s=1.0)
+
+
+def test_a_hung_run_is_ended_at_its_wall_limit_and_the_others_still_run(tmp_path, monkeypatch):
+    import dataclasses
+    import time
+
+    from mavsitl.scenario import suite as S
+
+    scn = load_scenario(hop(tmp_path / "a.toml"))
+    jobs = [S.Job(i, scn, i, timeout_s=2.0 if i == 0 else 60.0) for i in range(4)]
+    monkeypatch.setattr(S, "run_job", _hang_job_0)
+    t0 = time.monotonic()
+    got = sorted(S.execute(jobs, workers=2), key=lambda o: o.index)
+    assert time.monotonic() - t0 < 30
+    assert [o.index for o in got] == [0, 1, 2, 3]
+    assert got[0].error == "the run was lost: no result within 2 s wall (--run-timeout)"
+    assert all(o.passed for o in got[1:])
+    assert S.run_timeout_s(scn, None) == 300.0 + 2 * 60.0
+    assert S.run_timeout_s(dataclasses.replace(scn, speed=0.5), "scenario") == 300.0 + 2 * 60.0 / 0.5

@@ -53,6 +53,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dask", default=None, metavar="ADDRESS",
                    help="send the runs to the Dask scheduler at ADDRESS (tcp://host:8786; needs "
                         "pip install 'mavsitl[dask]'); results come back, files are written here")
+    p.add_argument("--run-timeout", type=float, default=None, metavar="S",
+                   help="wall seconds a run of a suite may take before it is ended and reported lost "
+                        "(default: 300 + twice its duration_s at its pace)")
     p.add_argument("--quiet", "-q", action="store_true",
                    help="no progress and no per-run lines; the summary and the result only")
     p.add_argument("--report-dir", default=None, metavar="DIR",
@@ -183,7 +186,9 @@ def main(args: argparse.Namespace) -> int:
     check_log_output(args.log, "--log")
     report_dir = _output_dir(args.report_dir, "--report-dir")
 
-    jobs, load_errors = plan(files, seeds=seeds, speed=speed,
+    if args.run_timeout is not None and not (args.run_timeout > 0 and math.isfinite(args.run_timeout)):
+        raise UserError(f"--run-timeout: expected wall seconds > 0, got {args.run_timeout}")
+    jobs, load_errors = plan(files, seeds=seeds, speed=speed, run_timeout=args.run_timeout,
                              plot="all" if args.plot or report_dir is not None else "none")
     if report_dir is not None and not args.plot and len(jobs) > _PANELS_FOR_EVERY_RUN_MAX:
         # A sweep's page shows the panels of its failed runs: 10,000 inline PNGs would be ~1 GB.

@@ -47,6 +47,7 @@ class Job:
     speed: float | None | str = "scenario"
     plot: str = "none"  # the PNG panels, drawn in the worker: "all", "failed" (runs that fail), "none"
     keep_result: bool = False  # bring the whole Result back (in this process only: it holds the log)
+    timeout_s: float | None = None  # wall seconds the run may take in a pool worker (None: no limit)
 
 
 @dataclasses.dataclass(slots=True)
@@ -136,9 +137,17 @@ def _scenarios_below(d: Path, notes: list[str]) -> list[Path]:
     return out
 
 
+def run_timeout_s(scn: Scenario, speed: float | None | str) -> float:
+    """The default wall limit of one run: twice its simulated limit at its pace (real time when it
+    runs as fast as possible, which any machine beats), plus 5 minutes of start-up and slack."""
+    pace = scn.speed if speed == "scenario" else speed
+    return 300.0 + 2.0 * scn.spec.duration_s / min(1.0, pace or 1.0)
+
+
 def plan(files: Sequence[Path], *, seeds: Sequence[int] | None = None, speed: float | None | str = "scenario",
-         plot: str = "none") -> tuple[list[Job], list[LoadError]]:
-    """One job per file × seed (``seeds`` over the files' own ``seeds``, over their ``seed``)."""
+         plot: str = "none", run_timeout: float | None = None) -> tuple[list[Job], list[LoadError]]:
+    """One job per file × seed (``seeds`` over the files' own ``seeds``, over their ``seed``); each
+    with a wall limit (``run_timeout``, default :func:`run_timeout_s`)."""
     jobs: list[Job] = []
     errors: list[LoadError] = []
     names: dict[str, str] = {}
@@ -155,7 +164,8 @@ def plan(files: Sequence[Path], *, seeds: Sequence[int] | None = None, speed: fl
             continue
         names[scn.name] = str(f)
         for seed in seeds or scn.seeds or (scn.spec.seed,):
-            jobs.append(Job(len(jobs), scn, int(seed), speed, plot))
+            jobs.append(Job(len(jobs), scn, int(seed), speed, plot,
+                            timeout_s=run_timeout_s(scn, speed) if run_timeout is None else run_timeout))
     return jobs, errors
 
 
@@ -208,13 +218,15 @@ def execute(jobs: Sequence[Job], *, workers: int = 1, dask: str | None = None, s
         return
     if dask is not None:
         yield from _execute_dask(jobs, dask, stop)
-    elif workers <= 1 or len(jobs) == 1:
+    elif len(jobs) == 1 or any(j.keep_result for j in jobs):
+        # In this process (the whole Result comes back): no isolation, no wall limit.
         for j in jobs:
             if stop is not None and stop.is_set():
                 return
             yield run_job(j)
     else:
-        yield from _execute_pool(jobs, min(workers, len(jobs)), stop)
+        # A pool even of one: a run that dies or hangs costs that run, not the suite.
+        yield from _execute_pool(jobs, max(1, min(workers, len(jobs))), stop)
 
 
 def _worker_init() -> None:
@@ -241,10 +253,27 @@ def _execute_pool(jobs: Sequence[Job], workers: int, stop: Any) -> Iterator[Outc
     while todo:
         pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init)
         pending = {pool.submit(run_job, j): j for j in todo}
-        todo, broken = [], ""
+        todo, broken, killed = [], "", False
+        started: dict[Any, float] = {}
         try:
             while pending:
                 done, _ = cf.wait(pending, timeout=_POLL_S, return_when=cf.FIRST_COMPLETED)
+                now = time.monotonic()
+                late = []
+                for fut, job in pending.items():
+                    if fut not in done and fut.running():
+                        t0 = started.setdefault(fut, now)
+                        if job.timeout_s is not None and now - t0 > job.timeout_s:
+                            late.append(fut)
+                if late and not killed:
+                    # A hung run: its worker cannot be told to stop, so the pool goes, and the other
+                    # unfinished runs run again in a new one.
+                    for fut in late:
+                        job = pending.pop(fut)
+                        yield _lost(job, f"no result within {job.timeout_s:g} s wall (--run-timeout)")
+                    for proc in list((getattr(pool, "_processes", None) or {}).values()):
+                        proc.terminate()
+                    killed = True
                 for fut in done:
                     job = pending.pop(fut)
                     try:
@@ -267,7 +296,7 @@ def _execute_pool(jobs: Sequence[Job], workers: int, stop: Any) -> Iterator[Outc
                     if proc.is_alive():
                         proc.terminate()
             pool.shutdown(wait=True, cancel_futures=True)
-        if todo:
+        if todo and not killed:
             restarts += 1
             if restarts > _POOL_RESTARTS_MAX:
                 for job in todo:
