@@ -104,8 +104,8 @@ def test_motor_time_constant_matches_the_physics_step_response(name):
 def test_rate_gains_derived_from_the_motor_lag():
     pel, iris = load_airframe("pelican"), load_airframe("iris")
     p = default_params(pel)
-    assert p.MC_ROLLRATE_P == pytest.approx(0.55 / motor_time_constant_s(pel, "full"), rel=1e-3)
-    assert default_params(iris).MC_ROLLRATE_P == 25.0  # fast motors: capped
+    assert p.MSL_ROLLRATE_P == pytest.approx(0.55 / motor_time_constant_s(pel, "full"), rel=1e-3)
+    assert default_params(iris).MSL_ROLLRATE_P == 25.0  # fast motors: capped
 
 
 def test_every_parameter_name_fits_a_mavlink_param_id():
@@ -179,7 +179,7 @@ def test_rate_integrator_freezes_on_the_axis_and_sign_the_allocator_saturated():
     # negative ones, per axis; the other sign and the other axes integrate ki·e·dt as usual.
     af = load_airframe("pelican")
     p = default_params(af)
-    ki = np.array([p.MC_ROLLRATE_I, p.MC_PITCHRATE_I, p.MC_YAWRATE_I])
+    ki = np.array([p.MSL_ROLLRATE_I, p.MSL_PITCHRATE_I, p.MSL_YAWRATE_I])
     e = np.array([0.2, -0.3, 0.5])
     ctl = C.Controller(af, p)
     _rate_tick(ctl, np.zeros(3), e, [0.0, 0.0, 0.0, 0.0])
@@ -275,9 +275,9 @@ def test_body_rate_setpoint_is_tracked_with_the_attitude_loop_open(name, axis, r
         w.append(v.w_frd_rad_s.copy())
     w = np.array(w)
     kp, ki = [
-        (p.MC_ROLLRATE_P, p.MC_ROLLRATE_I),
-        (p.MC_PITCHRATE_P, p.MC_PITCHRATE_I),
-        (p.MC_YAWRATE_P, p.MC_YAWRATE_I),
+        (p.MSL_ROLLRATE_P, p.MSL_ROLLRATE_I),
+        (p.MSL_PITCHRATE_P, p.MSL_PITCHRATE_I),
+        (p.MSL_YAWRATE_P, p.MSL_YAWRATE_I),
     ][axis]
     tau = motor_time_constant_s(af, af.model)
     lead = af.rotor_inertia / (2.0 * af.drag_coeff_N_m_s2 * af.hover_rotor_speed_rad_s) if axis == 2 else 0.0

@@ -183,7 +183,7 @@ def test_baro_step_of_20_m_reset_after_5_s_and_flight_unaffected():
     assert np.hypot(*(sim.vehicle.p_ned_m[:2] - hold_ned[:2])) <= EST_TOL_M
 
 
-@pytest.mark.parametrize("name", ["MC_ROLLRATE_P", "MC_PITCHRATE_P"])
+@pytest.mark.parametrize("name", ["MSL_ROLLRATE_P", "MSL_PITCHRATE_P"])
 def test_rate_gain_out_of_its_stable_range_is_refused(name):
     sim = Simulator.from_options(airframe="pelican", seed=1, log_rate_hz=0)
     store = sim.autopilot.params
@@ -195,17 +195,17 @@ def test_rate_gain_out_of_its_stable_range_is_refused(name):
 
 
 @pytest.mark.parametrize("airframe", ["pelican", "iris"])
-@pytest.mark.parametrize("end", [0, 1])  # the ends of MC_ROLLRATE_P's range (0.4 and 1.4 × the default)
+@pytest.mark.parametrize("end", [0, 1])  # the ends of MSL_ROLLRATE_P's range (0.4 and 1.4 × the default)
 def test_rate_gain_at_the_ends_of_its_range_flies_and_lands(airframe, end):
     sim = _hover(airframe=airframe)
     ap = sim.autopilot
-    gain = ap.params.range_of("MC_ROLLRATE_P")[end]
+    gain = ap.params.range_of("MSL_ROLLRATE_P")[end]
     hold_ned = sim.vehicle.p_ned_m.copy()
     # The issue's 2.5 1/s is refused (the value kept), as PX4 refuses a PARAM_SET out of range.
     with pytest.raises(ParamError):
-        ap.params.set("MC_ROLLRATE_P", 2.5)
-    ap.params.set("MC_ROLLRATE_P", gain)
-    ap.params.set("MC_PITCHRATE_P", gain)
+        ap.params.set("MSL_ROLLRATE_P", 2.5)
+    ap.params.set("MSL_ROLLRATE_P", gain)
+    ap.params.set("MSL_PITCHRATE_P", gain)
     w = []
     sim.on_step.append(lambda s: w.append(s.vehicle.w_frd_rad_s[:2].copy()))
     sim.run_for(6.0)
@@ -382,8 +382,8 @@ def test_every_airframe_accepts_its_own_derived_defaults(airframe, level):
         lo, hi = store.range_of(f.name)
         assert lo <= v <= hi
     # The derived gains' ranges are the band around the default (4 decimals of rounding).
-    d = defaults.MC_ROLLRATE_P
-    lo, hi = store.range_of("MC_ROLLRATE_P")
+    d = defaults.MSL_ROLLRATE_P
+    lo, hi = store.range_of("MSL_ROLLRATE_P")
     assert lo == pytest.approx(DERIVED_P_BAND[0] * d, abs=1e-4)
     assert hi == pytest.approx(DERIVED_P_BAND[1] * d, abs=1e-4)
 
@@ -391,9 +391,9 @@ def test_every_airframe_accepts_its_own_derived_defaults(airframe, level):
 def test_slow_motor_defaults_are_the_reviewers_numbers():
     d = default_params(_slow_motor_pelican(), "full")
     # The review's values (2 × rotor inertia: τ doubles, k_rate = 0.55/τ halves), to 0.01.
-    assert d.MC_ROLLRATE_P == pytest.approx(6.94, abs=0.01)
+    assert d.MSL_ROLLRATE_P == pytest.approx(6.94, abs=0.01)
     assert d.MC_ROLL_P == pytest.approx(2.17, abs=0.01)
-    assert d.MC_YAWRATE_P == pytest.approx(1.25, abs=0.01)
+    assert d.MSL_YAWRATE_P == pytest.approx(1.25, abs=0.01)
 
 
 def test_an_out_of_range_params_file_is_clamped_with_one_warning_each(tmp_path, caplog):
@@ -401,7 +401,7 @@ def test_an_out_of_range_params_file_is_clamped_with_one_warning_each(tmp_path, 
     defaults = default_params(af, af.model)
     store = ParameterStore(defaults)
     path = tmp_path / "old.params"
-    rows = {"MC_ROLL_P": 2.0, "MPC_XY_P": 3.0, "MC_YAWRATE_I": 8.0, "MPC_Z_VEL_I_ACC": 5.0}
+    rows = {"MC_ROLL_P": 2.0, "MPC_XY_P": 3.0, "MSL_YAWRATE_I": 8.0, "MPC_Z_VEL_I_ACC": 5.0}
     text = "".join(f"1\t1\t{n}\t{v}\t9\n" for n, v in rows.items())
     path.write_text("# written before the ranges\n" + text)
     from pymavlink.dialects.v20 import common as m2

@@ -381,8 +381,8 @@ class Controller:
         G[G_THR_MAX] = 0.9 * self.allocator.max_thrust_N
         G[G_THR_MIN] = params.MPC_THR_MIN * self.allocator.max_thrust_N
         G[G_ATT_P : G_ATT_P + 3] = (params.MC_ROLL_P, params.MC_PITCH_P, params.MC_YAW_P)
-        G[G_RATE_P : G_RATE_P + 3] = (params.MC_ROLLRATE_P, params.MC_PITCHRATE_P, params.MC_YAWRATE_P)
-        G[G_RATE_I : G_RATE_I + 3] = (params.MC_ROLLRATE_I, params.MC_PITCHRATE_I, params.MC_YAWRATE_I)
+        G[G_RATE_P : G_RATE_P + 3] = (params.MSL_ROLLRATE_P, params.MSL_PITCHRATE_P, params.MSL_YAWRATE_P)
+        G[G_RATE_I : G_RATE_I + 3] = (params.MSL_ROLLRATE_I, params.MSL_PITCHRATE_I, params.MSL_YAWRATE_I)
         G[G_RATE_MAX : G_RATE_MAX + 3] = np.radians(
             (params.MC_ROLLRATE_MAX, params.MC_PITCHRATE_MAX, params.MC_YAWRATE_MAX)
         )

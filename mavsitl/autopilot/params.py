@@ -1,5 +1,9 @@
 """The built-in autopilot's parameters: PX4 names and meanings, typed, with units and ranges.
 
+A parameter with a PX4 name has PX4's unit and meaning, so a ground station's PX4 metadata shows it in
+range; mavsitl's own gains carry the prefix MSL_ (the rate loop's, whose unit is not PX4's). Every
+parameter served is read by the autopilot (tests/test_params_served.py), so none is served for show.
+
 The parameter set is a frozen dataclass (:class:`AutopilotParams`); a :class:`ParameterStore` holds the
 current value and gives get/set by PX4 name for the ground-station parameter protocol. Every field
 carries ``metadata`` with its unit, a one-line meaning and its range; ints stay ints (MAVLink
@@ -53,9 +57,6 @@ class AutopilotParams:
     NAV_MC_ALT_RAD: float = _p(
         0.8, unit="m", doc="vertical acceptance radius of a waypoint", lo=0.05, hi=200.0
     )
-    MIS_YAW_TMT: float = _p(
-        -1.0, unit="s", doc="time to reach the waypoint's yaw (-1: do not wait)", lo=-1.0, hi=20.0
-    )
     # Speeds and accelerations ----------------------------------------------------------------------
     MPC_XY_CRUISE: float = _p(
         5.0, unit="m/s", doc="horizontal cruise speed in missions and RTL", lo=0.5, hi=20.0
@@ -81,9 +82,6 @@ class AutopilotParams:
     MPC_TILTMAX_AIR: float = _p(45.0, unit="deg", doc="maximum tilt in the air", lo=20.0, hi=89.0)
     MPC_THR_MIN: float = _p(
         0.12, unit="1", doc="minimum collective thrust in the air, fraction of maximum", lo=0.05, hi=1.0
-    )
-    MPC_IDLE_TAKEOFF: float = _p(
-        0.0, unit="1", doc="unused by mavsitl; kept for ground stations", lo=0.0, hi=1.0
     )
     # Manual flight (MANUAL_CONTROL sticks in POSCTL and ALTCTL) -----------------------------------
     MPC_VEL_MANUAL: float = _p(
@@ -137,23 +135,25 @@ class AutopilotParams:
     MPC_Z_VEL_D_ACC: float = _p(0.0, unit="(m/s^2)/(m/s^2)", doc="vertical velocity D", lo=0.0, hi=2.0)
     # Attitude and rate gains (defaults derived from the airframe, see default_params) --------------
     # The attitude gains have PX4's units and PX4's published ranges (MC_ROLL_P, MC_PITCH_P 0-12, MC_YAW_P
-    # 0-5); the rate gains are mavsitl's own (angular acceleration per rate error, PX4's are normalized
-    # torque). Both have airframe-derived defaults (default_params, from the motor lag τ), so the ranges
-    # a store enforces are derived from the same τ (derived_ranges): the ranges here are only the
-    # outer bounds.
+    # 0-5); the rate gains are mavsitl's own, hence MSL_ (angular acceleration per rate error, where PX4's
+    # MC_ROLLRATE_P etc. are a normalized torque, 0.01-0.5). Both have airframe-derived defaults
+    # (default_params, from the motor lag τ), so the ranges a store enforces are derived from the same τ
+    # (derived_ranges): the ranges here are only the outer bounds.
     MC_ROLL_P: float = _p(6.5, unit="1/s", doc="roll angle error to roll rate", lo=0.0, hi=12.0)
     MC_PITCH_P: float = _p(6.5, unit="1/s", doc="pitch angle error to pitch rate", lo=0.0, hi=12.0)
     MC_YAW_P: float = _p(2.8, unit="1/s", doc="yaw angle error to yaw rate", lo=0.0, hi=5.0)
-    MC_ROLLRATE_P: float = _p(
+    MSL_ROLLRATE_P: float = _p(
         25.0, unit="1/s", doc="roll rate error to angular acceleration (torque = J·…)", lo=0.0, hi=500.0
     )
-    MC_PITCHRATE_P: float = _p(
+    MSL_PITCHRATE_P: float = _p(
         25.0, unit="1/s", doc="pitch rate error to angular acceleration", lo=0.0, hi=500.0
     )
-    MC_YAWRATE_P: float = _p(10.0, unit="1/s", doc="yaw rate error to angular acceleration", lo=0.0, hi=500.0)
-    MC_ROLLRATE_I: float = _p(10.0, unit="1/s^2", doc="roll rate integral gain", lo=0.0, hi=1000.0)
-    MC_PITCHRATE_I: float = _p(10.0, unit="1/s^2", doc="pitch rate integral gain", lo=0.0, hi=1000.0)
-    MC_YAWRATE_I: float = _p(5.0, unit="1/s^2", doc="yaw rate integral gain", lo=0.0, hi=1000.0)
+    MSL_YAWRATE_P: float = _p(
+        10.0, unit="1/s", doc="yaw rate error to angular acceleration", lo=0.0, hi=500.0
+    )
+    MSL_ROLLRATE_I: float = _p(10.0, unit="1/s^2", doc="roll rate integral gain", lo=0.0, hi=1000.0)
+    MSL_PITCHRATE_I: float = _p(10.0, unit="1/s^2", doc="pitch rate integral gain", lo=0.0, hi=1000.0)
+    MSL_YAWRATE_I: float = _p(5.0, unit="1/s^2", doc="yaw rate integral gain", lo=0.0, hi=1000.0)
     MC_ROLLRATE_MAX: float = _p(220.0, unit="deg/s", doc="maximum roll rate", lo=0.0, hi=1800.0)
     MC_PITCHRATE_MAX: float = _p(220.0, unit="deg/s", doc="maximum pitch rate", lo=0.0, hi=1800.0)
     MC_YAWRATE_MAX: float = _p(200.0, unit="deg/s", doc="maximum yaw rate", lo=0.0, hi=1800.0)
@@ -378,12 +378,12 @@ def default_params(airframe: Airframe, level: str | None = None) -> AutopilotPar
     k_yaw_rate = k_rate * min(1.0, max(0.3, math.sqrt(yaw_acc / roll_acc)))
     return AutopilotParams(
         COM_ACT_FAIL_ACT=2 if survives_one_motor(airframe) else 4,
-        MC_ROLLRATE_P=round(k_rate, 4),
-        MC_PITCHRATE_P=round(k_rate, 4),
-        MC_YAWRATE_P=round(k_yaw_rate * 0.6, 4),
-        MC_ROLLRATE_I=round(k_rate * 0.5, 4),
-        MC_PITCHRATE_I=round(k_rate * 0.5, 4),
-        MC_YAWRATE_I=round(0.5 * (k_yaw_rate * 0.6) ** 2 / k_rate, 4),
+        MSL_ROLLRATE_P=round(k_rate, 4),
+        MSL_PITCHRATE_P=round(k_rate, 4),
+        MSL_YAWRATE_P=round(k_yaw_rate * 0.6, 4),
+        MSL_ROLLRATE_I=round(k_rate * 0.5, 4),
+        MSL_PITCHRATE_I=round(k_rate * 0.5, 4),
+        MSL_YAWRATE_I=round(0.5 * (k_yaw_rate * 0.6) ** 2 / k_rate, 4),
         MC_ROLL_P=round(k_att, 4),
         MC_PITCH_P=round(k_att, 4),
         MC_YAW_P=round(min(2.8, k_att / 2), 4),
@@ -416,8 +416,8 @@ def survives_one_motor(airframe: Airframe) -> bool:
 # 12.5 on the Pelican, measured with the commit that introduced the ranges).
 DERIVED_P_BAND = (0.4, 1.4)
 DERIVED_I_BAND = (0.0, 2.4)
-_DERIVED_P = ("MC_ROLL_P", "MC_PITCH_P", "MC_YAW_P", "MC_ROLLRATE_P", "MC_PITCHRATE_P", "MC_YAWRATE_P")
-_DERIVED_I = ("MC_ROLLRATE_I", "MC_PITCHRATE_I", "MC_YAWRATE_I")
+_DERIVED_P = ("MC_ROLL_P", "MC_PITCH_P", "MC_YAW_P", "MSL_ROLLRATE_P", "MSL_PITCHRATE_P", "MSL_YAWRATE_P")
+_DERIVED_I = ("MSL_ROLLRATE_I", "MSL_PITCHRATE_I", "MSL_YAWRATE_I")
 
 
 def derived_ranges(defaults: AutopilotParams) -> dict[str, tuple[float, float]]:

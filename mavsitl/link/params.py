@@ -48,8 +48,9 @@ TYPE_REAL32 = mavlink.MAV_PARAM_TYPE_REAL32
 TYPE_INT32 = mavlink.MAV_PARAM_TYPE_INT32
 
 
-# PX4's controller gains (MC_ROLLRATE_P, MPC_XY_VEL_P_ACC, ...): tuning a file may carry from elsewhere.
-_GAIN = re.compile(r"^(MC|MPC)_\w*_(P|I|D|FF)(_ACC)?$")
+# Controller gains, PX4's (MC_ROLL_P, MPC_XY_VEL_P_ACC, ...) and mavsitl's rate loop (MSL_ROLLRATE_P, ...):
+# tuning a file may carry from elsewhere.
+_GAIN = re.compile(r"^(MC|MPC|MSL)_\w*_(P|I|D|FF)(_ACC)?$")
 
 class ParamRegistry(Protocol):
     """What the autopilot's (and the battery's) parameter store offers: typed get/set by PX4 name."""
