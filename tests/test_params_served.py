@@ -55,8 +55,7 @@ def test_the_static_check_sees_an_unread_parameter():
     # The check above would fail for a parameter nothing reads: a name only in a comment or docstring
     # is not a read, an attribute load, a .get("…") or a getattr(…, "…") is.
     src = (
-        '"""MSL_DOC_ONLY"""\n# MSL_COMMENT\n'
-        'x = p.MSL_A + s.get("MSL_B") + getattr(p, "MSL_C")\np.MSL_D = 1\n'
+        '"""MSL_DOC_ONLY"""\n# MSL_COMMENT\nx = p.MSL_A + s.get("MSL_B") + getattr(p, "MSL_C")\np.MSL_D = 1\n'
     )
     got = _reads(ast.parse(src)) & {"MSL_DOC_ONLY", "MSL_COMMENT", "MSL_A", "MSL_B", "MSL_C", "MSL_D"}
     assert got == {"MSL_A", "MSL_B", "MSL_C"}
@@ -72,16 +71,34 @@ def test_the_rate_gains_are_mavsitl_s_own_and_the_unread_ones_are_gone():
     assert not names & {"MIS_YAW_TMT", "MPC_IDLE_TAKEOFF"}
     assert all(len(n) <= 16 for n in names)  # MAVLink param_id is char[16]
     store = ParameterStore(AutopilotParams())
-    with pytest.raises(ParamError, match="unknown parameter 'MC_ROLLRATE_P'"):
+    with pytest.raises(ParamError, match=r"unknown parameter 'MC_ROLLRATE_P' \(renamed MSL_ROLLRATE_P: "):
         store.set("MC_ROLLRATE_P", 0.15)
+    with pytest.raises(ParamError, match=r"unknown parameter 'MIS_YAW_TMT' \(no longer served"):
+        store.get("MIS_YAW_TMT")
+
+
+def test_a_params_file_with_a_retired_name_says_what_became_of_it(tmp_path):
+    from pymavlink.dialects.v20 import common as m2
+
+    from mavsitl.config import ConfigError
+    from mavsitl.link.params import ParamServer
+
+    f = tmp_path / "old.params"
+    f.write_text("# Vehicle-Id Component-Id Name Value Type\n1\t1\tMC_PITCHRATE_I\t10.0\t9\n")
+    server = ParamServer([ParameterStore(AutopilotParams())], mav=m2.MAVLink(None), file=f)
+    with pytest.raises(
+        ConfigError, match=r"old.params:2: unknown parameter 'MC_PITCHRATE_I' \(renamed MSL_PITCHRATE_I"
+    ):
+        server.load()
 
 
 @pytest.fixture(scope="module")
 def loitering():
     """Iris on truth, in Hold at 10 m: each test then gives a goto to the north-east, so that every
     loop (roll and pitch, horizontal and vertical) has an error to act on."""
-    sim = Simulator.from_options(airframe="iris", seed=5, log_rate_hz=0, truth=True,
-                                 params={"MIS_TAKEOFF_ALT": 10.0})
+    sim = Simulator.from_options(
+        airframe="iris", seed=5, log_rate_hz=0, truth=True, params={"MIS_TAKEOFF_ALT": 10.0}
+    )
     ap = sim.autopilot
     sim.run(predicate=lambda s: ap.status.prearm_ok, max_us=30_000_000)
     assert ap.takeoff(10.0).accepted and ap.arm().accepted
@@ -92,8 +109,14 @@ def loitering():
 
 @pytest.mark.parametrize(
     ("name", "factor"),
-    [("MC_ROLL_P", 1.3), ("MC_PITCH_P", 0.8), ("MPC_XY_P", 1.5), ("MPC_XY_VEL_P_ACC", 1.4),
-     ("MPC_Z_VEL_P_ACC", 1.3), ("MSL_ROLLRATE_P", 1.2)],
+    [
+        ("MC_ROLL_P", 1.3),
+        ("MC_PITCH_P", 0.8),
+        ("MPC_XY_P", 1.5),
+        ("MPC_XY_VEL_P_ACC", 1.4),
+        ("MPC_Z_VEL_P_ACC", 1.3),
+        ("MSL_ROLLRATE_P", 1.2),
+    ],
 )
 def test_a_gain_set_at_run_time_is_the_controller_s_on_the_next_tick(loitering, name, factor):
     """The tick after a ParameterStore.set, the motor commands are those of a controller built afresh

@@ -306,11 +306,27 @@ class AutopilotParams:
     EKF2_GBIAS_INIT: float = _p(0.1, unit="rad/s", doc="initial gyro bias uncertainty", lo=0.0, hi=0.2)
 
 
+# Names mavsitl once served: a file or a scenario that still sets one is told what became of it.
+RETIRED_PARAMS: dict[str, str] = {
+    **{f"MC_{axis}RATE_{k}": f"renamed MSL_{axis}RATE_{k}: mavsitl's rate gain is an angular acceleration "
+       f"per rate error, not PX4's normalized torque gain, so it no longer carries PX4's name"
+       for axis in ("ROLL", "PITCH", "YAW") for k in ("P", "I")},
+    "MIS_YAW_TMT": "no longer served: mavsitl's navigator never waited for the heading",
+    "MPC_IDLE_TAKEOFF": "no longer served: nothing in mavsitl read it",
+}
+
+
+def unknown_param_message(name: str) -> str:
+    """"unknown parameter 'X'", and what became of it if mavsitl once served it."""
+    why = RETIRED_PARAMS.get(name)
+    return f"unknown parameter {name!r}" + (f" ({why})" if why else "")
+
+
 def _meta(name: str) -> dataclasses.Field:
     for f in dataclasses.fields(AutopilotParams):
         if f.name == name:
             return f
-    raise ParamError(f"unknown parameter {name!r}")
+    raise ParamError(unknown_param_message(name))
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -467,7 +483,7 @@ class ParameterStore:
 
     def get(self, name: str) -> float | int:
         if name not in self._names:
-            raise ParamError(f"unknown parameter {name!r}")
+            raise ParamError(unknown_param_message(name))
         return getattr(self._values, name)
 
     def set_many(self, values) -> None:

@@ -264,7 +264,9 @@ class ParamServer:
             if comp != str(self.compid) and comp != "1":
                 continue  # another component's parameter (QGC saves every component's)
             if name not in self._index:
-                raise ConfigError(f"{where}: unknown parameter {name!r}")
+                from mavsitl.autopilot.params import unknown_param_message
+
+                raise ConfigError(f"{where}: {unknown_param_message(name)}")
             current = self.get(name)
             want = TYPE_INT32 if isinstance(current, int) else TYPE_REAL32
             try:
