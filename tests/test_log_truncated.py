@@ -200,3 +200,21 @@ def test_an_mcap_of_another_program_is_not_a_mavsitl_log(tmp_path):
         w.finish()
     with pytest.raises(ValueError, match="an MCAP file, but not a mavsitl log"):
         read_log(p)
+
+
+@pytest.mark.parametrize("pad", range(50))
+def test_a_tlog_header_of_any_length_reads_back(tmp_path, pad):
+    """A header of a multiple of 50 bytes ends with an empty chunk (MAVLink's STATUSTEXT rule), so the
+    reader gets its metadata whatever the airframe's name; one pad in 50 is such a length."""
+    from mavsitl.engine.core import log_schema
+    from mavsitl.engine.logformats.read import read_log
+    from mavsitl.engine.logformats.tlog import TlogWriter, header_text
+
+    meta = {"airframe": "a" * (1 + pad), "seed": 7, "mavsitl_version": "0.1.0", "start_unix_us": 1_000_000}
+    schema = log_schema(4)
+    path = tmp_path / "h.tlog"
+    w = TlogWriter(path, schema, meta)
+    w.close()
+    got = read_log(path)
+    assert got.metadata.get("airframe") == "a" * (1 + pad) and str(got.metadata.get("seed")) == "7", (
+        len(header_text(meta, 4)), got.metadata)

@@ -123,7 +123,11 @@ class TlogWriter(StreamingWriter):
         raw = text.encode("utf-8", "replace")
         m = self._sim
         chunks = [raw[k:k + 50] for k in range(0, max(len(raw), 1), 50)]
-        # A text over 50 bytes goes in chunks with an id, as the GCS link sends one (MAVLink 2).
+        # A text over 50 bytes goes in chunks with an id, as the GCS link sends one (MAVLink 2). The
+        # last chunk holds the text's NUL: a text of a multiple of 50 bytes ends with an empty one,
+        # or a reader would wait for a chunk that never comes.
+        if len(chunks) > 1 and len(raw) % 50 == 0:
+            chunks.append(b"")
         if len(chunks) > 1:
             self._text_id = self._text_id % 65535 + 1
         text_id = self._text_id if len(chunks) > 1 else 0
