@@ -221,53 +221,63 @@ def _single(args: argparse.Namespace, job: Any, report_dir: Path | None) -> int:
     for n in scn.notes:
         print(f"  note: {n}")
     stop = threading.Event()
+    # SIGTERM held off until the results are written: the run is over, its files are not yet.
     with stop_on_sigterm(stop.set):
         res = run(scn, seed=job.seed, speed=job.speed, external=external, stop=stop, log=args.log)
-    run_rec, checks = res.run, res.checks
-    for q, v in res.draw.items():
-        print(f"  drawn: {q} = {v:.6g}")
-    for a in run_rec.actions:
-        when = "never" if a.fired_s is None else f"t = {a.fired_s:8.3f} s"
-        answer = "" if a.accepted is None else ("accepted" if a.accepted else f"rejected: {a.reason}")
-        flag = "" if a.as_expected else f"   <-- expected {a.expect}"
-        print(f"  {when}  {a.do} ({a.trigger}) {answer}{flag}")
-    problems = run_rec.run_problems()
-    print(f"{'PASS' if not problems else 'FAIL'}  {'run':<28} {run_rec.outcome.name.lower():>14}"
-          + (f"  [{'; '.join(problems)}]" if problems else ""))
-    for c in checks:
-        print(check_line(c))
-    print(f"run: {run_rec.outcome.value} at t = {run_rec.t_end_s:.3f} s simulated (end: {scn.spec.end}), "
-          f"{run_rec.wall_s:.2f} s wall, real-time factor {run_rec.real_time_factor:.1f}")
-    report = res.report()
-    try:
-        if args.log is not None:
+        log_error = None
+        try:
+            run_rec, checks = res.run, res.checks
+            for q, v in res.draw.items():
+                print(f"  drawn: {q} = {v:.6g}")
+            for a in run_rec.actions:
+                when = "never" if a.fired_s is None else f"t = {a.fired_s:8.3f} s"
+                answer = "" if a.accepted is None else ("accepted" if a.accepted else f"rejected: {a.reason}")
+                flag = "" if a.as_expected else f"   <-- expected {a.expect}"
+                print(f"  {when}  {a.do} ({a.trigger}) {answer}{flag}")
+            problems = run_rec.run_problems()
+            print(f"{'PASS' if not problems else 'FAIL'}  {'run':<28} {run_rec.outcome.name.lower():>14}"
+                  + (f"  [{'; '.join(problems)}]" if problems else ""))
+            for c in checks:
+                print(check_line(c))
+            print(f"run: {run_rec.outcome.value} at t = {run_rec.t_end_s:.3f} s simulated "
+                  f"(end: {scn.spec.end}), {run_rec.wall_s:.2f} s wall, real-time factor "
+                  f"{run_rec.real_time_factor:.1f}")
+            report = res.report()
             try:
-                res.finish_log()
-            except ValueError as exc:
-                raise UserError(f"--log: {exc}") from None
-            print(f"log: {args.log}")
-        png, no_png = None, ""
-        if args.plot or report_dir is not None:
-            ppath = (report_dir or Path(".")) / f"{res.name}.png" if args.plot else None
-            try:
-                png = write_plot(ppath, res.scenario, run_rec, checks)
-                if ppath is not None:
-                    print(f"plot: {ppath}")
-            except ImportError:
-                no_png = "matplotlib is not installed (pip install 'mavsitl[plot]')"
-                if args.plot:
-                    print(f"mavsitl mission: --plot: {no_png}; no plot written", file=sys.stderr)
-        if report_dir is not None:
-            print(f"report: {_write_report(report_dir, res.name, report)}")
-            from mavsitl.report import write_html
+                png, no_png = None, ""
+                if args.plot or report_dir is not None:
+                    ppath = (report_dir or Path(".")) / f"{res.name}.png" if args.plot else None
+                    try:
+                        png = write_plot(ppath, res.scenario, run_rec, checks)
+                        if ppath is not None:
+                            print(f"plot: {ppath}")
+                    except ImportError:
+                        no_png = "matplotlib is not installed (pip install 'mavsitl[plot]')"
+                        if args.plot:
+                            print(f"mavsitl mission: --plot: {no_png}; no plot written", file=sys.stderr)
+                if report_dir is not None:
+                    print(f"report: {_write_report(report_dir, res.name, report)}")
+                    from mavsitl.report import write_html
 
-            print(f"report: {write_html(report_dir, report, png, no_png)}")
-        if args.junit is not None:
-            xml = junit_xml(res.scenario, run_rec, checks, draw=res.draw)
-            write_atomically(args.junit, lambda fh: fh.write(xml))
-            print(f"junit: {args.junit}")
-    except OSError as exc:
-        raise UserError(f"writing the results: {exc}") from None
+                    print(f"report: {write_html(report_dir, report, png, no_png)}")
+                if args.junit is not None:
+                    xml = junit_xml(res.scenario, run_rec, checks, draw=res.draw)
+                    write_atomically(args.junit, lambda fh: fh.write(xml))
+                    print(f"junit: {args.junit}")
+            except OSError as exc:
+                raise UserError(f"writing the results: {exc}") from None
+        finally:
+            # Whatever happened to the reports (a Ctrl-C, a full disk), the log is closed whole; and a
+            # log that could not be written does not cost the JUnit and the reports (written first).
+            if args.log is not None:
+                try:
+                    res.finish_log()
+                except (ValueError, OSError) as exc:
+                    log_error = exc
+        if log_error is not None:
+            raise UserError(f"--log: {log_error}")
+        if args.log is not None:
+            print(f"log: {args.log}")
 
     n_fail = len(res.failed_checks)
     passed = report["passed"]

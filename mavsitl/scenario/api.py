@@ -104,4 +104,10 @@ def run(source: str | Path | Mapping[str, Any] | Scenario, *, seed: int | None =
     draw = _dispersions.draw(scn.dispersions, seed)
     flown = _dispersions.apply(scn, draw)
     record = run_scenario(flown, seed=seed, speed=speed, external=external, stop=stop, log=log)
-    return Result(flown, record, tuple(evaluate_checks(flown, record)), draw)
+    try:
+        checks = tuple(evaluate_checks(flown, record))
+    except BaseException:
+        if record.log_handle is not None:
+            record.log_handle.finish()  # whole, without the checks it did not get
+        raise
+    return Result(flown, record, checks, draw)

@@ -449,7 +449,7 @@ def _tail(path: Path, n: int = 5) -> str:
     return " | ".join(lines[-n:])
 
 
-def _attach_log(scn: Scenario, engine: Any, log: str | Path | None) -> Any:
+def _attach_log(scn: Scenario, engine: Any, log: str | Path | None, system_id: int = 1) -> Any:
     """A log streaming from the engine while it flies (rows and raw sensor samples, as ``mavsitl run
     --log``), or None; the handle's ``finish`` adds the outcome and the checks after the run."""
     if log is None:
@@ -461,7 +461,7 @@ def _attach_log(scn: Scenario, engine: Any, log: str | Path | None) -> Any:
     # Only the scenario over the run's own metadata: the file's seed is not necessarily the run's.
     try:
         return attach_log_writer(engine, log, {"scenario": meta["scenario"]},
-                                 airframe_file=meta["airframe_file"])
+                                 airframe_file=meta["airframe_file"], system_id=system_id)
     except ValueError as exc:
         raise ConfigError(f"--log: {exc}") from None
 
@@ -516,7 +516,7 @@ def _run_external(scn: Scenario, seed: int, pace: float | None, ext: ExternalAut
         server.close()
         raise ConfigError(str(exc)) from None
     try:
-        log_handle = _attach_log(scn, engine, log)
+        log_handle = _attach_log(scn, engine, log, opts.system_id)
     except ConfigError:
         client.close()
         server.close()
