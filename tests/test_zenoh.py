@@ -426,10 +426,14 @@ def test_a_subscriber_that_stops_reading_leaves_the_real_time_factor_unchanged()
             assert stopped_at is not None
     before = [w["rtf"] for w in windows if 0.5 < w["wall_s"] < stopped_at]
     after = [w["rtf"] for w in windows if w["wall_s"] > stopped_at + 1.0]
-    ref = float(np.mean(before))  # a stall caught up makes one window slow and the next fast
+    # Medians: a subscriber that blocked the loop would slow every window after the stop, while a VM
+    # stall slows a window or three and the catch-up speeds the next ones. A mean moved 5 % when a
+    # stall fell in the last windows, before its catch-up (2.95, 3.85 last, in CI: mean 4.74, median
+    # 4.98 of 5).
+    ref = float(np.median(before))
     assert abs(ref / speed - 1.0) < 0.05, f"the paced loop missed its target before the stall: {before}"
     assert len(after) >= 8
-    assert abs(np.mean(after) / ref - 1.0) <= 0.05, f"RTF before {ref:.3f}, after {after}"
+    assert abs(np.median(after) / ref - 1.0) <= 0.05, f"RTF before {ref:.3f}, after {after}"
     # No mirror call blocked on the stalled subscriber. A blocking publisher would stall every call once
     # Zenoh's queue is full (hundreds per window); this VM alone stalls the process for 20-100 ms about
     # once a second, whatever runs, and such a stall lands in a mirror call now and then.
