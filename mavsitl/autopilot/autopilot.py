@@ -1942,6 +1942,15 @@ class Autopilot:
         return self._S
 
     @property
+    def control_mode(self) -> int:
+        """The controller mode of the last tick (mavsitl.autopilot.control CTRL_*)."""
+        return self._ctrl
+
+    def trajectory_setpoint(self) -> np.ndarray:
+        """A copy of the last trajectory setpoint vector (S_*): the link's streams keep it past the tick."""
+        return self._S.copy()
+
+    @property
     def in_failsafe(self) -> bool:
         """PX4's vehicle_status.failsafe (see :attr:`Status.failsafe`). A termination never clears;
         everything else needs the vehicle armed, as PX4 selects no action while disarmed."""
