@@ -51,6 +51,33 @@ class AutopilotParams:
     RTL_LAND_DELAY: float = _p(
         0.0, unit="s", doc="RTL: hover over home this long before landing (-1: never)", lo=-1.0, hi=300.0
     )
+    RTL_TYPE: int = _p(
+        0,
+        unit="1",
+        doc="Return's destination: 0 the closest of home and the rally points, 1 the closest rally point "
+        "(home without any), 2 home (PX4: a mission landing, no rally points), 3 as 0 (PX4: also a mission "
+        "landing's start)",
+        lo=0,
+        hi=3,
+    )
+    # Geofence (PX4 navigator geofence_params) ------------------------------------------------------
+    GF_ACTION: int = _p(
+        2,
+        unit="1",
+        doc="geofence breach: 0 none (not checked), 1 warning, 2 Hold, 3 Return, 4 Terminate, 5 Land",
+        lo=0,
+        hi=5,
+    )
+    GF_MAX_HOR_DIST: float = _p(
+        0.0, unit="m", doc="geofence: horizontal distance from home not to exceed (0: off)", lo=0.0, hi=10000.0
+    )
+    GF_MAX_VER_DIST: float = _p(
+        0.0, unit="m", doc="geofence: height above home not to exceed (0: off)", lo=0.0, hi=10000.0
+    )
+    GF_PREDICT: int = _p(
+        0, unit="1", doc="geofence: check the stopping point (v^2/2a ahead) instead of the position (0/1)",
+        lo=0, hi=1,
+    )
     NAV_ACC_RAD: float = _p(
         10.0, unit="m", doc="default horizontal acceptance radius of a waypoint", lo=0.05, hi=200.0
     )

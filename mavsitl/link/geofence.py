@@ -20,23 +20,33 @@ not a positive number (INVALID_PARAM1; PX4 takes it and the area never contains 
 return point (ERROR). More than :data:`FENCE_ITEMS_MAX` / :data:`RALLY_ITEMS_MAX` items: NO_SPACE, at
 the MISSION_COUNT (PX4's dataman limits DM_KEY_FENCE_POINTS_MAX / DM_KEY_SAFE_POINTS_MAX).
 
-What the autopilot reads (nothing here enforces anything): :class:`Geofence` — polygons, circles, the
-return point — with :meth:`Geofence.inside`, PX4's rule (Geofence::checkPolygons): inside at least one
-inclusion area if there are any, and outside every exclusion area; and the :class:`RallyPoint` s.
+What the autopilot reads: :class:`Geofence` — polygons, circles, the return point — with
+:meth:`Geofence.inside`, PX4's rule (Geofence::checkPolygons): inside at least one inclusion area if
+there are any, and outside every exclusion area; and the :class:`RallyPoint` s. Both are defined in
+:mod:`mavsitl.autopilot.geofence`, which enforces them (GF_ACTION, RTL_TYPE).
 """
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from collections.abc import Sequence
 from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink
 
+# The geometry lives with the autopilot, which enforces it (the link layer sits above the autopilot).
+from mavsitl.autopilot.geofence import (  # noqa: F401 (re-exported)
+    EARTH_RADIUS_M,
+    FenceCircle,
+    FencePolygon,
+    Geofence,
+    RallyPoint,
+    distance_m,
+    inside_polygon,
+)
+
 FENCE_ITEMS_MAX = 64
 RALLY_ITEMS_MAX = 8
-EARTH_RADIUS_M = 6371000.0  # PX4's CONSTANTS_RADIUS_OF_EARTH, for the circles' distances
 
 VERTEX_INCLUSION = mavlink.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION
 VERTEX_EXCLUSION = mavlink.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_EXCLUSION
@@ -57,82 +67,6 @@ class FenceRejected(ValueError):
     def __init__(self, message: str, result: int) -> None:
         super().__init__(message)
         self.result = result
-
-
-@dataclasses.dataclass(frozen=True, slots=True)
-class FencePolygon:
-    inclusion: bool
-    vertices: tuple[tuple[float, float], ...]  # (lat, lon) degrees, in upload order
-    group: int = 0  # the inclusion group (param2), as uploaded
-
-
-@dataclasses.dataclass(frozen=True, slots=True)
-class FenceCircle:
-    inclusion: bool
-    lat_deg: float
-    lon_deg: float
-    radius_m: float
-    group: int = 0
-
-
-@dataclasses.dataclass(frozen=True, slots=True)
-class RallyPoint:
-    lat_deg: float
-    lon_deg: float
-    alt_m: float
-    relative: bool  # True: alt_m above home (GLOBAL_RELATIVE_ALT); False: AMSL
-
-
-@dataclasses.dataclass(frozen=True, slots=True)
-class Geofence:
-    """The stored fence, read-only; empty when none was uploaded."""
-
-    polygons: tuple[FencePolygon, ...] = ()
-    circles: tuple[FenceCircle, ...] = ()
-    return_point: tuple[float, float, float] | None = None  # (lat, lon deg, alt m as its frame says)
-
-    @property
-    def empty(self) -> bool:
-        return not self.polygons and not self.circles
-
-    def inside(self, lat_deg: float, lon_deg: float) -> bool:
-        """PX4's Geofence::checkPolygons: inside one inclusion area at least (when there are any) and
-        outside every exclusion area. Polygons by ray casting on latitude / longitude as PX4's
-        insidePolygon; circles by the great-circle distance to the centre."""
-        had_inclusion = inside_inclusion = False
-        for area in (*self.polygons, *self.circles):
-            if isinstance(area, FencePolygon):
-                hit = inside_polygon(area.vertices, lat_deg, lon_deg)
-            else:
-                hit = distance_m(lat_deg, lon_deg, area.lat_deg, area.lon_deg) < area.radius_m
-            if area.inclusion:
-                had_inclusion = True
-                inside_inclusion = inside_inclusion or hit
-            elif hit:
-                return False
-        return inside_inclusion or not had_inclusion
-
-
-def inside_polygon(vertices: Sequence[tuple[float, float]], lat: float, lon: float) -> bool:
-    """Ray casting (PX4's Geofence::insidePolygon: even-odd rule on lat / lon)."""
-    inside = False
-    n = len(vertices)
-    j = n - 1
-    for i in range(n):
-        yi, xi = vertices[i]
-        yj, xj = vertices[j]
-        if (yi > lat) != (yj > lat) and lon < (xj - xi) * (lat - yi) / (yj - yi) + xi:
-            inside = not inside
-        j = i
-    return inside
-
-
-def distance_m(lat1: float, lon1: float, lat2: float, lon2: float) -> float:
-    """Great-circle distance (haversine), as PX4's get_distance_to_next_waypoint."""
-    p1, p2 = math.radians(lat1), math.radians(lat2)
-    dp, dl = p2 - p1, math.radians(lon2 - lon1)
-    a = math.sin(dp / 2) ** 2 + math.cos(p1) * math.cos(p2) * math.sin(dl / 2) ** 2
-    return 2.0 * EARTH_RADIUS_M * math.atan2(math.sqrt(a), math.sqrt(max(0.0, 1.0 - a)))
 
 
 def _latlon(item: Any) -> tuple[float, float]:
