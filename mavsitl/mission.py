@@ -36,18 +36,77 @@ from pathlib import Path
 
 from pymavlink.dialects.v20 import common as mavlink
 
-NAV_COMMANDS = frozenset(
+_C = mavlink
+# Navigation items the navigator flies as their own kind.
+FLOWN_COMMANDS = frozenset(
     {
-        mavlink.MAV_CMD_NAV_TAKEOFF,
-        mavlink.MAV_CMD_NAV_WAYPOINT,
-        mavlink.MAV_CMD_NAV_LOITER_TIME,
-        mavlink.MAV_CMD_NAV_LOITER_UNLIM,
-        mavlink.MAV_CMD_NAV_LAND,
-        mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH,
+        _C.MAV_CMD_NAV_TAKEOFF,
+        _C.MAV_CMD_NAV_WAYPOINT,
+        _C.MAV_CMD_NAV_LOITER_TIME,
+        _C.MAV_CMD_NAV_LOITER_UNLIM,
+        _C.MAV_CMD_NAV_LAND,
+        _C.MAV_CMD_NAV_RETURN_TO_LAUNCH,
     }
 )
-DO_COMMANDS = frozenset({mavlink.MAV_CMD_DO_CHANGE_SPEED, mavlink.MAV_CMD_DO_JUMP})
+# Navigation items PX4 takes (in a global frame, with a position) that a multicopter flies as another:
+# LOITER_TO_ALT and CONDITION_GATE as a waypoint to their position, the VTOL takeoff and landing as
+# the multicopter's (PX4's navigator does the same on a rotary wing). ``MissionItem.flown_as`` says which.
+FLOWN_AS = {
+    _C.MAV_CMD_NAV_LOITER_TO_ALT: _C.MAV_CMD_NAV_WAYPOINT,
+    _C.MAV_CMD_CONDITION_GATE: _C.MAV_CMD_NAV_WAYPOINT,
+    _C.MAV_CMD_NAV_VTOL_TAKEOFF: _C.MAV_CMD_NAV_TAKEOFF,
+    _C.MAV_CMD_NAV_VTOL_LAND: _C.MAV_CMD_NAV_LAND,
+}
+NAV_COMMANDS = FLOWN_COMMANDS | frozenset(FLOWN_AS)
+# The non-navigation items PX4's MavlinkMissionManager::parse_mavlink_mission_item takes (PX4 v1.12 to
+# main: DO_SET_SERVO and SET_CAMERA_ZOOM until DO_SET_ACTUATOR and SET_CAMERA_SOURCE replaced them, so
+# both), plus CONDITION_YAW, which PX4 refuses but QGroundControl and ArduPilot plans carry: the
+# autopilot changes speed and jumps itself, mavsitl.autopilot.payload acts on the camera, mount and
+# servo items, every other one is skipped in flight with a warning, as PX4's navigator skips them.
+DO_COMMANDS = frozenset(
+    {
+        _C.MAV_CMD_DO_CHANGE_SPEED,
+        _C.MAV_CMD_DO_JUMP,
+        _C.MAV_CMD_NAV_ROI,
+        _C.MAV_CMD_DO_SET_ROI,
+        _C.MAV_CMD_DO_SET_ROI_LOCATION,
+        _C.MAV_CMD_DO_SET_ROI_WPNEXT_OFFSET,
+        _C.MAV_CMD_DO_SET_ROI_NONE,
+        _C.MAV_CMD_DO_WINCH,
+        _C.MAV_CMD_DO_GRIPPER,
+        _C.MAV_CMD_DO_SET_HOME,
+        _C.MAV_CMD_DO_SET_SERVO,
+        _C.MAV_CMD_DO_SET_ACTUATOR,
+        _C.MAV_CMD_DO_LAND_START,
+        _C.MAV_CMD_DO_TRIGGER_CONTROL,
+        _C.MAV_CMD_DO_DIGICAM_CONTROL,
+        _C.MAV_CMD_DO_MOUNT_CONFIGURE,
+        _C.MAV_CMD_DO_MOUNT_CONTROL,
+        _C.MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW,
+        _C.MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE,
+        _C.MAV_CMD_SET_CAMERA_FOCUS,
+        _C.MAV_CMD_SET_CAMERA_ZOOM,
+        _C.MAV_CMD_SET_CAMERA_MODE,
+        _C.MAV_CMD_SET_CAMERA_SOURCE,
+        _C.MAV_CMD_IMAGE_START_CAPTURE,
+        _C.MAV_CMD_IMAGE_STOP_CAPTURE,
+        _C.MAV_CMD_VIDEO_START_CAPTURE,
+        _C.MAV_CMD_VIDEO_STOP_CAPTURE,
+        _C.MAV_CMD_DO_CONTROL_VIDEO,
+        _C.MAV_CMD_DO_SET_CAM_TRIGG_DIST,
+        _C.MAV_CMD_DO_SET_CAM_TRIGG_INTERVAL,
+        _C.MAV_CMD_OBLIQUE_SURVEY,
+        _C.MAV_CMD_DO_VTOL_TRANSITION,
+        _C.MAV_CMD_NAV_DELAY,
+        _C.MAV_CMD_CONDITION_DELAY,
+        _C.MAV_CMD_CONDITION_DISTANCE,
+        _C.MAV_CMD_CONDITION_YAW,
+    }
+)
 SUPPORTED_COMMANDS = NAV_COMMANDS | DO_COMMANDS
+# Non-navigation items that carry a location (x, y, z), so PX4 takes them in a global frame only.
+_LOCATION_DO = frozenset({_C.MAV_CMD_DO_SET_ROI_LOCATION})
+_ROI_MODE = frozenset({_C.MAV_CMD_NAV_ROI, _C.MAV_CMD_DO_SET_ROI})
 GLOBAL_FRAMES = frozenset(
     {
         mavlink.MAV_FRAME_GLOBAL,
@@ -60,7 +119,9 @@ RELATIVE_FRAMES = frozenset(
     {mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT}
 )
 # Commands whose x = y = 0 means "where the vehicle is".
-_HERE_OK = frozenset({mavlink.MAV_CMD_NAV_TAKEOFF, mavlink.MAV_CMD_NAV_LAND})
+_HERE_OK = frozenset(
+    {_C.MAV_CMD_NAV_TAKEOFF, _C.MAV_CMD_NAV_LAND, _C.MAV_CMD_NAV_VTOL_TAKEOFF, _C.MAV_CMD_NAV_VTOL_LAND}
+)
 _NO_POSITION = frozenset({mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH})
 
 
@@ -118,12 +179,19 @@ class MissionItem:
 
     @property
     def is_nav(self) -> bool:
+        """An item the navigator flies (it waits for it to be reached); the others are done at once."""
         return self.command in NAV_COMMANDS
 
     @property
+    def flown_as(self) -> int:
+        """The command the navigator flies this item as (its own, but for those of ``FLOWN_AS``)."""
+        return FLOWN_AS.get(self.command, self.command)
+
+    @property
     def has_position(self) -> bool:
-        """False when the item means "here" (x = y = 0 for TAKEOFF and LAND) or carries none."""
-        if self.command in _NO_POSITION or self.command in DO_COMMANDS:
+        """False when the item means "here" (x = y = 0 for TAKEOFF and LAND) or carries no position
+        to fly to (RTL, and every non-navigation item, even a DO_SET_ROI_LOCATION's)."""
+        if self.command in _NO_POSITION or not self.is_nav:
             return False
         return not (self.command in _HERE_OK and self.x == 0 and self.y == 0)
 
@@ -256,12 +324,15 @@ def validate_item(it: MissionItem, index: int | None = None) -> MissionItem:
     if cmd not in SUPPORTED_COMMANDS:
         raise MissionError(
             i,
-            f"unsupported command {name} ({cmd}); mavsitl flies "
-            + ", ".join(sorted(command_name(c) for c in SUPPORTED_COMMANDS)),
+            f"unsupported command {name} ({cmd}); a mission takes the items PX4's takes "
+            "(and CONDITION_YAW)",
             _R.MAV_MISSION_UNSUPPORTED,
         )
     positioned = cmd in NAV_COMMANDS and cmd not in _NO_POSITION
-    if positioned:
+    located = cmd in _LOCATION_DO or (
+        cmd in _ROI_MODE and _finite(it.param1) and int(it.param1) == _C.MAV_ROI_LOCATION
+    )
+    if positioned or located:
         if it.frame not in GLOBAL_FRAMES:
             raise MissionError(
                 i,
@@ -304,7 +375,7 @@ def validate_item(it: MissionItem, index: int | None = None) -> MissionItem:
         raise MissionError(i, f"{name}: z is {it.z!r}, not a number", _R.MAV_MISSION_INVALID_PARAM7)
     if math.isfinite(it.z) and abs(it.z) > FLOAT32_MAX:
         raise MissionError(i, f"{name}: z = {it.z!r} does not fit a float32", _R.MAV_MISSION_INVALID_PARAM7)
-    if positioned and cmd != mavlink.MAV_CMD_NAV_LAND:
+    if (positioned and cmd not in (_C.MAV_CMD_NAV_LAND, _C.MAV_CMD_NAV_VTOL_LAND)) or located:
         if not _finite(it.z):
             raise MissionError(
                 i, f"{name}: altitude z is {it.z!r}, not a finite number", _R.MAV_MISSION_INVALID_PARAM7
@@ -376,7 +447,72 @@ def validate_item(it: MissionItem, index: int | None = None) -> MissionItem:
                 f"below {MIN_VERTICAL_SPEED_M_S} m/s",
                 _R.MAV_MISSION_INVALID_PARAM2,
             )
+    else:
+        _validate_do_params(it, i, name)
     return it
+
+
+def _param_error(i: int, name: str, k: int, label: str, v, expected: str) -> MissionError:
+    """k: the param's number 1..7 (5, 6, 7: x, y, z)."""
+    field = f"param{k}" if k <= 4 else ("x (param5)", "y (param6)", "z (param7)")[k - 5]
+    results = (*_PARAM_RESULT, _R.MAV_MISSION_INVALID_PARAM5_X, _R.MAV_MISSION_INVALID_PARAM6_Y,
+               _R.MAV_MISSION_INVALID_PARAM7)
+    return MissionError(i, f"{name}: {label} {field} = {v!r} {expected}", results[k - 1])
+
+
+def _validate_do_params(it: MissionItem, i: int, name: str) -> None:
+    """The params a non-navigation item is acted on with: finite where the payload reads them (NaN
+    where MAVLink lets it mean "unchanged"), integers where they count or name something."""
+    cmd = it.command
+    p = (it.param1, it.param2, it.param3, it.param4, it.x, it.y, it.z)
+
+    def need(k: int, label: str, ok: bool, expected: str) -> None:
+        if not ok:
+            raise _param_error(i, name, k, label, p[k - 1], expected)
+
+    def integer(v, lo: float, hi: float) -> bool:
+        return _finite(v) and v == int(v) and lo <= v <= hi
+
+    if cmd == _C.MAV_CMD_DO_SET_SERVO:
+        # PX4's mission feasibility check: AUX output 0..5, |PWM| up to PWM_DEFAULT_MAX (2500 µs);
+        # mavsitl shows 16 AUX outputs, and a negative pulse width is no PWM.
+        need(1, "servo", integer(it.param1, 0, 15), "is not an output number (0..15)")
+        need(2, "PWM", _finite(it.param2) and 0 <= it.param2 <= 2500, "is not a pulse width (0..2500 µs)")
+    elif cmd in _ROI_MODE:
+        modes = (_C.MAV_ROI_NONE, _C.MAV_ROI_WPNEXT, _C.MAV_ROI_WPINDEX, _C.MAV_ROI_LOCATION)
+        need(1, "ROI mode", integer(it.param1, 0, 4) and int(it.param1) in modes,
+             "is not NONE (0), WPNEXT (1), WPINDEX (2) or LOCATION (3)")
+        if int(it.param1) == _C.MAV_ROI_LOCATION and it.frame not in GLOBAL_FRAMES:
+            raise MissionError(i, f"{name}: ROI LOCATION in frame {frame_name(it.frame)} ({it.frame}) "
+                               "holds no location; expected a GLOBAL frame", _R.MAV_MISSION_UNSUPPORTED_FRAME)
+        if int(it.param1) != _C.MAV_ROI_LOCATION and it.frame in GLOBAL_FRAMES:
+            # PX4 takes only LOCATION (3) and NONE (0) in a global frame.
+            need(1, "ROI mode", int(it.param1) == _C.MAV_ROI_NONE,
+                 "in a GLOBAL frame must be NONE (0) or LOCATION (3)")
+    elif cmd == _C.MAV_CMD_DO_MOUNT_CONTROL:
+        for k, label in ((1, "pitch"), (2, "roll"), (3, "yaw")):
+            need(k, label, _nan_or_finite(p[k - 1]), "is not an angle in degrees (NaN: unchanged)")
+        need(7, "mount mode", math.isnan(it.z) or integer(it.z, 0, 6), "is not a MAV_MOUNT_MODE (0..6)")
+    elif cmd == _C.MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW:
+        for k, label in ((1, "pitch"), (2, "yaw"), (3, "pitch rate"), (4, "yaw rate")):
+            need(k, label, _nan_or_finite(p[k - 1]), "is not a number (NaN: unchanged)")
+        need(5, "flags", math.isnan(it.x) or integer(it.x, 0, 2**32 - 1), "are not GIMBAL_MANAGER_FLAGS")
+    elif cmd == _C.MAV_CMD_DO_SET_CAM_TRIGG_DIST:
+        need(1, "distance", _finite(it.param1) and it.param1 >= 0, "is not a distance >= 0 m (0: off)")
+    elif cmd == _C.MAV_CMD_DO_SET_CAM_TRIGG_INTERVAL:
+        need(1, "interval", _finite(it.param1) and it.param1 >= 0, "is not an interval >= 0 ms (0: off)")
+    elif cmd == _C.MAV_CMD_IMAGE_START_CAPTURE:
+        need(2, "interval", math.isnan(it.param2) or (_finite(it.param2) and it.param2 >= 0),
+             "is not an interval >= 0 s")
+        need(3, "image count", math.isnan(it.param3) or integer(it.param3, 0, 2**31 - 1),
+             "is not a count >= 0 (0: until stopped)")
+    elif cmd == _C.MAV_CMD_DO_TRIGGER_CONTROL:
+        need(1, "enable", math.isnan(it.param1) or it.param1 in (-1, 0, 1), "is not -1, 0 or 1")
+    elif cmd == _C.MAV_CMD_CONDITION_YAW:
+        need(1, "heading", _finite(it.param1), "is not an angle in degrees")
+    elif cmd in (_C.MAV_CMD_NAV_DELAY, _C.MAV_CMD_CONDITION_DELAY):
+        need(1, "delay", math.isnan(it.param1) or (_finite(it.param1) and it.param1 >= -1),
+             "is not a time in s (-1: none)")
 
 
 def validate_mission(items: Sequence[MissionItem]) -> list[MissionItem]:

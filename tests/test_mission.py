@@ -50,12 +50,14 @@ def test_valid_mission_passes():
 
 
 def test_unknown_command_is_rejected_with_its_index_and_name():
+    """NAV_LOITER_TURNS: a command PX4's parse_mavlink_mission_item answers MAV_MISSION_UNSUPPORTED."""
     items = _square()
-    items[2] = MissionItem(2, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, mavlink.MAV_CMD_DO_SET_SERVO)
+    items[2] = MissionItem(2, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, mavlink.MAV_CMD_NAV_LOITER_TURNS,
+                           x=473978000, y=85458000, z=10.0)
     with pytest.raises(MissionError) as exc:
         validate_mission(items)
     assert exc.value.index == 2
-    assert "unsupported command MAV_CMD_DO_SET_SERVO" in str(exc.value)
+    assert "unsupported command MAV_CMD_NAV_LOITER_TURNS" in str(exc.value)
     assert exc.value.result == mavlink.MAV_MISSION_UNSUPPORTED
 
 
