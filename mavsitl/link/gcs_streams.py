@@ -14,6 +14,8 @@ ACTUATOR_OUTPUT_STATUS         0          0          the same values, as floats
 ATTITUDE_TARGET                2          10         the attitude controller's setpoint
 POSITION_TARGET_LOCAL_NED      1.5        10         the position controller's setpoint
 POSITION_TARGET_GLOBAL_INT     1          10         the same, geodetic
+CAMERA_TRIGGER                 50         50         one per camera trigger (PX4: unlimited rate)
+MOUNT_ORIENTATION              10         10         the gimbal a mission's DO_MOUNT_CONTROL set
 =============================  =========  =========  ==============================================
 
 The rates are PX4's ``configure_streams_to_default`` (src/modules/mavlink/mavlink_main.cpp): the
@@ -61,6 +63,19 @@ without a simulated world):
   MAV_FRAME_GLOBAL as PX4 ≥ 1.14; only with a horizontal position setpoint (PX4 needs a finite
   lat/lon).
 
+- CAMERA_TRIGGER (PX4's streams/CAMERA_TRIGGER.hpp): time_usec = the trigger's time (simulated µs
+  since start, PX4's hrt time in SITL), seq = the image index from 0 (camera_trigger's seq); one
+  message per trigger: each link remembers the triggers it sent and sends the oldest it has not,
+  so a link that falls behind catches up in order (the last 256 are kept).
+- MOUNT_ORIENTATION (streams/MOUNT_ORIENTATION.hpp): roll, pitch, yaw of the mount in degrees in the
+  vehicle frame, yaw_absolute = wrap_2pi(heading + yaw) in degrees [0, 360); sent from the first
+  time a mission commands the mount (PX4 sends it only with a gimbal running).
+- SERVO_OUTPUT_RAW port 1 (:func:`servo_output_raw_aux`): the outputs DO_SET_SERVO set, as PX4 ≤ 1.13
+  drove its AUX outputs from a mission (param1 0..5 → AUX 1..6); servo n+1 carries output n.
+
+The camera, mount and servo state is the vehicle's ``payload`` (:class:`mavsitl.autopilot.payload.
+Payload`); a vehicle without one sends none of them. :func:`payload_message` builds them for a link.
+
 What is read of the autopilot is read here, read-only, through :func:`autopilot_view`.
 """
 
@@ -105,6 +120,13 @@ EXTRA_RATES_HZ: dict[str, dict[int, float]] = {
     },
 }
 EXTRA_IDS = frozenset(EXTRA_RATES_HZ["gcs"])
+# The payload's streams (PX4: CAMERA_TRIGGER at unlimited rate, i.e. every loop, MOUNT_ORIENTATION 10 Hz,
+# in normal and onboard modes). 50 Hz is a trigger's latency of 20 ms at most.
+PAYLOAD_RATES_HZ: dict[str, dict[int, float]] = {
+    "gcs": {_M.MAVLINK_MSG_ID_CAMERA_TRIGGER: 50.0, _M.MAVLINK_MSG_ID_MOUNT_ORIENTATION: 10.0},
+    "api": {_M.MAVLINK_MSG_ID_CAMERA_TRIGGER: 50.0, _M.MAVLINK_MSG_ID_MOUNT_ORIENTATION: 10.0},
+}
+PAYLOAD_IDS = frozenset(PAYLOAD_RATES_HZ["gcs"])
 
 G0_M_S2 = 9.80665  # PX4's CONSTANTS_ONE_G, the g of SCALED_IMU's milli-g
 PWM_MIN_US, PWM_MAX_US, PWM_DISARMED_US = 1000, 2000, 900  # PX4 SITL's PWM_MAIN_MIN / MAX / DIS
@@ -464,3 +486,51 @@ def position_target_global_int(mav, t_ms: int, view: AutopilotView, frame: Any):
     return mav.position_target_global_int_encode(
         t_ms, mavlink.MAV_FRAME_GLOBAL, mask, int(round(lat * 1e7)), int(round(lon * 1e7)), float(alt),
         *map(_f, v), *map(_f, a), yaw, yaw_rate)
+
+
+# ---------------------------------------------------------------------------------------------------
+# The payload (camera, mount, servos of mavsitl.autopilot.payload).
+
+
+def camera_trigger(mav, payload: Any, seen: dict):
+    """The oldest trigger this link (``seen``: its memory) has not sent, or None."""
+    new = payload.triggers_after(seen.get("camera_trigger", 0))
+    if not new:
+        return None
+    tr = new[0]
+    # Count what was sent, not the index: the index can be reset (DO_TRIGGER_CONTROL) and repeat.
+    seen["camera_trigger"] = payload.trigger_count - len(new) + 1
+    return mav.camera_trigger_encode(int(tr.t_us), int(tr.seq) & 0xFFFFFFFF)
+
+
+def mount_orientation(mav, t_ms: int, payload: Any, q_nb_wxyz):
+    if payload.mount_t_us is None:
+        return None
+    from mavsitl.autopilot.payload import vehicle_yaw_rad
+
+    roll, pitch, yaw, yaw_abs = payload.mount_orientation_deg(vehicle_yaw_rad(q_nb_wxyz))
+    return mav.mount_orientation_encode(t_ms, float(roll), float(pitch), float(yaw), float(yaw_abs))
+
+
+def servo_output_raw_aux(mav, t_us: int, payload: Any):
+    """SERVO_OUTPUT_RAW port 1 with the PWM DO_SET_SERVO set per output (0: never set), or None."""
+    pwm_us = getattr(payload, "servo_pwm_us", None)
+    if not pwm_us:
+        return None
+    out = [0] * 16
+    for ch, v in pwm_us.items():
+        if 0 <= ch < 16:
+            out[ch] = max(0, min(0xFFFF, int(v)))
+    return mav.servo_output_raw_encode(t_us & 0xFFFFFFFF, 1, *out)
+
+
+def payload_message(msgid: int, mav, t_us: int, vehicle: Any, seen: dict, q_nb_wxyz):
+    """The message of a :data:`PAYLOAD_IDS` stream for one link (``seen``: its memory), or None."""
+    payload = getattr(vehicle, "payload", None)
+    if payload is None:
+        return None
+    if msgid == _M.MAVLINK_MSG_ID_CAMERA_TRIGGER:
+        return camera_trigger(mav, payload, seen)
+    if msgid == _M.MAVLINK_MSG_ID_MOUNT_ORIENTATION:
+        return mount_orientation(mav, (t_us // 1000) & 0xFFFFFFFF, payload, q_nb_wxyz)
+    return None
