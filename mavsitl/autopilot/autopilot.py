@@ -250,8 +250,81 @@ class Status:
 # Trajectories ----------------------------------------------------------------------------------------
 
 
+# PX4's MPC_XY_TRAJ_P default: the fraction of MPC_ACC_HOR a corner may use as centripetal acceleration
+# (PositionSmoothing's max_acc_xy_radius_scale). mavsitl serves no such parameter; PX4's default it is.
+XY_TRAJ_P = 0.5
+# Below this corner speed a waypoint is stopped at rather than flown through: a near reversal, whose
+# arc would be a point turned about at an unbounded acceleration.
+MIN_CORNER_SPEED_M_S = 0.5
+
+
+def _dir_limits(
+    u: np.ndarray, v_xy: float, v_up: float, v_dn: float, acc_xy: float, acc_z: float
+) -> tuple[float, float]:
+    """(speed, acceleration) limits along the unit direction u, within the horizontal and vertical ones."""
+    h = math.hypot(u[0], u[1])
+    vz = u[2]
+    vmax = math.inf
+    amax = math.inf
+    if h > 1e-9:
+        vmax = min(vmax, v_xy / h)
+        amax = min(amax, acc_xy / h)
+    if vz < -1e-9:
+        vmax = min(vmax, v_up / -vz)
+    elif vz > 1e-9:
+        vmax = min(vmax, v_dn / vz)
+    if abs(vz) > 1e-9:
+        amax = min(amax, acc_z / abs(vz))
+    return (vmax if math.isfinite(vmax) else 1.0), (amax if math.isfinite(amax) else 1.0)
+
+
+class _Corner:
+    """The turn at a waypoint flown through: a circular arc tangent to the leg in (at p1) and the leg out
+    (at p2), each ``d`` from the waypoint, d = the acceptance radius (or half a short leg).
+
+    PX4's corner speed (TrajMath computeMaxSpeedInWaypoint) is v = sqrt(a·d·tan(α/2)), α the angle between
+    the legs at the waypoint, a = MPC_XY_TRAJ_P·MPC_ACC_HOR: exactly the speed of the circle tangent to
+    both legs at d from the waypoint flown at centripetal acceleration a, R = d / tan(θ/2) with θ = π − α
+    the turn. So the arc is that circle: the setpoint comes no closer than R·(1/cos(θ/2) − 1) = d·tan(θ/4)
+    to the waypoint (0.41 d at 90°), inside the acceptance radius, at a bounded acceleration v²/R ≤ a.
+    """
+
+    __slots__ = ("center", "e1", "e2", "length", "p1", "p2", "radius", "speed", "to", "u2")
+
+    def __init__(self, b: np.ndarray, u1: np.ndarray, u2: np.ndarray, d: float, speed: float, to: np.ndarray):
+        self.to = to
+        self.u2 = u2
+        self.speed = speed
+        self.p1 = b - d * u1
+        self.p2 = b + d * u2
+        theta = math.acos(_clip(float(np.dot(u1, u2)), -1.0, 1.0))
+        n = u2 - u1
+        nn = float(np.linalg.norm(n))
+        if theta < 1e-3 or nn < 1e-9:
+            # Straight on: the "arc" is the straight p1 → p2 through the waypoint at the corner speed.
+            self.radius = math.inf
+            self.length = 2.0 * d
+            self.center = b.copy()
+            self.e1 = np.zeros(3)
+            self.e2 = u1.copy()
+            self.p2 = self.p1 + self.length * u1
+            return
+        self.radius = d / math.tan(0.5 * theta)
+        self.center = b + n / nn * (self.radius / math.cos(0.5 * theta))
+        self.e1 = (self.p1 - self.center) / self.radius
+        self.e2 = u1.copy()
+        self.length = self.radius * theta
+
+
 class _Segment:
-    """A straight line A → B flown with a trapezoidal speed profile (speed and acceleration limits)."""
+    """A straight line A → B flown with a trapezoidal speed profile (speed and acceleration limits).
+
+    A waypoint flown through (``corner_to``: the next leg's end) ends the straight part short of B with
+    the corner speed and turns onto the next leg on the :class:`_Corner` arc; a :attr:`successor` (the
+    next leg, chained by the mission at the reach) takes over at the arc's end with the same position and
+    velocity. Without one by then the setpoint runs on along the next leg and brakes to a stop at
+    acc_xy, so that a flythrough nobody continues ends still and smooth.
+    """
 
     def __init__(
         self,
@@ -264,67 +337,150 @@ class _Segment:
         acc_xy: float,
         acc_z: float,
         v0: float = 0.0,
+        corner_to: np.ndarray | None = None,
+        acc_rad_m: float = 0.0,
     ) -> None:
         self.a = np.array(a, dtype=float)
         self.b = np.array(b, dtype=float)
         d = self.b - self.a
-        self.length = float(np.linalg.norm(d))
-        self.dir = d / self.length if self.length > 1e-6 else np.zeros(3)
-        h = math.hypot(self.dir[0], self.dir[1])
-        vz = self.dir[2]
-        vmax = math.inf
-        amax = math.inf
-        if h > 1e-9:
-            vmax = min(vmax, v_xy / h)
-            amax = min(amax, acc_xy / h)
-        if vz < -1e-9:
-            vmax = min(vmax, v_up / -vz)
-        elif vz > 1e-9:
-            vmax = min(vmax, v_dn / vz)
-        if abs(vz) > 1e-9:
-            amax = min(amax, acc_z / abs(vz))
-        self.vmax = vmax if math.isfinite(vmax) else 1.0
-        self.amax = amax if math.isfinite(amax) else 1.0
+        full = float(np.linalg.norm(d))
+        self.dir = d / full if full > 1e-6 else np.zeros(3)
+        self.vmax, self.amax = _dir_limits(self.dir, v_xy, v_up, v_dn, acc_xy, acc_z)
+        self.corner: _Corner | None = None
+        self.successor: _Segment | None = None
+        self.left_over_s = 0.0  # time past the handover to the successor, in the tick it happened
+        self.v_end = 0.0
+        self._amax_out_init = acc_xy
+        if corner_to is not None and full > 1e-6:
+            to = np.asarray(corner_to, dtype=float)
+            self._plan_corner(to, full, v_xy, v_up, v_dn, acc_xy, acc_z, acc_rad_m)
+        self.length = full if self.corner is None else float(np.dot(self.corner.p1 - self.a, self.dir))
         self.s = 0.0
         self.sd = min(max(v0, 0.0), self.vmax)
-        self.done = self.length <= 1e-6
+        self.done = self.length <= 1e-6 and self.corner is None
+        self.exited = False  # the corner's arc is behind: the setpoint is on the next leg
+        self._piece = 0  # 0 straight, 1 arc, 2 on the next leg (run-out)
+        self._v = 0.0  # speed on the arc and the run-out
+        self._sigma = 0.0  # arc length flown
+        self._out = 0.0  # distance run out along the next leg
+        self._amax_out = acc_xy
         # Floats for step(), every tick: scalar products instead of numpy's on 3-vectors (the same numbers).
         self._a3 = tuple(self.a.tolist())
         self._dir3 = tuple(self.dir.tolist())
 
+    def _plan_corner(self, c, full, v_xy, v_up, v_dn, acc_xy, acc_z, acc_rad_m) -> None:
+        out = c - self.b
+        lout = float(np.linalg.norm(out))
+        if lout <= 1e-6:
+            return
+        u2 = out / lout
+        # Half of either leg at most: the next corner's arc starts no earlier than this one's ends.
+        d = min(acc_rad_m, 0.5 * full, 0.5 * lout)
+        theta = math.acos(_clip(float(np.dot(self.dir, u2)), -1.0, 1.0))
+        v_out, a_out = _dir_limits(u2, v_xy, v_up, v_dn, acc_xy, acc_z)
+        v = min(self.vmax, v_out)
+        if theta >= 1e-3:
+            v = min(v, math.sqrt(XY_TRAJ_P * acc_xy * d / math.tan(0.5 * theta)))
+        if v < MIN_CORNER_SPEED_M_S or d <= 1e-3:
+            return
+        self.corner = _Corner(self.b, self.dir, u2, d, v, c)
+        self.v_end = v
+        self._amax_out_init = a_out
+
     def set_speed(self, v_xy: float, v_up: float, v_dn: float) -> None:
-        h = math.hypot(self.dir[0], self.dir[1])
-        vmax = math.inf
-        if h > 1e-9:
-            vmax = min(vmax, v_xy / h)
-        if self.dir[2] < -1e-9:
-            vmax = min(vmax, v_up / -self.dir[2])
-        elif self.dir[2] > 1e-9:
-            vmax = min(vmax, v_dn / self.dir[2])
-        self.vmax = vmax if math.isfinite(vmax) else 1.0
+        self.vmax = _dir_limits(self.dir, v_xy, v_up, v_dn, 1.0, 1.0)[0]
+        if self.successor is not None:
+            self.successor.set_speed(v_xy, v_up, v_dn)
+
+    @property
+    def past_corner_middle(self) -> bool:
+        """The setpoint is past the middle of the corner's arc, its closest approach to the waypoint."""
+        return self._piece == 2 or (self._piece == 1 and self._sigma >= 0.5 * self.corner.length)
+
+    def exit_state(self) -> tuple[np.ndarray, float]:
+        """Where and how fast (along the next leg) a successor chained now starts."""
+        c = self.corner
+        if self._piece == 2:
+            return c.p2 + self._out * c.u2, self._v
+        return c.p2.copy(), (self._v if self._piece == 1 else c.speed)
 
     def step(self, dt: float, S: np.ndarray) -> None:
-        if not self.done:
-            rem = self.length - self.s
-            v_tgt = min(self.vmax, math.sqrt(2.0 * self.amax * rem))
-            sd_old = self.sd
-            if self.sd < v_tgt:
-                self.sd = min(v_tgt, self.sd + self.amax * dt)
+        piece = self._piece
+        if piece == 0:
+            if not self.done:
+                rem = self.length - self.s
+                v_tgt = min(self.vmax, math.sqrt(self.v_end * self.v_end + 2.0 * self.amax * max(rem, 0.0)))
+                sd_old = self.sd
+                if self.sd < v_tgt:
+                    self.sd = min(v_tgt, self.sd + self.amax * dt)
+                else:
+                    self.sd = max(v_tgt, self.sd - self.amax * dt)
+                self.s += 0.5 * (sd_old + self.sd) * dt
+                if self.s >= self.length - 1e-4:
+                    if self.corner is None:
+                        self.s = self.length
+                        self.sd = 0.0
+                        self.done = True
+                    else:
+                        # Into the arc with the time this tick has left past the straight part's end.
+                        over = self.s - self.length
+                        dt = min(dt, over / self.sd) if self.sd > 1e-6 else 0.0
+                        self.s = self.length
+                        self._v = max(self.sd, 1e-3)
+                        self._piece = piece = 1
+                # The profile's own acceleration: the last tick's snap to the end speed is no feed-forward.
+                acc = _clip((self.sd - sd_old) / dt, -self.amax, self.amax) if dt > 0 and piece == 0 else 0.0
             else:
-                self.sd = max(v_tgt, self.sd - self.amax * dt)
-            self.s += 0.5 * (sd_old + self.sd) * dt
-            if self.s >= self.length - 1e-4:
-                self.s = self.length
-                self.sd = 0.0
-                self.done = True
-            acc = (self.sd - sd_old) / dt if dt > 0 else 0.0
-        else:
+                acc = 0.0
+            if piece == 0:
+                (a0, a1, a2), (d0, d1, d2) = self._a3, self._dir3
+                s, sd = self.s, self.sd
+                S[C.S_POS], S[C.S_POS + 1], S[C.S_POS + 2] = a0 + s * d0, a1 + s * d1, a2 + s * d2
+                S[C.S_VEL], S[C.S_VEL + 1], S[C.S_VEL + 2] = sd * d0, sd * d1, sd * d2
+                S[C.S_ACC], S[C.S_ACC + 1], S[C.S_ACC + 2] = acc * d0, acc * d1, acc * d2
+                return
+        c = self.corner
+        v = self._v
+        if piece == 1:
+            self._sigma += v * dt
+            if self._sigma < c.length and c.radius == math.inf:
+                S[C.S_POS : C.S_POS + 3] = c.p1 + self._sigma * c.e2
+                S[C.S_VEL : C.S_VEL + 3] = v * c.e2
+                S[C.S_ACC : C.S_ACC + 3] = 0.0
+                return
+            if self._sigma < c.length:
+                phi = self._sigma / c.radius
+                cp, sp = math.cos(phi), math.sin(phi)
+                r = c.radius
+                S[C.S_POS : C.S_POS + 3] = c.center + r * (cp * c.e1 + sp * c.e2)
+                S[C.S_VEL : C.S_VEL + 3] = v * (cp * c.e2 - sp * c.e1)
+                S[C.S_ACC : C.S_ACC + 3] = (-v * v / r) * (cp * c.e1 + sp * c.e2)
+                return
+            dt = (self._sigma - c.length) / v
+            self._sigma = c.length
+            self._piece = 2
+            self.exited = True
+            self._amax_out = self._amax_out_init
+        if self.successor is not None:
+            self.done = True
+            self.left_over_s = dt
+            S[C.S_POS : C.S_POS + 3] = c.p2 + self._out * c.u2
+            S[C.S_VEL : C.S_VEL + 3] = v * c.u2
+            S[C.S_ACC : C.S_ACC + 3] = 0.0
+            return
+        if self.done:
             acc = 0.0
-        (a0, a1, a2), (d0, d1, d2) = self._a3, self._dir3
-        s, sd = self.s, self.sd
-        S[C.S_POS], S[C.S_POS + 1], S[C.S_POS + 2] = a0 + s * d0, a1 + s * d1, a2 + s * d2
-        S[C.S_VEL], S[C.S_VEL + 1], S[C.S_VEL + 2] = sd * d0, sd * d1, sd * d2
-        S[C.S_ACC], S[C.S_ACC + 1], S[C.S_ACC + 2] = acc * d0, acc * d1, acc * d2
+        else:
+            v_new = max(0.0, v - self._amax_out * dt)
+            self._out += 0.5 * (v + v_new) * dt
+            acc = (v_new - v) / dt if dt > 0 else 0.0
+            self._v = v = v_new
+            if v <= 0.0:
+                self.done = True
+                self.b = c.p2 + self._out * c.u2
+        S[C.S_POS : C.S_POS + 3] = c.p2 + self._out * c.u2
+        S[C.S_VEL : C.S_VEL + 3] = v * c.u2
+        S[C.S_ACC : C.S_ACC + 3] = acc * c.u2
 
 
 def _clip(x: float, lo: float, hi: float) -> float:
@@ -356,6 +512,21 @@ class _Phase:
     TAKEOFF = "takeoff"  # climb from the ground
     LAND = "land"  # descend until landed
     MANUAL = "manual"  # POSCTL / ALTCTL flight on the sticks
+
+
+# Legs never flown through (their waypoint is stopped at), and legs never turned into from a waypoint
+# flown through.
+_STOP_COMMANDS = frozenset(
+    {
+        mavlink.MAV_CMD_NAV_TAKEOFF,
+        mavlink.MAV_CMD_NAV_LAND,
+        mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH,
+        mavlink.MAV_CMD_NAV_LOITER_UNLIM,
+    }
+)
+_NOT_FLOWN_INTO = frozenset(
+    {mavlink.MAV_CMD_NAV_TAKEOFF, mavlink.MAV_CMD_NAV_LAND, mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH}
+)
 
 
 @dataclasses.dataclass(slots=True)
@@ -1622,7 +1793,43 @@ class Autopilot:
             self._item_state = "implicit_takeoff"
         else:
             target = leg.target_ned.copy() if leg.target_ned is not None else est.p_ned_m.copy()
-            self._start_goto(target, leg.yaw_rad)
+            to = self._flythrough_to(leg)
+            self._start_goto(target, leg.yaw_rad, corner_to=to, acc_rad_m=leg.acceptance_m)
+
+    def _flythrough_to(self, leg: _Leg) -> np.ndarray | None:
+        """The end of the leg after ``leg`` if ``leg``'s waypoint is flown through, else None (stop there).
+
+        PX4 (Mission::setActiveMissionItems) gives the flight task the next position item, which it flies
+        through the current one towards, unless a multicopter is to brake for a hold time (or an item
+        that waits); the next position item is found following the DO_JUMPs as they would run
+        (MissionBase::getNonJumpItem, the counters left as they are). mavsitl flies through towards a
+        waypoint or a loiter; not into a takeoff, a landing (flown as PX4's move-to-land, level, then
+        down) or a return, whose legs start from a stop.
+        """
+        if leg.hold_s > 0.0 or leg.target_ned is None or leg.command in _STOP_COMMANDS:
+            return None
+        jumps = dict(self._jump_counts)
+        i = self.mission_current + 1
+        for _ in range(2 * len(self.mission) + 2):
+            if i >= len(self.mission):
+                return None
+            it = self.mission[i]
+            if it.command == mavlink.MAV_CMD_DO_JUMP:
+                done = jumps.get(it.seq, 0)
+                if int(it.param2) < 0 or done < int(it.param2):
+                    jumps[it.seq] = done + 1
+                    i = int(it.param1)
+                else:
+                    i += 1
+                continue
+            if not it.is_nav:
+                i += 1
+                continue
+            nxt = self._legs.get(i)
+            if nxt is None or nxt.target_ned is None or nxt.command in _NOT_FLOWN_INTO:
+                return None
+            return nxt.target_ned.copy()
+        return None
 
     def _reached(self, seq: int) -> None:
         self.mission_reached = seq
@@ -1662,8 +1869,26 @@ class Autopilot:
                 return
             target = leg.target_ned if leg.target_ned is not None else self._hold_p
             d = est.p_ned_m - target
-            seg_done = self._segment is None or self._segment.done
-            if seg_done and math.hypot(d[0], d[1]) <= leg.acceptance_m and abs(d[2]) <= p.NAV_MC_ALT_RAD:
+            inside = math.hypot(d[0], d[1]) <= leg.acceptance_m and abs(d[2]) <= p.NAV_MC_ALT_RAD
+            seg = self._segment
+            if seg is not None and seg.successor is not None:
+                seg = seg.successor  # this leg's, chained to the arc still flown into it
+            if seg is not None and seg.corner is not None and not seg.done and self._phase == _Phase.GOTO:
+                # Flown through: inside the acceptance radius, no hold, the next item at once (PX4). PX4
+                # declares the reach on entering the radius; mavsitl when the setpoint is past the middle
+                # of its arc as well (the same trajectory, the reach up to half an arc later): on the
+                # radius' edge the estimate's error decides whether the vehicle really was inside. One
+                # that lags its corner so much that the setpoint is through the arc before it is inside
+                # counts as having passed: the setpoint is on the next leg already.
+                if inside and seg.past_corner_middle or seg.exited:
+                    self._reached(leg.seq)
+                    self.reached_log.append((leg.seq, t, math.hypot(d[0], d[1])))
+                    self.mission_current += 1
+                    self._item_state = "start"
+                    self._start_mission_item()
+                return
+            seg_done = seg is None or seg.done
+            if seg_done and inside:
                 self._reached(leg.seq)
                 self.reached_log.append((leg.seq, t, math.hypot(d[0], d[1])))
                 self._item_state = "hold"
@@ -1679,7 +1904,7 @@ class Autopilot:
 
     def _start_mission_item_after_takeoff(self, leg: _Leg) -> None:
         target = leg.target_ned.copy() if leg.target_ned is not None else self.estimate.p_ned_m.copy()
-        self._start_goto(target, leg.yaw_rad)
+        self._start_goto(target, leg.yaw_rad, corner_to=self._flythrough_to(leg), acc_rad_m=leg.acceptance_m)
         self._item_state = "fly"
 
     def _advance(self, leg: _Leg) -> None:
@@ -1749,20 +1974,38 @@ class Autopilot:
         self._segment = None
         self._start_goto(self._stopping_point(), math.nan, keep_yaw=True)
 
-    def _start_goto(self, target: np.ndarray, yaw_rad: float, *, keep_yaw: bool = False) -> None:
+    def _start_goto(
+        self,
+        target: np.ndarray,
+        yaw_rad: float,
+        *,
+        keep_yaw: bool = False,
+        corner_to: np.ndarray | None = None,
+        acc_rad_m: float = 0.0,
+    ) -> None:
+        """Fly to ``target``; with ``corner_to`` (the next leg's end) fly through it (see :class:`_Segment`).
+
+        A leg the current segment's corner turns onto is chained to it: it starts where the arc ends,
+        at the arc's speed, instead of from the current setpoint."""
         p = self.params.values
         est = self.estimate
-        # Continue from the last position setpoint when flying one (no jump), else from the estimate.
-        start = (
-            self._sp_pos.copy()
-            if self._phase in (_Phase.GOTO, _Phase.HOLD, _Phase.TAKEOFF)
-            else est.p_ned_m.copy()
-        )
-        if not np.all(np.isfinite(start)) or np.linalg.norm(start - est.p_ned_m) > 5.0:
-            start = est.p_ned_m.copy()
-        d = np.asarray(target, dtype=float) - start
-        v0 = float(np.dot(est.v_ned_m_s, d) / np.linalg.norm(d)) if np.linalg.norm(d) > 1e-6 else 0.0
-        self._segment = _Segment(
+        target = np.asarray(target, dtype=float)
+        chain = self._chainable(target)
+        if chain is not None:
+            start, v0 = chain.exit_state()
+        else:
+            # Continue from the last position setpoint when flying one (no jump), else from the estimate.
+            start = (
+                self._sp_pos.copy()
+                if self._phase in (_Phase.GOTO, _Phase.HOLD, _Phase.TAKEOFF)
+                else est.p_ned_m.copy()
+            )
+            if not np.all(np.isfinite(start)) or np.linalg.norm(start - est.p_ned_m) > 5.0:
+                start = est.p_ned_m.copy()
+        d = target - start
+        if chain is None:
+            v0 = float(np.dot(est.v_ned_m_s, d) / np.linalg.norm(d)) if np.linalg.norm(d) > 1e-6 else 0.0
+        seg = _Segment(
             start,
             target,
             v_xy=self.cruise_speed_m_s,
@@ -1771,7 +2014,13 @@ class Autopilot:
             acc_xy=p.MPC_ACC_HOR,
             acc_z=p.MPC_ACC_UP_MAX * 0.5,
             v0=v0,
+            corner_to=corner_to,
+            acc_rad_m=acc_rad_m,
         )
+        if chain is not None:
+            chain.successor = seg
+        else:
+            self._segment = seg
         if math.isfinite(yaw_rad):
             self._goto_yaw = yaw_rad
         elif not keep_yaw and math.hypot(d[0], d[1]) > 2.0:
@@ -1779,6 +2028,20 @@ class Autopilot:
         elif self._phase not in (_Phase.GOTO, _Phase.HOLD) or not math.isfinite(self._goto_yaw):
             self._goto_yaw = self._yaw_now()
         self._phase = _Phase.GOTO
+
+    def _chainable(self, target: np.ndarray) -> _Segment | None:
+        """The segment under way whose corner turns onto a leg to ``target``, if there is one."""
+        seg = self._segment
+        if (
+            seg is None
+            or self._phase != _Phase.GOTO
+            or seg.corner is None
+            or seg.successor is not None
+            or seg.done
+            or float(np.max(np.abs(seg.corner.to - target))) > 1e-6
+        ):
+            return None
+        return seg
 
     def _start_takeoff(self, alt_rel_m: float) -> None:
         if not math.isfinite(alt_rel_m):
@@ -1853,6 +2116,12 @@ class Autopilot:
                 S[C.S_POS : C.S_POS + 3] = self._hold_p
             else:
                 seg.step(dt, S)
+                if seg.done and seg.successor is not None:
+                    # The corner's arc is flown: the next leg goes on from its end, at its speed.
+                    nxt, left = seg.successor, seg.left_over_s
+                    nxt.sd = min(seg.exit_state()[1], nxt.vmax)
+                    self._segment = seg = nxt
+                    seg.step(left, S)
                 if seg.done and phase == _Phase.TAKEOFF:
                     self._takeoff_done()
                 elif seg.done and phase == _Phase.GOTO:
