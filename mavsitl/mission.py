@@ -550,8 +550,20 @@ def _num(v) -> float:
     return math.nan if v is None else float(v)
 
 
+# QGroundControl's complex items (src/MissionManager): Survey and CorridorScan (TransectStyleComplexItem)
+# store the simple items they fly under "TransectStyleComplexItem" → "Items", written as SimpleItems;
+# StructureScan stores only its geometry, and QGroundControl builds its items when it uploads them.
+TRANSECT_COMPLEX_TYPES = ("survey", "CorridorScan")
+STRUCTURE_SCAN = "StructureScan"
+QGC_EARTH_RADIUS_M = 6371000.0  # QGCGeo's convertGeoToNed / convertNedToGeo (PX4's map projection)
+
+
 def load_plan(path: str | Path) -> list[MissionItem]:
-    """The mission of a QGroundControl ``.plan`` file (simple items; DO_JUMP targets by doJumpId)."""
+    """The mission of a QGroundControl ``.plan`` file, in order: its simple items, and the simple
+    items QGroundControl would upload for its Survey, CorridorScan and StructureScan complex items
+    (the stored "Items" of the first two; the third rebuilt from its polygon, layers and camera as
+    QGroundControl's StructureScanComplexItem does). Numbered from 0; a DO_JUMP's target (a doJumpId,
+    which QGroundControl writes as the item's sequence number) becomes the target's seq."""
     p = Path(path)
     try:
         doc = json.loads(p.read_text())
@@ -564,52 +576,227 @@ def load_plan(path: str | Path) -> list[MissionItem]:
     mission = doc.get("mission")
     if not isinstance(mission, dict) or not isinstance(mission.get("items"), list):
         raise MissionError(None, f"{p}: field 'mission.items': expected a list")
-    raw = mission["items"]
-    jump_ids: dict[int, int] = {}
-    for i, it in enumerate(raw):
+    # (the plan's item number, where inside it, the SimpleItem object or a built item) in flight order
+    flat: list[tuple[int, str, dict | tuple]] = []
+    for i, it in enumerate(mission["items"]):
         if not isinstance(it, dict):
             raise MissionError(i, f"{p}: expected an object, got {it!r}")
-        if it.get("type") != "SimpleItem":
+        kind = it.get("type")
+        if kind == "SimpleItem":
+            flat.append((i, "", it))
+        elif kind == "ComplexItem":
+            ctype = it.get("complexItemType")
+            if ctype in TRANSECT_COMPLEX_TYPES:
+                sub = _transect_items(p, i, it)
+                flat.extend((i, f"{ctype} item {k}: ", s) for k, s in enumerate(sub))
+            elif ctype == STRUCTURE_SCAN:
+                built = _structure_scan_items(p, i, it)
+                flat.extend((i, f"StructureScan item {k}: ", b) for k, b in enumerate(built))
+            else:
+                raise MissionError(
+                    i,
+                    f"{p}: ComplexItem of complexItemType {ctype!r} is not supported; only SimpleItem "
+                    f"and the complex items {', '.join(TRANSECT_COMPLEX_TYPES)}, {STRUCTURE_SCAN}",
+                )
+        else:
             raise MissionError(
-                i,
-                f"{p}: item type {it.get('type')!r} "
-                f"({it.get('complexItemType', '')}) is not supported; only SimpleItem",
+                i, f"{p}: item type {kind!r} is not supported; only SimpleItem and ComplexItem"
             )
-        if "doJumpId" in it:
-            jump_ids[int(it["doJumpId"])] = i
+    jump_ids: dict[int, int] = {}
+    for seq, (i, where, it) in enumerate(flat):
+        if isinstance(it, dict) and "doJumpId" in it:
+            if not _finite(it["doJumpId"]):
+                raise MissionError(i, f"{p}: {where}field 'doJumpId' is {it['doJumpId']!r}, not a number")
+            jump_ids[int(it["doJumpId"])] = seq
+    # A StructureScan's items carry no doJumpId: its number in QGroundControl is the sequence number
+    # of its first item (1 + the seq here, QGroundControl's item 0 being the mission settings).
+    for seq, (_i, where, _it) in enumerate(flat):
+        if where.startswith(STRUCTURE_SCAN + " item 0:"):
+            jump_ids.setdefault(seq + 1, seq)
     items = []
-    for i, it in enumerate(raw):
-        params = it.get("params")
-        if not isinstance(params, list) or len(params) != 7:
-            raise MissionError(i, f"{p}: field 'params': expected a list of 7 values")
-        pv = [_num(v) for v in params]
-        cmd = int(it.get("command", -1))
-        frame = int(it.get("frame", -1))
+    for seq, (i, where, it) in enumerate(flat):
+        if isinstance(it, tuple):
+            frame, cmd, pv, autocontinue = it
+        else:
+            frame, cmd, pv, autocontinue = _simple_fields(p, i, where, it)
         if cmd == mavlink.MAV_CMD_DO_JUMP and _finite(pv[0]):
             if int(pv[0]) not in jump_ids:
-                raise MissionError(i, f"{p}: DO_JUMP: target doJumpId {int(pv[0])} does not exist")
+                raise MissionError(i, f"{p}: {where}DO_JUMP: target doJumpId {int(pv[0])} does not exist")
             pv[0] = float(jump_ids[int(pv[0])])
         if frame in GLOBAL_FRAMES:
             x = _deg_e7_or_nan(pv[4])
             y = _deg_e7_or_nan(pv[5])
         else:
             x, y = pv[4], pv[5]
-        items.append(
-            MissionItem(
-                i,
-                frame,
-                cmd,
-                pv[0],
-                pv[1],
-                pv[2],
-                pv[3],
-                x,
-                y,
-                pv[6],
-                autocontinue=int(bool(it.get("autoContinue", True))),
-            )
+        items.append(MissionItem(seq, frame, cmd, pv[0], pv[1], pv[2], pv[3], x, y, pv[6],
+                                 autocontinue=autocontinue))
+    try:
+        return validate_mission(items)
+    except MissionError as exc:
+        # Name the plan's item (and the complex item's part) the mission item came from.
+        i, where, _ = flat[exc.index] if exc.index is not None and exc.index < len(flat) else (None, "", None)
+        origin = f" (plan item {i}{', ' + where.rstrip(': ') if where else ''})" if i is not None else ""
+        raise MissionError(exc.index, f"{p}: {exc.problem}{origin}", exc.result) from None
+
+
+def _simple_fields(p: Path, i: int, where: str, it: dict) -> tuple[int, int, list[float], int]:
+    """(frame, command, params 1..7, autocontinue) of a SimpleItem object: "params" with 7 values, or
+    QGroundControl's first format, 4 params and a "coordinate" [lat, lon, alt] (MissionItem::load)."""
+    params = it.get("params")
+    coord = it.get("coordinate")
+    if isinstance(params, list) and len(params) == 4 and isinstance(coord, list) and len(coord) == 3:
+        params = [*params, *coord]
+    if not isinstance(params, list) or len(params) != 7:
+        raise MissionError(i, f"{p}: {where}field 'params': expected a list of 7 values")
+    try:
+        pv = [_num(v) for v in params]
+        cmd = int(it.get("command", -1))
+        frame = int(it.get("frame", -1))
+    except (TypeError, ValueError):
+        raise MissionError(i, f"{p}: {where}fields 'params', 'command', 'frame': expected numbers") from None
+    return frame, cmd, pv, int(bool(it.get("autoContinue", True)))
+
+
+def _transect_items(p: Path, i: int, it: dict) -> list[dict]:
+    ctype = it.get("complexItemType")
+    inner = it.get("TransectStyleComplexItem")
+    if not isinstance(inner, dict):
+        raise MissionError(
+            i, f"{p}: ComplexItem {ctype!r}: field 'TransectStyleComplexItem' is missing, so the plan "
+            "holds none of the items it flies (save it again with QGroundControl)"
         )
-    return validate_mission(items)
+    sub = inner.get("Items")
+    if not isinstance(sub, list) or not sub:
+        raise MissionError(
+            i, f"{p}: ComplexItem {ctype!r}: field 'TransectStyleComplexItem.Items' is "
+            f"{'missing' if sub is None else 'empty' if sub == [] else 'not a list'}, so the plan holds "
+            "none of the items it flies (save it again with QGroundControl)"
+        )
+    for k, s in enumerate(sub):
+        if not isinstance(s, dict) or s.get("type", "SimpleItem") != "SimpleItem":
+            raise MissionError(i, f"{p}: ComplexItem {ctype!r}: Items[{k}]: expected a SimpleItem, got {s!r}")
+    return sub
+
+
+def _structure_field(p: Path, i: int, obj: dict, key: str, label: str, kind: type = float):
+    v = obj.get(key)
+    ok = isinstance(v, bool) if kind is bool else _finite(v)
+    if not ok:
+        what = "missing" if v is None else f"{v!r}, not {'true/false' if kind is bool else 'a number'}"
+        raise MissionError(i, f"{p}: ComplexItem 'StructureScan': field '{label}' is {what}")
+    return v if kind is bool else float(v)
+
+
+def _structure_scan_items(p: Path, i: int, it: dict) -> list[tuple]:
+    """The items QGroundControl's StructureScanComplexItem::appendMissionItems uploads (version 3):
+    an entrance waypoint at the flight polygon's first vertex and EntranceAltitude, ROI_WPNEXT_OFFSET
+    (pitch GimbalPitch, yaw +90° toward the structure), per layer a waypoint at each vertex and back
+    at the first with camera triggering at AdjustedFootprintSide from the first on and off after the
+    last, ROI_NONE, and the exit waypoint at the entrance. The flight polygon is the structure's,
+    offset by DistanceToSurface (QGCMapPolygon::offset: each edge moved to its left, outward for
+    QGroundControl's clockwise polygons, in the tangent plane at vertex 0); layers start half a layer
+    height (AdjustedFootprintFrontal) above ScanBottomAlt, or below StructureHeight with StartFromTop."""
+    f = _structure_field
+    calc = it.get("CameraCalc")
+    if not isinstance(calc, dict):
+        raise MissionError(i, f"{p}: ComplexItem 'StructureScan': field 'CameraCalc' is missing")
+    entrance = f(p, i, it, "EntranceAltitude", "EntranceAltitude")
+    bottom = f(p, i, it, "ScanBottomAlt", "ScanBottomAlt")
+    height = f(p, i, it, "StructureHeight", "StructureHeight")
+    layers = f(p, i, it, "Layers", "Layers")
+    pitch = f(p, i, it, "GimbalPitch", "GimbalPitch")
+    from_top = f(p, i, it, "StartFromTop", "StartFromTop", bool)
+    dist = f(p, i, calc, "DistanceToSurface", "CameraCalc.DistanceToSurface")
+    frontal = f(p, i, calc, "AdjustedFootprintFrontal", "CameraCalc.AdjustedFootprintFrontal")
+    side = f(p, i, calc, "AdjustedFootprintSide", "CameraCalc.AdjustedFootprintSide")
+    if layers != int(layers) or layers < 1:
+        raise _scan_error(p, i, f"field 'Layers' is {layers:g}, not a count >= 1")
+    poly = it.get("polygon")
+    if not isinstance(poly, list) or len(poly) < 3 or not all(
+        isinstance(v, list) and len(v) >= 2 and _finite(v[0]) and _finite(v[1]) for v in poly
+    ):
+        raise _scan_error(p, i, "field 'polygon' is not a list of 3 or more [lat, lon] vertices")
+    flight = _offset_polygon([(float(v[0]), float(v[1])) for v in poly], dist, p, i)
+    rel, mission_frame = mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT, mavlink.MAV_FRAME_MISSION
+    wp, cam = mavlink.MAV_CMD_NAV_WAYPOINT, mavlink.MAV_CMD_DO_SET_CAM_TRIGG_DIST
+
+    def waypoint(lat: float, lon: float, alt: float) -> tuple:
+        return rel, wp, [0.0, 0.0, 0.0, math.nan, lat, lon, alt], 1
+
+    roi = mavlink.MAV_CMD_DO_SET_ROI_WPNEXT_OFFSET
+    out = [waypoint(*flight[0], entrance), (mission_frame, roi, [0.0, 0.0, 0.0, 0.0, pitch, 0.0, 90.0], 1)]
+    half = frontal / 2.0
+    alt = height - half if from_top else bottom + half
+    n = len(flight)
+    for _layer in range(int(layers)):
+        for k in range(n + 1):
+            out.append(waypoint(*flight[k % n], alt))
+            if k == 0:
+                out.append((mission_frame, cam, [side, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0], 1))
+        out.append((mission_frame, cam, [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0], 1))
+        alt += -frontal if from_top else frontal
+    out.append((mission_frame, mavlink.MAV_CMD_DO_SET_ROI_NONE, [0.0] * 7, 1))
+    out.append(waypoint(*flight[0], entrance))
+    return out
+
+
+def _geo_to_ne(lat: float, lon: float, lat0: float, lon0: float) -> tuple[float, float]:
+    """QGCGeo's convertGeoToNed (the azimuthal equidistant projection at the origin)."""
+    la, lo, la0, lo0 = map(math.radians, (lat, lon, lat0, lon0))
+    cos_dlon = math.cos(lo - lo0)
+    arg = max(-1.0, min(1.0, math.sin(la0) * math.sin(la) + math.cos(la0) * math.cos(la) * cos_dlon))
+    c = math.acos(arg)
+    k = 1.0 if abs(c) < 1e-12 else c / math.sin(c)
+    north = k * (math.cos(la0) * math.sin(la) - math.sin(la0) * math.cos(la) * cos_dlon) * QGC_EARTH_RADIUS_M
+    east = k * math.cos(la) * math.sin(lo - lo0) * QGC_EARTH_RADIUS_M
+    return north, east
+
+
+def _ne_to_geo(north: float, east: float, lat0: float, lon0: float) -> tuple[float, float]:
+    """QGCGeo's convertNedToGeo, the inverse of :func:`_geo_to_ne`."""
+    x, y = north / QGC_EARTH_RADIUS_M, east / QGC_EARTH_RADIUS_M
+    c = math.hypot(x, y)
+    la0, lo0 = math.radians(lat0), math.radians(lon0)
+    if c == 0.0:
+        return lat0, lon0
+    sc, cc = math.sin(c), math.cos(c)
+    lat = math.asin(cc * math.sin(la0) + x * sc * math.cos(la0) / c)
+    lon = lo0 + math.atan2(y * sc, c * math.cos(la0) * cc - x * math.sin(la0) * sc)
+    return math.degrees(lat), math.degrees(lon)
+
+
+def _scan_error(p: Path, i: int, problem: str) -> MissionError:
+    return MissionError(i, f"{p}: ComplexItem 'StructureScan': {problem}")
+
+
+def _offset_polygon(
+    poly: list[tuple[float, float]], dist: float, p: Path, i: int
+) -> list[tuple[float, float]]:
+    """QGCMapPolygon::offset: every edge moved ``dist`` to its left (in north-east coordinates at
+    vertex 0), vertex k the crossing of the moved edges k-1 and k."""
+    lat0, lon0 = poly[0]
+    ne = [(0.0, 0.0)] + [_geo_to_ne(la, lo, lat0, lon0) for la, lo in poly[1:]]
+    n = len(ne)
+    edges = []
+    for k in range(n):
+        (n1, e1), (n2, e2) = ne[k], ne[(k + 1) % n]
+        length = math.hypot(n2 - n1, e2 - e1)
+        if length == 0.0:
+            raise _scan_error(p, i, f"polygon vertices {k} and {(k + 1) % n} coincide")
+        # Left of the direction of travel, seen from above with north up: (dn, de) → (de, -dn)·dist/length.
+        on, oe = (e2 - e1) / length * dist, -(n2 - n1) / length * dist
+        edges.append(((n1 + on, e1 + oe), (n2 + on, e2 + oe)))
+    out = []
+    for k in range(n):
+        (a1, a2), (b1, b2) = edges[k - 1], edges[k]
+        dan, dae = a2[0] - a1[0], a2[1] - a1[1]
+        dbn, dbe = b2[0] - b1[0], b2[1] - b1[1]
+        den = dan * dbe - dae * dbn
+        if abs(den) < 1e-12:
+            raise _scan_error(p, i, f"polygon edges at vertex {k} are parallel")
+        t = ((b1[0] - a1[0]) * dbe - (b1[1] - a1[1]) * dbn) / den
+        out.append(_ne_to_geo(a1[0] + t * dan, a1[1] + t * dae, lat0, lon0))
+    return out
 
 
 def _deg_e7_or_nan(v: float) -> int | float:

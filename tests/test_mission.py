@@ -230,7 +230,9 @@ def test_plan_with_complex_item_or_bad_jump_is_rejected(tmp_path):
     doc["mission"]["items"].append({"type": "ComplexItem", "complexItemType": "survey"})
     p = tmp_path / "a.plan"
     p.write_text(json.dumps(doc))
-    with pytest.raises(MissionError, match="mission item 4: .*'ComplexItem' \\(survey\\) is not supported"):
+    # A survey without the items QGroundControl stores in it: nothing to fly, named.
+    with pytest.raises(MissionError, match="mission item 4: .*ComplexItem 'survey': field "
+                       "'TransectStyleComplexItem' is missing"):
         load_plan(p)
     doc = _plan_doc()
     doc["mission"]["items"][2]["params"][0] = 9
