@@ -68,6 +68,7 @@ from mavsitl.autopilot.failsafe import (
 )
 from mavsitl.autopilot.modes import FlightMode
 from mavsitl.autopilot.params import AutopilotParams, ParameterStore, default_params
+from mavsitl.autopilot.payload import Payload
 from mavsitl.geodesy import Home, LocalFrame
 from mavsitl.mission import MissionError, MissionItem
 from mavsitl.physics.airframe import Airframe
@@ -514,6 +515,17 @@ class _Phase:
     MANUAL = "manual"  # POSCTL / ALTCTL flight on the sticks
 
 
+# The navigation commands the navigator has a flight of its own for.
+_FLOWN = frozenset(
+    {
+        mavlink.MAV_CMD_NAV_TAKEOFF,
+        mavlink.MAV_CMD_NAV_WAYPOINT,
+        mavlink.MAV_CMD_NAV_LOITER_TIME,
+        mavlink.MAV_CMD_NAV_LOITER_UNLIM,
+        mavlink.MAV_CMD_NAV_LAND,
+        mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH,
+    }
+)
 # Legs never flown through (their waypoint is stopped at), and legs never turned into from a waypoint
 # flown through.
 _STOP_COMMANDS = frozenset(
@@ -588,6 +600,8 @@ class Autopilot:
         self._S = C.empty_setpoint()
         self._ctrl = C.CTRL_OFF
         self.u = np.zeros(airframe.n_rotors)
+        # The camera, mount and servos a mission's DO_ items drive (read by the link's streams).
+        self.payload = Payload()
         # Navigation state.
         self._phase = _Phase.IDLE
         self._hold_p = np.zeros(3)
@@ -733,6 +747,10 @@ class Autopilot:
             integrate=not self.landed and self._maybe_landed_since_us is None,
         )
         self._detect_landing()
+        pl = self.payload
+        if pl.trigger_distance_m > 0 or pl.trigger_interval_us > 0:
+            # Distance and interval triggering, only while on: the position's geodetic form costs.
+            pl.update(**self._payload_where())
         return self.u
 
     def _estimator_resets(self) -> None:
@@ -1675,13 +1693,19 @@ class Autopilot:
                 if it.command == mavlink.MAV_CMD_NAV_WAYPOINT and math.isfinite(it.param4)
                 else math.nan
             )
-            if it.command == mavlink.MAV_CMD_NAV_TAKEOFF and alt_rel <= 0:
+            # Flown as PX4's navigator flies it on a multicopter (LOITER_TO_ALT as a waypoint, the VTOL
+            # takeoff and landing as the multicopter's); a navigation item the navigator has no flight
+            # of its own for goes to its position as a waypoint with no hold, never stops the mission.
+            flown = getattr(it, "flown_as", it.command)
+            if flown not in _FLOWN:
+                flown = mavlink.MAV_CMD_NAV_WAYPOINT
+            if flown == mavlink.MAV_CMD_NAV_TAKEOFF and alt_rel <= 0:
                 raise MissionError(
                     it.seq,
                     f"NAV_TAKEOFF: altitude {alt_rel:.1f} m is not above home",
                     mavlink.MAV_MISSION_INVALID_PARAM7,
                 )
-            legs[it.seq] = _Leg(it.seq, it.command, target, alt_rel, acc, hold, yaw)
+            legs[it.seq] = _Leg(it.seq, flown, target, alt_rel, acc, hold, yaw)
         return legs
 
     def reached_since(self, count: int) -> list[int]:
@@ -1745,6 +1769,12 @@ class Autopilot:
                             raise ValueError(r.reason)
                 except ValueError as exc:
                     self._event(SEV_WARNING, f"Mission item {it.seq}: speed not changed ({exc})"[:50])
+                self._reached(it.seq)
+                self.mission_current += 1
+                continue
+            if not it.is_nav and it.command != mavlink.MAV_CMD_DO_JUMP:
+                # The camera, mount and servo items (and the skipped ones' warning): done on the spot.
+                self._payload_item(it)
                 self._reached(it.seq)
                 self.mission_current += 1
                 continue
@@ -1830,6 +1860,18 @@ class Autopilot:
                 return None
             return nxt.target_ned.copy()
         return None
+
+    def _payload_where(self) -> dict:
+        est = self.estimate
+        lat, lon, alt = self.frame.to_geodetic(*(float(v) for v in est.p_ned_m))
+        return {
+            "t_us": self.t_us, "lat_deg": lat, "lon_deg": lon, "alt_msl_m": alt, "q_nb_wxyz": est.q_nb_wxyz
+        }
+
+    def _payload_item(self, it: MissionItem) -> None:
+        ev = self.payload.execute(it, **self._payload_where())
+        if ev:
+            self._event(*ev)
 
     def _reached(self, seq: int) -> None:
         self.mission_reached = seq
