@@ -69,7 +69,8 @@ class AutopilotParams:
         hi=5,
     )
     GF_MAX_HOR_DIST: float = _p(
-        0.0, unit="m", doc="geofence: horizontal distance from home not to exceed (0: off)", lo=0.0, hi=10000.0
+        0.0, unit="m", doc="geofence: horizontal distance from home not to exceed (0: off)", lo=0.0,
+        hi=10000.0,
     )
     GF_MAX_VER_DIST: float = _p(
         0.0, unit="m", doc="geofence: height above home not to exceed (0: off)", lo=0.0, hi=10000.0
