@@ -104,6 +104,29 @@ def test_a_fence_upload_is_stored_and_echoed_item_for_item(rig):
     assert download(link, gs, MISSION) == [] and veh.calls == []
 
 
+def test_every_upload_feeds_the_vehicles_set_geofence():
+    """The link hands what is uploaded to the autopilot's set_geofence (None: that kind unchanged)."""
+    from test_gcs_helpers import FakeVehicle, GroundStation, make_link
+
+    class Fenced(FakeVehicle):
+        def set_geofence(self, fence=None, rally=None):
+            self.fed.append((fence, rally))
+
+    gs, veh = GroundStation(), Fenced()
+    veh.fed = []
+    link = make_link(veh, gs)
+    try:
+        upload(link, gs, qgc_fence(gs))
+        fence = link.geofence
+        upload(link, gs, [item(gs, 0, gf.RALLY_POINT, LAT0, LON0, z=5.0, mtype=RALLY)], RALLY)
+        exchange(link, gs, gs.mav.mission_clear_all_encode(1, 1, FENCE))
+        assert veh.fed == [(fence, None), (None, link.rally_points), (gf.Geofence(), None)]
+        assert len(fence.polygons) == 1 and link.rally_points[0].alt_m == 5.0
+    finally:
+        link.close()
+        gs.close()
+
+
 def test_rally_points_are_stored_and_echoed(rig):
     veh, link, gs = rig
     sent = [item(gs, i, gf.RALLY_POINT, LAT0 + 1e-4 * i, LON0, z=30.0 + i, mtype=RALLY,

@@ -236,6 +236,22 @@ class FenceMonitor:
         if rally is not None:
             self.rally = tuple(rally)
 
+    def enforcing(self, params) -> bool:
+        return enforcing(self.fence, params)
+
+    def due(self, t_us: int, params) -> bool:
+        """Whether :meth:`update` would check at t_us (the caller then computes the position); while
+        nothing is enforced the breach state is cleared, so enforcing again starts from inside."""
+        if not enforcing(self.fence, params):
+            self.current = Violations()
+            self._next_check_us = None
+            return False
+        return self._next_check_us is None or t_us >= self._next_check_us
+
+    def prearm_reason(self, params, lat: float, lon: float) -> str:
+        """Arming here (home becomes here, so only the polygons and circles can refuse it)."""
+        return prearm_reason(self.fence, params, lat, lon, 0.0, lat, lon)
+
     def breached(self, params) -> bool | None:
         """None: nothing enforced (GF_ACTION 0, or no fence and no distance limit); else whether the
         last check found a limit crossed (Status.geofence_breached)."""
@@ -247,11 +263,7 @@ class FenceMonitor:
                v_ned_m_s: Sequence[float], home_lat: float, home_lon: float, armed: bool,
                in_air: bool) -> Breach | None:
         """Check every CHECK_PERIOD_US; a Breach at the check a breach begins, armed and in the air."""
-        if not enforcing(self.fence, params):
-            self.current = Violations()
-            self._next_check_us = None
-            return None
-        if self._next_check_us is not None and t_us < self._next_check_us:
+        if not self.due(t_us, params):
             return None
         self._next_check_us = t_us + CHECK_PERIOD_US
         if not (math.isfinite(lat) and math.isfinite(lon) and math.isfinite(alt_rel_m)):

@@ -254,8 +254,9 @@ class VehicleApi(Protocol):
 
     Every command returns ``(accepted, reason)``. Used where the vehicle has them (the built-in
     autopilot does): ``validate_mission(items)`` (raises MissionError with the MISSION_ACK result),
-    ``reached_since(count) -> list[int]`` (MISSION_ITEM_REACHED per reach) and
-    ``manual_control(pitch=, roll=, throttle=, yaw=)`` (MANUAL_CONTROL).
+    ``reached_since(count) -> list[int]`` (MISSION_ITEM_REACHED per reach),
+    ``manual_control(pitch=, roll=, throttle=, yaw=)`` (MANUAL_CONTROL) and ``set_geofence(fence,
+    rally)`` (each upload of a fence or rally points; None: that one unchanged).
     """
 
     def arm(self, force: bool = False) -> Result: ...
@@ -1203,6 +1204,11 @@ class GcsLink:
             compid=COMPID,
         )
         self.missions.on_current_changed = self._mission_changed
+        # The autopilot enforces what is uploaded (a vehicle without set_geofence only stores it).
+        feed = getattr(vehicle, "set_geofence", None)
+        if feed is not None:
+            self.missions.on_fence_changed = lambda: feed(self.missions.geofence, None)
+            self.missions.on_rally_changed = lambda: feed(None, self.missions.rally_points)
         self.ftp = FtpServer(mav=self._mav, sysid=self.sysid, compid=COMPID)
         self._snap: Snapshot | None = None
         self._fresh = False  # self._snap taken in this service
@@ -2289,4 +2295,24 @@ def load_mission_file_into(link: GcsLink, path: str) -> list:
     if not ok:
         raise ConfigError(f"--mission {path}: {reason}")
     link.missions.set_items(wire)
+    if path.lower().endswith(".plan"):
+        _load_plan_fence_into(link, path)
     return items
+
+
+def _load_plan_fence_into(link: GcsLink, path: str) -> None:
+    """A .plan's geoFence and rallyPoints, as QGroundControl would upload them with its mission."""
+    import json
+
+    from mavsitl.config import ConfigError, read_text
+    from mavsitl.link.geofence import plan_items
+    from mavsitl.link.mission_server import MissionRejected
+
+    try:
+        fence, rally = plan_items(json.loads(read_text(path)))
+        if fence:
+            link.missions.set_fence(fence)
+        if rally:
+            link.missions.set_rally(rally)
+    except (ValueError, MissionRejected) as exc:
+        raise ConfigError(f"--mission {path}: {exc}") from None

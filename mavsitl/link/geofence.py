@@ -135,3 +135,86 @@ def fence_from_items(items: Sequence[Any]) -> Geofence:
 
 def rally_from_items(items: Sequence[Any]) -> tuple[RallyPoint, ...]:
     return tuple(RallyPoint(*_latlon(it), float(it.z), it.frame in FRAMES_RELATIVE) for it in items)
+
+
+def _plan_latlon(v: Any, where: str, n: int = 2) -> tuple[float, ...]:
+    ok = isinstance(v, list | tuple) and len(v) == n and all(
+        isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x) for x in v)
+    if not ok:
+        raise ValueError(f"{where}: expected [{', '.join(('lat', 'lon', 'alt')[:n])}] numbers, got {v!r}")
+    lat, lon = float(v[0]), float(v[1])
+    if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
+        raise ValueError(f"{where}: latitude {lat:g} / longitude {lon:g} out of range")
+    return tuple(float(x) for x in v)
+
+
+def plan_items(plan: Any) -> tuple[list, list]:
+    """The fence and rally items of a QGroundControl .plan document (its "geoFence": "polygons" of
+    {"inclusion", "polygon": [[lat, lon], ...]}, "circles" of {"circle": {"center": [lat, lon],
+    "radius"}, "inclusion"}, an optional "breachReturn" [lat, lon, alt]; its "rallyPoints": "points" of
+    [lat, lon, alt above home]), as QGroundControl uploads them: fence items in frame GLOBAL, a vertex's
+    param1 its polygon's vertex count, a circle's its radius; rally points GLOBAL_RELATIVE_ALT.
+    ValueError naming the key at fault; the whole fence's rules are :func:`fence_from_items`'s."""
+    from mavsitl.link.mission_server import WireItem
+
+    if not isinstance(plan, dict):
+        raise ValueError("not a .plan document (expected a JSON object)")
+    nan = math.nan
+
+    def wire(seq: int, frame: int, command: int, p1: float, lat: float, lon: float, z: float, mtype: int):
+        return WireItem(seq, frame, command, 0, 1, p1, 0.0 if command != RALLY_POINT else nan, nan, nan,
+                        round(lat * 1e7), round(lon * 1e7), float(z), mtype)
+
+    fence: list = []
+    gf = plan.get("geoFence", {}) or {}
+    if not isinstance(gf, dict):
+        raise ValueError(f"geoFence: expected an object, got {gf!r}")
+    fr, ft = mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_MISSION_TYPE_FENCE
+    for k, poly in enumerate(gf.get("polygons", []) or []):
+        where = f"geoFence.polygons[{k}]"
+        if not isinstance(poly, dict) or not isinstance(poly.get("polygon"), list):
+            raise ValueError(f"{where}: expected {{\"inclusion\": bool, \"polygon\": [[lat, lon], ...]}}")
+        incl = poly.get("inclusion", True)
+        if not isinstance(incl, bool):
+            raise ValueError(f"{where}.inclusion: expected true or false, got {incl!r}")
+        pts = [_plan_latlon(v, f"{where}.polygon[{i}]") for i, v in enumerate(poly["polygon"])]
+        cmd = VERTEX_INCLUSION if incl else VERTEX_EXCLUSION
+        n0 = len(fence)
+        fence += [wire(n0 + i, fr, cmd, float(len(pts)), la, lo, 0.0, ft) for i, (la, lo) in enumerate(pts)]
+    for k, c in enumerate(gf.get("circles", []) or []):
+        where = f"geoFence.circles[{k}]"
+        circle = c.get("circle") if isinstance(c, dict) else None
+        if not isinstance(circle, dict):
+            raise ValueError(f"{where}: expected {{\"circle\": {{\"center\": [lat, lon], \"radius\": m}}, "
+                             "\"inclusion\": bool}")
+        incl = c.get("inclusion", True)
+        if not isinstance(incl, bool):
+            raise ValueError(f"{where}.inclusion: expected true or false, got {incl!r}")
+        la, lo = _plan_latlon(circle.get("center"), f"{where}.circle.center")
+        r = circle.get("radius")
+        if isinstance(r, bool) or not isinstance(r, int | float):
+            raise ValueError(f"{where}.circle.radius: expected a number of metres, got {r!r}")
+        cmd = CIRCLE_INCLUSION if incl else CIRCLE_EXCLUSION
+        fence.append(wire(len(fence), fr, cmd, float(r), la, lo, 0.0, ft))
+    if gf.get("breachReturn") is not None:
+        la, lo, alt = _plan_latlon(gf["breachReturn"], "geoFence.breachReturn", 3)
+        fence.append(wire(len(fence), fr, RETURN_POINT, nan, la, lo, alt, ft))
+    rp = plan.get("rallyPoints", {}) or {}
+    if not isinstance(rp, dict):
+        raise ValueError(f"rallyPoints: expected an object, got {rp!r}")
+    rally = []
+    for k, v in enumerate(rp.get("points", []) or []):
+        la, lo, alt = _plan_latlon(v, f"rallyPoints.points[{k}]", 3)
+        rally.append(wire(k, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT, RALLY_POINT, nan, la, lo, alt,
+                          mavlink.MAV_MISSION_TYPE_RALLY))
+    if len(fence) > FENCE_ITEMS_MAX:
+        raise ValueError(f"geoFence: {len(fence)} fence items, at most {FENCE_ITEMS_MAX} (PX4's)")
+    if len(rally) > RALLY_ITEMS_MAX:
+        raise ValueError(f"rallyPoints: {len(rally)} points, at most {RALLY_ITEMS_MAX} (PX4's)")
+    return fence, rally
+
+
+def plan_geofence(plan: Any) -> tuple[Geofence, tuple[RallyPoint, ...]]:
+    """The fence and the rally points of a .plan document (ValueError naming what is wrong)."""
+    fence_items, rally_items = plan_items(plan)
+    return fence_from_items(fence_items), rally_from_items(rally_items)
