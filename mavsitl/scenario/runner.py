@@ -262,6 +262,10 @@ def check_external(scn: Scenario) -> None:
     if scn.spec.truth:
         raise ConfigError(f"{scn.path}: truth = true flies the built-in autopilot on ground truth; "
                           "an external autopilot takes HIL_STATE_QUATERNION on its own terms")
+    if scn.geofence is not None or scn.rally:
+        key = "fence_file" if scn.spec.fence_file is not None else "mission_file's geoFence / rallyPoints"
+        raise ConfigError(f"{scn.path}: {key}: the fence and rally points are given to the built-in "
+                          "autopilot only (mavsitl uploads an external autopilot's mission, not its fence)")
 
 
 class _RemoteAutopilot:
@@ -714,6 +718,8 @@ def run_scenario(
             ok, reason = ap.load_mission(list(scn.mission))[:2]
             if not ok:
                 raise ConfigError(f"{scn.path}: the autopilot rejected the mission: {reason}")
+        if scn.geofence is not None or scn.rally:
+            ap.set_geofence(scn.geofence, scn.rally)
         mon = _Monitor(scn, sim, ap, fault_records)
         sim.on_step.append(mon)
         log_handle = _attach_log(scn, sim, log)

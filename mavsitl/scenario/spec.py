@@ -162,6 +162,8 @@ class ScenarioSpec:
                         "test)", check=one_of("pass", "fail"))
     wpl_home_row: bool = param(True, unit="1", doc="a QGC WPL mission_file's row 0 is the home position, "
                                "not an item (as QGroundControl and MAVProxy read it)")
+    fence_file: str | None = param(None, unit="1", doc="QGC .plan whose geoFence and rallyPoints the "
+                                   "autopilot gets (default: mission_file when it is a .plan)")
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -192,6 +194,10 @@ class Scenario:
     # What the file asks that mavsitl changed or will not do as written (a cleaned name, a capped
     # speed): printed before the run and kept in the report.
     notes: tuple[str, ...] = ()
+    # The fence and rally points of fence_file (or of a .plan mission_file): mavsitl.autopilot.geofence's
+    # Geofence (None: none given) and RallyPoint s.
+    geofence: Any = None
+    rally: tuple[Any, ...] = ()
 
     def check_names(self) -> list[str]:
         return [c.name or c.check for c in self.checks]
@@ -347,6 +353,7 @@ def load_scenario(path: str | Path | Mapping[str, Any], *, base_dir: str | Path 
         raise _err(file, "params", str(exc)) from None
 
     mission = _load_mission(spec, file, base, home)
+    geofence, rally = _load_fence(spec, file, base)
     _check_mission_heights(mission, home, file, "mission_file" if spec.mission_file else "mission.items")
     _check_actions(spec, store, mission, file)
     notes += _capped_speeds(spec, mission, store)
@@ -375,7 +382,37 @@ def load_scenario(path: str | Path | Mapping[str, Any], *, base_dir: str | Path 
         seeds=seeds,
         dispersions=dispersions,
         notes=tuple(notes),
+        geofence=geofence,
+        rally=rally,
     )
+
+
+def _load_fence(spec: ScenarioSpec, file: str, base: Path) -> tuple[Any, tuple[Any, ...]]:
+    """fence_file's geoFence and rallyPoints, else a .plan mission_file's (None, (): none given)."""
+    import json
+
+    from mavsitl.link.geofence import plan_geofence
+
+    if spec.fence_file is not None:
+        key, name = "fence_file", spec.fence_file
+    elif spec.mission_file is not None and Path(spec.mission_file).suffix.lower() == ".plan":
+        key, name = "mission_file", spec.mission_file
+    else:
+        return None, ()
+    path = _rel(base, name)
+    try:
+        doc = json.loads(config.read_text(path))
+    except ConfigError as exc:
+        raise _err(file, key, str(exc)) from None
+    except json.JSONDecodeError as exc:
+        raise _err(file, key, f"{path}: not a QGroundControl .plan (JSON): {exc}") from None
+    try:
+        fence, rally = plan_geofence(doc)
+    except ValueError as exc:
+        raise _err(file, key, f"{path}: {exc}") from None
+    if fence.empty and not rally and key == "mission_file":
+        return None, ()
+    return fence, rally
 
 
 def _wpl_home(path: Path, file: str) -> tuple[float, float, float] | None:
