@@ -4,9 +4,10 @@ An item is ``(seq, frame, command, param1..4, x, y, z)`` exactly as MISSION_ITEM
 
 - global frames (MAV_FRAME_GLOBAL 0 / GLOBAL_INT 5: z is AMSL; GLOBAL_RELATIVE_ALT 3 /
   GLOBAL_RELATIVE_ALT_INT 6: z is above home): x = latitude·1e7, y = longitude·1e7 (int), z in m;
-- MAV_FRAME_MISSION (2), for DO_ commands: x, y, z are params 5–7, unused by the DO_ items here.
+- MAV_FRAME_MISSION (2), for DO_ commands: x, y, z are params 5–7 (DO_DIGICAM_CONTROL's shoot,
+  DO_MOUNT_CONTROL's mount mode, ...).
 
-Seq 0 is the first real item (PX4 convention; no home item). Supported commands and their params:
+Seq 0 is the first real item (PX4 convention; no home item). The navigator flies:
 
 ====================  =========================================================================
 NAV_TAKEOFF           z: altitude; x = y = 0 takes off where the vehicle stands
@@ -16,14 +17,25 @@ NAV_LOITER_TIME       p1 time s; x, y, z the loiter point
 NAV_LOITER_UNLIM      x, y, z: hold there until the mission is changed
 NAV_LAND              x = y = 0 lands where the vehicle is, else at x, y
 NAV_RETURN_TO_LAUNCH  return home and land (RTL)
+NAV_LOITER_TO_ALT,    flown as a waypoint to x, y, z (``FLOWN_AS``), as PX4 flies them on a
+CONDITION_GATE        multicopter
+NAV_VTOL_TAKEOFF,     flown as NAV_TAKEOFF / NAV_LAND
+NAV_VTOL_LAND
 DO_CHANGE_SPEED       p1 speed type (0/1 horizontal, 2 climb, 3 descent), p2 speed m/s (−1: unchanged,
                       −2: back to the parameter)
 DO_JUMP               p1 target seq, p2 repeat count (−1: forever)
 ====================  =========================================================================
 
-:func:`validate_mission` rejects what the autopilot cannot fly with a :class:`MissionError` naming
-the item and the problem, so nothing is skipped silently in flight. Files: QGroundControl ``.plan``
-JSON (:func:`load_plan`) and QGC WPL 110 text (:func:`load_wpl`).
+Every other item PX4's ``parse_mavlink_mission_item`` takes (``DO_COMMANDS``: camera, gimbal, ROI,
+servo, delays, ...) and CONDITION_YAW are taken too, their params checked where they are read:
+:mod:`mavsitl.autopilot.payload` acts on the camera, mount and servo items and the others are skipped
+in flight with a warning, as PX4's navigator skips what no module acts on. A command PX4 refuses
+(NAV_LOITER_TURNS, NAV_SPLINE_WAYPOINT, ...) is refused here too.
+
+:func:`validate_mission` rejects what cannot be stored or flown with a :class:`MissionError` naming the
+item and the problem (and its MAV_MISSION_RESULT). Files: QGroundControl ``.plan`` JSON
+(:func:`load_plan`, Survey, CorridorScan and StructureScan complex items expanded) and QGC WPL 110
+text (:func:`load_wpl`).
 """
 
 from __future__ import annotations

@@ -20,7 +20,15 @@ from pymavlink.dialects.v20 import common as m2
 from test_gcs_helpers import exchange, of_type, texts
 
 from mavsitl.link.gcs import mission_item_to_wire
-from mavsitl.mission import MissionError, MissionItem, load_wpl, validate_item, validate_mission
+from mavsitl.mission import (
+    DO_COMMANDS,
+    FLOWN_AS,
+    MissionError,
+    MissionItem,
+    load_wpl,
+    validate_item,
+    validate_mission,
+)
 
 NAN, INF = math.nan, math.inf
 F32_MAX = 3.4e38
@@ -338,3 +346,17 @@ def test_whatever_validate_item_accepts_both_mission_items_can_carry(cmd, frame,
     f = mav.mission_item_encode(1, 1, 0, w.frame, w.command, 0, 1, w.param1, w.param2, w.param3,
                                 w.param4, float(w.x), float(w.y), w.z)
     assert len(f.pack(mav)) > 0
+
+
+_NEW_ITEMS = sorted((DO_COMMANDS | set(FLOWN_AS)) - {R.MAV_CMD_DO_CHANGE_SPEED, R.MAV_CMD_DO_JUMP})
+
+
+@settings(max_examples=600, derandomize=True, database=None, deadline=None)
+@given(cmd=st.sampled_from(_NEW_ITEMS),
+       frame=st.sampled_from([R.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, R.MAV_FRAME_MISSION, R.MAV_FRAME_GLOBAL]),
+       params=st.lists(st.one_of(st.floats(allow_nan=True, allow_infinity=True, width=64),
+                                 st.integers(-3, 3).map(float)), min_size=7, max_size=7))
+def test_whatever_validate_item_accepts_of_the_px4_items_both_mission_items_can_carry(cmd, frame, params):
+    """The same property for the camera, gimbal, ROI, servo, delay and yaw items and the navigation
+    items flown as another (small integers drawn too, so the per-command rules are passed often)."""
+    test_whatever_validate_item_accepts_both_mission_items_can_carry.hypothesis.inner_test(cmd, frame, params)
