@@ -39,7 +39,6 @@ import math
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from mavsitl.frames import euler_from_quat
 from mavsitl.mission import MissionItem, command_name
 
 SEV_INFO = mavlink.MAV_SEVERITY_INFO
@@ -278,4 +277,7 @@ def _ground_distance_m(lat1_deg: float, lon1_deg: float, lat2_deg: float, lon2_d
 
 
 def vehicle_yaw_rad(q_nb_wxyz) -> float:
-    return float(euler_from_quat(np.asarray(q_nb_wxyz, dtype=float))[2])
+    """The ZYX yaw of a quaternion [w, x, y, z] (frames.euler_from_quat's, without numpy: a stream
+    builder calls it at 10 Hz per link)."""
+    w, x, y, z = (float(v) for v in q_nb_wxyz)
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
