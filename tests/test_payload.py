@@ -196,3 +196,17 @@ def test_mount_orientation_message_fields():
     assert got.time_boot_ms == 3500
     assert (got.roll, got.pitch, got.yaw) == pytest.approx((0.0, -60.0, 20.0), abs=1e-5)
     assert got.yaw_absolute == pytest.approx(290.0, abs=1e-4)  # -90 + 20 wrapped
+
+
+def test_payload_commands_outside_a_mission_act_as_the_items_do():
+    """COMMAND_LONG's params 5..7 are the item's x, y, z (DO_DIGICAM_CONTROL's shoot is param5)."""
+    pl = Payload()
+    where = dict(t_us=2_000_000, lat_deg=47.4, lon_deg=8.5, alt_msl_m=500.0, q_nb_wxyz=Q0)
+    nan = math.nan
+    assert pl.command(m2.MAV_CMD_DO_DIGICAM_CONTROL, (nan, nan, nan, nan, 1.0, nan, nan), **where)
+    assert [(t.seq, t.t_us, t.lat_deg) for t in pl.triggers] == [(0, 2_000_000, 47.4)]
+    assert pl.command(m2.MAV_CMD_DO_MOUNT_CONTROL, (-30.0, 0.0, 15.0, 0.0, 0.0, 0.0, 2.0), **where)
+    assert pl.mount_orientation_deg(0.0) == pytest.approx((0.0, -30.0, 15.0, 15.0), abs=1e-9)
+    assert pl.command(m2.MAV_CMD_DO_SET_SERVO, (1.0, 1500.0), **where) and pl.servo_pwm_us == {1: 1500}
+    assert not pl.command(m2.MAV_CMD_CONDITION_YAW, (90.0, 0.0, 1.0, 0.0), **where)
+    assert pl.trigger_count == 1

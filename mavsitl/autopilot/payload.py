@@ -261,6 +261,31 @@ class Payload:
             return None
         return SEV_WARNING, skipped_text(item.seq, cmd)
 
+    def command(
+        self,
+        command: int,
+        params,
+        *,
+        t_us: int,
+        lat_deg: float,
+        lon_deg: float,
+        alt_msl_m: float,
+        q_nb_wxyz,
+    ) -> bool:
+        """A COMMAND_LONG / COMMAND_INT for the payload outside a mission (``params``: param1..7, a
+        missing one NaN), acted on as the mission item of the same command; True: acted on (answer
+        MAV_RESULT_ACCEPTED, as PX4's camera_trigger and gimbal modules), False: not a payload
+        command (UNSUPPORTED)."""
+        if command not in ACTED_ON:
+            return False
+        p = [_num(v) for v in params][:7]
+        p += [math.nan] * (7 - len(p))
+        item = MissionItem(0, _C.MAV_FRAME_MISSION, int(command), p[0], p[1], p[2], p[3], p[4], p[5], p[6])
+        self.execute(
+            item, t_us=t_us, lat_deg=lat_deg, lon_deg=lon_deg, alt_msl_m=alt_msl_m, q_nb_wxyz=q_nb_wxyz
+        )
+        return True
+
     def _start_interval(self, t_us: int, interval_s: float, count: int) -> None:
         self.trigger_interval_us = int(round(interval_s * 1e6)) if interval_s > 0 else 0
         self._interval_left = count if count != 0 else -1
