@@ -336,8 +336,8 @@ def validate_item(it: MissionItem, index: int | None = None) -> MissionItem:
     if cmd not in SUPPORTED_COMMANDS:
         raise MissionError(
             i,
-            f"unsupported command {name} ({cmd}); a mission takes the items PX4's takes "
-            "(and CONDITION_YAW)",
+            f"unsupported command {name} ({cmd}); a mission takes the items PX4 takes, "
+            "and CONDITION_YAW",
             _R.MAV_MISSION_UNSUPPORTED,
         )
     positioned = cmd in NAV_COMMANDS and cmd not in _NO_POSITION
