@@ -614,17 +614,24 @@ def load_plan(path: str | Path) -> list[MissionItem]:
             raise MissionError(
                 i, f"{p}: item type {kind!r} is not supported; only SimpleItem and ComplexItem"
             )
+    # QGroundControl resolves a DO_JUMP against the simple items' doJumpIds only; the items inside a
+    # Survey or CorridorScan (their doJumpId is their sequence number too) and a StructureScan (its
+    # number is its first item's: 1 + the seq here, QGroundControl's item 0 being the mission
+    # settings) are targets here as well where no simple item has the number.
     jump_ids: dict[int, int] = {}
+    inner_ids: dict[int, int] = {}
     for seq, (i, where, it) in enumerate(flat):
         if isinstance(it, dict) and "doJumpId" in it:
             if not _finite(it["doJumpId"]):
                 raise MissionError(i, f"{p}: {where}field 'doJumpId' is {it['doJumpId']!r}, not a number")
-            jump_ids[int(it["doJumpId"])] = seq
-    # A StructureScan's items carry no doJumpId: its number in QGroundControl is the sequence number
-    # of its first item (1 + the seq here, QGroundControl's item 0 being the mission settings).
-    for seq, (_i, where, _it) in enumerate(flat):
-        if where.startswith(STRUCTURE_SCAN + " item 0:"):
-            jump_ids.setdefault(seq + 1, seq)
+            if where:
+                inner_ids.setdefault(int(it["doJumpId"]), seq)
+            else:
+                jump_ids[int(it["doJumpId"])] = seq
+        elif where.startswith(STRUCTURE_SCAN + " item 0:"):
+            inner_ids.setdefault(seq + 1, seq)
+    for k, seq in inner_ids.items():
+        jump_ids.setdefault(k, seq)
     items = []
     for seq, (i, where, it) in enumerate(flat):
         if isinstance(it, tuple):

@@ -361,3 +361,13 @@ def test_a_bad_structure_scan_is_named_with_what_is_wrong(tmp_path, edit, messag
     edit(doc)
     with pytest.raises(MissionError, match=r"mission item 0: .*ComplexItem 'StructureScan': " + message):
         load_plan(write(tmp_path, plan([doc])))
+
+
+def test_a_simple_items_doJumpId_wins_over_an_inner_items_equal_one(tmp_path):
+    """QGroundControl resolves DO_JUMP targets against simple items only: where an inner item's
+    doJumpId (a stale sequence number of an edited plan) equals a simple item's, the simple one is
+    the target."""
+    items = [survey(1), simple(3, WP, REL, [0, 0, 0, None, *ll(5, 5), 20]),
+             simple(9, m2.MAV_CMD_DO_JUMP, MIS, [3, 1, 0, 0, 0, 0, 0])]  # the survey's items hold 1..6
+    got = load_plan(write(tmp_path, plan(items)))
+    assert got[-1].param1 == 6.0 and got[6].command == WP and got[6].z == 20.0
