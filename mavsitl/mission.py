@@ -728,8 +728,13 @@ def _structure_scan_items(p: Path, i: int, it: dict) -> list[tuple]:
     dist = f(p, i, calc, "DistanceToSurface", "CameraCalc.DistanceToSurface")
     frontal = f(p, i, calc, "AdjustedFootprintFrontal", "CameraCalc.AdjustedFootprintFrontal")
     side = f(p, i, calc, "AdjustedFootprintSide", "CameraCalc.AdjustedFootprintSide")
-    if layers != int(layers) or layers < 1:
-        raise _scan_error(p, i, f"field 'Layers' is {layers:g}, not a count >= 1")
+    if not frontal > 0:
+        raise _scan_error(
+            p, i, f"field 'CameraCalc.AdjustedFootprintFrontal' is {frontal:g}, not a layer height > 0"
+        )
+    # QGroundControl recounts the layers on load from the heights (StructureScanComplexItem::
+    # _recalcLayerInfo runs as StructureHeight is set, after Layers): the count it flies.
+    layers = max(math.ceil(max(height - bottom, 0.0) / frontal), 1)
     poly = it.get("polygon")
     if not isinstance(poly, list) or len(poly) < 3 or not all(
         isinstance(v, list) and len(v) >= 2 and _finite(v[0]) and _finite(v[1]) for v in poly
@@ -747,7 +752,7 @@ def _structure_scan_items(p: Path, i: int, it: dict) -> list[tuple]:
     half = frontal / 2.0
     alt = height - half if from_top else bottom + half
     n = len(flight)
-    for _layer in range(int(layers)):
+    for _layer in range(layers):
         for k in range(n + 1):
             out.append(waypoint(*flight[k % n], alt))
             if k == 0:

@@ -285,10 +285,17 @@ def test_structure_scan_offset_is_the_distance_in_qgroundcontrols_plane(tmp_path
             assert abs(cross) / math.hypot(b[0] - a[0], b[1] - a[1]) == pytest.approx(5.0, abs=0.012)
 
 
+def test_the_layers_are_counted_from_the_heights_as_qgroundcontrol_does_on_load(tmp_path):
+    """ceil((StructureHeight - ScanBottomAlt) / layer height), at least 1, whatever "Layers" says."""
+    for height, layers_in_file, expected in ((18.0, 7, 2), (18.1, 2, 3), (10.0, 4, 1), (5.0, 1, 1)):
+        got = load_plan(write(tmp_path, plan([structure(height=height, layers=layers_in_file)])))
+        assert len(got) == 7 * expected + 4, (height, expected)
+
+
 def test_a_jump_to_a_structure_scan_targets_its_first_item(tmp_path):
     items = [
         simple(1, m2.MAV_CMD_NAV_TAKEOFF, REL, [0, 0, 0, None, 0, 0, 30]),
-        structure(layers=1),
+        structure(layers=1, height=14.0),
         simple(13, m2.MAV_CMD_DO_JUMP, MIS, [2, 2, 0, 0, 0, 0, 0]),
     ]
     got = load_plan(write(tmp_path, plan(items)))
@@ -350,7 +357,9 @@ def test_a_bad_survey_is_named_with_what_is_wrong(tmp_path, edit, message):
             "field 'CameraCalc.AdjustedFootprintSide' is missing",
         ),
         (lambda d: d.pop("CameraCalc"), "field 'CameraCalc' is missing"),
-        (lambda d: d.update(Layers=0), "field 'Layers' is 0, not a count >= 1"),
+        (lambda d: d.pop("Layers"), "field 'Layers' is missing"),
+        (lambda d: d["CameraCalc"].update(AdjustedFootprintFrontal=0),
+         "field 'CameraCalc.AdjustedFootprintFrontal' is 0"),
         (lambda d: d.update(StartFromTop="yes"), "field 'StartFromTop' is 'yes', not true/false"),
         (lambda d: d.update(EntranceAltitude=None), "field 'EntranceAltitude' is missing"),
         (lambda d: d.update(polygon=[ll(0, 0), ll(0, 0), ll(5, 5)]), "polygon vertices 0 and 1 coincide"),
