@@ -169,16 +169,17 @@ def test_camera_trigger_one_message_per_trigger_per_link_in_order():
 
     veh = Vehicle()
     a, b = {}, {}
-    cam = m2.MAVLINK_MSG_ID_CAMERA_TRIGGER
-    assert xs.payload_message(cam, mav, 0, veh, a, Q0) is None
+    assert xs.camera_trigger_messages(mav, veh, a) == []
     for k in range(3):
         run(veh.payload, do(k, m2.MAV_CMD_DO_DIGICAM_CONTROL, x=1), t_us=1_000_000 * (k + 1))
-    got_a = [_wire(mav, xs.payload_message(cam, mav, 0, veh, a, Q0)) for _ in range(3)]
+    got_a = [_wire(mav, m) for m in xs.camera_trigger_messages(mav, veh, a)]
     assert [(g.seq, g.time_usec) for g in got_a] == [(0, 1_000_000), (1, 2_000_000), (2, 3_000_000)]
-    assert xs.payload_message(cam, mav, 0, veh, a, Q0) is None
-    # The other link has its own memory: it gets all three too.
-    assert _wire(mav, xs.payload_message(cam, mav, 0, veh, b, Q0)).seq == 0
-    assert xs.payload_message(cam, mav, 0, object(), {}, Q0) is None  # no payload: nothing
+    assert xs.camera_trigger_messages(mav, veh, a) == []
+    run(veh.payload, do(3, m2.MAV_CMD_DO_DIGICAM_CONTROL, x=1), t_us=4_000_000)
+    assert [_wire(mav, m).seq for m in xs.camera_trigger_messages(mav, veh, a)] == [3]
+    # The other link has its own memory: it gets all four.
+    assert [_wire(mav, m).seq for m in xs.camera_trigger_messages(mav, veh, b)] == [0, 1, 2, 3]
+    assert xs.camera_trigger_messages(mav, object(), {}) == []  # no payload: nothing
 
 
 def test_mount_orientation_message_fields():

@@ -14,7 +14,7 @@ ACTUATOR_OUTPUT_STATUS         0          0          the same values, as floats
 ATTITUDE_TARGET                2          10         the attitude controller's setpoint
 POSITION_TARGET_LOCAL_NED      1.5        10         the position controller's setpoint
 POSITION_TARGET_GLOBAL_INT     1          10         the same, geodetic
-CAMERA_TRIGGER                 50         50         one per camera trigger (PX4: unlimited rate)
+CAMERA_TRIGGER                 each       each       one per camera trigger (PX4: unlimited rate)
 MOUNT_ORIENTATION              10         10         the gimbal a mission's DO_MOUNT_CONTROL set
 =============================  =========  =========  ==============================================
 
@@ -65,8 +65,8 @@ without a simulated world):
 
 - CAMERA_TRIGGER (PX4's streams/CAMERA_TRIGGER.hpp): time_usec = the trigger's time (simulated µs
   since start, PX4's hrt time in SITL), seq = the image index from 0 (camera_trigger's seq); one
-  message per trigger: each link remembers the triggers it sent and sends the oldest it has not,
-  so a link that falls behind catches up in order (the last 256 are kept).
+  message per trigger as it happens (:func:`camera_trigger_messages`): each link remembers the
+  triggers it sent and sends those it has not, in order (the last 256 are kept).
 - MOUNT_ORIENTATION (streams/MOUNT_ORIENTATION.hpp): roll, pitch, yaw of the mount in degrees in the
   vehicle frame, yaw_absolute = wrap_2pi(heading + yaw) in degrees [0, 360); sent from the first
   time a mission commands the mount (PX4 sends it only with a gimbal running).
@@ -120,11 +120,14 @@ EXTRA_RATES_HZ: dict[str, dict[int, float]] = {
     },
 }
 EXTRA_IDS = frozenset(EXTRA_RATES_HZ["gcs"])
-# The payload's streams (PX4: CAMERA_TRIGGER at unlimited rate, i.e. every loop, MOUNT_ORIENTATION 10 Hz,
-# in normal and onboard modes). 50 Hz is a trigger's latency of 20 ms at most.
+# The payload's stream: MOUNT_ORIENTATION at PX4's 10 Hz in normal and onboard modes (in phase with
+# ATTITUDE's 10 Hz, so it costs no snapshot of its own). CAMERA_TRIGGER is no polled stream: PX4 sends
+# it at "unlimited" rate, i.e. as each trigger happens, which :func:`camera_trigger_messages` gives a
+# link on every service for the price of one attribute read (a 50 Hz stream would take a vehicle
+# snapshot 50 times a second per link).
 PAYLOAD_RATES_HZ: dict[str, dict[int, float]] = {
-    "gcs": {_M.MAVLINK_MSG_ID_CAMERA_TRIGGER: 50.0, _M.MAVLINK_MSG_ID_MOUNT_ORIENTATION: 10.0},
-    "api": {_M.MAVLINK_MSG_ID_CAMERA_TRIGGER: 50.0, _M.MAVLINK_MSG_ID_MOUNT_ORIENTATION: 10.0},
+    "gcs": {_M.MAVLINK_MSG_ID_MOUNT_ORIENTATION: 10.0},
+    "api": {_M.MAVLINK_MSG_ID_MOUNT_ORIENTATION: 10.0},
 }
 PAYLOAD_IDS = frozenset(PAYLOAD_RATES_HZ["gcs"])
 
@@ -492,15 +495,16 @@ def position_target_global_int(mav, t_ms: int, view: AutopilotView, frame: Any):
 # The payload (camera, mount, servos of mavsitl.autopilot.payload).
 
 
-def camera_trigger(mav, payload: Any, seen: dict):
-    """The oldest trigger this link (``seen``: its memory) has not sent, or None."""
+def camera_trigger_messages(mav, vehicle: Any, seen: dict) -> list:
+    """A CAMERA_TRIGGER per trigger this link (``seen``: its memory) has not sent, oldest first;
+    [] at once when there is none (one attribute read: called on every service)."""
+    payload = getattr(vehicle, "payload", None)
+    if payload is None or payload.trigger_count == seen.get("camera_trigger", 0):
+        return []
     new = payload.triggers_after(seen.get("camera_trigger", 0))
-    if not new:
-        return None
-    tr = new[0]
     # Count what was sent, not the index: the index can be reset (DO_TRIGGER_CONTROL) and repeat.
-    seen["camera_trigger"] = payload.trigger_count - len(new) + 1
-    return mav.camera_trigger_encode(int(tr.t_us), int(tr.seq) & 0xFFFFFFFF)
+    seen["camera_trigger"] = payload.trigger_count
+    return [mav.camera_trigger_encode(int(tr.t_us), int(tr.seq) & 0xFFFFFFFF) for tr in new]
 
 
 def mount_orientation(mav, t_ms: int, payload: Any, q_nb_wxyz):
@@ -529,8 +533,6 @@ def payload_message(msgid: int, mav, t_us: int, vehicle: Any, seen: dict, q_nb_w
     payload = getattr(vehicle, "payload", None)
     if payload is None:
         return None
-    if msgid == _M.MAVLINK_MSG_ID_CAMERA_TRIGGER:
-        return camera_trigger(mav, payload, seen)
     if msgid == _M.MAVLINK_MSG_ID_MOUNT_ORIENTATION:
         return mount_orientation(mav, (t_us // 1000) & 0xFFFFFFFF, payload, q_nb_wxyz)
     return None
