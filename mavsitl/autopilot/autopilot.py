@@ -251,9 +251,14 @@ class Status:
 # Trajectories ----------------------------------------------------------------------------------------
 
 
-# PX4's MPC_XY_TRAJ_P default: the fraction of MPC_ACC_HOR a corner may use as centripetal acceleration
-# (PositionSmoothing's max_acc_xy_radius_scale). mavsitl serves no such parameter; PX4's default it is.
-XY_TRAJ_P = 0.5
+# The fraction of MPC_ACC_HOR a corner's arc is flown at (centripetal). PX4 plans its corner speed with
+# MPC_XY_TRAJ_P·MPC_ACC_HOR (0.5 by default: PositionSmoothing's max_acc_xy_radius_scale) and then turns
+# on its jerk-limited trajectory at up to MPC_ACC_HOR, speeding up towards the next waypoint while it
+# turns. A circle flown at constant speed has no such speeding up: at half the acceleration it took
+# longer through a 2 m corner than a stop and a start (1.73 s against 1.67 s at 5 m/s), PX4's turn
+# being quicker than either. So the arc is planned and flown at MPC_ACC_HOR itself, the limit the
+# trajectory keeps to everywhere else.
+CORNER_ACC_SCALE = 1.0
 # Below this corner speed a waypoint is stopped at rather than flown through: a near reversal, whose
 # arc would be a point turned about at an unbounded acceleration.
 MIN_CORNER_SPEED_M_S = 0.5
@@ -284,7 +289,8 @@ class _Corner:
     (at p2), each ``d`` from the waypoint, d = the acceptance radius (or half a short leg).
 
     PX4's corner speed (TrajMath computeMaxSpeedInWaypoint) is v = sqrt(a·d·tan(α/2)), α the angle between
-    the legs at the waypoint, a = MPC_XY_TRAJ_P·MPC_ACC_HOR: exactly the speed of the circle tangent to
+    the legs at the waypoint, a the corner's acceleration (CORNER_ACC_SCALE·MPC_ACC_HOR; PX4 plans with
+    MPC_XY_TRAJ_P·MPC_ACC_HOR, see CORNER_ACC_SCALE): exactly the speed of the circle tangent to
     both legs at d from the waypoint flown at centripetal acceleration a, R = d / tan(θ/2) with θ = π − α
     the turn. So the arc is that circle: the setpoint comes no closer than R·(1/cos(θ/2) − 1) = d·tan(θ/4)
     to the waypoint (0.41 d at 90°), inside the acceptance radius, at a bounded acceleration v²/R ≤ a.
@@ -381,7 +387,7 @@ class _Segment:
         v_out, a_out = _dir_limits(u2, v_xy, v_up, v_dn, acc_xy, acc_z)
         v = min(self.vmax, v_out)
         if theta >= 1e-3:
-            v = min(v, math.sqrt(XY_TRAJ_P * acc_xy * d / math.tan(0.5 * theta)))
+            v = min(v, math.sqrt(CORNER_ACC_SCALE * acc_xy * d / math.tan(0.5 * theta)))
         if v < MIN_CORNER_SPEED_M_S or d <= 1e-3:
             return
         self.corner = _Corner(self.b, self.dir, u2, d, v, c)
@@ -409,7 +415,10 @@ class _Segment:
         piece = self._piece
         if piece == 0:
             if not self.done:
-                rem = self.length - self.s
+                # Brake on what will be left after this tick: on what is left now the speed stays a
+                # tick's braking above the curve and reaches the end at 0.35 m/s, snapped to rest (or
+                # enters a corner's arc too fast); so it ends within two ticks' braking of its end speed.
+                rem = self.length - self.s - self.sd * dt
                 v_tgt = min(self.vmax, math.sqrt(self.v_end * self.v_end + 2.0 * self.amax * max(rem, 0.0)))
                 sd_old = self.sd
                 if self.sd < v_tgt:
@@ -427,7 +436,10 @@ class _Segment:
                         over = self.s - self.length
                         dt = min(dt, over / self.sd) if self.sd > 1e-6 else 0.0
                         self.s = self.length
-                        self._v = max(self.sd, 1e-3)
+                        v = self.sd
+                        if self.corner.speed < v <= self.corner.speed + self.amax * dt:
+                            v = self.corner.speed  # within a tick's braking of it: the arc's own speed
+                        self._v = max(v, 1e-3)
                         self._piece = piece = 1
                 # The profile's own acceleration: the last tick's snap to the end speed is no feed-forward.
                 acc = _clip((self.sd - sd_old) / dt, -self.amax, self.amax) if dt > 0 and piece == 0 else 0.0
@@ -784,6 +796,8 @@ class Autopilot:
 
     def _restart_segment(self) -> None:
         seg = self._segment
+        if seg.successor is not None:
+            seg = seg.successor  # the mission is on the leg chained to the arc: that one's target
         target = seg.b.copy()
         if self._phase == _Phase.TAKEOFF:
             p = self.params.values
@@ -1753,8 +1767,9 @@ class Autopilot:
                 self.mission_state = MissionState.COMPLETE
                 self._event(SEV_INFO, "Mission finished, loitering")
                 self.mode = FlightMode.AUTO_LOITER
-                if not self.landed:
+                if not self.landed and self._phase != _Phase.HOLD:
                     self._enter_hold_here()
+                # Holding at the last waypoint already: stay there (PX4 loiters at the last setpoint).
                 return
             it = self.mission[self.mission_current]
             if it.command == mavlink.MAV_CMD_DO_CHANGE_SPEED:

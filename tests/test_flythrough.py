@@ -1,0 +1,216 @@
+"""Waypoints flown through as PX4 does (issue #19): legs against the analytic trapezoid and PX4's corner
+speed rule, the corner inside the acceptance radius, a hold time that stops, a continuous setpoint."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from mavsitl.autopilot import control as C
+from mavsitl.autopilot.autopilot import CORNER_ACC_SCALE, FlightMode, _Segment
+from mavsitl.engine.simulator import Simulator
+from mavsitl.mission import MissionItem
+
+ALT_M = 10.0
+CRUISE = 5.0  # MPC_XY_CRUISE default
+ACC = 3.0  # MPC_ACC_HOR default
+DT = 0.004  # the autopilot's tick
+
+
+def _corner_speed(turn_rad: float, d: float) -> float:
+    """PX4's TrajMath computeMaxSpeedInWaypoint(alpha, accel, d) = sqrt(accel·d·tan(alpha/2)), alpha the
+    angle between the legs at the waypoint (π − the turn), accel the corner's (CORNER_ACC_SCALE·MPC_ACC_HOR;
+    PX4 plans with MPC_XY_TRAJ_P·MPC_ACC_HOR); capped at the cruise speed."""
+    alpha = math.pi - turn_rad
+    return min(CRUISE, math.sqrt(CORNER_ACC_SCALE * ACC * d * math.tan(alpha / 2.0)))
+
+
+def _fly(points_ne, *, acceptance_m: float, holds=None, max_s: float = 200.0):
+    """Take off to ALT_M, then a mission through ``points_ne`` (m north, east of home) on the truth.
+
+    Returns (ap, rec, t_start_us): rec rows are (t_us, truth p, truth v, setpoint p, v, a)."""
+    sim = Simulator.from_options(airframe="iris", seed=3, log_rate_hz=0, truth=True,
+                                 params={"MIS_TAKEOFF_ALT": ALT_M})
+    ap = sim.autopilot
+    holds = holds or {}
+    items = []
+    for k, (n, e) in enumerate(points_ne):
+        lat, lon, _ = ap.frame.to_geodetic(n, e, -ALT_M)
+        items.append(MissionItem.waypoint(k, lat, lon, ALT_M, hold_s=holds.get(k, 0.0),
+                                          acceptance_radius_m=acceptance_m))
+    assert ap.load_mission(items).accepted
+    sim.run(predicate=lambda s: ap.status.prearm_ok, max_us=30_000_000)
+    assert ap.takeoff(ALT_M).accepted and ap.arm().accepted
+    sim.run(predicate=lambda s: ap.mode == FlightMode.AUTO_LOITER, max_us=sim.t_us + 30_000_000)
+    sim.run(until_us=sim.t_us + 2_000_000)  # settle in the hold
+    rec = []
+
+    def sample(s):
+        if s.t_us % 4000 == 0:
+            sp = ap.setpoint[C.S_POS : C.S_ACC + 3]
+            rec.append((s.t_us, *s.vehicle.p_ned_m, *s.vehicle.v_ned_m_s, *sp))
+
+    sim.on_step.append(sample)
+    t_start = sim.t_us
+    assert ap.start_mission().accepted
+    last = len(points_ne) - 1
+    sim.run(predicate=lambda s: any(seq == last for seq, _, _ in ap.reached_log),
+            max_us=sim.t_us + int(max_s * 1e6))
+    sim.run(until_us=sim.t_us + 2_000_000)
+    sim.close()
+    return ap, np.array(rec), t_start
+
+
+def test_collinear_waypoints_are_flown_at_cruise_with_ramps_at_the_ends_only():
+    pts = [(30.0, 0.0), (60.0, 0.0), (90.0, 0.0), (120.0, 0.0)]
+    ap, rec, t0 = _fly(pts, acceptance_m=2.0)
+    reached = {seq: t for seq, t, _ in ap.reached_log}
+    assert sorted(reached) == [0, 1, 2, 3]
+    # One trapezoid over the whole line: L / v plus v / (2a) for each of the two ramps. The last item is
+    # reached once the setpoint has stopped there (and the vehicle is inside), the same instant; 0.1 s
+    # covers the tick the mission starts on and the reach test's tick.
+    expected = 120.0 / CRUISE + CRUISE / ACC
+    assert (reached[3] - t0) * 1e-6 == pytest.approx(expected, abs=0.1)
+    # Through the middle waypoints at cruise: the vehicle's speed where it passes them (truth).
+    t = rec[:, 0]
+    p = rec[:, 1:4]
+    v = rec[:, 4:7]
+    for n, _ in pts[:-1]:
+        i = int(np.argmin(np.abs(p[:, 0] - n) + (t < t0) * 1e9))
+        assert np.hypot(*v[i, :2]) == pytest.approx(CRUISE, rel=0.03), f"at {n} m north"
+
+
+@pytest.mark.parametrize("acceptance_m", [2.0, 10.0])
+def test_square_legs_match_the_corner_speed_rule_and_corners_stay_inside_the_acceptance_radius(acceptance_m):
+    side = 50.0
+    pts = [(side, 0.0), (side, side), (0.0, side), (0.0, 0.0)]
+    ap, rec, _ = _fly(pts, acceptance_m=acceptance_m)
+    reached = [(seq, t) for seq, t, _ in ap.reached_log]
+    assert [s for s, _ in reached] == [0, 1, 2, 3]
+    # A middle leg runs from the middle of one 90° corner to the middle of the next: half of each arc
+    # (radius R = d / tan(45°), at the corner speed v_c), the straight between the tangent points
+    # (L − 2d at cruise) and the deceleration to v_c and the acceleration from it, each costing
+    # (v − v_c)² / (2 a v) over the same distance at cruise.
+    d = acceptance_m
+    vc = _corner_speed(math.pi / 2, d)
+    arc = (math.pi / 2) * d / math.tan(math.pi / 4)
+    expected = arc / vc + (side - 2 * d) / CRUISE + (CRUISE - vc) ** 2 / (ACC * CRUISE)
+    for (_, ta), (_, tb) in zip(reached[:2], reached[1:3], strict=True):
+        # 0.1 s: the reach is the first tick with the setpoint past the arc's middle and the vehicle inside.
+        assert (tb - ta) * 1e-6 == pytest.approx(expected, abs=0.1)
+    # Faster than stopping at every waypoint, which costs v / a on top of L / v: by 0.75 s at 2 m (the
+    # corner at 2.45 m/s), 2.5 s at 10 m (at cruise on a 10 m radius).
+    stop_leg = side / CRUISE + CRUISE / ACC
+    assert (reached[2][1] - reached[1][1]) * 1e-6 < stop_leg - 0.5
+    # The vehicle (truth) comes within the acceptance radius of every corner; the setpoint's arc comes
+    # to d·tan(θ/4) of it.
+    p = rec[:, 1:4]
+    sp = rec[:, 7:10]
+    for n, e in pts[:3]:
+        closest = np.min(np.hypot(p[:, 0] - n, p[:, 1] - e))
+        assert closest <= acceptance_m
+        sp_closest = np.min(np.hypot(sp[:, 0] - n, sp[:, 1] - e))
+        assert sp_closest == pytest.approx(d * math.tan(math.pi / 8), abs=0.02)
+    # The corner speed itself, the setpoint's speed at the arc's middle.
+    vsp = np.hypot(rec[:, 10], rec[:, 11])
+    i = int(np.argmin(np.hypot(sp[:, 0] - side, sp[:, 1])))
+    assert vsp[i] == pytest.approx(vc, rel=0.01)
+
+
+def test_a_waypoint_with_a_hold_time_stops_there():
+    hold_s = 3.0
+    pts = [(20.0, 0.0), (40.0, 0.0), (60.0, 0.0)]
+    ap, rec, _ = _fly(pts, acceptance_m=2.0, holds={1: hold_s})
+    reached = {seq: t for seq, t, _ in ap.reached_log}
+    t = rec[:, 0]
+    v = np.linalg.norm(rec[:, 4:7], axis=1)
+    # The reach is the setpoint at rest there with the vehicle inside the acceptance radius, still
+    # braking behind it (PX4's hold time counts from the same instant); it is still within a second.
+    settle_us = 1_000_000
+    during = (t >= reached[1] + settle_us) & (t < reached[1] + hold_s * 1e6)
+    assert during.sum() > 0.9 * (hold_s - 1.0) / DT
+    assert v[during].max() < 0.2
+    braking = (t >= reached[1]) & (t < reached[1] + settle_us)
+    assert np.all(np.diff(v[braking]) < 0.01)
+    # The waypoint before it is flown through (PX4 brakes for the hold, not before): the setpoint
+    # passes it at cruise.
+    sp = rec[:, 7:10]
+    i = int(np.argmin(np.abs(sp[:, 0] - 20.0)))
+    assert np.hypot(*rec[i, 10:12]) == pytest.approx(CRUISE, rel=1e-9)
+    # The next leg starts when the hold is over (one tick to notice it).
+    assert reached[2] - reached[1] >= hold_s * 1e6
+
+
+def test_the_setpoint_is_continuous_through_the_corners():
+    side = 50.0
+    pts = [(side, 0.0), (side, side), (0.0, side), (0.0, 0.0)]
+    ap, rec, t0 = _fly(pts, acceptance_m=2.0)
+    t_last = max(t for seq, t, _ in ap.reached_log if seq == 3)
+    m = (rec[:, 0] > t0) & (rec[:, 0] <= t_last)
+    sp, sv, sa = rec[m, 7:10], rec[m, 10:13], rec[m, 13:16]
+    assert np.all(np.isfinite(sp)) and np.all(np.isfinite(sv))
+    # Position: each tick's step is the mean of the two velocities times the tick (no jump); 1 mm.
+    step_err = np.linalg.norm(np.diff(sp, axis=0) - 0.5 * (sv[1:] + sv[:-1]) * DT, axis=1)
+    assert step_err.max() < 1e-3
+    # Velocity: no step larger than the acceleration limit allows in a tick (+ 10 % for the ticks that
+    # join a straight and an arc), but the last leg's stop: a trapezoid in ticks ends within two ticks'
+    # braking of rest and snaps to it.
+    dv = np.linalg.norm(np.diff(sv, axis=0), axis=1)
+    stop = int(np.argmax(np.linalg.norm(sv[1:], axis=1) == 0.0))  # the tick it comes to rest
+    assert stop > 0.9 * len(dv)
+    assert np.delete(dv, stop).max() <= 1.1 * ACC * DT
+    assert dv[stop] <= 2.2 * ACC * DT
+    # Acceleration: within MPC_ACC_HOR; on the arcs the centripetal v²/R = CORNER_ACC_SCALE·MPC_ACC_HOR.
+    assert np.linalg.norm(sa, axis=1).max() <= ACC + 1e-9
+
+
+@pytest.mark.parametrize("turn_deg", [0.0, 45.0, 90.0, 135.0])
+def test_corner_geometry_on_the_segment_alone(turn_deg):
+    """The setpoint alone (no vehicle): arc radius, closest approach d·tan(θ/4), centripetal acceleration,
+    exit point and speed, against the geometry of PX4's corner rule."""
+    d = 3.0
+    th = math.radians(turn_deg)
+    a = np.array([0.0, 0.0, -10.0])
+    b = np.array([40.0, 0.0, -10.0])
+    c = b + 40.0 * np.array([math.cos(th), math.sin(th), 0.0])
+    kw = dict(v_xy=CRUISE, v_up=3.0, v_dn=1.5, acc_xy=ACC, acc_z=2.0)
+    seg = _Segment(a, b, **kw, corner_to=c, acc_rad_m=d)
+    vc = _corner_speed(th, d)
+    u2 = (c - b) / np.linalg.norm(c - b)
+    assert seg.corner is not None and seg.v_end == pytest.approx(vc, rel=1e-12)
+    # The next leg, chained as the mission chains it at the reach: the arc hands over to it at its end.
+    seg.successor = _Segment(seg.corner.p2, c, **kw)
+    S = C.empty_setpoint()
+    pos, vel, acc = [], [], []
+    while not seg.done:
+        seg.step(DT, S)
+        pos.append(S[C.S_POS : C.S_POS + 3].copy())
+        vel.append(S[C.S_VEL : C.S_VEL + 3].copy())
+        acc.append(S[C.S_ACC : C.S_ACC + 3].copy())
+    pos, vel, acc = np.array(pos), np.array(vel), np.array(acc)
+    # The arc ends d past the waypoint on the next leg, at the corner speed along it.
+    np.testing.assert_allclose(pos[-1], b + d * u2, atol=vc * DT + 1e-9)
+    np.testing.assert_allclose(vel[-1], vc * u2, atol=1e-9)
+    closest = np.min(np.linalg.norm(pos - b, axis=1))
+    assert closest == pytest.approx(d * math.tan(th / 4), abs=vc * DT)
+    if turn_deg > 0:
+        radius = d / math.tan(th / 2)
+        mid = int(np.argmin(np.linalg.norm(pos - b, axis=1)))
+        assert np.linalg.norm(acc[mid]) == pytest.approx(vc**2 / radius, rel=1e-9)
+        assert vc**2 / radius <= CORNER_ACC_SCALE * ACC + 1e-9
+    # A successor chained now starts where the arc ends, at its speed: no jump at the handover.
+    start, v0 = seg.exit_state()
+    np.testing.assert_allclose(start, pos[-1], atol=1e-9)
+    assert v0 == pytest.approx(vc, rel=1e-12)
+
+
+def test_a_near_reversal_is_stopped_at():
+    d = 2.0
+    a, b = np.zeros(3), np.array([30.0, 0.0, 0.0])
+    c = b + 30.0 * np.array([math.cos(math.radians(178)), math.sin(math.radians(178)), 0.0])
+    seg = _Segment(a, b, v_xy=CRUISE, v_up=3.0, v_dn=1.5, acc_xy=ACC, acc_z=2.0, corner_to=c, acc_rad_m=d)
+    # sqrt(3·2·tan(1°)) = 0.32 m/s: below the fly-through minimum, so a stop at b as before.
+    assert _corner_speed(math.radians(178), d) < 0.5
+    assert seg.corner is None and seg.length == pytest.approx(30.0)
