@@ -28,6 +28,9 @@ PX4 v1.15 (navigator's geofence_breach_check, commander's failsafe and geofenceC
   once when the breach begins; a mode switch of the pilot ends it (PX4's OnModeChangeOrDisarm) and
   does not bring it back while the vehicle is still outside; back inside, the next breach acts again.
   Disarmed nothing acts, but the flags are kept, so arming outside (forced) does not act either.
+- Hold is mavsitl's Hold: it stops at the stopping point, v²/(2·MPC_ACC_HOR) past where the breach
+  was seen. PX4's navigator (GF_PREDICT 0) repositions to the position at the breach instead, which
+  the vehicle brakes past and flies back to: PX4 ends nearer the edge, after the same overshoot.
 - The breach is told with PX4's texts ("Geofence: exceeding maximum distance to Home", "Geofence:
   exceeding maximum altitude above Home", "Geofence: approaching or outside geofence"), critical.
 - Pre-arm: with GF_ACTION ≠ 0, a vehicle outside the fence may not arm; PX4's text, "Preflight Fail:"
