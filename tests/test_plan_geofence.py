@@ -128,3 +128,16 @@ def test_run_mission_plan_loads_its_fence_and_rally_points_into_the_link(tmp_pat
     assert len(link.geofence.polygons) == 1 and len(link.rally_points) == 2
     assert len(link.missions.stored(m2.MAV_MISSION_TYPE_FENCE)) == 5
     assert math.isclose(link.rally_points[0].alt_m, 15.0)
+
+
+def test_run_mission_plan_with_a_bad_fence_is_one_line(tmp_path, rig):
+    from mavsitl.link.gcs import load_mission_file_into
+
+    veh, link, gs = rig
+    doc = plan_doc()
+    doc["geoFence"]["polygons"][0]["polygon"] = doc["geoFence"]["polygons"][0]["polygon"][:2]
+    (tmp_path / "m.plan").write_text(json.dumps(doc))
+    with pytest.raises(ConfigError, match=r"^--mission .*m.plan: Fence: too few vertices \(item 0: a polygon "
+                       r"of 2\)$"):
+        load_mission_file_into(link, str(tmp_path / "m.plan"))
+    assert link.geofence.empty
