@@ -141,3 +141,14 @@ def test_run_mission_plan_with_a_bad_fence_is_one_line(tmp_path, rig):
                        r"of 2\)$"):
         load_mission_file_into(link, str(tmp_path / "m.plan"))
     assert link.geofence.empty
+
+
+def test_an_external_autopilot_is_told_it_gets_no_fence(tmp_path):
+    from mavsitl.scenario.runner import check_external
+
+    (tmp_path / "m.plan").write_text(json.dumps(plan_doc()))
+    with pytest.raises(ConfigError, match=r"mission_file's geoFence / rallyPoints: the fence and rally "
+                       "points are given to the built-in autopilot only"):
+        check_external(scenario(tmp_path, mission_file="m.plan", autopilot="px4"))
+    (tmp_path / "bare.plan").write_text(json.dumps(plan_doc(geoFence={}, rallyPoints={})))
+    check_external(scenario(tmp_path, mission_file="bare.plan", autopilot="px4"))  # nothing to refuse
