@@ -466,3 +466,47 @@ def test_com_arm_wo_gps_decides_whether_a_mode_without_position_needs_the_gps():
         # (With the GPS check passed, the estimator's own convergence check is the next one asked.)
         assert not ok and ("no GPS data" in why) == want_gps_failure, why
         sim.close()
+
+
+def test_mission_do_items_go_to_the_payload_and_unknown_navigation_items_fly_as_waypoints():
+    """A camera item triggers the payload at once, an item nobody acts on is skipped with the payload's
+    warning; LOITER_TO_ALT (flown as a waypoint) is flown to its position; each is reached in order."""
+    from mavsitl.autopilot import control as C
+
+    sim = _sim(truth=True, params={"MIS_TAKEOFF_ALT": 5.0})
+    ap = sim.autopilot
+    fr = ap.frame
+    lat1, lon1, _ = fr.to_geodetic(8.0, 0.0, -5.0)
+    lat2, lon2, _ = fr.to_geodetic(8.0, 8.0, -5.0)
+    items = [
+        MissionItem.takeoff(0, 5.0),
+        MissionItem(1, mavlink.MAV_FRAME_MISSION, mavlink.MAV_CMD_DO_DIGICAM_CONTROL, x=1),
+        MissionItem.waypoint(2, lat1, lon1, 5.0, acceptance_radius_m=1.0),
+        MissionItem(3, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, mavlink.MAV_CMD_NAV_LOITER_TO_ALT, 1.0,
+                    x=int(round(lat2 * 1e7)), y=int(round(lon2 * 1e7)), z=5.0),
+        MissionItem(4, mavlink.MAV_FRAME_MISSION, mavlink.MAV_CMD_CONDITION_YAW, 90.0),
+        MissionItem.land(5),
+    ]
+    assert ap.load_mission(items).accepted
+    sim.run(until_us=1_500_000)
+    assert ap.arm().accepted and ap.start_mission().accepted
+    in_flight = []
+
+    def watch(s):
+        if ap.status.alt_rel_m > 2.0 and not in_flight:
+            in_flight.append((ap.control_mode, ap.trajectory_setpoint(), ap.setpoint))
+
+    sim.on_step.append(watch)
+    sim.run(predicate=lambda s: not ap.armed, max_us=120_000_000)
+    assert ap.reached_since(0) == [0, 1, 2, 3, 4]
+    assert ap.payload.trigger_count == 1
+    texts = [e.text for e in ap.events]
+    assert any("CONDITION_YAW" in t and "skipped" in t for t in texts)
+    assert "Mission finished, landed" in texts
+    # The LOITER_TO_ALT's position was flown to: landed there (the land item is "here").
+    assert np.hypot(*(sim.vehicle.p_ned_m[:2] - (8.0, 8.0))) < 0.5
+    # The accessors the link's streams read: the controller mode, and a copy of the setpoint.
+    mode, sp_copy, sp_live = in_flight[0]
+    assert mode == C.CTRL_POS
+    assert sp_copy is not sp_live and sp_copy.shape == sp_live.shape
+    sim.close()
