@@ -66,6 +66,15 @@ def test_trigger_distance_shoots_every_distance_along_the_track():
     run(pl, do(2, m2.MAV_CMD_DO_SET_CAM_TRIGG_DIST, 0.0))
     lat, lon, alt = frame.to_geodetic(100.0, 0.0, -20.0)
     assert pl.update(t_us=5_000_000, lat_deg=lat, lon_deg=lon, alt_msl_m=alt, q_nb_wxyz=Q0) == 0
+    # Switched on again 100 m away without a photo (param3 0): the first one 10 m from there, not at
+    # once for being 70 m from the last photo.
+    run(pl, do(3, m2.MAV_CMD_DO_SET_CAM_TRIGG_DIST, 10.0, 0.0, 0.0), lat=lat, lon=lon, alt=alt)
+    shots = []
+    for k in range(1, 120):
+        la, lo, al = frame.to_geodetic(100.0 + k * 0.1, 0.0, -20.0)
+        if pl.update(t_us=6_000_000 + k, lat_deg=la, lon_deg=lo, alt_msl_m=al, q_nb_wxyz=Q0):
+            shots.append(frame.to_ned(la, lo, al)[0])
+    assert len(shots) == 1 and 110.0 - 1e-6 <= shots[0] <= 110.12
 
 
 def test_image_start_capture_single_and_interval_and_stop():

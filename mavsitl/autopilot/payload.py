@@ -112,6 +112,7 @@ class Payload:
         self.trigger_count = 0  # triggers since start (not reset with the index)
         self.triggers: collections.deque[Trigger] = collections.deque(maxlen=TRIGGER_HISTORY)
         self.trigger_distance_m = 0.0  # 0: distance triggering off
+        self._dist_ref: tuple[float, float] | None = None  # where the distance counts from (lat, lon)
         self.trigger_interval_us = 0  # 0: interval triggering off
         self._interval_left = -1  # images left in interval mode (-1: until stopped)
         self._next_interval_us = 0
@@ -154,11 +155,11 @@ class Payload:
     def update(self, *, t_us: int, lat_deg: float, lon_deg: float, alt_msl_m: float, q_nb_wxyz) -> int:
         """Distance and interval triggering, called as the vehicle moves; returns the triggers made."""
         made = 0
-        if self.trigger_distance_m > 0:
-            last = self.last_trigger
-            if last is None or _ground_distance_m(last.lat_deg, last.lon_deg, lat_deg, lon_deg) >= (
-                self.trigger_distance_m
-            ):
+        ref = self._dist_ref
+        if self.trigger_distance_m > 0 and ref is not None:
+            if _ground_distance_m(ref[0], ref[1], lat_deg, lon_deg) >= self.trigger_distance_m:
+                # The next distance counts from here, shot or not (triggering may be disabled).
+                self._dist_ref = (lat_deg, lon_deg)
                 made += self.trigger(t_us, lat_deg, lon_deg, alt_msl_m, q_nb_wxyz) is not None
         if self.trigger_interval_us > 0 and self._interval_left != 0 and t_us >= self._next_interval_us:
             # One image per call at most: a late call does not burst a backlog of images.
@@ -209,6 +210,9 @@ class Payload:
             return None
         if cmd == _C.MAV_CMD_DO_SET_CAM_TRIGG_DIST:
             self.trigger_distance_m = p1 if math.isfinite(p1) and p1 > 0 else 0.0
+            # The distance counts from where the vehicle is when it is set (PX4's camera_trigger
+            # starts from the position it is switched on at), with a photo there if param3 is 1.
+            self._dist_ref = (float(lat_deg), float(lon_deg))
             if p3 == 1:
                 self.trigger(*where)
             return None
