@@ -12,7 +12,8 @@ What it acts on (params as MAVLink's MAV_CMD, PX4's camera_trigger and vmount mo
 ==============================  ===================================================================
 DO_DIGICAM_CONTROL              param5 (x) > 0: one trigger now
 DO_SET_CAM_TRIGG_DIST           param1 distance m (0: off), param3 = 1: one trigger now; while on, a
-                                trigger each time the vehicle is param1 from the last one (update())
+                                trigger each time the vehicle is param1 from where it was set or
+                                from the last distance trigger (update())
 DO_SET_CAM_TRIGG_INTERVAL       param1 interval ms (> 0: a trigger every interval, update(); 0: off)
 IMAGE_START_CAPTURE             param2 interval s, param3 count (1: one now; 0: until stopped)
 IMAGE_STOP_CAPTURE              stops interval capture
