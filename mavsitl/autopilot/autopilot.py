@@ -37,7 +37,9 @@ Land, Return or flight termination: every output 0). A failsafe acts once per le
 if worse than the one in force; a Return is not started over a landing or a return (a warning instead);
 an accepted mode switch of the pilot ends it, as in PX4. Texts as PX4's: "<cause>: switching to
 <action>" (its event; mavsitl has no events interface, so this is a STATUSTEXT too), then the
-STATUSTEXT "Failsafe activated"; a cause that changes nothing gets only its warning text.
+STATUSTEXT "Failsafe activated"; a cause that changes nothing gets only its warning text. The geofence
+(GF_ACTION, GF_MAX_HOR_DIST, GF_MAX_VER_DIST, GF_PREDICT) and Return's destination among home and the
+rally points (RTL_TYPE): :mod:`mavsitl.autopilot.geofence`, given by :meth:`Autopilot.set_geofence`.
 """
 
 from __future__ import annotations
@@ -66,6 +68,7 @@ from mavsitl.autopilot.failsafe import (
     EscReading,
     MotorFailureDetector,
 )
+from mavsitl.autopilot.geofence import FenceMonitor, return_destination
 from mavsitl.autopilot.modes import FlightMode
 from mavsitl.autopilot.params import AutopilotParams, ParameterStore, default_params
 from mavsitl.autopilot.payload import Payload
@@ -246,6 +249,8 @@ class Status:
     # position, Terminate) in force; a warning only, or a pilot who took over, is not one. HEARTBEAT
     # then says MAV_STATE_CRITICAL.
     failsafe: bool = False
+    # The geofence (mavsitl.autopilot.geofence): None while none is enforced, else whether it is breached.
+    geofence_breached: bool | None = None
 
 
 # Trajectories ----------------------------------------------------------------------------------------
@@ -651,8 +656,12 @@ class Autopilot:
         self._jump_counts: dict[int, int] = {}
         self._item_state = "start"
         self._item_t_us = 0
-        # RTL.
+        # RTL: its destination (home or a rally point, RTL_TYPE), whose down coordinate is its ground.
         self._rtl_phase = ""
+        self._rtl_dest = np.zeros(3)
+        self._rtl_dest_index = -1  # -1 home, else the rally point's index
+        # The geofence and the rally points (GF_ACTION, RTL_TYPE).
+        self.fence = FenceMonitor()
         # Failure detection and failsafes.
         self._battery: BatteryReading | None = None
         self._bat_monitor = BatteryMonitor()
@@ -935,6 +944,11 @@ class Autopilot:
             return False, "Preflight Fail: flight termination active (restart the simulator)"
         if self._battery is not None and self._bat_monitor.level >= CHARGE_CRITICAL:
             return False, "Preflight Fail: Low battery level"
+        if self.fence.enforcing(self.params.values) and self.estimate.valid:
+            lat, lon, _ = self.frame.to_geodetic(*self.estimate.p_ned_m)
+            why = self.fence.prearm_reason(self.params.values, lat, lon)
+            if why:
+                return False, why
         return True, ""
 
     def arm(self, force: bool = False) -> CommandResult:
@@ -1022,6 +1036,31 @@ class Autopilot:
             self._rc_loss_failsafe()
         self._update_local_position_validity(self._dt)
         self._local_position_failsafe()
+        self._geofence_check()
+
+    def set_geofence(self, fence=None, rally=None) -> None:
+        """The fence and the rally points to enforce (mavsitl.autopilot.geofence); None keeps that one."""
+        self.fence.set_geofence(fence, rally)
+
+    def _geofence_check(self) -> None:
+        """PX4's geofence failsafe (see mavsitl.autopilot.geofence): at a breach's start, its texts and
+        GF_ACTION through the failsafe machinery (a warning only when GF_ACTION is 1)."""
+        p = self.params.values
+        est = self.estimate
+        if not est.valid or not self.fence.due(self.t_us, p):
+            return
+        lat, lon, _ = self.frame.to_geodetic(*est.p_ned_m)
+        breach = self.fence.update(
+            self.t_us, p, lat=lat, lon=lon, alt_rel_m=float(self.home_ned[2] - est.p_ned_m[2]),
+            v_ned_m_s=est.v_ned_m_s, home_lat=self.home.lat_deg, home_lon=self.home.lon_deg,
+            armed=self.armed and not self._terminated, in_air=not self.landed,
+        )
+        if breach is None:
+            return
+        for text in breach.texts:
+            self._event(SEV_CRITICAL, text)
+        if breach.action is not None:
+            self._failsafe_action(breach.action, "Failsafe activated")
 
     def _local_position_failsafe(self) -> None:
         """PX4's failsafe on the loss of a valid local position in a mode that needs it: descend (Land,
@@ -1978,8 +2017,11 @@ class Autopilot:
             return
         p = self.params.values
         est = self.estimate
+        dest, self._rtl_dest_index = return_destination(
+            p, self.fence.rally, est.p_ned_m, self.home_ned, self.frame, self.home.alt_msl_m)
+        self._rtl_dest = np.asarray(dest, dtype=float)
         alt = self.home_ned[2] - est.p_ned_m[2]
-        ret_alt = max(alt, p.RTL_RETURN_ALT)
+        ret_alt = max(alt, self.home_ned[2] - self._rtl_dest[2] + p.RTL_RETURN_ALT)
         self._rtl_alt = ret_alt
         self._event(SEV_INFO, f"RTL: climbing to {ret_alt:.1f} m above home, then returning")
         target = est.p_ned_m.copy()
@@ -1989,20 +2031,24 @@ class Autopilot:
 
     def _rtl_tick(self) -> None:
         p = self.params.values
+        dest = self._rtl_dest
         if self._rtl_phase == "climb" and self._segment is not None and self._segment.done:
-            target = self.home_ned.copy()
+            target = dest.copy()
             target[2] = self.home_ned[2] - self._rtl_alt
             self._start_goto(target, math.nan)
             self._rtl_phase = "return"
-            self._event(SEV_INFO, "RTL: returning home")
+            where = "home" if self._rtl_dest_index < 0 else f"to rally point {self._rtl_dest_index + 1}"
+            self._event(SEV_INFO, f"RTL: returning {where}")
         elif self._rtl_phase == "return" and self._segment is not None and self._segment.done:
-            if self._rtl_alt > p.RTL_DESCEND_ALT + 0.1:
-                # PX4's RTL: over home, down to RTL_DESCEND_ALT, where RTL_LAND_DELAY is waited out.
-                target = self.home_ned.copy()
-                target[2] = self.home_ned[2] - p.RTL_DESCEND_ALT
+            if self._rtl_alt > self.home_ned[2] - dest[2] + p.RTL_DESCEND_ALT + 0.1:
+                # PX4's RTL: over the destination, down to RTL_DESCEND_ALT above it, where RTL_LAND_DELAY
+                # is waited out.
+                target = dest.copy()
+                target[2] = dest[2] - p.RTL_DESCEND_ALT
                 self._start_goto(target, math.nan, keep_yaw=True)
                 self._rtl_phase = "descend"
-                self._event(SEV_INFO, f"RTL: descending to {p.RTL_DESCEND_ALT:.1f} m above home")
+                where = "home" if self._rtl_dest_index < 0 else "the rally point"
+                self._event(SEV_INFO, f"RTL: descending to {p.RTL_DESCEND_ALT:.1f} m above {where}")
             else:
                 self._rtl_phase = "delay"
                 self._phase_t_us = self.t_us
@@ -2013,7 +2059,7 @@ class Autopilot:
             if p.RTL_LAND_DELAY >= 0 and self.t_us - self._phase_t_us >= p.RTL_LAND_DELAY * 1e6:
                 self._rtl_phase = "land"
                 self._event(SEV_INFO, "RTL: landing")
-                self._start_land(self.home_ned[:2])
+                self._start_land(dest[:2])
 
     # Navigation tasks -----------------------------------------------------------------------------------
 
@@ -2338,4 +2384,5 @@ class Autopilot:
             motor_failure_mask=self._fd.failed_mask,
             flight_terminated=self._terminated,
             failsafe=self.in_failsafe,
+            geofence_breached=self.fence.breached(self.params.values),
         )
