@@ -18,13 +18,9 @@ import pytest
 from pymavlink.dialects.v20 import common as m2
 
 from mavsitl.autopilot import geofence as g
-from mavsitl.autopilot.autopilot import Autopilot, FlightMode
+from mavsitl.autopilot.autopilot import FlightMode
 from mavsitl.engine.simulator import Simulator
 from mavsitl.link.gcs import snapshot_of, to_mavlink_sys_status
-
-pytestmark = pytest.mark.skipif(
-    not hasattr(Autopilot, "set_geofence"),
-    reason="the autopilot's geofence hook (helper C's /tmp/h/C_hook.patch) is not applied yet")
 
 V = 5.0  # MPC_XY_CRUISE's default, the speed flown towards the fence
 A = 3.0  # MPC_ACC_HOR's default
