@@ -84,7 +84,9 @@ def demo_mission_items(home: Any, side_m: float = 20.0, alt_m: float = 10.0) -> 
     items = [MissionItem(seq=0, frame=rel, command=mav.MAV_CMD_NAV_TAKEOFF, z=alt_m)]
     for n, e in ((side_m, 0.0), (side_m, side_m), (0.0, side_m), (0.0, 0.0)):
         lat, lon, _ = frame.to_geodetic(n, e, 0.0)
-        items.append(MissionItem(seq=len(items), frame=rel, command=mav.MAV_CMD_NAV_WAYPOINT,
+        # Acceptance 2 m, as examples/square.toml's NAV_ACC_RAD: PX4's 10 m default flies through the
+        # 20 m square's corners 4 m inside them.
+        items.append(MissionItem(seq=len(items), frame=rel, command=mav.MAV_CMD_NAV_WAYPOINT, param2=2.0,
                                  x=int(round(lat * 1e7)), y=int(round(lon * 1e7)), z=alt_m))
     items.append(MissionItem(seq=len(items), frame=rel, command=mav.MAV_CMD_NAV_RETURN_TO_LAUNCH))
     return items
