@@ -179,3 +179,39 @@ def test_the_flight_reports_camera_trigger_mount_orientation_and_aux_servo_on_th
     assert 0.0 <= mounts[-1].yaw_absolute < 360.0 and abs(diff) < 1.0
     aux = [s for s in of_type(f.all, "SERVO_OUTPUT_RAW") if s.port == 1]
     assert aux and aux[-1].servo3_raw == 1800
+
+
+def test_camera_and_mount_commands_outside_a_mission_are_acted_on_and_reported(rig):
+    """COMMAND_LONG DO_DIGICAM_CONTROL (shoot) and DO_MOUNT_CONTROL are ACCEPTED and reach the wire as
+    CAMERA_TRIGGER and MOUNT_ORIENTATION, as PX4's camera_trigger and gimbal modules answer them; a
+    vehicle without a payload says UNSUPPORTED."""
+    from mavsitl.autopilot.payload import Payload
+
+    veh, link, gs = rig
+
+    def ack(got, command):
+        return [a.result for a in of_type(got, "COMMAND_ACK") if a.command == command]
+
+    veh.payload = None
+    got = exchange(link, gs, gs.mav.command_long_encode(1, 1, m2.MAV_CMD_DO_DIGICAM_CONTROL, 0,
+                                                          0, 0, 0, 0, 1, 0, 0))
+    assert ack(got, m2.MAV_CMD_DO_DIGICAM_CONTROL) == [m2.MAV_RESULT_UNSUPPORTED]
+    veh.payload = Payload()
+    t0 = link._t_us
+    got = exchange(link, gs, gs.mav.command_long_encode(1, 1, m2.MAV_CMD_DO_DIGICAM_CONTROL, 0,
+                                                          0, 0, 0, 0, 1, 0, 0))
+    got += exchange(link, gs)
+    assert ack(got, m2.MAV_CMD_DO_DIGICAM_CONTROL) == [m2.MAV_RESULT_ACCEPTED]
+    cams = of_type(got, "CAMERA_TRIGGER")
+    expected = [(t.seq, t.t_us) for t in veh.payload.triggers]
+    assert [(c.seq, c.time_usec) for c in cams] == [(0, t0)] == expected
+    got = exchange(link, gs, gs.mav.command_long_encode(1, 1, m2.MAV_CMD_DO_MOUNT_CONTROL, 0,
+                                                          -30.0, 0, 20.0, 0, 0, 0,
+                                                          m2.MAV_MOUNT_MODE_MAVLINK_TARGETING))
+    assert ack(got, m2.MAV_CMD_DO_MOUNT_CONTROL) == [m2.MAV_RESULT_ACCEPTED]
+    # MOUNT_ORIENTATION is a 10 Hz stream: let 0.3 s of vehicle time pass.
+    mounts = []
+    for k in range(1, 4):
+        mounts += of_type(exchange(link, gs, t_us=t0 + k * 100_000), "MOUNT_ORIENTATION")
+    assert mounts and (mounts[-1].pitch, mounts[-1].roll, mounts[-1].yaw) == pytest.approx(
+        (-30.0, 0.0, 20.0), abs=1e-4)

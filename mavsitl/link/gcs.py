@@ -115,6 +115,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from mavsitl.autopilot.modes import PX4_MODES, px4_custom_mode, px4_mode_name  # noqa: F401 (re-exported)
+from mavsitl.autopilot.payload import ACTED_ON as PAYLOAD_COMMANDS
 from mavsitl.frames import euler_from_quat, wrap_pi
 from mavsitl.geodesy import Home, LocalFrame
 from mavsitl.link import gcs_streams as xs
@@ -182,6 +183,7 @@ DEFAULT_RATES_HZ: dict[str, dict[int, float]] = {
         mavlink.MAVLINK_MSG_ID_BATTERY_STATUS: 0.5,
         mavlink.MAVLINK_MSG_ID_MISSION_CURRENT: 1.0,
         **xs.EXTRA_RATES_HZ["gcs"],
+        **xs.PAYLOAD_RATES_HZ["gcs"],
     },
     "api": {
         mavlink.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
@@ -197,6 +199,7 @@ DEFAULT_RATES_HZ: dict[str, dict[int, float]] = {
         mavlink.MAVLINK_MSG_ID_BATTERY_STATUS: 1.0,
         mavlink.MAVLINK_MSG_ID_MISSION_CURRENT: 1.0,
         **xs.EXTRA_RATES_HZ["api"],
+        **xs.PAYLOAD_RATES_HZ["api"],
     },
 }
 
@@ -1330,6 +1333,7 @@ class GcsLink:
         self.missions.service(wall)
         self.params.service()
         self._events(wall)
+        self._camera_triggers(wall)
         self._streams(now_us, wall)
         self._expire_cache(wall)
 
@@ -1544,6 +1548,10 @@ class GcsLink:
         m = self._mav
         if msgid in xs.EXTRA_IDS:
             return self._extra_message(msgid, ln or self._cur_link, t_ms)
+        if msgid in xs.PAYLOAD_IDS:
+            lk = ln or self._cur_link
+            return xs.payload_message(msgid, m, self._t_us, self.vehicle, lk.seen if lk is not None else {},
+                                      s.q_nb_wxyz)
         if msgid == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
             return to_mavlink_heartbeat(m, s, self.mav_type)
         if msgid == mavlink.MAVLINK_MSG_ID_SYS_STATUS:
@@ -1637,7 +1645,22 @@ class GcsLink:
                 if dests is None:
                     dests = ln.destinations(wall)
                 ln.send_bytes(ln.pack(msg), dests)
+                if mid == mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW:
+                    # PX4 sends the AUX outputs (DO_SET_SERVO's) as a second SERVO_OUTPUT_RAW, port 1.
+                    payload = getattr(self.vehicle, "payload", None)
+                    aux = xs.servo_output_raw_aux(self._mav, self._t_us, payload)
+                    if aux is not None:
+                        ln.send_bytes(ln.pack(aux), dests)
             ln.due_us = earliest
+
+    def _camera_triggers(self, wall: float) -> None:
+        """CAMERA_TRIGGER as each photo is taken (PX4 streams it at unlimited rate); no snapshot."""
+        for ln in self._links:
+            msgs = xs.camera_trigger_messages(self._mav, self.vehicle, ln.seen)
+            if msgs:
+                dests = ln.destinations(wall)
+                for msg in msgs:
+                    ln.send_bytes(ln.pack(msg), dests)
 
     def _events(self, wall: float) -> None:
         events = self.vehicle.pop_events()
@@ -2003,6 +2026,17 @@ class GcsLink:
         self._after_ack.append(self._message(mavlink.MAVLINK_MSG_ID_HOME_POSITION))
         return mavlink.MAV_RESULT_ACCEPTED, ""
 
+    def _cmd_payload(self, msg, is_int, p, reply):
+        # PX4's camera_trigger and gimbal modules act on these outside a mission as well.
+        payload = getattr(self.vehicle, "payload", None)
+        if payload is None:
+            return mavlink.MAV_RESULT_UNSUPPORTED, ""
+        s = self._refresh()
+        lat, lon, alt = self.frame.to_geodetic(*(float(v) for v in s.p_ned_m))
+        ok = payload.command(msg.command, p, t_us=self._t_us, lat_deg=lat, lon_deg=lon, alt_msl_m=alt,
+                             q_nb_wxyz=s.q_nb_wxyz)
+        return (mavlink.MAV_RESULT_ACCEPTED if ok else mavlink.MAV_RESULT_UNSUPPORTED), ""
+
     _commands: dict[int, Callable] = {
         mavlink.MAV_CMD_COMPONENT_ARM_DISARM: _cmd_arm,
         mavlink.MAV_CMD_NAV_TAKEOFF: _cmd_takeoff,
@@ -2019,6 +2053,7 @@ class GcsLink:
         mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: _cmd_autopilot_capabilities,
         mavlink.MAV_CMD_GET_HOME_POSITION: _cmd_home_position,
         mavlink.MAV_CMD_INJECT_FAILURE: _cmd_inject_failure,
+        **dict.fromkeys(PAYLOAD_COMMANDS, _cmd_payload),
     }
 
     # Offboard and manual ---------------------------------------------------------------------------
