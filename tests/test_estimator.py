@@ -130,6 +130,6 @@ def test_parameters_reach_the_filter():
     af = load_airframe("iris")
     p = default_params(af)
     ekf = E.Ekf(p, home=Home(), gravity_m_s2=af.gravity_m_s2, mag_field_ned_gauss=(0.2, 0.0, 0.4))
-    assert ekf.Q[E.Q_ACC_B] == p.EKF2_ACC_B_NOISE and ekf.Q[E.Q_GPS_TAU] == p.EKF2_GPS_DRIFT_T
-    assert ekf.Q[E.Q_BARO_TAU] == p.EKF2_BARO_DRFT_T
+    assert ekf.Q[E.Q_ACC_B] == p.MSL_EKF_AB_NOISE and ekf.Q[E.Q_GPS_TAU] == p.MSL_EKF_GPS_TAU
+    assert ekf.Q[E.Q_BARO_TAU] == p.MSL_EKF_BAR_TAU
     assert ekf.declination_rad == 0.0

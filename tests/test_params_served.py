@@ -77,6 +77,21 @@ def test_the_rate_gains_are_mavsitl_s_own_and_the_unread_ones_are_gone():
         store.get("MIS_YAW_TMT")
 
 
+@pytest.mark.parametrize(
+    ("px4_name", "own_name"),
+    [("EKF2_GYR_B_NOISE", "MSL_EKF_GB_NOISE"), ("EKF2_ACC_B_NOISE", "MSL_EKF_AB_NOISE"),
+     ("EKF2_GPS_DRIFT", "MSL_EKF_GPS_DRFT"), ("EKF2_GPS_DRIFT_T", "MSL_EKF_GPS_TAU"),
+     ("EKF2_BARO_DRIFT", "MSL_EKF_BAR_DRFT"), ("EKF2_BARO_DRFT_T", "MSL_EKF_BAR_TAU")],
+)
+def test_the_estimator_s_own_noises_leave_px4_s_names(px4_name, own_name):
+    """PX4's EKF2_*_B_NOISE is a per-step σ/dt and it has no drift states: mavsitl's density and drift
+    parameters carry its own prefix, and the old name says where it went."""
+    names = {i.name for i in param_info()}
+    assert px4_name not in names and own_name in names
+    with pytest.raises(ParamError, match=rf"unknown parameter '{px4_name}' \(renamed {own_name}: "):
+        ParameterStore(AutopilotParams()).get(px4_name)
+
+
 def test_a_params_file_with_a_retired_name_says_what_became_of_it(tmp_path):
     from pymavlink.dialects.v20 import common as m2
 

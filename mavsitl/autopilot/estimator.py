@@ -455,12 +455,12 @@ class Ekf:
         Q = self.Q
         Q[Q_GYR] = p.EKF2_GYR_NOISE
         Q[Q_ACC] = p.EKF2_ACC_NOISE
-        Q[Q_GYR_B] = p.EKF2_GYR_B_NOISE
-        Q[Q_ACC_B] = p.EKF2_ACC_B_NOISE
-        Q[Q_GPS_DRIFT] = p.EKF2_GPS_DRIFT
-        Q[Q_GPS_TAU] = p.EKF2_GPS_DRIFT_T
-        Q[Q_BARO_DRIFT] = p.EKF2_BARO_DRIFT
-        Q[Q_BARO_TAU] = p.EKF2_BARO_DRFT_T
+        Q[Q_GYR_B] = p.MSL_EKF_GB_NOISE
+        Q[Q_ACC_B] = p.MSL_EKF_AB_NOISE
+        Q[Q_GPS_DRIFT] = p.MSL_EKF_GPS_DRFT
+        Q[Q_GPS_TAU] = p.MSL_EKF_GPS_TAU
+        Q[Q_BARO_DRIFT] = p.MSL_EKF_BAR_DRFT
+        Q[Q_BARO_TAU] = p.MSL_EKF_BAR_TAU
         Q[Q_G] = self.gravity_m_s2
         self.params = p
 
@@ -489,10 +489,10 @@ class Ekf:
             P[E_V + k, E_V + k] = 0.1**2
             P[E_BG + k, E_BG + k] = p.EKF2_GBIAS_INIT**2
             P[E_BA + k, E_BA + k] = p.EKF2_ABIAS_INIT**2
-            P[E_BGPS + k, E_BGPS + k] = p.EKF2_GPS_DRIFT**2 if self.start_at_home else 0.01**2
+            P[E_BGPS + k, E_BGPS + k] = p.MSL_EKF_GPS_DRFT**2 if self.start_at_home else 0.01**2
         P[E_TH, E_TH] = P[E_TH + 1, E_TH + 1] = math.radians(2.0) ** 2
         P[E_TH + 2, E_TH + 2] = math.radians(10.0) ** 2
-        P[E_BBARO, E_BBARO] = p.EKF2_BARO_DRIFT**2
+        P[E_BBARO, E_BBARO] = p.MSL_EKF_BAR_DRFT**2
         if self._n_baro:
             # The height reference: the pressure altitude at power-up is home's height (the vehicle
             # stands at home) — as PX4 references baro height to its first samples.
@@ -631,7 +631,7 @@ class Ekf:
             # it faulty and keeps its offset to the estimate as a backup; here the reference moves by the
             # innovation and the barometer is fused again from there.
             self.baro_ref_m += innov
-            _uncorrelate(P, E_BBARO, prm.EKF2_BARO_DRIFT**2)
+            _uncorrelate(P, E_BBARO, prm.MSL_EKF_BAR_DRFT**2)
             text = f"baro hgt timeout - reset baro offset to gps hgt ({innov:+.1f} m)"
             self.events.append((_SEV_WARNING, text))
         else:
@@ -747,7 +747,7 @@ class Ekf:
         self._hist_pv[:, 3:6] += dv
         for k in range(2):
             _uncorrelate(P, E_P + k, prm.EKF2_GPS_P_NOISE**2)
-            _uncorrelate(P, E_BGPS + k, prm.EKF2_GPS_DRIFT**2)
+            _uncorrelate(P, E_BGPS + k, prm.MSL_EKF_GPS_DRFT**2)
             _uncorrelate(P, E_V + k, prm.EKF2_GPS_V_NOISE**2)
         _uncorrelate(P, E_V + 2, (1.5 * prm.EKF2_GPS_V_NOISE) ** 2)
         # The inertial solution ran away: the tilt and accelerometer bias that integrated it are as

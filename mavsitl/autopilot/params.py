@@ -263,7 +263,7 @@ class AutopilotParams:
     SYS_FAILURE_EN: int = _p(
         0, unit="1", doc="accept MAV_CMD_INJECT_FAILURE from a ground station (0/1), as PX4", lo=0, hi=1
     )
-    # Estimator noise (PX4 EKF2 names, 1-sigma) -----------------------------------------------------
+    # Estimator noise (1-sigma): EKF2_ names where PX4's meaning, MSL_EKF_ where mavsitl's own ---------------
     EKF2_GYR_NOISE: float = _p(
         1.0e-2, unit="rad/s", doc="gyro noise for covariance prediction (PX4: 0.015)", lo=1e-4, hi=1.0
     )
@@ -274,17 +274,17 @@ class AutopilotParams:
         lo=1e-2,
         hi=10.0,
     )
-    EKF2_GYR_B_NOISE: float = _p(
+    MSL_EKF_GB_NOISE: float = _p(
         1e-4,
         unit="rad/s^2/sqrt(Hz)",
-        doc="gyro bias random walk density (PX4: a per-step σ/dt)",
+        doc="mavsitl: gyro bias random walk density (PX4's EKF2_GYR_B_NOISE is a per-step σ/dt)",
         lo=0.0,
         hi=0.01,
     )
-    EKF2_ACC_B_NOISE: float = _p(
+    MSL_EKF_AB_NOISE: float = _p(
         1e-2,
         unit="m/s^3/sqrt(Hz)",
-        doc="accelerometer bias random walk density (PX4: a per-step σ/dt)",
+        doc="mavsitl: accelerometer bias random walk density (PX4's EKF2_ACC_B_NOISE is a per-step σ/dt)",
         lo=0.0,
         hi=0.1,
     )
@@ -292,17 +292,17 @@ class AutopilotParams:
         0.5, unit="m", doc="GPS position white noise (the fast part)", lo=0.01, hi=10.0
     )
     EKF2_GPS_V_NOISE: float = _p(0.1, unit="m/s", doc="GPS velocity noise (PX4: 0.3)", lo=0.01, hi=5.0)
-    EKF2_GPS_DRIFT: float = _p(
+    MSL_EKF_GPS_DRFT: float = _p(
         0.3, unit="m", doc="mavsitl: stationary sigma of the GPS position drift state", lo=0.0, hi=10.0
     )
-    EKF2_GPS_DRIFT_T: float = _p(
+    MSL_EKF_GPS_TAU: float = _p(
         60.0, unit="s", doc="mavsitl: correlation time of the GPS position drift", lo=1.0, hi=3600.0
     )
     EKF2_BARO_NOISE: float = _p(0.3, unit="m", doc="barometric height noise (PX4: 3.5)", lo=0.01, hi=15.0)
-    EKF2_BARO_DRIFT: float = _p(
+    MSL_EKF_BAR_DRFT: float = _p(
         0.5, unit="m", doc="mavsitl: stationary sigma of the baro height drift state", lo=0.0, hi=10.0
     )
-    EKF2_BARO_DRFT_T: float = _p(
+    MSL_EKF_BAR_TAU: float = _p(
         300.0, unit="s", doc="mavsitl: correlation time of the baro drift", lo=1.0, hi=3600.0
     )
     EKF2_GPS_P_GATE: float = _p(
@@ -341,6 +341,16 @@ RETIRED_PARAMS: dict[str, str] = {
        for axis in ("ROLL", "PITCH", "YAW") for k in ("P", "I")},
     "MIS_YAW_TMT": "no longer served: mavsitl's navigator never waited for the heading",
     "MPC_IDLE_TAKEOFF": "no longer served: nothing in mavsitl read it",
+    # PX4's EKF2_*_B_NOISE is a per-step σ/dt (its variance grows with the filter's rate); mavsitl's is a
+    # density. The drift states are mavsitl's own. Neither may carry a PX4 name with another meaning.
+    **{old: f"renamed {new}: mavsitl's own {what}, not PX4's" for old, new, what in (
+        ("EKF2_GYR_B_NOISE", "MSL_EKF_GB_NOISE", "gyro bias random-walk density"),
+        ("EKF2_ACC_B_NOISE", "MSL_EKF_AB_NOISE", "accelerometer bias random-walk density"),
+        ("EKF2_GPS_DRIFT", "MSL_EKF_GPS_DRFT", "GPS drift state sigma"),
+        ("EKF2_GPS_DRIFT_T", "MSL_EKF_GPS_TAU", "GPS drift correlation time"),
+        ("EKF2_BARO_DRIFT", "MSL_EKF_BAR_DRFT", "baro drift state sigma"),
+        ("EKF2_BARO_DRFT_T", "MSL_EKF_BAR_TAU", "baro drift correlation time"),
+    )},
 }
 
 
