@@ -246,16 +246,13 @@ def autopilot_view(vehicle: Any, *, armed: bool, terminated: bool) -> AutopilotV
     """The autopilot's controller state, read through public accessors where they exist.
 
     The built-in autopilot (mavsitl.autopilot.autopilot.Autopilot) exposes ``controller`` (with its
-    ``D`` diagnostics and ``max_thrust_N``) and ``u``; the control mode and the trajectory setpoint
-    it keeps private (``_ctrl``, ``_S``) until it offers ``control_mode`` and
-    ``trajectory_setpoint()`` (asked of its owner): those are read as attributes here, never written.
+    ``D`` diagnostics and ``max_thrust_N``), ``u``, ``control_mode`` and ``trajectory_setpoint()``;
+    a vehicle without one of them (a test's fake) gets None for it, and its messages are not sent.
     """
     ctrl = getattr(vehicle, "controller", None)
     mode = getattr(vehicle, "control_mode", None)
-    if mode is None:
-        mode = getattr(vehicle, "_ctrl", None)
     sp_fn = getattr(vehicle, "trajectory_setpoint", None)
-    sp = sp_fn() if callable(sp_fn) else getattr(vehicle, "_S", None)
+    sp = sp_fn() if callable(sp_fn) else None
     diag = getattr(ctrl, "D", None)
     max_thrust = getattr(ctrl, "max_thrust_N", None)
     u = getattr(vehicle, "u", None)
