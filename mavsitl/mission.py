@@ -4,8 +4,13 @@ An item is ``(seq, frame, command, param1..4, x, y, z)`` exactly as MISSION_ITEM
 
 - global frames (MAV_FRAME_GLOBAL 0 / GLOBAL_INT 5: z is AMSL; GLOBAL_RELATIVE_ALT 3 /
   GLOBAL_RELATIVE_ALT_INT 6: z is above home): x = latitude·1e7, y = longitude·1e7 (int), z in m;
-- MAV_FRAME_MISSION (2), for DO_ commands: x, y, z are params 5–7 (DO_DIGICAM_CONTROL's shoot,
-  DO_MOUNT_CONTROL's mount mode, ...).
+- MAV_FRAME_MISSION (2), for the items without a location (DO_ commands, DO_JUMP, RTL, ...): x, y, z
+  are params 5–7 (DO_DIGICAM_CONTROL's shoot, DO_MOUNT_CONTROL's mount mode, ...).
+
+Each command is taken in the frames PX4 takes it in and no other (``GLOBAL_FRAME_COMMANDS``,
+``MISSION_FRAME_COMMANDS``): a DO_ item or RTL in a global frame is refused with
+MAV_MISSION_UNSUPPORTED, as PX4 refuses it; :func:`load_wpl` alone moves such rows of ArduPilot-style
+files to MAV_FRAME_MISSION.
 
 Seq 0 is the first real item (PX4 convention; no home item). The navigator flies:
 
@@ -27,10 +32,13 @@ DO_JUMP               p1 target seq, p2 repeat count (−1: forever)
 ====================  =========================================================================
 
 Every other item PX4's ``parse_mavlink_mission_item`` takes (``DO_COMMANDS``: camera, gimbal, ROI,
-servo, delays, ...) and CONDITION_YAW are taken too, their params checked where they are read:
+servo, delays, ...) are taken too, their params checked where they are read:
 :mod:`mavsitl.autopilot.payload` acts on the camera, mount and servo items and the others are skipped
 in flight with a warning, as PX4's navigator skips what no module acts on. A command PX4 refuses
-(NAV_LOITER_TURNS, NAV_SPLINE_WAYPOINT, ...) is refused here too.
+(NAV_LOITER_TURNS, NAV_SPLINE_WAYPOINT, ...) is refused here too, but for CONDITION_YAW: PX4 answers
+it MAV_MISSION_UNSUPPORTED, mavsitl takes it (in MAV_FRAME_MISSION) so that the QGroundControl and
+ArduPilot plans that carry it load, and skips it in flight with a STATUSTEXT warning
+("Mission item N: CONDITION_YAW skipped"); the vehicle does not turn.
 
 :func:`validate_mission` rejects what cannot be stored or flown with a :class:`MissionError` naming the
 item and the problem (and its MAV_MISSION_RESULT). Files: QGroundControl ``.plan`` JSON
@@ -72,9 +80,13 @@ FLOWN_AS = {
 NAV_COMMANDS = FLOWN_COMMANDS | frozenset(FLOWN_AS)
 # The non-navigation items PX4's MavlinkMissionManager::parse_mavlink_mission_item takes (PX4 v1.12 to
 # main: DO_SET_SERVO and SET_CAMERA_ZOOM until DO_SET_ACTUATOR and SET_CAMERA_SOURCE replaced them, so
-# both), plus CONDITION_YAW, which PX4 refuses but QGroundControl and ArduPilot plans carry: the
-# autopilot changes speed and jumps itself, mavsitl.autopilot.payload acts on the camera, mount and
-# servo items, every other one is skipped in flight with a warning, as PX4's navigator skips them.
+# both). The autopilot changes speed and jumps itself, mavsitl.autopilot.payload acts on the camera,
+# mount and servo items, every other one is skipped in flight with a warning, as PX4's navigator
+# skips them.
+# CONDITION_YAW deviates from PX4 on purpose: PX4's parse_mavlink_mission_item has no case for it
+# (MAV_MISSION_UNSUPPORTED in either frame), but plans from QGroundControl and ArduPilot carry it and
+# the issue this implements asks that they load; it is taken in MAV_FRAME_MISSION only and skipped in
+# flight with a STATUSTEXT warning saying so (payload.skipped_text), never flown.
 DO_COMMANDS = frozenset(
     {
         _C.MAV_CMD_DO_CHANGE_SPEED,
@@ -119,6 +131,7 @@ SUPPORTED_COMMANDS = NAV_COMMANDS | DO_COMMANDS
 # Non-navigation items that carry a location (x, y, z), so PX4 takes them in a global frame only.
 _LOCATION_DO = frozenset({_C.MAV_CMD_DO_SET_ROI_LOCATION})
 _ROI_MODE = frozenset({_C.MAV_CMD_NAV_ROI, _C.MAV_CMD_DO_SET_ROI})
+_NO_POSITION_CMDS = frozenset({_C.MAV_CMD_NAV_RETURN_TO_LAUNCH})
 GLOBAL_FRAMES = frozenset(
     {
         mavlink.MAV_FRAME_GLOBAL,
@@ -130,11 +143,29 @@ GLOBAL_FRAMES = frozenset(
 RELATIVE_FRAMES = frozenset(
     {mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT}
 )
+# Which commands each frame takes, as PX4's MavlinkMissionManager::parse_mavlink_mission_item
+# (src/modules/mavlink/mavlink_mission.cpp; main at 002f10c, and v1.13 at 46ef517) sorts them: its
+# first branch, for MAV_FRAME_GLOBAL / GLOBAL_RELATIVE_ALT (and GLOBAL_INT / GLOBAL_RELATIVE_ALT_INT
+# of a MISSION_ITEM_INT; no TERRAIN frame), switches over the items with a location (the navigation
+# items but RTL, NAV_ROI / DO_SET_ROI, DO_SET_ROI_LOCATION, CONDITION_GATE, and the fence and rally
+# items, which belong to the other mission types here); its second, for MAV_FRAME_MISSION, over the
+# others (DO_JUMP, the DO_ and camera items, and NAV_RETURN_TO_LAUNCH, which is in that switch only).
+# A command outside its frame's switch is MAV_MISSION_UNSUPPORTED, any other frame (LOCAL_*, BODY_*,
+# TERRAIN_*) MAV_MISSION_UNSUPPORTED_FRAME. MAVSDK (mission_impl.cpp) and QGroundControl send the
+# non-location items, RTL included, in MAV_FRAME_MISSION.
+GLOBAL_FRAME_COMMANDS = (NAV_COMMANDS - _NO_POSITION_CMDS) | _LOCATION_DO | _ROI_MODE
+MISSION_FRAME_COMMANDS = (DO_COMMANDS - _LOCATION_DO) | _NO_POSITION_CMDS
+# The ROI modes each frame's branch takes (any other: MAV_MISSION_INVALID_PARAM1).
+_ROI_MODES_BY_FRAME = {
+    True: (frozenset({_C.MAV_ROI_LOCATION, _C.MAV_ROI_NONE}), "NONE (0) or LOCATION (3)"),
+    False: (frozenset({_C.MAV_ROI_NONE, _C.MAV_ROI_WPNEXT, _C.MAV_ROI_WPINDEX}),
+            "NONE (0), WPNEXT (1) or WPINDEX (2)"),
+}
 # Commands whose x = y = 0 means "where the vehicle is".
 _HERE_OK = frozenset(
     {_C.MAV_CMD_NAV_TAKEOFF, _C.MAV_CMD_NAV_LAND, _C.MAV_CMD_NAV_VTOL_TAKEOFF, _C.MAV_CMD_NAV_VTOL_LAND}
 )
-_NO_POSITION = frozenset({mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH})
+_NO_POSITION = _NO_POSITION_CMDS
 
 
 class MissionError(ValueError):
@@ -321,6 +352,36 @@ _PARAM_RESULT = (
 FLOAT32_MAX = 3.4028234663852886e38
 
 
+def _check_frame(it: MissionItem, i: int, name: str) -> None:
+    """The frame, then the command in it, then an ROI's mode, in PX4's order and with its results
+    (see ``GLOBAL_FRAME_COMMANDS``)."""
+    glob = it.frame in GLOBAL_FRAMES
+    if not glob and it.frame != mavlink.MAV_FRAME_MISSION:
+        raise MissionError(
+            i,
+            f"{name} in unsupported frame {frame_name(it.frame)} ({it.frame}); expected GLOBAL (0), "
+            "GLOBAL_RELATIVE_ALT (3), GLOBAL_INT (5), GLOBAL_RELATIVE_ALT_INT (6) or MISSION (2)",
+            _R.MAV_MISSION_UNSUPPORTED_FRAME,
+        )
+    if it.command not in (GLOBAL_FRAME_COMMANDS if glob else MISSION_FRAME_COMMANDS):
+        expected = "MISSION (2)" if glob else "a GLOBAL frame (0, 3, 5, 6)"
+        raise MissionError(
+            i,
+            f"{name} is not taken in frame {frame_name(it.frame)} ({it.frame}); expected {expected}",
+            _R.MAV_MISSION_UNSUPPORTED,
+        )
+    if it.command in _ROI_MODE:
+        modes, expected = _ROI_MODES_BY_FRAME[glob]
+        # PX4 reads the mode as (int)param1.
+        if not (_finite(it.param1) and abs(it.param1) < 2**31 and int(it.param1) in modes):
+            raise MissionError(
+                i,
+                f"{name}: ROI mode param1 = {it.param1!r} in frame {frame_name(it.frame)} "
+                f"({it.frame}) is not {expected}",
+                _R.MAV_MISSION_INVALID_PARAM1,
+            )
+
+
 def validate_item(it: MissionItem, index: int | None = None) -> MissionItem:
     """One item's own rules (everything but its seq and the targets of DO_JUMP, which need the whole
     mission): a known command, a frame it may use, and every field it uses finite and in range.
@@ -341,24 +402,9 @@ def validate_item(it: MissionItem, index: int | None = None) -> MissionItem:
             _R.MAV_MISSION_UNSUPPORTED,
         )
     positioned = cmd in NAV_COMMANDS and cmd not in _NO_POSITION
-    located = cmd in _LOCATION_DO or (
-        cmd in _ROI_MODE and _finite(it.param1) and int(it.param1) == _C.MAV_ROI_LOCATION
-    )
-    if positioned or located:
-        if it.frame not in GLOBAL_FRAMES:
-            raise MissionError(
-                i,
-                f"{name} in unsupported frame {frame_name(it.frame)} ({it.frame}); "
-                "expected GLOBAL (0), GLOBAL_RELATIVE_ALT (3), GLOBAL_INT (5) or "
-                "GLOBAL_RELATIVE_ALT_INT (6)",
-                _R.MAV_MISSION_UNSUPPORTED_FRAME,
-            )
-    elif it.frame not in GLOBAL_FRAMES and it.frame != mavlink.MAV_FRAME_MISSION:
-        raise MissionError(
-            i,
-            f"{name} in unsupported frame {frame_name(it.frame)} ({it.frame})",
-            _R.MAV_MISSION_UNSUPPORTED_FRAME,
-        )
+    _check_frame(it, i, name)
+    located = cmd in _LOCATION_DO or (cmd in _ROI_MODE and it.frame in GLOBAL_FRAMES
+                                      and int(it.param1) == _C.MAV_ROI_LOCATION)
     for k, v in enumerate((it.param1, it.param2, it.param3, it.param4)):
         if not isinstance(v, int | float) or isinstance(v, bool):
             raise MissionError(i, f"{name}: param{k + 1} is {v!r}, not a number", _PARAM_RESULT[k])
@@ -490,17 +536,6 @@ def _validate_do_params(it: MissionItem, i: int, name: str) -> None:
         # mavsitl shows 16 AUX outputs, and a negative pulse width is no PWM.
         need(1, "servo", integer(it.param1, 0, 15), "is not an output number (0..15)")
         need(2, "PWM", _finite(it.param2) and 0 <= it.param2 <= 2500, "is not a pulse width (0..2500 µs)")
-    elif cmd in _ROI_MODE:
-        modes = (_C.MAV_ROI_NONE, _C.MAV_ROI_WPNEXT, _C.MAV_ROI_WPINDEX, _C.MAV_ROI_LOCATION)
-        need(1, "ROI mode", integer(it.param1, 0, 4) and int(it.param1) in modes,
-             "is not NONE (0), WPNEXT (1), WPINDEX (2) or LOCATION (3)")
-        if int(it.param1) == _C.MAV_ROI_LOCATION and it.frame not in GLOBAL_FRAMES:
-            raise MissionError(i, f"{name}: ROI LOCATION in frame {frame_name(it.frame)} ({it.frame}) "
-                               "holds no location; expected a GLOBAL frame", _R.MAV_MISSION_UNSUPPORTED_FRAME)
-        if int(it.param1) != _C.MAV_ROI_LOCATION and it.frame in GLOBAL_FRAMES:
-            # PX4 takes only LOCATION (3) and NONE (0) in a global frame.
-            need(1, "ROI mode", int(it.param1) == _C.MAV_ROI_NONE,
-                 "in a GLOBAL frame must be NONE (0) or LOCATION (3)")
     elif cmd == _C.MAV_CMD_DO_MOUNT_CONTROL:
         for k, label in ((1, "pitch"), (2, "roll"), (3, "yaw")):
             need(k, label, _nan_or_finite(p[k - 1]), "is not an angle in degrees (NaN: unchanged)")
@@ -831,7 +866,11 @@ def load_wpl(path: str | Path, *, first_is_home: bool = False) -> list[MissionIt
     """A QGC WPL 110 text file (tab-separated: seq current frame command p1..p4 lat lon alt autocontinue).
 
     Items are taken as PX4 numbers them (seq 0 is the first item); files written for ArduPilot carry
-    the home position as item 0, which ``first_is_home=True`` drops (and renumbers the rest).
+    the home position as item 0, which ``first_is_home=True`` drops (and renumbers the rest). A row of
+    an item PX4 takes only in MAV_FRAME_MISSION (a DO_ item, DO_JUMP, RTL) in a global frame, as
+    ArduPilot's ground stations write them, is read in MAV_FRAME_MISSION, its lat / lon as params 5 / 6;
+    a ``.plan`` keeps the frame it states (QGroundControl writes 2 for these items, and uploads what
+    the file says), so such an item there is refused as PX4 refuses it.
     """
     p = Path(path)
     try:
@@ -858,6 +897,11 @@ def load_wpl(path: str | Path, *, first_is_home: bool = False) -> list[MissionIt
     for i, (_seq, cur, frame, cmd, p1, p2, p3, p4, lat, lon, alt, ac) in enumerate(rows):
         if cmd == mavlink.MAV_CMD_DO_JUMP and first_is_home:
             p1 -= 1
+        if frame in GLOBAL_FRAMES and cmd in MISSION_FRAME_COMMANDS and cmd not in GLOBAL_FRAME_COMMANDS:
+            # Mission Planner and MAVProxy files written for ArduPilot (which ignores a DO_ item's
+            # frame) carry DO_ / RTL rows in frame 0 or 3; PX4 takes these only in MAV_FRAME_MISSION,
+            # and what the row holds in its lat / lon columns are params 5 and 6, so it is read as one.
+            frame = mavlink.MAV_FRAME_MISSION
         if frame in GLOBAL_FRAMES:
             x, y = _deg_e7_or_nan(lat), _deg_e7_or_nan(lon)
         else:

@@ -276,3 +276,107 @@ def test_wpl_with_home_item_and_errors(tmp_path):
     p.write_text("QGC WPL 110\n0\t0\t3\t16\t0\n")
     with pytest.raises(MissionError, match="line 2: expected 12 fields, got 5"):
         load_wpl(p)
+
+
+_REL_INT, _MIS = R.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, R.MAV_FRAME_MISSION
+_NO_FRAME = R.MAV_MISSION_UNSUPPORTED_FRAME
+_LAT, _LON = 473977420, 85455940
+
+
+@pytest.mark.parametrize(
+    "frame,command,params,result",
+    [
+        # PX4's parse_mavlink_mission_item (mavlink_mission.cpp, main 002f10c and v1.13 46ef517): the
+        # global-frame switch has only the items with a location; DO_ items, DO_JUMP and RTL are in the
+        # MAV_FRAME_MISSION switch only, so in a global frame they fall to its default: UNSUPPORTED.
+        (_REL_INT, R.MAV_CMD_DO_CHANGE_SPEED, (1, 5, -1, 0), R.MAV_MISSION_UNSUPPORTED),
+        (R.MAV_FRAME_GLOBAL, R.MAV_CMD_DO_CHANGE_SPEED, (1, 5, -1, 0), R.MAV_MISSION_UNSUPPORTED),
+        (_REL_INT, R.MAV_CMD_NAV_RETURN_TO_LAUNCH, (0, 0, 0, 0), R.MAV_MISSION_UNSUPPORTED),
+        (R.MAV_FRAME_GLOBAL_INT, R.MAV_CMD_NAV_RETURN_TO_LAUNCH, (0, 0, 0, 0), R.MAV_MISSION_UNSUPPORTED),
+        (_REL_INT, R.MAV_CMD_DO_DIGICAM_CONTROL, (0, 0, 0, 0), R.MAV_MISSION_UNSUPPORTED),
+        (_REL_INT, R.MAV_CMD_DO_JUMP, (0, 1, 0, 0), R.MAV_MISSION_UNSUPPORTED),
+        (_REL_INT, R.MAV_CMD_DO_SET_ROI_NONE, (0, 0, 0, 0), R.MAV_MISSION_UNSUPPORTED),
+        # CONDITION_YAW, taken against PX4 (which has it in neither switch), only in MAV_FRAME_MISSION.
+        (_REL_INT, R.MAV_CMD_CONDITION_YAW, (90, 0, 0, 0), R.MAV_MISSION_UNSUPPORTED),
+        # The navigation items are in the global switch only: the MISSION one's default.
+        (_MIS, R.MAV_CMD_NAV_TAKEOFF, (0, 0, 0, 0), R.MAV_MISSION_UNSUPPORTED),
+        (_MIS, R.MAV_CMD_DO_SET_ROI_LOCATION, (0, 0, 0, 0), R.MAV_MISSION_UNSUPPORTED),
+        # ROI mode: LOCATION / NONE in a global frame, NONE / WPNEXT / WPINDEX in MISSION, else PARAM1.
+        (_MIS, R.MAV_CMD_DO_SET_ROI, (3, 0, 0, 0), R.MAV_MISSION_INVALID_PARAM1),
+        (_MIS, R.MAV_CMD_NAV_ROI, (4, 0, 0, 0), R.MAV_MISSION_INVALID_PARAM1),
+        (_REL_INT, R.MAV_CMD_DO_SET_ROI, (1, 0, 0, 0), R.MAV_MISSION_INVALID_PARAM1),
+        (_REL_INT, R.MAV_CMD_DO_SET_ROI, (2, 0, 0, 0), R.MAV_MISSION_INVALID_PARAM1),
+        # Neither branch's frame (TERRAIN and LOCAL ones included): UNSUPPORTED_FRAME, whatever the item.
+        (R.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT, R.MAV_CMD_NAV_WAYPOINT, (0, 0, 0, 0), _NO_FRAME),
+        (R.MAV_FRAME_GLOBAL_TERRAIN_ALT, R.MAV_CMD_DO_CHANGE_SPEED, (1, 5, -1, 0), _NO_FRAME),
+        (R.MAV_FRAME_LOCAL_NED, R.MAV_CMD_NAV_RETURN_TO_LAUNCH, (0, 0, 0, 0), _NO_FRAME),
+        (R.MAV_FRAME_LOCAL_ENU, R.MAV_CMD_DO_SET_ROI, (3, 0, 0, 0), _NO_FRAME),
+    ],
+)
+def test_each_command_is_taken_in_px4s_frames_only(frame, command, params, result):
+    glob = frame in (R.MAV_FRAME_GLOBAL, R.MAV_FRAME_GLOBAL_INT, _REL_INT)
+    it = MissionItem(0, frame, command, *params, _LAT if glob else 0, _LON if glob else 0, 10.0)
+    with pytest.raises(MissionError) as exc:
+        validate_mission([it])
+    assert exc.value.result == result and exc.value.index == 0
+
+
+@pytest.mark.parametrize(
+    "frame,command,params",
+    [
+        (_MIS, R.MAV_CMD_NAV_RETURN_TO_LAUNCH, (0, 0, 0, 0)),
+        (_MIS, R.MAV_CMD_DO_SET_ROI, (0, 0, 0, 0)),
+        (_MIS, R.MAV_CMD_DO_SET_ROI, (1, 0, 0, 0)),
+        (_MIS, R.MAV_CMD_DO_SET_ROI, (2, 0, 0, 0)),
+        (_REL_INT, R.MAV_CMD_DO_SET_ROI, (3, 0, 0, 0)),
+        (_REL_INT, R.MAV_CMD_NAV_ROI, (0, 0, 0, 0)),
+        (_REL_INT, R.MAV_CMD_DO_SET_ROI_LOCATION, (0, 0, 0, 0)),
+        (R.MAV_FRAME_GLOBAL, R.MAV_CMD_CONDITION_GATE, (0, 0, 0, 0)),
+        (_MIS, R.MAV_CMD_CONDITION_YAW, (90, 0, 0, 0)),
+    ],
+)
+def test_the_items_px4_takes_in_a_frame_are_taken(frame, command, params):
+    """The other side of the table above: each in the branch of PX4's switch that has it."""
+    glob = frame != _MIS
+    it = MissionItem(0, frame, command, *params, _LAT if glob else 0, _LON if glob else 0, 10.0)
+    assert validate_mission([it]) == [it]
+
+
+def test_wpl_do_and_rtl_rows_in_a_global_frame_load_in_the_mission_frame(tmp_path):
+    """Mission Planner / MAVProxy files for ArduPilot write DO_ and RTL rows in frame 3 or 0; PX4 takes
+    them only in MAV_FRAME_MISSION, so they are read in it, the lat / lon columns as params 5 / 6
+    unscaled (DO_DIGICAM_CONTROL's shoot = 1 stays 1, not 1e7); the waypoint keeps its frame."""
+    p = tmp_path / "ap.waypoints"
+    p.write_text(
+        "QGC WPL 110\n"
+        "0\t1\t0\t16\t0\t0\t0\t0\t47.3977\t8.5456\t488\t1\n"
+        "1\t0\t3\t22\t0\t0\t0\t0\t0\t0\t10\t1\n"
+        "2\t0\t3\t178\t1\t5\t-1\t0\t0\t0\t0\t1\n"
+        "3\t0\t0\t203\t0\t0\t0\t0\t1\t0\t0\t1\n"
+        "4\t0\t3\t16\t0\t0\t0\t0\t47.398\t8.546\t10\t1\n"
+        "5\t0\t3\t177\t4\t1\t0\t0\t0\t0\t0\t1\n"
+        "6\t0\t3\t20\t0\t0\t0\t0\t0\t0\t0\t1\n"
+    )
+    items = load_wpl(p, first_is_home=True)
+    assert [(it.frame, it.command) for it in items] == [
+        (R.MAV_FRAME_GLOBAL_RELATIVE_ALT, 22), (_MIS, 178), (_MIS, 203),
+        (R.MAV_FRAME_GLOBAL_RELATIVE_ALT, 16), (_MIS, 177), (_MIS, 20),
+    ]
+    assert (items[2].x, items[2].y) == (1.0, 0.0) and items[4].param1 == 3.0  # row 4 → seq 3
+    assert items[3].x == 473980000
+
+
+def test_plan_do_item_in_a_global_frame_is_refused_as_px4_refuses_it(tmp_path):
+    """QGroundControl writes frame 2 for the items without a location and uploads the frame its plan
+    states; a DO_CHANGE_SPEED stored with frame 3 is what PX4 answers MAV_MISSION_UNSUPPORTED."""
+    doc = {"fileType": "Plan", "version": 1, "mission": {"items": [
+        {"type": "SimpleItem", "command": 22, "frame": 3, "doJumpId": 1,
+         "params": [0, 0, 0, None, 0, 0, 10], "autoContinue": True},
+        {"type": "SimpleItem", "command": 178, "frame": 3, "doJumpId": 2,
+         "params": [1, 5, -1, 0, 0, 0, 0], "autoContinue": True},
+    ]}}
+    p = tmp_path / "m.plan"
+    p.write_text(json.dumps(doc))
+    with pytest.raises(MissionError, match="DO_CHANGE_SPEED is not taken in frame") as exc:
+        load_plan(p)
+    assert exc.value.result == R.MAV_MISSION_UNSUPPORTED and exc.value.index == 1

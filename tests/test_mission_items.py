@@ -83,8 +83,10 @@ def test_a_mission_with_camera_gimbal_roi_servo_and_yaw_items_uploads_and_downlo
          m2.MAV_MISSION_INVALID_PARAM2, "PWM param2 = 3000.0 is not a pulse width"),
         (lambda mav: item(mav, 1, MIS, m2.MAV_CMD_DO_SET_SERVO, (2.5, 1500.0, 0.0, 0.0)),
          m2.MAV_MISSION_INVALID_PARAM1, "servo param1 = 2.5"),
+        # PX4's parse_mavlink_mission_item has DO_SET_ROI_LOCATION in its global-frame switch only, so
+        # in MAV_FRAME_MISSION it falls to that branch's default: MAV_MISSION_UNSUPPORTED.
         (lambda mav: item(mav, 1, MIS, m2.MAV_CMD_DO_SET_ROI_LOCATION, (0.0, 0.0, 0.0, 0.0), 1, 1, 0.0),
-         m2.MAV_MISSION_UNSUPPORTED_FRAME, "DO_SET_ROI_LOCATION in unsupported frame"),
+         m2.MAV_MISSION_UNSUPPORTED, "DO_SET_ROI_LOCATION is not taken in frame MAV_FRAME_MISSION"),
         (lambda mav: item(mav, 1, MIS, m2.MAV_CMD_DO_MOUNT_CONTROL, (0.0, 0.0, 0.0, 0.0), 0, 0, 9.0),
          m2.MAV_MISSION_INVALID_PARAM7, "mount mode z (param7) = 9.0"),
         (lambda mav: item(mav, 1, MIS, m2.MAV_CMD_DO_SET_CAM_TRIGG_DIST, (math.inf, 0.0, 0.0, 0.0)),

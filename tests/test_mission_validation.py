@@ -217,7 +217,8 @@ CASES = [
     ),
     ("unknown command", lambda gs: wp_int(gs, command=31000), R.MAV_MISSION_UNSUPPORTED),
     ("unknown command 65535", lambda gs: wp_int(gs, command=65535), R.MAV_MISSION_UNSUPPORTED),
-    ("waypoint in frame 2", lambda gs: wp_int(gs, frame=2), R.MAV_MISSION_UNSUPPORTED_FRAME),
+    # PX4 takes MAV_FRAME_MISSION, but NAV_WAYPOINT is not in that branch's switch: UNSUPPORTED.
+    ("waypoint in frame 2", lambda gs: wp_int(gs, frame=2), R.MAV_MISSION_UNSUPPORTED),
     (
         "waypoint local NED",
         lambda gs: wp_int(gs, frame=R.MAV_FRAME_LOCAL_NED),
