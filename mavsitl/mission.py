@@ -650,11 +650,13 @@ def load_plan(path: str | Path) -> list[MissionItem]:
                 i, f"{p}: item type {kind!r} is not supported; only SimpleItem and ComplexItem"
             )
     # QGroundControl resolves a DO_JUMP against the simple items' doJumpIds only; the items inside a
-    # Survey or CorridorScan (their doJumpId is their sequence number too) and a StructureScan (its
-    # number is its first item's: 1 + the seq here, QGroundControl's item 0 being the mission
-    # settings) are targets here as well where no simple item has the number.
+    # Survey or CorridorScan (their doJumpId is their sequence number too) are targets here as well
+    # where no simple item has the number. A StructureScan stores no items, so nothing in it has a
+    # doJumpId: a jump meant for it names no item, and is refused (as QGroundControl refuses it,
+    # "Could not find doJumpId") rather than guessed at.
     jump_ids: dict[int, int] = {}
     inner_ids: dict[int, int] = {}
+    scans: list[int] = []
     for seq, (i, where, it) in enumerate(flat):
         if isinstance(it, dict) and "doJumpId" in it:
             if not _finite(it["doJumpId"]):
@@ -664,7 +666,7 @@ def load_plan(path: str | Path) -> list[MissionItem]:
             else:
                 jump_ids[int(it["doJumpId"])] = seq
         elif where.startswith(STRUCTURE_SCAN + " item 0:"):
-            inner_ids.setdefault(seq + 1, seq)
+            scans.append(i)
     for k, seq in inner_ids.items():
         jump_ids.setdefault(k, seq)
     items = []
@@ -675,7 +677,12 @@ def load_plan(path: str | Path) -> list[MissionItem]:
             frame, cmd, pv, autocontinue = _simple_fields(p, i, where, it)
         if cmd == mavlink.MAV_CMD_DO_JUMP and _finite(pv[0]):
             if int(pv[0]) not in jump_ids:
-                raise MissionError(i, f"{p}: {where}DO_JUMP: target doJumpId {int(pv[0])} does not exist")
+                hint = (
+                    f" (a StructureScan, plan item {', '.join(map(str, scans))}, has no doJumpId to jump "
+                    "to; jump to a simple item before it)" if scans else ""
+                )
+                target = int(pv[0])
+                raise MissionError(i, f"{p}: {where}DO_JUMP: target doJumpId {target} does not exist{hint}")
             pv[0] = float(jump_ids[int(pv[0])])
         if frame in GLOBAL_FRAMES:
             x = _deg_e7_or_nan(pv[4])

@@ -292,14 +292,22 @@ def test_the_layers_are_counted_from_the_heights_as_qgroundcontrol_does_on_load(
         assert len(got) == 7 * expected + 4, (height, expected)
 
 
-def test_a_jump_to_a_structure_scan_targets_its_first_item(tmp_path):
+def test_a_jump_to_a_structure_scan_is_refused_naming_it(tmp_path):
+    """A StructureScan stores no items, so none has a doJumpId; QGroundControl's
+    MissionController::_loadJsonMissionFileV2 looks the target up among the simple items only and
+    fails the load with "Could not find doJumpId", so the jump is refused, not guessed at."""
     items = [
         simple(1, m2.MAV_CMD_NAV_TAKEOFF, REL, [0, 0, 0, None, 0, 0, 30]),
         structure(layers=1, height=14.0),
         simple(13, m2.MAV_CMD_DO_JUMP, MIS, [2, 2, 0, 0, 0, 0, 0]),
     ]
+    with pytest.raises(MissionError, match=r"mission item 2: .*DO_JUMP: target doJumpId 2 does not exist "
+                       r"\(a StructureScan, plan item 1, has no doJumpId"):
+        load_plan(write(tmp_path, plan(items)))
+    # A jump to the simple item before it loads: doJumpId 1 → seq 0.
+    items[2] = simple(13, m2.MAV_CMD_DO_JUMP, MIS, [1, 2, 0, 0, 0, 0, 0])
     got = load_plan(write(tmp_path, plan(items)))
-    assert len(got) == 1 + (4 + 3) + 4 + 1 and got[-1].param1 == 1.0
+    assert len(got) == 1 + (4 + 3) + 4 + 1 and (got[-1].param1, got[-1].param2) == (0.0, 2.0)
 
 
 def test_legacy_simple_items_with_a_coordinate_load_too(tmp_path):
