@@ -220,3 +220,12 @@ def test_payload_commands_outside_a_mission_act_as_the_items_do():
     assert pl.command(m2.MAV_CMD_DO_SET_SERVO, (1.0, 1500.0), **where) and pl.servo_pwm_us == {1: 1500}
     assert not pl.command(m2.MAV_CMD_CONDITION_YAW, (90.0, 0.0, 1.0, 0.0), **where)
     assert pl.trigger_count == 1
+
+
+@pytest.mark.parametrize("p3,photos", [(1.0, 1), (0.5, 1), (2.0, 1), (0.0, 0), (-1.0, 0), (math.nan, 0)])
+def test_trigger_distance_shoots_at_once_for_any_param3_above_0(p3, photos):
+    """PX4's camera_trigger schedules the immediate photo when cmd.param3 > 0.0f (not == 1); NaN is
+    not above 0."""
+    pl = Payload()
+    run(pl, do(1, m2.MAV_CMD_DO_SET_CAM_TRIGG_DIST, 10.0, 0.0, p3))
+    assert pl.trigger_count == photos and pl.trigger_distance_m == 10.0

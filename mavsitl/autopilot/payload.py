@@ -212,9 +212,11 @@ class Payload:
         if cmd == _C.MAV_CMD_DO_SET_CAM_TRIGG_DIST:
             self.trigger_distance_m = p1 if math.isfinite(p1) and p1 > 0 else 0.0
             # The distance counts from where the vehicle is when it is set (PX4's camera_trigger
-            # starts from the position it is switched on at), with a photo there if param3 is 1.
+            # starts from the position it is switched on at), with a photo there if param3 > 0
+            # (camera_trigger.cpp: "Trigger once immediately if param is set", cmd.param3 > 0.0f;
+            # NaN is not > 0).
             self._dist_ref = (float(lat_deg), float(lon_deg))
-            if p3 == 1:
+            if p3 > 0:
                 self.trigger(*where)
             return None
         if cmd == _C.MAV_CMD_DO_SET_CAM_TRIGG_INTERVAL:
