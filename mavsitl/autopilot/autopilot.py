@@ -289,6 +289,106 @@ def _dir_limits(
     return (vmax if math.isfinite(vmax) else 1.0), (amax if math.isfinite(amax) else 1.0)
 
 
+def _arc_acc(u1: np.ndarray, u2: np.ndarray, acc_xy: float, acc_z: float) -> float:
+    """The centripetal acceleration an arc from direction u1 to u2 may be flown at: the least, along the
+    arc, of the per-direction limit of its normal (acc_xy over its horizontal part, acc_z over its
+    vertical part, as the straight legs), times CORNER_ACC_SCALE.
+
+    The normal turns in the arc's plane, n(φ) = cos φ·n0 − sin φ·u1, so its vertical part is a sinusoid
+    in φ; the limit, min(acc_xy/|n_h|, acc_z/|n_z|), rises then falls with |n_z|, so its least is at
+    the least or the greatest |n_z| on the arc: at an end, at a zero crossing or at the sinusoid's peak.
+    """
+    n0 = u2 - float(np.dot(u1, u2)) * u1
+    nn = float(np.linalg.norm(n0))
+    if nn < 1e-9:
+        return CORNER_ACC_SCALE * acc_xy
+    n0 = n0 / nn
+    theta = math.acos(_clip(float(np.dot(u1, u2)), -1.0, 1.0))
+    za, zb = float(n0[2]), -float(u1[2])  # n_z(φ) = za·cos φ + zb·sin φ
+    zs = [abs(za), abs(za * math.cos(theta) + zb * math.sin(theta))]
+    for phi in (math.atan2(zb, za), math.atan2(-za, zb)):  # the peak and the zero crossing
+        for ph in (phi % math.pi, phi % math.pi + math.pi):
+            if ph <= theta:
+                zs.append(abs(za * math.cos(ph) + zb * math.sin(ph)))
+    amax = math.inf
+    for z in (min(zs), max(zs)):
+        h = math.sqrt(max(0.0, 1.0 - z * z))
+        if h > 1e-9:
+            amax = min(amax, acc_xy / h)
+        if z > 1e-9:
+            amax = min(amax, acc_z / z)
+    return CORNER_ACC_SCALE * amax
+
+
+def _plan_path(
+    a: np.ndarray,
+    pts: Sequence[np.ndarray],
+    acc_rads: Sequence[float],
+    v_xy: float,
+    v_up: float,
+    v_dn: float,
+    acc_xy: float,
+    acc_z: float,
+) -> tuple[float, float, float] | None:
+    """(d, speed, centripetal acceleration) of the corner at pts[0], flown from ``a`` through pts[1:] (the
+    last one stopped at), or None when pts[0] is stopped at.
+
+    Each corner as :class:`_Segment` plans it alone (d = the acceptance radius or half a leg, its leg
+    starting where the previous arc ends; PX4's corner speed at the arc's acceleration), then lowered
+    backwards so that every straight part can brake from the speed of the corner before it to the
+    speed of the one after it at the leg's acceleration: v_k ≤ sqrt(v_k+1² + 2·a·straight). PX4's
+    PositionSmoothing looks ahead the same way (its speed at the waypoint is also bounded by what the
+    next leg can brake to, TrajMath computeMaxSpeedFromDistance); without it a short leg after a
+    straight-on waypoint was entered at cruise and its arc flown at 19 m/s².
+    """
+    n = len(pts)
+    geo: list[tuple[float, float, float] | None] = []
+    s = np.asarray(a, dtype=float)
+    for k in range(n - 1):
+        b, c = np.asarray(pts[k], dtype=float), np.asarray(pts[k + 1], dtype=float)
+        vin, vout = b - s, c - b
+        full, lout = float(np.linalg.norm(vin)), float(np.linalg.norm(vout))
+        if full <= 1e-6 or lout <= 1e-6:
+            geo.append(None)
+            s = b
+            continue
+        u1, u2 = vin / full, vout / lout
+        # Half of either leg at most: the next corner's arc starts no earlier than this one's ends.
+        d = min(acc_rads[k], 0.5 * full, 0.5 * lout)
+        theta = math.acos(_clip(float(np.dot(u1, u2)), -1.0, 1.0))
+        lim = (v_xy, v_up, v_dn, acc_xy, acc_z)
+        v = min(_dir_limits(u1, *lim)[0], _dir_limits(u2, *lim)[0])
+        a_c = _arc_acc(u1, u2, acc_xy, acc_z)
+        if theta >= 1e-3:
+            v = min(v, math.sqrt(a_c * d / math.tan(0.5 * theta)))
+        if v < MIN_CORNER_SPEED_M_S or d <= 1e-3:
+            geo.append(None)
+            s = b
+            continue
+        geo.append((d, v, a_c))
+        s = b + d * u2
+    v_next = d_next = 0.0
+    first = None
+    for k in range(n - 2, -1, -1):
+        g = geo[k]
+        if g is None:
+            v_next = d_next = 0.0
+            first = None
+            continue
+        d, v, a_c = g
+        out = np.asarray(pts[k + 1], dtype=float) - np.asarray(pts[k], dtype=float)
+        lout = float(np.linalg.norm(out))
+        a_leg = _dir_limits(out / lout, v_xy, v_up, v_dn, acc_xy, acc_z)[1]
+        v = min(v, math.sqrt(v_next * v_next + 2.0 * a_leg * max(lout - d - d_next, 0.0)))
+        if v < MIN_CORNER_SPEED_M_S:
+            v_next = d_next = 0.0
+            first = None
+            continue
+        v_next, d_next = v, d
+        first = (d, v, a_c)
+    return first
+
+
 class _Corner:
     """The turn at a waypoint flown through: a circular arc tangent to the leg in (at p1) and the leg out
     (at p2), each ``d`` from the waypoint, d = the acceptance radius (or half a short leg).
@@ -351,6 +451,7 @@ class _Segment:
         v0: float = 0.0,
         corner_to: np.ndarray | None = None,
         acc_rad_m: float = 0.0,
+        ahead: Sequence[tuple[np.ndarray, float]] = (),
     ) -> None:
         self.a = np.array(a, dtype=float)
         self.b = np.array(b, dtype=float)
@@ -363,9 +464,14 @@ class _Segment:
         self.left_over_s = 0.0  # time past the handover to the successor, in the tick it happened
         self.v_end = 0.0
         self._amax_out_init = acc_xy
+        self.corner_acc = CORNER_ACC_SCALE * acc_xy
+        # What the corner was planned from, for a restart towards the same waypoint (estimator reset).
+        self.plan = (corner_to, acc_rad_m, tuple(ahead))
         if corner_to is not None and full > 1e-6:
             to = np.asarray(corner_to, dtype=float)
-            self._plan_corner(to, full, v_xy, v_up, v_dn, acc_xy, acc_z, acc_rad_m)
+            if not ahead or float(np.max(np.abs(np.asarray(ahead[0][0], dtype=float) - to))) > 1e-9:
+                ahead = ((to, 0.0),)  # only the next leg's end is known: stopped at there
+            self._plan_corner(to, v_xy, v_up, v_dn, acc_xy, acc_z, acc_rad_m, ahead)
         self.length = full if self.corner is None else float(np.dot(self.corner.p1 - self.a, self.dir))
         self.s = 0.0
         self.sd = min(max(v0, 0.0), self.vmax)
@@ -380,24 +486,17 @@ class _Segment:
         self._a3 = tuple(self.a.tolist())
         self._dir3 = tuple(self.dir.tolist())
 
-    def _plan_corner(self, c, full, v_xy, v_up, v_dn, acc_xy, acc_z, acc_rad_m) -> None:
-        out = c - self.b
-        lout = float(np.linalg.norm(out))
-        if lout <= 1e-6:
+    def _plan_corner(self, c, v_xy, v_up, v_dn, acc_xy, acc_z, acc_rad_m, ahead) -> None:
+        plan = _plan_path(self.a, [self.b, *(q for q, _ in ahead)], [acc_rad_m, *(r for _, r in ahead)],
+                          v_xy, v_up, v_dn, acc_xy, acc_z)
+        if plan is None:
             return
-        u2 = out / lout
-        # Half of either leg at most: the next corner's arc starts no earlier than this one's ends.
-        d = min(acc_rad_m, 0.5 * full, 0.5 * lout)
-        theta = math.acos(_clip(float(np.dot(self.dir, u2)), -1.0, 1.0))
-        v_out, a_out = _dir_limits(u2, v_xy, v_up, v_dn, acc_xy, acc_z)
-        v = min(self.vmax, v_out)
-        if theta >= 1e-3:
-            v = min(v, math.sqrt(CORNER_ACC_SCALE * acc_xy * d / math.tan(0.5 * theta)))
-        if v < MIN_CORNER_SPEED_M_S or d <= 1e-3:
-            return
+        d, v, a_c = plan
+        u2 = (c - self.b) / float(np.linalg.norm(c - self.b))
         self.corner = _Corner(self.b, self.dir, u2, d, v, c)
+        self.corner_acc = a_c
         self.v_end = v
-        self._amax_out_init = a_out
+        self._amax_out_init = _dir_limits(u2, v_xy, v_up, v_dn, acc_xy, acc_z)[1]
 
     def set_speed(self, v_xy: float, v_up: float, v_dn: float) -> None:
         self.vmax = _dir_limits(self.dir, v_xy, v_up, v_dn, 1.0, 1.0)[0]
@@ -442,8 +541,18 @@ class _Segment:
                         dt = min(dt, over / self.sd) if self.sd > 1e-6 else 0.0
                         self.s = self.length
                         v = self.sd
-                        if self.corner.speed < v <= self.corner.speed + self.amax * dt:
-                            v = self.corner.speed  # within a tick's braking of it: the arc's own speed
+                        c = self.corner
+                        if c.speed < v <= c.speed + self.amax * dt:
+                            v = c.speed  # within a tick's braking of it: the arc's own speed
+                        elif v > c.speed and c.radius != math.inf:
+                            # Too fast for the arc planned (a segment started faster than its straight
+                            # part can brake from: after a restart): a wider arc, R = v²/a, tangent to the
+                            # leg in here, turning as much, so that the acceleration stays a; it ends
+                            # beside the next leg, which the successor then flies to its end.
+                            u1 = self.dir
+                            theta = math.acos(_clip(float(np.dot(u1, c.u2)), -1.0, 1.0))
+                            d = v * v / self.corner_acc * math.tan(0.5 * theta)
+                            self.corner = _Corner(c.p1 + d * u1, u1, c.u2, d, v, c.to)
                         self._v = max(v, 1e-3)
                         self._piece = piece = 1
                 # The profile's own acceleration: the last tick's snap to the end speed is no feed-forward.
@@ -822,7 +931,11 @@ class Autopilot:
                 acc_z=p.MPC_ACC_UP_MAX * 0.5,
             )
         else:
-            self._start_goto(target, self._goto_yaw, keep_yaw=True)
+            # Towards the same waypoint flown through as planned (the next leg, the look-ahead): a
+            # restart without them stopped there, 0.35 m/s where the corner is flown at 2.45.
+            corner_to, acc_rad_m, ahead = seg.plan
+            self._start_goto(target, self._goto_yaw, keep_yaw=True, corner_to=corner_to,
+                             acc_rad_m=acc_rad_m, ahead=ahead)
 
     def local_position_ok(self) -> tuple[bool, str]:
         """PX4 commander's local position validity (with the reason when not), as last evaluated."""
@@ -1801,51 +1914,15 @@ class Autopilot:
         """Begin (or resume) the current item; DO_ items are executed on the spot."""
         self.mission_state = MissionState.ACTIVE
         p = self.params.values
-        for _ in range(len(self.mission) + 1):
-            if self.mission_current >= len(self.mission):
-                self.mission_state = MissionState.COMPLETE
-                self._event(SEV_INFO, "Mission finished, loitering")
-                self.mode = FlightMode.AUTO_LOITER
-                if not self.landed and self._phase != _Phase.HOLD:
-                    self._enter_hold_here()
-                # Holding at the last waypoint already: stay there (PX4 loiters at the last setpoint).
-                return
-            it = self.mission[self.mission_current]
-            if it.command == mavlink.MAV_CMD_DO_CHANGE_SPEED:
-                # The link validates uploads; a mission set in code may still hold anything, and a bad
-                # item is skipped with a warning rather than stopping the flight.
-                kind = it.param1 if math.isfinite(it.param1) else -1.0
-                speed = it.param2 if math.isfinite(it.param2) else -1.0
-                try:
-                    if int(kind) in (0, 1, 2, 3):
-                        r = self.change_speed(speed, int(kind))
-                        if not r.accepted:
-                            raise ValueError(r.reason)
-                except ValueError as exc:
-                    self._event(SEV_WARNING, f"Mission item {it.seq}: speed not changed ({exc})"[:50])
-                self._reached(it.seq)
-                self.mission_current += 1
-                continue
-            if not it.is_nav and it.command != mavlink.MAV_CMD_DO_JUMP:
-                # The camera, mount and servo items (and the skipped ones' warning): done on the spot.
-                self._payload_item(it)
-                self._reached(it.seq)
-                self.mission_current += 1
-                continue
-            if it.command == mavlink.MAV_CMD_DO_JUMP:
-                target, repeat = int(it.param1), int(it.param2)
-                done = self._jump_counts.get(it.seq, 0)
-                if repeat < 0 or done < repeat:
-                    self._jump_counts[it.seq] = done + 1
-                    self.mission_current = target
-                    # Restart the jump counters of the jumps inside the loop (nested loops).
-                    for s in list(self._jump_counts):
-                        if target <= s < it.seq:
-                            del self._jump_counts[s]
-                else:
-                    self.mission_current += 1
-                continue
-            break
+        self.mission_current = self._next_nav_item(self.mission_current, self._jump_counts, self._do_item)
+        if self.mission_current >= len(self.mission):
+            self.mission_state = MissionState.COMPLETE
+            self._event(SEV_INFO, "Mission finished, loitering")
+            self.mode = FlightMode.AUTO_LOITER
+            if not self.landed and self._phase != _Phase.HOLD:
+                self._enter_hold_here()
+            # Holding at the last waypoint already: stay there (PX4 loiters at the last setpoint).
+            return
         leg = self._legs[self.mission_current]
         self._item_state = "fly"
         self._item_t_us = self.t_us
@@ -1877,43 +1954,96 @@ class Autopilot:
             self._item_state = "implicit_takeoff"
         else:
             target = leg.target_ned.copy() if leg.target_ned is not None else est.p_ned_m.copy()
-            to = self._flythrough_to(leg)
-            self._start_goto(target, leg.yaw_rad, corner_to=to, acc_rad_m=leg.acceptance_m)
+            self._goto_leg(target, leg)
 
-    def _flythrough_to(self, leg: _Leg) -> np.ndarray | None:
-        """The end of the leg after ``leg`` if ``leg``'s waypoint is flown through, else None (stop there).
+    def _next_nav_item(self, i: int, jumps: dict[int, int], visit=None) -> int:
+        """The index of the first navigation item at or after ``i``, the DO_JUMPs followed as they run
+        (their counters in ``jumps`` counted, the counters of the jumps inside a loop jumped back over
+        restarted: nested loops), ``visit`` called on each other item passed; len(mission) at the end.
 
-        PX4 (Mission::setActiveMissionItems) gives the flight task the next position item, which it flies
-        through the current one towards, unless a multicopter is to brake for a hold time (or an item
-        that waits); the next position item is found following the DO_JUMPs as they would run
-        (MissionBase::getNonJumpItem, the counters left as they are). mavsitl flies through towards a
-        waypoint or a loiter; not into a takeoff, a landing (flown as PX4's move-to-land, level, then
-        down) or a return, whose legs start from a stop.
+        The one walk the mission runs (on ``self._jump_counts``, executing the DO_ items) and the
+        fly-through looks ahead with (on a copy): a corner turns onto the leg that is then flown.
         """
-        if leg.hold_s > 0.0 or leg.target_ned is None or leg.command in _STOP_COMMANDS:
-            return None
-        jumps = dict(self._jump_counts)
-        i = self.mission_current + 1
-        for _ in range(2 * len(self.mission) + 2):
-            if i >= len(self.mission):
-                return None
+        n = len(self.mission)
+        # A jump loop with no navigation item in it would never end: bounded (each pass through a
+        # repeated jump counts; 64 passes per item is past any mission a GCS uploads).
+        for _ in range(64 * (n + 1)):
+            if i >= n:
+                return n
             it = self.mission[i]
             if it.command == mavlink.MAV_CMD_DO_JUMP:
+                target, repeat = int(it.param1), int(it.param2)
                 done = jumps.get(it.seq, 0)
-                if int(it.param2) < 0 or done < int(it.param2):
+                if repeat < 0 or done < repeat:
                     jumps[it.seq] = done + 1
-                    i = int(it.param1)
+                    # Restart the jump counters of the jumps inside the loop (nested loops).
+                    for s in list(jumps):
+                        if target <= s < it.seq:
+                            del jumps[s]
+                    i = target
                 else:
                     i += 1
                 continue
             if not it.is_nav:
+                if visit is not None:
+                    visit(it)
                 i += 1
                 continue
+            return i
+        return n
+
+    def _do_item(self, it: MissionItem) -> None:
+        """Execute a DO_ item on the spot (the mission passes it on its way to the next NAV item)."""
+        if it.command == mavlink.MAV_CMD_DO_CHANGE_SPEED:
+            # The link validates uploads; a mission set in code may still hold anything, and a bad
+            # item is skipped with a warning rather than stopping the flight.
+            kind = it.param1 if math.isfinite(it.param1) else -1.0
+            speed = it.param2 if math.isfinite(it.param2) else -1.0
+            try:
+                if int(kind) in (0, 1, 2, 3):
+                    r = self.change_speed(speed, int(kind))
+                    if not r.accepted:
+                        raise ValueError(r.reason)
+            except ValueError as exc:
+                self._event(SEV_WARNING, f"Mission item {it.seq}: speed not changed ({exc})"[:50])
+        else:
+            # The camera, mount and servo items (and the skipped ones' warning): done on the spot.
+            self._payload_item(it)
+        self._reached(it.seq)
+
+    def _flythrough_path(self, leg: _Leg) -> tuple[tuple[np.ndarray, float], ...]:
+        """The waypoints flown through after ``leg``'s, each with its acceptance radius, the last one
+        stopped at; empty if ``leg``'s waypoint is stopped at.
+
+        PX4 (Mission::setActiveMissionItems) gives the flight task the next position item, which it flies
+        through the current one towards, unless a multicopter is to brake for a hold time (or an item
+        that waits); the next position item is found following the DO_JUMPs as they would run. mavsitl
+        flies through towards a waypoint or a loiter; not into a takeoff, a landing (flown as PX4's
+        move-to-land, level, then down) or a return, whose legs start from a stop. The path goes on
+        (the corner speeds planned so that every leg can brake to the next corner's) for twice the
+        distance to stop from the fastest speed, or 32 waypoints.
+        """
+        if leg.hold_s > 0.0 or leg.target_ned is None or leg.command in _STOP_COMMANDS:
+            return ()
+        p = self.params.values
+        v = max(self.cruise_speed_m_s, self.climb_speed_m_s, self.descent_speed_m_s)
+        horizon = v * v / min(p.MPC_ACC_HOR, 0.5 * p.MPC_ACC_UP_MAX) + 1.0
+        jumps = dict(self._jump_counts)
+        path: list[tuple[np.ndarray, float]] = []
+        prev, dist = leg.target_ned, 0.0
+        i = self.mission_current + 1
+        while len(path) < 32 and dist < horizon:
+            i = self._next_nav_item(i, jumps)
             nxt = self._legs.get(i)
             if nxt is None or nxt.target_ned is None or nxt.command in _NOT_FLOWN_INTO:
-                return None
-            return nxt.target_ned.copy()
-        return None
+                break
+            path.append((nxt.target_ned.copy(), nxt.acceptance_m))
+            dist += float(np.linalg.norm(nxt.target_ned - prev))
+            prev = nxt.target_ned
+            if nxt.hold_s > 0.0 or nxt.command in _STOP_COMMANDS:
+                break
+            i += 1
+        return tuple(path)
 
     def _payload_where(self) -> dict:
         est = self.estimate
@@ -1973,15 +2103,19 @@ class Autopilot:
                 # Flown through: inside the acceptance radius, no hold, the next item at once (PX4). PX4
                 # declares the reach on entering the radius; mavsitl when the setpoint is past the middle
                 # of its arc as well (the same trajectory, the reach up to half an arc later): on the
-                # radius' edge the estimate's error decides whether the vehicle really was inside. One
-                # that lags its corner so much that the setpoint is through the arc before it is inside
-                # counts as having passed: the setpoint is on the next leg already.
-                if inside and seg.past_corner_middle or seg.exited:
+                # radius' edge the estimate's error decides whether the vehicle really was inside.
+                if inside and seg.past_corner_middle:
                     self._reached(leg.seq)
                     self.reached_log.append((leg.seq, t, math.hypot(d[0], d[1])))
                     self.mission_current += 1
                     self._item_state = "start"
                     self._start_mission_item()
+                elif seg.exited:
+                    # The setpoint is through the arc and the vehicle lags outside the radius (a strong
+                    # wind): PX4 never reports a waypoint outside its acceptance radius, its navigator
+                    # keeps it the current item, and the trajectory goes to it until the vehicle is
+                    # inside. So the waypoint is flown to and stopped at, reached once inside.
+                    self._start_goto(target, leg.yaw_rad, keep_yaw=True)
                 return
             seg_done = seg is None or seg.done
             if seg_done and inside:
@@ -2000,8 +2134,14 @@ class Autopilot:
 
     def _start_mission_item_after_takeoff(self, leg: _Leg) -> None:
         target = leg.target_ned.copy() if leg.target_ned is not None else self.estimate.p_ned_m.copy()
-        self._start_goto(target, leg.yaw_rad, corner_to=self._flythrough_to(leg), acc_rad_m=leg.acceptance_m)
+        self._goto_leg(target, leg)
         self._item_state = "fly"
+
+    def _goto_leg(self, target: np.ndarray, leg: _Leg) -> None:
+        """Fly to a mission waypoint, through it when the mission goes on (see :meth:`_flythrough_path`)."""
+        path = self._flythrough_path(leg)
+        self._start_goto(target, leg.yaw_rad, corner_to=path[0][0] if path else None,
+                         acc_rad_m=leg.acceptance_m, ahead=path)
 
     def _advance(self, leg: _Leg) -> None:
         self._reached(leg.seq)
@@ -2085,6 +2225,7 @@ class Autopilot:
         keep_yaw: bool = False,
         corner_to: np.ndarray | None = None,
         acc_rad_m: float = 0.0,
+        ahead: Sequence[tuple[np.ndarray, float]] = (),
     ) -> None:
         """Fly to ``target``; with ``corner_to`` (the next leg's end) fly through it (see :class:`_Segment`).
 
@@ -2119,6 +2260,7 @@ class Autopilot:
             v0=v0,
             corner_to=corner_to,
             acc_rad_m=acc_rad_m,
+            ahead=ahead,
         )
         if chain is not None:
             chain.successor = seg
