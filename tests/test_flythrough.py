@@ -27,19 +27,27 @@ def _corner_speed(turn_rad: float, d: float) -> float:
     return min(CRUISE, math.sqrt(CORNER_ACC_SCALE * ACC * d * math.tan(alpha / 2.0)))
 
 
-def _fly(points_ne, *, acceptance_m: float, holds=None, max_s: float = 200.0):
-    """Take off to ALT_M, then a mission through ``points_ne`` (m north, east of home) on the truth.
+def _fly(points_ne, *, acceptance_m: float, holds=None, max_s: float = 200.0, wind=None, params=None,
+         jumps=None, hook=None):
+    """Take off to ALT_M, then a mission through ``points_ne`` (m north, east of home, and the altitude
+    above home where a point has a third number) on the truth.
 
+    ``jumps``: {index in points_ne: (target index, repeat)}, a DO_JUMP inserted after that waypoint
+    (the targets counted in the mission's items); ``hook(sim)`` runs every step during the mission.
     Returns (ap, rec, t_start_us): rec rows are (t_us, truth p, truth v, setpoint p, v, a)."""
-    sim = Simulator.from_options(airframe="iris", seed=3, log_rate_hz=0, truth=True,
-                                 params={"MIS_TAKEOFF_ALT": ALT_M})
+    sim = Simulator.from_options(airframe="iris", seed=3, log_rate_hz=0, truth=True, wind=wind,
+                                 params={"MIS_TAKEOFF_ALT": ALT_M, **(params or {})})
     ap = sim.autopilot
     holds = holds or {}
+    jumps = jumps or {}
     items = []
-    for k, (n, e) in enumerate(points_ne):
-        lat, lon, _ = ap.frame.to_geodetic(n, e, -ALT_M)
-        items.append(MissionItem.waypoint(k, lat, lon, ALT_M, hold_s=holds.get(k, 0.0),
+    for k, pt in enumerate(points_ne):
+        alt = pt[2] if len(pt) > 2 else ALT_M
+        lat, lon, _ = ap.frame.to_geodetic(pt[0], pt[1], -alt)
+        items.append(MissionItem.waypoint(len(items), lat, lon, alt, hold_s=holds.get(k, 0.0),
                                           acceptance_radius_m=acceptance_m))
+        if k in jumps:
+            items.append(MissionItem.jump(len(items), *jumps[k]))
     assert ap.load_mission(items).accepted
     sim.run(predicate=lambda s: ap.status.prearm_ok, max_us=30_000_000)
     assert ap.takeoff(ALT_M).accepted and ap.arm().accepted
@@ -53,9 +61,11 @@ def _fly(points_ne, *, acceptance_m: float, holds=None, max_s: float = 200.0):
             rec.append((s.t_us, *s.vehicle.p_ned_m, *s.vehicle.v_ned_m_s, *sp))
 
     sim.on_step.append(sample)
+    if hook is not None:
+        sim.on_step.append(hook)
     t_start = sim.t_us
     assert ap.start_mission().accepted
-    last = len(points_ne) - 1
+    last = len(items) - 1
     sim.run(predicate=lambda s: any(seq == last for seq, _, _ in ap.reached_log),
             max_us=sim.t_us + int(max_s * 1e6))
     sim.run(until_us=sim.t_us + 2_000_000)
@@ -214,3 +224,144 @@ def test_a_near_reversal_is_stopped_at():
     # sqrt(3·2·tan(1°)) = 0.32 m/s: below the fly-through minimum, so a stop at b as before.
     assert _corner_speed(math.radians(178), d) < 0.5
     assert seg.corner is None and seg.length == pytest.approx(30.0)
+
+
+def _check_limits_and_passes(ap, rec, pts, acceptance_m):
+    """Setpoint acceleration within MPC_ACC_HOR (5 % for the ticks joining a straight and an arc) and
+    the vehicle (truth) inside the acceptance radius of every waypoint, each reached from inside."""
+    sa = rec[:, 13:16]
+    assert np.nanmax(np.hypot(sa[:, 0], sa[:, 1])) <= 1.05 * ACC
+    p = rec[:, 1:4]
+    for n, e in pts:
+        assert np.min(np.hypot(p[:, 0] - n, p[:, 1] - e)) <= acceptance_m, (n, e)
+    assert [q for q, _, _ in ap.reached_log] == list(range(len(pts)))
+    assert max(dd for _, _, dd in ap.reached_log) <= acceptance_m
+
+
+def test_a_short_leg_after_a_straight_on_waypoint_is_braked_for_before_it():
+    # (40, 0) straight on, then a 4 m leg into a 90° corner: that corner's arc (d = 1 m, half of what is
+    # left of the leg after the first arc) is flown at sqrt(a·d) = 1.73 m/s, so the straight-on waypoint
+    # at most at sqrt(1.73² + 2·a·(4 − 2 − 1)) = 3 m/s, not at cruise (then 19 m/s² on the arc).
+    pts = [(40.0, 0.0), (44.0, 0.0), (44.0, 40.0)]
+    ap, rec, _ = _fly(pts, acceptance_m=2.0)
+    _check_limits_and_passes(ap, rec, pts, 2.0)
+    sp = rec[:, 7:10]
+    i = int(np.argmin(np.hypot(sp[:, 0] - 40.0, sp[:, 1])))
+    assert np.hypot(*rec[i, 10:12]) == pytest.approx(math.sqrt(ACC * 1.0 + 2 * ACC * 1.0), rel=0.01)
+
+
+def test_a_zigzag_of_short_legs_keeps_to_the_acceleration_limit():
+    # 4 m legs at 90° after a straight-on waypoint: every corner at sqrt(a·2 m) = 2.45 m/s, with no straight
+    # between the arcs, so the straight-on one no faster either.
+    pts = [(30.0, 0.0), (34.0, 0.0), (34.0, 4.0), (38.0, 4.0), (38.0, 8.0), (42.0, 8.0), (42.0, 12.0),
+           (70.0, 12.0)]
+    ap, rec, _ = _fly(pts, acceptance_m=2.0)
+    _check_limits_and_passes(ap, rec, pts, 2.0)
+
+
+def test_a_corner_entered_too_fast_is_flown_wider_at_the_acceleration_limit():
+    # Only the next leg's end known (no look-ahead), 5 m/s at the start of a 2 m straight before a
+    # 1.73 m/s arc: it can brake to 3.9 m/s, and flies R = v²/a instead of R = 1 m.
+    kw = dict(v_xy=CRUISE, v_up=3.0, v_dn=1.5, acc_xy=ACC, acc_z=2.0)
+    b, c = np.array([4.0, 0.0, -10.0]), np.array([4.0, 40.0, -10.0])
+    seg = _Segment(np.array([2.0, 0.0, -10.0]), b, **kw, v0=5.0, corner_to=c, acc_rad_m=1.0)
+    S = C.empty_setpoint()
+    acc = []
+    while seg._piece < 2:
+        seg.step(DT, S)
+        acc.append(np.linalg.norm(S[C.S_ACC : C.S_ACC + 3]))
+    v_in = math.sqrt(5.0**2 - 2 * ACC * 1.0)
+    assert seg.corner.speed == pytest.approx(v_in, abs=2 * ACC * DT)
+    assert seg.corner.radius == pytest.approx(seg.corner.speed**2 / ACC, rel=1e-9)
+    assert max(acc) <= ACC * (1 + 1e-9)
+
+
+def test_an_estimator_reset_before_a_corner_keeps_the_flythrough():
+    pts = [(50.0, 0.0), (50.0, 50.0), (0.0, 50.0)]
+    done = []
+
+    def reset(s):
+        ap = s.autopilot
+        # An xy reset (no step) on leg 0's straight, 20 m before the corner, through the reset handler.
+        if not done and ap.mission_current == 0 and s.vehicle.p_ned_m[0] > 30.0:
+            ap.ekf.reset_count_xy += 1
+            ap.ekf.reset_delta_xy_m[:] = 0.0
+            ap._estimator_resets()
+            done.append(s.t_us)
+
+    ap, rec, _ = _fly(pts, acceptance_m=2.0, hook=reset)
+    assert done
+    vc = _corner_speed(math.pi / 2, 2.0)
+    sp = rec[:, 7:10]
+    i = int(np.argmin(np.hypot(sp[:, 0] - 50.0, sp[:, 1])))
+    assert np.hypot(*rec[i, 10:12]) == pytest.approx(vc, rel=0.01)
+    p, v = rec[:, 1:4], rec[:, 4:7]
+    near = np.hypot(p[:, 0] - 50.0, p[:, 1]) < 3.0
+    assert np.linalg.norm(v[near], axis=1).min() >= 0.95 * vc
+
+
+def test_a_corner_into_a_steep_climb_keeps_to_the_vertical_acceleration_limit():
+    # Level, then 20 m up over 4 m: the arc's normal is vertical at its start, so it is flown at
+    # MPC_ACC_UP_MAX/2 = 2 m/s², not MPC_ACC_HOR.
+    acc_z = 2.0
+    pts = [(30.0, 0.0, ALT_M), (34.0, 0.0, ALT_M + 20.0), (60.0, 0.0, ALT_M + 20.0)]
+    ap, rec, _ = _fly(pts, acceptance_m=2.0)
+    sa = rec[:, 13:16]
+    assert np.nanmax(np.abs(sa[:, 2])) <= 1.05 * acc_z
+    assert np.nanmax(np.hypot(sa[:, 0], sa[:, 1])) <= 1.05 * ACC
+    assert [q for q, _, _ in ap.reached_log] == [0, 1, 2]
+    kw = dict(v_xy=CRUISE, v_up=3.0, v_dn=1.5, acc_xy=ACC, acc_z=acc_z)
+    a, b, c = np.array([0.0, 0, -10]), np.array([30.0, 0, -10]), np.array([34.0, 0, -30])
+    seg = _Segment(a, b, **kw, corner_to=c, acc_rad_m=2.0)
+    assert seg.corner_acc == pytest.approx(acc_z, rel=1e-12)
+
+
+def test_a_lagging_vehicle_is_never_reported_at_a_waypoint_outside_its_radius():
+    # A 10 m/s wind from the west across the first leg and a slow position loop: the vehicle lags its
+    # corner's arc by more than the 1 m radius (reported at 2.3 m before). It flies to the waypoint.
+    acc = 1.0
+    pts = [(30.0, 0.0), (30.0, 30.0), (0.0, 30.0)]
+    ap, rec, _ = _fly(pts, acceptance_m=acc, wind={"speed_m_s": 10.0, "from_deg": 270.0},
+                      params={"MPC_XY_P": 0.2})
+    assert [q for q, _, _ in ap.reached_log] == [0, 1, 2]
+    t, p = rec[:, 0], rec[:, 1:4]
+    for seq, t_us, dd in ap.reached_log:
+        assert dd <= acc + 1e-9
+        i = int(np.argmin(np.abs(t - t_us)))
+        assert np.hypot(p[i, 0] - pts[seq][0], p[i, 1] - pts[seq][1]) <= acc + 0.05  # truth, ± a tick
+
+
+def test_a_nested_do_jump_mission_turns_each_corner_onto_the_leg_then_flown():
+    # 0 P0, 1 P1, 2 P2, 3 JUMP→1 ×1, 4 P4, 5 P5, 6 P6, 7 JUMP→3 ×1, 8 P8: flown P0 P1 P2 P1 P2 P4 P5 P6
+    # P1 P2 P4 P5 P6 P8; at the first P6 the outer jump restarts the inner one's counter, so the
+    # corner turns towards P1, not P4 (the look-ahead that kept the inner counter turned to P4).
+    pts = [(15.0, 0.0), (15.0, 15.0), (0.0, 15.0), (0.0, 30.0), (15.0, 45.0), (30.0, 30.0), (30.0, 0.0)]
+    jumps = {2: (1, 1), 5: (3, 1)}
+    changes = []
+
+    def watch(s):
+        seg = s.autopilot._segment
+        if not changes or changes[-1][0] is not seg:
+            changes.append((seg, seg.a.copy() if seg is not None else None))
+
+    ap, rec, t0 = _fly(pts, acceptance_m=2.0, jumps=jumps, hook=watch, max_s=300)
+    flown = [q for q, _, _ in ap.reached_log if ap.mission[q].command == 16]
+    assert flown == [0, 1, 2, 1, 2, 4, 5, 6, 1, 2, 4, 5, 6, 8]
+    # Every segment that turned a corner handed over to the leg its corner turned onto.
+    for (prev, _), (seg, _) in zip(changes[:-1], changes[1:], strict=True):
+        if prev is not None and prev.corner is not None:
+            assert prev.successor is seg
+            np.testing.assert_allclose(seg.b, prev.corner.to, atol=1e-9)
+    t_last = max(t for q, t, _ in ap.reached_log if q == 8)
+    m = (rec[:, 0] > t0) & (rec[:, 0] <= t_last)
+    sp, sv = rec[m, 7:10], rec[m, 10:13]
+    step_err = np.linalg.norm(np.diff(sp, axis=0) - 0.5 * (sv[1:] + sv[:-1]) * DT, axis=1)
+    assert step_err.max() < 1e-3
+    # Velocity: within a tick's acceleration (+ 10 % for the ticks that join a straight and an arc); a
+    # restart mid-arc would step it by the corner speed (~2 m/s). The stops (at P2, before the reversal
+    # to P1; at the end) snap the trapezoid's last ticks of braking to rest, v ≈ sqrt(2a·v·dt) = 2a·dt
+    # and up to a tick more with the tick's phase.
+    dv = np.linalg.norm(np.diff(sv, axis=0), axis=1)
+    stops = np.linalg.norm(sv[1:], axis=1) == 0.0
+    assert dv[~stops].max() <= 1.1 * ACC * DT
+    assert dv[stops].max() <= 3.0 * ACC * DT
