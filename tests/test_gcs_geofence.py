@@ -240,10 +240,14 @@ def test_inside_is_inclusion_and_not_exclusion_as_px4():
     # Without inclusion areas only the exclusions count; an empty fence contains everything.
     assert gf.fence_from_items(items[4:]).inside(LAT0 + 1.5 * D, LON0)
     assert gf.Geofence().inside(0.0, 0.0)
-    # Two inclusion areas: inside either one is inside.
+    # Two inclusion areas: inside means inside both (PX4 v1.15's isInsidePolygonOrCircle ANDs every
+    # area), so two disjoint circles contain no point, and two overlapping ones only their overlap.
     two = gf.fence_from_items([wire(0, gf.CIRCLE_INCLUSION, LAT0, LON0, 10.0),
                                wire(1, gf.CIRCLE_INCLUSION, LAT0 + D, LON0, 10.0)])
-    assert two.inside(LAT0 + D, LON0) and two.inside(LAT0, LON0) and not two.inside(LAT0 + 0.5 * D, LON0)
+    assert not any(two.inside(LAT0 + k * D, LON0) for k in (0.0, 0.5, 1.0))
+    lap = gf.fence_from_items([wire(0, gf.CIRCLE_INCLUSION, LAT0, LON0, 80.0),
+                               wire(1, gf.CIRCLE_INCLUSION, LAT0 + D, LON0, 80.0)])  # 111.2 m apart
+    assert lap.inside(LAT0 + 0.5 * D, LON0) and not lap.inside(LAT0, LON0) and not lap.inside(LAT0 + D, LON0)
 
 
 def test_a_concave_polygon_by_ray_casting():

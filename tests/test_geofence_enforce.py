@@ -49,22 +49,33 @@ def test_violations_max_distance_altitude_and_fence():
     assert not g.violations(empty, far + 10 * D, LON0, 1e4, max_hor_m=0.0, max_ver_m=0.0, **kw)  # 0: off
     got = g.violations(empty, LAT0, LON0, 50.01, max_hor_m=0, max_ver_m=50.0, **kw)
     assert got == g.Violations(max_alt=True)
-    assert not g.violations(empty, LAT0, LON0, 50.0, max_hor_m=0, max_ver_m=50.0, **kw)
+    # On the limit is a breach: PX4's isBelowMaxAltitude / isCloserThanMaxDistToHome are inside while
+    # d < limit.
+    got = g.violations(empty, LAT0, LON0, 50.0, max_hor_m=0, max_ver_m=50.0, **kw)
+    assert got == g.Violations(max_alt=True)
+    assert not g.violations(empty, LAT0, LON0, 49.99, max_hor_m=0, max_ver_m=50.0, **kw)
+    on = g.distance_m(LAT0, LON0, far, LON0)
+    assert g.violations(empty, far, LON0, 0.0, max_hor_m=on, max_ver_m=0, **kw) == g.Violations(max_dist=True)
     got = g.violations(square(), LAT0 + 1.01 * D, LON0, 0.0, max_hor_m=0, max_ver_m=0, **kw)
     assert got == g.Violations(fence=True) and got.texts() == [g.TEXT_FENCE]
     assert g.Violations(True, True, True).texts() == [g.TEXT_MAX_DIST, g.TEXT_MAX_ALT, g.TEXT_FENCE]
 
 
-def test_the_predicted_point_is_the_stopping_point():
-    # v = (3, 4) m/s horizontal, a = 2.5 m/s²: v²/2a = 25/5 = 5 m ahead, 3 m north and 4 m east;
-    # a climb of 2 m/s at 4 m/s²: 4/8 = 0.5 m above. A descent is not predicted.
-    lat, lon, alt = g.predicted_point(LAT0, LON0, 20.0, (3.0, 4.0, -2.0), 2.5, 4.0)
-    assert g.distance_m(LAT0, LON0, lat, lon) == pytest.approx(5.0, abs=1e-6)
-    assert math.radians(lat - LAT0) * g.EARTH_RADIUS_M == pytest.approx(3.0, abs=1e-6)
-    # East measured on the parallel 3 m north of the one the offset used: tan φ · 3 m/R ≈ 5e-7 of it.
-    assert g.distance_m(lat, LON0, lat, lon) == pytest.approx(4.0, abs=1e-5)
-    assert alt == pytest.approx(20.5, abs=1e-12)
-    assert g.predicted_point(LAT0, LON0, 20.0, (0.0, 0.0, 3.0), 2.5, 4.0) == (LAT0, LON0, 20.0)
+def test_the_predicted_point_is_px4s_braking_distance():
+    # PX4's GeofenceBreachAvoidance (jerk phase omitted): v²/2a + 0.2 s·v. v = (3, 4) m/s horizontal,
+    # MPC_ACC_HOR 2.5: 25/5 + 0.2·5 = 6 m ahead, 3.6 m north and 4.8 m east.
+    # A climb of 2 m/s is braked at MPC_ACC_DOWN_MAX 3: 4/6 + 0.4 = 1.0667 m above.
+    lat, lon, alt = g.predicted_point(LAT0, LON0, 20.0, (3.0, 4.0, -2.0), 2.5, 4.0, 3.0)
+    # offset_deg is a flat offset on the sphere: off by about d²/R·tan φ = 6e-6 m.
+    assert g.distance_m(LAT0, LON0, lat, lon) == pytest.approx(6.0, abs=1e-5)
+    assert math.radians(lat - LAT0) * g.EARTH_RADIUS_M == pytest.approx(3.6, abs=1e-6)
+    # East measured on the parallel 3.6 m north of the one the offset used: tan φ · 3.6 m/R ≈ 6e-7 of it.
+    assert g.distance_m(lat, LON0, lat, lon) == pytest.approx(4.8, abs=1e-5)
+    assert alt == pytest.approx(20.0 + 4 / 6 + 0.4, abs=1e-12)
+    # A descent of 3 m/s is braked at MPC_ACC_UP_MAX 4: 9/8 + 0.6 = 1.725 m below.
+    assert g.predicted_point(LAT0, LON0, 20.0, (0.0, 0.0, 3.0), 2.5, 4.0, 3.0) == (
+        LAT0, LON0, pytest.approx(20.0 - 1.725, abs=1e-12))
+    assert g.braking_distance_m(10.0, 3.0) == pytest.approx(100 / 6 + 2.0, abs=1e-12)
 
 
 def run(mon, p, t_us, lat, lon=LON0, alt=10.0, v=(0.0, 0.0, 0.0), armed=True, in_air=True):
@@ -79,7 +90,8 @@ def test_a_breach_acts_once_at_its_start_and_again_only_after_coming_back_inside
     out = LAT0 + 1.1 * D
     assert run(mon, p, 0, LAT0) is None and mon.breached(p) is False
     b = run(mon, p, 200_000, out)
-    assert b == g.Breach((g.TEXT_FENCE,), "Return", g.Violations(fence=True)) and mon.breached(p) is True
+    assert b == g.Breach((g.TEXT_FENCE,), "Return", g.Violations(fence=True), (out, LON0, 10.0))
+    assert mon.breached(p) is True
     # Still outside: no new action (the pilot may have switched modes since), at any later check.
     assert all(run(mon, p, t, out) is None for t in range(400_000, 2_000_001, 200_000))
     assert run(mon, p, 2_200_000, LAT0) is None and mon.breached(p) is False
@@ -138,12 +150,85 @@ def test_a_new_fence_is_checked_afresh():
     p = params(GF_ACTION=5)
     mon.set_geofence(square())
     assert run(mon, p, 0, LAT0 + 2 * D).action == "Land"
-    mon.set_geofence(square(half_deg=3 * D))  # now inside
+    here = (LAT0 + 2 * D, LON0)
+    ctx = dict(home=(LAT0, LON0), position=here, landed=False, gf_action=5)
+    assert mon.set_geofence(square(half_deg=3 * D), **ctx) == []  # now inside
     assert run(mon, p, 4_000, LAT0 + 2 * D) is None and mon.breached(p) is False
-    mon.set_geofence(square(half_deg=0.5 * D))
-    assert run(mon, p, 8_000, LAT0 + 2 * D).action == "Land"
+    # A fence the flying vehicle is outside of is discarded at load (PX4's
+    # checkCurrentPositionRequirementsForGeofence), so it does not act at once: nothing is left.
+    assert mon.set_geofence(square(half_deg=0.5 * D), **ctx) == [g.TEXT_INVALID_POSITION]
+    assert mon.fence.empty and run(mon, p, 8_000, LAT0 + 2 * D) is None
+    # Without a valid home and landed (PX4 before its first fix), nothing is discarded: it acts once flying.
+    ctx = dict(home=None, position=here, landed=True, gf_action=5)
+    assert mon.set_geofence(square(half_deg=0.5 * D), **ctx) == []
+    assert run(mon, p, 12_000, LAT0 + 2 * D).action == "Land"
     mon.set_geofence(None, [g.RallyPoint(LAT0, LON0, 0.0, True)])  # rally points only: the fence stays
     assert mon.breached(p) is True and len(mon.rally) == 1
+
+
+def test_inside_is_every_area_anded_as_px4_v1_15():
+    # Two overlapping inclusion squares, A about home and B 1.5·D north: PX4's isInsidePolygonOrCircle
+    # ANDs every area, so only the overlap is inside.
+    a = square().polygons[0]
+    b = g.FencePolygon(True, tuple((la + 1.5 * D, lo) for la, lo in a.vertices))
+    both = g.Geofence(polygons=(a, b))
+    assert not both.inside(LAT0, LON0) and both.inside(LAT0 + 0.8 * D, LON0)
+    assert not both.inside(LAT0 + 2 * D, LON0)
+    # An inclusion circle and an exclusion circle inside it: the ring between them is inside.
+    ring = g.Geofence(circles=(g.FenceCircle(True, LAT0, LON0, 100.0),
+                               g.FenceCircle(False, LAT0, LON0, 20.0)))
+    north = lambda m: LAT0 + m / M_PER_MDEG * D  # noqa: E731
+    assert [ring.inside(north(m), LON0) for m in (10.0, 50.0, 150.0)] == [False, True, False]
+
+
+def test_areas_home_or_the_flying_vehicle_is_not_in_are_discarded_at_load():
+    a = square().polygons[0]
+    b = g.FencePolygon(True, tuple((la + 1.5 * D, lo) for la, lo in a.vertices))  # home not in it
+    excl = g.FenceCircle(False, LAT0, LON0, 20.0)  # home in it
+    fence = g.Geofence(polygons=(a, b), circles=(excl,))
+    home = (LAT0, LON0)
+    kept, texts = g.load_fence(fence, home=home, position=home, landed=True, gf_action=2)
+    assert kept.polygons == (a,) and kept.circles == () and texts == [g.TEXT_INVALID_HOME] * 2
+    assert texts[0] == "Geofence invalid, doesn't contain Home position"
+    # In the air at 0.8·D north (in A and B, outside the circle): home still discards B and the circle.
+    air = (LAT0 + 0.8 * D, LON0)
+    kept, texts = g.load_fence(fence, home=home, position=air, landed=False, gf_action=2)
+    assert kept.polygons == (a,) and texts == [g.TEXT_INVALID_HOME] * 2
+    # In the air at 2·D north (in B only): A fails the position, B and the circle fail home.
+    kept, texts = g.load_fence(fence, home=home, position=(LAT0 + 2 * D, LON0), landed=False, gf_action=2)
+    assert kept.empty and texts == [g.TEXT_INVALID_POSITION, g.TEXT_INVALID_HOME, g.TEXT_INVALID_HOME]
+    assert g.TEXT_INVALID_POSITION == "Geofence invalid, doesn't contain current vehicle position"
+    # GF_ACTION 0 or landed: no position check; no valid home: no home check.
+    assert g.load_fence(fence, home=None, position=(LAT0 + 2 * D, LON0), landed=False, gf_action=0) == (
+        dataclasses.replace(fence, projection_ref=None), [])
+    kept, texts = g.load_fence(fence, home=None, position=air, landed=True, gf_action=2)
+    assert kept.polygons == fence.polygons and kept.circles == fence.circles and texts == []
+
+
+def test_polygon_edges_and_circles_as_px4s_comparisons():
+    # PNPOLY with PX4's (lon_i >= lon) != (lon_j >= lon) and lat <= edge (the ray runs north): on a
+    # lat/lon-aligned square the northern and eastern edges are inside, the southern and western ones
+    # outside.
+    v = square().polygons[0].vertices
+    assert g.inside_polygon(v, LAT0 + D, LON0) and g.inside_polygon(v, LAT0, LON0 + D)
+    assert not g.inside_polygon(v, LAT0 - D, LON0) and not g.inside_polygon(v, LAT0, LON0 - D)
+    # Circles: projected distance² < radius² (the circle itself is outside). About its centre the
+    # projection is equidistant: 1e-4° north is 11.1195 m.
+    c = g.FenceCircle(True, LAT0, LON0, M_PER_MDEG / 10)
+    assert not g.inside_circle(c, LAT0 + D / 10, LON0)
+    assert g.inside_circle(c, LAT0 + D / 10 * (1 - 1e-9), LON0)
+    # About another reference (PX4's first tested point) the projected distance is not the
+    # great-circle one: 10 km east of a circle 10 km north of the reference, the projected distance
+    # is longer by (10 km)²/(2 R²)·10 km ≈ 0.012 m, and less than 0.05 m.
+    north = math.degrees(1e4 / g.EARTH_RADIUS_M)
+    east = math.degrees(1e4 / (g.EARTH_RADIUS_M * math.cos(math.radians(LAT0 + north))))
+    far = g.FenceCircle(True, LAT0 + north, LON0, 1.0)
+    x1, y1 = g.project(LAT0, LON0, LAT0 + north, LON0 + east)
+    x2, y2 = g.project(LAT0, LON0, LAT0 + north, LON0)
+    d_proj = math.hypot(x1 - x2, y1 - y2)
+    d_gc = g.distance_m(LAT0 + north, LON0, LAT0 + north, LON0 + east)
+    assert 1e-3 < abs(d_proj - d_gc) < 0.05
+    assert far.radius_m == 1.0
 
 
 def test_prearm_refuses_outside_with_px4s_text():
@@ -168,6 +253,24 @@ def test_rtl_type_chooses_among_home_and_the_rally_points():
     assert g.rtl_destination(0, (5.0, 5.0), home, rally) == -1
     assert g.rtl_destination(1, (5.0, 5.0), home, rally) == 1
     assert g.rtl_destination(1, (5.0, 5.0), home, []) == -1
+
+
+def test_rtl_destination_thresholds_as_px4s_find_rtl_destination():
+    home = (0.0, 0.0)
+    # MIN_DIST_THRESHOLD 2 m: a rally point must be closer than home by more than 2 m.
+    at = (0.0, 40.0)  # home 40 m away
+    assert g.rtl_destination(0, at, home, [(0.0, 40.0 + 39.0)]) == -1  # 39 m: 39 + 2 ≥ 40
+    assert g.rtl_destination(0, at, home, [(0.0, 40.0 + 38.0)]) == -1  # 38 m: 38 + 2 = 40, not <
+    assert g.rtl_destination(0, at, home, [(0.0, 40.0 + 37.9)]) == 0  # 37.9 + 2 < 40
+    # And among rally points: the second must be 2 m closer than the first.
+    assert g.rtl_destination(1, at, home, [(0.0, 70.0), (0.0, 11.0 + 0.5)]) == 0  # 30 m vs 28.5 m
+    assert g.rtl_destination(1, at, home, [(0.0, 70.0), (0.0, 12.1)]) == 1  # 30 m vs 27.9 m
+    # MAX_DIST_FROM_HOME_FOR_LAND_APPROACHES 10 m: a rally point not farther than that from home is
+    # ignored, even by RTL_TYPE 1 and next to the vehicle.
+    assert g.rtl_destination(0, (0.0, 5.0), home, [(0.0, 5.0)]) == -1
+    assert g.rtl_destination(1, (50.0, 0.0), home, [(0.0, 5.0)]) == -1
+    assert g.rtl_destination(1, (50.0, 0.0), home, [(0.0, 10.0)]) == -1  # 10 m: not > 10
+    assert g.rtl_destination(1, (50.0, 0.0), home, [(0.0, 10.01)]) == 0
 
 
 def test_return_destination_in_the_local_frame():

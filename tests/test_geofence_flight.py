@@ -122,12 +122,17 @@ def test_gf_predict_holds_at_the_edge():
     _go_north(sim, edge + 60.0)
     sim.run(predicate=lambda s: ap.mode == FlightMode.AUTO_LOITER and ap.status.geofence_breached,
             max_us=sim.t_us + 40_000_000)
+    # Seen when the test point, STOP_M + LATE_M ahead at V, had crossed the edge within the last check.
+    short = edge - sim.vehicle.p_ned_m[0]
+    assert STOP_M - 0.1 <= short <= STOP_M + LATE_M + 0.1, short
     sim.run(predicate=_stopped, max_us=sim.t_us + 10_000_000)
-    # The stopping point crossed the edge at most one check before the breach was seen: the vehicle stops
-    # where the stopping point was then, LATE_M past the edge at most, plus the overshoot; without the
-    # prediction it was STOP_M further (the test above).
+    # PX4's test point is STOP_M + LATE_M ahead (v²/2a plus one check interval's travel, jerk phase
+    # omitted): it crossed the edge at most one check (LATE_M) before the breach was seen, when the
+    # vehicle was STOP_M + LATE_M .. STOP_M short of the edge; the Hold's stopping point is STOP_M
+    # further, so it stops LATE_M short of the edge to on it, plus the overshoot. Without the
+    # prediction it was STOP_M past (the test above).
     past = sim.vehicle.p_ned_m[0] - edge
-    assert -0.1 <= past <= LATE_M + TRACK_M, past
+    assert -LATE_M - 0.1 <= past <= TRACK_M, past
     sim.close()
 
 
