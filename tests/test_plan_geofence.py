@@ -72,6 +72,29 @@ def test_plan_items_are_what_qgroundcontrol_uploads():
     ({"geoFence": {"circles": [{"center": [LAT0, LON0], "radius": 5}]}}, r"geoFence.circles\[0\]: expected"),
     ({"rallyPoints": {"points": [[LAT0, LON0]]}}, r"rallyPoints.points\[0\]: expected \[lat, lon, alt\]"),
     ({"rallyPoints": {"points": [[LAT0, LON0, 0]] * 9}}, "rallyPoints: 9 points, at most 8"),
+    # Wrong JSON types: a ValueError naming the key path, never a TypeError (review #19).
+    ({"geoFence": {"polygons": 5}}, r"^geoFence.polygons: expected a list, got 5$"),
+    ({"geoFence": {"polygons": True}}, r"^geoFence.polygons: expected a list, got True$"),
+    ({"geoFence": {"polygons": {"polygon": []}}}, r"^geoFence.polygons: expected a list"),
+    ({"geoFence": {"circles": 7}}, r"^geoFence.circles: expected a list, got 7$"),
+    ({"geoFence": True}, r"^geoFence: expected an object, got True$"),
+    ({"geoFence": []}, r"^geoFence: expected an object, got \[\]$"),
+    ({"rallyPoints": {"points": 3}}, r"^rallyPoints.points: expected a list, got 3$"),
+    ({"rallyPoints": 0}, r"^rallyPoints: expected an object, got 0$"),
+    ({"geoFence": {"polygons": [{"inclusion": True, "polygon": [[LAT0, LON0], 5, [LAT0 + D, LON0]]}]}},
+     r"^geoFence.polygons\[0\].polygon\[1\]: expected \[lat, lon\] numbers, got 5$"),
+    ({"geoFence": {"polygons": [{"inclusion": True, "polygon": [[LAT0, "8.5"]] * 3}]}},
+     r"^geoFence.polygons\[0\].polygon\[0\]: expected \[lat, lon\] numbers"),
+    ({"geoFence": {"polygons": [{"inclusion": True, "polygon": [[LAT0, True]] * 3}]}},
+     r"^geoFence.polygons\[0\].polygon\[0\]: expected \[lat, lon\] numbers"),
+    ({"geoFence": {"circles": [{"circle": {"center": 5, "radius": 5}, "inclusion": True}]}},
+     r"^geoFence.circles\[0\].circle.center: expected \[lat, lon\] numbers, got 5$"),
+    ({"geoFence": {"circles": [{"circle": {"center": [LAT0, LON0], "radius": "5"}, "inclusion": True}]}},
+     r"^geoFence.circles\[0\].circle.radius: expected a finite number of metres, got '5'$"),
+    ({"geoFence": {"circles": [{"circle": {"center": [LAT0, LON0], "radius": math.inf}, "inclusion": True}]}},
+     r"^geoFence.circles\[0\].circle.radius: expected a finite number of metres, got inf$"),
+    ({"geoFence": {"breachReturn": 4}}, r"^geoFence.breachReturn: expected \[lat, lon, alt\] numbers"),
+    ({"rallyPoints": {"points": [3]}}, r"^rallyPoints.points\[0\]: expected \[lat, lon, alt\] numbers"),
 ])
 def test_a_bad_fence_in_a_plan_is_named(over, message):
     with pytest.raises(ValueError, match=message):
@@ -108,6 +131,10 @@ def test_a_bad_fence_file_is_one_line_naming_the_field(tmp_path):
         scenario(tmp_path, fence_file="notjson.plan")
     with pytest.raises(ConfigError, match="field 'fence_file': "):
         scenario(tmp_path, fence_file="missing.plan")
+    (tmp_path / "types.plan").write_text(json.dumps(plan_doc(rallyPoints={"points": 3})))
+    with pytest.raises(ConfigError, match=r"^inline scenario: field 'fence_file': .*types.plan: "
+                       r"rallyPoints.points: expected a list, got 3$"):
+        scenario(tmp_path, fence_file="types.plan")
     doc = plan_doc()
     doc["geoFence"]["polygons"][0]["polygon"] = doc["geoFence"]["polygons"][0]["polygon"][:2]
     (tmp_path / "two.plan").write_text(json.dumps(doc))
@@ -140,6 +167,11 @@ def test_run_mission_plan_with_a_bad_fence_is_one_line(tmp_path, rig):
     with pytest.raises(ConfigError, match=r"^--mission .*m.plan: Fence: too few vertices \(item 0: a polygon "
                        r"of 2\)$"):
         load_mission_file_into(link, str(tmp_path / "m.plan"))
+    assert link.geofence.empty
+    # A key of the wrong JSON type is a one-line ConfigError too, not a TypeError's traceback.
+    (tmp_path / "t.plan").write_text(json.dumps(plan_doc(geoFence={"polygons": 5})))
+    with pytest.raises(ConfigError, match=r"^--mission .*t.plan: geoFence.polygons: expected a list, got 5$"):
+        load_mission_file_into(link, str(tmp_path / "t.plan"))
     assert link.geofence.empty
 
 

@@ -148,6 +148,16 @@ def _plan_latlon(v: Any, where: str, n: int = 2) -> tuple[float, ...]:
     return tuple(float(x) for x in v)
 
 
+def _plan_list(obj: dict, key: str, where: str) -> list:
+    """obj[key] as a list (absent or null: empty); ValueError naming where.key otherwise."""
+    v = obj.get(key)
+    if v is None:
+        return []
+    if not isinstance(v, list):
+        raise ValueError(f"{where}.{key}: expected a list, got {v!r}")
+    return v
+
+
 def plan_items(plan: Any) -> tuple[list, list]:
     """The fence and rally items of a QGroundControl .plan document (its "geoFence": "polygons" of
     {"inclusion", "polygon": [[lat, lon], ...]}, "circles" of {"circle": {"center": [lat, lon],
@@ -166,11 +176,11 @@ def plan_items(plan: Any) -> tuple[list, list]:
                         round(lat * 1e7), round(lon * 1e7), float(z), mtype)
 
     fence: list = []
-    gf = plan.get("geoFence", {}) or {}
+    gf = {} if plan.get("geoFence") is None else plan["geoFence"]
     if not isinstance(gf, dict):
         raise ValueError(f"geoFence: expected an object, got {gf!r}")
     fr, ft = mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_MISSION_TYPE_FENCE
-    for k, poly in enumerate(gf.get("polygons", []) or []):
+    for k, poly in enumerate(_plan_list(gf, "polygons", "geoFence")):
         where = f"geoFence.polygons[{k}]"
         if not isinstance(poly, dict) or not isinstance(poly.get("polygon"), list):
             raise ValueError(f"{where}: expected {{\"inclusion\": bool, \"polygon\": [[lat, lon], ...]}}")
@@ -181,7 +191,7 @@ def plan_items(plan: Any) -> tuple[list, list]:
         cmd = VERTEX_INCLUSION if incl else VERTEX_EXCLUSION
         n0 = len(fence)
         fence += [wire(n0 + i, fr, cmd, float(len(pts)), la, lo, 0.0, ft) for i, (la, lo) in enumerate(pts)]
-    for k, c in enumerate(gf.get("circles", []) or []):
+    for k, c in enumerate(_plan_list(gf, "circles", "geoFence")):
         where = f"geoFence.circles[{k}]"
         circle = c.get("circle") if isinstance(c, dict) else None
         if not isinstance(circle, dict):
@@ -192,18 +202,18 @@ def plan_items(plan: Any) -> tuple[list, list]:
             raise ValueError(f"{where}.inclusion: expected true or false, got {incl!r}")
         la, lo = _plan_latlon(circle.get("center"), f"{where}.circle.center")
         r = circle.get("radius")
-        if isinstance(r, bool) or not isinstance(r, int | float):
-            raise ValueError(f"{where}.circle.radius: expected a number of metres, got {r!r}")
+        if isinstance(r, bool) or not isinstance(r, int | float) or not math.isfinite(r):
+            raise ValueError(f"{where}.circle.radius: expected a finite number of metres, got {r!r}")
         cmd = CIRCLE_INCLUSION if incl else CIRCLE_EXCLUSION
         fence.append(wire(len(fence), fr, cmd, float(r), la, lo, 0.0, ft))
     if gf.get("breachReturn") is not None:
         la, lo, alt = _plan_latlon(gf["breachReturn"], "geoFence.breachReturn", 3)
         fence.append(wire(len(fence), fr, RETURN_POINT, nan, la, lo, alt, ft))
-    rp = plan.get("rallyPoints", {}) or {}
+    rp = {} if plan.get("rallyPoints") is None else plan["rallyPoints"]
     if not isinstance(rp, dict):
         raise ValueError(f"rallyPoints: expected an object, got {rp!r}")
     rally = []
-    for k, v in enumerate(rp.get("points", []) or []):
+    for k, v in enumerate(_plan_list(rp, "points", "rallyPoints")):
         la, lo, alt = _plan_latlon(v, f"rallyPoints.points[{k}]", 3)
         rally.append(wire(k, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT, RALLY_POINT, nan, la, lo, alt,
                           mavlink.MAV_MISSION_TYPE_RALLY))
