@@ -88,7 +88,7 @@ def demo_mission_items(home: Any, side_m: float = 20.0, alt_m: float = 10.0) -> 
         # 20 m square's corners 4 m inside them.
         items.append(MissionItem(seq=len(items), frame=rel, command=mav.MAV_CMD_NAV_WAYPOINT, param2=2.0,
                                  x=int(round(lat * 1e7)), y=int(round(lon * 1e7)), z=alt_m))
-    items.append(MissionItem(seq=len(items), frame=rel, command=mav.MAV_CMD_NAV_RETURN_TO_LAUNCH))
+    items.append(MissionItem.return_to_launch(len(items)))  # MAV_FRAME_MISSION: PX4 takes RTL in no other
     return items
 
 
