@@ -353,3 +353,46 @@ def test_mavsdk_grpc_uploads_and_downloads_a_geofence(tmp_path):
             finally:
                 link.close()
                 sim.close()
+
+
+# SYS_STATUS's MAV_SYS_STATUS_GEOFENCE (a mavsitl extension) as MAVProxy's fence module reads it ---------
+
+
+def test_mavproxy_fence_module_reads_the_geofence_bit_extension():
+    """PX4 never sets MAV_SYS_STATUS_GEOFENCE; MAVProxy's fence module then says "fence breach" at the
+    first SYS_STATUS (its state starts healthy). mavsitl sets the bit (an extension) so MAVProxy is
+    quiet without a fence and says "fence breach" / "fence OK" as an enforced fence's breach begins
+    and ends. Driven through MAVProxy's own handle_sys_status."""
+    import dataclasses
+    import types
+
+    from MAVProxy.modules.mavproxy_fence import FenceModule
+    from test_gcs_helpers import FakeVehicle
+
+    from mavsitl.link.gcs import to_mavlink_sys_status
+
+    mav = m2.MAVLink(None, 1, 1)
+    said: list[str] = []
+    mod = types.SimpleNamespace(present=False, enabled=False, healthy=True, say=said.append,
+                                console=types.SimpleNamespace(set_status=lambda *a, **k: None))
+    snap = FakeVehicle().snap
+
+    def feed(breached):
+        FenceModule.handle_sys_status(mod, to_mavlink_sys_status(
+            mav, dataclasses.replace(snap, geofence_breached=breached), None))
+
+    feed(None)  # nothing enforced
+    assert said == []
+    # What PX4 sends (no geofence bit at all): MAVProxy's alarm.
+    px4_said: list[str] = []
+    px4 = types.SimpleNamespace(present=False, enabled=False, healthy=True, say=px4_said.append,
+                                console=mod.console)
+    bare = to_mavlink_sys_status(mav, snap, None)
+    for field in ("present", "enabled", "health"):
+        name = f"onboard_control_sensors_{field}"
+        setattr(bare, name, getattr(bare, name) & ~m2.MAV_SYS_STATUS_GEOFENCE)
+    FenceModule.handle_sys_status(px4, bare)
+    assert px4_said == ["fence breach"]
+    for breached in (False, True, True, False):
+        feed(breached)
+    assert said == ["fence present", "fence enabled", "fence breach", "fence OK"]

@@ -24,8 +24,8 @@ Telemetry, scheduled in simulated time, per link, changeable by SET_MESSAGE_INTE
 default, −1 = off) — the default rates in Hz are :data:`DEFAULT_RATES_HZ`:
 HEARTBEAT, SYS_STATUS (present/enabled/health bits of gyro, accel, mag, baro, GPS, control loops,
 battery; PREARM_CHECK always present and enabled, healthy when armable; the RC receiver present and
-healthy while MANUAL_CONTROL sticks are fresh, as PX4; the geofence health bit so MAVProxy does not
-report a breach),
+healthy while MANUAL_CONTROL sticks are fresh, as PX4; MAV_SYS_STATUS_GEOFENCE is a mavsitl
+extension, see to_mavlink_sys_status),
 ATTITUDE, ATTITUDE_QUATERNION, GLOBAL_POSITION_INT (alt AMSL, relative_alt above home),
 LOCAL_POSITION_NED, GPS_RAW_INT (the GPS receiver's last fix), VFR_HUD, EXTENDED_SYS_STATE (landed
 state), HOME_POSITION, BATTERY_STATUS (the battery model; without one, none, and SYS_STATUS claims no
@@ -863,8 +863,11 @@ def to_mavlink_sys_status(mav, s: Snapshot, battery: Any):
     ):
         if not ok:
             health &= ~bits
-    # MAVProxy reports a "fence breach" while this health bit is clear. A vehicle that enforces a fence
-    # (geofence_breached not None) says so as PX4: present and enabled, unhealthy while breached.
+    # MAV_SYS_STATUS_GEOFENCE is a mavsitl extension: PX4's SYS_STATUS stream never sets it (it fills
+    # battery, motors, parachute, sensors, RC, attitude, position, AHRS, logging, pressure only). Kept
+    # because MAVProxy's fence module (loaded by default) says "fence breach" at the first SYS_STATUS
+    # whose health bit is clear, which PX4's always is: healthy when no fence is enforced; a vehicle
+    # that enforces one (geofence_breached not None): present and enabled, unhealthy while breached.
     if s.geofence_breached is None:
         health |= mavlink.MAV_SYS_STATUS_GEOFENCE
     else:
