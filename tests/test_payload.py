@@ -229,3 +229,16 @@ def test_trigger_distance_shoots_at_once_for_any_param3_above_0(p3, photos):
     pl = Payload()
     run(pl, do(1, m2.MAV_CMD_DO_SET_CAM_TRIGG_DIST, 10.0, 0.0, p3))
     assert pl.trigger_count == photos and pl.trigger_distance_m == 10.0
+
+
+def test_gimbal_manager_configure_is_acted_on_silently_and_keeps_the_primary_control():
+    """MAVSDK sends DO_GIMBAL_MANAGER_CONFIGURE before each gimbal item: PX4's gimbal module takes it
+    (no skip warning); the primary control is who it names, a negative id changes nothing."""
+    MissionItem = missionlib.MissionItem
+    pl = Payload()
+    cfg = m2.MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE
+    where = dict(t_us=1_000_000, lat_deg=47.0, lon_deg=8.0, alt_msl_m=500.0, q_nb_wxyz=(1.0, 0.0, 0.0, 0.0))
+    assert pl.execute(MissionItem(3, m2.MAV_FRAME_MISSION, cfg, 245.0, 190.0, -1.0, -1.0), **where) is None
+    assert pl.gimbal_primary_control == (245, 190)
+    assert pl.execute(MissionItem(4, m2.MAV_FRAME_MISSION, cfg, -1.0, -1.0, -1.0, -1.0), **where) is None
+    assert pl.gimbal_primary_control == (245, 190)

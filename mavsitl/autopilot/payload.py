@@ -24,6 +24,8 @@ DO_MOUNT_CONTROL                param1 pitch, param2 roll, param3 yaw (deg, vehi
                                 else takes the angles
 DO_GIMBAL_MANAGER_PITCHYAW      param1 pitch, param2 yaw (deg; NaN: unchanged); param5 (x) flags:
                                 GIMBAL_MANAGER_FLAGS_YAW_LOCK (16) makes the yaw earth-fixed
+DO_GIMBAL_MANAGER_CONFIGURE     param1 sysid, param2 compid of the primary control (kept; negative:
+                                unchanged)
 DO_SET_SERVO                    param1 servo number, param2 PWM µs
 ==============================  ===================================================================
 
@@ -59,6 +61,7 @@ ACTED_ON = frozenset(
         _C.MAV_CMD_DO_TRIGGER_CONTROL,
         _C.MAV_CMD_DO_MOUNT_CONTROL,
         _C.MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW,
+        _C.MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE,
         _C.MAV_CMD_DO_SET_SERVO,
     }
 )
@@ -125,6 +128,7 @@ class Payload:
         self.mount_yaw_deg = 0.0
         self.mount_yaw_earth_fixed = False
         self.mount_t_us: int | None = None  # when the mount was last commanded (None: never)
+        self.gimbal_primary_control: tuple[int, int] | None = None  # (sysid, compid), None: nobody
         self.servo_pwm_us: dict[int, int] = {}
 
     # Camera -----------------------------------------------------------------------------------------
@@ -261,6 +265,13 @@ class Payload:
                 self.mount_yaw_earth_fixed = bool(flags & _C.GIMBAL_MANAGER_FLAGS_YAW_LOCK)
             self.mount_mode = _C.MAV_MOUNT_MODE_MAVLINK_TARGETING
             self.mount_t_us = int(t_us)
+            return None
+        if cmd == _C.MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE:
+            # MAVSDK puts one before every gimbal item of a mission (taking primary control); PX4's
+            # gimbal module records who controls it. Only the primary control (p1 sysid, p2 compid;
+            # negative: leave, take or release, which changes nothing here) is kept.
+            if math.isfinite(p1) and math.isfinite(p2) and p1 >= 0 and p2 >= 0:
+                self.gimbal_primary_control = (int(p1), int(p2))
             return None
         if cmd == _C.MAV_CMD_DO_SET_SERVO:
             if math.isfinite(p1) and math.isfinite(p2):
