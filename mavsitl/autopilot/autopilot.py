@@ -2020,8 +2020,9 @@ class Autopilot:
         that waits); the next position item is found following the DO_JUMPs as they would run. mavsitl
         flies through towards a waypoint or a loiter; not into a takeoff, a landing (flown as PX4's
         move-to-land, level, then down) or a return, whose legs start from a stop. The path goes on
-        (the corner speeds planned so that every leg can brake to the next corner's) for twice the
-        distance to stop from the fastest speed, or 32 waypoints.
+        (the corner speeds planned so that every leg can brake to the next corner's) for straight parts
+        twice as long as the distance to stop from the fastest speed, or 32 waypoints: its end, taken
+        as a stop, then caps neither this corner nor the next one, which this one's speed depends on.
         """
         if leg.hold_s > 0.0 or leg.target_ned is None or leg.command in _STOP_COMMANDS:
             return ()
@@ -2030,7 +2031,7 @@ class Autopilot:
         horizon = v * v / min(p.MPC_ACC_HOR, 0.5 * p.MPC_ACC_UP_MAX) + 1.0
         jumps = dict(self._jump_counts)
         path: list[tuple[np.ndarray, float]] = []
-        prev, dist = leg.target_ned, 0.0
+        prev, prev_acc, dist = leg.target_ned, leg.acceptance_m, 0.0
         i = self.mission_current + 1
         while len(path) < 32 and dist < horizon:
             i = self._next_nav_item(i, jumps)
@@ -2038,8 +2039,9 @@ class Autopilot:
             if nxt is None or nxt.target_ned is None or nxt.command in _NOT_FLOWN_INTO:
                 break
             path.append((nxt.target_ned.copy(), nxt.acceptance_m))
-            dist += float(np.linalg.norm(nxt.target_ned - prev))
-            prev = nxt.target_ned
+            # The straight part at least (an arc's d is at most the acceptance radius): braked on.
+            dist += max(0.0, float(np.linalg.norm(nxt.target_ned - prev)) - prev_acc - nxt.acceptance_m)
+            prev, prev_acc = nxt.target_ned, nxt.acceptance_m
             if nxt.hold_s > 0.0 or nxt.command in _STOP_COMMANDS:
                 break
             i += 1
