@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 import pytest
+from pymavlink.dialects.v20 import common as mavlink
 
 from mavsitl.autopilot import control as C
 from mavsitl.autopilot.autopilot import CORNER_ACC_SCALE, FlightMode, _Segment
@@ -28,18 +29,20 @@ def _corner_speed(turn_rad: float, d: float) -> float:
 
 
 def _fly(points_ne, *, acceptance_m: float, holds=None, max_s: float = 200.0, wind=None, params=None,
-         jumps=None, hook=None):
+         jumps=None, hook=None, delays=None):
     """Take off to ALT_M, then a mission through ``points_ne`` (m north, east of home, and the altitude
     above home where a point has a third number) on the truth.
 
     ``jumps``: {index in points_ne: (target index, repeat)}, a DO_JUMP inserted after that waypoint
-    (the targets counted in the mission's items); ``hook(sim)`` runs every step during the mission.
+    (the targets counted in the mission's items); ``delays``: {index: s}, a NAV_DELAY after it;
+    ``hook(sim)`` runs every step during the mission.
     Returns (ap, rec, t_start_us): rec rows are (t_us, truth p, truth v, setpoint p, v, a)."""
     sim = Simulator.from_options(airframe="iris", seed=3, log_rate_hz=0, truth=True, wind=wind,
                                  params={"MIS_TAKEOFF_ALT": ALT_M, **(params or {})})
     ap = sim.autopilot
     holds = holds or {}
     jumps = jumps or {}
+    delays = delays or {}
     items = []
     for k, pt in enumerate(points_ne):
         alt = pt[2] if len(pt) > 2 else ALT_M
@@ -48,6 +51,9 @@ def _fly(points_ne, *, acceptance_m: float, holds=None, max_s: float = 200.0, wi
                                           acceptance_radius_m=acceptance_m))
         if k in jumps:
             items.append(MissionItem.jump(len(items), *jumps[k]))
+        if k in delays:
+            items.append(MissionItem(len(items), mavlink.MAV_FRAME_MISSION, mavlink.MAV_CMD_NAV_DELAY,
+                                     float(delays[k])))
     assert ap.load_mission(items).accepted
     sim.run(predicate=lambda s: ap.status.prearm_ok, max_us=30_000_000)
     assert ap.takeoff(ALT_M).accepted and ap.arm().accepted
@@ -365,3 +371,23 @@ def test_a_nested_do_jump_mission_turns_each_corner_onto_the_leg_then_flown():
     stops = np.linalg.norm(sv[1:], axis=1) == 0.0
     assert dv[~stops].max() <= 1.1 * ACC * DT
     assert dv[stops].max() <= 3.0 * ACC * DT
+
+
+def test_a_nav_delay_stops_at_the_waypoint_before_it_and_waits_there():
+    delay_s = 3.0
+    pts = [(20.0, 0.0), (40.0, 0.0), (40.0, 20.0)]
+    ap, rec, _ = _fly(pts, acceptance_m=2.0, delays={1: delay_s})
+    reached = {seq: t for seq, t, _ in ap.reached_log}
+    assert [it.command for it in ap.mission] == [16, 16, mavlink.MAV_CMD_NAV_DELAY, 16]
+    assert list(ap._reached_seqs)[-4:] == [0, 1, 2, 3]  # the delay's reach as its wait ends
+    # PX4 (NAV_DELAY) holds for param1 s: the waypoint before it is stopped at, not flown through (the
+    # setpoint at rest there), and the next leg starts delay_s after that reach (+ a tick).
+    t, sv = rec[:, 0], np.linalg.norm(rec[:, 10:13], axis=1)
+    sp = rec[:, 7:10]
+    wp = ap._legs[1].target_ned  # (40, 0) as the mission's degE7 put it (within 1 cm)
+    i = int(np.argmin(np.linalg.norm(sp - wp, axis=1)))
+    assert sv[i] == 0.0 and np.linalg.norm(sp[i] - wp) < 1e-6
+    during = (t >= reached[1]) & (t < reached[1] + delay_s * 1e6)
+    assert during.sum() > 0.9 * delay_s / DT and sv[during].max() == 0.0
+    moving = t[(t > reached[1]) & (sv > 0)]
+    assert (moving[0] - reached[1]) * 1e-6 == pytest.approx(delay_s, abs=2 * DT)

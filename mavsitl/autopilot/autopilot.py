@@ -765,6 +765,7 @@ class Autopilot:
         self._jump_counts: dict[int, int] = {}
         self._item_state = "start"
         self._item_t_us = 0
+        self._delay_s = 0.0  # a NAV_DELAY's wait
         # RTL: its destination (home or a rally point, RTL_TYPE), whose down coordinate is its ground.
         self._rtl_phase = ""
         self._rtl_dest = np.zeros(3)
@@ -1923,6 +1924,19 @@ class Autopilot:
                 self._enter_hold_here()
             # Holding at the last waypoint already: stay there (PX4 loiters at the last setpoint).
             return
+        it = self.mission[self.mission_current]
+        if it.command == mavlink.MAV_CMD_NAV_DELAY:
+            # PX4's NAV_DELAY: hold where the vehicle is for param1 s, then go on (its reach at the
+            # end). param1 < 0 waits for a time of day (params 5-7), which mavsitl does not: no wait.
+            delay = it.param1 if math.isfinite(it.param1) else -1.0
+            if delay < 0:
+                self._event(SEV_WARNING, f"Mission item {it.seq}: time-of-day delay not supported"[:50])
+            if not self.landed and self._phase != _Phase.HOLD:
+                self._enter_hold_here()
+            self._item_state = "delay"
+            self._item_t_us = self.t_us
+            self._delay_s = max(delay, 0.0)
+            return
         leg = self._legs[self.mission_current]
         self._item_state = "fly"
         self._item_t_us = self.t_us
@@ -1960,6 +1974,8 @@ class Autopilot:
         """The index of the first navigation item at or after ``i``, the DO_JUMPs followed as they run
         (their counters in ``jumps`` counted, the counters of the jumps inside a loop jumped back over
         restarted: nested loops), ``visit`` called on each other item passed; len(mission) at the end.
+        A NAV_DELAY is stopped at as well: the mission waits there (no leg of its own, so the
+        fly-through's look-ahead ends at it and the waypoint before it is stopped at).
 
         The one walk the mission runs (on ``self._jump_counts``, executing the DO_ items) and the
         fly-through looks ahead with (on a copy): a corner turns onto the leg that is then flown.
@@ -1984,7 +2000,7 @@ class Autopilot:
                 else:
                     i += 1
                 continue
-            if not it.is_nav:
+            if not it.is_nav and it.command != mavlink.MAV_CMD_NAV_DELAY:
                 if visit is not None:
                     visit(it)
                 i += 1
@@ -2067,6 +2083,13 @@ class Autopilot:
 
     def _mission_tick(self) -> None:
         if self.mission_state != MissionState.ACTIVE or self.mission_current >= len(self.mission):
+            return
+        if self._item_state == "delay":
+            if self.t_us - self._item_t_us >= self._delay_s * 1e6:
+                self._reached(self.mission[self.mission_current].seq)
+                self.mission_current += 1
+                self._item_state = "start"
+                self._start_mission_item()
             return
         leg = self._legs.get(self.mission_current)
         if leg is None:
