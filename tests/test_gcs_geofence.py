@@ -263,6 +263,16 @@ def test_a_concave_polygon_by_ray_casting():
 # MAVSDK ------------------------------------------------------------------------------------------------
 
 
+def _past_start_up(loop):
+    """Wait until the simulator is past its start-up before a MAVSDK transfer. MAVSDK connects on the
+    first HEARTBEAT, so its upload reached the link at simulated 1.012 s, the tick of the estimator's
+    first update, where numba loads its kernels from the cache (0.1 s) or compiles them when their
+    source changed since (16 s cold); the simulator thread, which answers the link, is silent
+    meanwhile, and MAVSDK gives an upload up after 5 MISSION_COUNTs 0.5 s apart (its TIMEOUT, seen
+    once under load). prearm_ok comes at that tick's end."""
+    loop.wait(lambda: loop.sim.autopilot.status.prearm_ok, 10.0, "the estimator's first update")
+
+
 def test_mavsdk_uploads_downloads_and_clears_a_geofence():
     mavsdk = pytest.importorskip("mavsdk", reason="MAVSDK-Python 4.x (pip install mavsdk) not installed")
     from mavsdk.plugins.geofence import Circle, FenceType, Geofence, GeofenceData, Point, Polygon
@@ -281,6 +291,7 @@ def test_mavsdk_uploads_downloads_and_clears_a_geofence():
         client.add_any_connection(f"udpin://127.0.0.1:{port}")
         system = client.first_autopilot(15.0)
         assert system is not None, "no autopilot discovered within 15 s"
+        _past_start_up(loop)
         fence = Geofence(system)
         home = sim.home
         square = [Point(latitude_deg=home.lat_deg + a * D, longitude_deg=home.lon_deg + b * D)
@@ -326,6 +337,7 @@ def test_mavsdk_grpc_uploads_and_downloads_a_geofence(tmp_path):
     client = None
     try:
         client = GrpcClient(port, tmp_path / "mavsdk_server.log")
+        _past_start_up(loop)
         from mavsdk_grpc.geofence import Circle, FenceType, GeofenceData, Point, Polygon
 
         home = sim.home
