@@ -29,6 +29,8 @@ NAV_VTOL_LAND
 DO_CHANGE_SPEED       p1 speed type (0/1 horizontal, 2 climb, 3 descent), p2 speed m/s (−1: unchanged,
                       −2: back to the parameter)
 DO_JUMP               p1 target seq, p2 repeat count (−1: forever)
+NAV_DELAY             p1 seconds to wait where the vehicle stopped (the waypoint before it is not
+                      flown through); −1 (a time of day) is not supported: a warning, no wait
 ====================  =========================================================================
 
 Every other item PX4's ``parse_mavlink_mission_item`` takes (``DO_COMMANDS``: camera, gimbal, ROI,
