@@ -4,9 +4,10 @@ GF_MAX_VER_DIST, GF_PREDICT, the pre-arm refusal over pymavlink, Return to a ral
 a fence uploaded by MAVSDK (both packages) and then breached, and a scenario with a .plan's fence.
 
 Where the vehicle stops: the fence is checked every 200 ms (PX4's navigator), so the breach is seen
-up to v·0.2 s past the edge; Hold then stops at the stopping point, v²/(2·MPC_ACC_HOR) further, which
-the position loop overshoots by 1.0 m from 5 m/s (measured on iris, seed 3: TRACK_M keeps half a
-metre more).
+up to v·0.2 s past the edge; Hold (GF_PREDICT 0) then brakes and flies back to where the vehicle was
+at that check, as PX4's navigator repositions there; it settles within HOLD_M of it. With GF_PREDICT
+1 it stops at the stopping point, v²/(2·MPC_ACC_HOR) past the check, which the position loop
+overshoots by 1.0 m from 5 m/s (measured on iris, seed 3: TRACK_M keeps half a metre more).
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from pymavlink.dialects.v20 import common as m2
 from mavsitl.autopilot import geofence as g
 from mavsitl.autopilot.autopilot import FlightMode
 from mavsitl.engine.simulator import Simulator
+from mavsitl.geodesy import Home
 from mavsitl.link.gcs import snapshot_of, to_mavlink_sys_status
 
 V = 5.0  # MPC_XY_CRUISE's default, the speed flown towards the fence
@@ -27,6 +29,7 @@ A = 3.0  # MPC_ACC_HOR's default
 STOP_M = V * V / (2 * A)  # 4.17 m
 LATE_M = V * g.CHECK_PERIOD_US * 1e-6  # 1 m: one check period at V
 TRACK_M = 1.5
+HOLD_M = 0.3  # position hold error, settled, back at the breach check's position
 
 
 def _sim(**params):
@@ -90,9 +93,18 @@ def test_hold_at_a_polygon_edge_acts_once_per_breach_and_reports_it():
     _go_north(sim, edge + 60.0)
     sim.run(predicate=lambda s: ap.mode == FlightMode.AUTO_LOITER and ap.status.geofence_breached,
             max_us=sim.t_us + 40_000_000)
-    sim.run(predicate=_stopped, max_us=sim.t_us + 10_000_000)
-    past = sim.vehicle.p_ned_m[0] - edge
-    assert STOP_M - TRACK_M <= past <= STOP_M + LATE_M + TRACK_M, past
+    at_check = sim.vehicle.p_ned_m[0]  # truth: the estimate the check used, the same tick
+    assert 0.0 <= at_check - edge <= LATE_M + 0.05, at_check - edge
+    # It brakes past that point (v²/2a = STOP_M at most) and flies back to it (PX4's reposition).
+    furthest = [at_check]
+    sim.on_step.append(lambda s: furthest.__setitem__(0, max(furthest[0], s.vehicle.p_ned_m[0])))
+    sim.run(until_us=sim.t_us + 12_000_000)
+    sim.on_step.pop()
+    back = sim.vehicle.p_ned_m[0] - at_check
+    assert _stopped(sim) and abs(back) <= HOLD_M, back
+    # Past it by the braking distance: 2.66 m measured (the position loop brakes a setpoint behind the
+    # vehicle harder than MPC_ACC_HOR), at most the Hold's STOP_M plus its overshoot.
+    assert 1.0 <= furthest[0] - at_check <= STOP_M + TRACK_M, furthest[0] - at_check
     assert g.TEXT_FENCE in texts and "Failsafe activated: switching to Hold" in texts
     assert ap.status.failsafe and _sys_status_fence_bits(ap) == (True, True, False)
     # The pilot takes over (POSCTL, sticks centred: it holds); still outside, nothing acts again.
@@ -133,6 +145,33 @@ def test_gf_predict_holds_at_the_edge():
     # prediction it was STOP_M past (the test above).
     past = sim.vehicle.p_ned_m[0] - edge
     assert -LATE_M - 0.1 <= past <= TRACK_M, past
+    sim.close()
+
+
+def test_a_fence_the_flying_vehicle_is_outside_of_is_discarded_with_px4s_text():
+    sim = _sim(GF_ACTION=2)
+    ap = sim.autopilot
+    _airborne(sim)
+    _go_north(sim, 60.0)
+    sim.run(predicate=lambda s: abs(s.vehicle.p_ned_m[0] - 60.0) < 0.3 and _stopped(s),
+            max_us=sim.t_us + 40_000_000)
+    texts = _texts(sim)
+    # A square of 33 m half side about home: home in it, the vehicle 60 m north not.
+    ap.set_geofence(_square(sim.home, 0.3e-3))
+    sim.run(until_us=sim.t_us + 1_000_000)
+    fence_texts = lambda: [t for t in texts if t.startswith("Geofence")]  # noqa: E731
+    assert fence_texts() == [g.TEXT_INVALID_POSITION] and ap.fence.fence.empty
+    assert ap.mode == FlightMode.AUTO_LOITER and not ap.status.failsafe and not ap.status.geofence_breached
+    # One about the vehicle only: home is not in it either, both texts for the one area.
+    texts.clear()
+    here = ap.frame.to_geodetic(*sim.vehicle.p_ned_m)
+    ap.set_geofence(_square(Home(here[0] + 0.2e-3, here[1], 0.0), 0.1e-3))
+    sim.run(until_us=sim.t_us + 1_000_000)
+    assert fence_texts() == [g.TEXT_INVALID_HOME, g.TEXT_INVALID_POSITION] and ap.fence.fence.empty
+    # One containing both is kept.
+    ap.set_geofence(_square(sim.home, 1e-3))
+    sim.run(until_us=sim.t_us + 1_000_000)
+    assert len(ap.fence.fence.polygons) == 1 and ap.status.geofence_breached is False
     sim.close()
 
 
@@ -216,26 +255,51 @@ def test_arming_outside_the_fence_is_denied_over_mavlink():
     sim = _sim(GF_ACTION=2)
     gs = GroundStation()
     link = make_link(sim.autopilot, gs)
+    ap = sim.autopilot
     try:
-        sim.run(predicate=lambda s: s.autopilot.status.prearm_ok, max_us=30_000_000)
         home = sim.home
-        # An exclusion circle of 20 m around home: the vehicle stands inside it.
+        # An exclusion circle of 20 m around home, uploaded before the first position estimate (PX4:
+        # no valid home yet, so _updateFence discards nothing): the vehicle stands inside it.
         fence = [item(gs, 0, m2.MAV_CMD_NAV_FENCE_CIRCLE_EXCLUSION, home.lat_deg, home.lon_deg, p1=20.0)]
+        assert not ap.estimate.valid
         assert final_ack(upload(link, gs, fence)).type == m2.MAV_MISSION_ACCEPTED
+        assert len(ap.fence.fence.circles) == 1
+        sim.run(predicate=lambda s: "Geofence" in s.autopilot.status.prearm_reason, max_us=30_000_000)
         arm = gs.mav.command_long_encode(1, 1, m2.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
         got = exchange(link, gs, arm, rounds=6)
         (ack,) = of_type(got, "COMMAND_ACK")
         assert ack.command == m2.MAV_CMD_COMPONENT_ARM_DISARM and ack.result == m2.MAV_RESULT_DENIED
         assert "Arming denied: Preflight Fail: Geofence: approaching or outside geofence" in texts(got)
-        assert not sim.autopilot.armed
+        assert not ap.armed
         # GF_ACTION 0: the fence is not checked, arming is allowed.
-        sim.autopilot.params.set("GF_ACTION", 0)
+        disarm = gs.mav.command_long_encode(1, 1, m2.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, 0, 0, 0, 0, 0, 0)
+        ap.params.set("GF_ACTION", 0)
         got = exchange(link, gs, arm, rounds=6)
-        assert of_type(got, "COMMAND_ACK")[0].result == m2.MAV_RESULT_ACCEPTED and sim.autopilot.armed
+        assert of_type(got, "COMMAND_ACK")[0].result == m2.MAV_RESULT_ACCEPTED and ap.armed
+        exchange(link, gs, disarm, rounds=6)
+        assert not ap.armed
+        ap.params.set("GF_ACTION", 2)
+        # The same fence uploaded with a valid home: PX4 discards the area home is in and says so
+        # (checkHomeRequirementsForGeofence), so nothing refuses arming.
+        got = upload(link, gs, fence)
+        assert final_ack(got).type == m2.MAV_MISSION_ACCEPTED
+        assert "Geofence invalid, doesn't contain Home position" in texts(got) and ap.fence.fence.empty
+        assert len(link.geofence.circles) == 1  # the link keeps what was uploaded, as PX4's dataman
+        got = exchange(link, gs, arm, rounds=6)
+        assert of_type(got, "COMMAND_ACK")[0].result == m2.MAV_RESULT_ACCEPTED and ap.armed
     finally:
         link.close()
         gs.close()
         sim.close()
+
+
+def _back_at_the_breach_check(sim):
+    """Stopped where Hold (GF_PREDICT 0) flies back to: where the check saw the breach, 0 .. LATE_M past
+    the 30 m circle, within HOLD_M (the braking past it passes through zero speed farther out)."""
+    def back():
+        past = np.hypot(*sim.vehicle.p_ned_m[:2]) - 30.0
+        return _stopped(sim) and -HOLD_M <= past <= LATE_M + HOLD_M
+    return back
 
 
 def _mavsdk_breach_setup(sim):
@@ -263,6 +327,7 @@ def test_mavsdk_uploads_a_fence_then_the_vehicle_holds_at_its_breach():
         client.add_any_connection(f"udpin://127.0.0.1:{port}")
         system = client.first_autopilot(15.0)
         assert system is not None, "no autopilot discovered within 15 s"
+        loop.wait(lambda: ap.status.prearm_ok, 30.0, "pre-arm checks")  # past start-up, see test_gcs_geofence
         home, north = _mavsdk_breach_setup(sim)
         data = GeofenceData(polygons=[], circles=[Circle(point=Point(latitude_deg=home.lat_deg,
                                                                      longitude_deg=home.lon_deg),
@@ -277,9 +342,7 @@ def test_mavsdk_uploads_a_fence_then_the_vehicle_holds_at_its_breach():
         loop.wait(lambda: ap.mode == FlightMode.AUTO_LOITER and ap.status.alt_rel_m > 9.7, 30.0, "takeoff")
         action.goto_location(north, home.lon_deg, home.alt_msl_m + 10.0, 0.0)
         loop.wait(lambda: ap.status.geofence_breached and ap.mode == FlightMode.AUTO_LOITER, 40.0, "breach")
-        loop.wait(lambda: np.hypot(*sim.vehicle.v_ned_m_s[:2]) < 0.1, 15.0, "stop")
-        past = np.hypot(*sim.vehicle.p_ned_m[:2]) - 30.0
-        assert STOP_M - TRACK_M <= past <= STOP_M + LATE_M + TRACK_M, past
+        loop.wait(_back_at_the_breach_check(sim), 15.0, "stopped back where the breach was seen")
     finally:
         try:
             loop.close()
@@ -307,6 +370,7 @@ def test_mavsdk_grpc_uploads_a_fence_then_the_vehicle_holds_at_its_breach(tmp_pa
         client = GrpcClient(port, tmp_path / "mavsdk_server.log")
         from mavsdk_grpc.geofence import Circle, FenceType, GeofenceData, Point
 
+        loop.wait(lambda: ap.status.prearm_ok, 30.0, "pre-arm checks")  # past start-up, see test_gcs_geofence
         home, north = _mavsdk_breach_setup(sim)
         data = GeofenceData([], [Circle(Point(home.lat_deg, home.lon_deg), 30.0, FenceType.INCLUSION)])
         client.run(client.drone.geofence.upload_geofence(data))
@@ -319,9 +383,7 @@ def test_mavsdk_grpc_uploads_a_fence_then_the_vehicle_holds_at_its_breach(tmp_pa
         loop.wait(lambda: ap.mode == FlightMode.AUTO_LOITER and ap.status.alt_rel_m > 9.7, 30.0, "takeoff")
         client.run(act.goto_location(north, home.lon_deg, home.alt_msl_m + 10.0, 0.0))
         loop.wait(lambda: ap.status.geofence_breached and ap.mode == FlightMode.AUTO_LOITER, 40.0, "breach")
-        loop.wait(lambda: np.hypot(*sim.vehicle.v_ned_m_s[:2]) < 0.1, 15.0, "stop")
-        past = np.hypot(*sim.vehicle.p_ned_m[:2]) - 30.0
-        assert STOP_M - TRACK_M <= past <= STOP_M + LATE_M + TRACK_M, past
+        loop.wait(_back_at_the_breach_check(sim), 15.0, "stopped back where the breach was seen")
 
         def text_arrived():
             client.idle(0.02)  # the client's event loop reads its streams only while it runs

@@ -1153,8 +1153,18 @@ class Autopilot:
         self._geofence_check()
 
     def set_geofence(self, fence=None, rally=None) -> None:
-        """The fence and the rally points to enforce (mavsitl.autopilot.geofence); None keeps that one."""
-        self.fence.set_geofence(fence, rally)
+        """The fence and the rally points to enforce (mavsitl.autopilot.geofence); None keeps that one.
+        A new fence is loaded as PX4's navigator loads one (geofence.load_fence): with a valid position
+        estimate (PX4's valid home) an area home is not in is discarded, and in the air with
+        GF_ACTION ≠ 0 an area the vehicle is not in; each with PX4's critical STATUSTEXT."""
+        est = self.estimate
+        home = here = None
+        if est.valid:
+            home = (self.home.lat_deg, self.home.lon_deg)
+            here = tuple(self.frame.to_geodetic(*est.p_ned_m)[:2])
+        for text in self.fence.set_geofence(fence, rally, home=home, position=here, landed=self.landed,
+                                            gf_action=int(self.params.values.GF_ACTION)):
+            self._event(SEV_CRITICAL, text)
 
     def _geofence_check(self) -> None:
         """PX4's geofence failsafe (see mavsitl.autopilot.geofence): at a breach's start, its texts and
@@ -1173,8 +1183,15 @@ class Autopilot:
             return
         for text in breach.texts:
             self._event(SEV_CRITICAL, text)
-        if breach.action is not None:
-            self._failsafe_action(breach.action, "Failsafe activated")
+        if breach.action is None:
+            return
+        at_check = est.p_ned_m.copy()
+        if self._failsafe_action(breach.action, "Failsafe activated") and breach.action == "Hold" and (
+                not p.GF_PREDICT):
+            # PX4's navigator (GF_PREDICT 0) repositions to where the vehicle was at the breach check:
+            # it brakes past that point and flies back to it.
+            self._segment = None
+            self._start_goto(at_check, math.nan, keep_yaw=True)
 
     def _local_position_failsafe(self) -> None:
         """PX4's failsafe on the loss of a valid local position in a mode that needs it: descend (Land,
