@@ -256,7 +256,9 @@ def test_sys_status_sensor_bits_and_prearm(rig):
     assert not s.onboard_control_sensors_health & m2.MAV_SYS_STATUS_SENSOR_GPS
 
 
-def test_sys_status_geofence_bit_follows_an_enforcing_vehicle_as_px4(rig):
+def test_sys_status_geofence_bit_follows_an_enforcing_vehicle(rig):
+    """A mavsitl extension (PX4's SYS_STATUS leaves the bit clear): MAVProxy's fence module reads a
+    clear bit as a breach."""
     veh, link, gs = rig
     fence = m2.MAV_SYS_STATUS_GEOFENCE
     for t, breached in ((0, False), (1_000_000, True)):
