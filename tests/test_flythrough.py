@@ -10,7 +10,8 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from mavsitl.autopilot import control as C
-from mavsitl.autopilot.autopilot import CORNER_ACC_SCALE, FlightMode, _Segment
+from mavsitl.autopilot.autopilot import FlightMode
+from mavsitl.autopilot.trajectory import CORNER_ACC_SCALE, Segment
 from mavsitl.engine.simulator import Simulator
 from mavsitl.mission import MissionItem
 
@@ -192,12 +193,12 @@ def test_corner_geometry_on_the_segment_alone(turn_deg):
     b = np.array([40.0, 0.0, -10.0])
     c = b + 40.0 * np.array([math.cos(th), math.sin(th), 0.0])
     kw = dict(v_xy=CRUISE, v_up=3.0, v_dn=1.5, acc_xy=ACC, acc_z=2.0)
-    seg = _Segment(a, b, **kw, corner_to=c, acc_rad_m=d)
+    seg = Segment(a, b, **kw, corner_to=c, acc_rad_m=d)
     vc = _corner_speed(th, d)
     u2 = (c - b) / np.linalg.norm(c - b)
     assert seg.corner is not None and seg.v_end == pytest.approx(vc, rel=1e-12)
     # The next leg, chained as the mission chains it at the reach: the arc hands over to it at its end.
-    seg.successor = _Segment(seg.corner.p2, c, **kw)
+    seg.successor = Segment(seg.corner.p2, c, **kw)
     S = C.empty_setpoint()
     pos, vel, acc = [], [], []
     while not seg.done:
@@ -226,7 +227,7 @@ def test_a_near_reversal_is_stopped_at():
     d = 2.0
     a, b = np.zeros(3), np.array([30.0, 0.0, 0.0])
     c = b + 30.0 * np.array([math.cos(math.radians(178)), math.sin(math.radians(178)), 0.0])
-    seg = _Segment(a, b, v_xy=CRUISE, v_up=3.0, v_dn=1.5, acc_xy=ACC, acc_z=2.0, corner_to=c, acc_rad_m=d)
+    seg = Segment(a, b, v_xy=CRUISE, v_up=3.0, v_dn=1.5, acc_xy=ACC, acc_z=2.0, corner_to=c, acc_rad_m=d)
     # sqrt(3·2·tan(1°)) = 0.32 m/s: below the fly-through minimum, so a stop at b as before.
     assert _corner_speed(math.radians(178), d) < 0.5
     assert seg.corner is None and seg.length == pytest.approx(30.0)
@@ -270,7 +271,7 @@ def test_a_corner_entered_too_fast_is_flown_wider_at_the_acceleration_limit():
     # 1.73 m/s arc: it can brake to 3.9 m/s, and flies R = v²/a instead of R = 1 m.
     kw = dict(v_xy=CRUISE, v_up=3.0, v_dn=1.5, acc_xy=ACC, acc_z=2.0)
     b, c = np.array([4.0, 0.0, -10.0]), np.array([4.0, 40.0, -10.0])
-    seg = _Segment(np.array([2.0, 0.0, -10.0]), b, **kw, v0=5.0, corner_to=c, acc_rad_m=1.0)
+    seg = Segment(np.array([2.0, 0.0, -10.0]), b, **kw, v0=5.0, corner_to=c, acc_rad_m=1.0)
     S = C.empty_setpoint()
     acc = []
     while seg._piece < 2:
@@ -318,7 +319,7 @@ def test_a_corner_into_a_steep_climb_keeps_to_the_vertical_acceleration_limit():
     assert [q for q, _, _ in ap.reached_log] == [0, 1, 2]
     kw = dict(v_xy=CRUISE, v_up=3.0, v_dn=1.5, acc_xy=ACC, acc_z=acc_z)
     a, b, c = np.array([0.0, 0, -10]), np.array([30.0, 0, -10]), np.array([34.0, 0, -30])
-    seg = _Segment(a, b, **kw, corner_to=c, acc_rad_m=2.0)
+    seg = Segment(a, b, **kw, corner_to=c, acc_rad_m=2.0)
     assert seg.corner_acc == pytest.approx(acc_z, rel=1e-12)
 
 
