@@ -392,3 +392,42 @@ def test_a_nav_delay_stops_at_the_waypoint_before_it_and_waits_there():
     assert during.sum() > 0.9 * delay_s / DT and sv[during].max() == 0.0
     moving = t[(t > reached[1]) & (sv > 0)]
     assert (moving[0] - reached[1]) * 1e-6 == pytest.approx(delay_s, abs=2 * DT)
+
+
+def test_a_corner_entered_too_fast_is_reached_at_its_closest_approach_with_no_turn_back():
+    # The review's case in a mission: 5 m/s at the start of a 2 m straight before a 1 m corner (as a
+    # restart can start one), flown as the wider arc R = v²/a. Its middle is 3.9 m from the waypoint; the
+    # reach is at the arc's closest approach instead, and the setpoint never heads back to the waypoint.
+    pts = [(30.0, 0.0), (30.0, 40.0)]
+    done = []
+
+    def hook(s):
+        ap = s.autopilot
+        if not done and ap.mission_current == 0 and ap.setpoint[C.S_POS] >= 27.0:
+            seg = ap._segment
+            corner_to, acc_rad_m, ahead = seg.plan
+            p = ap.params.values
+            ap._segment = Segment(ap._sp_pos.copy(), seg.b, v_xy=ap.cruise_speed_m_s,
+                                  v_up=ap.climb_speed_m_s, v_dn=ap.descent_speed_m_s, acc_xy=p.MPC_ACC_HOR,
+                                  acc_z=p.MPC_ACC_UP_MAX * 0.5, v0=5.0, corner_to=corner_to,
+                                  acc_rad_m=acc_rad_m, ahead=ahead)
+            done.append(s.t_us)
+
+    ap, rec, _ = _fly(pts, acceptance_m=1.0, hook=hook)
+    assert done
+    m = rec[:, 0] > done[0]
+    t, sp, sv = rec[m, 0], rec[m, 7:9], rec[m, 10:12]
+    to_wp = np.array(pts[0]) - sp
+    dist = np.hypot(to_wp[:, 0], to_wp[:, 1])
+    i = int(np.argmax(dist < 0.2))  # the arc passes within 0.2 m of it (0.12 m)
+    assert dist[i] < 0.2
+    i += int(np.argmax(np.diff(dist[i:]) > 0))  # its closest approach
+    reached = {seq: (tt, dd) for seq, tt, dd in ap.reached_log}
+    assert sorted(reached) == [0, 1]
+    # Reached inside the radius within 0.5 s of the setpoint's closest approach (the vehicle lags it).
+    assert reached[0][1] <= 1.0
+    assert 0.0 <= (reached[0][0] - t[i]) * 1e-6 <= 0.5
+    # No turn back: after the closest approach no velocity setpoint points towards the waypoint.
+    toward = np.einsum("ij,ij->i", sv[i + 1 :], to_wp[i + 1 :])
+    assert toward.max() <= 0.0
+

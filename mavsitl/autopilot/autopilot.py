@@ -1776,9 +1776,11 @@ class Autopilot:
                 seg = seg.successor  # this leg's, chained to the arc still flown into it
             if seg is not None and seg.corner is not None and not seg.done and self._phase == _Phase.GOTO:
                 # Flown through: inside the acceptance radius, no hold, the next item at once (PX4). PX4
-                # declares the reach on entering the radius; mavsitl when the setpoint is past the middle
-                # of its arc as well (the same trajectory, the reach up to half an arc later): on the
-                # radius' edge the estimate's error decides whether the vehicle really was inside.
+                # declares the reach on entering the radius; mavsitl when the setpoint is past its arc's
+                # closest approach to the waypoint as well (the middle of the arc planned; far earlier on a
+                # wider arc, entered too fast, whose middle is metres away): the same trajectory, the reach
+                # up to half an arc later; on the radius' edge the estimate's error decides whether the
+                # vehicle really was inside.
                 if inside and seg.past_corner_middle:
                     self._reached(leg.seq)
                     self.reached_log.append((leg.seq, t, math.hypot(d[0], d[1])))

@@ -163,9 +163,12 @@ class Corner:
     to the waypoint (0.41 d at 90°), inside the acceptance radius, at a bounded acceleration v²/R ≤ a.
     """
 
-    __slots__ = ("center", "e1", "e2", "length", "p1", "p2", "radius", "speed", "to", "u2")
+    __slots__ = ("center", "closest", "e1", "e2", "length", "p1", "p2", "radius", "speed", "to", "u2")
 
-    def __init__(self, b: np.ndarray, u1: np.ndarray, u2: np.ndarray, d: float, speed: float, to: np.ndarray):
+    def __init__(self, b: np.ndarray, u1: np.ndarray, u2: np.ndarray, d: float, speed: float, to: np.ndarray,
+                 wp: np.ndarray | None = None):
+        """``wp``: the waypoint the arc turns at, when not ``b`` (a wider arc's): :attr:`closest` is the
+        arc length at the point of the arc closest to it."""
         self.to = to
         self.u2 = u2
         self.speed = speed
@@ -182,12 +185,22 @@ class Corner:
             self.e1 = np.zeros(3)
             self.e2 = u1.copy()
             self.p2 = self.p1 + self.length * u1
+            w = b if wp is None else wp
+            self.closest = _clip(float(np.dot(w - self.p1, u1)), 0.0, self.length)
             return
         self.radius = d / math.tan(0.5 * theta)
         self.center = b + n / nn * (self.radius / math.cos(0.5 * theta))
         self.e1 = (self.p1 - self.center) / self.radius
         self.e2 = u1.copy()
         self.length = self.radius * theta
+        # The arc's point closest to the waypoint: its middle on the arc planned (the waypoint on the
+        # bisector), much earlier on a wider arc started where the planned one starts.
+        if wp is None:
+            self.closest = 0.5 * self.length
+        else:
+            rel = np.asarray(wp, dtype=float) - self.center
+            phi = math.atan2(float(np.dot(rel, self.e2)), float(np.dot(rel, self.e1)))
+            self.closest = self.radius * _clip(phi, 0.0, theta)
 
 
 class Segment:
@@ -267,8 +280,9 @@ class Segment:
 
     @property
     def past_corner_middle(self) -> bool:
-        """The setpoint is past the middle of the corner's arc, its closest approach to the waypoint."""
-        return self._piece == 2 or (self._piece == 1 and self._sigma >= 0.5 * self.corner.length)
+        """The setpoint is past the corner arc's closest approach to the waypoint (its middle on the arc
+        planned; on a wider arc, entered too fast, much earlier: there the middle is metres away)."""
+        return self._piece == 2 or (self._piece == 1 and self._sigma >= self.corner.closest)
 
     def exit_state(self) -> tuple[np.ndarray, float]:
         """Where and how fast (along the next leg) a successor chained now starts."""
@@ -314,7 +328,7 @@ class Segment:
                             u1 = self.dir
                             theta = math.acos(_clip(float(np.dot(u1, c.u2)), -1.0, 1.0))
                             d = v * v / self.corner_acc * math.tan(0.5 * theta)
-                            self.corner = Corner(c.p1 + d * u1, u1, c.u2, d, v, c.to)
+                            self.corner = Corner(c.p1 + d * u1, u1, c.u2, d, v, c.to, wp=self.b)
                         self._v = max(v, 1e-3)
                         self._piece = piece = 1
                 # The profile's own acceleration: the last tick's snap to the end speed is no feed-forward.
