@@ -30,12 +30,13 @@ def _corner_speed(turn_rad: float, d: float) -> float:
 
 
 def _fly(points_ne, *, acceptance_m: float, holds=None, max_s: float = 200.0, wind=None, params=None,
-         jumps=None, hook=None, delays=None):
+         jumps=None, hook=None, delays=None, speeds=None):
     """Take off to ALT_M, then a mission through ``points_ne`` (m north, east of home, and the altitude
     above home where a point has a third number) on the truth.
 
     ``jumps``: {index in points_ne: (target index, repeat)}, a DO_JUMP inserted after that waypoint
     (the targets counted in the mission's items); ``delays``: {index: s}, a NAV_DELAY after it;
+    ``speeds``: {index: m/s}, a DO_CHANGE_SPEED (ground speed) after it;
     ``hook(sim)`` runs every step during the mission.
     Returns (ap, rec, t_start_us): rec rows are (t_us, truth p, truth v, setpoint p, v, a)."""
     sim = Simulator.from_options(airframe="iris", seed=3, log_rate_hz=0, truth=True, wind=wind,
@@ -44,6 +45,7 @@ def _fly(points_ne, *, acceptance_m: float, holds=None, max_s: float = 200.0, wi
     holds = holds or {}
     jumps = jumps or {}
     delays = delays or {}
+    speeds = speeds or {}
     items = []
     for k, pt in enumerate(points_ne):
         alt = pt[2] if len(pt) > 2 else ALT_M
@@ -55,6 +57,9 @@ def _fly(points_ne, *, acceptance_m: float, holds=None, max_s: float = 200.0, wi
         if k in delays:
             items.append(MissionItem(len(items), mavlink.MAV_FRAME_MISSION, mavlink.MAV_CMD_NAV_DELAY,
                                      float(delays[k])))
+        if k in speeds:
+            items.append(MissionItem(len(items), mavlink.MAV_FRAME_MISSION, mavlink.MAV_CMD_DO_CHANGE_SPEED,
+                                     1.0, float(speeds[k]), -1.0))
     assert ap.load_mission(items).accepted
     sim.run(predicate=lambda s: ap.status.prearm_ok, max_us=30_000_000)
     assert ap.takeoff(ALT_M).accepted and ap.arm().accepted
@@ -430,4 +435,24 @@ def test_a_corner_entered_too_fast_is_reached_at_its_closest_approach_with_no_tu
     # No turn back: after the closest approach no velocity setpoint points towards the waypoint.
     toward = np.einsum("ij,ij->i", sv[i + 1 :], to_wp[i + 1 :])
     assert toward.max() <= 0.0
+
+
+def test_do_change_speed_between_flown_through_waypoints_brakes_at_the_acceleration_limit():
+    # DO_CHANGE_SPEED 1 m/s after (30, 0), flown through at 2.45 m/s: the next leg starts at the arc's
+    # speed and brakes to 1 m/s at MPC_ACC_HOR (it stepped to 1 m/s in one tick, 362 m/s²).
+    pts = [(30.0, 0.0), (30.0, 30.0), (0.0, 30.0)]
+    ap, rec, t0 = _fly(pts, acceptance_m=2.0, speeds={0: 1.0}, max_s=150.0)
+    assert [q for q, _, _ in ap.reached_log] == [0, 2, 3]  # seq 1 the DO_CHANGE_SPEED
+    t_last = max(t for seq, t, _ in ap.reached_log if seq == 3)
+    m = (rec[:, 0] > t0) & (rec[:, 0] <= t_last)
+    sv, sa = rec[m, 10:13], rec[m, 13:16]
+    assert np.nanmax(np.linalg.norm(sa, axis=1)) <= 1.05 * ACC
+    dv = np.linalg.norm(np.diff(sv, axis=0), axis=1)
+    stop = int(np.argmax(np.linalg.norm(sv[1:], axis=1) == 0.0))  # the last stop snaps to rest
+    assert stop > 0.9 * len(dv)
+    assert np.delete(dv, stop).max() <= 1.05 * ACC * DT
+    # 1 m/s on the legs after the change, within 1 %.
+    t1 = next(t for seq, t, _ in ap.reached_log if seq == 0)
+    after = np.linalg.norm(sv[rec[m, 0] > t1 + 5e6], axis=1)
+    assert after.max() == pytest.approx(1.0, rel=0.01)
 

@@ -2041,7 +2041,7 @@ class Autopilot:
                 if seg.done and seg.successor is not None:
                     # The corner's arc is flown: the next leg goes on from its end, at its speed.
                     nxt, left = seg.successor, seg.left_over_s
-                    nxt.sd = min(seg.exit_state()[1], nxt.vmax)
+                    nxt.sd = seg.exit_state()[1]  # above a lowered vmax: braked to it at amax
                     self._segment = seg = nxt
                     seg.step(left, S)
                 if seg.done and phase == _Phase.TAKEOFF:

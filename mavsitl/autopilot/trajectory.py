@@ -249,7 +249,9 @@ class Segment:
             self._plan_corner(to, v_xy, v_up, v_dn, acc_xy, acc_z, acc_rad_m, ahead)
         self.length = full if self.corner is None else float(np.dot(self.corner.p1 - self.a, self.dir))
         self.s = 0.0
-        self.sd = min(max(v0, 0.0), self.vmax)
+        # Not clipped to vmax: entered faster (a DO_CHANGE_SPEED between waypoints flown through, the
+        # arc's speed above the new cruise) the profile brakes to vmax at amax, no step in one tick.
+        self.sd = max(v0, 0.0)
         self.done = self.length <= 1e-6 and self.corner is None
         self.exited = False  # the corner's arc is behind: the setpoint is on the next leg
         self._piece = 0  # 0 straight, 1 arc, 2 on the next leg (run-out)
