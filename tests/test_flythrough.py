@@ -456,3 +456,25 @@ def test_do_change_speed_between_flown_through_waypoints_brakes_at_the_accelerat
     after = np.linalg.norm(sv[rec[m, 0] > t1 + 5e6], axis=1)
     assert after.max() == pytest.approx(1.0, rel=0.01)
 
+
+def test_an_estimator_reset_on_a_corner_arc_shifts_it_with_no_velocity_step():
+    pts = [(50.0, 0.0), (50.0, 50.0), (0.0, 50.0)]
+    done = []
+
+    def reset(s):
+        ap = s.autopilot
+        seg = ap._segment
+        # An xy reset with no step 20 % into the first corner's arc, through the reset handler.
+        if (not done and ap.mission_current == 0 and seg is not None and seg._piece == 1
+                and seg._sigma > 0.2 * seg.corner.length):
+            ap.ekf.reset_count_xy += 1
+            ap.ekf.reset_delta_xy_m[:] = 0.0
+            ap._estimator_resets()
+            done.append(s.t_us)
+
+    ap, rec, _ = _fly(pts, acceptance_m=2.0, hook=reset)
+    assert done
+    assert [q for q, _, _ in ap.reached_log] == [0, 1, 2]
+    k = int(np.searchsorted(rec[:, 0], done[0]))
+    sv = rec[k - 50 : k + 50, 10:13]
+    assert np.linalg.norm(np.diff(sv, axis=0), axis=1).max() <= 1.1 * ACC * DT

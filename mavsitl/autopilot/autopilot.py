@@ -520,7 +520,8 @@ class Autopilot:
     def _estimator_resets(self) -> None:
         """Say what the estimator reset, and move what was derived from the old estimate, as PX4's
         flight tasks do on a reset counter change: a trajectory under way starts again from the new
-        estimate towards its target (absolute targets stay), a stick lock moves with the step."""
+        estimate towards its target (absolute targets stay), a corner's arc under way moves with the
+        step (PX4 shifts its setpoints by it), a stick lock moves with the step."""
         ekf = self.ekf
         for severity, text in ekf.pop_events():
             self._event(severity, text)
@@ -529,7 +530,7 @@ class Autopilot:
             d = ekf.reset_delta_xy_m
             self._man_lock[:2] += d
             if self._phase in (_Phase.GOTO, _Phase.TAKEOFF) and self._segment is not None:
-                self._restart_segment()
+                self._restart_segment(np.array([d[0], d[1], 0.0]))
         if ekf.reset_count_inertial != self._inertial_resets:
             self._inertial_resets = ekf.reset_count_inertial
             self._inertial_reset_us = self.t_us
@@ -544,10 +545,23 @@ class Autopilot:
             self._z_resets = ekf.reset_count_z
             self._man_lock[2] += ekf.reset_delta_z_m
             if self._phase in (_Phase.GOTO, _Phase.TAKEOFF) and self._segment is not None:
-                self._restart_segment()
+                self._restart_segment(np.array([0.0, 0.0, ekf.reset_delta_z_m]))
 
-    def _restart_segment(self) -> None:
+    def _restart_segment(self, delta: np.ndarray) -> None:
         seg = self._segment
+        if self._phase == _Phase.GOTO and seg.on_corner and not seg.done:
+            # On a corner's arc or its run-out: a straight restart from the arc's point stepped the
+            # velocity setpoint (0.96 m/s in a tick 20 % into a 90° arc). PX4 shifts its setpoints by
+            # the reset's step: the arc moves with it, and a leg chained to it starts again where the
+            # moved arc ends, towards its own (absolute) target.
+            seg.shift(delta)
+            nxt = seg.successor
+            if nxt is not None:
+                seg.successor = None
+                corner_to, acc_rad_m, ahead = nxt.plan
+                self._start_goto(nxt.b.copy(), self._goto_yaw, keep_yaw=True, corner_to=corner_to,
+                                 acc_rad_m=acc_rad_m, ahead=ahead)
+            return
         if seg.successor is not None:
             seg = seg.successor  # the mission is on the leg chained to the arc: that one's target
         target = seg.b.copy()

@@ -202,6 +202,12 @@ class Corner:
             phi = math.atan2(float(np.dot(rel, self.e2)), float(np.dot(rel, self.e1)))
             self.closest = self.radius * _clip(phi, 0.0, theta)
 
+    def shift(self, delta: np.ndarray) -> None:
+        """Move the arc by ``delta`` (an estimator reset's step); where it turns onto (``to``) stays."""
+        self.p1 = self.p1 + delta
+        self.p2 = self.p2 + delta
+        self.center = self.center + delta
+
 
 class Segment:
     """A straight line A → B flown with a trapezoidal speed profile (speed and acceleration limits).
@@ -285,6 +291,17 @@ class Segment:
         """The setpoint is past the corner arc's closest approach to the waypoint (its middle on the arc
         planned; on a wider arc, entered too fast, much earlier: there the middle is metres away)."""
         return self._piece == 2 or (self._piece == 1 and self._sigma >= self.corner.closest)
+
+    @property
+    def on_corner(self) -> bool:
+        """The setpoint is on the corner's arc or its run-out along the next leg."""
+        return self._piece >= 1 and self.corner is not None
+
+    def shift(self, delta: np.ndarray) -> None:
+        """Move the arc and the run-out by ``delta`` (an estimator reset's step, as PX4 shifts its
+        setpoints): the speed, the arc length flown and the run-out go on unchanged."""
+        if self.corner is not None:
+            self.corner.shift(np.asarray(delta, dtype=float))
 
     def exit_state(self) -> tuple[np.ndarray, float]:
         """Where and how fast (along the next leg) a successor chained now starts."""
