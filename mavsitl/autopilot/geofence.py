@@ -353,8 +353,9 @@ class FenceMonitor:
         """Whether :meth:`update` would check at t_us (the caller then computes the position); while
         nothing is enforced the breach state is cleared, so enforcing again starts from inside."""
         if not enforcing(self.fence, params):
-            self.current = Violations()
-            self._next_check_us = None
+            if self.current or self._next_check_us is not None:  # once, not a new object every tick
+                self.current = Violations()
+                self._next_check_us = None
             return False
         return self._next_check_us is None or t_us >= self._next_check_us
 
